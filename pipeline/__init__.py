@@ -1,0 +1,8 @@
+"""GNMap's plain, typed processing functions (no Prefect here).
+
+Importing the package sets the product's privacy defaults: nothing may phone home.
+"""
+
+from pipeline.environment import configure_environment
+
+configure_environment()

@@ -1,0 +1,1 @@
+"""Ground-truth maps: real (Lanelet2) and procedural, as a :class:`RoadMap`."""
