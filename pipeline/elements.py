@@ -9,7 +9,7 @@ the types are trusted.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -17,7 +17,7 @@ import numpy.typing as npt
 FloatArray = npt.NDArray[np.float64]
 
 
-class Category(str, Enum):
+class Category(StrEnum):
     """Element categories; the value is the public string used in every file format."""
 
     PED_CROSSING = "ped_crossing"

@@ -49,9 +49,7 @@ def draw_polylines(
         return
     if filled:
         cv2.fillPoly(canvas, pts, value, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
-    cv2.polylines(
-        canvas, pts, closed, value, thickness=max(1, width_px), lineType=cv2.LINE_8, shift=_SHIFT_BITS
-    )
+    cv2.polylines(canvas, pts, closed, value, thickness=max(1, width_px), lineType=cv2.LINE_8, shift=_SHIFT_BITS)
 
 
 def rasterize_tile(
@@ -71,9 +69,7 @@ def rasterize_tile(
     out = np.zeros((len(CATEGORIES), size, size), dtype=np.uint8)
     for ch, cat in enumerate(CATEGORIES):
         lines = [grid.px_from_xy_m(key, element_polyline(e)) - offset for e in elements if e.category is cat]
-        draw_polylines(
-            out[ch], lines, line_width_px, closed=False, filled=cat.is_polygon and filled_crossings
-        )
+        draw_polylines(out[ch], lines, line_width_px, closed=False, filled=cat.is_polygon and filled_crossings)
     return out
 
 
@@ -84,9 +80,7 @@ def rasterize_footprint(
     size = grid.raster_size_px if with_halo else grid.tile_size_px
     offset = 0 if with_halo else grid.halo_px
     out = np.zeros((size, size), dtype=np.uint8)
-    pts = [
-        _to_fixed(grid.px_from_xy_m(key, p) - offset).reshape(-1, 1, 2) for p in polygons_xy_m if len(p) >= 3
-    ]
+    pts = [_to_fixed(grid.px_from_xy_m(key, p) - offset).reshape(-1, 1, 2) for p in polygons_xy_m if len(p) >= 3]
     if pts:
         cv2.fillPoly(out, pts, 1, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
     return out

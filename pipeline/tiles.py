@@ -88,7 +88,7 @@ class TileGrid:
 
     def px_from_xy_m(self, key: TileKey, xy_m: FloatArray) -> FloatArray:
         """(N, 2) CRS metres -> (N, 2) (col, row) pixel coordinates of the halo raster."""
-        x0, y0, _, y1 = self.bounds_xy_m(key, with_halo=True)
+        x0, _, _, y1 = self.bounds_xy_m(key, with_halo=True)
         col = (xy_m[:, 0] - x0) / self.resolution_m
         row = (y1 - xy_m[:, 1]) / self.resolution_m
         return np.column_stack([col, row])
