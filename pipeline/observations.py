@@ -1,0 +1,100 @@
+"""From world-frame tours to per-tile observation stacks (the fusion methods' input).
+
+Each tour is rasterised on every tile its footprint touches (with halo): channels
+ped_crossing, divider, boundary (lines ``line_width_px`` wide, crossings filled) and the footprint.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from pipeline.elements import MapElement, element_polyline
+from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
+from pipeline.raster import rasterize_footprint, rasterize_tile
+from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tours import WorldTour
+
+
+@dataclass(frozen=True, slots=True)
+class RasterConfig:
+    """How tours are drawn for fusion.
+
+    Attributes:
+        line_width_px: width of divider and boundary lines (3 px = 0.6 m at 0.2 m/px).
+        min_footprint_fraction: a tour counts as observing a tile only when its footprint covers at
+            least this fraction of the tile proper.
+    """
+
+    line_width_px: int = 3
+    min_footprint_fraction: float = 0.02
+
+
+def tiles_of_tour(tour: WorldTour, grid: TileGrid) -> set[TileKey]:
+    """Tiles whose halo raster the tour's footprint (or, lacking one, its elements) touches."""
+    if tour.footprints_xy_m:
+        # Densified box outlines: a convex box touches exactly the tiles its outline touches, plus
+        # tiles wholly inside it, which the half-tile sampling of the outline cannot miss for boxes
+        # smaller than two tiles; larger boxes also add their interior samples.
+        dense = [_box_samples(p, grid.tile_size_m / 2) for p in tour.footprints_xy_m]
+        return grid.keys_for_points(np.concatenate(dense), grid.halo_m)
+    return grid.keys_for_elements(tour.elements, with_halo=True)
+
+
+def _box_samples(polygon_xy_m: np.ndarray, step_m: float) -> np.ndarray:
+    """Points on a convex polygon's outline and on a grid inside it, at most ``step_m`` apart."""
+    outline = densify(np.concatenate([polygon_xy_m, polygon_xy_m[:1]]), step_m)
+    lo, hi = polygon_xy_m.min(axis=0), polygon_xy_m.max(axis=0)
+    gx = np.arange(lo[0], hi[0] + step_m, step_m)
+    gy = np.arange(lo[1], hi[1] + step_m, step_m)
+    grid_pts = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    inside = shapely.contains_xy(shapely.Polygon(polygon_xy_m), grid_pts[:, 0], grid_pts[:, 1])
+    return np.concatenate([outline, grid_pts[inside]])
+
+
+def _elements_near(elements: Sequence[MapElement], box: shapely.Polygon) -> list[MapElement]:
+    if not elements:
+        return []
+    geoms = [shapely.LineString(element_polyline(e)) for e in elements]
+    hit = shapely.intersects(np.array(geoms, dtype=object), box)
+    return [e for e, h in zip(elements, hit, strict=True) if h]
+
+
+def observe_tile(
+    tours: Sequence[WorldTour], key: TileKey, grid: TileGrid, config: RasterConfig | None = None
+) -> TileObservations:
+    """Rasterise the given tours on one tile; tours that do not really observe it are dropped."""
+    config = config or RasterConfig()
+    size = grid.raster_size_px
+    box = shapely.box(*grid.bounds_xy_m(key, with_halo=True))
+    rasters: list[np.ndarray] = []
+    ids: list[str] = []
+    elems: list[list[MapElement]] = []
+    h = grid.halo_px
+    min_px = config.min_footprint_fraction * grid.tile_size_px**2
+    for tour in tours:
+        footprint = rasterize_footprint(tour.footprints_xy_m, grid, key) if tour.footprints_xy_m else None
+        if footprint is not None and footprint[h : size - h, h : size - h].sum() < min_px:
+            continue
+        near = _elements_near(tour.elements, box)
+        raster = np.zeros((4, size, size), dtype=np.uint8)
+        raster[:FOOTPRINT_CHANNEL] = rasterize_tile(near, grid, key, line_width_px=config.line_width_px)
+        raster[FOOTPRINT_CHANNEL] = footprint if footprint is not None else 1
+        rasters.append(raster)
+        ids.append(tour.tour_id)
+        elems.append(near)
+    stack = np.stack(rasters) if rasters else np.zeros((0, 4, size, size), dtype=np.uint8)
+    return TileObservations(key, stack, ids, elems)
+
+
+def tours_by_tile(tours: Iterable[WorldTour], grid: TileGrid) -> dict[TileKey, list[WorldTour]]:
+    """Index tours by the tiles they touch."""
+    index: dict[TileKey, list[WorldTour]] = defaultdict(list)
+    for tour in tours:
+        for key in tiles_of_tour(tour, grid):
+            index[key].append(tour)
+    return dict(index)
