@@ -1,0 +1,201 @@
+"""GNMap's data model (SQLAlchemy 2 typed ORM). One ``Base``, one naming convention.
+
+Geometries are stored as WKB in the region's metric CRS (``crs`` column on the row that owns
+them), so SQLite and PostgreSQL share one schema without a spatial extension.
+"""
+
+from __future__ import annotations
+
+import enum
+from datetime import UTC, datetime
+from typing import Any, ClassVar
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Enum,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+NAMING_CONVENTION = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING_CONVENTION)
+    type_annotation_map: ClassVar[dict[Any, Any]] = {dict[str, Any]: JSON, datetime: DateTime(timezone=True)}
+
+
+class TileState(enum.StrEnum):
+    CLEAN = "clean"
+    DIRTY = "dirty"
+
+
+class ReleaseKind(enum.StrEnum):
+    FULL = "full"
+    INCREMENTAL = "incremental"
+
+
+class ReleaseStatus(enum.StrEnum):
+    BUILDING = "building"
+    PUBLISHED = "published"
+    FAILED = "failed"
+
+
+def _enum(cls: type[enum.Enum], name: str) -> Enum:
+    return Enum(cls, name=name, native_enum=False, length=16, values_callable=lambda e: [m.value for m in e])
+
+
+class Tour(Base):
+    """One ingested ``gnmap-tour/1`` record, kept verbatim."""
+
+    __tablename__ = "tours"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tour_id: Mapped[str] = mapped_column(String(200), unique=True)
+    vehicle_id: Mapped[str] = mapped_column(String(200))
+    started_at: Mapped[str] = mapped_column(String(40))
+    content_sha256: Mapped[str] = mapped_column(String(64), index=True)
+    raw_record: Mapped[str] = mapped_column(Text)
+    crs: Mapped[str] = mapped_column(String(40))
+    n_frames: Mapped[int] = mapped_column(Integer)
+    n_elements: Mapped[int] = mapped_column(Integer)
+    source_file: Mapped[str] = mapped_column(String(1000), default="")
+    #: the alignment's pose correction (pipeline.alignment.PoseCorrection.as_dict()), if estimated
+    pose_correction: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    ingested_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+    observations: Mapped[list[TourObservation]] = relationship(back_populates="tour", cascade="all, delete-orphan")
+
+
+class Tile(Base):
+    """A tile of the grid that has observations."""
+
+    __tablename__ = "tiles"
+    __table_args__ = (UniqueConstraint("crs", "ix", "iy", name="uq_tiles_crs_ix_iy"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    crs: Mapped[str] = mapped_column(String(40))
+    ix: Mapped[int] = mapped_column(Integer)
+    iy: Mapped[int] = mapped_column(Integer)
+    state: Mapped[TileState] = mapped_column(_enum(TileState, "tile_state"), default=TileState.DIRTY, index=True)
+    #: hash of the sorted content hashes (and corrections) of the tours observing the tile
+    input_fingerprint: Mapped[str] = mapped_column(String(64), default="")
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+    observations: Mapped[list[TourObservation]] = relationship(back_populates="tile")
+
+
+class TourObservation(Base):
+    """What one tour saw of one tile: its elements and footprint there, region CRS metres."""
+
+    __tablename__ = "tour_observations"
+    __table_args__ = (UniqueConstraint("tour_pk", "tile_pk", name="uq_tour_observations_tour_pk_tile_pk"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tour_pk: Mapped[int] = mapped_column(ForeignKey("tours.id", ondelete="CASCADE"), index=True)
+    tile_pk: Mapped[int] = mapped_column(ForeignKey("tiles.id", ondelete="CASCADE"), index=True)
+    n_elements: Mapped[int] = mapped_column(Integer)
+    #: {"elements": [{"category", "xy_m", "score"}], "footprints_xy_m": [[[x, y], ...]]}
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+
+    tour: Mapped[Tour] = relationship(back_populates="observations")
+    tile: Mapped[Tile] = relationship(back_populates="observations")
+
+
+class ModelVersion(Base):
+    """A fusion model (ONNX) known to the service, identified by its sha256."""
+
+    __tablename__ = "model_versions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    name: Mapped[str] = mapped_column(String(200))
+    card: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class MapRelease(Base):
+    """A version of the global map; readers only ever see ``published`` releases."""
+
+    __tablename__ = "map_releases"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    kind: Mapped[ReleaseKind] = mapped_column(_enum(ReleaseKind, "release_kind"))
+    parent_id: Mapped[int | None] = mapped_column(ForeignKey("map_releases.id"), nullable=True)
+    model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"), nullable=True)
+    method: Mapped[str] = mapped_column(String(40))
+    crs: Mapped[str] = mapped_column(String(40))
+    status: Mapped[ReleaseStatus] = mapped_column(
+        _enum(ReleaseStatus, "release_status"), default=ReleaseStatus.BUILDING, index=True
+    )
+    stats: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    published_at: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+class TileFusion(Base):
+    """Cached fusion output of one tile for one input fingerprint and one method/model."""
+
+    __tablename__ = "tile_fusions"
+    __table_args__ = (
+        UniqueConstraint("tile_pk", "input_fingerprint", "method_key", name="uq_tile_fusions_tile_fp_method"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tile_pk: Mapped[int] = mapped_column(ForeignKey("tiles.id", ondelete="CASCADE"), index=True)
+    input_fingerprint: Mapped[str] = mapped_column(String(64))
+    #: method name plus model sha256 for the neural method
+    method_key: Mapped[str] = mapped_column(String(120))
+    #: vectorised elements with halo, before stitching: {"elements": [...]}
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class MapFeature(Base):
+    """One feature of one release, geometry as WKB in the release CRS."""
+
+    __tablename__ = "map_features"
+    __table_args__ = (Index("ix_map_features_release_category", "release_id", "category"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    release_id: Mapped[int] = mapped_column(ForeignKey("map_releases.id", ondelete="CASCADE"), index=True)
+    feature_id: Mapped[str] = mapped_column(String(40), index=True)
+    category: Mapped[str] = mapped_column(String(20))
+    geometry_wkb: Mapped[bytes] = mapped_column(LargeBinary)
+    tile_ix: Mapped[int] = mapped_column(Integer)
+    tile_iy: Mapped[int] = mapped_column(Integer)
+    n_tours: Mapped[int] = mapped_column(Integer)
+    confidence: Mapped[float] = mapped_column(Float)
+
+
+class RejectedInput(Base):
+    """A tour (or file) that failed validation, with the reason."""
+
+    __tablename__ = "rejected_inputs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    source_file: Mapped[str] = mapped_column(String(1000))
+    tour_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    frame_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    element_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    reason: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
