@@ -64,6 +64,25 @@ def _enum(cls: type[enum.Enum], name: str) -> Enum:
     return Enum(cls, name=name, native_enum=False, length=16, values_callable=lambda e: [m.value for m in e])
 
 
+class Region(Base):
+    """A mapped region: its metric CRS (chosen once, at the first ingest or by configuration),
+    its extent in lon/lat and its tile grid. Every geometry of the region is in ``crs``."""
+
+    __tablename__ = "regions"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    crs: Mapped[str] = mapped_column(String(40))
+    lon_min_deg: Mapped[float] = mapped_column(Float)
+    lat_min_deg: Mapped[float] = mapped_column(Float)
+    lon_max_deg: Mapped[float] = mapped_column(Float)
+    lat_max_deg: Mapped[float] = mapped_column(Float)
+    tile_size_m: Mapped[float] = mapped_column(Float)
+    resolution_m: Mapped[float] = mapped_column(Float)
+    halo_px: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Tour(Base):
     """One ingested ``gnmap-tour/1`` record, kept verbatim."""
 

@@ -1,8 +1,8 @@
 """initial schema
 
 Revision ID: 0001
-Revises:
-Create Date: 2026-12-13 01:45:19.835096
+Revises: (none)
+Create Date: 2026-12-13 01:46:04.860626
 """
 
 from __future__ import annotations
@@ -26,6 +26,22 @@ def upgrade() -> None:
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_model_versions")),
         sa.UniqueConstraint("sha256", name=op.f("uq_model_versions_sha256")),
+    )
+    op.create_table(
+        "regions",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("name", sa.String(length=100), nullable=False),
+        sa.Column("crs", sa.String(length=40), nullable=False),
+        sa.Column("lon_min_deg", sa.Float(), nullable=False),
+        sa.Column("lat_min_deg", sa.Float(), nullable=False),
+        sa.Column("lon_max_deg", sa.Float(), nullable=False),
+        sa.Column("lat_max_deg", sa.Float(), nullable=False),
+        sa.Column("tile_size_m", sa.Float(), nullable=False),
+        sa.Column("resolution_m", sa.Float(), nullable=False),
+        sa.Column("halo_px", sa.Integer(), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_regions")),
+        sa.UniqueConstraint("name", name=op.f("uq_regions_name")),
     )
     op.create_table(
         "rejected_inputs",
@@ -193,4 +209,5 @@ def downgrade() -> None:
 
     op.drop_table("tiles")
     op.drop_table("rejected_inputs")
+    op.drop_table("regions")
     op.drop_table("model_versions")
