@@ -12,7 +12,7 @@ The CRS is chosen once per region (:func:`utm_crs_for_lonlat`) and passed on; ea
 ``Transformer`` is built once per :class:`Projector`.
 
 ``world_from_ego`` uses the projection's local Jacobian at each pose, estimated by central
-differences through the same transformer, so that meridian convergence (0.5 deg in Karlsruhe)
+differences through the same transformer, so that meridian convergence (0.44 deg in Karlsruhe)
 and the UTM scale factor (up to 4e-4) are both honoured; over 60 m the linearisation error is
 below a millimetre (tested against ``pyproj.Geod``).
 """

@@ -2,7 +2,8 @@
 
 Conventions (documented in docs/architecture.md):
     * one channel per category in :data:`pipeline.elements.CATEGORIES` order;
-    * dividers and boundaries are drawn as anti-alias-free lines of ``line_width_px``;
+    * dividers and boundaries are drawn as anti-alias-free lines ``line_width_px`` wide (1, 3 or 5 px
+      are exact);
     * crossings are drawn *filled* (the outline polygon's interior plus its outline), which makes
       them robust to vectorise; the metric rasterises them by outline only (``filled=False``);
     * vertices are drawn with 4 bits of sub-pixel precision.
@@ -48,8 +49,20 @@ def draw_polylines(
     if not pts:
         return
     if filled:
-        cv2.fillPoly(canvas, pts, value, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
-    cv2.polylines(canvas, pts, closed, value, thickness=max(1, width_px), lineType=cv2.LINE_8, shift=_SHIFT_BITS)
+        # One call per polygon: a single fillPoly over several polygons fills by the even-odd rule,
+        # which would punch holes where two crossings overlap.
+        for p in pts:
+            cv2.fillPoly(canvas, [p], value, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
+    cv2.polylines(canvas, pts, closed, value, thickness=_cv_thickness(width_px), lineType=cv2.LINE_8, shift=_SHIFT_BITS)
+
+
+def _cv_thickness(width_px: int) -> int:
+    """opencv's ``thickness`` that draws lines ``width_px`` wide (odd widths are exact).
+
+    opencv draws a thick line as a band of half-width ``thickness`` around the centre line, so
+    ``thickness = t`` gives ``2t - 1`` pixels across (t >= 2) and 1 pixel for t = 1.
+    """
+    return max(1, (width_px + 1) // 2)
 
 
 def rasterize_tile(
@@ -81,8 +94,8 @@ def rasterize_footprint(
     offset = 0 if with_halo else grid.halo_px
     out = np.zeros((size, size), dtype=np.uint8)
     pts = [_to_fixed(grid.px_from_xy_m(key, p) - offset).reshape(-1, 1, 2) for p in polygons_xy_m if len(p) >= 3]
-    if pts:
-        cv2.fillPoly(out, pts, 1, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
+    for p in pts:  # one call per polygon: overlapping frame boxes must not cancel (even-odd rule)
+        cv2.fillPoly(out, [p], 1, lineType=cv2.LINE_8, shift=_SHIFT_BITS)
     return out
 
 

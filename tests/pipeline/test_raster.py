@@ -1,0 +1,93 @@
+"""Rasterisation (pipeline/raster.py). Pixel counts are exact unless a tolerance is stated."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.elements import CATEGORIES, CLASS_INDEX, Category, MapElement
+from pipeline.raster import class_map, crop_halo, rasterize_footprint, rasterize_tile
+from pipeline.tiles import TileGrid, TileKey
+
+CRS = "EPSG:32632"
+GRID = TileGrid(CRS, tile_size_m=51.2, resolution_m=0.2, halo_px=16)
+KEY = TileKey(CRS, 10, 20)
+X0, Y0 = 10 * 51.2, 20 * 51.2
+
+
+def _el(cat: Category, xy: list[list[float]]) -> MapElement:
+    return MapElement(cat, np.asarray(xy, dtype=np.float64) + np.array([X0, Y0]))
+
+
+def test_horizontal_line_lands_on_the_right_row_and_width() -> None:
+    r = rasterize_tile(
+        [_el(Category.DIVIDER, [[0.0, 10.1], [51.2, 10.1]])], GRID, KEY, line_width_px=1, with_halo=False
+    )
+    ch = CATEGORIES.index(Category.DIVIDER)
+    rows = np.flatnonzero(r[ch].any(axis=1))
+    # y = 10.1 m -> (51.2 - 10.1) / 0.2 = 205.5 -> the centre of row 205
+    assert rows.tolist() == [205]
+    assert r[ch].sum() == 256
+    assert r.sum() == 256  # nothing in the other channels
+
+
+def test_line_widths_are_exact_for_odd_widths() -> None:
+    line = _el(Category.DIVIDER, [[-3.0, 10.1], [54.2, 10.1]])
+    ch = CATEGORIES.index(Category.DIVIDER)
+    for width in (1, 3, 5):
+        r = rasterize_tile([line], GRID, KEY, line_width_px=width)
+        assert len(np.flatnonzero(r[ch].any(axis=1))) == width
+
+
+def test_line_width_and_halo() -> None:
+    r = rasterize_tile([_el(Category.BOUNDARY, [[-3.0, 10.1], [54.2, 10.1]])], GRID, KEY, line_width_px=3)
+    ch = CATEGORIES.index(Category.BOUNDARY)
+    assert r.shape == (3, 288, 288)
+    assert np.flatnonzero(r[ch].any(axis=1)).tolist() == [220, 221, 222]
+    assert r[ch].any(axis=0).all()  # the line spans the whole halo raster
+    assert crop_halo(r, GRID).shape == (3, 256, 256)
+
+
+def test_crossings_filled_or_by_outline() -> None:
+    e = _el(Category.PED_CROSSING, [[10.0, 10.0], [20.0, 10.0], [20.0, 14.0], [10.0, 14.0]])
+    ch = CATEGORIES.index(Category.PED_CROSSING)
+    filled = rasterize_tile([e], GRID, KEY, line_width_px=1, with_halo=False)[ch]
+    outline = rasterize_tile([e], GRID, KEY, line_width_px=1, filled_crossings=False, with_halo=False)[ch]
+    assert abs(int(filled.sum()) - 51 * 21) <= 1  # 40 m^2 / 0.04 m^2 plus one border row and column
+    assert outline.sum() < filled.sum() / 4
+    assert outline[190:200, 60:90].sum() == 0  # interior (rows 187-205, cols 51-99) empty
+
+
+def test_overlapping_crossings_and_footprints_do_not_cancel() -> None:
+    a = [[10.0, 10.0], [30.0, 10.0], [30.0, 30.0], [10.0, 30.0]]
+    b = [[20.0, 20.0], [40.0, 20.0], [40.0, 40.0], [20.0, 40.0]]
+    ch = CATEGORIES.index(Category.PED_CROSSING)
+    crossings = [_el(Category.PED_CROSSING, a), _el(Category.PED_CROSSING, b)]
+    r = rasterize_tile(crossings, GRID, KEY, line_width_px=1, with_halo=False)
+    fp = rasterize_footprint([e.xy_m for e in crossings], GRID, KEY, with_halo=False)
+    expected = (2 * 400 - 100) / 0.04
+    for mask in (r[ch], fp):
+        assert abs(int(mask.sum()) - expected) / expected < 0.02  # 2 % for the border pixels
+        assert mask[125:130, 125:130].all()  # the overlap (x, y in 20..30 m) is filled
+
+
+def test_empty_and_degenerate_inputs() -> None:
+    assert rasterize_tile([], GRID, KEY).sum() == 0
+    assert rasterize_footprint([], GRID, KEY).sum() == 0
+    # a polygon with fewer than 3 vertices is ignored, a zero-length line draws at most a dot
+    assert rasterize_footprint([np.array([[X0, Y0], [X0 + 1, Y0]])], GRID, KEY).sum() == 0
+    dot = rasterize_tile([_el(Category.DIVIDER, [[5.0, 5.0], [5.0, 5.0]])], GRID, KEY, line_width_px=1)
+    assert dot.sum() <= 1
+    far = rasterize_tile([_el(Category.DIVIDER, [[500.0, 5.0], [600.0, 5.0]])], GRID, KEY)
+    assert far.sum() == 0
+
+
+def test_class_map_priority() -> None:
+    raster = np.zeros((3, 4, 4), dtype=np.uint8)
+    raster[CATEGORIES.index(Category.PED_CROSSING)] = 1
+    raster[CATEGORIES.index(Category.DIVIDER), 0, :] = 1
+    raster[CATEGORIES.index(Category.BOUNDARY), :, 0] = 1
+    cm = class_map(raster)
+    assert cm[2, 2] == CLASS_INDEX[Category.PED_CROSSING]
+    assert cm[0, 2] == CLASS_INDEX[Category.DIVIDER]
+    assert cm[0, 0] == CLASS_INDEX[Category.BOUNDARY]
+    assert class_map(np.zeros((3, 2, 2), dtype=np.uint8)).max() == 0

@@ -1,0 +1,60 @@
+"""Tile grid (pipeline/tiles.py). Tolerance 1e-9 m on coordinates."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.elements import Category, MapElement
+from pipeline.tiles import TileGrid, TileKey, densify
+
+CRS = "EPSG:32632"
+
+
+def test_default_grid_geometry() -> None:
+    g = TileGrid(CRS)
+    assert g.tile_size_px == 256
+    assert g.raster_size_px == 288
+    assert g.key_at(0.0, 0.0) == TileKey(CRS, 0, 0)
+    assert g.key_at(-0.01, 51.2) == TileKey(CRS, -1, 1)
+
+
+def test_pixel_round_trip_and_orientation() -> None:
+    g = TileGrid(CRS)
+    key = TileKey(CRS, 3, -2)
+    xy = np.array([[3 * 51.2 + 1.0, -2 * 51.2 + 2.0], [3 * 51.2 + 50.0, -2 * 51.2 + 51.0]])
+    px = g.px_from_xy_m(key, xy)
+    assert np.allclose(g.xy_m_from_px(key, px), xy, atol=1e-9)
+    assert px[1, 0] > px[0, 0]  # +x is right
+    assert px[1, 1] < px[0, 1]  # +y is up (rows go down)
+    assert np.allclose(px[0], [16 + 5.0, 16 + 256 - 10.0])
+
+
+def test_invalid_grids() -> None:
+    with pytest.raises(ValueError):
+        TileGrid(CRS, tile_size_m=51.3, resolution_m=0.2)
+    with pytest.raises(ValueError):
+        TileGrid(CRS, halo_px=-1)
+
+
+def test_key_text_round_trip() -> None:
+    key = TileKey("EPSG:32632", 12, -4)
+    assert TileKey.parse(str(key)) == key
+
+
+def test_keys_for_elements_with_and_without_halo() -> None:
+    g = TileGrid(CRS)
+    line = MapElement(Category.DIVIDER, np.array([[1.0, 1.0], [150.0, 1.0]]))
+    assert g.keys_for_elements([line], with_halo=False) == {TileKey(CRS, i, 0) for i in range(3)}
+    # 1 m from the bottom edge: the halo (3.2 m) reaches into the tiles below
+    assert TileKey(CRS, 0, -1) in g.keys_for_elements([line], with_halo=True)
+    assert g.keys_for_elements([]) == set()
+
+
+def test_densify() -> None:
+    pts = densify(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]]), 1.0)
+    assert np.allclose(pts, [[0, 0], [1, 0], [1, 1], [1, 2], [1, 3]])
+    single = np.array([[2.0, 2.0]])
+    assert densify(single, 1.0) is single
+    seg = np.diff(densify(np.array([[0.0, 0.0], [10.0, 10.0]]), 0.5), axis=0)
+    assert np.hypot(seg[:, 0], seg[:, 1]).max() <= 0.5 + 1e-12
