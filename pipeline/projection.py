@@ -176,6 +176,7 @@ class Projector:
         jac = self.grid_from_enu(lonlat)
         conv = np.degrees(np.arctan2(jac[:, 0, 1], jac[:, 1, 1]))
         heading_true = np.mod(np.asarray(heading_grid_deg, dtype=np.float64) - conv, 360.0)
+        heading_true[heading_true >= 360.0] = 0.0  # np.mod(-1e-15, 360) == 360.0
         return np.column_stack([lonlat, heading_true])
 
 
