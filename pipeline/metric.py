@@ -5,8 +5,15 @@ tile's raster *without* halo (crossings by their outline only, see
 :func:`pipeline.raster.rasterize_tile` with ``line_width_px=1, filled_crossings=False``). A
 predicted pixel is a true positive when it lies within ``tolerance_m`` (0.5 m) of a ground-truth
 pixel of the same category, one-to-one: every ground-truth pixel accepts at most one predicted
-pixel, its nearest, and TP is the number of *distinct* predicted pixels accepted. The same TP
-gives both ``P = TP / predicted pixels`` and ``R = TP / ground-truth pixels``.
+pixel and every predicted pixel is accepted at most once; TP is the size of the largest such
+matching (Hopcroft-Karp over the pairs within the tolerance). The same TP gives both
+``P = TP / predicted pixels`` and ``R = TP / ground-truth pixels``.
+
+Why a maximum matching rather than "each ground-truth pixel takes its nearest predicted pixel":
+with the nearest-only rule, a diagonal line predicted 0.2 m (one pixel) off scores P = R = 0.59,
+because neighbouring ground-truth pixels pick the same nearest predicted pixel of the shifted
+staircase; the maximum matching scores it 1.0, as the 0.5 m tolerance intends, and it agrees
+with the nearest rule whenever that rule has no collisions (the paper's Fig. 5 case).
 
 Aggregation (:class:`PixelMetric`):
     * ``AP[c]`` is the mean of the per-tile P over the tiles that have predicted pixels of ``c``;
@@ -30,6 +37,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
+from scipy import sparse
+from scipy.sparse.csgraph import maximum_bipartite_matching
 from scipy.spatial import cKDTree
 
 from pipeline.elements import CATEGORIES, Category
@@ -63,10 +72,10 @@ class TileScore(NamedTuple):
 def match_pixels(pred_mask: npt.ArrayLike, gt_mask: npt.ArrayLike, tolerance_px: float) -> int:
     """True positives between two (H, W) masks of one category, one-to-one.
 
-    Each ground-truth pixel accepts its nearest predicted pixel when that one lies within
-    ``tolerance_px`` (inclusive, Euclidean distance between pixel centres, pixels); TP is the number of
-    distinct predicted pixels accepted, so two ground-truth pixels sharing a nearest predicted
-    pixel count once and two predicted pixels near one ground-truth pixel count once.
+    A predicted and a ground-truth pixel may match when their centres are within ``tolerance_px``
+    (inclusive, Euclidean, pixels); TP is the size of a maximum one-to-one matching, so two
+    predicted pixels near one ground-truth pixel count once, and so do two ground-truth pixels
+    that only one predicted pixel is near.
 
     Raises ``ValueError`` on mismatched shapes, non-2-D masks or a negative tolerance.
     """
@@ -83,10 +92,16 @@ def _match_points(pred_rc: npt.NDArray[np.intp], gt_rc: npt.NDArray[np.intp], to
     """:func:`match_pixels` on (N, 2) and (M, 2) (row, col) pixel coordinates."""
     if len(pred_rc) == 0 or len(gt_rc) == 0:
         return 0
-    tree = cKDTree(pred_rc)
-    _, idx = tree.query(gt_rc, k=1, distance_upper_bound=tolerance_px * _INCLUSIVE + 1e-12)
-    accepted = idx[idx < len(pred_rc)]  # misses come back as len(pred_rc)
-    return int(np.unique(accepted).size)
+    radius = tolerance_px * _INCLUSIVE + 1e-12
+    # "ndarray" output keeps zero distances (a sparse matrix would drop coincident pixels).
+    pairs = cKDTree(gt_rc).sparse_distance_matrix(cKDTree(pred_rc), radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return 0
+    graph = sparse.csr_matrix(
+        (np.ones(len(pairs), dtype=np.int8), (pairs["i"], pairs["j"])), shape=(len(gt_rc), len(pred_rc))
+    )
+    matched = maximum_bipartite_matching(graph, perm_type="column")  # per gt pixel: its pred, or -1
+    return int((matched >= 0).sum())
 
 
 def tile_scores(

@@ -270,3 +270,16 @@ def test_f1_and_nan_helpers() -> None:
     assert math.isnan(f1_score(math.nan, 0.5))
     assert nan_to_none(math.nan) is None
     assert nan_to_none(0.25) == 0.25
+
+
+def test_one_pixel_diagonal_shift_is_fully_matched() -> None:
+    """A diagonal line 0.2 m (one pixel) off is within 0.5 m everywhere: P = R = 1 (maximum matching)."""
+    n = 60
+    gt = np.zeros((n + 2, n + 2), dtype=bool)
+    pred = np.zeros_like(gt)
+    idx = np.arange(n)
+    gt[idx, idx] = True
+    pred[idx + 1, idx] = True  # same staircase, one row down
+    assert match_pixels(pred, gt, tolerance_px=2.5) == n
+    # coincident pixels (distance 0) match too
+    assert match_pixels(gt, gt, tolerance_px=0.0) == n
