@@ -85,11 +85,11 @@ class SimulatorConfig:
 
     # --- pose error per tour (CRS metres / degrees of heading) ---------------------------------
     #: GNSS bias, constant over a tour, per axis (x, y), metres (1 sigma).
-    pose_bias_xy_sigma_m: float = 0.4
+    pose_bias_xy_sigma_m: float = 0.25
     #: Heading bias, constant over a tour, degrees (1 sigma).
-    pose_bias_heading_sigma_deg: float = 0.4
+    pose_bias_heading_sigma_deg: float = 0.25
     #: Slow drift: a smooth Gaussian process along the route, per axis, metres (1 sigma).
-    pose_drift_xy_sigma_m: float = 0.2
+    pose_drift_xy_sigma_m: float = 0.15
     #: Slow heading drift, degrees (1 sigma).
     pose_drift_heading_sigma_deg: float = 0.1
     #: Correlation length of the drift along the route, metres (squared-exponential kernel).
@@ -103,10 +103,10 @@ class SimulatorConfig:
     #: Probability that a tour detects a ground-truth element at all (paper: ~65 % per tour).
     detection_prob: float = 0.65
     #: Extra miss probability per frame and emitted part (flicker).
-    flicker_miss_prob: float = 0.03
+    flicker_miss_prob: float = 0.02
     #: Extra per-frame miss probability, linear in the part's distance from the ego origin,
     #: reaching this value at the farthest corner of the sensing box.
-    range_miss_prob: float = 0.1
+    range_miss_prob: float = 0.05
     #: Probability that a tour labels a divider as boundary or vice versa (whole element).
     confusion_prob: float = 0.04
     #: Probability that each end of an emitted polyline part is cut back.
@@ -114,7 +114,7 @@ class SimulatorConfig:
     #: A cut end loses a uniform fraction in [0, this] of the part's length.
     truncation_max_fraction: float = 0.2
     #: Smooth vertex displacement, fixed per element and tour, per axis, metres (1 sigma).
-    vertex_smooth_sigma_m: float = 0.12
+    vertex_smooth_sigma_m: float = 0.10
     #: Correlation length of the smooth displacement along the element, metres.
     vertex_smooth_corr_length_m: float = 8.0
     #: White per-vertex noise per frame, per axis, metres (1 sigma).
@@ -133,10 +133,10 @@ class SimulatorConfig:
 
     # --- ghosts (false positives), placed once per tour in the world ---------------------------
     #: Mean number of ghosts per 100 m of route (Poisson).
-    ghost_rate_per_100m: float = 2.0
+    ghost_rate_per_100m: float = 1.0
     #: Relative weights of the ghost kinds: short random polyline, shifted copy of a true
     #: divider/boundary, random crossing box.
-    ghost_kind_weights: tuple[float, float, float] = (0.4, 0.4, 0.2)
+    ghost_kind_weights: tuple[float, float, float] = (0.45, 0.45, 0.1)
     #: Ghosts are centred within this lateral distance of the route, metres.
     ghost_lateral_range_m: float = 7.0
     #: (min, max) length of short random polylines and of shifted copies, metres.
