@@ -1,0 +1,148 @@
+"""Export the trained fusion network to ONNX for the production path, and check parity.
+
+The ONNX graph takes ``tours`` (B, T, 4, H, W) float32 {0, 1} and ``tour_mask`` (B, T) float32
+and returns ``probs`` (B, 4, H, W), the softmax over (background, ped_crossing, divider,
+boundary). B and T are dynamic, H = W = ``config.image_size_px`` is fixed. The config JSON is
+stored in the model's ``metadata_props`` under :data:`CONFIG_METADATA_KEY`.
+
+Exporter: ``torch.onnx.export(..., dynamo=True, external_data=False)`` with ``torch.export``
+dynamic-shape hints (``Dim``) for B and T. The example inputs use B = 2, T = 3: ``torch.export``
+specialises dimensions whose example size is 1, so the example sizes must be >= 2.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import os
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import Tensor, nn
+
+from models.config import GNMapConfig
+from models.gnmap_net import GNMapNet
+
+CONFIG_METADATA_KEY = "gnmap_config"
+INPUT_NAMES: tuple[str, str] = ("tours", "tour_mask")
+OUTPUT_NAME = "probs"
+
+
+class ProbabilityModel(nn.Module):
+    """Wraps :class:`GNMapNet` so that its output is ``probs`` (softmax over classes)."""
+
+    def __init__(self, model: GNMapNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, tours: Tensor, tour_mask: Tensor) -> Tensor:
+        """(B, T, 4, H, W), (B, T) -> (B, C, H, W) probabilities."""
+        return torch.softmax(self.model(tours, tour_mask), dim=1)
+
+
+def example_inputs(config: GNMapConfig, batch: int, n_tours: int, seed: int = 0) -> tuple[Tensor, Tensor]:
+    """Random sparse {0, 1} tours (B, T, 4, H, W) and a tour mask (B, T) with some padding.
+
+    Tile b has ``max(1, T - b)`` real tours, so batches > 1 exercise the padding path.
+    """
+    g = torch.Generator().manual_seed(seed)
+    H = config.image_size_px
+    tours = (torch.rand(batch, n_tours, config.in_channels, H, H, generator=g) < 0.15).float()
+    real = torch.tensor([max(1, n_tours - b) for b in range(batch)])
+    tour_mask = (torch.arange(n_tours)[None, :] < real[:, None]).float()
+    return tours, tour_mask
+
+
+def export_onnx(model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[str]) -> Path:
+    """Write ``model`` as a self-contained ONNX file (weights inside) with the config in its metadata.
+
+    A CPU copy of the model is exported in eval mode (the caller's model is left as it is). Runs
+    ``onnx.checker.check_model`` on the result and writes the file atomically.
+    """
+    if model.config.to_json() != config.to_json():
+        raise ValueError("config does not match model.config")
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    wrapper = ProbabilityModel(copy.deepcopy(model).cpu()).eval()
+    batch = torch.export.Dim("batch", min=1, max=1024)
+    n_tours = torch.export.Dim("n_tours", min=1, max=4096)
+    dynamic_shapes = {"tours": {0: batch, 1: n_tours}, "tour_mask": {0: batch, 1: n_tours}}
+    registry_log = logging.getLogger("torch.onnx._internal.exporter._registration")
+    previous_level = registry_log.level
+    registry_log.setLevel(logging.ERROR)  # "torchvision is not installed. Skipping torchvision::nms" etc.
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            # Benign exporter chatter: both axes of one Dim are renamed once; a torch-internal deprecation.
+            warnings.filterwarnings("ignore", message=r".*axis name: .* will not be used", category=UserWarning)
+            warnings.filterwarnings("ignore", message=r".*LeafSpec.*", category=FutureWarning)
+            program = torch.onnx.export(
+                wrapper,
+                example_inputs(config, batch=2, n_tours=3),
+                dynamo=True,
+                external_data=False,
+                input_names=list(INPUT_NAMES),
+                output_names=[OUTPUT_NAME],
+                dynamic_shapes=dynamic_shapes,
+                optimize=True,
+                verbose=False,
+            )
+    finally:
+        registry_log.setLevel(previous_level)
+    proto = program.model_proto
+    _set_metadata(proto, CONFIG_METADATA_KEY, config.to_json())
+    onnx.checker.check_model(proto, full_check=True)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        onnx.save_model(proto, tmp, save_as_external_data=False)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out
+
+
+def _set_metadata(proto: onnx.ModelProto, key: str, value: str) -> None:
+    for prop in proto.metadata_props:
+        if prop.key == key:
+            prop.value = value
+            return
+    entry = proto.metadata_props.add()
+    entry.key, entry.value = key, value
+
+
+def read_onnx_config(path: str | os.PathLike[str]) -> GNMapConfig:
+    """The :class:`GNMapConfig` stored in an exported model's metadata."""
+    proto = onnx.load_model(os.fspath(path), load_external_data=False)
+    for prop in proto.metadata_props:
+        if prop.key == CONFIG_METADATA_KEY:
+            return GNMapConfig.from_json(prop.value)
+    raise ValueError(f"{path}: no {CONFIG_METADATA_KEY!r} in the ONNX metadata")
+
+
+def check_parity(
+    model: GNMapNet,
+    onnx_path: str | os.PathLike[str],
+    n_tours_list: Sequence[int] = (1, 3, 7),
+    batch: int = 2,
+    seed: int = 0,
+) -> float:
+    """Max |p_onnx - p_torch| over probabilities, for every T in ``n_tours_list`` (CPU, float32).
+
+    ONNX Runtime runs with ``CPUExecutionProvider``; inputs come from :func:`example_inputs`.
+    """
+    session = ort.InferenceSession(os.fspath(onnx_path), providers=["CPUExecutionProvider"])
+    wrapper = ProbabilityModel(copy.deepcopy(model).cpu()).eval()
+    worst = 0.0
+    for i, n_tours in enumerate(n_tours_list):
+        tours, tour_mask = example_inputs(model.config, batch, n_tours, seed=seed + i)
+        with torch.no_grad():
+            expected = wrapper(tours, tour_mask).numpy()
+        (got,) = session.run([OUTPUT_NAME], {"tours": tours.numpy(), "tour_mask": tour_mask.numpy()})
+        if got.shape != expected.shape:
+            raise AssertionError(f"ONNX output shape {got.shape} != torch {expected.shape}")
+        worst = max(worst, float(np.abs(got - expected).max()))
+    return worst

@@ -1,0 +1,284 @@
+"""GNMapNet: shapes, invariances, masking, the post-LN block, losses, pretrained init, config, FLOPs."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from models.config import PRESETS, GNMapConfig, preset
+from models.flops import count_flops
+from models.gnmap_net import GNMapNet, PostLNBlock, patchify, random_masking, unpatchify
+
+TINY = PRESETS["tiny"]
+H = TINY.image_size_px
+ATOL = 1e-5  # float32 reductions over tours in a different order
+
+
+def _model(seed: int = 0, config: GNMapConfig = TINY) -> GNMapNet:
+    torch.manual_seed(seed)
+    return GNMapNet(config).eval()
+
+
+def _tours(batch: int, n_tours: int, seed: int = 1) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(batch, n_tours, 4, H, H, generator=g) < 0.2).float()
+
+
+# ----------------------------------------------------------------------------- shapes
+
+
+def test_finetune_path_shapes_and_probabilities() -> None:
+    model = _model()
+    tours, mask = _tours(2, 3), torch.ones(2, 3)
+    logits = model(tours, mask)
+    assert logits.shape == (2, TINY.num_classes, H, H)
+    probs = model.predict_proba(tours, mask)
+    torch.testing.assert_close(probs.sum(dim=1), torch.ones(2, H, H), atol=1e-5, rtol=0)
+
+
+def test_pretrain_path_shapes() -> None:
+    model = _model().train()
+    imgs = torch.rand(3, 1, H, H)
+    out = model.forward_pretrain(imgs)
+    p, N = TINY.patch_size_px, TINY.num_patches
+    assert out.pred.shape == (3, N, p * p)
+    assert out.mask.shape == (3, N)
+    assert out.loss.ndim == 0 and out.loss_all.ndim == 0
+    assert torch.all(out.mask.sum(dim=1) == N - int(N * (1 - TINY.mask_ratio)))
+
+
+def test_patchify_roundtrip_and_order() -> None:
+    imgs = torch.arange(2 * 3 * 8 * 8, dtype=torch.float32).reshape(2, 3, 8, 8)
+    x = patchify(imgs, 4)
+    assert x.shape == (2, 4, 4 * 4 * 3)
+    # patch 1 is the top-right one (row-major); its first entry is pixel (0, 4) of channel 0
+    assert x[0, 1, 0] == imgs[0, 0, 0, 4]
+    torch.testing.assert_close(unpatchify(x, 4, 2, 2), imgs, atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("n_tours", [1, 2, 5, 16])
+def test_any_number_of_tours(n_tours: int) -> None:
+    logits = _model()(_tours(1, n_tours), torch.ones(1, n_tours))
+    assert logits.shape == (1, 4, H, H)
+    assert torch.isfinite(logits).all()
+
+
+def test_tile_without_tours_is_finite() -> None:
+    logits = _model()(_tours(1, 2), torch.zeros(1, 2))
+    assert torch.isfinite(logits).all()
+
+
+# ----------------------------------------------------------------------------- invariances
+
+
+@torch.no_grad()
+def test_tour_order_invariance() -> None:
+    model = _model()
+    tours, mask = _tours(2, 6), torch.ones(2, 6)
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    torch.testing.assert_close(model(tours[:, perm], mask[:, perm]), model(tours, mask), atol=ATOL, rtol=0)
+
+
+@torch.no_grad()
+def test_padding_invariance_with_garbage_padding() -> None:
+    model = _model()
+    tours = _tours(1, 3)
+    reference = model(tours, torch.ones(1, 3))
+    garbage = torch.rand(1, 4, 4, H, H)  # padded slots may hold anything
+    padded = torch.cat([tours[:, :1], garbage[:, :2], tours[:, 1:], garbage[:, 2:]], dim=1)
+    mask = torch.tensor([[1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0]])
+    torch.testing.assert_close(model(padded, mask), reference, atol=ATOL, rtol=0)
+
+
+@torch.no_grad()
+def test_tiles_in_a_batch_are_independent() -> None:
+    model = _model()
+    tours = _tours(3, 4)
+    mask = torch.tensor([[1.0, 1, 1, 1], [1, 1, 0, 0], [1, 0, 0, 0]])
+    batched = model(tours, mask)
+    alone = model(tours[1:2, :2], torch.ones(1, 2))
+    torch.testing.assert_close(batched[1:2], alone, atol=ATOL, rtol=0)
+
+
+# ----------------------------------------------------------------------------- masking
+
+
+def test_random_masking_keeps_exact_count_and_visible_tokens() -> None:
+    torch.manual_seed(0)
+    B, N, D = 5, 64, 3
+    x = torch.randn(B, N, D)
+    kept, mask, ids_restore = random_masking(x, 0.75)
+    n_keep = int(N * 0.25)
+    assert kept.shape == (B, n_keep, D)
+    assert torch.all(mask.sum(dim=1) == N - n_keep)
+    for b in range(B):  # kept tokens are exactly the unmasked ones
+        visible = x[b][mask[b] == 0]
+        assert torch.equal(torch.sort(kept[b], dim=0).values, torch.sort(visible, dim=0).values)
+    # ids_restore is a permutation per row
+    assert torch.equal(torch.sort(ids_restore, dim=1).values, torch.arange(N).expand(B, N))
+
+
+def test_random_masking_is_uniform_over_patches() -> None:
+    torch.manual_seed(0)
+    draws, N = 4000, 64
+    _, mask, _ = random_masking(torch.zeros(draws, N, 1), 0.75)
+    freq = mask.mean(dim=0)  # per patch; binomial std ~0.007
+    assert torch.all((freq - 0.75).abs() < 0.04), freq
+
+
+def test_random_masking_edge_ratios() -> None:
+    x = torch.randn(2, 10, 4)
+    kept, mask, _ = random_masking(x, 0.0)
+    assert kept.shape == (2, 10, 4) and mask.sum() == 0
+    kept, mask, _ = random_masking(x, 0.999)  # always keeps one token
+    assert kept.shape == (2, 1, 4) and torch.all(mask.sum(dim=1) == 9)
+
+
+# ----------------------------------------------------------------------------- the block
+
+
+@torch.no_grad()
+def test_post_ln_block_is_exactly_the_paper_block() -> None:
+    torch.manual_seed(0)
+    block = PostLNBlock(16, 2, 2.0, 0.0).eval()
+    u = torch.randn(2, 7, 16)
+    u_prime = block.attn(u) + u  # U' = MSA(U) + U
+    expected = block.norm(block.mlp(u_prime) + u_prime)  # U = LN(MLP(U') + U')
+    torch.testing.assert_close(block(u), expected, atol=0, rtol=0)
+    # the attention is a real multi-head softmax attention: compare with a naive implementation
+    B, L, D = u.shape
+    q, k, v = block.attn.qkv(u).reshape(B, L, 3, 2, 8).permute(2, 0, 3, 1, 4)
+    att = torch.softmax(q @ k.transpose(-1, -2) / 8**0.5, dim=-1) @ v
+    naive = block.attn.proj(att.transpose(1, 2).reshape(B, L, D))
+    torch.testing.assert_close(block.attn(u), naive, atol=1e-5, rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- losses decrease
+
+
+def _toy_scene(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """GT class maps with a horizontal divider and a vertical boundary; tours = GT + footprint."""
+    g = torch.Generator().manual_seed(seed)
+    target = torch.zeros(batch, H, H, dtype=torch.int64)
+    for b in range(batch):
+        r, c = (int(v) for v in torch.randint(8, H - 8, (2,), generator=g))
+        target[b, r - 1 : r + 2, :] = 2
+        target[b, :, c - 1 : c + 2] = 3
+    tours = torch.zeros(batch, 3, 4, H, H)
+    for ch in range(3):
+        tours[:, :, ch] = (target == ch + 1).float()[:, None]
+    tours[:, :, 3] = 1.0
+    return tours, torch.ones(batch, 3), target
+
+
+def test_pretrain_mse_decreases_on_a_fixed_batch() -> None:
+    model = _model().train()
+    _, _, target = _toy_scene(2)
+    imgs = (target.float() / 3).unsqueeze(1)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(40):
+        loss = model.forward_pretrain(imgs).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5, losses
+
+
+def test_finetune_cross_entropy_decreases_on_a_fixed_batch() -> None:
+    model = _model().train()
+    tours, mask, target = _toy_scene(2)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        loss = model.forward_seg_loss(model(tours, mask), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_seg_loss_uses_class_weights_and_ignore_index() -> None:
+    model = _model()
+    logits = torch.zeros(1, 4, 2, 2)
+    target = torch.tensor([[[0, 1], [-100, 2]]])
+    # uniform logits: every pixel's CE is log(4), so any weighting gives log(4)
+    torch.testing.assert_close(model.forward_seg_loss(logits, target), torch.tensor(1.3862944), atol=1e-6, rtol=0)
+    assert torch.allclose(model.class_weights, torch.tensor(TINY.class_weights))
+
+
+# ----------------------------------------------------------------------------- pretrained init
+
+
+def test_initialize_from_pretrained_copies_shared_modules_only() -> None:
+    pre, fine = _model(seed=1), _model(seed=2)
+    copied = fine.initialize_from_pretrained(pre.state_dict())
+    assert copied and all(k.startswith(("embed_norm.", "encoder_blocks.", "decoder_")) for k in copied)
+    state_pre, state_fine = pre.state_dict(), fine.state_dict()
+    for k in copied:
+        assert torch.equal(state_fine[k], state_pre[k])
+    assert not torch.equal(state_fine["tour_fusion.proj.weight"], state_pre["tour_fusion.proj.weight"])
+
+
+def test_initialize_from_pretrained_rejects_other_architectures() -> None:
+    other = GNMapNet(dataclasses.replace(TINY, embed_dim=16))
+    with pytest.raises(ValueError, match="shapes"):
+        _model().initialize_from_pretrained(other.state_dict())
+    with pytest.raises(ValueError, match="lacks"):
+        _model().initialize_from_pretrained({})
+
+
+# ----------------------------------------------------------------------------- config and FLOPs
+
+
+def test_config_json_roundtrip_and_presets() -> None:
+    for name, cfg in PRESETS.items():
+        assert GNMapConfig.from_json(cfg.to_json()) == cfg
+        assert preset(name) is cfg
+    default = PRESETS["default"]
+    assert default.image_size_px == 288 and default.num_patches == 18 * 18
+    n_params = sum(p.numel() for p in GNMapNet(default).parameters())
+    assert n_params * 4 <= 20e6  # float32 model file <= 20 MB
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"patch_size_px": 6},
+        {"image_size_px": 60},
+        {"cnn_channels": (8, 16)},
+        {"embed_dim": 30},
+        {"mask_ratio": 1.0},
+        {"class_weights": (1.0, 1.0)},
+        {"batch_size": 0},
+        {"encoder_depth": 0},
+    ],
+)
+def test_invalid_configs_are_rejected(changes: dict[str, object]) -> None:
+    with pytest.raises(ValueError):
+        dataclasses.replace(TINY, **changes)
+
+
+def test_config_from_json_rejects_unknown_fields_and_formats() -> None:
+    data = TINY.to_dict()
+    with pytest.raises(ValueError, match="unknown"):
+        GNMapConfig.from_dict({**data, "bogus": 1})
+    with pytest.raises(ValueError, match="format"):
+        GNMapConfig.from_dict({**data, "format": "other/9"})
+    with pytest.raises(KeyError, match="known"):
+        preset("huge")
+
+
+def test_flops_scale_with_tours() -> None:
+    model = _model()
+    one, four = count_flops(model, 1), count_flops(model, 4)
+    assert one.total_flops > 0 and sum(one.by_module.values()) == one.total_flops
+    assert four.by_module["tour_encoder"] == 4 * one.by_module["tour_encoder"]
+    assert four.by_module["encoder_blocks"] == one.by_module["encoder_blocks"]
+    assert count_flops(model, 2, batch_size=3).flops_per_tile == pytest.approx(count_flops(model, 2).flops_per_tile)
+    with pytest.raises(ValueError):
+        count_flops(model, 0)
