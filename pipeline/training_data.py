@@ -146,6 +146,33 @@ class TrainingSampler:
             out.append((obs.rasters[pick], gt))
         return out
 
+    def gt_episode(self, index: int) -> list[npt.NDArray[np.uint8]]:
+        """Ground-truth tiles only (for pretraining): (3, H, W) rasters of tiles with elements."""
+        rng = np.random.default_rng([self.seed, index, 2])
+        road_map = self.episode_map(rng)
+        grid = replace(self.grid_template, crs=road_map.crs)
+        keys = sorted(grid.keys_for_elements(road_map.elements.elements, with_halo=False))
+        chosen = np.sort(rng.choice(len(keys), size=min(self.config.tiles_per_episode, len(keys)), replace=False))
+        elements = road_map.elements.elements
+        width = self.config.raster.line_width_px
+        return [rasterize_tile(elements, grid, keys[int(i)], line_width_px=width) for i in chosen]
+
+    def gt_images_from(self, step: int, batch_size: int) -> Iterator[npt.NDArray[np.float32]]:
+        """Pretraining batches ``step, step + 1, ...``: (B, 1, H, W) float32, element pixels 1."""
+        per_episode = max(1, self.config.tiles_per_episode // batch_size)
+        b = step
+        while True:
+            episode = b // per_episode
+            tiles = self.gt_episode(episode)
+            order = np.random.default_rng([self.seed, episode, 3]).permutation(len(tiles))
+            for j in range(b % per_episode, per_episode):
+                sel = order[j * batch_size : (j + 1) * batch_size]
+                if len(sel) == 0:
+                    break
+                yield np.stack([tiles[i].any(axis=0, keepdims=True) for i in sel]).astype(np.float32)
+                b += 1
+            b = (episode + 1) * per_episode
+
     def batches_from(self, step: int, batch_size: int) -> Iterator[TrainingBatch]:
         """Batches ``step, step + 1, ...``: batch ``b`` is drawn from episodes in a fixed order."""
         per_episode = max(1, self.config.tiles_per_episode // batch_size)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,6 +25,13 @@ from pipeline.tiles import TileGrid
 
 #: ONNX metadata key holding the model config JSON (written by ``models.export``).
 CONFIG_METADATA_KEY = "gnmap_config"
+#: Quality-table rows of the shipped models and their file stems in ``models/shipped/``.
+SHIPPED_MODEL_ROWS: dict[str, str] = {
+    "gnmap w/o pretraining": "gnmap-default-nopretrain",
+    "gnmap w/ pretraining": "gnmap-default",
+}
+#: The model the service uses by default.
+DEFAULT_MODEL_STEM = "gnmap-default"
 _INPUTS = ("tours", "tour_mask")
 _OUTPUT = "probs"
 
@@ -145,6 +154,24 @@ class OnnxFusion:
         (probs,) = self._session.run([_OUTPUT], {"tours": tours, "tour_mask": tour_mask})
         for b, i in enumerate(chunk):
             out[i] = np.ascontiguousarray(probs[b], dtype=np.float32)
+
+
+def shipped_models_dir() -> Path:
+    """``models/shipped`` inside the installed ``models`` package (its ``__init__`` imports nothing)."""
+    return Path(str(resources.files("models"))) / "shipped"
+
+
+def shipped_models() -> dict[str, Path]:
+    """Shipped ONNX models that exist, by quality-table row (see :data:`SHIPPED_MODEL_ROWS`)."""
+    root = shipped_models_dir()
+    found = {row: root / f"{stem}.onnx" for row, stem in SHIPPED_MODEL_ROWS.items()}
+    return {row: path for row, path in found.items() if path.is_file()}
+
+
+def default_model_path() -> Path | None:
+    """The service's default model, or ``None`` when no trained model is shipped."""
+    path = shipped_models_dir() / f"{DEFAULT_MODEL_STEM}.onnx"
+    return path if path.is_file() else None
 
 
 def _config_from_metadata(session: ort.InferenceSession, model_path: str | os.PathLike[str]) -> dict[str, Any]:

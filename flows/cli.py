@@ -1,0 +1,159 @@
+"""The ``gnmap`` command line. Read-only commands never import Prefect; imports are lazy."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="simulate gnmap-tour/1 records on a ground-truth map")
+    p.add_argument("--map", default="procedural", help="'procedural' or a Lanelet2 .osm file")
+    p.add_argument("--city-size-m", type=float, default=600.0, help="procedural city edge length, metres")
+    p.add_argument("--city-seed", type=int, default=7)
+    p.add_argument("--tours", type=int, default=None, help="number of tours (default: ~5 per tile)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-scale", type=float, default=1.0)
+    p.add_argument("--out", type=Path, required=True, help="JSON Lines output file")
+    p.add_argument("--gt-out", type=Path, default=None, help="also write the ground truth as GeoJSON")
+    p.set_defaults(func=_cmd_simulate)
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from pipeline.geojson_io import vector_map_to_geojson
+    from pipeline.maps.loading import load_road_map
+    from pipeline.projection import Projector
+    from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
+    from pipeline.tour_format import write_tours_jsonl
+
+    road_map = load_road_map(args.map, city_size_m=args.city_size_m, city_seed=args.city_seed)
+    config = replace(SimulatorConfig(), noise_scale=args.noise_scale)
+    n = args.tours if args.tours is not None else routes_covering(road_map, 5.0, config)
+    count = write_tours_jsonl(simulate_tours(road_map, config, n, args.seed), args.out)
+    print(f"wrote {count} tours to {args.out}")
+    if args.gt_out:
+        geo = vector_map_to_geojson(road_map.elements, Projector(road_map.crs))
+        args.gt_out.write_text(json.dumps(geo))
+        print(f"wrote ground truth ({len(road_map.elements.elements)} elements) to {args.gt_out}")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="score a predicted map (GeoJSON) against ground truth")
+    p.add_argument("--pred", type=Path, required=True, help="GeoJSON FeatureCollection with 'category'")
+    p.add_argument("--gt", type=Path, required=True, help="Lanelet2 .osm map or GeoJSON")
+    p.add_argument("--region", type=Path, default=None, help="GeoJSON polygon (lon/lat) limiting the scope")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from pipeline.evaluate import evaluate_maps, format_report_table
+    from pipeline.geojson_io import read_region_geojson, vector_map_from_geojson
+    from pipeline.maps.loading import load_ground_truth
+    from pipeline.tiles import TileGrid
+
+    gt, projector = load_ground_truth(args.gt)
+    pred = vector_map_from_geojson(args.pred, projector)
+    scope = read_region_geojson(args.region, projector) if args.region else None
+    result = evaluate_maps(pred, gt, TileGrid(projector.crs), scope=scope)
+    if args.json:
+        print(json.dumps(result.as_dict()))
+    else:
+        print(format_report_table({args.pred.name: result}))
+    return 0
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="benchmarks")
+    bsub = p.add_subparsers(dest="bench", required=True)
+    q = bsub.add_parser("quality", help="the paper's quality table on held-out maps")
+    q.add_argument("--out", type=Path, default=Path("out/bench"), help="directory for quality.json/.md")
+    q.add_argument("--quick", action="store_true", help="smaller maps, fewer methods (a smoke run)")
+    q.add_argument("--no-sweep", action="store_true", help="skip the tours/noise robustness sweep")
+    q.set_defaults(func=_cmd_bench_quality)
+
+
+def _cmd_bench_quality(args: argparse.Namespace) -> int:
+    from pipeline.bench.suite import run_quality_suite
+
+    run_quality_suite(args.out, quick=args.quick, sweep=not args.no_sweep)
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
+    p.add_argument("--out", type=Path, default=Path("out/demo"))
+    p.add_argument("--city-size-m", type=float, default=500.0)
+    p.add_argument("--seed", type=int, default=7)
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from pipeline.bench.suite import run_demo
+
+    run_demo(args.out, city_size_m=args.city_size_m, seed=args.seed)
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the fusion model (pretraining, finetuning, ONNX export, card)")
+    p.add_argument("--preset", default="default", help="tiny | small | default")
+    p.add_argument("--out", type=Path, default=Path("models/shipped"), help="where the .onnx and card go")
+    p.add_argument("--work-dir", type=Path, default=None, help="checkpoints (resumable); default data/train/<name>")
+    p.add_argument("--no-pretraining", action="store_true", help="the paper's 'w/o pretraining' ablation")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--name", default=None, help="model file stem (default gnmap-<preset>[-nopretrain])")
+    p.add_argument("--procedural-only", action="store_true", help="do not use the Karlsruhe training patches")
+    p.add_argument("--no-prefect", action="store_true", help="run the recipe directly, without a Prefect flow")
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    name = args.name or f"gnmap-{args.preset}" + ("-nopretrain" if args.no_pretraining else "")
+    work_dir = args.work_dir or Path("data/train") / name
+    kwargs = dict(
+        work_dir=work_dir,
+        pretraining=not args.no_pretraining,
+        seed=args.seed,
+        model_name=name,
+        use_real_maps=not args.procedural_only,
+    )
+    if args.no_prefect:
+        from models.recipe import train_model
+
+        result = train_model(args.preset, args.out, **kwargs)
+    else:
+        from flows.train import train_flow
+
+        result = train_flow(args.preset, args.out, **kwargs)
+    print(f"model {result.onnx_path} (card {result.card_path}), ONNX parity {result.parity_max_abs:.1e}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train):
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"gnmap: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

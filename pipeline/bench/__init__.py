@@ -1,0 +1,1 @@
+"""Benchmarks: quality (the paper's table) and, later, performance."""

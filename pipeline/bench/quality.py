@@ -1,0 +1,160 @@
+"""The quality benchmark: the paper's table for every fusion method on held-out maps.
+
+Rows are methods (``single``, ``vote``, ``gmm``, the neural model with and without
+pretraining, with and without tour alignment); columns AP/AR per category, mAP, mAR, F1 and
+MapTR's Chamfer mAP. Every scenario is seeded: rerunning the command reproduces the table.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from pipeline.alignment import align_tours, apply_corrections
+from pipeline.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
+from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.run import footprint_union, fuse_tiles
+from pipeline.maps.road_map import RoadMap
+from pipeline.observations import tours_by_tile
+from pipeline.projection import Projector
+from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.tiles import TileGrid
+from pipeline.tour_format import parse_tour, tour_to_json
+from pipeline.tours import WorldTour, project_tour
+
+
+@dataclass(frozen=True, slots=True)
+class MethodSpec:
+    """One row of the table: a fusion method, applied to aligned or raw tours."""
+
+    row: str
+    method: FusionMethod
+    aligned: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    """A held-out map with simulated tours.
+
+    Attributes:
+        name: label (e.g. ``"karlsruhe-A"``).
+        road_map: ground truth (never seen in training).
+        tours_per_tile: target mean number of tours per tile.
+        seed: simulator seed.
+        simulator: simulator settings (``noise_scale`` etc.).
+    """
+
+    name: str
+    road_map: RoadMap
+    tours_per_tile: float = 5.0
+    seed: int = 2026
+    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+
+
+@dataclass(slots=True)
+class ScenarioResult:
+    name: str
+    results: dict[str, EvaluationResult]
+    n_tours: int
+    n_tiles: int
+    mean_tours_per_tile: float
+    seconds: dict[str, float]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.name,
+            "n_tours": self.n_tours,
+            "n_tiles": self.n_tiles,
+            "mean_tours_per_tile": round(self.mean_tours_per_tile, 2),
+            "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
+            "methods": {row: r.as_dict() for row, r in self.results.items()},
+        }
+
+
+def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tuple[list[WorldTour], Projector]:
+    """Simulate the scenario's tours, pass them through the public record format, project them."""
+    n = (
+        n_tours
+        if n_tours is not None
+        else routes_covering(scenario.road_map, scenario.tours_per_tile, scenario.simulator)
+    )
+    tours = simulate_tours(scenario.road_map, scenario.simulator, n, scenario.seed)
+    projector = Projector(scenario.road_map.crs)
+    records = [parse_tour(tour_to_json(t), file=f"<{scenario.name}>") for t in tours]
+    return [project_tour(t, projector) for t in records], projector
+
+
+def run_scenario(
+    scenario: Scenario,
+    methods: Sequence[MethodSpec],
+    *,
+    with_single: bool = True,
+    n_tours: int | None = None,
+    log: Callable[[str], None] = print,
+) -> ScenarioResult:
+    """Simulate, (align,) fuse with every method, evaluate against the scenario's ground truth."""
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    world, _ = simulate_world_tours(scenario, n_tours)
+    seconds["simulate"] = time.perf_counter() - t0
+    grid = TileGrid(scenario.road_map.crs)
+    index = tours_by_tile(world, grid)
+    mean_tpt = sum(len(v) for v in index.values()) / max(1, len(index))
+    log(f"[{scenario.name}] {len(world)} tours, {len(index)} tiles, {mean_tpt:.1f} tours/tile")
+    results: dict[str, EvaluationResult] = {}
+    gt = scenario.road_map.elements
+    scope = footprint_union(world)
+    groups: dict[bool, list[MethodSpec]] = {False: [], True: []}
+    for spec in methods:
+        groups[spec.aligned].append(spec)
+    for aligned, specs in groups.items():
+        if not specs and not (with_single and not aligned):
+            continue
+        tours = world
+        if aligned:
+            t0 = time.perf_counter()
+            tours = apply_corrections(world, align_tours(world))
+            seconds["align"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fused = fuse_tiles(tours, grid, [s.method for s in specs], with_single=with_single and not aligned)
+        seconds["fuse" + ("_aligned" if aligned else "")] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if with_single and not aligned:
+            by_id = {t.tour_id: t for t in tours}
+            pairs = [(m, footprint_union([by_id[tid]])) for tid, m in fused.single.items()]
+            results["single"] = evaluate_pooled(pairs, gt, grid)
+        for spec in specs:
+            results[spec.row] = evaluate_maps(fused.maps[spec.method.name], gt, grid, scope=scope)
+        seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
+    order = (["single"] if "single" in results else []) + [s.row for s in methods]
+    return ScenarioResult(scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds)
+
+
+def write_results(results: Sequence[ScenarioResult], out_dir: Path) -> tuple[Path, Path]:
+    """``quality.json`` and ``quality.md`` in ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = out_dir / "quality.json"
+    md_path = out_dir / "quality.md"
+    json_path.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    md_path.write_text(markdown_report(results))
+    return json_path, md_path
+
+
+def markdown_report(results: Sequence[ScenarioResult]) -> str:
+    parts = []
+    for r in results:
+        parts.append(
+            f"### {r.name}: {r.n_tours} tours, {r.n_tiles} tiles, {r.mean_tours_per_tile:.1f} tours per tile\n\n"
+            + format_report_table(r.results)
+            + "\n"
+        )
+    return "\n".join(parts)
+
+
+def with_noise(scenario: Scenario, noise_scale: float) -> Scenario:
+    """The scenario with every simulator error scaled."""
+    return replace(scenario, simulator=replace(scenario.simulator, noise_scale=noise_scale))

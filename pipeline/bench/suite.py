@@ -1,0 +1,100 @@
+"""The committed benchmark commands: ``gnmap bench quality`` and the issue-2 ``gnmap demo``.
+
+Scenarios (all held out from training):
+    * ``karlsruhe-A``: the Karlsruhe test patch (real Lanelet2 map), when the file is available;
+    * ``procedural-unseen``: a procedural city with a seed no training run uses.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+from pipeline.bench.quality import (
+    MethodSpec,
+    Scenario,
+    ScenarioResult,
+    markdown_report,
+    run_scenario,
+    with_noise,
+    write_results,
+)
+from pipeline.fusion.gmm import GMMFusion
+from pipeline.fusion.vote import VoteFusion
+from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.maps.real_maps import KARLSRUHE, load_karlsruhe, locate_real_map
+
+#: Seed of the held-out procedural city (training cities draw their seeds from other streams).
+UNSEEN_CITY_SEED = 90210
+
+
+def available_models() -> dict[str, Path]:
+    """Shipped ONNX models by row name (``gnmap w/ pretraining`` ...), if present."""
+    from pipeline.fusion.neural import shipped_models
+
+    return shipped_models()
+
+
+def classic_methods() -> list[MethodSpec]:
+    return [MethodSpec("vote", VoteFusion()), MethodSpec("gmm", GMMFusion())]
+
+
+def model_methods(with_alignment: bool = True) -> list[MethodSpec]:
+    from pipeline.fusion.neural import OnnxFusion
+
+    specs: list[MethodSpec] = []
+    for row, path in available_models().items():
+        fusion = OnnxFusion(path)
+        specs.append(MethodSpec(row, fusion))
+        if with_alignment and row == "gnmap w/ pretraining":
+            specs.append(MethodSpec("gnmap w/ pretraining + alignment", fusion, aligned=True))
+    return specs
+
+
+def scenarios(quick: bool = False, log: Callable[[str], None] = print) -> list[Scenario]:
+    out: list[Scenario] = []
+    try:
+        locate_real_map(KARLSRUHE)
+        (test_patch,) = load_karlsruhe("test")
+        out.append(Scenario("karlsruhe-A", test_patch))
+    except FileNotFoundError as exc:
+        log(f"skipping the Karlsruhe test patch: {exc}")
+    size = 300.0 if quick else 600.0
+    city = generate_city(CityConfig(seed=UNSEEN_CITY_SEED, size_m=(size, size)))
+    out.append(Scenario("procedural-unseen", city))
+    return out
+
+
+def run_quality_suite(
+    out_dir: Path, quick: bool = False, sweep: bool = True, log: Callable[[str], None] = print
+) -> list[ScenarioResult]:
+    """The quality table (and the robustness sweep), written to ``out_dir``."""
+    methods = classic_methods() + model_methods()
+    results = [run_scenario(s, methods, log=log) for s in scenarios(quick, log)]
+    json_path, md_path = write_results(results, out_dir)
+    log(markdown_report(results))
+    log(f"wrote {json_path} and {md_path}")
+    if sweep:
+        from pipeline.bench.sweep import run_sweep
+
+        run_sweep(out_dir, quick=quick, log=log)
+    return results
+
+
+def run_demo(
+    out_dir: Path, city_size_m: float = 500.0, seed: int = 7, log: Callable[[str], None] = print
+) -> ScenarioResult:
+    """Simulate tours on the default city, fuse them with the best method available, print the table."""
+    from pipeline.maps.loading import default_city
+
+    scenario = Scenario("default-city", default_city(city_size_m, seed))
+    methods = model_methods(with_alignment=True) or classic_methods()
+    result = run_scenario(scenario, methods, log=log)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    log(markdown_report([result]))
+    return result
+
+
+__all__ = ["run_demo", "run_quality_suite", "with_noise"]
