@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 
 os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="gnmap-prefect-"))
+# Prefect's INFO lines at interpreter exit ("Stopping temporary server") hit pytest's closed streams.
+os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 import pipeline  # noqa: F401  (privacy defaults for everything the tests import)
 
