@@ -79,12 +79,31 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--quick", action="store_true", help="smaller maps, fewer methods (a smoke run)")
     q.add_argument("--no-sweep", action="store_true", help="skip the tours/noise robustness sweep")
     q.set_defaults(func=_cmd_bench_quality)
+    m = bsub.add_parser("model-speed", help="ONNX Runtime vs PyTorch eager tiles/s, FLOPs and the FLOP floor")
+    m.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped default model)")
+    m.add_argument("--out", type=Path, default=Path("out/bench"))
+    m.add_argument("--batch-size", type=int, default=4)
+    m.add_argument("--tours", type=int, default=5)
+    m.set_defaults(func=_cmd_bench_model_speed)
 
 
 def _cmd_bench_quality(args: argparse.Namespace) -> int:
     from pipeline.bench.suite import run_quality_suite
 
     run_quality_suite(args.out, quick=args.quick, sweep=not args.no_sweep)
+    return 0
+
+
+def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
+    from models.speed import run_speed, write_speed
+    from pipeline.fusion.neural import default_model_path
+
+    path = args.model or default_model_path()
+    if path is None:
+        raise FileNotFoundError("no model given and none shipped in models/shipped/ (run `gnmap train` first)")
+    report = run_speed(path, batch_size=args.batch_size, n_tours=args.tours)
+    write_speed(report, args.out)
+    print(report.markdown())
     return 0
 
 

@@ -94,3 +94,40 @@ def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> No
     assert card.seed == 0 and card.config["preset"] == "tiny"
     assert card.training_data["onnx_parity_max_abs"] < 1e-4
     assert OnnxFusion(onnx).name == "gnmap"
+
+
+def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    main(
+        [
+            "train",
+            "--preset",
+            "tiny",
+            "--out",
+            str(tmp_path),
+            "--work-dir",
+            str(tmp_path / "w"),
+            "--no-prefect",
+            "--procedural-only",
+        ]
+    )
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "bench",
+                "model-speed",
+                "--model",
+                str(tmp_path / "gnmap-tiny.onnx"),
+                "--out",
+                str(tmp_path / "b"),
+                "--batch-size",
+                "2",
+                "--tours",
+                "2",
+            ]
+        )
+        == 0
+    )
+    report = json.loads((tmp_path / "b" / "model_speed.json").read_text())
+    assert report["ort_tiles_per_s"] > 0 and report["torch_tiles_per_s"] > 0
+    assert report["gflops_per_tile"] > 0 and report["floor_tiles_per_s"] > 0

@@ -1,0 +1,112 @@
+"""Model speed benchmark: tiles/s of ONNX Runtime vs PyTorch eager on the same inputs and machine,
+model FLOPs per tile, this machine's matrix-multiply rate, and the resulting FLOP floor.
+
+PyTorch eager runs the same architecture (config from the ONNX metadata) with fresh weights:
+speed does not depend on the weight values. Both use the same thread count.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.config import GNMapConfig
+from models.flops import count_flops
+from models.gnmap_net import GNMapNet
+from pipeline.environment import cpu_threads
+
+
+@dataclass(frozen=True, slots=True)
+class SpeedReport:
+    model: str
+    threads: int
+    batch_size: int
+    n_tours: int
+    gflops_per_tile: float
+    matmul_gflops_per_s: float
+    floor_tiles_per_s: float
+    ort_tiles_per_s: float
+    torch_tiles_per_s: float
+
+    @property
+    def ort_vs_floor(self) -> float:
+        return self.floor_tiles_per_s / self.ort_tiles_per_s
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        return {**asdict(self), "ort_vs_floor": self.ort_vs_floor}
+
+    def markdown(self) -> str:
+        return (
+            "| model | threads | batch x tours | GFLOP/tile | matmul GFLOP/s | floor tiles/s | ORT tiles/s |"
+            " PyTorch eager tiles/s | floor / ORT |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+            f"| {self.model} | {self.threads} | {self.batch_size} x {self.n_tours} | {self.gflops_per_tile:.2f} |"
+            f" {self.matmul_gflops_per_s:.0f} | {self.floor_tiles_per_s:.1f} | {self.ort_tiles_per_s:.2f} |"
+            f" {self.torch_tiles_per_s:.2f} | {self.ort_vs_floor:.1f}x |\n"
+        )
+
+
+def matmul_gflops_per_s(n: int = 1024, repeats: int = 10) -> float:
+    """Measured float32 GEMM rate of this machine through torch (the same BLAS the model uses)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(a, b)
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        torch.mm(a, b)
+    return 2 * n**3 * repeats / (time.perf_counter() - t0) / 1e9
+
+
+def _time(fn: object, repeats: int) -> float:
+    fn()  # type: ignore[operator]
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        fn()  # type: ignore[operator]
+    return (time.perf_counter() - t0) / repeats
+
+
+def run_speed(onnx_path: Path, batch_size: int = 4, n_tours: int = 5, repeats: int = 5, seed: int = 0) -> SpeedReport:
+    import onnxruntime as ort
+
+    from pipeline.fusion.neural import OnnxFusion  # noqa: F401  (checks hash and metadata on load)
+    from pipeline.model_card import load_verified_model
+
+    model_bytes, card = load_verified_model(onnx_path)
+    config = GNMapConfig.from_dict(card.config)
+    threads = cpu_threads()
+    torch.set_num_threads(threads)
+    rng = np.random.default_rng(seed)
+    h = config.image_size_px
+    tours = (rng.random((batch_size, n_tours, config.in_channels, h, h)) < 0.05).astype(np.float32)
+    tours[:, :, 3] = 1.0
+    mask = np.ones((batch_size, n_tours), dtype=np.float32)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    session = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+    ort_s = _time(lambda: session.run(None, {"tours": tours, "tour_mask": mask}), repeats)
+    net = GNMapNet(config).eval()
+    t_tours, t_mask = torch.from_numpy(tours), torch.from_numpy(mask)
+    with torch.no_grad():
+        torch_s = _time(lambda: net.predict_proba(t_tours, t_mask), repeats)
+    flops = count_flops(net, n_tours, batch_size=1).flops_per_tile
+    rate = matmul_gflops_per_s()
+    return SpeedReport(
+        model=onnx_path.name,
+        threads=threads,
+        batch_size=batch_size,
+        n_tours=n_tours,
+        gflops_per_tile=flops / 1e9,
+        matmul_gflops_per_s=rate,
+        floor_tiles_per_s=rate * 1e9 / flops,
+        ort_tiles_per_s=batch_size / ort_s,
+        torch_tiles_per_s=batch_size / torch_s,
+    )
+
+
+def write_speed(report: SpeedReport, out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "model_speed.json").write_text(json.dumps(report.as_dict(), indent=2) + "\n")
+    (out_dir / "model_speed.md").write_text(report.markdown())
