@@ -197,6 +197,10 @@ class TourFusion(nn.Module):
         return self.norm(self.proj(torch.cat([mean, peak], dim=-1)))
 
 
+#: Initial slope of the consensus prior: support 1 -> +4 logits, support 0 -> -4 (see Refiner).
+PRIOR_SCALE_INIT = 8.0
+
+
 def summarize_tours(tours: Tensor, tour_mask: Tensor) -> Tensor:
     """Full-resolution, order-invariant summary of the tour rasters for the refinement convs.
 
@@ -219,8 +223,14 @@ def summarize_tours(tours: Tensor, tour_mask: Tensor) -> Tensor:
 class Refiner(nn.Module):
     """Residual full-resolution refinement: [coarse logits (C), tour summary (7)] -> logits (C).
 
-    Two 3x3 convs + GELU and a zero-initialised 1x1 conv, so an untrained refiner is the identity
-    on the coarse logits; thin (3 px) lines get their edges from the full-resolution tour rasters.
+    ``logits = coarse + prior + out(conv(conv([coarse, summary])))`` where ``prior`` is the
+    per-pixel consensus of the tours as a logit: for each element class c, ``scale_c *
+    (support_c - 0.5) + bias_c`` (support = fraction of sensing tours that drew c; background 0).
+    The learnable scale starts at :data:`PRIOR_SCALE_INIT`, so an untrained network already votes
+    like the classic per-pixel fusion, and training learns the *corrections* (completion of what
+    few tours saw, ghost removal by context, class confusion) instead of re-deriving the vote.
+    The 1x1 output conv is zero-initialised; thin (3 px) lines get their edges from the
+    full-resolution tour rasters.
     """
 
     def __init__(self, num_classes: int, channels: int, summary_channels: int = 7) -> None:
@@ -230,12 +240,18 @@ class Refiner(nn.Module):
         self.out = nn.Conv2d(channels, num_classes, kernel_size=1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
+        n_elem = num_classes - 1
+        self.prior_scale = nn.Parameter(torch.full((1, n_elem, 1, 1), PRIOR_SCALE_INIT))
+        self.prior_bias = nn.Parameter(torch.zeros(1, n_elem, 1, 1))
 
     def forward(self, coarse: Tensor, summary: Tensor) -> Tensor:
         """coarse (B, C, H, W), summary (B, 7, H, W) -> (B, C, H, W) logits."""
+        support = summary[:, 4:]  # (B, C-1, H, W) per-class fraction of sensing tours
+        prior = self.prior_scale * (support - 0.5) + self.prior_bias
+        prior = torch.cat([torch.zeros_like(prior[:, :1]), prior], dim=1)  # background logit 0
         x = F.gelu(self.conv1(torch.cat([coarse, summary], dim=1)))
         x = F.gelu(self.conv2(x))
-        return coarse + self.out(x)
+        return coarse + prior + self.out(x)
 
 
 class PretrainOutput(NamedTuple):

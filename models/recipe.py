@@ -22,7 +22,7 @@ import torch
 
 from models.config import GNMapConfig, preset
 from models.export import check_parity, export_onnx
-from models.train import finetune, latest_checkpoint, load_model, pretrain
+from models.train import finetune, latest_checkpoint, load_checkpoint, load_model, pretrain
 from pipeline.maps.real_maps import load_karlsruhe
 from pipeline.model_card import card_path, write_card
 from pipeline.tiles import TileGrid
@@ -101,6 +101,9 @@ def run_pretraining(
     """MAE pretraining on ground-truth tiles; returns the last checkpoint (``None`` if 0 steps)."""
     if config.pretrain_steps == 0:
         return None
+    done = latest_checkpoint(work_dir / "pretrain", "pretrain")
+    if done is not None and int(load_checkpoint(done)["step"]) >= config.pretrain_steps:
+        return done  # a finished phase is not rerun
     sampler = make_sampler(config, config.seed, use_real_maps, log)
     pretrain(
         config,
@@ -123,7 +126,8 @@ def run_finetuning(
     val_sampler = make_sampler(config, config.seed + VAL_SEED_OFFSET, use_real_maps, log)
     val_it = val_sampler.batches_from(0, config.batch_size)
     val_batches = [_to_torch(next(val_it)) for _ in range(4)]
-    pretrained = load_model(pretrained_ckpt).state_dict() if pretrained_ckpt is not None else None
+    # Only the shared autoencoder is taken from the pretraining checkpoint (initialize_from_pretrained).
+    pretrained = load_checkpoint(pretrained_ckpt)["model"] if pretrained_ckpt is not None else None
     finetune(
         config,
         lambda step: _prefetch(_to_torch(b) for b in sampler.batches_from(step, config.batch_size)),

@@ -1,0 +1,394 @@
+"""Units of work of the service: each function is one or a few transactions combining the
+plain pipeline functions with the queries. The Prefect flows call these, one per task.
+
+Atomicity: a tour is ingested in one transaction (whole or not at all); a release's features
+and its ``published`` status are written in one transaction, so readers see either the previous
+release or the complete new one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import shapely
+from sqlalchemy.orm import Session, sessionmaker
+
+from db import queries as q
+from db.models import MapFeature, Region, ReleaseKind
+from pipeline.elements import Category, MapElement
+from pipeline.fusion.base import FusionMethod
+from pipeline.projection import Projector
+from pipeline.service import (
+    RegionSpec,
+    elements_from_payload,
+    first_position,
+    fuse_tiles_from_payloads,
+    input_fingerprint,
+    outside_region,
+    payload_json,
+    region_for_first_tour,
+    tile_payloads,
+    tour_record,
+    world_tour,
+    world_tour_from_payload,
+)
+from pipeline.tiles import TileGrid, TileKey
+from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
+
+DEFAULT_REGION = "default"
+#: Namespace of the deterministic feature ids.
+FEATURE_ID_NAMESPACE = uuid.UUID("6f1c9f64-7b0e-4c1a-9a43-2f2b8f1d5e10")
+
+
+def grid_of(region: Region) -> TileGrid:
+    return TileGrid(region.crs, region.tile_size_m, region.resolution_m, region.halo_px)
+
+
+def region_spec(region: Region) -> RegionSpec:
+    return RegionSpec(
+        region.name, region.crs, (region.lon_min_deg, region.lat_min_deg, region.lon_max_deg, region.lat_max_deg)
+    )
+
+
+# ------------------------------------------------------------------------------- ingest
+
+
+@dataclass(slots=True)
+class IngestReport:
+    """What one ingest did. ``dirty_tiles`` are (ix, iy) keys of tiles whose inputs changed."""
+
+    ingested: list[str] = field(default_factory=list)
+    unchanged: list[str] = field(default_factory=list)
+    replaced: list[str] = field(default_factory=list)
+    rejected: list[str] = field(default_factory=list)
+    dirty_tiles: set[tuple[int, int]] = field(default_factory=set)
+
+    def merge(self, other: IngestReport) -> None:
+        self.ingested += other.ingested
+        self.unchanged += other.unchanged
+        self.replaced += other.replaced
+        self.rejected += other.rejected
+        self.dirty_tiles |= other.dirty_tiles
+
+
+def ensure_region(
+    sessions: sessionmaker[Session],
+    name: str,
+    lon_deg: float,
+    lat_deg: float,
+    crs: str | None = None,
+    grid: TileGrid | None = None,
+) -> Region:
+    """The region, created from the first tour's position (or the configured CRS) if new."""
+    with sessions.begin() as session:
+        region = q.get_region(session, name)
+        if region is not None:
+            return region
+        spec = region_for_first_tour(name, lon_deg, lat_deg, crs)
+        g = grid or TileGrid(spec.crs)
+        return q.create_region(
+            session, name, spec.crs, spec.lonlat_bounds_deg, g.tile_size_m, g.resolution_m, g.halo_px
+        )
+
+
+def ingest_file(
+    sessions: sessionmaker[Session],
+    path: Path,
+    *,
+    region_name: str = DEFAULT_REGION,
+    replace: bool = False,
+    crs: str | None = None,
+) -> IngestReport:
+    """Validate and store every tour of a file, one transaction per tour; bad tours are recorded."""
+    report = IngestReport()
+    source = str(path)
+    region: Region | None = None
+    projector: Projector | None = None
+    try:
+        items = iter_tour_file(path)
+        for item in items:
+            if isinstance(item, TourFormatError):
+                _reject(sessions, source, str(item), item.tour_id, item.frame_index, item.element_index, report)
+                continue
+            if region is None:
+                pos = first_position(item)
+                if pos is None:
+                    _reject(sessions, source, "the tour has no frames or elements", item.tour_id, None, None, report)
+                    continue
+                region = ensure_region(sessions, region_name, pos[0], pos[1], crs)
+                projector = Projector(region.crs)
+            assert projector is not None
+            reason = outside_region(item, region_spec(region))
+            if reason is not None:
+                _reject(sessions, source, reason, item.tour_id, None, None, report)
+                continue
+            report.merge(_ingest_tour(sessions, item, region, projector, source, replace))
+    except OSError as exc:
+        _reject(sessions, source, f"cannot read file: {exc}", None, None, None, report)
+    return report
+
+
+def _reject(
+    sessions: sessionmaker[Session],
+    source: str,
+    reason: str,
+    tour_id: str | None,
+    frame_index: int | None,
+    element_index: int | None,
+    report: IngestReport,
+) -> None:
+    with sessions.begin() as session:
+        q.record_rejection(session, source, reason, tour_id, frame_index, element_index)
+    report.rejected.append(tour_id or source)
+
+
+def _ingest_tour(
+    sessions: sessionmaker[Session], tour: Any, region: Region, projector: Projector, source: str, replace: bool
+) -> IngestReport:
+    report = IngestReport()
+    record = tour_record(tour)
+    sha = tour_content_sha256(record)
+    grid = grid_of(region)
+    with sessions.begin() as session:
+        existing = q.find_tour(session, tour.tour_id)
+        stale_tiles: list[int] = []
+        if existing is not None:
+            if existing.content_sha256 == sha:
+                report.unchanged.append(tour.tour_id)
+                return report
+            if not replace:
+                q.record_rejection(
+                    session,
+                    source,
+                    f"tour {tour.tour_id!r} already ingested with different content (sha256 "
+                    f"{existing.content_sha256[:12]}..., new {sha[:12]}...); use --replace to supersede it",
+                    tour.tour_id,
+                )
+                report.rejected.append(tour.tour_id)
+                return report
+            stale_tiles = q.delete_tour(session, existing)
+            report.replaced.append(tour.tour_id)
+        wt = world_tour(tour, projector)
+        payloads = tile_payloads(wt, grid)
+        if not payloads:
+            q.record_rejection(session, source, "the tour falls in no tile of the region", tour.tour_id)
+            report.rejected.append(tour.tour_id)
+            return report
+        row = q.add_tour(
+            session,
+            tour_id=tour.tour_id,
+            vehicle_id=tour.vehicle_id,
+            started_at=tour.started_at,
+            content_sha256=sha,
+            raw_record=json.dumps(record, separators=(",", ":")),
+            crs=region.crs,
+            n_frames=len(getattr(tour, "frames", ())),
+            n_elements=len(wt.elements),
+            source_file=source,
+        )
+        tiles = q.upsert_tiles(session, region.crs, [(k.ix, k.iy) for k in payloads])
+        for key, payload in payloads.items():
+            q.add_observation(session, row, tiles[(key.ix, key.iy)], len(payload["elements"]), payload)
+        q.mark_dirty(session, [t.id for t in tiles.values()] + stale_tiles)
+        report.dirty_tiles |= set(tiles)
+        if existing is None:
+            report.ingested.append(tour.tour_id)
+    return report
+
+
+# ------------------------------------------------------------------------------- fusion
+
+
+@dataclass(frozen=True, slots=True)
+class TileJob:
+    tile_id: int
+    key: TileKey
+
+
+def plan_tiles(
+    sessions: sessionmaker[Session], region_name: str, incremental: bool
+) -> tuple[list[TileJob], list[TileJob]]:
+    """(tiles to fuse, tiles whose features change). Full: every observed tile, twice.
+    Incremental: the dirty tiles, plus their 8 neighbours among observed tiles for stitching."""
+    with sessions() as session:
+        region = q.get_region(session, region_name)
+        if region is None:
+            return [], []
+        if not incremental:
+            tiles = q.tiles_with_observations(session, region.crs)
+            jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
+            return jobs, jobs
+        dirty = q.dirty_tiles(session, region.crs)
+        dirty_keys = {(t.ix, t.iy) for t in dirty}
+        around = {(ix + dx, iy + dy) for ix, iy in dirty_keys for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
+        tiles = q.tiles_by_keys(session, region.crs, around)
+        jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
+        changed = [j for j in jobs if (j.key.ix, j.key.iy) in dirty_keys]
+        return jobs, changed
+
+
+def fuse_tile_batch(
+    sessions: sessionmaker[Session],
+    region_name: str,
+    jobs: Sequence[TileJob],
+    method: FusionMethod,
+    method_key: str,
+) -> dict[str, int]:
+    """Fuse the tiles not yet fused for their current inputs and this method; cache the results."""
+    with sessions() as session:
+        region = q.get_region(session, region_name)
+        assert region is not None
+        grid = grid_of(region)
+        obs = q.observations_of_tiles(session, [j.tile_id for j in jobs])
+        fingerprints = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in jobs}
+        cached = q.cached_fusions(session, list(fingerprints.items()), method_key)
+    todo = [j for j in jobs if j.tile_id not in cached]
+    tiles = [
+        (j.key, [world_tour_from_payload(tid, grid.crs, payload) for tid, _, payload in obs[j.tile_id]]) for j in todo
+    ]
+    results = fuse_tiles_from_payloads(tiles, grid, method) if tiles else []
+    with sessions.begin() as session:
+        for job, elements in zip(todo, results, strict=True):
+            q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], method_key, payload_json(elements))
+        for job in jobs:
+            q.set_fingerprint(session, job.tile_id, fingerprints[job.tile_id])
+    return {"fused": len(todo), "cached": len(jobs) - len(todo)}
+
+
+# ------------------------------------------------------------------------------ releases
+
+
+def start_release(
+    sessions: sessionmaker[Session], region_name: str, kind: ReleaseKind, method: str, model: dict[str, Any] | None
+) -> int:
+    """A new ``building`` release (committed, so operators see it); stale building ones fail."""
+    with sessions.begin() as session:
+        region = q.get_region(session, region_name)
+        assert region is not None
+        q.abandon_building_releases(session, region.crs)
+        model_id = None
+        if model is not None:
+            model_id = q.register_model_version(session, model["sha256"], model["name"], model["card"]).id
+        parent = q.latest_published_release(session, region.crs)
+        release = q.create_release(
+            session, kind, method, region.crs, parent.id if parent else None, model_version_id=model_id
+        )
+        return release.id
+
+
+def feature_id_for(element: MapElement, key: TileKey) -> str:
+    """Deterministic id from category, tile and geometry (cm-rounded)."""
+    text = f"{element.category.value}|{key.ix}|{key.iy}|" + shapely.to_wkt(_geometry(element), rounding_precision=2)
+    return str(uuid.uuid5(FEATURE_ID_NAMESPACE, text))
+
+
+def _geometry(element: MapElement) -> shapely.Geometry:
+    if element.category.is_polygon:
+        return shapely.Polygon(element.xy_m)
+    return shapely.LineString(element.xy_m)
+
+
+def publish_features(
+    sessions: sessionmaker[Session],
+    region_name: str,
+    release_id: int,
+    jobs: Sequence[TileJob],
+    changed: Sequence[TileJob],
+    method_key: str,
+    stats: dict[str, Any],
+) -> dict[str, Any]:
+    """Write the release's features and publish it, in ONE transaction (atomic for readers).
+
+    A full release takes every tile's fused output. An incremental release copies the parent's
+    features of untouched tiles exactly (same ids and geometry) and replaces those of the
+    changed tiles.
+    """
+    t0 = time.perf_counter()
+    with sessions.begin() as session:
+        region = q.get_region(session, region_name, lock=True)  # serialises concurrent publishers
+        assert region is not None
+        release = q.get_release(session, release_id)
+        assert release is not None
+        parent = q.latest_published_release(session, region.crs)
+        changed_keys = {(j.key.ix, j.key.iy) for j in changed}
+        rows: list[dict[str, Any]] = []
+        if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
+            release.parent_id = parent.id
+            rows.extend(
+                _copy_row(f)
+                for f in q.features_of_release(session, parent.id)
+                if (f.tile_ix, f.tile_iy) not in changed_keys
+            )
+        obs = q.observations_of_tiles(session, [j.tile_id for j in changed])
+        fps = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in changed}
+        cached = q.cached_fusions(session, list(fps.items()), method_key)
+        missing = [j.key for j in changed if j.tile_id not in cached]
+        if missing:
+            raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
+        for job in changed:
+            n_tours = len(obs[job.tile_id])
+            for element in elements_from_payload(cached[job.tile_id]):
+                rows.append(
+                    {
+                        "feature_id": feature_id_for(element, job.key),
+                        "category": element.category.value,
+                        "geometry_wkb": shapely.to_wkb(_geometry(element)),
+                        "tile_ix": job.key.ix,
+                        "tile_iy": job.key.iy,
+                        "n_tours": n_tours,
+                        "confidence": float(element.score),
+                    }
+                )
+        q.add_features(session, release.id, rows)
+        counts: dict[str, int] = {}
+        for r in rows:
+            counts[r["category"]] = counts.get(r["category"], 0) + 1
+        q.mark_clean(session, [j.tile_id for j in changed])
+        full_stats = {
+            **stats,
+            "features": counts,
+            "n_features": len(rows),
+            "tiles_changed": len(changed),
+            "tiles_fused_or_cached": len(jobs),
+            "seconds_publish": round(time.perf_counter() - t0, 3),
+        }
+        q.publish_release(session, release, full_stats)
+    return full_stats
+
+
+def _copy_row(f: MapFeature) -> dict[str, Any]:
+    return {
+        "feature_id": f.feature_id,
+        "category": f.category,
+        "geometry_wkb": f.geometry_wkb,
+        "tile_ix": f.tile_ix,
+        "tile_iy": f.tile_iy,
+        "n_tours": f.n_tours,
+        "confidence": f.confidence,
+    }
+
+
+def release_elements(session: Session, release_id: int) -> list[tuple[str, MapElement, MapFeature]]:
+    """(feature_id, element in the release CRS, row) for every feature of a release."""
+    out = []
+    for f in q.features_of_release(session, release_id):
+        geom = shapely.from_wkb(f.geometry_wkb)
+        coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
+        if isinstance(geom, shapely.Polygon):
+            coords = coords[:-1]
+        out.append((f.feature_id, MapElement(Category(f.category), coords, f.confidence), f))
+    return out
+
+
+def batched(items: Sequence[TileJob], size: int) -> Iterable[list[TileJob]]:
+    for start in range(0, len(items), size):
+        yield list(items[start : start + size])
+
+
+ProgressFn = Callable[[int, int], None]

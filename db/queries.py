@@ -1,0 +1,306 @@
+"""Queries as functions that take a session. No business logic beyond what a query means."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import delete, func, select, update
+from sqlalchemy.orm import Session
+
+from db.models import (
+    MapFeature,
+    MapRelease,
+    ModelVersion,
+    Region,
+    RejectedInput,
+    ReleaseKind,
+    ReleaseStatus,
+    Tile,
+    TileFusion,
+    TileState,
+    Tour,
+    TourObservation,
+)
+
+# ------------------------------------------------------------------------------ regions
+
+
+def get_region(session: Session, name: str, *, lock: bool = False) -> Region | None:
+    """The region by name; ``lock`` takes a row lock (PostgreSQL) to serialise release writers."""
+    stmt = select(Region).where(Region.name == name)
+    if lock:
+        stmt = stmt.with_for_update()
+    return session.scalars(stmt).one_or_none()
+
+
+def create_region(
+    session: Session,
+    name: str,
+    crs: str,
+    lonlat_bounds_deg: tuple[float, float, float, float],
+    tile_size_m: float,
+    resolution_m: float,
+    halo_px: int,
+) -> Region:
+    lo_lon, lo_lat, hi_lon, hi_lat = lonlat_bounds_deg
+    region = Region(
+        name=name,
+        crs=crs,
+        lon_min_deg=lo_lon,
+        lat_min_deg=lo_lat,
+        lon_max_deg=hi_lon,
+        lat_max_deg=hi_lat,
+        tile_size_m=tile_size_m,
+        resolution_m=resolution_m,
+        halo_px=halo_px,
+    )
+    session.add(region)
+    session.flush()
+    return region
+
+
+# -------------------------------------------------------------------------------- tours
+
+
+def find_tour(session: Session, tour_id: str) -> Tour | None:
+    return session.scalars(select(Tour).where(Tour.tour_id == tour_id)).one_or_none()
+
+
+def delete_tour(session: Session, tour: Tour) -> list[int]:
+    """Delete a tour and its observations; returns the tile ids it had observed."""
+    tiles = list(session.scalars(select(TourObservation.tile_pk).where(TourObservation.tour_pk == tour.id)))
+    session.execute(delete(TourObservation).where(TourObservation.tour_pk == tour.id))
+    session.delete(tour)
+    session.flush()
+    return tiles
+
+
+def add_tour(session: Session, **fields: Any) -> Tour:
+    tour = Tour(**fields)
+    session.add(tour)
+    session.flush()
+    return tour
+
+
+def count_tours(session: Session) -> int:
+    return int(session.scalar(select(func.count()).select_from(Tour)) or 0)
+
+
+def record_rejection(
+    session: Session,
+    source_file: str,
+    reason: str,
+    tour_id: str | None = None,
+    frame_index: int | None = None,
+    element_index: int | None = None,
+) -> RejectedInput:
+    row = RejectedInput(
+        source_file=source_file, reason=reason, tour_id=tour_id, frame_index=frame_index, element_index=element_index
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def rejections(session: Session) -> list[RejectedInput]:
+    return list(session.scalars(select(RejectedInput).order_by(RejectedInput.id)))
+
+
+# -------------------------------------------------------------------------------- tiles
+
+
+def upsert_tiles(session: Session, crs: str, keys: Iterable[tuple[int, int]]) -> dict[tuple[int, int], Tile]:
+    """Tiles for the (ix, iy) keys, created when missing."""
+    wanted = set(keys)
+    if not wanted:
+        return {}
+    existing = {
+        (t.ix, t.iy): t
+        for t in session.scalars(select(Tile).where(Tile.crs == crs, Tile.ix.in_({k[0] for k in wanted})))
+        if (t.ix, t.iy) in wanted
+    }
+    for key in sorted(wanted - set(existing)):
+        tile = Tile(crs=crs, ix=key[0], iy=key[1], state=TileState.DIRTY, input_fingerprint="")
+        session.add(tile)
+        existing[key] = tile
+    session.flush()
+    return existing
+
+
+def add_observation(session: Session, tour: Tour, tile: Tile, n_elements: int, payload: dict[str, Any]) -> None:
+    session.add(TourObservation(tour_pk=tour.id, tile_pk=tile.id, n_elements=n_elements, payload=payload))
+
+
+def mark_dirty(session: Session, tile_ids: Iterable[int]) -> None:
+    ids = sorted(set(tile_ids))
+    if ids:
+        session.execute(update(Tile).where(Tile.id.in_(ids)).values(state=TileState.DIRTY))
+
+
+def mark_clean(session: Session, tile_ids: Iterable[int]) -> None:
+    ids = sorted(set(tile_ids))
+    if ids:
+        session.execute(update(Tile).where(Tile.id.in_(ids)).values(state=TileState.CLEAN))
+
+
+def tiles_with_observations(session: Session, crs: str) -> list[Tile]:
+    stmt = select(Tile).where(Tile.crs == crs, Tile.id.in_(select(TourObservation.tile_pk))).order_by(Tile.ix, Tile.iy)
+    return list(session.scalars(stmt))
+
+
+def dirty_tiles(session: Session, crs: str) -> list[Tile]:
+    stmt = select(Tile).where(Tile.crs == crs, Tile.state == TileState.DIRTY).order_by(Tile.ix, Tile.iy)
+    return list(session.scalars(stmt))
+
+
+def tiles_by_keys(session: Session, crs: str, keys: Iterable[tuple[int, int]]) -> list[Tile]:
+    wanted = set(keys)
+    if not wanted:
+        return []
+    rows = session.scalars(select(Tile).where(Tile.crs == crs, Tile.ix.in_({k[0] for k in wanted})))
+    return sorted((t for t in rows if (t.ix, t.iy) in wanted), key=lambda t: (t.ix, t.iy))
+
+
+def observations_of_tiles(
+    session: Session, tile_ids: Sequence[int]
+) -> dict[int, list[tuple[str, str, dict[str, Any]]]]:
+    """Per tile id: (tour_id, tour content sha256, payload) of every observation."""
+    out: dict[int, list[tuple[str, str, dict[str, Any]]]] = {i: [] for i in tile_ids}
+    if not tile_ids:
+        return out
+    stmt = (
+        select(TourObservation.tile_pk, Tour.tour_id, Tour.content_sha256, TourObservation.payload)
+        .join(Tour, Tour.id == TourObservation.tour_pk)
+        .where(TourObservation.tile_pk.in_(list(tile_ids)))
+        .order_by(TourObservation.tile_pk, Tour.tour_id)
+    )
+    for tile_pk, tour_id, sha, payload in session.execute(stmt):
+        out[tile_pk].append((tour_id, sha, payload))
+    return out
+
+
+def set_fingerprint(session: Session, tile_id: int, fingerprint: str) -> None:
+    session.execute(update(Tile).where(Tile.id == tile_id).values(input_fingerprint=fingerprint))
+
+
+# --------------------------------------------------------------------------- fusion cache
+
+
+def cached_fusions(session: Session, wanted: Sequence[tuple[int, str]], key: str) -> dict[int, dict[str, Any]]:
+    """Cached fusion payloads for (tile id, fingerprint) pairs under one method key."""
+    if not wanted:
+        return {}
+    fps = dict(wanted)
+    stmt = select(TileFusion).where(TileFusion.method_key == key, TileFusion.tile_pk.in_(list(fps)))
+    return {row.tile_pk: row.payload for row in session.scalars(stmt) if fps.get(row.tile_pk) == row.input_fingerprint}
+
+
+def store_fusion(session: Session, tile_id: int, fingerprint: str, key: str, payload: dict[str, Any]) -> None:
+    exists = session.scalars(
+        select(TileFusion.id).where(
+            TileFusion.tile_pk == tile_id, TileFusion.input_fingerprint == fingerprint, TileFusion.method_key == key
+        )
+    ).first()
+    if exists is None:
+        session.add(TileFusion(tile_pk=tile_id, input_fingerprint=fingerprint, method_key=key, payload=payload))
+
+
+# ------------------------------------------------------------------------------ models
+
+
+def register_model_version(session: Session, sha256: str, name: str, card: dict[str, Any]) -> ModelVersion:
+    row = session.scalars(select(ModelVersion).where(ModelVersion.sha256 == sha256)).one_or_none()
+    if row is None:
+        row = ModelVersion(sha256=sha256, name=name, card=card)
+        session.add(row)
+        session.flush()
+    return row
+
+
+# ---------------------------------------------------------------------------- releases
+
+
+def create_release(
+    session: Session,
+    kind: ReleaseKind,
+    method: str,
+    crs: str,
+    parent_id: int | None = None,
+    model_version_id: int | None = None,
+) -> MapRelease:
+    release = MapRelease(
+        kind=kind,
+        method=method,
+        crs=crs,
+        parent_id=parent_id,
+        model_version_id=model_version_id,
+        status=ReleaseStatus.BUILDING,
+        stats={},
+    )
+    session.add(release)
+    session.flush()
+    return release
+
+
+def publish_release(session: Session, release: MapRelease, stats: dict[str, Any]) -> None:
+    release.stats = stats
+    release.status = ReleaseStatus.PUBLISHED
+    release.published_at = datetime.now(UTC)
+    session.flush()
+
+
+def mark_failed(session: Session, release_id: int, reason: str) -> None:
+    session.execute(
+        update(MapRelease)
+        .where(MapRelease.id == release_id, MapRelease.status == ReleaseStatus.BUILDING)
+        .values(status=ReleaseStatus.FAILED, stats={"error": reason[:2000]})
+    )
+
+
+def abandon_building_releases(session: Session, crs: str) -> list[int]:
+    """Releases left ``building`` by a killed run are marked failed; returns their ids."""
+    ids = list(
+        session.scalars(select(MapRelease.id).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING))
+    )
+    for rid in ids:
+        mark_failed(session, rid, "abandoned: the run that built it did not finish")
+    return ids
+
+
+def latest_published_release(session: Session, crs: str | None = None) -> MapRelease | None:
+    stmt = select(MapRelease).where(MapRelease.status == ReleaseStatus.PUBLISHED)
+    if crs is not None:
+        stmt = stmt.where(MapRelease.crs == crs)
+    return session.scalars(stmt.order_by(MapRelease.id.desc()).limit(1)).one_or_none()
+
+
+def get_release(session: Session, release_id: int) -> MapRelease | None:
+    return session.get(MapRelease, release_id)
+
+
+def list_releases(session: Session) -> list[MapRelease]:
+    return list(session.scalars(select(MapRelease).order_by(MapRelease.id)))
+
+
+def add_features(session: Session, release_id: int, rows: Iterable[dict[str, Any]]) -> int:
+    """Insert features (dicts of MapFeature columns without ``release_id``); returns the count."""
+    objs = [MapFeature(release_id=release_id, **r) for r in rows]
+    session.add_all(objs)
+    session.flush()
+    return len(objs)
+
+
+def features_of_release(session: Session, release_id: int) -> list[MapFeature]:
+    stmt = select(MapFeature).where(MapFeature.release_id == release_id).order_by(MapFeature.feature_id)
+    return list(session.scalars(stmt))
+
+
+def feature_counts(session: Session, release_id: int) -> dict[str, int]:
+    stmt = (
+        select(MapFeature.category, func.count())
+        .where(MapFeature.release_id == release_id)
+        .group_by(MapFeature.category)
+    )
+    return {cat: int(n) for cat, n in session.execute(stmt)}

@@ -1,0 +1,155 @@
+"""The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and ``refuse`` (incremental).
+
+Orchestration only: every task body calls one function of :mod:`db.operations`; retries on
+transient database errors, batching and progress live here.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, task
+from prefect.artifacts import (
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
+from sqlalchemy.exc import DBAPIError, OperationalError
+
+from db import operations as ops
+from db.models import ReleaseKind
+from db.session import make_engine, session_factory
+from pipeline.methods import make_method
+
+#: Tiles per fusion task (one ONNX Runtime batch each).
+TILE_BATCH = 16
+
+
+def _transient(task: Any, task_run: Any, state: Any) -> bool:
+    """Retry only transient database errors (lost connection, lock timeout, serialisation)."""
+    try:
+        state.result()
+    except (OperationalError, DBAPIError) as exc:
+        return bool(getattr(exc, "connection_invalidated", False) or isinstance(exc, OperationalError))
+    except Exception:
+        return False
+    return False
+
+
+def _sessions(db_url: str | None) -> Any:
+    return session_factory(make_engine(db_url))
+
+
+@task(name="ingest-file", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | None) -> dict[str, Any]:
+    report = ops.ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs)
+    return {
+        "file": path,
+        "ingested": len(report.ingested),
+        "unchanged": len(report.unchanged),
+        "replaced": len(report.replaced),
+        "rejected": len(report.rejected),
+        "dirty_tiles": len(report.dirty_tiles),
+    }
+
+
+@flow(name="gnmap-ingest", log_prints=True)
+def ingest_flow(
+    paths: list[str], db_url: str | None = None, replace: bool = False, crs: str | None = None
+) -> list[dict[str, Any]]:
+    """Validate and store tour files; bad files are recorded as rejected, good ones still go in."""
+    rows = [ingest_file_task(db_url, p, replace, crs) for p in paths]
+    create_table_artifact(key="ingest-summary", table=rows, description="Tours ingested per file")
+    for r in rows:
+        counts = ", ".join(f"{r[k]} {k}" for k in ("ingested", "unchanged", "replaced", "rejected"))
+        print(f"{r['file']}: {counts}")
+    return rows
+
+
+@task(name="plan-tiles")
+def plan_task(db_url: str | None, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
+    return ops.plan_tiles(_sessions(db_url), ops.DEFAULT_REGION, incremental)
+
+
+@task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def start_release_task(db_url: str | None, kind: str, method_name: str) -> int:
+    choice = make_method(method_name)
+    return ops.start_release(_sessions(db_url), ops.DEFAULT_REGION, ReleaseKind(kind), method_name, choice.model)
+
+
+@task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, int]:
+    choice = make_method(method_name)
+    return ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+
+
+@task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def publish_task(
+    db_url: str | None,
+    release_id: int,
+    jobs: list[ops.TileJob],
+    changed: list[ops.TileJob],
+    method_name: str,
+    stats: dict[str, Any],
+) -> dict[str, Any]:
+    choice = make_method(method_name)
+    return ops.publish_features(_sessions(db_url), ops.DEFAULT_REGION, release_id, jobs, changed, choice.key, stats)
+
+
+def _build_release(db_url: str | None, method: str, incremental: bool, progress: Any = None) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    jobs, changed = plan_task(db_url, incremental)
+    if not changed:
+        print("nothing to do: no tiles with new observations")
+        return {"release_id": None, "tiles_changed": 0}
+    release_id = start_release_task(db_url, "incremental" if incremental else "full", method)
+    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id}: tiles fused")
+    fused = cached = 0
+    batches = list(ops.batched(jobs, TILE_BATCH))
+    t_fuse = time.perf_counter()
+    for i, batch in enumerate(batches, start=1):
+        r = fuse_batch_task(db_url, batch, method)
+        fused += r["fused"]
+        cached += r["cached"]
+        pct = 100.0 * i / len(batches)
+        update_progress_artifact(artifact_id=artifact, progress=pct)
+        if progress is not None:
+            progress(fused + cached, len(jobs))
+    stats = {
+        "method": method,
+        "kind": "incremental" if incremental else "full",
+        "tiles_fused": fused,
+        "tiles_cached": cached,
+        "seconds_plan": round(t_fuse - t0, 3),
+        "seconds_fuse": round(time.perf_counter() - t_fuse, 3),
+    }
+    stats = publish_task(db_url, release_id, jobs, changed, method, stats)
+    stats["release_id"] = release_id
+    stats["seconds_total"] = round(time.perf_counter() - t0, 3)
+    create_table_artifact(
+        key=f"release-{release_id}-summary",
+        table=[{"metric": k, "value": str(v)} for k, v in stats.items()],
+        description=f"GNMap release {release_id} ({stats['kind']}, {method})",
+    )
+    create_markdown_artifact(
+        key=f"release-{release_id}-features",
+        markdown="| category | features |\n|---|---:|\n"
+        + "".join(f"| {c} | {n} |\n" for c, n in sorted(stats.get("features", {}).items())),
+        description="Features per category",
+    )
+    return stats
+
+
+@flow(name="gnmap-rebuild", log_prints=True)
+def rebuild_flow(db_url: str | None = None, method: str = "gnmap") -> dict[str, Any]:
+    """Nightly city-wide rebuild: every observed tile -> a new full release, published atomically."""
+    return _build_release(db_url, method, incremental=False)
+
+
+@flow(name="gnmap-refuse", log_prints=True)
+def refuse_flow(db_url: str | None = None, method: str = "gnmap") -> dict[str, Any]:
+    """Incremental re-fusion of the dirty tiles into a release derived from the previous one."""
+    return _build_release(db_url, method, incremental=True)

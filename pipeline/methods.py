@@ -1,0 +1,48 @@
+"""Fusion methods by name, for the service: ``gnmap`` (the shipped ONNX model), ``gmm``, ``vote``."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.gmm import GMMFusion
+from pipeline.fusion.vote import VoteFusion
+
+METHODS = ("gnmap", "gmm", "vote")
+
+
+@dataclass(frozen=True, slots=True)
+class MethodChoice:
+    method: FusionMethod
+    key: str  #: cache key: name plus model sha256
+    model: dict[str, Any] | None  #: {"sha256", "name", "card"} for the neural method
+
+
+def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
+    """The named method; ``gnmap`` loads (and hash-checks) the given or shipped default model."""
+    if name == "vote":
+        return MethodChoice(VoteFusion(), "vote", None)
+    if name == "gmm":
+        return MethodChoice(GMMFusion(), "gmm", None)
+    if name == "gnmap":
+        from pipeline.fusion.neural import OnnxFusion, default_model_path
+        from pipeline.model_card import load_verified_model
+
+        path = model_path or default_model_path()
+        if path is None:
+            raise FileNotFoundError("no trained model shipped in models/shipped/; train one or use --method vote")
+        _, card = load_verified_model(path)
+        fusion = OnnxFusion(path)
+        info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
+        return MethodChoice(fusion, f"gnmap:{card.sha256}", info)
+    raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+
+
+def best_available_method() -> str:
+    """``gnmap`` when a trained model is shipped, else ``vote`` (the best classic fusion here)."""
+    from pipeline.fusion.neural import default_model_path
+
+    return "gnmap" if default_model_path() is not None else "vote"

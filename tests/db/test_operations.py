@@ -1,0 +1,130 @@
+"""Service units of work on SQLite and PostgreSQL (db/operations.py), without Prefect."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from sqlalchemy import func, select
+
+from db import operations as ops
+from db import queries as q
+from db.migrate import upgrade
+from db.models import MapFeature, RejectedInput, ReleaseKind, ReleaseStatus, Tour
+from db.session import make_engine, session_factory
+from pipeline.fusion.vote import VoteFusion
+from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.simulate import SimulatorConfig, simulate_tours
+from pipeline.tour_format import tour_to_json, write_tours_jsonl
+
+CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
+
+
+@pytest.fixture()
+def sessions(db_url: str):  # type: ignore[no-untyped-def]
+    engine = make_engine(db_url)
+    upgrade(engine)
+    yield session_factory(engine)
+    engine.dispose()
+
+
+def _tours_file(path: Path, n: int, seed: int = 1) -> Path:
+    write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(150.0, 300.0)), n, seed), path)
+    return path
+
+
+def _build(sessions, incremental: bool) -> dict:  # type: ignore[no-untyped-def]
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental)
+    rid = ops.start_release(
+        sessions, ops.DEFAULT_REGION, ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL, "vote", None
+    )
+    for batch in ops.batched(jobs, 8):
+        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
+    stats = ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    return {"release_id": rid, **stats}
+
+
+def test_ingest_is_idempotent_and_rejects_changed_content(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    f = _tours_file(tmp_path / "a.jsonl", 3)
+    first = ops.ingest_file(sessions, f)
+    assert len(first.ingested) == 3 and first.dirty_tiles
+    again = ops.ingest_file(sessions, f)
+    assert again.ingested == [] and len(again.unchanged) == 3
+    # same tour ids, different content
+    lines = [json.loads(line) for line in f.read_text().splitlines()]
+    lines[0]["vehicle_id"] = "someone-else"
+    g = tmp_path / "b.jsonl"
+    g.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
+    changed = ops.ingest_file(sessions, g)
+    assert changed.rejected == [lines[0]["tour_id"]] and len(changed.unchanged) == 2
+    replaced = ops.ingest_file(sessions, g, replace=True)
+    assert replaced.replaced == [lines[0]["tour_id"]]
+    with sessions() as s:
+        assert q.count_tours(s) == 3
+        assert s.scalar(select(Tour.vehicle_id).where(Tour.tour_id == lines[0]["tour_id"])) == "someone-else"
+
+
+def test_bad_files_are_recorded_and_good_tours_still_go_in(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    good = tour_to_json(simulate_tours(CITY, SimulatorConfig(route_length_m=(150.0, 300.0)), 1, 5)[0])
+    bad = json.loads(json.dumps(good))
+    bad["tour_id"] = "broken"
+    bad["frames"][0]["elements"][0]["category"] = "lane"
+    mixed = tmp_path / "mixed.jsonl"
+    mixed.write_text(json.dumps(bad) + "\n" + json.dumps(good) + "\n")
+    (tmp_path / "empty.json").write_text("")
+    (tmp_path / "junk.json").write_text("this is not json")
+    far = json.loads(json.dumps(good))
+    far["tour_id"] = "far-away"
+    for fr in far["frames"]:
+        fr["pose"]["lon"] = -122.4  # San Francisco: outside the region's UTM zone
+    (tmp_path / "far.json").write_text(json.dumps(far))
+    report = ops.ingest_file(sessions, mixed)
+    assert report.ingested == [good["tour_id"]] and report.rejected == ["broken"]
+    for name in ("empty.json", "junk.json", "far.json"):
+        r = ops.ingest_file(sessions, tmp_path / name)
+        assert r.ingested == [] and len(r.rejected) == 1
+    with sessions() as s:
+        reasons = [row.reason for row in s.scalars(select(RejectedInput).order_by(RejectedInput.id))]
+        assert q.count_tours(s) == 1
+    assert "lane" in reasons[0]
+    assert any("falls in no tile" in r for r in reasons)
+    assert len(reasons) == 4
+
+
+def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
+    full = _build(sessions, incremental=False)
+    with sessions() as s:
+        release = q.get_release(s, full["release_id"])
+        assert release is not None and release.status is ReleaseStatus.PUBLISHED
+        before = {f.feature_id: (f.geometry_wkb, f.tile_ix, f.tile_iy) for f in q.features_of_release(s, release.id)}
+        assert before and q.dirty_tiles(s, release.crs) == []
+    # a rerun with nothing new fuses nothing and reuses the cache
+    jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
+    assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] == 0
+    # one new tour -> incremental release: untouched tiles keep ids and geometry exactly
+    report = ops.ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 1, seed=99))
+    inc = _build(sessions, incremental=True)
+    with sessions() as s:
+        after = {
+            f.feature_id: (f.geometry_wkb, f.tile_ix, f.tile_iy) for f in q.features_of_release(s, inc["release_id"])
+        }
+        parent = q.get_release(s, inc["release_id"])
+        assert parent is not None and parent.parent_id == full["release_id"] and parent.kind is ReleaseKind.INCREMENTAL
+    untouched = {fid: v for fid, v in before.items() if (v[1], v[2]) not in report.dirty_tiles}
+    assert untouched and all(after.get(fid) == v for fid, v in untouched.items())
+    assert inc["tiles_changed"] == len(report.dirty_tiles)
+
+
+def test_a_release_left_building_never_shows_and_is_marked_failed(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 2))
+    full = _build(sessions, incremental=False)
+    stale = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)  # "killed" here
+    with sessions() as s:
+        assert q.latest_published_release(s).id == full["release_id"]  # type: ignore[union-attr]
+        assert s.scalar(select(func.count()).select_from(MapFeature).where(MapFeature.release_id == stale)) == 0
+    newer = _build(sessions, incremental=False)
+    with sessions() as s:
+        assert q.get_release(s, stale).status is ReleaseStatus.FAILED  # type: ignore[union-attr]
+        assert q.latest_published_release(s).id == newer["release_id"]  # type: ignore[union-attr]
