@@ -1,0 +1,100 @@
+"""Kill `gnmap rebuild` mid-way (a real SIGKILL): the published release is untouched, and the rerun
+resumes from the tile-fusion cache and yields the same features as an uninterrupted run."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from sqlalchemy import func, select
+
+from db import operations as ops
+from db import queries as q
+from db.migrate import upgrade
+from db.models import ReleaseKind, TileFusion
+from db.session import make_engine, session_factory
+from pipeline.fusion.gmm import GMMFusion
+from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.simulate import SimulatorConfig, simulate_tours
+from pipeline.tour_format import write_tours_jsonl
+from tests.conftest import REPO_ROOT
+
+CITY = generate_city(CityConfig(seed=21, size_m=(260.0, 260.0)))
+
+
+def _rebuild_in_process(url: str) -> int:
+    sessions = session_factory(make_engine(url))
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
+    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gmm", None)
+    for batch in ops.batched(jobs, 16):
+        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, GMMFusion(), "gmm")
+    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "gmm", {})
+    return rid
+
+
+def _features(url: str, release_id: int) -> set[tuple[str, bytes]]:
+    with session_factory(make_engine(url))() as s:
+        return {(f.feature_id, f.geometry_wkb) for f in q.features_of_release(s, release_id)}
+
+
+def test_killed_rebuild_leaves_the_published_release_and_resumes(tmp_path: Path) -> None:
+    db_file = tmp_path / "gnmap.sqlite"
+    url = f"sqlite:///{db_file}"
+    engine = make_engine(url)
+    upgrade(engine)
+    sessions = session_factory(engine)
+    sim = SimulatorConfig(route_length_m=(300.0, 600.0))
+    tours = simulate_tours(CITY, sim, 8, seed=3)
+    write_tours_jsonl(tours[:3], tmp_path / "night1.jsonl")
+    write_tours_jsonl(tours[3:], tmp_path / "night2.jsonl")
+    ops.ingest_file(sessions, tmp_path / "night1.jsonl")
+    first = _rebuild_in_process(url)
+    published_before = _features(url, first)
+    ops.ingest_file(sessions, tmp_path / "night2.jsonl")
+    with sessions() as s:
+        n_tiles = len(q.tiles_with_observations(s, q.get_region(s, ops.DEFAULT_REGION).crs))  # type: ignore[union-attr]
+        cached_before = s.scalar(select(func.count()).select_from(TileFusion))
+    with sqlite3.connect(db_file) as src, sqlite3.connect(tmp_path / "reference.sqlite") as dst:
+        src.backup(dst)  # a consistent copy (WAL included) for the uninterrupted run
+
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "flows.cli", "rebuild", "--method", "gmm", "--db", url],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            with sessions() as s:
+                done = (s.scalar(select(func.count()).select_from(TileFusion)) or 0) - (cached_before or 0)
+            if done >= 16:  # at least one batch fused and committed, more to go
+                break
+            assert proc.poll() is None, "the rebuild finished before it could be killed"
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the rebuild made no progress within 300 s")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert done < n_tiles, "killed too late to be mid-way"
+    with sessions() as s:
+        latest = q.latest_published_release(s)
+        assert latest is not None and latest.id == first
+    assert _features(url, first) == published_before
+
+    resumed = _rebuild_in_process(url)
+    with sessions() as s:
+        assert q.latest_published_release(s).id == resumed  # type: ignore[union-attr]
+        statuses = [r.status.value for r in q.list_releases(s)]
+    assert statuses.count("failed") == 1  # the killed run's release
+    reference = _rebuild_in_process(f"sqlite:///{tmp_path / 'reference.sqlite'}")
+    assert _features(url, resumed) == _features(f"sqlite:///{tmp_path / 'reference.sqlite'}", reference)
