@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import socket
 from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from db.models import (
@@ -198,13 +202,22 @@ def cached_fusions(session: Session, wanted: Sequence[tuple[int, str]], key: str
 
 
 def store_fusion(session: Session, tile_id: int, fingerprint: str, key: str, payload: dict[str, Any]) -> None:
-    exists = session.scalars(
-        select(TileFusion.id).where(
-            TileFusion.tile_pk == tile_id, TileFusion.input_fingerprint == fingerprint, TileFusion.method_key == key
-        )
-    ).first()
-    if exists is None:
-        session.add(TileFusion(tile_pk=tile_id, input_fingerprint=fingerprint, method_key=key, payload=payload))
+    """Cache a tile's fusion; a concurrent run that stored the same (tile, inputs, method) wins
+    the race harmlessly (``ON CONFLICT DO NOTHING``: fusion is deterministic)."""
+    dialect = session.get_bind().dialect.name
+    insert_fn = {"postgresql": pg_insert, "sqlite": sqlite_insert}.get(dialect)
+    values = {"tile_pk": tile_id, "input_fingerprint": fingerprint, "method_key": key, "payload": payload}
+    if insert_fn is None:  # pragma: no cover - other backends: check, then insert
+        exists = session.scalars(
+            select(TileFusion.id).where(
+                TileFusion.tile_pk == tile_id, TileFusion.input_fingerprint == fingerprint, TileFusion.method_key == key
+            )
+        ).first()
+        if exists is None:
+            session.add(TileFusion(**values))
+        return
+    values["created_at"] = datetime.now(UTC)
+    session.execute(insert_fn(TileFusion).values(**values).on_conflict_do_nothing())
 
 
 # ------------------------------------------------------------------------------ models
@@ -230,6 +243,7 @@ def create_release(
     parent_id: int | None = None,
     model_version_id: int | None = None,
 ) -> MapRelease:
+    """A new ``building`` release, owned by this process (host and pid in its stats)."""
     release = MapRelease(
         kind=kind,
         method=method,
@@ -237,7 +251,7 @@ def create_release(
         parent_id=parent_id,
         model_version_id=model_version_id,
         status=ReleaseStatus.BUILDING,
-        stats={},
+        stats={"builder": {"host": socket.gethostname(), "pid": os.getpid()}},
     )
     session.add(release)
     session.flush()
@@ -245,7 +259,9 @@ def create_release(
 
 
 def publish_release(session: Session, release: MapRelease, stats: dict[str, Any]) -> None:
-    release.stats = stats
+    if release.status is not ReleaseStatus.BUILDING:
+        raise RuntimeError(f"release {release.id} is {release.status.value}, not building: not published")
+    release.stats = {**(release.stats or {}), **stats}
     release.status = ReleaseStatus.PUBLISHED
     release.published_at = datetime.now(UTC)
     session.flush()
@@ -259,21 +275,48 @@ def mark_failed(session: Session, release_id: int, reason: str) -> None:
     )
 
 
-def abandon_building_releases(session: Session, crs: str) -> list[int]:
-    """Releases left ``building`` by a killed run are marked failed; returns their ids."""
-    ids = list(
-        session.scalars(select(MapRelease.id).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING))
-    )
-    for rid in ids:
+def abandon_building_releases(session: Session, crs: str, stale_after_s: float = 6 * 3600.0) -> list[int]:
+    """Releases left ``building`` by a dead run are marked failed; returns their ids.
+
+    A builder on this host is dead when its pid is gone; one on another host only after
+    ``stale_after_s`` (no heartbeat reaches across hosts). Live concurrent builders are left alone.
+    """
+    rows = session.scalars(select(MapRelease).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING))
+    now = datetime.now(UTC)
+    dead = []
+    for r in rows:
+        builder = (r.stats or {}).get("builder", {})
+        created = r.created_at if r.created_at.tzinfo else r.created_at.replace(tzinfo=UTC)
+        if builder.get("host") == socket.gethostname():
+            gone = not _pid_alive(int(builder.get("pid", -1)))
+        else:
+            gone = (now - created).total_seconds() > stale_after_s
+        if gone:
+            dead.append(r.id)
+    for rid in dead:
         mark_failed(session, rid, "abandoned: the run that built it did not finish")
-    return ids
+    return dead
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def latest_published_release(session: Session, crs: str | None = None) -> MapRelease | None:
+    """The release published last (by publication time: concurrent builders may finish out of order)."""
     stmt = select(MapRelease).where(MapRelease.status == ReleaseStatus.PUBLISHED)
     if crs is not None:
         stmt = stmt.where(MapRelease.crs == crs)
-    return session.scalars(stmt.order_by(MapRelease.id.desc()).limit(1)).one_or_none()
+    order = (MapRelease.published_at.desc(), MapRelease.id.desc())
+    return session.scalars(stmt.order_by(*order).limit(1)).one_or_none()
 
 
 def get_release(session: Session, release_id: int) -> MapRelease | None:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -120,11 +123,62 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
 def test_a_release_left_building_never_shows_and_is_marked_failed(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 2))
     full = _build(sessions, incremental=False)
-    stale = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)  # "killed" here
+    stale = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    with sessions.begin() as s:  # its builder died: a process that has exited
+        release = q.get_release(s, stale)
+        release.stats = {"builder": {"host": socket.gethostname(), "pid": int(gone.stdout)}}  # type: ignore[union-attr]
+    live = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)  # a live builder (us)
     with sessions() as s:
         assert q.latest_published_release(s).id == full["release_id"]  # type: ignore[union-attr]
         assert s.scalar(select(func.count()).select_from(MapFeature).where(MapFeature.release_id == stale)) == 0
     newer = _build(sessions, incremental=False)
     with sessions() as s:
         assert q.get_release(s, stale).status is ReleaseStatus.FAILED  # type: ignore[union-attr]
+        assert q.get_release(s, live).status is ReleaseStatus.BUILDING  # type: ignore[union-attr]
         assert q.latest_published_release(s).id == newer["release_id"]  # type: ignore[union-attr]
+
+
+def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: str, tmp_path: Path) -> None:
+    """PostgreSQL: two incremental runs over overlapping dirty tiles, started at the same moment."""
+    import threading
+
+    engine = make_engine(pg_url)
+    upgrade(engine)
+    sessions = session_factory(engine)
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 3))
+    _build(sessions, incremental=False)
+    report = ops.ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 2, seed=7))
+    barrier = threading.Barrier(2)
+    results: list[dict] = []
+    errors: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            barrier.wait()
+            results.append(_build(session_factory(make_engine(pg_url)), incremental=True))
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    with sessions() as s:
+        latest = q.latest_published_release(s)
+        assert latest is not None
+        rows = q.features_of_release(s, latest.id)
+        ids = [f.feature_id for f in rows]
+        assert len(ids) == len(set(ids)), "duplicated features"
+        tiles_with_features = {(f.tile_ix, f.tile_iy) for f in rows}
+        statuses = sorted(r.status.value for r in q.list_releases(s))
+    # every tile the new tours touched that has features in a fresh full rebuild has them here too
+    reference = _build(sessions, incremental=False)
+    with sessions() as s:
+        ref_rows = q.features_of_release(s, reference["release_id"])
+    assert {(f.feature_id, f.geometry_wkb) for f in ref_rows} == {(f.feature_id, f.geometry_wkb) for f in rows}
+    assert report.dirty_tiles & tiles_with_features
+    assert statuses.count("published") == 3  # the full one and both incremental runs
+    engine.dispose()
