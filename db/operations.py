@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import time
-import uuid
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import MapFeature, Region, ReleaseKind
 from pipeline.elements import Category, MapElement
+from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.base import FusionMethod
 from pipeline.projection import Projector
 from pipeline.service import (
@@ -38,12 +38,11 @@ from pipeline.service import (
     world_tour,
     world_tour_from_payload,
 )
+from pipeline.stitch import StitchedFeature, stitch_incremental, stitch_tiles
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
 
 DEFAULT_REGION = "default"
-#: Namespace of the deterministic feature ids.
-FEATURE_ID_NAMESPACE = uuid.UUID("6f1c9f64-7b0e-4c1a-9a43-2f2b8f1d5e10")
 
 
 def grid_of(region: Region) -> TileGrid:
@@ -282,16 +281,10 @@ def start_release(
         return release.id
 
 
-def feature_id_for(element: MapElement, key: TileKey) -> str:
-    """Deterministic id from category, tile and geometry (cm-rounded)."""
-    text = f"{element.category.value}|{key.ix}|{key.iy}|" + shapely.to_wkt(_geometry(element), rounding_precision=2)
-    return str(uuid.uuid5(FEATURE_ID_NAMESPACE, text))
-
-
 def _geometry(element: MapElement) -> shapely.Geometry:
     if element.category.is_polygon:
         return shapely.Polygon(element.xy_m)
-    return shapely.LineString(element.xy_m)
+    return shapely.LineString(element.xy_m)  # a closed loop repeats its first vertex
 
 
 def publish_features(
@@ -303,48 +296,60 @@ def publish_features(
     method_key: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    """Write the release's features and publish it, in ONE transaction (atomic for readers).
+    """Stitch, assign stable ids, write the release's features and publish it, in ONE transaction.
 
-    A full release takes every tile's fused output. An incremental release copies the parent's
-    features of untouched tiles exactly (same ids and geometry) and replaces those of the
-    changed tiles.
+    Full release: every tile's cached (halo) fusion output is stitched into one global layer.
+    Incremental release: the parent's features that do not reach a changed tile are copied
+    exactly (same ids, same geometry); the others are re-stitched with the changed tiles' new
+    outputs (:func:`pipeline.stitch.stitch_incremental`). New and re-stitched features keep the id
+    of the parent feature they match (:func:`pipeline.feature_ids.assign_feature_ids`).
     """
     t0 = time.perf_counter()
     with sessions.begin() as session:
         region = q.get_region(session, region_name, lock=True)  # serialises concurrent publishers
         assert region is not None
+        grid = grid_of(region)
         release = q.get_release(session, release_id)
         assert release is not None
         parent = q.latest_published_release(session, region.crs)
-        changed_keys = {(j.key.ix, j.key.iy) for j in changed}
-        rows: list[dict[str, Any]] = []
-        if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
-            release.parent_id = parent.id
-            rows.extend(
-                _copy_row(f)
-                for f in q.features_of_release(session, parent.id)
-                if (f.tile_ix, f.tile_iy) not in changed_keys
-            )
         obs = q.observations_of_tiles(session, [j.tile_id for j in changed])
         fps = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in changed}
         cached = q.cached_fusions(session, list(fps.items()), method_key)
         missing = [j.key for j in changed if j.tile_id not in cached]
         if missing:
             raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
-        for job in changed:
-            n_tours = len(obs[job.tile_id])
-            for element in elements_from_payload(cached[job.tile_id]):
-                rows.append(
-                    {
-                        "feature_id": feature_id_for(element, job.key),
-                        "category": element.category.value,
-                        "geometry_wkb": shapely.to_wkb(_geometry(element)),
-                        "tile_ix": job.key.ix,
-                        "tile_iy": job.key.iy,
-                        "n_tours": n_tours,
-                        "confidence": float(element.score),
-                    }
-                )
+        new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in changed}
+        previous = release_elements(session, parent.id) if parent is not None else []
+        rows: list[dict[str, Any]] = []
+        if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
+            release.parent_id = parent.id
+            prev_feats = [
+                StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in previous
+            ]
+            stitched = stitch_incremental(prev_feats, new_tiles, grid)
+            kept = {id(f): row for f, (_, _, row) in zip(prev_feats, previous, strict=True)}
+            rows.extend(_copy_row(kept[id(f)]) for f in stitched if id(f) in kept)
+            fresh = [f for f in stitched if id(f) not in kept]
+            used = {r["feature_id"] for r in rows}
+            candidates = [(fid, e) for fid, e, _ in previous if fid not in used]
+        else:
+            fresh = stitch_tiles(new_tiles, grid)
+            candidates = [(fid, e) for fid, e, _ in previous]
+        ids = assign_feature_ids(fresh, candidates)
+        n_tours = _tour_counts(session, region.crs, {k for f in fresh for k in f.tiles})
+        for fid, feat in zip(ids, fresh, strict=True):
+            anchor = min(feat.tiles)
+            rows.append(
+                {
+                    "feature_id": fid,
+                    "category": feat.element.category.value,
+                    "geometry_wkb": shapely.to_wkb(_geometry(feat.element)),
+                    "tile_ix": anchor.ix,
+                    "tile_iy": anchor.iy,
+                    "n_tours": max(n_tours.get((k.ix, k.iy), 0) for k in feat.tiles),
+                    "confidence": float(feat.element.score),
+                }
+            )
         q.add_features(session, release.id, rows)
         counts: dict[str, int] = {}
         for r in rows:
@@ -354,12 +359,19 @@ def publish_features(
             **stats,
             "features": counts,
             "n_features": len(rows),
+            "features_copied": len(rows) - len(fresh),
             "tiles_changed": len(changed),
             "tiles_fused_or_cached": len(jobs),
-            "seconds_publish": round(time.perf_counter() - t0, 3),
+            "seconds_stitch_publish": round(time.perf_counter() - t0, 3),
         }
         q.publish_release(session, release, full_stats)
     return full_stats
+
+
+def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[int, int], int]:
+    tiles = q.tiles_by_keys(session, crs, {(k.ix, k.iy) for k in keys})
+    obs = q.observations_of_tiles(session, [t.id for t in tiles])
+    return {(t.ix, t.iy): len(obs[t.id]) for t in tiles}
 
 
 def _copy_row(f: MapFeature) -> dict[str, Any]:

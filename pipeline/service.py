@@ -149,14 +149,16 @@ def fuse_tiles_from_payloads(
     raster_config: RasterConfig | None = None,
     vectorize_config: VectorizeConfig | None = None,
 ) -> list[list[MapElement]]:
-    """Fuse a batch of tiles; per tile its vectorised elements, clipped to the tile proper."""
+    """Fuse a batch of tiles; per tile its vectorised elements over the halo raster (unclipped:
+    :func:`pipeline.stitch.stitch_tiles` cuts them to the tile and joins them across borders)."""
     observations = [observe_tile(list(tours), key, grid, raster_config) for key, tours in tiles]
     fuse_batch = getattr(method, "fuse_batch", None)
     live = [o for o in observations if o.n_tours > 0]
     probs = fuse_batch(live) if fuse_batch is not None and live else [method.fuse(o, grid) for o in live]
     by_key = {o.key: p for o, p in zip(live, probs, strict=True)}
     return [
-        vectorize_tile(by_key[o.key], grid, o.key, vectorize_config) if o.key in by_key else [] for o in observations
+        vectorize_tile(by_key[o.key], grid, o.key, vectorize_config, clip_to_tile=False) if o.key in by_key else []
+        for o in observations
     ]
 
 
