@@ -7,6 +7,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
 
@@ -109,16 +110,17 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
-    p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--city-size-m", type=float, default=500.0)
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
+    p.add_argument("--city-size-m", type=float, default=400.0)
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
     p.set_defaults(func=_cmd_demo)
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from pipeline.bench.suite import run_demo
+    from flows.demo import demo_flow
 
-    run_demo(args.out, city_size_m=args.city_size_m, seed=args.seed)
+    demo_flow(args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
     return 0
 
 
@@ -157,10 +159,118 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _db_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--db", default=None, help="database URL (default: GNMAP_DB_URL or data/gnmap.sqlite)")
+
+
+def _engine(args: argparse.Namespace, migrate: bool = True) -> Any:
+    from db.migrate import upgrade
+    from db.session import database_url, make_engine
+
+    engine = make_engine(database_url(args.db))
+    if migrate:
+        upgrade(engine)
+    return engine
+
+
+def _add_service(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("ingest", help="validate and store tour files (JSON, JSON Lines, GeoJSON)")
+    p.add_argument("paths", nargs="+", type=Path)
+    p.add_argument("--replace", action="store_true", help="supersede tours whose content changed")
+    p.add_argument("--crs", default=None, help="the region CRS (default: UTM zone of the first tour)")
+    _db_arg(p)
+    p.set_defaults(func=_cmd_ingest)
+    for name, helptext in (
+        ("rebuild", "nightly full rebuild -> a new full release"),
+        ("refuse", "incremental re-fusion"),
+    ):
+        r = sub.add_parser(name, help=helptext)
+        r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+        _db_arg(r)
+        r.set_defaults(func=_cmd_release, incremental=name == "refuse")
+    rel = sub.add_parser("releases", help="list map releases")
+    _db_arg(rel)
+    rel.set_defaults(func=_cmd_releases)
+    ex = sub.add_parser("export", help="export a release as GeoJSON or GeoPackage")
+    ex.add_argument("--format", choices=["geojson", "gpkg"], default="geojson")
+    ex.add_argument("--release", type=int, default=None, help="default: the latest published release")
+    ex.add_argument("--out", type=Path, required=True)
+    _db_arg(ex)
+    ex.set_defaults(func=_cmd_export)
+    d = sub.add_parser("diff", help="features added, removed and moved between two releases")
+    d.add_argument("release_a", type=int)
+    d.add_argument("release_b", type=int)
+    _db_arg(d)
+    d.set_defaults(func=_cmd_diff)
+    dbp = sub.add_parser("db", help="database administration")
+    dbsub = dbp.add_subparsers(dest="db_command", required=True)
+    up = dbsub.add_parser("upgrade", help="migrate the database to the newest schema")
+    _db_arg(up)
+    up.set_defaults(func=_cmd_db_upgrade)
+
+
+def _cmd_db_upgrade(args: argparse.Namespace) -> int:
+    engine = _engine(args)
+    print(f"database {engine.url.render_as_string(hide_password=True)} is at the head revision")
+    return 0
+
+
+def _cmd_ingest(args: argparse.Namespace) -> int:
+    from flows.service import ingest_flow
+
+    engine = _engine(args)
+    rows = ingest_flow(
+        [str(p) for p in args.paths], engine.url.render_as_string(hide_password=False), args.replace, args.crs
+    )
+    return 0 if all(r["ingested"] + r["unchanged"] + r["replaced"] > 0 or r["rejected"] == 0 for r in rows) else 1
+
+
+def _cmd_release(args: argparse.Namespace) -> int:
+    from flows.service import rebuild_flow, refuse_flow
+    from pipeline.methods import best_available_method
+
+    engine = _engine(args)
+    method = args.method or best_available_method()
+    flow_fn = refuse_flow if args.incremental else rebuild_flow
+    stats = flow_fn(engine.url.render_as_string(hide_password=False), method)
+    print(json.dumps(stats, indent=2))
+    return 0
+
+
+def _cmd_releases(args: argparse.Namespace) -> int:
+    from db import queries as q
+    from db.session import session_factory
+
+    with session_factory(_engine(args))() as session:
+        print("| id | kind | status | method | parent | features | created |\n|---:|---|---|---|---:|---:|---|")
+        for r in q.list_releases(session):
+            n = sum(q.feature_counts(session, r.id).values())
+            print(
+                f"| {r.id} | {r.kind.value} | {r.status.value} | {r.method} | {r.parent_id or ''} | {n} |"
+                f" {r.created_at:%Y-%m-%d %H:%M:%S} |"
+            )
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from db.export import export_release
+
+    path, n = export_release(_engine(args), args.release, args.format, args.out)
+    print(f"wrote {n} features to {path}")
+    return 0
+
+
+def _cmd_diff(args: argparse.Namespace) -> int:
+    from db.export import diff_release_ids
+
+    print(diff_release_ids(_engine(args), args.release_a, args.release_b))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train):
+    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train, _add_service):
         add(sub)
     return parser
 

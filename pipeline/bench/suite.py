@@ -7,7 +7,6 @@ Scenarios (all held out from training):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 
@@ -82,19 +81,4 @@ def run_quality_suite(
     return results
 
 
-def run_demo(
-    out_dir: Path, city_size_m: float = 500.0, seed: int = 7, log: Callable[[str], None] = print
-) -> ScenarioResult:
-    """Simulate tours on the default city, fuse them with the best method available, print the table."""
-    from pipeline.maps.loading import default_city
-
-    scenario = Scenario("default-city", default_city(city_size_m, seed))
-    methods = model_methods(with_alignment=True) or classic_methods()
-    result = run_scenario(scenario, methods, log=log)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
-    log(markdown_report([result]))
-    return result
-
-
-__all__ = ["run_demo", "run_quality_suite", "with_noise"]
+__all__ = ["run_quality_suite", "with_noise"]

@@ -1,0 +1,70 @@
+"""The main job on the embedded default (``gnmap demo`` / ``make demo``).
+
+A fresh SQLite database; tours simulated on the default procedural city; ingest; the nightly
+rebuild; one more night of tours and an incremental re-fusion; exports; the release summary, the
+quality table against the city's ground truth, and a preview PNG.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from prefect import flow
+
+from db.export import export_release
+from db.migrate import upgrade
+from db.operations import release_elements
+from db.session import make_engine, session_factory
+from flows.service import ingest_flow, rebuild_flow, refuse_flow
+from pipeline.bench.quality import Scenario
+from pipeline.elements import VectorMap
+from pipeline.evaluate import evaluate_maps, format_report_table
+from pipeline.maps.loading import default_city
+from pipeline.methods import best_available_method
+from pipeline.preview import render_preview
+from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.tiles import TileGrid
+from pipeline.tour_format import write_tours_jsonl
+
+
+@flow(name="gnmap-demo", log_prints=True)
+def demo_flow(
+    out_dir: Path, city_size_m: float = 400.0, city_seed: int = 7, method: str | None = None
+) -> dict[str, Any]:
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    out_dir.mkdir(parents=True)
+    db_url = f"sqlite:///{(out_dir / 'gnmap.sqlite').resolve()}"
+    upgrade(make_engine(db_url))
+    method = method or best_available_method()
+    city = default_city(city_size_m, city_seed)
+    sim = SimulatorConfig()
+    n = routes_covering(city, Scenario("demo", city).tours_per_tile, sim)
+    tours = simulate_tours(city, sim, n + 1, seed=city_seed)
+    night1, night2 = out_dir / "tours-night1.jsonl", out_dir / "tours-night2.jsonl"
+    write_tours_jsonl(tours[:n], night1)
+    write_tours_jsonl(tours[n:], night2)
+    print(f"city {city.name}: {len(city.elements.elements)} ground-truth elements; {n} + 1 tours simulated")
+    ingest_flow([str(night1)], db_url)
+    full = rebuild_flow(db_url, method)
+    ingest_flow([str(night2)], db_url)
+    inc = refuse_flow(db_url, method)
+    engine = make_engine(db_url)
+    export_release(engine, None, "geojson", out_dir / "map.geojson")
+    export_release(engine, None, "gpkg", out_dir / "map.gpkg")
+    with session_factory(engine)() as session:
+        elements = [e for _, e, _ in release_elements(session, inc.get("release_id") or full["release_id"])]
+    pred = VectorMap(city.crs, elements, "release")
+    result = evaluate_maps(pred, city.elements, TileGrid(city.crs))
+    render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
+    table = format_report_table({f"release {inc.get('release_id') or full['release_id']} ({method})": result})
+    (out_dir / "quality.md").write_text(table)
+    (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    summary = {"full_release": full, "incremental_release": inc, "quality": result.as_dict()}
+    print("release summary:\n" + json.dumps({"full": full, "incremental": inc}, indent=2))
+    print("quality against the city's ground truth (pixel metric within 0.5 m, %):\n" + table)
+    print(f"exports: {out_dir / 'map.geojson'}, {out_dir / 'map.gpkg'}; preview: {out_dir / 'preview.png'}")
+    return summary
