@@ -1,4 +1,8 @@
-"""Robustness sweep: F1 when tours are fewer (1, 2, 3, 5 per tile) or noisier (double pose error)."""
+"""Robustness sweep: F1 when tours are fewer (1, 2, 3, 5 per tile) or noisier (double pose error).
+
+Run on the first scenario of :func:`pipeline.bench.suite.scenarios` (the Karlsruhe test patch when
+its file is available, else the held-out procedural city).
+"""
 
 from __future__ import annotations
 
@@ -23,7 +27,8 @@ def run_sweep(
         m for m in model_methods() if m.row in ("gnmap w/ pretraining", "gnmap w/ pretraining + alignment")
     ]
     rows: dict[str, list[dict[str, float]]] = {}
-    for base in scenarios(quick, log):
+    # One scenario keeps the sweep to minutes: the real test patch when available.
+    for base in scenarios(quick, log)[:1]:
         for pose_scale in POSE_ERROR_SCALES:
             for tpt in TOURS_PER_TILE:
                 scenario: Scenario = replace(
