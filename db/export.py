@@ -57,3 +57,12 @@ def diff_release_ids(engine: Engine, release_a: int, release_b: int) -> str:
         a = [(fid, e) for fid, e, _ in release_elements(session, release_a)]
         b = [(fid, e) for fid, e, _ in release_elements(session, release_b)]
     return format_diff(diff_releases(a, b))
+
+
+def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: int = 1200) -> Path:
+    """A PNG of a release's features (north up) for dashboards."""
+    from pipeline.preview import render_preview
+
+    with session_factory(engine)() as session:
+        elements = [e for _, e, _ in release_elements(session, release_id)]
+    return render_preview(elements, path, max_px=max_px)

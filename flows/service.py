@@ -6,6 +6,7 @@ transient database errors, batching and progress live here.
 
 from __future__ import annotations
 
+import base64
 import time
 from pathlib import Path
 from typing import Any
@@ -20,8 +21,9 @@ from prefect.artifacts import (
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from db import operations as ops
+from db.export import render_release_preview
 from db.models import ReleaseKind
-from db.session import make_engine, session_factory
+from db.session import data_dir, make_engine, session_factory
 from pipeline.methods import make_method
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
@@ -99,7 +101,23 @@ def publish_task(
     return ops.publish_features(_sessions(db_url), ops.DEFAULT_REGION, release_id, jobs, changed, choice.key, stats)
 
 
-def _build_release(db_url: str | None, method: str, incremental: bool, progress: Any = None) -> dict[str, Any]:
+@task(name="preview")
+def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -> str:
+    """Render the release and attach it to the run as a markdown artifact (inline PNG)."""
+    folder = Path(preview_dir) if preview_dir else data_dir() / "previews"
+    path = render_release_preview(make_engine(db_url), release_id, folder / f"release-{release_id}.png")
+    encoded = base64.b64encode(path.read_bytes()).decode()
+    create_markdown_artifact(
+        key=f"release-{release_id}-preview",
+        markdown=f"![release {release_id}](data:image/png;base64,{encoded})\n\nFile: `{path}`",
+        description=f"Preview of release {release_id}",
+    )
+    return str(path)
+
+
+def _build_release(
+    db_url: str | None, method: str, incremental: bool, preview_dir: str | None = None, progress: Any = None
+) -> dict[str, Any]:
     t0 = time.perf_counter()
     jobs, changed = plan_task(db_url, incremental)
     if not changed:
@@ -128,6 +146,7 @@ def _build_release(db_url: str | None, method: str, incremental: bool, progress:
     }
     stats = publish_task(db_url, release_id, jobs, changed, method, stats)
     stats["release_id"] = release_id
+    stats["preview"] = preview_task(db_url, release_id, preview_dir)
     stats["seconds_total"] = round(time.perf_counter() - t0, 3)
     create_table_artifact(
         key=f"release-{release_id}-summary",
@@ -144,12 +163,12 @@ def _build_release(db_url: str | None, method: str, incremental: bool, progress:
 
 
 @flow(name="gnmap-rebuild", log_prints=True)
-def rebuild_flow(db_url: str | None = None, method: str = "gnmap") -> dict[str, Any]:
+def rebuild_flow(db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None) -> dict[str, Any]:
     """Nightly city-wide rebuild: every observed tile -> a new full release, published atomically."""
-    return _build_release(db_url, method, incremental=False)
+    return _build_release(db_url, method, incremental=False, preview_dir=preview_dir)
 
 
 @flow(name="gnmap-refuse", log_prints=True)
-def refuse_flow(db_url: str | None = None, method: str = "gnmap") -> dict[str, Any]:
+def refuse_flow(db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None) -> dict[str, Any]:
     """Incremental re-fusion of the dirty tiles into a release derived from the previous one."""
-    return _build_release(db_url, method, incremental=True)
+    return _build_release(db_url, method, incremental=True, preview_dir=preview_dir)

@@ -22,6 +22,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     layers = read_geopackage(out / "map.gpkg")
     assert sum(len(v) for v in layers.values()) == inc["n_features"]
     assert (out / "preview.png").stat().st_size > 1000
+    assert Path(full["preview"]).is_file() and Path(inc["preview"]).parent == out / "previews"
     assert summary["quality"]["F1"] > 0.6  # vote on ~5 tours per tile (the bench measures ~0.9)
     # the read-only commands on the demo's database (no Prefect involved)
     from flows.cli import main
