@@ -122,6 +122,20 @@ def write_card(
     return card
 
 
+def update_card_quality(model_path: str | os.PathLike[str], quality: dict[str, Any]) -> ModelCard:
+    """Record a model's measured quality table in its card (the model file, and so its sha256, is
+    untouched; the card is rewritten atomically)."""
+    card = dataclasses.replace(read_card(model_path), quality=dict(quality))
+    target = card_path(model_path)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(card.to_json() + "\n", encoding="utf-8")
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return card
+
+
 def read_card(model_path: str | os.PathLike[str]) -> ModelCard:
     """The card next to a model; :class:`ModelIntegrityError` when it is missing or unreadable."""
     path = card_path(model_path)

@@ -65,6 +65,19 @@ def scenarios(quick: bool = False, log: Callable[[str], None] = print) -> list[S
     return out
 
 
+def _record_in_model_cards(results: list[ScenarioResult]) -> None:
+    """Each shipped model's rows of the (non-quick) table go into its card."""
+    from pipeline.model_card import update_card_quality
+
+    for row, path in available_models().items():
+        quality = {
+            r.name: {k: r.results[k].as_dict() for k in r.results if k == row or k.startswith(row + " +")}
+            for r in results
+        }
+        quality["command"] = "gnmap bench quality"
+        update_card_quality(path, quality)
+
+
 def run_quality_suite(
     out_dir: Path, quick: bool = False, sweep: bool = True, log: Callable[[str], None] = print
 ) -> list[ScenarioResult]:
@@ -74,6 +87,8 @@ def run_quality_suite(
     json_path, md_path = write_results(results, out_dir)
     log(markdown_report(results))
     log(f"wrote {json_path} and {md_path}")
+    if not quick:
+        _record_in_model_cards(results)
     if sweep:
         from pipeline.bench.sweep import run_sweep
 
