@@ -5,15 +5,19 @@ tile's raster *without* halo (crossings by their outline only, see
 :func:`pipeline.raster.rasterize_tile` with ``line_width_px=1, filled_crossings=False``). A
 predicted pixel is a true positive when it lies within ``tolerance_m`` (0.5 m) of a ground-truth
 pixel of the same category, one-to-one: every ground-truth pixel accepts at most one predicted
-pixel and every predicted pixel is accepted at most once; TP is the size of the largest such
-matching (Hopcroft-Karp over the pairs within the tolerance). The same TP gives both
+pixel and every predicted pixel is accepted at most once; TP is the size of a *maximum* such
+matching. It is computed in two steps: vectorised proposal rounds (every unmatched ground-truth
+pixel proposes to its nearest free predicted pixel within the tolerance, each predicted pixel
+accepts its closest proposer), then augmenting paths from the few ground-truth pixels left
+unmatched while a predicted pixel is in reach. The same TP gives both
 ``P = TP / predicted pixels`` and ``R = TP / ground-truth pixels``.
 
-Why a maximum matching rather than "each ground-truth pixel takes its nearest predicted pixel":
-with the nearest-only rule, a diagonal line predicted 0.2 m (one pixel) off scores P = R = 0.59,
-because neighbouring ground-truth pixels pick the same nearest predicted pixel of the shifted
-staircase; the maximum matching scores it 1.0, as the 0.5 m tolerance intends, and it agrees
-with the nearest rule whenever that rule has no collisions (the paper's Fig. 5 case).
+Why not the single-shot "each ground-truth pixel takes its nearest predicted pixel": a diagonal
+line predicted 0.2 m (one pixel) off then scores P = R = 0.59, because neighbouring ground-truth
+pixels pick the same nearest predicted pixel of the shifted staircase, while the matching scores it
+1.0, as the 0.5 m tolerance intends; both agree whenever the single shot has no collisions (the
+paper's Fig. 5 case). (scipy's ``maximum_bipartite_matching`` was tried first: it stalls for
+minutes on a pair of crossing 3-pixel lines.)
 
 Aggregation (:class:`PixelMetric`):
     * ``AP[c]`` is the mean of the per-tile P over the tiles that have predicted pixels of ``c``;
@@ -37,8 +41,6 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
-from scipy import sparse
-from scipy.sparse.csgraph import maximum_bipartite_matching
 from scipy.spatial import cKDTree
 
 from pipeline.elements import CATEGORIES, Category
@@ -73,9 +75,9 @@ def match_pixels(pred_mask: npt.ArrayLike, gt_mask: npt.ArrayLike, tolerance_px:
     """True positives between two (H, W) masks of one category, one-to-one.
 
     A predicted and a ground-truth pixel may match when their centres are within ``tolerance_px``
-    (inclusive, Euclidean, pixels); TP is the size of a maximum one-to-one matching, so two
-    predicted pixels near one ground-truth pixel count once, and so do two ground-truth pixels
-    that only one predicted pixel is near.
+    (inclusive, Euclidean, pixels); TP is the size of a maximum one-to-one matching (module
+    docstring), so two predicted pixels near one ground-truth pixel count once, and so do two
+    ground-truth pixels that only one predicted pixel is near.
 
     Raises ``ValueError`` on mismatched shapes, non-2-D masks or a negative tolerance.
     """
@@ -93,15 +95,85 @@ def _match_points(pred_rc: npt.NDArray[np.intp], gt_rc: npt.NDArray[np.intp], to
     if len(pred_rc) == 0 or len(gt_rc) == 0:
         return 0
     radius = tolerance_px * _INCLUSIVE + 1e-12
-    # "ndarray" output keeps zero distances (a sparse matrix would drop coincident pixels).
-    pairs = cKDTree(gt_rc).sparse_distance_matrix(cKDTree(pred_rc), radius, output_type="ndarray")
-    if len(pairs) == 0:
-        return 0
-    graph = sparse.csr_matrix(
-        (np.ones(len(pairs), dtype=np.int8), (pairs["i"], pairs["j"])), shape=(len(gt_rc), len(pred_rc))
-    )
-    matched = maximum_bipartite_matching(graph, perm_type="column")  # per gt pixel: its pred, or -1
-    return int((matched >= 0).sum())
+    pred_tree = cKDTree(pred_rc)
+    gt_match, pred_match = _greedy_rounds(pred_rc, gt_rc, radius)
+    _augment(pred_tree, gt_rc, radius, gt_match, pred_match)
+    return int((gt_match >= 0).sum())
+
+
+def _greedy_rounds(
+    pred_rc: npt.NDArray[np.intp], gt_rc: npt.NDArray[np.intp], radius: float
+) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
+    """Vectorised proposal rounds: every unmatched ground-truth pixel proposes to its nearest free
+    predicted pixel; each predicted pixel accepts its closest proposer. Returns (gt -> pred,
+    pred -> gt), -1 where unmatched."""
+    gt_match = np.full(len(gt_rc), -1, dtype=np.intp)
+    pred_match = np.full(len(pred_rc), -1, dtype=np.intp)
+    gt_left = np.arange(len(gt_rc))
+    while len(gt_left) and (pred_match < 0).any():
+        free_idx = np.flatnonzero(pred_match < 0)
+        dist, nn = cKDTree(pred_rc[free_idx]).query(gt_rc[gt_left], k=1, distance_upper_bound=radius)
+        ok = np.isfinite(dist)
+        if not ok.any():
+            break
+        prop_gt, prop_pred, prop_d = gt_left[ok], free_idx[nn[ok]], dist[ok]
+        order = np.lexsort((prop_gt, prop_d, prop_pred))  # per pred: the closest proposer first
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = prop_pred[order][1:] != prop_pred[order][:-1]
+        won_gt, won_pred = prop_gt[order][first], prop_pred[order][first]
+        gt_match[won_gt] = won_pred
+        pred_match[won_pred] = won_gt
+        gt_left = prop_gt[gt_match[prop_gt] < 0]  # losers retry; those with nothing in reach drop out
+    return gt_match, pred_match
+
+
+def _augment(
+    pred_tree: cKDTree,
+    gt_rc: npt.NDArray[np.intp],
+    radius: float,
+    gt_match: npt.NDArray[np.intp],
+    pred_match: npt.NDArray[np.intp],
+) -> None:
+    """Complete the greedy matching to a maximum one with augmenting paths (BFS per unmatched
+    ground-truth pixel that has a predicted pixel in reach; after the greedy rounds these are few,
+    so the Python loop runs over a small residual, not over the pixels)."""
+    unmatched = np.flatnonzero(gt_match < 0)
+    if len(unmatched) == 0 or (pred_match >= 0).all():
+        return
+    neighbours: dict[int, list[int]] = {}
+
+    def near(g: int) -> list[int]:
+        if g not in neighbours:
+            neighbours[g] = pred_tree.query_ball_point(gt_rc[g], radius)
+        return neighbours[g]
+
+    for g0 in unmatched.tolist():
+        if not near(g0):
+            continue
+        parent_gt: dict[int, int] = {}  # pred -> the gt it was reached from
+        frontier = [g0]
+        found = -1
+        while frontier and found < 0:
+            nxt: list[int] = []
+            for g in frontier:
+                for p in near(g):
+                    if p in parent_gt:
+                        continue
+                    parent_gt[p] = g
+                    if pred_match[p] < 0:
+                        found = p
+                        break
+                    nxt.append(int(pred_match[p]))
+                if found >= 0:
+                    break
+            frontier = nxt
+        p = found
+        while p >= 0:  # flip the alternating path
+            g = parent_gt[p]
+            prev = int(gt_match[g])
+            gt_match[g] = p
+            pred_match[p] = g
+            p = prev
 
 
 def tile_scores(

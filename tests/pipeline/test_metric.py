@@ -283,3 +283,38 @@ def test_one_pixel_diagonal_shift_is_fully_matched() -> None:
     assert match_pixels(pred, gt, tolerance_px=2.5) == n
     # coincident pixels (distance 0) match too
     assert match_pixels(gt, gt, tolerance_px=0.0) == n
+
+
+def test_crossing_thick_lines_shifted_by_a_pixel_match_fully_and_fast() -> None:
+    """Two crossing 3 px lines, prediction one pixel off: a perfect matching exists and is found
+    (scipy's Hopcroft-Karp stalled for minutes on exactly this shape)."""
+    import time
+
+    gt = np.zeros((256, 256), dtype=bool)
+    gt[100:103, :] = True
+    gt[:, 50:52] = True
+    pred = np.zeros_like(gt)
+    pred[101:104, :] = True
+    pred[:, 51:53] = True
+    t0 = time.perf_counter()
+    assert match_pixels(pred, gt, tolerance_px=2.5) == int(gt.sum()) == int(pred.sum())
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_matching_is_maximum_on_random_sparse_masks() -> None:
+    """Against networkx's exact Hopcroft-Karp on small random masks (tolerance 1.5 px)."""
+    import networkx as nx
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        gt = rng.random((30, 30)) < 0.15
+        pred = rng.random((30, 30)) < 0.15
+        g_rc, p_rc = np.argwhere(gt), np.argwhere(pred)
+        graph = nx.Graph()
+        graph.add_nodes_from((("g", i) for i in range(len(g_rc))), bipartite=0)
+        graph.add_nodes_from((("p", j) for j in range(len(p_rc))), bipartite=1)
+        for i, js in enumerate(cKDTree(p_rc).query_ball_point(g_rc, 1.5 * (1 + 1e-9))):
+            graph.add_edges_from((("g", i), ("p", j)) for j in js)
+        exact = nx.bipartite.hopcroft_karp_matching(graph, top_nodes=[("g", i) for i in range(len(g_rc))])
+        assert match_pixels(pred, gt, tolerance_px=1.5) == len(exact) // 2
