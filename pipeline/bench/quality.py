@@ -8,7 +8,6 @@ MapTR's Chamfer mAP. Every scenario is seeded: rerunning the command reproduces 
 from __future__ import annotations
 
 import json
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -79,9 +78,9 @@ class ScenarioResult:
 def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tuple[list[WorldTour], Projector]:
     """Simulate the scenario's tours, pass them through the public record format, project them.
 
-    Without ``n_tours``, the tour count grows until the *measured* mean number of tours per
-    observed tile reaches ``scenario.tours_per_tile`` (random walks on a real lane graph cover it
-    unevenly, so the a-priori estimate of :func:`routes_covering` is only the start).
+    Without ``n_tours``, the tour count is adjusted until the *measured* mean number of tours per
+    observed tile is within -10 %/+15 % of ``scenario.tours_per_tile`` (random walks cover a lane
+    graph unevenly, so the a-priori estimate of :func:`routes_covering` is only the start).
     """
     projector = Projector(scenario.road_map.crs)
     grid = TileGrid(scenario.road_map.crs)
@@ -90,7 +89,7 @@ def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tupl
         if n_tours is not None
         else routes_covering(scenario.road_map, scenario.tours_per_tile, scenario.simulator)
     )
-    for _ in range(6):
+    for _ in range(8):
         tours = simulate_tours(scenario.road_map, scenario.simulator, n, scenario.seed)
         records = [parse_tour(tour_to_json(t), file=f"<{scenario.name}>") for t in tours]
         world = [project_tour(t, projector) for t in records]
@@ -98,9 +97,10 @@ def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tupl
             break
         index = tours_by_tile(world, grid)
         mean = sum(len(v) for v in index.values()) / max(1, len(index))
-        if mean >= 0.95 * scenario.tours_per_tile:
+        if 0.9 * scenario.tours_per_tile <= mean <= 1.15 * scenario.tours_per_tile:
             break
-        n = math.ceil(n * 1.1 * scenario.tours_per_tile / max(mean, 0.5))
+        # tour i depends only on (seed, i): growing or shrinking n keeps the first tours
+        n = max(1, round(n * scenario.tours_per_tile / max(mean, 0.5)))
     return world, projector
 
 
