@@ -1,0 +1,30 @@
+# GNMap pipeline worker image: ONNX Runtime inference, no torch.
+# Build from the repository root:  docker build -f docker/Dockerfile -t gnmap-worker .
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    ORT_DISABLE_TELEMETRY=1 \
+    PREFECT_SERVER_ANALYTICS_ENABLED=false \
+    DO_NOT_TRACK=1 \
+    GNMAP_DATA_DIR=/data
+
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libgl1 libglib2.0-0 \
+    && rm -rf /var/lib/apt/lists/* \
+    && useradd --create-home --uid 10001 gnmap \
+    && mkdir -p /data && chown gnmap /data
+
+WORKDIR /app
+COPY pyproject.toml README.md constraints.txt ./
+COPY pipeline ./pipeline
+COPY models ./models
+COPY flows ./flows
+COPY db ./db
+# Base dependencies only: the production path runs the shipped model on ONNX Runtime.
+RUN pip install --no-cache-dir -c constraints.txt ".[postgres]"
+
+USER gnmap
+VOLUME ["/data"]
+ENTRYPOINT ["gnmap"]
+CMD ["rebuild"]
