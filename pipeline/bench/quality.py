@@ -136,7 +136,7 @@ def run_scenario(
             tours = apply_corrections(world, align_tours(world))
             seconds["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        fused = fuse_tiles(tours, grid, [s.method for s in specs], with_single=with_single and not aligned)
+        fused = fuse_tiles(tours, grid, {s.row: s.method for s in specs}, with_single=with_single and not aligned)
         seconds["fuse" + ("_aligned" if aligned else "")] = time.perf_counter() - t0
         t0 = time.perf_counter()
         if with_single and not aligned:
@@ -144,7 +144,7 @@ def run_scenario(
             pairs = [(m, footprint_union([by_id[tid]])) for tid, m in fused.single.items()]
             results["single"] = evaluate_pooled(pairs, gt, grid)
         for spec in specs:
-            results[spec.row] = evaluate_maps(fused.maps[spec.method.name], gt, grid, scope=scope)
+            results[spec.row] = evaluate_maps(fused.maps[spec.row], gt, grid, scope=scope)
         seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
     order = (["single"] if "single" in results else []) + [s.row for s in methods]
     return ScenarioResult(scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds)

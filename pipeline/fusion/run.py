@@ -6,7 +6,7 @@ same per-tile functions against the database.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +25,7 @@ class FusedMaps:
     """Outputs of several methods over the same tiles.
 
     Attributes:
-        maps: method name -> fused map (elements clipped to their tiles), CRS metres.
+        maps: method label -> fused map (elements clipped to their tiles), CRS metres.
         single: tour id -> that tour's own vectorised map (the 'single' baseline), if requested.
         tiles: the tiles processed.
     """
@@ -38,7 +38,7 @@ class FusedMaps:
 def fuse_tiles(
     tours: Sequence[WorldTour],
     grid: TileGrid,
-    methods: Sequence[FusionMethod],
+    methods: Mapping[str, FusionMethod],
     *,
     with_single: bool = False,
     raster_config: RasterConfig | None = None,
@@ -48,19 +48,20 @@ def fuse_tiles(
 ) -> FusedMaps:
     """Observe every tile the tours touch, fuse it with each method and vectorise the result.
 
-    Methods exposing ``fuse_batch(list[TileObservations])`` (the ONNX model) get batches of
-    ``batch_size`` tiles.
+    ``methods`` maps a unique label (a table row) to its method: two rows may run the same kind
+    of method (e.g. two ONNX models, both named ``gnmap``). Methods exposing
+    ``fuse_batch(list[TileObservations])`` (the ONNX model) get batches of ``batch_size`` tiles.
     """
     index = tours_by_tile(tours, grid)
     keys = sorted(index)
-    out: dict[str, list[MapElement]] = {m.name: [] for m in methods}
+    out: dict[str, list[MapElement]] = {label: [] for label in methods}
     single: dict[str, list[MapElement]] = {t.tour_id: [] for t in tours} if with_single else {}
     for start in range(0, len(keys), batch_size):
         batch = [observe_tile(index[k], k, grid, raster_config) for k in keys[start : start + batch_size]]
         batch = [obs for obs in batch if obs.n_tours > 0]
-        for method in methods:
+        for label, method in methods.items():
             for obs, probs in zip(batch, _fuse_all(method, batch, grid), strict=True):
-                out[method.name].extend(vectorize_tile(probs, grid, obs.key, vectorize_config))
+                out[label].extend(vectorize_tile(probs, grid, obs.key, vectorize_config))
         if with_single:
             for obs in batch:
                 for i, tour_id in enumerate(obs.tour_ids):
