@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow
+from prefect.artifacts import create_markdown_artifact
 
 from db.export import export_release
 from db.migrate import upgrade
@@ -62,6 +63,7 @@ def demo_flow(
     render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
     table = format_report_table({f"release {inc.get('release_id') or full['release_id']} ({method})": result})
     (out_dir / "quality.md").write_text(table)
+    create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")
     (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
     summary = {"full_release": full, "incremental_release": inc, "quality": result.as_dict()}
     print("release summary:\n" + json.dumps({"full": full, "incremental": inc}, indent=2))

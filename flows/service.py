@@ -134,8 +134,11 @@ def _build_release(
         cached += r["cached"]
         pct = 100.0 * i / len(batches)
         update_progress_artifact(artifact_id=artifact, progress=pct)
+        done = fused + cached
+        bar = "#" * int(pct // 5)
+        print(f"release {release_id}: [{bar:<20}] {done}/{len(jobs)} tiles ({fused} fused, {cached} cached)")
         if progress is not None:
-            progress(fused + cached, len(jobs))
+            progress(done, len(jobs))
     stats = {
         "method": method,
         "kind": "incremental" if incremental else "full",
