@@ -112,13 +112,7 @@ def write_card(
         quality=dict(quality or {}),
         created_at=when.isoformat(timespec="seconds"),
     )
-    target = card_path(model)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(card.to_json() + "\n", encoding="utf-8")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
+    _write_atomically(card, card_path(model))
     return card
 
 
@@ -126,14 +120,17 @@ def update_card_quality(model_path: str | os.PathLike[str], quality: dict[str, A
     """Record a model's measured quality table in its card (the model file, and so its sha256, is
     untouched; the card is rewritten atomically)."""
     card = dataclasses.replace(read_card(model_path), quality=dict(quality))
-    target = card_path(model_path)
+    _write_atomically(card, card_path(model_path))
+    return card
+
+
+def _write_atomically(card: ModelCard, target: Path) -> None:
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
     try:
         tmp.write_text(card.to_json() + "\n", encoding="utf-8")
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
-    return card
 
 
 def read_card(model_path: str | os.PathLike[str]) -> ModelCard:
