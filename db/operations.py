@@ -8,6 +8,7 @@ release or the complete new one.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -20,12 +21,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from db.models import MapFeature, Region, ReleaseKind
+from pipeline.alignment import PoseCorrection, align_tours
 from pipeline.elements import Category, MapElement
 from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.base import FusionMethod
 from pipeline.projection import Projector
 from pipeline.service import (
     RegionSpec,
+    canonical_json,
     elements_from_payload,
     first_position,
     fuse_tiles_from_payloads,
@@ -41,6 +44,7 @@ from pipeline.service import (
 from pipeline.stitch import StitchedFeature, stitch_incremental, stitch_tiles
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
+from pipeline.tours import WorldTour
 
 DEFAULT_REGION = "default"
 
@@ -244,13 +248,11 @@ def fuse_tile_batch(
         region = q.get_region(session, region_name)
         assert region is not None
         grid = grid_of(region)
-        obs = q.observations_of_tiles(session, [j.tile_id for j in jobs])
+        obs = tile_inputs(session, [j.tile_id for j in jobs], grid.crs)
         fingerprints = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in jobs}
         cached = q.cached_fusions(session, list(fingerprints.items()), method_key)
     todo = [j for j in jobs if j.tile_id not in cached]
-    tiles = [
-        (j.key, [world_tour_from_payload(tid, grid.crs, payload) for tid, _, payload in obs[j.tile_id]]) for j in todo
-    ]
+    tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
     results = fuse_tiles_from_payloads(tiles, grid, method) if tiles else []
     with sessions.begin() as session:
         for job, elements in zip(todo, results, strict=True):
@@ -312,7 +314,7 @@ def publish_features(
         release = q.get_release(session, release_id)
         assert release is not None
         parent = q.latest_published_release(session, region.crs)
-        obs = q.observations_of_tiles(session, [j.tile_id for j in changed])
+        obs = tile_inputs(session, [j.tile_id for j in changed], grid.crs)
         fps = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in changed}
         cached = q.cached_fusions(session, list(fps.items()), method_key)
         missing = [j.key for j in changed if j.tile_id not in cached]
@@ -366,6 +368,60 @@ def publish_features(
         }
         q.publish_release(session, release, full_stats)
     return full_stats
+
+
+def tile_inputs(session: Session, tile_ids: Sequence[int], crs: str) -> dict[int, list[tuple[str, str, WorldTour]]]:
+    """Per tile: (tour_id, effective input hash, the tour's observation there, pose-corrected).
+
+    The effective hash is the tour's content sha256, combined with its pose correction when it
+    has one, so a new correction changes the tile's input fingerprint and forces a re-fusion.
+    """
+    out: dict[int, list[tuple[str, str, WorldTour]]] = {}
+    for tile_id, rows in q.observations_of_tiles(session, tile_ids).items():
+        items = []
+        for tour_id, sha, payload, correction in rows:
+            wt = world_tour_from_payload(tour_id, crs, payload)
+            if correction is not None:
+                wt = PoseCorrection.from_dict(correction).apply_to_tour(wt)
+                sha = hashlib.sha256(f"{sha}|{canonical_json(correction)}".encode()).hexdigest()
+            items.append((tour_id, sha, wt))
+        out[tile_id] = items
+    return out
+
+
+def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str, Any]:
+    """Estimate every tour's pose correction against the consensus of the others and store it.
+
+    Tours are re-projected from their stored records (the CRS of the region, chosen once).
+    Identity corrections (too few matches, a single tour, divergence) are stored as ``None``; the
+    others are stored as estimated, also when the iteration cap stopped them before convergence,
+    exactly as :func:`pipeline.bench.quality.run_scenario` applies them.
+    """
+    t0 = time.perf_counter()
+    with sessions() as session:
+        region = q.get_region(session, region_name)
+        if region is None:
+            return {"tours": 0}
+        projector = Projector(region.crs)
+        tours = [world_tour(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
+    corrections = align_tours(tours)
+    n_aligned = 0
+    with sessions.begin() as session:
+        for c in corrections:
+            keep = not c.is_identity  # as the benchmark applies them (pipeline.alignment statuses)
+            n_aligned += keep
+            q.set_pose_correction(session, c.tour_id, c.as_dict() if keep else None)
+    return {"tours": len(tours), "aligned": n_aligned, "seconds_align": round(time.perf_counter() - t0, 3)}
+
+
+def _parse_record(raw: str) -> Any:
+    from pipeline.tour_format import parse_geo_tours, parse_tour
+
+    obj = json.loads(raw)
+    if obj.get("type") == "FeatureCollection":
+        parsed = parse_geo_tours(obj)
+        return parsed[0]
+    return parse_tour(obj)
 
 
 def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[int, int], int]:

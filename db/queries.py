@@ -169,20 +169,30 @@ def tiles_by_keys(session: Session, crs: str, keys: Iterable[tuple[int, int]]) -
 
 def observations_of_tiles(
     session: Session, tile_ids: Sequence[int]
-) -> dict[int, list[tuple[str, str, dict[str, Any]]]]:
-    """Per tile id: (tour_id, tour content sha256, payload) of every observation."""
-    out: dict[int, list[tuple[str, str, dict[str, Any]]]] = {i: [] for i in tile_ids}
+) -> dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]]:
+    """Per tile id: (tour_id, tour content sha256, payload, tour pose correction) of every observation."""
+    out: dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]] = {i: [] for i in tile_ids}
     if not tile_ids:
         return out
     stmt = (
-        select(TourObservation.tile_pk, Tour.tour_id, Tour.content_sha256, TourObservation.payload)
+        select(
+            TourObservation.tile_pk, Tour.tour_id, Tour.content_sha256, TourObservation.payload, Tour.pose_correction
+        )
         .join(Tour, Tour.id == TourObservation.tour_pk)
         .where(TourObservation.tile_pk.in_(list(tile_ids)))
         .order_by(TourObservation.tile_pk, Tour.tour_id)
     )
-    for tile_pk, tour_id, sha, payload in session.execute(stmt):
-        out[tile_pk].append((tour_id, sha, payload))
+    for tile_pk, tour_id, sha, payload, correction in session.execute(stmt):
+        out[tile_pk].append((tour_id, sha, payload, correction))
     return out
+
+
+def all_tours(session: Session, crs: str) -> list[Tour]:
+    return list(session.scalars(select(Tour).where(Tour.crs == crs).order_by(Tour.tour_id)))
+
+
+def set_pose_correction(session: Session, tour_id: str, correction: dict[str, Any] | None) -> None:
+    session.execute(update(Tour).where(Tour.tour_id == tour_id).values(pose_correction=correction))
 
 
 def set_fingerprint(session: Session, tile_id: int, fingerprint: str) -> None:

@@ -186,6 +186,8 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     ):
         r = sub.add_parser(name, help=helptext)
         r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+        if name == "rebuild":
+            r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         _db_arg(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
     rel = sub.add_parser("releases", help="list map releases")
@@ -231,8 +233,8 @@ def _cmd_release(args: argparse.Namespace) -> int:
 
     engine = _engine(args)
     method = args.method or best_available_method()
-    flow_fn = refuse_flow if args.incremental else rebuild_flow
-    stats = flow_fn(engine.url.render_as_string(hide_password=False), method)
+    url = engine.url.render_as_string(hide_password=False)
+    stats = refuse_flow(url, method) if args.incremental else rebuild_flow(url, method, align=not args.no_align)
     print(json.dumps(stats, indent=2))
     return 0
 

@@ -71,6 +71,11 @@ def ingest_flow(
     return rows
 
 
+@task(name="align-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def align_task(db_url: str | None) -> dict[str, Any]:
+    return ops.align_region(_sessions(db_url), ops.DEFAULT_REGION)
+
+
 @task(name="plan-tiles")
 def plan_task(db_url: str | None, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
     return ops.plan_tiles(_sessions(db_url), ops.DEFAULT_REGION, incremental)
@@ -166,12 +171,21 @@ def _build_release(
 
 
 @flow(name="gnmap-rebuild", log_prints=True)
-def rebuild_flow(db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None) -> dict[str, Any]:
-    """Nightly city-wide rebuild: every observed tile -> a new full release, published atomically."""
-    return _build_release(db_url, method, incremental=False, preview_dir=preview_dir)
+def rebuild_flow(
+    db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None, align: bool = True
+) -> dict[str, Any]:
+    """Nightly city-wide rebuild: (re-)align every tour against the others and store the pose
+    corrections, then every observed tile -> a new full release, published atomically."""
+    alignment = align_task(db_url) if align else {"aligned": 0}
+    stats = _build_release(db_url, method, incremental=False, preview_dir=preview_dir)
+    stats["alignment"] = alignment
+    return stats
 
 
 @flow(name="gnmap-refuse", log_prints=True)
 def refuse_flow(db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None) -> dict[str, Any]:
-    """Incremental re-fusion of the dirty tiles into a release derived from the previous one."""
+    """Incremental re-fusion of the dirty tiles into a release derived from the previous one.
+
+    Stored pose corrections are applied; tours ingested since the last nightly rebuild are used
+    as reported until the next rebuild aligns them."""
     return _build_release(db_url, method, incremental=True, preview_dir=preview_dir)

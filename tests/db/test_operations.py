@@ -195,3 +195,16 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
     assert report.dirty_tiles & tiles_with_features
     assert statuses.count("published") == 3  # the full one and both incremental runs
     engine.dispose()
+
+
+def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 5, seed=12))
+    _build(sessions, incremental=False)
+    stats = ops.align_region(sessions, ops.DEFAULT_REGION)
+    assert stats["tours"] == 5 and stats["aligned"] >= 1
+    with sessions() as s:
+        stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, ops.DEFAULT_REGION).crs)]  # type: ignore[union-attr]
+    assert any(c is not None and c["format"] == "gnmap-pose-correction/1" for c in stored)
+    # corrected tours have new fingerprints: the next rebuild re-fuses their tiles
+    jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
+    assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] > 0
