@@ -121,7 +121,7 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
 
 
 def _build_release(
-    db_url: str | None, method: str, incremental: bool, preview_dir: str | None = None, progress: Any = None
+    db_url: str | None, method: str, incremental: bool, preview_dir: str | None = None
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     jobs, changed = plan_task(db_url, incremental)
@@ -142,8 +142,6 @@ def _build_release(
         done = fused + cached
         bar = "#" * int(pct // 5)
         print(f"release {release_id}: [{bar:<20}] {done}/{len(jobs)} tiles ({fused} fused, {cached} cached)")
-        if progress is not None:
-            progress(done, len(jobs))
     stats = {
         "method": method,
         "kind": "incremental" if incremental else "full",

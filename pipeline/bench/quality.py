@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -169,8 +169,3 @@ def markdown_report(results: Sequence[ScenarioResult]) -> str:
             + "\n"
         )
     return "\n".join(parts)
-
-
-def with_noise(scenario: Scenario, noise_scale: float) -> Scenario:
-    """The scenario with every simulator error scaled."""
-    return replace(scenario, simulator=replace(scenario.simulator, noise_scale=noise_scale))

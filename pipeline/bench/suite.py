@@ -16,7 +16,6 @@ from pipeline.bench.quality import (
     ScenarioResult,
     markdown_report,
     run_scenario,
-    with_noise,
     write_results,
 )
 from pipeline.fusion.gmm import GMMFusion
@@ -94,6 +93,3 @@ def run_quality_suite(
 
         run_sweep(out_dir, quick=quick, log=log)
     return results
-
-
-__all__ = ["run_quality_suite", "with_noise"]
