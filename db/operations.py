@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import MapFeature, Region, ReleaseKind
 from pipeline.alignment import PoseCorrection, align_tours
-from pipeline.elements import Category, MapElement
+from pipeline.elements import Category, MapElement, element_geometry
 from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.base import FusionMethod
 from pipeline.projection import Projector
@@ -283,12 +283,6 @@ def start_release(
         return release.id
 
 
-def _geometry(element: MapElement) -> shapely.Geometry:
-    if element.category.is_polygon:
-        return shapely.Polygon(element.xy_m)
-    return shapely.LineString(element.xy_m)  # a closed loop repeats its first vertex
-
-
 def publish_features(
     sessions: sessionmaker[Session],
     region_name: str,
@@ -345,7 +339,7 @@ def publish_features(
                 {
                     "feature_id": fid,
                     "category": feat.element.category.value,
-                    "geometry_wkb": shapely.to_wkb(_geometry(feat.element)),
+                    "geometry_wkb": shapely.to_wkb(element_geometry(feat.element)),
                     "tile_ix": anchor.ix,
                     "tile_iy": anchor.iy,
                     "n_tours": max(n_tours.get((k.ix, k.iy), 0) for k in feat.tiles),

@@ -138,7 +138,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    name = args.name or f"gnmap-{args.preset}" + ("-nopretrain" if args.no_pretraining else "")
+    from models.config import model_name
+
+    name = args.name or model_name(args.preset, not args.no_pretraining)
     work_dir = args.work_dir or Path("data/train") / name
     kwargs = dict(
         work_dir=work_dir,

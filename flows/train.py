@@ -49,10 +49,11 @@ def train_flow(
     use_real_maps: bool = True,
 ) -> Any:
     """Train, export and card one model (see :func:`models.recipe.train_model` for the recipe)."""
+    from models.config import model_name as default_model_name
     from models.recipe import describe_training_data, training_config
 
     config = training_config(preset_name, pretraining, seed)
-    name = model_name or f"gnmap-{preset_name}" + ("" if pretraining else "-nopretrain")
+    name = model_name or default_model_name(preset_name, pretraining)
     t0 = time.perf_counter()
     pre = pretrain_task(config.to_json(), work_dir, use_real_maps)
     ckpt = finetune_task(config.to_json(), work_dir, pre, use_real_maps)

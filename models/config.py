@@ -204,6 +204,11 @@ PRESETS: dict[str, GNMapConfig] = {
 }
 
 
+def model_name(preset_name: str, pretraining: bool = True) -> str:
+    """File stem of a trained model: ``gnmap-<preset>``, ``-nopretrain`` for the ablation."""
+    return f"gnmap-{preset_name}" + ("" if pretraining else "-nopretrain")
+
+
 def preset(name: str) -> GNMapConfig:
     """A named preset; raises ``KeyError`` listing the known names."""
     try:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from models.config import GNMapConfig, preset
+from models.config import model_name as default_model_name
 from models.export import check_parity, export_onnx
 from models.train import finetune, latest_checkpoint, load_checkpoint, load_model, pretrain
 from pipeline.maps.real_maps import load_karlsruhe
@@ -197,7 +198,7 @@ def train_model(
 ) -> TrainResult:
     """Train one model end to end without Prefect; resumable: rerun with the same ``work_dir``."""
     config = training_config(preset_name, pretraining, seed, overrides)
-    name = model_name or f"gnmap-{preset_name}" + ("" if pretraining else "-nopretrain")
+    name = model_name or default_model_name(preset_name, pretraining)
     torch.manual_seed(seed)
     np.random.seed(seed)
     t0 = time.perf_counter()

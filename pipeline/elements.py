@@ -13,6 +13,7 @@ from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
+import shapely
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -92,6 +93,11 @@ class VectorMap:
 def closed_ring(xy_m: FloatArray) -> FloatArray:
     """(N, 2) outline -> (N+1, 2) ring that repeats the first vertex."""
     return np.concatenate([xy_m, xy_m[:1]], axis=0)
+
+
+def element_geometry(e: MapElement) -> shapely.Geometry:
+    """The element as shapely geometry in its own frame: Polygon for crossings, else LineString."""
+    return shapely.Polygon(e.xy_m) if e.category.is_polygon else shapely.LineString(e.xy_m)
 
 
 def element_polyline(e: MapElement) -> FloatArray:

@@ -30,7 +30,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from pipeline.chamfer import CHAMFER_THRESHOLDS_M, ChamferAP, ChamferReport
-from pipeline.elements import CATEGORIES, Category, MapElement, VectorMap
+from pipeline.elements import CATEGORIES, Category, MapElement, VectorMap, element_geometry
 from pipeline.metric import DEFAULT_TOLERANCE_M, MetricReport, PixelMetric, tile_scores
 from pipeline.raster import rasterize_tile
 from pipeline.tiles import TileGrid, TileKey
@@ -68,7 +68,7 @@ def element_geometries(elements: Sequence[MapElement]) -> GeometryArray:
     """Shapely geometry per element (CRS metres): LineString, or a valid (Multi)Polygon for crossings."""
     geoms = np.empty(len(elements), dtype=object)
     for i, e in enumerate(elements):
-        geoms[i] = shapely.Polygon(e.xy_m) if e.category.is_polygon else shapely.LineString(e.xy_m)
+        geoms[i] = element_geometry(e)
     if len(geoms):
         invalid = ~shapely.is_valid(geoms)
         geoms[invalid] = shapely.make_valid(geoms[invalid])

@@ -49,7 +49,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
-from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
 from pipeline.tiles import TileGrid, TileKey, densify
 
 IntArray = npt.NDArray[np.int64]
@@ -210,7 +210,7 @@ def stitch_incremental(
     boxes = shapely.union_all([shapely.box(*_tile_bounds(grid, k)) for k in sorted(refused)])
     kept: list[StitchedFeature] = []
     affected: list[StitchedFeature] = []
-    geoms = [_geometry(f.element) for f in previous]
+    geoms = [element_geometry(f.element) for f in previous]
     near = (
         shapely.dwithin(np.array(geoms, dtype=object), boxes, config.snap_distance_m)
         if geoms
@@ -255,12 +255,6 @@ def _keys_touched(e: MapElement, grid: TileGrid) -> set[TileKey]:
     xy = np.concatenate([e.xy_m, e.xy_m[:1]]) if e.category.is_polygon else e.xy_m
     s = grid.tile_size_m
     return grid.keys_for_points(densify(xy, s / 4), s / 8)
-
-
-def _geometry(e: MapElement) -> shapely.Geometry:
-    if e.category.is_polygon:
-        return shapely.Polygon(e.xy_m)
-    return shapely.LineString(e.xy_m)
 
 
 def _cut_to_tile(

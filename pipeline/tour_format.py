@@ -36,7 +36,7 @@ from typing import Any, BinaryIO
 import numpy as np
 import shapely
 
-from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
 from pipeline.projection import Pose, Projector
 from pipeline.tours import TOUR_FORMAT, Frame, Tour, WorldTour
 
@@ -567,7 +567,7 @@ def project_geo_tour(
     elements = lonlat_elements_to_xy_m(tour.elements, projector)
     if not elements:
         return WorldTour(tour.tour_id, projector.crs, [])
-    geoms = [shapely.Polygon(e.xy_m) if e.category.is_polygon else shapely.LineString(e.xy_m) for e in elements]
+    geoms = [element_geometry(e) for e in elements]
     sensed = shapely.union_all(shapely.buffer(np.array(geoms, dtype=object), footprint_buffer_m))
     footprints = [
         shapely.get_coordinates(piece.exterior)[:-1]

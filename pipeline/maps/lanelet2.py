@@ -38,7 +38,7 @@ from scipy.spatial import cKDTree
 from shapely.geometry import LineString, MultiPoint, Polygon
 from shapely.geometry.polygon import orient
 
-from pipeline.elements import Category, FloatArray, MapElement, VectorMap
+from pipeline.elements import Category, FloatArray, MapElement, VectorMap, element_geometry
 from pipeline.maps.road_map import Lane, RoadMap
 from pipeline.projection import Projector
 
@@ -779,7 +779,7 @@ def split_patches(
     if not centres_lonlat:
         raise ValueError("need at least one patch centre")
     elements = road_map.elements.elements
-    geoms = [_element_geometry(e) for e in elements] + [LineString(lane.centerline_xy_m) for lane in road_map.lanes]
+    geoms = [element_geometry(e) for e in elements] + [LineString(lane.centerline_xy_m) for lane in road_map.lanes]
     if not geoms:
         return {}
     # Connected components of the union of half-distance buffers (a coarse buffer: 8 segments per
@@ -816,7 +816,3 @@ def split_patches(
             origin_lonlat_deg=(float(centre_lonlat[0]), float(centre_lonlat[1])),
         )
     return out
-
-
-def _element_geometry(e: MapElement) -> shapely.Geometry:
-    return Polygon(e.xy_m) if e.category.is_polygon else LineString(e.xy_m)
