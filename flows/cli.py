@@ -191,6 +191,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         if name == "rebuild":
             r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         _db_arg(r)
+        _tile_workers_args(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
     rel = sub.add_parser("releases", help="list map releases")
     _db_arg(rel)
@@ -213,6 +214,72 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     up.set_defaults(func=_cmd_db_upgrade)
 
 
+def _tile_workers_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--dask-address",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run tile tasks on this Dask scheduler (default: GNMAP_DASK_ADDRESS; needs PREFECT_API_URL)",
+    )
+    g.add_argument("--workers", type=int, default=None, help="start a local Dask cluster of N worker processes")
+
+
+def _tile_workers(args: argparse.Namespace) -> tuple[str | None, int | None]:
+    import os
+
+    address = args.dask_address or (None if args.workers else os.environ.get("GNMAP_DASK_ADDRESS") or None)
+    return address, args.workers
+
+
+def _add_serve(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "serve", help="serve the deployments (nightly rebuild, refuse on ingest, train) on a Prefect server"
+    )
+    _db_arg(p)
+    p.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+    p.add_argument("--cron", default="0 2 * * *", help="the nightly rebuild's schedule (default 02:00)")
+    p.add_argument("--timezone", default=None, help="IANA zone of the schedule (default: this machine's)")
+    p.add_argument("--train-out", default="data/models", help="where on-demand training writes its model")
+    p.add_argument(
+        "--port", type=int, default=4200, help="port of the local Prefect server started when PREFECT_API_URL is unset"
+    )
+    _tile_workers_args(p)
+    p.set_defaults(func=_cmd_serve)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import os
+    from contextlib import nullcontext
+
+    from db.session import data_dir
+    from flows.prefect_server import local_prefect_server
+    from flows.serve import ServeConfig, local_timezone_name, serve_forever
+    from pipeline.methods import best_available_method
+
+    engine = _engine(args)
+    address, workers = _tile_workers(args)
+    config = ServeConfig(
+        db_url=engine.url.render_as_string(hide_password=False),
+        method=args.method or best_available_method(),
+        cron=args.cron,
+        timezone=args.timezone or local_timezone_name(),
+        dask_address=address,
+        workers=workers,
+        train_out=args.train_out,
+    )
+    server = (
+        nullcontext(None)
+        if os.environ.get("PREFECT_API_URL")
+        else local_prefect_server(data_dir() / "prefect", args.port)
+    )
+    with server as started:
+        if started is not None:
+            print(f"started a local Prefect server: {started.url} (UI), PID {started.process.pid}")
+        serve_forever(config)
+    return 0
+
+
 def _cmd_db_upgrade(args: argparse.Namespace) -> int:
     engine = _engine(args)
     print(f"database {engine.url.render_as_string(hide_password=True)} is at the head revision")
@@ -230,13 +297,25 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _cmd_release(args: argparse.Namespace) -> int:
+    import os
+    from contextlib import nullcontext
+
+    from db.session import data_dir
+    from flows.prefect_server import local_prefect_server
     from flows.service import rebuild_flow, refuse_flow
     from pipeline.methods import best_available_method
 
     engine = _engine(args)
     method = args.method or best_available_method()
     url = engine.url.render_as_string(hide_password=False)
-    stats = refuse_flow(url, method) if args.incremental else rebuild_flow(url, method, align=not args.no_align)
+    address, workers = _tile_workers(args)
+    # Local Dask workers must all report to one real Prefect server: start one if none is configured.
+    own_server = workers and not os.environ.get("PREFECT_API_URL")
+    with local_prefect_server(data_dir() / "prefect") if own_server else nullcontext():
+        if args.incremental:
+            stats = refuse_flow(url, method, dask_address=address, workers=workers)
+        else:
+            stats = rebuild_flow(url, method, align=not args.no_align, dask_address=address, workers=workers)
     print(json.dumps(stats, indent=2))
     return 0
 
@@ -274,7 +353,7 @@ def _cmd_diff(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train, _add_service):
+    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train, _add_service, _add_serve):
         add(sub)
     return parser
 

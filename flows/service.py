@@ -7,6 +7,8 @@ transient database errors, batching and progress live here.
 from __future__ import annotations
 
 import base64
+import os
+import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -18,16 +20,22 @@ from prefect.artifacts import (
     create_table_artifact,
     update_progress_artifact,
 )
+from prefect.events import emit_event
+from prefect.futures import as_completed
 from sqlalchemy.exc import DBAPIError, OperationalError
 
 from db import operations as ops
 from db.export import render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
-from pipeline.methods import make_method
+from flows.runners import tile_task_runner
+from pipeline.methods import cached_method
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
+#: The Prefect event ``ingest`` emits when tours were added or replaced; ``gnmap serve``'s
+#: ``refuse`` deployment is triggered by it.
+TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
 
 
 def _transient(task: Any, task_run: Any, state: Any) -> bool:
@@ -68,6 +76,13 @@ def ingest_flow(
     for r in rows:
         counts = ", ".join(f"{r[k]} {k}" for k in ("ingested", "unchanged", "replaced", "rejected"))
         print(f"{r['file']}: {counts}")
+    new_tours = sum(r["ingested"] + r["replaced"] for r in rows)
+    if new_tours:
+        emit_event(
+            TOURS_INGESTED_EVENT,
+            resource={"prefect.resource.id": f"gnmap.region.{ops.DEFAULT_REGION}"},
+            payload={"tours": new_tours, "dirty_tiles": sum(r["dirty_tiles"] for r in rows)},
+        )
     return rows
 
 
@@ -83,14 +98,15 @@ def plan_task(db_url: str | None, incremental: bool) -> tuple[list[ops.TileJob],
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def start_release_task(db_url: str | None, kind: str, method_name: str) -> int:
-    choice = make_method(method_name)
+    choice = cached_method(method_name)
     return ops.start_release(_sessions(db_url), ops.DEFAULT_REGION, ReleaseKind(kind), method_name, choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, int]:
-    choice = make_method(method_name)
-    return ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
+    choice = cached_method(method_name)
+    counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+    return {**counts, "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -102,7 +118,7 @@ def publish_task(
     method_name: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    choice = make_method(method_name)
+    choice = cached_method(method_name)
     return ops.publish_features(_sessions(db_url), ops.DEFAULT_REGION, release_id, jobs, changed, choice.key, stats)
 
 
@@ -121,7 +137,12 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
 
 
 def _build_release(
-    db_url: str | None, method: str, incremental: bool, preview_dir: str | None = None
+    db_url: str | None,
+    method: str,
+    incremental: bool,
+    preview_dir: str | None = None,
+    dask_address: str | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     jobs, changed = plan_task(db_url, incremental)
@@ -131,17 +152,23 @@ def _build_release(
     release_id = start_release_task(db_url, "incremental" if incremental else "full", method)
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id}: tiles fused")
     fused = cached = 0
+    worker_processes: set[str] = set()
     batches = list(ops.batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
-    for i, batch in enumerate(batches, start=1):
-        r = fuse_batch_task(db_url, batch, method)
-        fused += r["fused"]
-        cached += r["cached"]
-        pct = 100.0 * i / len(batches)
-        update_progress_artifact(artifact_id=artifact, progress=pct)
-        done = fused + cached
-        bar = "#" * int(pct // 5)
-        print(f"release {release_id}: [{bar:<20}] {done}/{len(jobs)} tiles ({fused} fused, {cached} cached)")
+    with tile_task_runner(dask_address, workers) as runner:
+        futures = [
+            runner.submit(fuse_batch_task, {"db_url": db_url, "jobs": b, "method_name": method}) for b in batches
+        ]
+        for i, future in enumerate(as_completed(futures), start=1):
+            r = future.result()
+            fused += r["fused"]
+            cached += r["cached"]
+            worker_processes.add(r["worker"])
+            pct = 100.0 * i / len(batches)
+            update_progress_artifact(artifact_id=artifact, progress=pct)
+            bar = "#" * int(pct // 5)
+            done = fused + cached
+            print(f"release {release_id}: [{bar:<20}] {done}/{len(jobs)} tiles ({fused} fused, {cached} cached)")
     stats = {
         "method": method,
         "kind": "incremental" if incremental else "full",
@@ -149,6 +176,8 @@ def _build_release(
         "tiles_cached": cached,
         "seconds_plan": round(t_fuse - t0, 3),
         "seconds_fuse": round(time.perf_counter() - t_fuse, 3),
+        "tile_workers": dask_address or (f"{workers} local Dask workers" if workers else "in process"),
+        "tile_worker_processes": sorted(worker_processes),
     }
     stats = publish_task(db_url, release_id, jobs, changed, method, stats)
     stats["release_id"] = release_id
@@ -170,20 +199,34 @@ def _build_release(
 
 @flow(name="gnmap-rebuild", log_prints=True)
 def rebuild_flow(
-    db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None, align: bool = True
+    db_url: str | None = None,
+    method: str = "gnmap",
+    preview_dir: str | None = None,
+    align: bool = True,
+    dask_address: str | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Nightly city-wide rebuild: (re-)align every tour against the others and store the pose
-    corrections, then every observed tile -> a new full release, published atomically."""
+    corrections, then every observed tile -> a new full release, published atomically.
+
+    Tile tasks run on the Dask scheduler at ``dask_address``, on ``workers`` local Dask worker
+    processes, or (neither) in this process (:func:`flows.runners.tile_task_runner`)."""
     alignment = align_task(db_url) if align else {"aligned": 0}
-    stats = _build_release(db_url, method, incremental=False, preview_dir=preview_dir)
+    stats = _build_release(db_url, method, False, preview_dir, dask_address, workers)
     stats["alignment"] = alignment
     return stats
 
 
 @flow(name="gnmap-refuse", log_prints=True)
-def refuse_flow(db_url: str | None = None, method: str = "gnmap", preview_dir: str | None = None) -> dict[str, Any]:
+def refuse_flow(
+    db_url: str | None = None,
+    method: str = "gnmap",
+    preview_dir: str | None = None,
+    dask_address: str | None = None,
+    workers: int | None = None,
+) -> dict[str, Any]:
     """Incremental re-fusion of the dirty tiles into a release derived from the previous one.
 
     Stored pose corrections are applied; tours ingested since the last nightly rebuild are used
     as reported until the next rebuild aligns them."""
-    return _build_release(db_url, method, incremental=True, preview_dir=preview_dir)
+    return _build_release(db_url, method, True, preview_dir, dask_address, workers)

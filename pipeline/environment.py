@@ -14,6 +14,8 @@ PRIVACY_DEFAULTS: dict[str, str] = {
     "ORT_DISABLE_TELEMETRY": "1",
     "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
     "DO_NOT_TRACK": "1",
+    # OpenTelemetry (pulled in by FastAPI under the Prefect server): no SDK, no exporter.
+    "OTEL_SDK_DISABLED": "true",
     # An ephemeral Prefect server needs longer than the default 10 s on a loaded 2-core machine.
     "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "120",
 }
@@ -25,8 +27,19 @@ def configure_environment() -> None:
         os.environ.setdefault(key, value)
 
 
+#: Caps the threads one process uses (set per Dask worker so N workers share the cores).
+THREADS_VARIABLE = "GNMAP_THREADS"
+
+
 def cpu_threads() -> int:
-    """Number of CPU threads this process may use (respects affinity / cgroup cpusets)."""
+    """Number of CPU threads this process may use: ``GNMAP_THREADS`` if set, else the CPUs it
+    may run on (respects affinity / cgroup cpusets)."""
+    explicit = os.environ.get(THREADS_VARIABLE, "").strip()
+    if explicit:
+        value = int(explicit)
+        if value < 1:
+            raise ValueError(f"{THREADS_VARIABLE} must be >= 1, got {explicit!r}")
+        return value
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux

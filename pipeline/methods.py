@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +40,13 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
         return MethodChoice(fusion, f"gnmap:{card.sha256}", info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+
+
+@lru_cache(maxsize=8)
+def cached_method(name: str, model_path: Path | None = None) -> MethodChoice:
+    """:func:`make_method`, once per process: tile tasks reuse the loaded ONNX Runtime session
+    (loading and hash-checking the model costs about as much as fusing a batch of tiles)."""
+    return make_method(name, model_path)
 
 
 def best_available_method() -> str:

@@ -1,0 +1,56 @@
+"""Where the tile tasks run: in this process, or on a Dask cluster through prefect-dask.
+
+Design: the database stays the single source of truth. A tile task receives only tile ids; it
+reads its inputs from the database, fuses them and writes the result to the fusion cache in the
+same database (:func:`db.operations.fuse_tile_batch`). Workers therefore need the database URL
+and the model (the worker image ships it), nothing else; a worker lost mid-task loses nothing but
+that batch, which Prefect retries, and the cache lets a rerun skip everything already fused.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from prefect.task_runners import ThreadPoolTaskRunner
+
+from pipeline.environment import THREADS_VARIABLE, cpu_threads
+
+
+def tile_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:
+    """The task runner for the tile tasks.
+
+    Args:
+        dask_address: ``tcp://HOST:PORT`` of an existing Dask scheduler; its workers must have
+            ``PREFECT_API_URL`` set to the same Prefect server as this process.
+        workers: start a local Dask cluster of this many single-threaded worker processes; each
+            gets ``GNMAP_THREADS`` = cores / workers for ONNX Runtime.
+
+    Neither: one tile task at a time in this process (ONNX Runtime uses all cores).
+    """
+    if dask_address and workers:
+        raise ValueError("give either a Dask scheduler address or a number of local workers, not both")
+    if not dask_address and not workers:
+        return ThreadPoolTaskRunner(max_workers=1)
+    from prefect_dask import DaskTaskRunner
+
+    if not os.environ.get("PREFECT_API_URL"):
+        raise ValueError(
+            "tile work on Dask needs a real Prefect server: set PREFECT_API_URL (otherwise every worker"
+            " would start its own temporary server)"
+        )
+    if dask_address:
+        return DaskTaskRunner(address=dask_address)
+    assert workers is not None
+    if workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {workers}")
+    os.environ.setdefault(THREADS_VARIABLE, str(max(1, cpu_threads() // workers)))
+    return DaskTaskRunner(
+        cluster_kwargs={
+            "n_workers": workers,
+            "threads_per_worker": 1,
+            "processes": True,
+            "host": "127.0.0.1",
+            "dashboard_address": None,
+        }
+    )
