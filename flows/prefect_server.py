@@ -75,6 +75,7 @@ class LocalPrefectServer:
             PREFECT_HOME=str(self.home),
             PREFECT_SERVER_ANALYTICS_ENABLED="false",
             PREFECT_UI_API_URL=self.api_url,
+            PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT="false",  # no upgrade prompts / sign-up modal
             PREFECT_SERVER_API_HOST=LOOPBACK,
             PREFECT_SERVER_API_PORT=str(self.port),
             DO_NOT_TRACK="1",

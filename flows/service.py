@@ -188,6 +188,11 @@ def _build_release(
         table=[{"metric": k, "value": str(v)} for k, v in stats.items()],
         description=f"GNMap release {release_id} ({stats['kind']}, {method})",
     )
+    per_category = ", ".join(f"{c} {n}" for c, n in sorted(stats.get("features", {}).items()))
+    print(
+        f"release {release_id} published: {stats['kind']}, {stats.get('n_features', 0)} features ({per_category});"
+        f" {fused} tiles fused, {cached} cached, {stats['seconds_total']} s"
+    )
     create_markdown_artifact(
         key=f"release-{release_id}-features",
         markdown="| category | features |\n|---|---:|\n"

@@ -1,0 +1,205 @@
+"""``gnmap serve`` on a real Prefect server on loopback: ingest emits an event, the event
+triggers the ``refuse`` deployment, the nightly ``rebuild`` deployment runs on request; the
+runs, their artifacts and the UI page are checked through the Prefect API and headless Chromium.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from db.migrate import upgrade
+from db.session import make_engine
+from flows.prefect_server import LocalPrefectServer
+from flows.serve import REBUILD_DEPLOYMENT, REFUSE_DEPLOYMENT, TRAIN_DEPLOYMENT, ServeConfig, build_deployments
+from flows.service import ingest_flow
+from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.simulate import SimulatorConfig, simulate_tours
+from pipeline.tour_format import write_tours_jsonl
+
+CITY = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0)))
+BIN = Path(sys.executable).parent
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+
+
+def _wait(predicate: Any, timeout_s: float, what: str) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(1.0)
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+
+
+def _client() -> Any:
+    from prefect.client.orchestration import get_client
+
+    return get_client(sync_client=True)
+
+
+def _runs_of(deployment_name: str) -> list[Any]:
+    from prefect.client.schemas.filters import DeploymentFilter, DeploymentFilterId
+
+    with _client() as client:
+        dep = client.read_deployment_by_name(deployment_name)
+        return client.read_flow_runs(deployment_filter=DeploymentFilter(id=DeploymentFilterId(any_=[dep.id])))
+
+
+def _completed_run(deployment_name: str, timeout_s: float) -> Any:
+    def done() -> Any:
+        runs = _runs_of(deployment_name)
+        failed = [r for r in runs if r.state is not None and r.state.is_final() and not r.state.is_completed()]
+        assert not failed, f"{deployment_name}: run {failed[0].name} ended {failed[0].state.type}"
+        return next((r for r in runs if r.state is not None and r.state.is_completed()), None)
+
+    return _wait(done, timeout_s, f"a completed run of {deployment_name}")
+
+
+def _artifacts_of(flow_run_id: Any) -> dict[str, Any]:
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterFlowRunId
+
+    with _client() as client:
+        arts = client.read_artifacts(
+            artifact_filter=ArtifactFilter(flow_run_id=ArtifactFilterFlowRunId(any_=[flow_run_id]))
+        )
+    return {a.key: a for a in arts if a.key}
+
+
+@pytest.fixture()
+def served(prefect_api: LocalPrefectServer, tmp_path: Path) -> Iterator[tuple[str, subprocess.Popen[bytes]]]:
+    """``gnmap serve`` as a child process (stopped by its PID), its deployments registered."""
+    db_url = f"sqlite:///{tmp_path / 'serve.sqlite'}"
+    upgrade(make_engine(db_url))
+    env = {
+        **os.environ,
+        "PREFECT_API_URL": prefect_api.api_url,
+        "PREFECT_RUNNER_POLL_FREQUENCY": "2",
+        "PREFECT_LOGGING_LEVEL": "INFO",  # the runs' logs go to the server (the suite mutes its own)
+        "GNMAP_DATA_DIR": str(tmp_path / "data"),
+    }
+    log = (tmp_path / "serve.log").open("wb")
+    cmd = [str(BIN / "gnmap"), "serve", "--db", db_url, "--method", "vote", "--timezone", "Europe/Berlin"]
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def registered() -> bool:
+        assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
+        try:
+            return len(_runs_of(TRAIN_DEPLOYMENT)) == 0 and len(_runs_of(REFUSE_DEPLOYMENT)) == 0
+        except Exception:
+            return False
+
+    try:
+        _wait(registered, 120, "gnmap serve to register its deployments")
+        yield db_url, proc
+    finally:
+        os.killpg(os.getpgid(proc.pid), signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(os.getpgid(proc.pid), signal.SIGKILL)
+        log.close()
+
+
+def test_deployments_have_the_schedule_and_the_trigger() -> None:
+    rebuild, refuse, train = build_deployments(ServeConfig("sqlite:///x.sqlite", "vote", timezone="Europe/Berlin"))
+    assert rebuild.name == "nightly" and rebuild.schedules[0].schedule.cron == "0 2 * * *"
+    assert rebuild.schedules[0].schedule.timezone == "Europe/Berlin"
+    assert refuse.triggers[0].expect == {"gnmap.tours.ingested"}
+    assert refuse.parameters["db_url"] == "sqlite:///x.sqlite" and train.name == "on-demand"
+
+
+@pytest.mark.slow
+def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(  # type: ignore[no-untyped-def]
+    served, prefect_api: LocalPrefectServer, tmp_path: Path
+) -> None:
+    from prefect.deployments import run_deployment
+
+    db_url, _ = served
+    with _client() as client:
+        dep = client.read_deployment_by_name(REBUILD_DEPLOYMENT)
+        assert dep.schedules[0].schedule.cron == "0 2 * * *"
+        assert dep.schedules[0].schedule.timezone == "Europe/Berlin"
+
+    tours = tmp_path / "night.jsonl"
+    write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(150.0, 300.0)), 5, seed=4), tours)
+    ingest_flow([str(tours)], db_url)  # emits gnmap.tours.ingested through the server
+
+    refuse = _completed_run(REFUSE_DEPLOYMENT, 240)
+    assert any(k.endswith("-summary") and k.startswith("release-") for k in _artifacts_of(refuse.id))
+
+    rebuild = run_deployment(REBUILD_DEPLOYMENT, timeout=300)
+    assert rebuild.state.is_completed(), rebuild.state
+    arts = _artifacts_of(rebuild.id)
+    summary = next(a for k, a in arts.items() if k.startswith("release-") and k.endswith("-summary"))
+    assert summary.type == "table" and "n_features" in str(summary.data)
+    assert any(k.endswith("-preview") for k in arts) and any(k.endswith("-features") for k in arts)
+
+    def published_logged() -> bool:
+        from prefect.client.schemas.filters import LogFilter, LogFilterFlowRunId
+
+        with _client() as client:
+            logs = client.read_logs(log_filter=LogFilter(flow_run_id=LogFilterFlowRunId(any_=[rebuild.id])))
+        return any("published" in entry.message for entry in logs)
+
+    _wait(published_logged, 30, "the run's log line 'release N published' on the server")
+
+    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
+        if os.environ.get("CI"):
+            pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
+        pytest.skip("Debian's chromium / chromium-driver are not installed")
+    shot = _screenshot(f"{prefect_api.url}/runs/flow-run/{rebuild.id}", "published", tmp_path, "GNMap release")
+    assert shot.stat().st_size > 10_000
+    artifact_dir = os.environ.get("GNMAP_TEST_ARTIFACTS")
+    if artifact_dir:
+        Path(artifact_dir).mkdir(parents=True, exist_ok=True)
+        shutil.copy(shot, Path(artifact_dir) / "prefect-flow-run.png")
+
+
+def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) -> Path:
+    """Open ``url`` in headless Chromium (no network beyond loopback), wait for ``expect_text``
+    in the run's logs, open the run's Artifacts tab and wait for ``artifact_text`` there."""
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    os.environ.setdefault("SE_AVOID_STATS", "true")  # Selenium Manager's usage statistics: off
+    options = webdriver.ChromeOptions()
+    options.binary_location = CHROMIUM
+    for flag in (
+        "--headless=new",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--disable-dev-shm-usage",
+        "--window-size=1400,1000",
+        f"--user-data-dir={tmp_path / 'chromium-profile'}",
+    ):
+        options.add_argument(flag)
+    driver = webdriver.Chrome(options=options, service=Service(executable_path=CHROMEDRIVER))
+    try:
+        driver.get(url)
+        body = lambda d: d.find_element("tag name", "body").text  # noqa: E731
+        WebDriverWait(driver, 60).until(lambda d: expect_text in body(d))
+        driver.find_element("id", "artifacts").click()  # the run page's Artifacts tab
+        WebDriverWait(driver, 30).until(lambda d: artifact_text in body(d))
+        time.sleep(1.5)  # let the cards render
+        path = tmp_path / "prefect-flow-run.png"
+        driver.save_screenshot(str(path))
+        return path
+    finally:
+        driver.quit()
