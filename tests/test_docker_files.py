@@ -21,3 +21,57 @@ def test_dockerfiles_copy_existing_paths_and_run_real_commands() -> None:
         assert cmd and cmd.group(1) in commands, f"{name} runs an unknown gnmap command"
         assert "USER gnmap" in text  # non-root
     assert "torch" not in (DOCKER / "Dockerfile").read_text().replace("no torch", "")
+
+
+def test_compose_runs_real_commands_on_images_it_builds() -> None:
+    import yaml
+
+    compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
+    services = compose["services"]
+    assert {"postgres", "prefect-server", "dask-scheduler", "dask-worker", "gnmap"} <= set(services)
+    built = {s["image"]: s["build"] for s in services.values() if "build" in s}
+    for build in built.values():
+        assert (DOCKER / build["context"] / build["dockerfile"]).is_file()
+    for name, svc in services.items():
+        image = svc["image"]
+        assert image in built or re.fullmatch(r"[\w./-]+:\d[\w.-]*", image), f"{name}: unpinned image {image}"
+        if "command" in svc:  # the image's entrypoint is gnmap: the command must parse
+            try:
+                build_parser().parse_args(svc["command"])
+            except SystemExit as exc:
+                raise AssertionError(f"{name}: gnmap rejects {svc['command']}") from exc
+        if "entrypoint" in svc:
+            assert svc["entrypoint"][0] in {"prefect", "dask"}, f"{name}: unknown entrypoint"
+        for mount in svc.get("volumes", []):
+            src = mount.split(":")[0]
+            if src.startswith("."):
+                assert (DOCKER / src).exists(), f"{name} mounts missing {src}"
+        for port in svc.get("ports", []):
+            assert port.startswith("127.0.0.1:"), f"{name} publishes {port} beyond loopback"
+        env = svc.get("environment", {})
+        if "GNMAP_DB_URL" in env:
+            assert env["GNMAP_DB_URL"].startswith("postgresql+psycopg2://")
+            assert env["PREFECT_API_URL"] == "http://prefect-server:4200/api"
+    assert services["dask-worker"]["entrypoint"][:3] == ["dask", "worker", "tcp://dask-scheduler:8786"]
+    assert "8786" in services["dask-scheduler"]["entrypoint"]
+
+
+def test_compose_entrypoints_use_options_the_installed_tools_have() -> None:
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    services = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    bin_dir = Path(sys.executable).parent
+    for name, svc in services.items():
+        if "entrypoint" not in svc:
+            continue
+        argv = svc["entrypoint"]
+        words = [a for a in argv[1:] if not a.startswith("-")][: 2 if argv[0] == "prefect" else 1]
+        helptext = subprocess.run(
+            [str(bin_dir / argv[0]), *words, "--help"], capture_output=True, text=True, timeout=120, check=True
+        ).stdout
+        for flag in (a for a in argv if a.startswith("--")):
+            assert flag in helptext, f"{name}: `{' '.join([argv[0], *words])}` has no option {flag}"

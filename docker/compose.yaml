@@ -1,0 +1,89 @@
+# GNMap city-scale deployment: PostgreSQL (map database and Prefect's), a Prefect server (API +
+# UI), the pipeline worker serving the deployments (`gnmap serve`), a Dask scheduler and N Dask
+# workers for the tile tasks. Not runnable on the development machines (no Docker engine);
+# tests/test_docker_files.py checks that every command and path below exists.
+#
+#   docker compose -f docker/compose.yaml up -d --scale dask-worker=4
+#   UI: http://127.0.0.1:4200   (published on the host's loopback only)
+#   ingest: docker compose -f docker/compose.yaml run --rm gnmap ingest /data/incoming/tours.jsonl
+
+x-gnmap-env: &gnmap-env
+  GNMAP_DB_URL: postgresql+psycopg2://gnmap:gnmap@postgres:5432/gnmap
+  GNMAP_DATA_DIR: /data
+  PREFECT_API_URL: http://prefect-server:4200/api
+  PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+  ORT_DISABLE_TELEMETRY: "1"
+  DO_NOT_TRACK: "1"
+
+services:
+  postgres:
+    image: postgres:16.6-bookworm
+    environment:
+      POSTGRES_USER: gnmap
+      POSTGRES_PASSWORD: gnmap
+      POSTGRES_DB: gnmap
+    volumes:
+      - ./initdb:/docker-entrypoint-initdb.d:ro
+      - pgdata:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "gnmap"]
+      interval: 5s
+      retries: 20
+
+  prefect-server:
+    build: { context: .., dockerfile: docker/Dockerfile }
+    image: gnmap-worker:0.1.0
+    entrypoint: ["prefect", "server", "start", "--host", "0.0.0.0", "--port", "4200"]
+    environment:
+      PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://gnmap:gnmap@postgres:5432/prefect
+      PREFECT_SERVER_ANALYTICS_ENABLED: "false"
+      PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT: "false"
+      PREFECT_UI_API_URL: http://127.0.0.1:4200/api
+      DO_NOT_TRACK: "1"
+    ports:
+      - "127.0.0.1:4200:4200"
+    depends_on:
+      postgres: { condition: service_healthy }
+
+  dask-scheduler:
+    image: gnmap-worker:0.1.0
+    entrypoint: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    depends_on: [prefect-server]
+
+  dask-worker:
+    image: gnmap-worker:0.1.0
+    entrypoint: ["dask", "worker", "tcp://dask-scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+    environment:
+      <<: *gnmap-env
+      GNMAP_THREADS: "2"  # ONNX Runtime threads per worker: the cores you give each worker container
+    deploy:
+      replicas: 2
+      resources: { limits: { cpus: "2" } }
+    volumes:
+      - gnmap-data:/data
+    depends_on: [dask-scheduler]
+
+  gnmap:
+    image: gnmap-worker:0.1.0
+    command: ["serve", "--dask-address", "tcp://dask-scheduler:8786", "--cron", "0 2 * * *", "--timezone", "Europe/Berlin"]
+    environment: *gnmap-env
+    volumes:
+      - gnmap-data:/data
+    depends_on:
+      postgres: { condition: service_healthy }
+      prefect-server: { condition: service_started }
+      dask-scheduler: { condition: service_started }
+
+  # On demand: docker compose -f docker/compose.yaml run --rm train
+  train:
+    build: { context: .., dockerfile: docker/Dockerfile.train }
+    image: gnmap-train:0.1.0
+    profiles: ["training"]
+    command: ["train", "--preset", "default", "--out", "/data/models"]
+    environment: *gnmap-env
+    volumes:
+      - gnmap-data:/data
+
+volumes:
+  pgdata:
+  gnmap-data:
