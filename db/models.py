@@ -193,7 +193,10 @@ class MapFeature(Base):
     """One feature of one release, geometry as WKB in the release CRS."""
 
     __tablename__ = "map_features"
-    __table_args__ = (Index("ix_map_features_release_category", "release_id", "category"),)
+    __table_args__ = (
+        Index("ix_map_features_release_category", "release_id", "category"),
+        Index("ix_map_features_release_bbox", "release_id", "min_x_m", "max_x_m"),
+    )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     release_id: Mapped[int] = mapped_column(ForeignKey("map_releases.id", ondelete="CASCADE"), index=True)
@@ -204,6 +207,11 @@ class MapFeature(Base):
     tile_iy: Mapped[int] = mapped_column(Integer)
     n_tours: Mapped[int] = mapped_column(Integer)
     confidence: Mapped[float] = mapped_column(Float)
+    #: Bounding box of the geometry, release CRS metres (NULL only if written before migration 0002).
+    min_x_m: Mapped[float | None] = mapped_column(Float, nullable=True)
+    min_y_m: Mapped[float | None] = mapped_column(Float, nullable=True)
+    max_x_m: Mapped[float | None] = mapped_column(Float, nullable=True)
+    max_y_m: Mapped[float | None] = mapped_column(Float, nullable=True)
 
 
 class RejectedInput(Base):

@@ -41,8 +41,9 @@ from pipeline.service import (
     world_tour,
     world_tour_from_payload,
 )
-from pipeline.stitch import StitchedFeature, stitch_incremental, stitch_tiles
+from pipeline.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 from pipeline.tiles import TileGrid, TileKey
+from pipeline.timing import timed
 from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
 from pipeline.tours import WorldTour
 
@@ -177,8 +178,10 @@ def _ingest_tour(
                 return report
             stale_tiles = q.delete_tour(session, existing)
             report.replaced.append(tour.tour_id)
-        wt = world_tour(tour, projector)
-        payloads = tile_payloads(wt, grid)
+        with timed("projection"):
+            wt = world_tour(tour, projector)
+        with timed("tiling"):
+            payloads = tile_payloads(wt, grid)
         if not payloads:
             q.record_rejection(session, source, "the tour falls in no tile of the region", tour.tour_id)
             report.rejected.append(tour.tour_id)
@@ -244,7 +247,7 @@ def fuse_tile_batch(
     method_key: str,
 ) -> dict[str, int]:
     """Fuse the tiles not yet fused for their current inputs and this method; cache the results."""
-    with sessions() as session:
+    with timed("database"), sessions() as session:
         region = q.get_region(session, region_name)
         assert region is not None
         grid = grid_of(region)
@@ -254,7 +257,7 @@ def fuse_tile_batch(
     todo = [j for j in jobs if j.tile_id not in cached]
     tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
     results = fuse_tiles_from_payloads(tiles, grid, method) if tiles else []
-    with sessions.begin() as session:
+    with timed("database"), sessions.begin() as session:
         for job, elements in zip(todo, results, strict=True):
             q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], method_key, payload_json(elements))
         for job in jobs:
@@ -315,47 +318,61 @@ def publish_features(
         if missing:
             raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in changed}
-        previous = release_elements(session, parent.id) if parent is not None else []
         rows: list[dict[str, Any]] = []
+        copied_in_db = 0
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             release.parent_id = parent.id
+            # Only the parent's features near the re-fused tiles can change; the rest are copied
+            # inside the database, so the cost does not grow with the city.
+            near_box = _changed_bounds(grid, new_tiles)
+            previous = [(f.feature_id, _as_element(f), f) for f in q.features_near(session, parent.id, near_box)]
+            copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
             prev_feats = [
                 StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in previous
             ]
-            stitched = stitch_incremental(prev_feats, new_tiles, grid)
+            with timed("stitching"):
+                stitched = stitch_incremental(prev_feats, new_tiles, grid)
             kept = {id(f): row for f, (_, _, row) in zip(prev_feats, previous, strict=True)}
             rows.extend(_copy_row(kept[id(f)]) for f in stitched if id(f) in kept)
             fresh = [f for f in stitched if id(f) not in kept]
             used = {r["feature_id"] for r in rows}
             candidates = [(fid, e) for fid, e, _ in previous if fid not in used]
         else:
-            fresh = stitch_tiles(new_tiles, grid)
+            previous = release_elements(session, parent.id) if parent is not None else []
+            with timed("stitching"):
+                fresh = stitch_tiles(new_tiles, grid)
             candidates = [(fid, e) for fid, e, _ in previous]
-        ids = assign_feature_ids(fresh, candidates)
+        with timed("stitching"):
+            ids = assign_feature_ids(fresh, candidates)
         n_tours = _tour_counts(session, region.crs, {k for f in fresh for k in f.tiles})
         for fid, feat in zip(ids, fresh, strict=True):
             anchor = min(feat.tiles)
+            geom = element_geometry(feat.element)
+            x0, y0, x1, y1 = (float(v) for v in shapely.bounds(geom))
             rows.append(
                 {
                     "feature_id": fid,
                     "category": feat.element.category.value,
-                    "geometry_wkb": shapely.to_wkb(element_geometry(feat.element)),
+                    "geometry_wkb": shapely.to_wkb(geom),
                     "tile_ix": anchor.ix,
                     "tile_iy": anchor.iy,
                     "n_tours": max(n_tours.get((k.ix, k.iy), 0) for k in feat.tiles),
                     "confidence": float(feat.element.score),
+                    "min_x_m": x0,
+                    "min_y_m": y0,
+                    "max_x_m": x1,
+                    "max_y_m": y1,
                 }
             )
         q.add_features(session, release.id, rows)
-        counts: dict[str, int] = {}
-        for r in rows:
-            counts[r["category"]] = counts.get(r["category"], 0) + 1
+        counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [j.tile_id for j in changed])
         full_stats = {
             **stats,
             "features": counts,
-            "n_features": len(rows),
-            "features_copied": len(rows) - len(fresh),
+            "n_features": sum(counts.values()),
+            "features_copied": len(rows) - len(fresh) + copied_in_db,
+            "features_copied_in_db": copied_in_db,
             "tiles_changed": len(changed),
             "tiles_fused_or_cached": len(jobs),
             "seconds_stitch_publish": round(time.perf_counter() - t0, 3),
@@ -433,19 +450,34 @@ def _copy_row(f: MapFeature) -> dict[str, Any]:
         "tile_iy": f.tile_iy,
         "n_tours": f.n_tours,
         "confidence": f.confidence,
+        "min_x_m": f.min_x_m,
+        "min_y_m": f.min_y_m,
+        "max_x_m": f.max_x_m,
+        "max_y_m": f.max_y_m,
     }
+
+
+def _changed_bounds(grid: TileGrid, new_tiles: dict[TileKey, Any]) -> tuple[float, float, float, float]:
+    """Box (CRS metres) around the re-fused tiles, widened by more than the stitching snap distance,
+    that contains every parent feature :func:`pipeline.stitch.stitch_incremental` may touch."""
+    margin = StitchConfig().snap_distance_m + 1.0
+    s = grid.tile_size_m
+    ix = [k.ix for k in new_tiles]
+    iy = [k.iy for k in new_tiles]
+    return min(ix) * s - margin, min(iy) * s - margin, (max(ix) + 1) * s + margin, (max(iy) + 1) * s + margin
 
 
 def release_elements(session: Session, release_id: int) -> list[tuple[str, MapElement, MapFeature]]:
     """(feature_id, element in the release CRS, row) for every feature of a release."""
-    out = []
-    for f in q.features_of_release(session, release_id):
-        geom = shapely.from_wkb(f.geometry_wkb)
-        coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
-        if isinstance(geom, shapely.Polygon):
-            coords = coords[:-1]
-        out.append((f.feature_id, MapElement(Category(f.category), coords, f.confidence), f))
-    return out
+    return [(f.feature_id, _as_element(f), f) for f in q.features_of_release(session, release_id)]
+
+
+def _as_element(f: MapFeature) -> MapElement:
+    geom = shapely.from_wkb(f.geometry_wkb)
+    coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
+    if isinstance(geom, shapely.Polygon):
+        coords = coords[:-1]
+    return MapElement(Category(f.category), coords, f.confidence)
 
 
 def batched(items: Sequence[TileJob], size: int) -> Iterable[list[TileJob]]:

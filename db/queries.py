@@ -8,7 +8,7 @@ from collections.abc import Iterable, Sequence
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import ColumnElement, and_, delete, func, insert, literal, not_, or_, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -343,6 +343,44 @@ def add_features(session: Session, release_id: int, rows: Iterable[dict[str, Any
     session.add_all(objs)
     session.flush()
     return len(objs)
+
+
+def _near_box(bounds_m: tuple[float, float, float, float]) -> ColumnElement[bool]:
+    """Features whose bounding box meets ``bounds_m`` (x0, y0, x1, y1), or that have none stored."""
+    x0, y0, x1, y1 = bounds_m
+    return or_(
+        MapFeature.min_x_m.is_(None),
+        and_(MapFeature.min_x_m <= x1, MapFeature.max_x_m >= x0, MapFeature.min_y_m <= y1, MapFeature.max_y_m >= y0),
+    )
+
+
+def features_near(session: Session, release_id: int, bounds_m: tuple[float, float, float, float]) -> list[MapFeature]:
+    """The release's features whose bounding box meets ``bounds_m`` (release CRS metres)."""
+    stmt = (
+        select(MapFeature)
+        .where(MapFeature.release_id == release_id, _near_box(bounds_m))
+        .order_by(MapFeature.feature_id)
+    )
+    return list(session.scalars(stmt))
+
+
+_COPIED_COLUMNS = (
+    "feature_id", "category", "geometry_wkb", "tile_ix", "tile_iy", "n_tours", "confidence",
+    "min_x_m", "min_y_m", "max_x_m", "max_y_m",
+)  # fmt: skip
+
+
+def copy_features_not_near(
+    session: Session, from_release_id: int, to_release_id: int, bounds_m: tuple[float, float, float, float]
+) -> int:
+    """Copy, inside the database, every feature of one release that :func:`features_near` would
+    not return into another release (same ids, same geometry). Returns the number copied."""
+    cols = [getattr(MapFeature, c) for c in _COPIED_COLUMNS]
+    src = select(literal(to_release_id), *cols).where(
+        MapFeature.release_id == from_release_id, not_(_near_box(bounds_m))
+    )
+    result = session.execute(insert(MapFeature).from_select(["release_id", *_COPIED_COLUMNS], src))
+    return int(result.rowcount or 0)
 
 
 def features_of_release(session: Session, release_id: int) -> list[MapFeature]:

@@ -86,6 +86,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--batch-size", type=int, default=4)
     m.add_argument("--tours", type=int, default=5)
     m.set_defaults(func=_cmd_bench_model_speed)
+    pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
+    pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
+    pf.add_argument("--backends", nargs="+", default=["sqlite", "postgresql"], choices=["sqlite", "postgresql"])
+    pf.add_argument("--dask-size-km2", type=float, default=1.0, help="city for the 1 vs 2 Dask workers run")
+    pf.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
+    pf.add_argument("--seed", type=int, default=21)
+    pf.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for perf.json/.md/.png")
+    pf.set_defaults(func=_cmd_bench_perf)
 
 
 def _cmd_bench_quality(args: argparse.Namespace) -> int:
@@ -105,6 +113,20 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
     report = run_speed(path, batch_size=args.batch_size, n_tours=args.tours)
     write_speed(report, args.out)
     print(report.markdown())
+    return 0
+
+
+def _cmd_bench_perf(args: argparse.Namespace) -> int:
+    from flows.perf import markdown, run_perf, write_perf
+
+    report = run_perf(
+        tuple(args.sizes_km2),
+        tuple(args.backends),
+        None if args.no_dask else args.dask_size_km2,
+        seed=args.seed,
+    )
+    write_perf(report, args.out)
+    print(markdown(report))
     return 0
 
 

@@ -16,7 +16,7 @@ import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,6 +108,14 @@ class LocalPrefectServer:
             self.process.wait(timeout=timeout_s)
 
 
+def _flush_logs() -> None:
+    """Send the runs' buffered log lines to the server before it stops."""
+    from prefect.logging.handlers import APILogHandler
+
+    with suppress(Exception):  # best effort: the runs themselves have finished
+        APILogHandler.flush()
+
+
 @contextmanager
 def local_prefect_server(home: Path, port: int | None = None) -> Iterator[LocalPrefectServer]:
     """Run a :class:`LocalPrefectServer` for the ``with`` block and point this process at it."""
@@ -119,7 +127,10 @@ def local_prefect_server(home: Path, port: int | None = None) -> Iterator[LocalP
     os.environ["PREFECT_API_URL"] = server.api_url  # for child processes (Dask workers, runners)
     try:
         with temporary_settings(updates={PREFECT_API_URL: server.api_url}):  # for this process
-            yield server
+            try:
+                yield server
+            finally:
+                _flush_logs()
     finally:
         if previous is None:
             os.environ.pop("PREFECT_API_URL", None)

@@ -44,7 +44,7 @@ def tile_task_runner(dask_address: str | None = None, workers: int | None = None
     assert workers is not None
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
-    os.environ.setdefault(THREADS_VARIABLE, str(max(1, cpu_threads() // workers)))
+    threads = os.environ.get(THREADS_VARIABLE) or str(max(1, cpu_threads() // workers))
     return DaskTaskRunner(
         cluster_kwargs={
             "n_workers": workers,
@@ -52,5 +52,6 @@ def tile_task_runner(dask_address: str | None = None, workers: int | None = None
             "processes": True,
             "host": "127.0.0.1",
             "dashboard_address": None,
+            "env": {THREADS_VARIABLE: threads},  # passed to each worker's nanny
         }
     )

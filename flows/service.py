@@ -30,6 +30,7 @@ from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
 from flows.runners import tile_task_runner
 from pipeline.methods import cached_method
+from pipeline.timing import StageTimes, collect_stage_times
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
@@ -105,8 +106,9 @@ def start_release_task(db_url: str | None, kind: str, method_name: str) -> int:
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
     choice = cached_method(method_name)
-    counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
-    return {**counts, "worker": f"{socket.gethostname()}:{os.getpid()}"}
+    with collect_stage_times() as stages:
+        counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+    return {**counts, "worker": f"{socket.gethostname()}:{os.getpid()}", "stages": stages.as_dict()}
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -153,6 +155,7 @@ def _build_release(
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id}: tiles fused")
     fused = cached = 0
     worker_processes: set[str] = set()
+    stages = StageTimes()
     batches = list(ops.batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
     with tile_task_runner(dask_address, workers) as runner:
@@ -164,6 +167,7 @@ def _build_release(
             fused += r["fused"]
             cached += r["cached"]
             worker_processes.add(r["worker"])
+            stages.merge(r["stages"])
             pct = 100.0 * i / len(batches)
             update_progress_artifact(artifact_id=artifact, progress=pct)
             bar = "#" * int(pct // 5)
@@ -178,6 +182,8 @@ def _build_release(
         "seconds_fuse": round(time.perf_counter() - t_fuse, 3),
         "tile_workers": dask_address or (f"{workers} local Dask workers" if workers else "in process"),
         "tile_worker_processes": sorted(worker_processes),
+        # summed over tile tasks (with several workers, more than the wall time)
+        "seconds_fuse_by_stage": stages.as_dict()["seconds"],
     }
     stats = publish_task(db_url, release_id, jobs, changed, method, stats)
     stats["release_id"] = release_id

@@ -20,6 +20,7 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.observations import IndexedTour, RasterConfig, observe_tile, tiles_of_tour
 from pipeline.projection import Projector, utm_crs_for_lonlat
 from pipeline.tiles import TileGrid, TileKey
+from pipeline.timing import count, timed
 from pipeline.tour_format import GeoTour, project_geo_tour, tour_to_json
 from pipeline.tours import Tour, WorldTour, project_tour
 from pipeline.vectorize import VectorizeConfig, vectorize_tile
@@ -151,15 +152,20 @@ def fuse_tiles_from_payloads(
 ) -> list[list[MapElement]]:
     """Fuse a batch of tiles; per tile its vectorised elements over the halo raster (unclipped:
     :func:`pipeline.stitch.stitch_tiles` cuts them to the tile and joins them across borders)."""
-    observations = [observe_tile(list(tours), key, grid, raster_config) for key, tours in tiles]
+    with timed("rasterization"):
+        observations = [observe_tile(list(tours), key, grid, raster_config) for key, tours in tiles]
     fuse_batch = getattr(method, "fuse_batch", None)
     live = [o for o in observations if o.n_tours > 0]
-    probs = fuse_batch(live) if fuse_batch is not None and live else [method.fuse(o, grid) for o in live]
+    count("model.tiles", len(live))
+    count("model.tour_rasters", sum(o.n_tours for o in live))
+    with timed("model"):
+        probs = fuse_batch(live) if fuse_batch is not None and live else [method.fuse(o, grid) for o in live]
     by_key = {o.key: p for o, p in zip(live, probs, strict=True)}
-    return [
-        vectorize_tile(by_key[o.key], grid, o.key, vectorize_config, clip_to_tile=False) if o.key in by_key else []
-        for o in observations
-    ]
+    with timed("vectorization"):
+        return [
+            vectorize_tile(by_key[o.key], grid, o.key, vectorize_config, clip_to_tile=False) if o.key in by_key else []
+            for o in observations
+        ]
 
 
 def payload_json(elements: Sequence[MapElement]) -> dict[str, Any]:
