@@ -251,10 +251,10 @@ def fuse_tile_batch(
         region = q.get_region(session, region_name)
         assert region is not None
         grid = grid_of(region)
-        obs = tile_inputs(session, [j.tile_id for j in jobs], grid.crs)
-        fingerprints = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in jobs}
-        cached = q.cached_fusions(session, list(fingerprints.items()), method_key)
-    todo = [j for j in jobs if j.tile_id not in cached]
+        fingerprints = tile_fingerprints(session, [j.tile_id for j in jobs])
+        cached = q.cached_fusion_tiles(session, list(fingerprints.items()), method_key)
+        todo = [j for j in jobs if j.tile_id not in cached]
+        obs = tile_inputs(session, [j.tile_id for j in todo], grid.crs)  # payloads of those only
     tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
     results = fuse_tiles_from_payloads(tiles, grid, method) if tiles else []
     with timed("database"), sessions.begin() as session:
@@ -311,8 +311,7 @@ def publish_features(
         release = q.get_release(session, release_id)
         assert release is not None
         parent = q.latest_published_release(session, region.crs)
-        obs = tile_inputs(session, [j.tile_id for j in changed], grid.crs)
-        fps = {j.tile_id: input_fingerprint((tid, sha) for tid, sha, _ in obs[j.tile_id]) for j in changed}
+        fps = tile_fingerprints(session, [j.tile_id for j in changed])
         cached = q.cached_fusions(session, list(fps.items()), method_key)
         missing = [j.key for j in changed if j.tile_id not in cached]
         if missing:
@@ -381,21 +380,46 @@ def publish_features(
     return full_stats
 
 
+def _effective_sha(sha: str, correction: dict[str, Any] | None) -> str:
+    """A tour's input hash: its content sha256, combined with its pose correction when it has one."""
+    if correction is None:
+        return sha
+    return hashlib.sha256(f"{sha}|{canonical_json(correction)}".encode()).hexdigest()
+
+
+def tile_fingerprints(session: Session, tile_ids: Sequence[int]) -> dict[int, str]:
+    """Per tile: the input fingerprint of its current observations (no payload is read)."""
+    memo: dict[str, str] = {}
+    out: dict[int, str] = {}
+    for tile_id, rows in q.observation_keys_of_tiles(session, tile_ids).items():
+        pairs = []
+        for tour_id, sha, correction in rows:
+            if tour_id not in memo:
+                memo[tour_id] = _effective_sha(sha, correction)
+            pairs.append((tour_id, memo[tour_id]))
+        out[tile_id] = input_fingerprint(pairs)
+    return out
+
+
 def tile_inputs(session: Session, tile_ids: Sequence[int], crs: str) -> dict[int, list[tuple[str, str, WorldTour]]]:
     """Per tile: (tour_id, effective input hash, the tour's observation there, pose-corrected).
 
     The effective hash is the tour's content sha256, combined with its pose correction when it
     has one, so a new correction changes the tile's input fingerprint and forces a re-fusion.
     """
+    corrections: dict[str, tuple[str, PoseCorrection | None]] = {}
     out: dict[int, list[tuple[str, str, WorldTour]]] = {}
     for tile_id, rows in q.observations_of_tiles(session, tile_ids).items():
         items = []
         for tour_id, sha, payload, correction in rows:
+            if tour_id not in corrections:  # once per tour, not per tile
+                pose = PoseCorrection.from_dict(correction) if correction is not None else None
+                corrections[tour_id] = (_effective_sha(sha, correction), pose)
+            effective, pose = corrections[tour_id]
             wt = world_tour_from_payload(tour_id, crs, payload)
-            if correction is not None:
-                wt = PoseCorrection.from_dict(correction).apply_to_tour(wt)
-                sha = hashlib.sha256(f"{sha}|{canonical_json(correction)}".encode()).hexdigest()
-            items.append((tour_id, sha, wt))
+            if pose is not None:
+                wt = pose.apply_to_tour(wt)
+            items.append((tour_id, effective, wt))
         out[tile_id] = items
     return out
 
@@ -437,8 +461,8 @@ def _parse_record(raw: str) -> Any:
 
 def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[int, int], int]:
     tiles = q.tiles_by_keys(session, crs, {(k.ix, k.iy) for k in keys})
-    obs = q.observations_of_tiles(session, [t.id for t in tiles])
-    return {(t.ix, t.iy): len(obs[t.id]) for t in tiles}
+    counts = q.observation_counts(session, [t.id for t in tiles])
+    return {(t.ix, t.iy): counts.get(t.id, 0) for t in tiles}
 
 
 def _copy_row(f: MapFeature) -> dict[str, Any]:

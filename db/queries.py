@@ -187,6 +187,36 @@ def observations_of_tiles(
     return out
 
 
+def observation_keys_of_tiles(
+    session: Session, tile_ids: Sequence[int]
+) -> dict[int, list[tuple[str, str, dict[str, Any] | None]]]:
+    """Per tile id: (tour_id, tour content sha256, tour pose correction), without the payloads."""
+    out: dict[int, list[tuple[str, str, dict[str, Any] | None]]] = {i: [] for i in tile_ids}
+    if not tile_ids:
+        return out
+    stmt = (
+        select(TourObservation.tile_pk, Tour.tour_id, Tour.content_sha256, Tour.pose_correction)
+        .join(Tour, Tour.id == TourObservation.tour_pk)
+        .where(TourObservation.tile_pk.in_(list(tile_ids)))
+        .order_by(TourObservation.tile_pk, Tour.tour_id)
+    )
+    for tile_pk, tour_id, sha, correction in session.execute(stmt):
+        out[tile_pk].append((tour_id, sha, correction))
+    return out
+
+
+def observation_counts(session: Session, tile_ids: Sequence[int]) -> dict[int, int]:
+    """Number of tours observing each tile."""
+    if not tile_ids:
+        return {}
+    stmt = (
+        select(TourObservation.tile_pk, func.count())
+        .where(TourObservation.tile_pk.in_(list(tile_ids)))
+        .group_by(TourObservation.tile_pk)
+    )
+    return {int(t): int(n) for t, n in session.execute(stmt)}
+
+
 def all_tours(session: Session, crs: str) -> list[Tour]:
     return list(session.scalars(select(Tour).where(Tour.crs == crs).order_by(Tour.tour_id)))
 
@@ -207,8 +237,25 @@ def cached_fusions(session: Session, wanted: Sequence[tuple[int, str]], key: str
     if not wanted:
         return {}
     fps = dict(wanted)
-    stmt = select(TileFusion).where(TileFusion.method_key == key, TileFusion.tile_pk.in_(list(fps)))
-    return {row.tile_pk: row.payload for row in session.scalars(stmt) if fps.get(row.tile_pk) == row.input_fingerprint}
+    stmt = select(TileFusion.tile_pk, TileFusion.input_fingerprint, TileFusion.payload).where(
+        TileFusion.method_key == key,
+        TileFusion.tile_pk.in_(list(fps)),
+        TileFusion.input_fingerprint.in_(set(fps.values())),
+    )
+    return {t: payload for t, fp, payload in session.execute(stmt) if fps.get(t) == fp}
+
+
+def cached_fusion_tiles(session: Session, wanted: Sequence[tuple[int, str]], key: str) -> set[int]:
+    """The tile ids among (tile id, fingerprint) pairs that have a cached fusion (payloads not read)."""
+    if not wanted:
+        return set()
+    fps = dict(wanted)
+    stmt = select(TileFusion.tile_pk, TileFusion.input_fingerprint).where(
+        TileFusion.method_key == key,
+        TileFusion.tile_pk.in_(list(fps)),
+        TileFusion.input_fingerprint.in_(set(fps.values())),
+    )
+    return {t for t, fp in session.execute(stmt) if fps.get(t) == fp}
 
 
 def store_fusion(session: Session, tile_id: int, fingerprint: str, key: str, payload: dict[str, Any]) -> None:

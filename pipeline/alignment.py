@@ -662,8 +662,12 @@ def _match(
         w = samples.score[other] / (1.0 + (e / scale_m) ** 2) * np.exp(-0.5 * (along / config.voxel_m) ** 2)
         # Support: distinct other tours among the neighbours of each query point.
         other_tour = samples.tour[other]
-        distinct_rows = np.unique(row * n_tours + other_tour) // n_tours
-        support = np.bincount(distinct_rows, minlength=len(q))
+        # ``row`` is non-decreasing, so the keys are sorted but within each row's <= k entries:
+        # a stable (timsort) sort is near-linear here, unlike np.unique's hash table.
+        keys = np.sort(row * n_tours + other_tour, kind="stable")
+        first = np.ones(len(keys), dtype=bool)
+        first[1:] = keys[1:] != keys[:-1]
+        support = np.bincount(keys[first] // n_tours, minlength=len(q))
         w_sum = np.bincount(row, w, len(q))
         ok = (support >= min_support) & (w_sum > 1e-9)
         if not ok.any():
@@ -824,15 +828,19 @@ def _fix_gauge(
     field_xy /= np.maximum(n_present, 1)[:, None]
     field_xy[n_present < 2] = 0.0
     shift = field_xy[cell]
-    for ti in np.unique(tour):
+    # per tour: its query samples as one slice of a stable sort (not a mask over all samples per tour)
+    order = np.argsort(tour, kind="stable")
+    tours_present, starts = np.unique(tour[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    for ti, a, b in zip(tours_present.tolist(), starts.tolist(), ends.tolist(), strict=True):
         m = models[ti]
-        sel = tour == ti
+        sel = order[a:b]
         if m.n_knots < 2:
             m.params[1:_N_RIGID] -= shift[sel].mean(axis=0)
             continue
         local = samples.knot[q[sel]] - m.knot_offset
         frac = samples.frac[q[sel]]
-        design = np.zeros((int(sel.sum()), 1 + m.n_knots))
+        design = np.zeros((len(sel), 1 + m.n_knots))
         rows = np.arange(len(design))
         design[:, 0] = 1.0
         design[rows, 1 + local] += 1.0 - frac
