@@ -325,6 +325,7 @@ def _run_dict(run: CityRun, floor: dict[str, float]) -> dict[str, Any]:
         "ingest_elements_per_s": round(run.elements / run.ingest_s, 1),
         "rebuild_s": round(run.rebuild_s, 2),
         "rebuild_tiles_per_s": round(run.tiles_per_s, 2),
+        "release_tiles_per_s": round(run.tiles / max(1e-9, run.rebuild_s - run.stages_s.get("alignment", 0.0)), 2),
         "stages_s": {k: round(v, 2) for k, v in run.stages_s.items()},
         "model_share": round(model_s / run.rebuild_s, 3),
         "model_floor_s": round(floor_s, 2),
@@ -348,13 +349,14 @@ def markdown(report: dict[str, Any]) -> str:
         f" model {f['flops_base'] / 1e9:.2f} + {f['flops_per_tour'] / 1e9:.2f} x tours GFLOP per tile.",
         "",
         "| km^2 | db | tours | tiles | ingest tours/s | ingest elements/s | rebuild s | tiles/s |"
-        " model share | model / floor | incremental s (tiles) | peak RSS MB |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        " tiles/s w/o alignment | model share | model / floor | incremental s (tiles) | peak RSS MB |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in report["runs"]:
         lines.append(
             f"| {r['size_km2']:g} | {r['backend']} | {r['tours']} | {r['tiles']} | {r['ingest_tours_per_s']:.1f} |"
             f" {r['ingest_elements_per_s']:.0f} | {r['rebuild_s']:.0f} | {r['rebuild_tiles_per_s']:.1f} |"
+            f" {r['release_tiles_per_s']:.1f} |"
             f" {100 * r['model_share']:.0f} % | {r['model_vs_floor']:.1f}x |"
             f" {r['incremental_s']:.1f} ({r['incremental_tiles']}) | {r['peak_rss_mb']:.0f} |"
         )

@@ -617,6 +617,10 @@ def _normal_change_m(
     return float(np.sqrt(np.bincount(tour, across**2, len(models)) / n).max())
 
 
+#: Query points matched per vectorised block in :func:`_match`.
+_QUERY_CHUNK = 100_000
+
+
 def _match(
     samples: _Samples,
     query: IntArray,
@@ -636,53 +640,59 @@ def _match(
     pair_counts = np.zeros((n_tours, n_tours))
     for ci in range(len(CATEGORIES)):
         cons = np.flatnonzero(samples.category == ci)
-        q = query[samples.category[query] == ci]
-        if len(cons) == 0 or len(q) == 0:
+        q_all = query[samples.category[query] == ci]
+        if len(cons) == 0 or len(q_all) == 0:
             continue
         k = min(config.neighbours, len(cons))
-        dist, nb = cKDTree(xy[cons]).query(xy[q], k=k, distance_upper_bound=config.max_match_m, workers=cpu_threads())
-        # Flat (query row, neighbour) pairs: found, of another tour, with agreeing directions.
-        row, col = np.nonzero(np.isfinite(dist.reshape(len(q), k)))
-        other = cons[nb.reshape(len(q), k)[row, col]]
-        q_tour = samples.tour[q]
-        keep = samples.tour[other] != q_tour[row]
-        row, other = row[keep], other[keep]
-        t_q = tangent[q[row]]
-        t_n = tangent[other]
-        dot = (t_n * t_q).sum(axis=1)
-        keep = np.abs(dot) >= cos_max
-        row, other, t_q, t_n, dot = row[keep], other[keep], t_q[keep], t_n[keep], dot[keep]
-        # Neighbour normals signed like the query's normal; point-to-line residual per pair.
-        normal = np.column_stack([-t_n[:, 1], t_n[:, 0]]) * np.where(dot < 0, -1.0, 1.0)[:, None]
-        diff = xy[q[row]] - xy[other]
-        e = (diff * normal).sum(axis=1)
-        # Along-line offset of the neighbour: the tangent line of a far neighbour on a curve
-        # passes beside the query (sagitta d^2 / 2R), which would bias every tour outwards alike.
-        along = (diff * t_q).sum(axis=1)
-        w = samples.score[other] / (1.0 + (e / scale_m) ** 2) * np.exp(-0.5 * (along / config.voxel_m) ** 2)
-        # Support: distinct other tours among the neighbours of each query point.
-        other_tour = samples.tour[other]
-        # ``row`` is non-decreasing, so the keys are sorted but within each row's <= k entries:
-        # a stable (timsort) sort is near-linear here, unlike np.unique's hash table.
-        keys = np.sort(row * n_tours + other_tour, kind="stable")
-        first = np.ones(len(keys), dtype=bool)
-        first[1:] = keys[1:] != keys[:-1]
-        support = np.bincount(keys[first] // n_tours, minlength=len(q))
-        w_sum = np.bincount(row, w, len(q))
-        ok = (support >= min_support) & (w_sum > 1e-9)
-        if not ok.any():
-            continue
-        n_sum = np.column_stack(
-            [np.bincount(row, w * normal[:, 0], len(q)), np.bincount(row, w * normal[:, 1], len(q))]
-        )
-        n_mean = n_sum[ok] / np.maximum(np.linalg.norm(n_sum[ok], axis=1, keepdims=True), 1e-12)
-        rows_q.append(q[ok])
-        rows_r.append(np.bincount(row, w * e, len(q))[ok] / w_sum[ok])
-        rows_n.append(n_mean)
-        rows_sup.append(support[ok])
-        pair_counts += np.bincount(q_tour[row] * n_tours + other_tour, minlength=n_tours * n_tours).reshape(
-            n_tours, n_tours
-        )
+        tree = cKDTree(xy[cons])
+        # Query in chunks: memory stays bounded by the chunk, whatever the number of tours
+        # (each query row is independent, so the result is the same as in one piece).
+        for chunk_start in range(0, len(q_all), _QUERY_CHUNK):
+            q = q_all[chunk_start : chunk_start + _QUERY_CHUNK]
+            dist, nb = tree.query(xy[q], k=k, distance_upper_bound=config.max_match_m, workers=cpu_threads())
+            # Flat (query row, neighbour) pairs: found, of another tour, with agreeing directions.
+            row, col = np.nonzero(np.isfinite(dist.reshape(len(q), k)))
+            other = cons[nb.reshape(len(q), k)[row, col]]
+            q_tour = samples.tour[q]
+            keep = samples.tour[other] != q_tour[row]
+            row, other = row[keep], other[keep]
+            t_q = tangent[q[row]]
+            t_n = tangent[other]
+            # row-wise dot products written out: (a * b).sum(axis=1) reduces slowly over axis 1
+            dot = t_n[:, 0] * t_q[:, 0] + t_n[:, 1] * t_q[:, 1]
+            keep = np.abs(dot) >= cos_max
+            row, other, t_q, t_n, dot = row[keep], other[keep], t_q[keep], t_n[keep], dot[keep]
+            # Neighbour normals signed like the query's normal; point-to-line residual per pair.
+            normal = np.column_stack([-t_n[:, 1], t_n[:, 0]]) * np.where(dot < 0, -1.0, 1.0)[:, None]
+            diff = xy[q[row]] - xy[other]
+            e = diff[:, 0] * normal[:, 0] + diff[:, 1] * normal[:, 1]
+            # Along-line offset of the neighbour: the tangent line of a far neighbour on a curve
+            # passes beside the query (sagitta d^2 / 2R), which would bias every tour outwards alike.
+            along = diff[:, 0] * t_q[:, 0] + diff[:, 1] * t_q[:, 1]
+            w = samples.score[other] / (1.0 + (e / scale_m) ** 2) * np.exp(-0.5 * (along / config.voxel_m) ** 2)
+            # Support: distinct other tours among the neighbours of each query point.
+            other_tour = samples.tour[other]
+            # ``row`` is non-decreasing, so the keys are sorted but within each row's <= k entries:
+            # a stable (timsort) sort is near-linear here, unlike np.unique's hash table.
+            keys = np.sort(row * n_tours + other_tour, kind="stable")
+            first = np.ones(len(keys), dtype=bool)
+            first[1:] = keys[1:] != keys[:-1]
+            support = np.bincount(keys[first] // n_tours, minlength=len(q))
+            w_sum = np.bincount(row, w, len(q))
+            ok = (support >= min_support) & (w_sum > 1e-9)
+            if not ok.any():
+                continue
+            n_sum = np.column_stack(
+                [np.bincount(row, w * normal[:, 0], len(q)), np.bincount(row, w * normal[:, 1], len(q))]
+            )
+            n_mean = n_sum[ok] / np.maximum(np.linalg.norm(n_sum[ok], axis=1, keepdims=True), 1e-12)
+            rows_q.append(q[ok])
+            rows_r.append(np.bincount(row, w * e, len(q))[ok] / w_sum[ok])
+            rows_n.append(n_mean)
+            rows_sup.append(support[ok])
+            pair_counts += np.bincount(q_tour[row] * n_tours + other_tour, minlength=n_tours * n_tours).reshape(
+                n_tours, n_tours
+            )
     if not rows_q:
         ints = np.zeros(0, dtype=np.int64)
         return _Matches(ints, np.zeros(0), np.zeros((0, 2)), ints, pair_counts)
