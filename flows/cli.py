@@ -93,6 +93,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     pf.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
     pf.add_argument("--seed", type=int, default=21)
     pf.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for perf.json/.md/.png")
+    pf.add_argument("--render-only", action="store_true", help="re-render perf.md/.png from OUT/perf.json")
     pf.set_defaults(func=_cmd_bench_perf)
 
 
@@ -119,6 +120,11 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
 def _cmd_bench_perf(args: argparse.Namespace) -> int:
     from flows.perf import markdown, run_perf, write_perf
 
+    if args.render_only:
+        report = json.loads((args.out / "perf.json").read_text())
+        write_perf(report, args.out)
+        print(markdown(report))
+        return 0
     report = run_perf(
         tuple(args.sizes_km2),
         tuple(args.backends),

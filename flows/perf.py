@@ -376,7 +376,53 @@ def markdown(report: dict[str, Any]) -> str:
             f" 1 worker x {report['cpu_threads']} threads {one:.1f} s, 2 workers x 1 thread {two:.1f} s:"
             f" speed-up {one / two:.2f}x.",
         ]
+    if report["runs"]:
+        e = workers_estimate(report)
+        need = (
+            "cannot fit (the serial part alone exceeds 2 h)" if math.isinf(e["workers"]) else f"{e['workers']} workers"
+        )
+        lines += [
+            "",
+            f"1,000 km^2 nightly in 2 h, scaled from the {e['from_size_km2']:g} km^2 {e['backend']} run:"
+            f" ~{e['tiles']:,.0f} tiles; tile-task stages {e['parallel_s'] / 3600:.1f} worker-hours (split over the"
+            f" workers), once-per-rebuild stages {e['serial_s'] / 3600:.1f} h (of which alignment"
+            f" {e['alignment_s'] / 3600:.1f} h): {need}; without the alignment stage"
+            f" {e['workers_without_alignment']} workers.",
+        ]
     return "\n".join(lines) + "\n"
+
+
+#: Stages the tile tasks run (spread over Dask workers); the others run once, in the flow process.
+PARALLEL_STAGES = ("database", "rasterization", "model", "vectorization")
+
+
+def workers_estimate(report: dict[str, Any], area_km2: float = 1000.0, hours: float = 2.0) -> dict[str, float]:
+    """Workers (each like this machine) for a nightly rebuild of ``area_km2`` in ``hours``.
+
+    From the largest measured city (PostgreSQL if measured): tiles and tours per km^2; per-tile cost
+    of the tile-task stages (split over N workers) and the cost of the stages that run once in
+    the flow process (alignment, stitching, the rest), each scaled linearly with the area.
+    """
+    runs = report["runs"]
+    pg = [r for r in runs if r["backend"] == "postgresql"] or runs
+    r = max(pg, key=lambda r: r["size_km2"])
+    scale = area_km2 / r["size_km2"]
+    parallel_s = sum(r["stages_s"].get(k, 0.0) for k in PARALLEL_STAGES) * scale
+    serial_s = (r["rebuild_s"] * scale) - parallel_s
+    budget_s = hours * 3600.0
+    workers = math.inf if serial_s >= budget_s else math.ceil(parallel_s / (budget_s - serial_s))
+    return {
+        "from_size_km2": r["size_km2"],
+        "backend": r["backend"],
+        "tiles": r["tiles"] * scale,
+        "parallel_s": parallel_s,
+        "serial_s": serial_s,
+        "alignment_s": r["stages_s"].get("alignment", 0.0) * scale,
+        "workers": workers,
+        "workers_without_alignment": math.ceil(
+            parallel_s / max(1.0, budget_s - (serial_s - r["stages_s"].get("alignment", 0.0) * scale))
+        ),
+    }
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
