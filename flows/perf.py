@@ -435,7 +435,10 @@ def plot(report: dict[str, Any], path: Path) -> None:
     for backend in sorted({r["backend"] for r in report["runs"]}):
         rs = [r for r in report["runs"] if r["backend"] == backend]
         x = [r["size_km2"] for r in rs]
-        axes[0].plot(x, [r["rebuild_tiles_per_s"] for r in rs], "o-", label=backend)
+        line = axes[0].plot(x, [r["rebuild_tiles_per_s"] for r in rs], "o-", label=f"{backend}, with alignment")
+        axes[0].plot(
+            x, [r["release_tiles_per_s"] for r in rs], "s--", color=line[0].get_color(), label=f"{backend}, w/o"
+        )
         axes[1].plot(x, [r["incremental_s"] for r in rs], "o-", label=backend)
         axes[2].plot(x, [r["peak_rss_mb"] for r in rs], "o-", label=backend)
     for ax, title in zip(
@@ -447,7 +450,9 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    axes[0].axhline(10.0, color="grey", ls="--", lw=1)
+    axes[0].axhline(10.0, color="grey", ls=":", lw=1)
+    axes[0].text(axes[0].get_xlim()[0], 10.1, " target 10 tiles/s", fontsize=7, color="grey", va="bottom")
+    axes[0].set_ylim(0, max(11.0, axes[0].get_ylim()[1]))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -110,10 +110,10 @@ class LocalPrefectServer:
 
 def _flush_logs() -> None:
     """Send the runs' buffered log lines to the server before it stops."""
-    from prefect.logging.handlers import APILogHandler
+    from prefect.logging.handlers import APILogWorker
 
     with suppress(Exception):  # best effort: the runs themselves have finished
-        APILogHandler.flush()
+        APILogWorker.drain_all(timeout=10)
 
 
 @contextmanager
