@@ -85,6 +85,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--out", type=Path, default=Path("docs/results"))
     m.add_argument("--batch-size", type=int, default=4)
     m.add_argument("--tours", type=int, default=5)
+    m.add_argument("--ops", action="store_true", help="also profile kernel time per operator (batch 8 x 12 tours)")
     m.set_defaults(func=_cmd_bench_model_speed)
     pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
     pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
@@ -114,6 +115,12 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
     report = run_speed(path, batch_size=args.batch_size, n_tours=args.tours)
     write_speed(report, args.out)
     print(report.markdown())
+    if args.ops:
+        from models.speed import op_profile, op_profile_markdown
+
+        text = op_profile_markdown(op_profile(path, 8, 12), 8, 12)
+        (args.out / "model_ops.md").write_text(text)
+        print(text)
     return 0
 
 

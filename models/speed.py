@@ -110,3 +110,44 @@ def write_speed(report: SpeedReport, out_dir: Path) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "model_speed.json").write_text(json.dumps(report.as_dict(), indent=2) + "\n")
     (out_dir / "model_speed.md").write_text(report.markdown())
+
+
+def op_profile(onnx_path: Path, batch_size: int = 8, n_tours: int = 12, repeats: int = 3) -> list[tuple[str, float]]:
+    """Share of ONNX Runtime kernel time per operator type (its built-in profiler), largest first."""
+    import collections
+    import tempfile
+
+    import onnxruntime as ort
+
+    from pipeline.model_card import load_verified_model
+
+    model_bytes, card = load_verified_model(onnx_path)
+    config = GNMapConfig.from_dict(card.config)
+    h = config.image_size_px
+    tours = (np.random.default_rng(0).random((batch_size, n_tours, config.in_channels, h, h)) < 0.05).astype(np.float32)
+    tours[:, :, 3] = 1.0
+    mask = np.ones((batch_size, n_tours), dtype=np.float32)
+    with tempfile.TemporaryDirectory() as tmp:
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = cpu_threads()
+        opts.enable_profiling = True
+        opts.profile_file_prefix = str(Path(tmp) / "ort")
+        session = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
+        for _ in range(repeats):
+            session.run(None, {"tours": tours, "tour_mask": mask})
+        events = json.loads(Path(session.end_profiling()).read_text())
+    per_op: collections.Counter[str] = collections.Counter()
+    for e in events:
+        if e.get("cat") == "Node" and str(e.get("name", "")).endswith("_kernel_time"):
+            per_op[e["args"]["op_name"]] += e["dur"]
+    total = sum(per_op.values()) or 1
+    return [(op, us / total) for op, us in per_op.most_common()]
+
+
+def op_profile_markdown(shares: list[tuple[str, float]], batch_size: int, n_tours: int, top: int = 8) -> str:
+    rows = "".join(f"| {op} | {100 * share:.1f} % |\n" for op, share in shares[:top])
+    rest = sum(share for _, share in shares[top:])
+    return (
+        f"ONNX Runtime kernel time by operator (batch {batch_size} x {n_tours} tours):\n\n"
+        f"| operator | share |\n|---|---:|\n{rows}| other | {100 * rest:.1f} % |\n"
+    )
