@@ -52,3 +52,48 @@ def make_engine(url: str | None = None) -> Engine:
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
+
+
+# ------------------------------------------------------------- scratch PostgreSQL databases
+# For the tests and the benchmarks: a fresh database per run on a server reached through an
+# administrative URL (e.g. ``postgresql+psycopg2://postgres@127.0.0.1:5432/postgres``).
+
+
+def server_reachable(url: str, timeout_s: int = 3) -> bool:
+    """True when a database server answers ``select 1`` at ``url``."""
+    from sqlalchemy import text
+
+    try:
+        engine = create_engine(url, connect_args={"connect_timeout": timeout_s})
+        with engine.connect() as conn:
+            conn.execute(text("select 1"))
+        engine.dispose()
+        return True
+    except Exception:
+        return False
+
+
+def create_scratch_database(admin_url: str, prefix: str) -> str:
+    """Create an empty database named ``{prefix}_<random>`` and return its URL."""
+    import uuid
+
+    from sqlalchemy import text
+
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return admin_url.rsplit("/", 1)[0] + "/" + name
+
+
+def drop_scratch_database(admin_url: str, url: str) -> None:
+    """Drop a database made by :func:`create_scratch_database` (its open connections first)."""
+    from sqlalchemy import text
+
+    name = url.rsplit("/", 1)[1]
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
+    admin.dispose()

@@ -19,7 +19,6 @@ import os
 import resource
 import tempfile
 import time
-import uuid
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -194,59 +193,13 @@ def _in_child(fn: Any, *args: Any) -> Any:
 
 
 def _fresh_pg_database() -> tuple[str, Any]:
-    from sqlalchemy import create_engine, text
+    from db.session import create_scratch_database, drop_scratch_database
 
-    name = f"gnmap_bench_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-
-    def drop() -> None:
-        with admin.connect() as conn:
-            conn.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-        admin.dispose()
-
-    return PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name, drop
-
-
-def _pg_available() -> bool:
-    try:
-        from sqlalchemy import create_engine, text
-
-        eng = create_engine(PG_ADMIN_URL, connect_args={"connect_timeout": 3})
-        with eng.connect() as conn:
-            conn.execute(text("select 1"))
-        eng.dispose()
-        return True
-    except Exception:
-        return False
+    url = create_scratch_database(PG_ADMIN_URL, "gnmap_bench")
+    return url, lambda: drop_scratch_database(PG_ADMIN_URL, url)
 
 
 # ---------------------------------------------------------------------------- the benchmark
-
-
-def model_flop_floor() -> dict[str, float]:
-    """FLOPs per tile as ``a + b * tours`` for the shipped model, and the matmul rate (torch)."""
-    import torch
-
-    from models.config import GNMapConfig
-    from models.flops import count_flops
-    from models.gnmap_net import GNMapNet
-    from models.speed import matmul_gflops_per_s
-    from pipeline.environment import cpu_threads
-    from pipeline.fusion.neural import default_model_path
-    from pipeline.model_card import load_verified_model
-
-    path = default_model_path()
-    if path is None:
-        raise FileNotFoundError("no shipped model in models/shipped/")
-    _, card = load_verified_model(path)
-    net = GNMapNet(GNMapConfig.from_dict(card.config)).eval()
-    f1 = count_flops(net, 1).flops_per_tile
-    f2 = count_flops(net, 2).flops_per_tile
-    torch.set_num_threads(cpu_threads())
-    return {"flops_base": 2 * f1 - f2, "flops_per_tour": f2 - f1, "matmul_gflops_per_s": matmul_gflops_per_s()}
 
 
 def run_perf(
@@ -257,11 +210,14 @@ def run_perf(
     log: Any = print,
 ) -> dict[str, Any]:
     """Measure everything (see module docstring); returns the JSON-able report."""
+    from db.session import server_reachable
     from pipeline.environment import cpu_threads
 
-    if "postgresql" in backends and not _pg_available():
+    if "postgresql" in backends and not server_reachable(PG_ADMIN_URL):
         log(f"PostgreSQL not reachable at {PG_ADMIN_URL}: SQLite only")
         backends = tuple(b for b in backends if b != "postgresql")
+    from models.speed import model_flop_floor  # the FLOP count needs the training extra
+
     floor = model_flop_floor()
     runs: list[dict[str, Any]] = []
     dask: dict[str, Any] = {}

@@ -151,3 +151,20 @@ def op_profile_markdown(shares: list[tuple[str, float]], batch_size: int, n_tour
         f"ONNX Runtime kernel time by operator (batch {batch_size} x {n_tours} tours):\n\n"
         f"| operator | share |\n|---|---:|\n{rows}| other | {100 * rest:.1f} % |\n"
     )
+
+
+def model_flop_floor(onnx_path: Path | None = None) -> dict[str, float]:
+    """FLOPs per tile as ``flops_base + flops_per_tour * tours`` for a model (default: the shipped
+    one), and this machine's matmul rate: the inputs of the service benchmark's FLOP floor."""
+    from pipeline.fusion.neural import default_model_path
+    from pipeline.model_card import load_verified_model
+
+    path = onnx_path or default_model_path()
+    if path is None:
+        raise FileNotFoundError("no shipped model in models/shipped/")
+    _, card = load_verified_model(path)
+    net = GNMapNet(GNMapConfig.from_dict(card.config)).eval()
+    f1 = count_flops(net, 1).flops_per_tile
+    f2 = count_flops(net, 2).flops_per_tile
+    torch.set_num_threads(cpu_threads())
+    return {"flops_base": 2 * f1 - f2, "flops_per_tour": f2 - f1, "matmul_gflops_per_s": matmul_gflops_per_s()}

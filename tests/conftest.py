@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,28 +14,16 @@ os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="gnmap-prefect-"))
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 import pipeline  # noqa: F401  (privacy defaults for everything the tests import)
+from db.session import create_scratch_database, drop_scratch_database, server_reachable
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 PG_ADMIN_URL = os.environ.get("GNMAP_TEST_PG_ADMIN_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")
 
 
-def _pg_available() -> bool:
-    try:
-        from sqlalchemy import create_engine, text
-
-        eng = create_engine(PG_ADMIN_URL, connect_args={"connect_timeout": 3})
-        with eng.connect() as conn:
-            conn.execute(text("select 1"))
-        eng.dispose()
-        return True
-    except Exception:
-        return False
-
-
 @pytest.fixture(scope="session")
 def pg_server() -> bool:
-    return _pg_available()
+    return server_reachable(PG_ADMIN_URL)
 
 
 @pytest.fixture()
@@ -46,17 +33,9 @@ def pg_url(pg_server: bool) -> Iterator[str]:
         if os.environ.get("CI"):
             pytest.fail("PostgreSQL must be reachable in CI (scripts/ensure_postgres.sh)")
         pytest.skip("PostgreSQL is not reachable on 127.0.0.1:5432")
-    from sqlalchemy import create_engine, text
-
-    name = f"gnmap_test_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    yield PG_ADMIN_URL.rsplit("/", 1)[0] + "/" + name
-    with admin.connect() as conn:
-        conn.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-    admin.dispose()
+    url = create_scratch_database(PG_ADMIN_URL, "gnmap_test")
+    yield url
+    drop_scratch_database(PG_ADMIN_URL, url)
 
 
 @pytest.fixture()
