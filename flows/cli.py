@@ -284,11 +284,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    import os
-    from contextlib import nullcontext
-
     from db.session import data_dir
-    from flows.prefect_server import local_prefect_server
+    from flows.prefect_server import configured_or_local_server
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
     from pipeline.methods import best_available_method
 
@@ -303,12 +300,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         workers=workers,
         train_out=args.train_out,
     )
-    server = (
-        nullcontext(None)
-        if os.environ.get("PREFECT_API_URL")
-        else local_prefect_server(data_dir() / "prefect", args.port)
-    )
-    with server as started:
+    with configured_or_local_server(data_dir() / "prefect", args.port) as started:
         if started is not None:
             print(f"started a local Prefect server: {started.url} (UI), PID {started.process.pid}")
         serve_forever(config)
@@ -332,11 +324,10 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _cmd_release(args: argparse.Namespace) -> int:
-    import os
     from contextlib import nullcontext
 
     from db.session import data_dir
-    from flows.prefect_server import local_prefect_server
+    from flows.prefect_server import configured_or_local_server
     from flows.service import rebuild_flow, refuse_flow
     from pipeline.methods import best_available_method
 
@@ -345,8 +336,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
     url = engine.url.render_as_string(hide_password=False)
     address, workers = _tile_workers(args)
     # Local Dask workers must all report to one real Prefect server: start one if none is configured.
-    own_server = workers and not os.environ.get("PREFECT_API_URL")
-    with local_prefect_server(data_dir() / "prefect") if own_server else nullcontext():
+    with configured_or_local_server(data_dir() / "prefect") if workers else nullcontext():
         if args.incremental:
             stats = refuse_flow(url, method, dask_address=address, workers=workers)
         else:

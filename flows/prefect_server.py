@@ -137,3 +137,14 @@ def local_prefect_server(home: Path, port: int | None = None) -> Iterator[LocalP
         else:
             os.environ["PREFECT_API_URL"] = previous
         server.stop()
+
+
+@contextmanager
+def configured_or_local_server(home: Path, port: int | None = None) -> Iterator[LocalPrefectServer | None]:
+    """The Prefect server at ``PREFECT_API_URL`` if one is configured (yields ``None``), else a
+    :func:`local_prefect_server` for the ``with`` block (yields it)."""
+    if os.environ.get("PREFECT_API_URL"):
+        yield None
+        return
+    with local_prefect_server(home, port) as server:
+        yield server
