@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -507,6 +507,3 @@ def _as_element(f: MapFeature) -> MapElement:
 def batched(items: Sequence[TileJob], size: int) -> Iterable[list[TileJob]]:
     for start in range(0, len(items), size):
         yield list(items[start : start + size])
-
-
-ProgressFn = Callable[[int, int], None]

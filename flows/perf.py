@@ -80,7 +80,7 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
     from db.models import ReleaseKind
     from db.session import make_engine, session_factory
     from pipeline.methods import cached_method
-    from pipeline.timing import collect_stage_times
+    from pipeline.timing import collect_stage_times, timed
 
     engine = make_engine(db_url)
     upgrade(engine)
@@ -88,14 +88,14 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
     choice = cached_method("gnmap")
     region = ops.DEFAULT_REGION
 
-    def build(incremental: bool) -> tuple[int, dict[str, Any]]:
+    def build(incremental: bool) -> int:
         jobs, changed = ops.plan_tiles(sessions, region, incremental)
         kind = ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL
         rid = ops.start_release(sessions, region, kind, "gnmap", choice.model)
         for batch in ops.batched(jobs, 16):
             ops.fuse_tile_batch(sessions, region, batch, choice.method, choice.key)
         ops.publish_features(sessions, region, rid, jobs, changed, choice.key, {})
-        return len(jobs), {}
+        return len(jobs)
 
     t0 = time.perf_counter()
     with collect_stage_times() as ingest_stages:
@@ -104,17 +104,16 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     with collect_stage_times() as stages:
-        ta = time.perf_counter()
-        ops.align_region(sessions, region)
-        stages.add("alignment", time.perf_counter() - ta)
-        n_tiles, _ = build(incremental=False)
+        with timed("alignment"):
+            ops.align_region(sessions, region)
+        n_tiles = build(incremental=False)
     rebuild_s = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     ops.ingest_file(sessions, Path(folder) / "extra.jsonl")
     inc_ingest_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    n_inc, _ = build(incremental=True)
+    n_inc = build(incremental=True)
     inc_s = time.perf_counter() - t0
     engine.dispose()
     seconds = stages.as_dict()["seconds"]

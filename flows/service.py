@@ -10,6 +10,7 @@ import base64
 import os
 import socket
 import time
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +51,9 @@ def _transient(task: Any, task_run: Any, state: Any) -> bool:
     return False
 
 
+@lru_cache(maxsize=16)
 def _sessions(db_url: str | None) -> Any:
+    """One engine (connection pool) per database per process, shared by every task it runs."""
     return session_factory(make_engine(db_url))
 
 
