@@ -21,6 +21,18 @@ SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
 PG_ADMIN_URL = os.environ.get("GNMAP_TEST_PG_ADMIN_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/postgres")
 
 
+@pytest.fixture(autouse=True)
+def _restore_environment() -> Iterator[None]:
+    """No test leaks environment variables into later ones: Dask's in-process LocalCluster sets
+    MALLOC_TRIM_THRESHOLD_, OMP_NUM_THREADS=1 and others in ``os.environ``, which every later
+    child process (and thread count) would inherit."""
+    saved = dict(os.environ)
+    yield
+    if os.environ != saved:
+        os.environ.clear()
+        os.environ.update(saved)
+
+
 @pytest.fixture(scope="session")
 def pg_server() -> bool:
     return server_reachable(PG_ADMIN_URL)

@@ -46,13 +46,16 @@ def test_200_mb_file_streams_with_bounded_memory(tmp_path: Path) -> None:
     assert path.stat().st_size >= TARGET_BYTES
     url = f"sqlite:///{tmp_path / 'db.sqlite'}"
     upgrade(make_engine(url))
-    # a fresh process, so its peak RSS is the ingest's alone
+    # a fresh process, so its peak RSS is the ingest's alone. VmHWM, not ru_maxrss: Linux carries
+    # ru_maxrss over from the forking parent, so after the heavier tests (a loaded model, Dask)
+    # the child reported the pytest process's own size (1.6 GB) instead of its own.
     script = (
         "import json, resource, sys; from pathlib import Path; from db import operations as ops;"
         "from db.session import make_engine, session_factory;"
         f"r = ops.ingest_file(session_factory(make_engine({url!r})), Path({str(path)!r}));"
+        "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')];"
         "print(json.dumps({'ingested': r.ingested, 'rejected': len(r.rejected),"
-        " 'rss_kb': resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))"
+        " 'rss_kb': int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))"
     )
     out = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, check=True)
     result = json.loads(out.stdout.strip().splitlines()[-1])
