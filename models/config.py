@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 CONFIG_FORMAT = "gnmap-config/1"
+#: Values of :attr:`GNMapConfig.pretrain_input`.
+PRETRAIN_INPUTS: tuple[str, ...] = ("tour_encoder", "patch_embed")
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +64,16 @@ class GNMapConfig:
     # --- losses ---
     #: Fraction of ground-truth patches hidden from the encoder in MAE pretraining.
     mask_ratio: float = 0.75
+    #: How pretraining turns a ground-truth tile into tokens. ``"tour_encoder"``: the GT drawn as
+    #: a clean tour (category channels, footprint 1 on the visible patches, everything zero on
+    #: the masked ones) through the shared CNN and the tour fusion, which are then pretrained
+    #: with the autoencoder and also initialise finetuning. ``"patch_embed"``: the paper's
+    #: linear embedding of the single-channel GT patches, used in pretraining only.
+    pretrain_input: str = "tour_encoder"
+    #: Weight of element pixels (target 1) against background pixels (weight 1) in the
+    #: pretraining MSE. Elements cover ~3-5 % of a tile, so with an unweighted MSE the
+    #: all-background image already scores ~0.03 and the autoencoder learns to draw nothing.
+    pretrain_element_weight: float = 10.0
     #: Cross-entropy weight per class (background, ped_crossing, divider, boundary); see above.
     class_weights: tuple[float, ...] = (0.2, 1.0, 1.0, 1.0)
     #: Most tours per tile the training batches carry (the model itself accepts any T >= 1).
@@ -71,7 +83,7 @@ class GNMapConfig:
     #: Tiles per optimisation step (pretraining and finetuning).
     batch_size: int = 4
     #: Optimiser steps of MAE pretraining on ground-truth tiles.
-    pretrain_steps: int = 3000
+    pretrain_steps: int = 4000
     #: Optimiser steps of segmentation finetuning on tour stacks.
     finetune_steps: int = 2000
     #: Peak AdamW learning rate (after warmup), both phases.
@@ -104,6 +116,10 @@ class GNMapConfig:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by num_heads and by 4")
         if not 0.0 <= self.mask_ratio < 1.0 or int(self.num_patches * (1.0 - self.mask_ratio)) < 1:
             raise ValueError(f"mask_ratio {self.mask_ratio} must keep at least one of {self.num_patches} patches")
+        if self.pretrain_input not in PRETRAIN_INPUTS:
+            raise ValueError(f"pretrain_input must be one of {PRETRAIN_INPUTS}, got {self.pretrain_input!r}")
+        if self.pretrain_element_weight < 1.0:
+            raise ValueError("pretrain_element_weight must be >= 1")
         if len(self.class_weights) != self.num_classes or min(self.class_weights) < 0:
             raise ValueError(f"class_weights needs {self.num_classes} non-negative entries")
         if self.encoder_depth < 1 or self.decoder_depth < 1:

@@ -8,9 +8,11 @@ h = w = H / p patches per edge, N = h * w tokens, D = ``embed_dim``, C = 4 class
 Two paths share one transformer autoencoder (``embed_norm``, ``encoder_blocks``,
 ``decoder_embed``, ``decoder_blocks``):
 
-* pretraining (MAE): GT image (B, 1, H, W) -> ``patchify`` -> ``gt_embed`` -> ``random_masking``
-  -> ``forward_encoder`` (visible tokens) -> ``forward_decoder`` (mask tokens restored)
-  -> ``pretrain_head`` -> ``forward_loss`` (MSE on masked patches);
+* pretraining (MAE): GT rasters (B, 3, H, W) -> ``embed_ground_truth`` (the visible patches as
+  a clean tour through the shared CNN, or the paper's ``gt_embed`` of the single-channel image;
+  ``config.pretrain_input``) -> ``random_masking`` -> ``forward_encoder`` (visible tokens)
+  -> ``forward_decoder`` (mask tokens restored) -> ``pretrain_head`` -> ``forward_loss`` (MSE on
+  the masked patches of the single-channel image, element pixels 1);
 * finetuning / inference: tours (B, T, 4, H, W) + tour_mask (B, T) -> ``forward_tours`` (shared
   CNN per tour, order-invariant masked mean+max pooling over T) -> ``forward_encoder`` (all
   tokens) -> ``forward_decoder`` -> ``forward_segmentation`` (patch head + full-resolution
@@ -30,10 +32,17 @@ from torch import Tensor, nn
 
 from models.config import GNMapConfig
 
-#: State-dict prefixes of the modules shared by pretraining and finetuning (copied by
-#: :meth:`GNMapNet.initialize_from_pretrained`). Positional embeddings are fixed sin-cos buffers
+#: State-dict prefixes of the shared autoencoder, copied by
+#: :meth:`GNMapNet.initialize_from_pretrained`. Positional embeddings are fixed sin-cos buffers
 #: computed from the config, identical in both phases, so they need no copying.
 SHARED_PREFIXES: tuple[str, ...] = ("embed_norm.", "encoder_blocks.", "decoder_embed.", "decoder_blocks.")
+#: Also copied when pretraining fed the ground truth through the tour path (``"tour_encoder"``).
+TOUR_PATH_PREFIXES: tuple[str, ...] = ("tour_encoder.", "tour_fusion.")
+
+
+def pretrained_prefixes(config: GNMapConfig) -> tuple[str, ...]:
+    """State-dict prefixes that pretraining trains and finetuning starts from."""
+    return SHARED_PREFIXES + (TOUR_PATH_PREFIXES if config.pretrain_input == "tour_encoder" else ())
 
 
 # ----------------------------------------------------------------------------- patch helpers
@@ -57,12 +66,14 @@ def unpatchify(x: Tensor, p: int, h: int, w: int) -> Tensor:
     return x.reshape(B, C, h * p, w * p)
 
 
-def random_masking(x: Tensor, mask_ratio: float) -> tuple[Tensor, Tensor, Tensor]:
+def random_masking(x: Tensor, mask_ratio: float, noise: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
     """Per-sample uniform masking without replacement, by argsort of uniform noise (as in MAE).
 
     Args:
         x: (B, N, D) tokens.
         mask_ratio: fraction of tokens to hide; ``max(1, int(N * (1 - mask_ratio)))`` are kept.
+        noise: (B, N) uniform noise deciding the mask (small = kept); drawn when ``None``. The
+            same noise always gives the same mask (see :func:`mask_from_noise`).
 
     Returns:
         x_kept: (B, N_keep, D) the visible tokens (in shuffled order).
@@ -71,7 +82,8 @@ def random_masking(x: Tensor, mask_ratio: float) -> tuple[Tensor, Tensor, Tensor
     """
     B, N, D = x.shape
     len_keep = max(1, int(N * (1.0 - mask_ratio)))
-    noise = torch.rand(B, N, device=x.device)  # (B, N) in [0, 1)
+    if noise is None:
+        noise = torch.rand(B, N, device=x.device)  # (B, N) in [0, 1)
     ids_shuffle = torch.argsort(noise, dim=1)  # ascending: small noise is kept
     ids_restore = torch.argsort(ids_shuffle, dim=1)
     ids_keep = ids_shuffle[:, :len_keep]  # (B, N_keep)
@@ -80,6 +92,14 @@ def random_masking(x: Tensor, mask_ratio: float) -> tuple[Tensor, Tensor, Tensor
     mask[:, :len_keep] = 0.0
     mask = torch.gather(mask, 1, ids_restore)  # (B, N) in token order
     return x_kept, mask, ids_restore
+
+
+def mask_from_noise(noise: Tensor, mask_ratio: float) -> Tensor:
+    """(B, N) noise -> (B, N) float mask, 1 = masked: the mask :func:`random_masking` makes from it."""
+    N = noise.shape[1]
+    len_keep = max(1, int(N * (1.0 - mask_ratio)))
+    ranks = torch.argsort(torch.argsort(noise, dim=1), dim=1)  # (B, N) rank of each token's noise
+    return (ranks >= len_keep).to(noise.dtype)
 
 
 def sincos_pos_embed_2d(embed_dim: int, grid_size: int) -> Tensor:
@@ -257,8 +277,9 @@ class Refiner(nn.Module):
 class PretrainOutput(NamedTuple):
     """Result of :meth:`GNMapNet.forward_pretrain`."""
 
-    loss: Tensor  #: scalar, MSE over masked patches (the training loss)
-    loss_all: Tensor  #: scalar, MSE over all patches (reported only)
+    loss: Tensor  #: scalar, weighted MSE over masked patches (the training loss)
+    loss_all: Tensor  #: scalar, weighted MSE over all patches (reported only)
+    loss_blank: Tensor  #: scalar, ``loss`` of an all-background prediction (reported only)
     pred: Tensor  #: (B, N, p*p) predicted pixels per patch
     mask: Tensor  #: (B, N) 1 = masked
 
@@ -274,7 +295,8 @@ class GNMapNet(nn.Module):
         self.config = config
         p, D = config.patch_size_px, config.embed_dim
         # --- pretraining-only parts
-        self.gt_embed = nn.Linear(p * p, D)  # patchified 1-channel GT image -> tokens
+        if config.pretrain_input == "patch_embed":
+            self.gt_embed = nn.Linear(p * p, D)  # patchified 1-channel GT image -> tokens
         self.mask_token = nn.Parameter(torch.zeros(1, 1, D))
         self.pretrain_head = nn.Linear(D, p * p)  # tokens -> p*p pixels
         # --- finetuning-only parts
@@ -335,27 +357,56 @@ class GNMapNet(nn.Module):
 
     # ------------------------------------------------------------------ pretraining path
 
-    def forward_loss(self, imgs: Tensor, pred: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
-        """MSE between predicted and true pixels: (masked patches only, all patches).
+    def forward_loss(self, imgs: Tensor, pred: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Pixel-weighted MSE between predicted and true pixels: (masked patches, all patches,
+        masked patches for an all-zero prediction).
 
-        imgs (B, 1, H, W) in [0, 1]; pred (B, N, p*p); mask (B, N) with 1 = masked.
+        imgs (B, 1, H, W) in [0, 1]; pred (B, N, p*p); mask (B, N) with 1 = masked. Each pixel
+        weighs ``1 + (pretrain_element_weight - 1) * target``, and the sums are divided by the
+        summed weights, so the loss stays a mean squared error in [0, 1].
         """
         target = patchify(imgs, self.config.patch_size_px)  # (B, N, p*p)
-        per_patch = ((pred - target) ** 2).mean(dim=-1)  # (B, N)
-        masked = (per_patch * mask).sum() / mask.sum().clamp_min(1.0)
-        return masked, per_patch.mean()
+        weight = 1.0 + (self.config.pretrain_element_weight - 1.0) * target  # (B, N, p*p)
 
-    def forward_pretrain(self, imgs: Tensor, mask_ratio: float | None = None) -> PretrainOutput:
-        """MAE pretraining step on ground-truth images (B, 1, H, W) in [0, 1]."""
+        def weighted(err: Tensor, patches: Tensor) -> Tensor:  # err (B, N, p*p), patches (B, N)
+            w = weight * patches[:, :, None]
+            return (w * err).sum() / w.sum().clamp_min(1e-12)
+
+        err = (pred - target) ** 2
+        return weighted(err, mask), weighted(err, torch.ones_like(mask)), weighted(target**2, mask)
+
+    def embed_ground_truth(self, gt: Tensor, mask: Tensor) -> Tensor:
+        """GT rasters (B, 3, H, W) {0, 1} and the patch mask (B, N), 1 = masked -> tokens (B, N, D).
+
+        ``"tour_encoder"``: the masked patches are blanked (all four channels 0, i.e. not sensed)
+        before the shared CNN, so no visible token sees a hidden patch through the CNN's receptive
+        field; the visible ones carry the categories and footprint 1, like a perfect tour.
+        ``"patch_embed"``: ``gt_embed`` of the single-channel image's patches (masking happens on
+        the tokens only, as in MAE).
+        """
+        p, g = self.config.patch_size_px, self.config.grid_size
+        if self.config.pretrain_input == "patch_embed":
+            return self.gt_embed(patchify(gt.amax(dim=1, keepdim=True), p))
+        visible = (1.0 - mask)[:, :, None].expand(-1, -1, p * p)  # (B, N, p*p)
+        visible_px = unpatchify(visible, p, g, g)  # (B, 1, H, W)
+        tour = torch.cat([gt * visible_px, visible_px], dim=1)  # (B, 4, H, W)
+        return self.forward_tours(tour[:, None], torch.ones_like(mask[:, :1]))  # (B, N, D)
+
+    def forward_pretrain(self, gt: Tensor, mask_ratio: float | None = None) -> PretrainOutput:
+        """MAE pretraining step on ground-truth rasters (B, 3, H, W) {0, 1}, one channel per
+        category; the reconstruction target is the single-channel image (element pixels 1)."""
         ratio = self.config.mask_ratio if mask_ratio is None else mask_ratio
-        x = self.gt_embed(patchify(imgs, self.config.patch_size_px))  # (B, N, D)
+        B, N = gt.shape[0], self.config.num_patches
+        noise = torch.rand(B, N, device=gt.device)  # (B, N): decides the mask
+        x = self.embed_ground_truth(gt, mask_from_noise(noise, ratio))  # (B, N, D)
         x = self.embed_norm(x + self.pos_embed)
-        x, mask, ids_restore = random_masking(x, ratio)  # (B, N_keep, D)
+        x, mask, ids_restore = random_masking(x, ratio, noise)  # (B, N_keep, D)
+        imgs = gt.amax(dim=1, keepdim=True)  # (B, 1, H, W) target
         latent = self.forward_encoder(x)  # (B, N_keep, D)
         decoded = self.forward_decoder(latent, ids_restore)  # (B, N, D)
         pred = self.pretrain_head(decoded)  # (B, N, p*p)
-        loss, loss_all = self.forward_loss(imgs, pred, mask)
-        return PretrainOutput(loss, loss_all, pred, mask)
+        loss, loss_all, loss_blank = self.forward_loss(imgs, pred, mask)
+        return PretrainOutput(loss, loss_all, loss_blank, pred, mask)
 
     # ------------------------------------------------------------------ finetuning path
 
@@ -391,13 +442,14 @@ class GNMapNet(nn.Module):
     # ------------------------------------------------------------------ pretrained weights
 
     def initialize_from_pretrained(self, state: Mapping[str, Tensor]) -> list[str]:
-        """Copy the shared autoencoder (:data:`SHARED_PREFIXES`) from a pretraining state dict.
+        """Copy what pretraining trained (:func:`pretrained_prefixes`: the shared autoencoder, and
+        with ``"tour_encoder"`` the shared CNN and tour fusion) from a pretraining state dict.
 
         Returns the copied keys. Raises ``ValueError`` when a shared key is missing or has another
         shape (a different architecture), so a wrong file cannot silently leave random weights.
         """
         own = self.state_dict()
-        keys = [k for k in own if k.startswith(SHARED_PREFIXES)]
+        keys = [k for k in own if k.startswith(pretrained_prefixes(self.config))]
         missing = [k for k in keys if k not in state]
         if missing:
             raise ValueError(f"pretrained state lacks {len(missing)} shared keys, e.g. {missing[:3]}")

@@ -108,7 +108,7 @@ def run_pretraining(
     sampler = make_sampler(config, config.seed, use_real_maps, log)
     pretrain(
         config,
-        lambda step: _prefetch(torch.from_numpy(b) for b in sampler.gt_images_from(step, config.batch_size)),
+        lambda step: _prefetch(torch.from_numpy(b) for b in sampler.gt_rasters_from(step, config.batch_size)),
         work_dir / "pretrain",
         log_fn=_json_log(log),
     )
@@ -127,7 +127,7 @@ def run_finetuning(
     val_sampler = make_sampler(config, config.seed + VAL_SEED_OFFSET, use_real_maps, log)
     val_it = val_sampler.batches_from(0, config.batch_size)
     val_batches = [_to_torch(next(val_it)) for _ in range(4)]
-    # Only the shared autoencoder is taken from the pretraining checkpoint (initialize_from_pretrained).
+    # Only what pretraining trained is taken from its checkpoint (initialize_from_pretrained).
     pretrained = load_checkpoint(pretrained_ckpt)["model"] if pretrained_ckpt is not None else None
     finetune(
         config,

@@ -6,8 +6,8 @@ deterministically (e.g. seeded by ``(seed, step)``). After a kill the loop resum
 checkpoint at step k and asks ``batches_from(k)`` for the rest, so an interrupted run reaches the
 same weights as an uninterrupted one.
 
-* pretraining batches: ``gt`` (B, 1, H, W) float32 in [0, 1] — one image per GT tile, e.g.
-  :func:`gt_image_from_classes` of the class map;
+* pretraining batches: ``gt`` (B, 3, H, W) float32 {0, 1} — the GT tile's raster per category
+  (ped_crossing, divider, boundary), e.g. :func:`gt_rasters_from_classes` of the class map;
 * finetuning batches: ``(tours (B, T, 4, H, W) float32 {0, 1}, tour_mask (B, T) float32,
   target (B, H, W) int64 class indices, -100 = ignore)``.
 
@@ -71,12 +71,14 @@ def _default_log(record: dict[str, Any]) -> None:
     _log.info(" ".join(f"{k}={v:.5g}" if isinstance(v, float) else f"{k}={v}" for k, v in record.items()))
 
 
-def gt_image_from_classes(target: Tensor, num_classes: int = 4) -> Tensor:
-    """(B, H, W) int64 class map -> (B, 1, H, W) float32 pretraining image ``class / (C - 1)``.
+def gt_rasters_from_classes(target: Tensor, num_classes: int = 4) -> Tensor:
+    """(B, H, W) int64 class map -> (B, C - 1, H, W) float32 {0, 1} pretraining rasters.
 
-    Background 0, then ped_crossing 1/3, divider 2/3, boundary 1 (ignored pixels, < 0, map to 0).
+    Channel c - 1 is 1 where the class is c (ped_crossing, divider, boundary); background and
+    ignored pixels (< 0) are 0 in every channel.
     """
-    return (target.clamp_min(0).float() / (num_classes - 1)).unsqueeze(1)
+    classes = torch.arange(1, num_classes, device=target.device)[None, :, None, None]
+    return (target.unsqueeze(1) == classes).float()
 
 
 def median_frequency_weights(class_pixel_counts: Sequence[int]) -> tuple[float, ...]:
@@ -271,10 +273,11 @@ def pretrain(
 
     Args:
         config: hyper-parameters (``mask_ratio``, ``lr``, ``warmup_steps``, ...).
-        batches_from: restartable source of GT images (B, 1, H, W) float32 in [0, 1].
+        batches_from: restartable source of GT rasters (B, 3, H, W) float32 {0, 1}.
         ckpt_dir: checkpoint directory of this phase (created when missing).
         device: torch device; default cuda when available else cpu.
-        log_fn: receives ``{"phase", "step", "loss", "loss_all", "lr", "grad_norm", "s_per_step"}``.
+        log_fn: receives ``{"phase", "step", "loss", "loss_all", "loss_blank", "lr", "grad_norm",
+            "s_per_step"}`` (``loss_blank``: the loss of drawing nothing, the bar to beat).
 
     Returns:
         The trained model's state dict (CPU tensors), input to :func:`finetune`.
@@ -299,6 +302,7 @@ def pretrain(
                     "step": run.step,
                     "loss": out.loss.item(),
                     "loss_all": out.loss_all.item(),
+                    "loss_blank": out.loss_blank.item(),
                     "lr": lr,
                     "grad_norm": grad_norm,
                     "s_per_step": elapsed,

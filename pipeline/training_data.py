@@ -157,8 +157,9 @@ class TrainingSampler:
         width = self.config.raster.line_width_px
         return [rasterize_tile(elements, grid, keys[int(i)], line_width_px=width) for i in chosen]
 
-    def gt_images_from(self, step: int, batch_size: int) -> Iterator[npt.NDArray[np.float32]]:
-        """Pretraining batches ``step, step + 1, ...``: (B, 1, H, W) float32, element pixels 1."""
+    def gt_rasters_from(self, step: int, batch_size: int) -> Iterator[npt.NDArray[np.float32]]:
+        """Pretraining batches ``step, step + 1, ...``: (B, 3, H, W) float32 {0, 1} GT rasters
+        (ped_crossing, divider, boundary)."""
         per_episode = max(1, self.config.tiles_per_episode // batch_size)
         b = step
         while True:
@@ -169,7 +170,7 @@ class TrainingSampler:
                 sel = order[j * batch_size : (j + 1) * batch_size]
                 if len(sel) == 0:
                     break
-                yield np.stack([tiles[i].any(axis=0, keepdims=True) for i in sel]).astype(np.float32)
+                yield np.stack([tiles[i] for i in sel]).astype(np.float32)
                 b += 1
             b = (episode + 1) * per_episode
 

@@ -9,7 +9,8 @@ import torch
 
 from models.config import PRESETS, GNMapConfig, preset
 from models.flops import count_flops
-from models.gnmap_net import GNMapNet, PostLNBlock, patchify, random_masking, unpatchify
+from models.gnmap_net import GNMapNet, PostLNBlock, mask_from_noise, patchify, random_masking, unpatchify
+from models.train import gt_rasters_from_classes
 
 TINY = PRESETS["tiny"]
 H = TINY.image_size_px
@@ -40,8 +41,8 @@ def test_finetune_path_shapes_and_probabilities() -> None:
 
 def test_pretrain_path_shapes() -> None:
     model = _model().train()
-    imgs = torch.rand(3, 1, H, H)
-    out = model.forward_pretrain(imgs)
+    gt = (torch.rand(3, 3, H, H) < 0.1).float()
+    out = model.forward_pretrain(gt)
     p, N = TINY.patch_size_px, TINY.num_patches
     assert out.pred.shape == (3, N, p * p)
     assert out.mask.shape == (3, N)
@@ -176,11 +177,11 @@ def _toy_scene(batch: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, t
 def test_pretrain_mse_decreases_on_a_fixed_batch() -> None:
     model = _model().train()
     _, _, target = _toy_scene(2)
-    imgs = (target.float() / 3).unsqueeze(1)
+    gt = gt_rasters_from_classes(target)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(40):
-        loss = model.forward_pretrain(imgs).loss
+        loss = model.forward_pretrain(gt).loss
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -214,14 +215,68 @@ def test_seg_loss_uses_class_weights_and_ignore_index() -> None:
 # ----------------------------------------------------------------------------- pretrained init
 
 
-def test_initialize_from_pretrained_copies_shared_modules_only() -> None:
-    pre, fine = _model(seed=1), _model(seed=2)
+@pytest.mark.parametrize(
+    ("pretrain_input", "shared"),
+    [
+        ("tour_encoder", ("embed_norm.", "encoder_blocks.", "decoder_", "tour_encoder.", "tour_fusion.")),
+        ("patch_embed", ("embed_norm.", "encoder_blocks.", "decoder_")),
+    ],
+)
+def test_initialize_from_pretrained_copies_pretrained_modules_only(pretrain_input: str, shared: tuple[str]) -> None:
+    cfg = dataclasses.replace(TINY, pretrain_input=pretrain_input)
+    torch.manual_seed(1)
+    pre = GNMapNet(cfg)
+    torch.manual_seed(2)
+    fine = GNMapNet(cfg)
     copied = fine.initialize_from_pretrained(pre.state_dict())
-    assert copied and all(k.startswith(("embed_norm.", "encoder_blocks.", "decoder_")) for k in copied)
+    assert all(k.startswith(shared) for k in copied)
+    assert all(any(k.startswith(p) for k in copied) for p in shared)
     state_pre, state_fine = pre.state_dict(), fine.state_dict()
     for k in copied:
         assert torch.equal(state_fine[k], state_pre[k])
-    assert not torch.equal(state_fine["tour_fusion.proj.weight"], state_pre["tour_fusion.proj.weight"])
+    for k in ("seg_head.weight", "refiner.conv1.weight"):
+        assert not torch.equal(state_fine[k], state_pre[k])
+    assert ("gt_embed.weight" in state_pre) == (pretrain_input == "patch_embed")
+
+
+def test_tour_encoder_pretraining_hides_masked_patches_from_the_encoder() -> None:
+    """With ``tour_encoder`` input, changing the GT inside masked patches changes no visible token."""
+    model = _model().eval()
+    p, g = TINY.patch_size_px, TINY.grid_size
+    gt = (torch.rand(2, 3, H, H, generator=torch.Generator().manual_seed(0)) < 0.2).float()
+    mask = mask_from_noise(torch.rand(2, TINY.num_patches, generator=torch.Generator().manual_seed(1)), 0.75)
+    hidden_px = unpatchify(mask[:, :, None].expand(-1, -1, p * p), p, g, g)  # (B, 1, H, W)
+    other = torch.where(hidden_px > 0, 1.0 - gt, gt)  # flip every hidden pixel
+    a, b = model.embed_ground_truth(gt, mask), model.embed_ground_truth(other, mask)
+    visible = mask == 0
+    torch.testing.assert_close(a[visible], b[visible], atol=0, rtol=0)
+
+
+def test_forward_loss_weights_element_pixels() -> None:
+    cfg = dataclasses.replace(TINY, pretrain_element_weight=4.0)
+    model = GNMapNet(cfg)
+    p, N = cfg.patch_size_px, cfg.num_patches
+    imgs = torch.zeros(1, 1, H, H)
+    imgs[0, 0, :p, :2] = 1.0  # patch 0: 2 * p element pixels out of p * p
+    mask = torch.zeros(1, N)
+    mask[0, 0] = 1.0
+    blank = torch.zeros(1, N, p * p)
+    loss, _, loss_blank = model.forward_loss(imgs, blank, mask)
+    n_elem, n_bg = 2 * p, p * p - 2 * p
+    expected = 4.0 * n_elem / (4.0 * n_elem + n_bg)  # tolerance: float32 sums, 1e-6
+    assert loss.item() == pytest.approx(expected, abs=1e-6)
+    assert loss_blank.item() == pytest.approx(expected, abs=1e-6)
+    perfect = patchify(imgs, p)
+    loss, loss_all, _ = model.forward_loss(imgs, perfect, mask)
+    assert loss.item() == 0.0 and loss_all.item() == 0.0
+
+
+def test_mask_from_noise_matches_random_masking() -> None:
+    noise = torch.rand(3, 20, generator=torch.Generator().manual_seed(4))
+    x = torch.randn(3, 20, 8)
+    _, mask, _ = random_masking(x, 0.75, noise)
+    torch.testing.assert_close(mask_from_noise(noise, 0.75), mask, atol=0, rtol=0)
+    assert torch.all(mask.sum(dim=1) == 15)
 
 
 def test_initialize_from_pretrained_rejects_other_architectures() -> None:

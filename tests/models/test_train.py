@@ -15,7 +15,7 @@ from models.config import PRESETS
 from models.train import (
     evaluate,
     finetune,
-    gt_image_from_classes,
+    gt_rasters_from_classes,
     latest_checkpoint,
     load_checkpoint,
     load_model,
@@ -44,7 +44,7 @@ def _finetune_batch(step: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor
 
 def _pretrain_batch(step: int) -> torch.Tensor:
     g = torch.Generator().manual_seed(step)
-    return gt_image_from_classes(torch.randint(0, 4, (CFG.batch_size, H, H), generator=g))
+    return gt_rasters_from_classes(torch.randint(0, 4, (CFG.batch_size, H, H), generator=g))
 
 
 def _source(make: Any, kill_at: int | None = None) -> Any:
@@ -87,11 +87,12 @@ def test_median_frequency_weights() -> None:
         median_frequency_weights([0, 0])
 
 
-def test_gt_image_from_classes() -> None:
-    img = gt_image_from_classes(torch.tensor([[[0, 1], [2, 3]], [[-100, 3], [3, 0]]]))
-    assert img.shape == (2, 1, 2, 2) and img.dtype == torch.float32
-    assert torch.allclose(img[0, 0], torch.tensor([[0.0, 1 / 3], [2 / 3, 1.0]]))
-    assert img[1, 0, 0, 0] == 0.0
+def test_gt_rasters_from_classes() -> None:
+    gt = gt_rasters_from_classes(torch.tensor([[[0, 1], [2, 3]], [[-100, 3], [3, 0]]]))
+    assert gt.shape == (2, 3, 2, 2) and gt.dtype == torch.float32
+    assert torch.equal(gt[0, :, 0, 1], torch.tensor([1.0, 0.0, 0.0]))  # ped_crossing
+    assert torch.equal(gt[0, :, 1, 1], torch.tensor([0.0, 0.0, 1.0]))  # boundary
+    assert torch.equal(gt[1, :, 0, 0], torch.zeros(3)) and torch.equal(gt[0, :, 0, 0], torch.zeros(3))
 
 
 # ----------------------------------------------------------------------------- pretraining

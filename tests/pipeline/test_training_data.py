@@ -35,8 +35,8 @@ def test_streams_are_deterministic_and_restartable() -> None:
     first = [x.target for _, x in zip(range(4), a.batches_from(0, 2), strict=False)]
     resumed = next(b.batches_from(3, 2)).target
     np.testing.assert_array_equal(first[3], resumed)
-    gt0 = [x for _, x in zip(range(4), a.gt_images_from(0, 2), strict=False)]
-    np.testing.assert_array_equal(gt0[2], next(b.gt_images_from(2, 2)))
+    gt0 = [x for _, x in zip(range(4), a.gt_rasters_from(0, 2), strict=False)]
+    np.testing.assert_array_equal(gt0[2], next(b.gt_rasters_from(2, 2)))
     other = next(TrainingSampler(GRID, CONFIG, seed=6).batches_from(0, 2)).target
     assert not np.array_equal(first[0], other)
 
