@@ -80,6 +80,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--quick", action="store_true", help="smaller maps, fewer methods (a smoke run)")
     q.add_argument("--no-sweep", action="store_true", help="skip the tours/noise robustness sweep")
     q.set_defaults(func=_cmd_bench_quality)
+    r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
+    r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
+    r.add_argument("--reference", type=Path, default=None, help="default: the shipped default model")
+    r.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for reproduce.json/.md")
+    r.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
+    r.set_defaults(func=_cmd_bench_reproduce)
     m = bsub.add_parser("model-speed", help="ONNX Runtime vs PyTorch eager tiles/s, FLOPs and the FLOP floor")
     m.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped default model)")
     m.add_argument("--out", type=Path, default=Path("docs/results"))
@@ -103,6 +109,21 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
 
     run_quality_suite(args.out, quick=args.quick, sweep=not args.no_sweep)
     return 0
+
+
+def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
+    from pipeline.bench.reproduce import compare_models, write_reproduction
+    from pipeline.bench.suite import scenarios
+    from pipeline.fusion.neural import default_model_path
+
+    reference = args.reference or default_model_path()
+    if reference is None:
+        raise FileNotFoundError("no --reference given and no model shipped in models/shipped/")
+    report = compare_models(reference, args.model, scenarios(args.quick))
+    json_path, md_path = write_reproduction(report, args.out)
+    print(report.markdown())
+    print(f"wrote {json_path} and {md_path}")
+    return 0 if report.reproduced else 1
 
 
 def _cmd_bench_model_speed(args: argparse.Namespace) -> int:

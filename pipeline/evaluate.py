@@ -31,7 +31,7 @@ from shapely.geometry.base import BaseGeometry
 
 from pipeline.chamfer import CHAMFER_THRESHOLDS_M, ChamferAP, ChamferReport
 from pipeline.elements import CATEGORIES, Category, MapElement, VectorMap, element_geometry
-from pipeline.metric import DEFAULT_TOLERANCE_M, MetricReport, PixelMetric, tile_scores
+from pipeline.metric import DEFAULT_TOLERANCE_M, MetricReport, PixelMetric, TileScore, tile_scores
 from pipeline.raster import rasterize_tile
 from pipeline.tiles import TileGrid, TileKey
 
@@ -53,11 +53,15 @@ class EvaluationResult:
         pixel: the GNMap pixel metric.
         chamfer: MapTR's Chamfer AP, one sample per tile.
         tiles: the tiles evaluated, sorted.
+        tile_scores: the pixel metric's per-tile scores in evaluation order; for
+            :func:`evaluate_maps` one per entry of ``tiles``, for :func:`evaluate_pooled` one per
+            (map, tile) pair.
     """
 
     pixel: MetricReport
     chamfer: ChamferReport
     tiles: tuple[TileKey, ...]
+    tile_scores: tuple[Mapping[Category, TileScore], ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: ``AP``, ``AR`` (per category), ``mAP``, ``mAR``, ``F1``, ``n_tiles``, ``chamfer``."""
@@ -208,7 +212,7 @@ def evaluate_maps(
     pixel = PixelMetric()
     chamfer = ChamferAP(chamfer_thresholds_m)
     keys = _accumulate(pred, gt, grid, scope, tiles, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
-    return EvaluationResult(pixel=pixel.report(), chamfer=chamfer.report(), tiles=tuple(keys))
+    return EvaluationResult(pixel.report(), chamfer.report(), tuple(keys), tuple(pixel.tile_scores))
 
 
 def evaluate_pooled(
@@ -239,7 +243,7 @@ def evaluate_pooled(
         keys.extend(
             _accumulate(pred, gt, grid, scope, None, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
         )
-    return EvaluationResult(pixel=pixel.report(), chamfer=chamfer.report(), tiles=tuple(sorted(set(keys))))
+    return EvaluationResult(pixel.report(), chamfer.report(), tuple(sorted(set(keys))), tuple(pixel.tile_scores))
 
 
 def _checked_scope(scope: BaseGeometry) -> BaseGeometry:

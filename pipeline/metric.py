@@ -285,10 +285,13 @@ class PixelMetric:
         self._precisions: dict[Category, list[float]] = {c: [] for c in CATEGORIES}
         self._recalls: dict[Category, list[float]] = {c: [] for c in CATEGORIES}
         self.n_tiles = 0
+        #: Every added tile's scores, in the order added (for paired resampling).
+        self.tile_scores: list[Mapping[Category, TileScore]] = []
 
     def add(self, scores: Mapping[Category, TileScore]) -> None:
         """Add one tile's scores (a category missing from ``scores`` counts as empty)."""
         self.n_tiles += 1
+        self.tile_scores.append(scores)
         for cat, score in scores.items():
             if score.n_pred:
                 self._precisions[cat].append(score.precision)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.alignment import align_tours, apply_corrections
+from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
 from pipeline.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.run import footprint_union, fuse_tiles
@@ -55,6 +56,15 @@ class Scenario:
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
 
+#: Row pairs (a, b) whose F1 difference the report tests with a paired bootstrap over tiles.
+COMPARISONS: tuple[tuple[str, str], ...] = (
+    ("gnmap w/ pretraining", "gnmap w/o pretraining"),
+    ("gnmap w/ pretraining", "vote"),
+    ("gnmap w/ pretraining", "gmm"),
+    ("gnmap w/ pretraining + alignment", "gnmap w/ pretraining"),
+)
+
+
 @dataclass(slots=True)
 class ScenarioResult:
     name: str
@@ -64,6 +74,14 @@ class ScenarioResult:
     mean_tours_per_tile: float
     seconds: dict[str, float]
 
+    def comparisons(self, pairs: Sequence[tuple[str, str]] = COMPARISONS) -> list[tuple[str, str, F1Difference]]:
+        """:func:`paired_f1_difference` of each pair whose two rows are both in the results."""
+        return [
+            (a, b, paired_f1_difference(self.results[a], self.results[b]))
+            for a, b in pairs
+            if a in self.results and b in self.results
+        ]
+
     def as_dict(self) -> dict[str, Any]:
         return {
             "scenario": self.name,
@@ -72,7 +90,26 @@ class ScenarioResult:
             "mean_tours_per_tile": round(self.mean_tours_per_tile, 2),
             "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
             "methods": {row: r.as_dict() for row, r in self.results.items()},
+            "comparisons": [
+                {"a": a, "b": b, **{k: round(v, 5) for k, v in _difference_dict(d).items()}}
+                for a, b, d in self.comparisons()
+            ],
         }
+
+
+def _difference_dict(d: F1Difference) -> dict[str, float]:
+    return {"F1_diff": d.diff, "low": d.low, "high": d.high, "confidence": d.confidence, "n_tiles": d.n_tiles}
+
+
+def comparisons_markdown(result: ScenarioResult) -> str:
+    """The bootstrap lines under a scenario's table ('' when no pair is present)."""
+    lines = [
+        f"- {a} vs {b}: {100 * d.diff:+.1f} F1, {100 * d.confidence:.0f} % paired bootstrap interval over "
+        f"{d.n_tiles} tiles [{100 * d.low:+.1f}, {100 * d.high:+.1f}]"
+        + ("" if d.excludes_zero else " (includes 0: not distinguishable on these tiles)")
+        for a, b, d in result.comparisons()
+    ]
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tuple[list[WorldTour], Projector]:
@@ -167,5 +204,6 @@ def markdown_report(results: Sequence[ScenarioResult]) -> str:
             f"### {r.name}: {r.n_tours} tours, {r.n_tiles} tiles, {r.mean_tours_per_tile:.1f} tours per tile\n\n"
             + format_report_table(r.results)
             + "\n"
+            + comparisons_markdown(r)
         )
     return "\n".join(parts)

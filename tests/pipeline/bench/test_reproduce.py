@@ -1,0 +1,59 @@
+"""``gnmap bench reproduce`` logic (pipeline/bench/reproduce.py) on small exported models."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline.bench.quality import Scenario
+from pipeline.bench.reproduce import compare_models, write_reproduction
+from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.model_card import write_card
+
+
+def _export(path: Path, seed: int, draw_nothing: bool = False) -> Path:
+    """An untrained 288 px model (its consensus prior votes like the classic fusion)."""
+    torch = pytest.importorskip("torch")
+    from dataclasses import replace
+
+    from models.config import PRESETS
+    from models.export import export_onnx
+    from models.gnmap_net import GNMapNet
+
+    cfg = replace(PRESETS["small"], seed=seed)
+    torch.manual_seed(seed)
+    model = GNMapNet(cfg)
+    if draw_nothing:
+        with torch.no_grad():
+            model.refiner.prior_bias.fill_(-100.0)  # every element logit far below background
+    onnx = export_onnx(model.eval(), cfg, path)
+    write_card(onnx, cfg.to_dict(), {"synthetic": "untrained"}, seed=seed, duration_s=1.0, quality={})
+    return onnx
+
+
+@pytest.fixture(scope="module")
+def scenario() -> Scenario:
+    return Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))), tours_per_tile=3.0)
+
+
+def test_a_model_reproduces_itself_and_a_blind_one_does_not(tmp_path: Path, scenario: Scenario) -> None:
+    ref = _export(tmp_path / "ref.onnx", seed=0)
+    copy = _export(tmp_path / "copy.onnx", seed=0)
+    same = compare_models(ref, copy, [scenario], log=lambda _: None)
+    assert same.reproduced and same.config_differences == {}
+    (row,) = same.rows
+    assert row.difference.diff == 0.0 and row.f1_reference == row.f1_candidate > 0.3
+
+    blind = _export(tmp_path / "blind.onnx", seed=1, draw_nothing=True)
+    report = compare_models(ref, blind, [scenario], log=lambda _: None)
+    assert not report.reproduced
+    (row,) = report.rows
+    assert row.f1_candidate == 0.0 and row.difference.high < 0
+    assert report.config_differences == {"seed": (0, 1)}
+
+    json_path, md_path = write_reproduction(report, tmp_path / "out")
+    data = json.loads(json_path.read_text())
+    assert data["reproduced"] is False and data["scenarios"][0]["reproduced"] is False
+    assert "does not reproduce" in md_path.read_text()
