@@ -84,6 +84,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
     r.add_argument("--reference", type=Path, default=None, help="default: the shipped default model")
     r.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for reproduce.json/.md")
+    r.add_argument("--margin-f1", type=float, default=2.0, help="equivalence margin, F1 points (default 2)")
     r.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     r.set_defaults(func=_cmd_bench_reproduce)
     m = bsub.add_parser("model-speed", help="ONNX Runtime vs PyTorch eager tiles/s, FLOPs and the FLOP floor")
@@ -119,7 +120,7 @@ def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
     reference = args.reference or default_model_path()
     if reference is None:
         raise FileNotFoundError("no --reference given and no model shipped in models/shipped/")
-    report = compare_models(reference, args.model, scenarios(args.quick))
+    report = compare_models(reference, args.model, scenarios(args.quick), margin_f1=args.margin_f1 / 100.0)
     json_path, md_path = write_reproduction(report, args.out)
     print(report.markdown())
     print(f"wrote {json_path} and {md_path}")

@@ -16,6 +16,8 @@ from typing import Any
 CONFIG_FORMAT = "gnmap-config/1"
 #: Values of :attr:`GNMapConfig.pretrain_input`.
 PRETRAIN_INPUTS: tuple[str, ...] = ("tour_encoder", "patch_embed")
+#: What a config JSON without ``pretrain_input`` was trained with (models before 2026-12-13).
+LEGACY_PRETRAINING: dict[str, object] = {"pretrain_input": "patch_embed", "pretrain_element_weight": 1.0}
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,6 +168,8 @@ class GNMapConfig:
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown GNMapConfig fields: {sorted(unknown)}")
+        if "pretrain_input" not in data:  # written before these fields existed: the paper's MAE
+            data.update(LEGACY_PRETRAINING)
         for key in ("cnn_channels", "class_weights"):
             if key in data:
                 data[key] = tuple(data[key])

@@ -294,7 +294,8 @@ class GNMapNet(nn.Module):
         super().__init__()
         self.config = config
         p, D = config.patch_size_px, config.embed_dim
-        # --- pretraining-only parts
+        # --- pretraining-only parts (a config without pretrain_input reads as "patch_embed", so
+        # checkpoints made before the tour path existed still have and load their gt_embed)
         if config.pretrain_input == "patch_embed":
             self.gt_embed = nn.Linear(p * p, D)  # patchified 1-channel GT image -> tokens
         self.mask_token = nn.Parameter(torch.zeros(1, 1, D))
@@ -363,7 +364,7 @@ class GNMapNet(nn.Module):
 
         imgs (B, 1, H, W) in [0, 1]; pred (B, N, p*p); mask (B, N) with 1 = masked. Each pixel
         weighs ``1 + (pretrain_element_weight - 1) * target``, and the sums are divided by the
-        summed weights, so the loss stays a mean squared error in [0, 1].
+        summed weights: a weighted mean of squared errors (in [0, 1] for predictions in [0, 1]).
         """
         target = patchify(imgs, self.config.patch_size_px)  # (B, N, p*p)
         weight = 1.0 + (self.config.pretrain_element_weight - 1.0) * target  # (B, N, p*p)
@@ -397,7 +398,7 @@ class GNMapNet(nn.Module):
         category; the reconstruction target is the single-channel image (element pixels 1)."""
         ratio = self.config.mask_ratio if mask_ratio is None else mask_ratio
         B, N = gt.shape[0], self.config.num_patches
-        noise = torch.rand(B, N, device=gt.device)  # (B, N): decides the mask
+        noise = torch.rand(B, N, device=gt.device, dtype=gt.dtype)  # (B, N): decides the mask
         x = self.embed_ground_truth(gt, mask_from_noise(noise, ratio))  # (B, N, D)
         x = self.embed_norm(x + self.pos_embed)
         x, mask, ids_restore = random_masking(x, ratio, noise)  # (B, N_keep, D)

@@ -128,7 +128,16 @@ def run_finetuning(
     val_it = val_sampler.batches_from(0, config.batch_size)
     val_batches = [_to_torch(next(val_it)) for _ in range(4)]
     # Only what pretraining trained is taken from its checkpoint (initialize_from_pretrained).
-    pretrained = load_checkpoint(pretrained_ckpt)["model"] if pretrained_ckpt is not None else None
+    pretrained = None
+    if pretrained_ckpt is not None:
+        ckpt = load_checkpoint(pretrained_ckpt)
+        made_with = GNMapConfig.from_json(ckpt["config_json"])
+        if made_with.pretrain_input != config.pretrain_input:
+            raise ValueError(
+                f"{pretrained_ckpt} was pretrained with pretrain_input={made_with.pretrain_input!r}, "
+                f"this run expects {config.pretrain_input!r}"
+            )
+        pretrained = ckpt["model"]
     finetune(
         config,
         lambda step: _prefetch(_to_torch(b) for b in sampler.batches_from(step, config.batch_size)),

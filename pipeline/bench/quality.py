@@ -16,6 +16,7 @@ from typing import Any
 
 from pipeline.alignment import align_tours, apply_corrections
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
+from pipeline.elements import VectorMap
 from pipeline.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.run import footprint_union, fuse_tiles
@@ -90,22 +91,15 @@ class ScenarioResult:
             "mean_tours_per_tile": round(self.mean_tours_per_tile, 2),
             "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
             "methods": {row: r.as_dict() for row, r in self.results.items()},
-            "comparisons": [
-                {"a": a, "b": b, **{k: round(v, 5) for k, v in _difference_dict(d).items()}}
-                for a, b, d in self.comparisons()
-            ],
+            "comparisons": [{"a": a, "b": b, **d.as_dict()} for a, b, d in self.comparisons()],
         }
-
-
-def _difference_dict(d: F1Difference) -> dict[str, float]:
-    return {"F1_diff": d.diff, "low": d.low, "high": d.high, "confidence": d.confidence, "n_tiles": d.n_tiles}
 
 
 def comparisons_markdown(result: ScenarioResult) -> str:
     """The bootstrap lines under a scenario's table ('' when no pair is present)."""
     lines = [
-        f"- {a} vs {b}: {100 * d.diff:+.1f} F1, {100 * d.confidence:.0f} % paired bootstrap interval over "
-        f"{d.n_tiles} tiles [{100 * d.low:+.1f}, {100 * d.high:+.1f}]"
+        f"- {a} vs {b}: {100 * d.diff:+.1f} F1, {100 * d.confidence:.0f} % interval "
+        f"[{100 * d.low:+.1f}, {100 * d.high:+.1f}] (paired bootstrap over {d.n_blocks} blocks of 2 x 2 tiles)"
         + ("" if d.excludes_zero else " (includes 0: not distinguishable on these tiles)")
         for a, b, d in result.comparisons()
     ]
@@ -164,6 +158,7 @@ def run_scenario(
     groups: dict[bool, list[MethodSpec]] = {False: [], True: []}
     for spec in methods:
         groups[spec.aligned].append(spec)
+    maps: dict[str, VectorMap] = {}
     for aligned, specs in groups.items():
         if not specs and not (with_single and not aligned):
             continue
@@ -175,14 +170,20 @@ def run_scenario(
         t0 = time.perf_counter()
         fused = fuse_tiles(tours, grid, {s.row: s.method for s in specs}, with_single=with_single and not aligned)
         seconds["fuse" + ("_aligned" if aligned else "")] = time.perf_counter() - t0
+        maps.update(fused.maps)
         t0 = time.perf_counter()
         if with_single and not aligned:
             by_id = {t.tour_id: t for t in tours}
             pairs = [(m, footprint_union([by_id[tid]])) for tid, m in fused.single.items()]
             results["single"] = evaluate_pooled(pairs, gt, grid)
-        for spec in specs:
-            results[spec.row] = evaluate_maps(fused.maps[spec.row], gt, grid, scope=scope)
         seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
+    # Every fused map is scored on the same tiles (those any of them or the ground truth touches),
+    # so that rows compare recall over the same ground truth and pair up tile by tile.
+    t0 = time.perf_counter()
+    common = grid.keys_for_elements([e for m in [gt, *maps.values()] for e in m.elements], with_halo=False)
+    for spec in methods:
+        results[spec.row] = evaluate_maps(maps[spec.row], gt, grid, scope=scope, tiles=common)
+    seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
     order = (["single"] if "single" in results else []) + [s.row for s in methods]
     return ScenarioResult(scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds)
 

@@ -1,10 +1,18 @@
 """Does a retrained model reproduce the shipped one? ``gnmap bench reproduce --model PATH``.
 
 Both models fuse the same held-out scenarios as ``gnmap bench quality`` (same maps, same seeded
-tours, no alignment), and each scenario's F1 difference gets a paired bootstrap interval over
-tiles (:mod:`pipeline.bench.bootstrap`). The candidate *reproduces* the reference on a scenario
-when that interval contains 0. The report also lists where the two cards' configs differ (a
-retraining with another seed differs in ``seed`` only) and their training durations.
+tours, no alignment), and each scenario's F1 difference gets a paired block-bootstrap interval
+over tiles (:mod:`pipeline.bench.bootstrap`). Per scenario the verdict is
+
+* ``equivalent`` when the whole 95 % interval lies within ``+-margin`` F1 (an equivalence test:
+  "no difference larger than the margin", not merely "no difference detected");
+* ``different`` when the interval excludes 0 and is not within the margin;
+* ``inconclusive`` otherwise (too few tiles to tell, or an undefined interval).
+
+The candidate *reproduces* the reference when every scenario is ``equivalent``. The default margin,
+2 F1 points, is the smallest gap the quality table's claims rest on (the model against ``vote``).
+The report also lists where the two cards' configs differ (a retraining with another seed differs
+in ``seed`` only) and their training durations.
 """
 
 from __future__ import annotations
@@ -17,10 +25,13 @@ from typing import Any
 
 from pipeline.bench.bootstrap import F1Difference
 from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
+from pipeline.metric import nan_to_none
 from pipeline.model_card import ModelCard, read_card
 
 REFERENCE_ROW = "reference"
 CANDIDATE_ROW = "candidate"
+#: Default equivalence margin, F1 as a fraction (2 points).
+DEFAULT_MARGIN_F1 = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,10 +43,14 @@ class ReproductionRow:
     f1_reference: float
     f1_candidate: float
     difference: F1Difference
+    margin_f1: float
 
     @property
-    def reproduced(self) -> bool:
-        return not self.difference.excludes_zero
+    def verdict(self) -> str:
+        """``equivalent``, ``different`` or ``inconclusive`` (see the module docstring)."""
+        if self.difference.within(self.margin_f1):
+            return "equivalent"
+        return "different" if self.difference.excludes_zero else "inconclusive"
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,8 +63,8 @@ class ReproductionReport:
 
     @property
     def reproduced(self) -> bool:
-        """Every scenario's interval contains 0."""
-        return all(r.reproduced for r in self.rows)
+        """There is a scenario and every scenario is ``equivalent``."""
+        return bool(self.rows) and all(r.verdict == "equivalent" for r in self.rows)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -61,14 +76,11 @@ class ReproductionReport:
             "scenarios": [
                 {
                     "scenario": r.scenario,
-                    "n_tiles": r.n_tiles,
-                    "F1_reference": round(r.f1_reference, 5),
-                    "F1_candidate": round(r.f1_candidate, 5),
-                    "F1_diff": round(r.difference.diff, 5),
-                    "low": round(r.difference.low, 5),
-                    "high": round(r.difference.high, 5),
-                    "confidence": r.difference.confidence,
-                    "reproduced": r.reproduced,
+                    "F1_reference": nan_to_none(round(r.f1_reference, 5)),
+                    "F1_candidate": nan_to_none(round(r.f1_candidate, 5)),
+                    **r.difference.as_dict(),
+                    "margin_f1": r.margin_f1,
+                    "verdict": r.verdict,
                 }
                 for r in self.rows
             ],
@@ -80,17 +92,23 @@ class ReproductionReport:
             f"Reference `{self.reference.name}` (trained in {self.durations_s[0] / 60:.0f} min), candidate "
             f"`{self.candidate.name}` (trained in {self.durations_s[1] / 60:.0f} min). Config differences: {diffs}.",
             "",
-            "| scenario | tiles | F1 reference | F1 candidate | difference | 95 % interval | reproduced |",
+            "| scenario | tiles | F1 reference | F1 candidate | difference | 95 % interval | verdict |",
             "|---|---:|---:|---:|---:|---|---|",
         ]
         for r in self.rows:
             d = r.difference
             lines.append(
                 f"| {r.scenario} | {r.n_tiles} | {100 * r.f1_reference:.1f} | {100 * r.f1_candidate:.1f} | "
-                f"{100 * d.diff:+.1f} | [{100 * d.low:+.1f}, {100 * d.high:+.1f}] | {'yes' if r.reproduced else 'no'} |"
+                f"{100 * d.diff:+.1f} | [{100 * d.low:+.1f}, {100 * d.high:+.1f}] | {r.verdict} |"
             )
-        verdict = "reproduces" if self.reproduced else "does not reproduce"
-        lines += ["", f"The candidate {verdict} the reference within the tile-sampling noise.", ""]
+        margin = max((r.margin_f1 for r in self.rows), default=DEFAULT_MARGIN_F1)
+        verdict = "reproduces" if self.reproduced else "does not (or not demonstrably) reproduce"
+        lines += [
+            "",
+            f"Intervals: paired bootstrap over blocks of 2 x 2 tiles. Equivalent = the whole interval within "
+            f"+-{100 * margin:.1f} F1. The candidate {verdict} the reference.",
+            "",
+        ]
         return "\n".join(lines)
 
 
@@ -104,6 +122,7 @@ def compare_models(
     reference: Path,
     candidate: Path,
     scenarios: Sequence[Scenario],
+    margin_f1: float = DEFAULT_MARGIN_F1,
     log: Callable[[str], None] = print,
 ) -> ReproductionReport:
     """Fuse every scenario with both models and compare their F1 (see the module docstring)."""
@@ -115,7 +134,7 @@ def compare_models(
         result = run_scenario(scenario, methods, with_single=False, log=log)
         (_, _, diff), *_ = result.comparisons([(CANDIDATE_ROW, REFERENCE_ROW)])
         ref, cand = result.results[REFERENCE_ROW], result.results[CANDIDATE_ROW]
-        rows.append(ReproductionRow(scenario.name, diff.n_tiles, ref.pixel.F1, cand.pixel.F1, diff))
+        rows.append(ReproductionRow(scenario.name, diff.n_tiles, ref.pixel.F1, cand.pixel.F1, diff, margin_f1))
         log(f"[{scenario.name}] reference {100 * ref.pixel.F1:.1f}, candidate {100 * cand.pixel.F1:.1f} F1")
     card_ref, card_cand = read_card(reference), read_card(candidate)
     return ReproductionReport(

@@ -252,6 +252,36 @@ def test_tour_encoder_pretraining_hides_masked_patches_from_the_encoder() -> Non
     torch.testing.assert_close(a[visible], b[visible], atol=0, rtol=0)
 
 
+@pytest.mark.parametrize("pretrain_input", ["tour_encoder", "patch_embed"])
+def test_forward_pretrain_never_sees_hidden_pixels(pretrain_input: str) -> None:
+    """End to end: with the same masking noise, flipping every hidden pixel leaves the prediction
+    unchanged (only the target changes), in both pretraining input modes."""
+    cfg = dataclasses.replace(TINY, pretrain_input=pretrain_input)
+    model = _model(config=cfg).train()
+    p, g = cfg.patch_size_px, cfg.grid_size
+    gt = (torch.rand(2, 3, H, H, generator=torch.Generator().manual_seed(0)) < 0.2).float()
+    torch.manual_seed(5)
+    first = model.forward_pretrain(gt)
+    hidden_px = unpatchify(first.mask[:, :, None].expand(-1, -1, p * p), p, g, g)
+    flipped = torch.where(hidden_px > 0, 1.0 - gt, gt)
+    torch.manual_seed(5)
+    second = model.forward_pretrain(flipped)
+    torch.testing.assert_close(second.mask, first.mask, atol=0, rtol=0)
+    torch.testing.assert_close(second.pred, first.pred, atol=0, rtol=0)
+    assert second.loss.item() != first.loss.item()  # the targets did change
+    assert second.pred.shape == (2, cfg.num_patches, p * p)
+
+
+def test_legacy_config_reads_as_the_papers_pretraining() -> None:
+    data = TINY.to_dict()
+    del data["pretrain_input"], data["pretrain_element_weight"]
+    legacy = GNMapConfig.from_dict(data)
+    assert legacy.pretrain_input == "patch_embed" and legacy.pretrain_element_weight == 1.0
+    assert "gt_embed.weight" in GNMapNet(legacy).state_dict()
+    with pytest.raises(ValueError, match="pretrain_input"):
+        dataclasses.replace(TINY, pretrain_input="pixels")
+
+
 def test_forward_loss_weights_element_pixels() -> None:
     cfg = dataclasses.replace(TINY, pretrain_element_weight=4.0)
     model = GNMapNet(cfg)

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from models.config import PRESETS
+from models.gnmap_net import GNMapNet
 from models.train import (
     evaluate,
     finetune,
@@ -102,6 +103,7 @@ def test_pretrain_checkpoints_and_resume_after_kill(tmp_path: Path) -> None:
     logs: list[dict[str, Any]] = []
     reference = pretrain(CFG, _source(_pretrain_batch), tmp_path / "a", device="cpu", log_fn=logs.append)
     assert logs and logs[-1]["step"] == CFG.pretrain_steps and math.isfinite(logs[-1]["loss"])
+    assert logs[-1]["loss_blank"] > 0  # the all-background bar is logged
     ckpts = sorted(p.name for p in (tmp_path / "a").iterdir())
     assert ckpts == ["pretrain_step0000004.pt", "pretrain_step0000006.pt"]  # the last two kept, no .tmp
 
@@ -162,8 +164,13 @@ def test_pretraining_changes_the_finetuning_start(tmp_path: Path) -> None:
     pretrained = pretrain(CFG, _source(_pretrain_batch), tmp_path / "pre", device="cpu", log_fn=lambda r: None)
     with_pre = finetune(one_step, _source(_finetune_batch), tmp_path / "f1", pretrained, (), "cpu", lambda r: None)
     scratch = finetune(one_step, _source(_finetune_batch), tmp_path / "f2", None, (), "cpu", lambda r: None)
-    key = "encoder_blocks.0.attn.qkv.weight"
-    assert not torch.allclose(with_pre[key], scratch[key])
+    torch.manual_seed(CFG.seed)  # the init pretraining started from
+    untouched = GNMapNet(CFG).state_dict()
+    for key in ("encoder_blocks.0.attn.qkv.weight", "tour_encoder.stages.0.weight", "tour_fusion.proj.weight"):
+        assert not torch.allclose(with_pre[key], scratch[key]), key
+        # pretraining trained it (tiny lr steps: finetuning alone moves it by ~lr * steps)
+        assert not torch.allclose(pretrained[key], untouched[key]), key
+        torch.testing.assert_close(with_pre[key], pretrained[key], atol=5 * CFG.lr, rtol=0)
 
 
 def test_evaluate_metrics_on_a_perfect_and_an_empty_set() -> None:

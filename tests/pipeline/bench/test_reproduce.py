@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.bench.bootstrap import F1Difference
 from pipeline.bench.quality import Scenario
-from pipeline.bench.reproduce import compare_models, write_reproduction
+from pipeline.bench.reproduce import ReproductionReport, ReproductionRow, compare_models, write_reproduction
 from pipeline.maps.procedural import CityConfig, generate_city
 from pipeline.model_card import write_card
 
@@ -45,15 +46,29 @@ def test_a_model_reproduces_itself_and_a_blind_one_does_not(tmp_path: Path, scen
     assert same.reproduced and same.config_differences == {}
     (row,) = same.rows
     assert row.difference.diff == 0.0 and row.f1_reference == row.f1_candidate > 0.3
+    assert row.verdict == "equivalent"
 
     blind = _export(tmp_path / "blind.onnx", seed=1, draw_nothing=True)
     report = compare_models(ref, blind, [scenario], log=lambda _: None)
     assert not report.reproduced
     (row,) = report.rows
-    assert row.f1_candidate == 0.0 and row.difference.high < 0
+    assert row.f1_candidate == 0.0 and row.difference.high < 0 and row.verdict == "different"
     assert report.config_differences == {"seed": (0, 1)}
 
     json_path, md_path = write_reproduction(report, tmp_path / "out")
     data = json.loads(json_path.read_text())
-    assert data["reproduced"] is False and data["scenarios"][0]["reproduced"] is False
-    assert "does not reproduce" in md_path.read_text()
+    assert data["reproduced"] is False and data["scenarios"][0]["verdict"] == "different"
+    assert "does not (or not demonstrably) reproduce" in md_path.read_text()
+
+
+def test_verdicts_follow_the_interval_and_the_margin() -> None:
+    def row(low: float, high: float) -> ReproductionRow:
+        return ReproductionRow("s", 10, 0.7, 0.7, F1Difference(0.0, low, high, 0.95, 10, 4, 100), 0.02)
+
+    assert row(-0.01, 0.015).verdict == "equivalent"
+    assert row(-0.03, 0.01).verdict == "inconclusive"  # contains 0 but wider than the margin
+    assert row(0.025, 0.04).verdict == "different"
+    assert row(float("nan"), float("nan")).verdict == "inconclusive"
+    report = ReproductionReport(Path("a"), Path("b"), {}, (1.0, 1.0), (row(-0.01, 0.01), row(-0.03, 0.01)))
+    assert not report.reproduced
+    assert not ReproductionReport(Path("a"), Path("b"), {}, (1.0, 1.0), ()).reproduced
