@@ -190,8 +190,34 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", default=None, help="model file stem (default gnmap-<preset>[-nopretrain])")
     p.add_argument("--procedural-only", action="store_true", help="do not use the Karlsruhe training patches")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a GNMapConfig field of the preset (VALUE as JSON, else a string), e.g. finetune_steps=300",
+    )
     p.add_argument("--no-prefect", action="store_true", help="run the recipe directly, without a Prefect flow")
     p.set_defaults(func=_cmd_train)
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["finetune_steps=300", "pretrain_input=patch_embed"]`` -> ``{"finetune_steps": 300, ...}``.
+
+    Values are JSON where they parse (numbers, lists, booleans), else strings; unknown fields are
+    refused when the config is built.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        try:
+            parsed = json.loads(value)
+        except json.JSONDecodeError:
+            parsed = value
+        out[key.strip()] = tuple(parsed) if isinstance(parsed, list) else parsed
+    return out
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -205,6 +231,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         seed=args.seed,
         model_name=name,
         use_real_maps=not args.procedural_only,
+        overrides=parse_overrides(args.set),
     )
     if args.no_prefect:
         from models.recipe import train_model

@@ -47,12 +47,13 @@ def train_flow(
     seed: int = 0,
     model_name: str | None = None,
     use_real_maps: bool = True,
+    overrides: dict[str, Any] | None = None,
 ) -> Any:
     """Train, export and card one model (see :func:`models.recipe.train_model` for the recipe)."""
     from models.config import model_name as default_model_name
     from models.recipe import describe_training_data, training_config
 
-    config = training_config(preset_name, pretraining, seed)
+    config = training_config(preset_name, pretraining, seed, overrides)
     name = model_name or default_model_name(preset_name, pretraining)
     t0 = time.perf_counter()
     pre = pretrain_task(config.to_json(), work_dir, use_real_maps)

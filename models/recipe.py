@@ -176,7 +176,11 @@ def export_with_card(
 def training_config(
     preset_name: str, pretraining: bool, seed: int, overrides: dict[str, Any] | None = None
 ) -> GNMapConfig:
-    config = replace(preset(preset_name), seed=seed, **(overrides or {}))
+    base = preset(preset_name)
+    unknown = sorted(set(overrides or {}) - set(base.to_dict()) | ({"format"} & set(overrides or {})))
+    if unknown:
+        raise ValueError(f"unknown GNMapConfig fields {unknown}")
+    config = replace(base, seed=seed, **(overrides or {}))
     return config if pretraining else replace(config, pretrain_steps=0)
 
 

@@ -86,12 +86,17 @@ def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> No
             str(tmp_path / "w"),
             "--no-prefect",
             "--procedural-only",
+            "--set",
+            "finetune_steps=3",
+            "--set",
+            "cnn_channels=[8, 16, 24]",
         ]
     )
     assert rc == 0
     onnx = out / "gnmap-tiny.onnx"
     card = read_card(onnx)
     assert card.seed == 0 and card.config["preset"] == "tiny"
+    assert card.config["finetune_steps"] == 3 and card.config["cnn_channels"] == [8, 16, 24]
     assert card.training_data["onnx_parity_max_abs"] < 1e-4
     assert OnnxFusion(onnx).name == "gnmap"
 
@@ -131,3 +136,16 @@ def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.Ca
     report = json.loads((tmp_path / "b" / "model_speed.json").read_text())
     assert report["ort_tiles_per_s"] > 0 and report["torch_tiles_per_s"] > 0
     assert report["gflops_per_tile"] > 0 and report["floor_tiles_per_s"] > 0
+
+
+def test_parse_overrides() -> None:
+    from flows.cli import parse_overrides
+    from models.recipe import training_config
+
+    got = parse_overrides(["finetune_steps=300", "pretrain_input=patch_embed", "cnn_channels=[8,16]", "lr=1e-4"])
+    assert got == {"finetune_steps": 300, "pretrain_input": "patch_embed", "cnn_channels": (8, 16), "lr": 1e-4}
+    with pytest.raises(ValueError, match="FIELD=VALUE"):
+        parse_overrides(["finetune_steps"])
+    with pytest.raises(ValueError, match="unknown GNMapConfig fields"):
+        training_config("tiny", True, 0, {"finetune_stepz": 3})
+    assert training_config("tiny", False, 1, {"finetune_steps": 3}).pretrain_steps == 0
