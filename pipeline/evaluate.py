@@ -13,7 +13,7 @@ region's metric CRS (metres):
   used unchanged.
 
 Tiles: the ``tiles`` given, else every tile that a ground-truth or predicted element touches
-(:meth:`TileGrid.keys_for_elements` without halo); with a scope, only tiles whose interior meets
+(:meth:`TileGrid.keys_covering`, one pixel of margin); with a scope, only tiles whose interior meets
 the scope are kept in either case.
 """
 
@@ -147,7 +147,8 @@ def _tiles_to_evaluate(
     pred: VectorMap, gt: VectorMap, grid: TileGrid, scope: BaseGeometry | None, tiles: Iterable[TileKey] | None
 ) -> list[TileKey]:
     if tiles is None:
-        keys = grid.keys_for_elements([*gt.elements, *pred.elements], with_halo=False)
+        # one pixel of margin, as the rasterisation below: a line just outside still lights a pixel
+        keys = grid.keys_covering([*gt.elements, *pred.elements], margin_m=grid.resolution_m)
     else:
         keys = set(tiles)
         wrong = sorted({k.crs for k in keys} - {grid.crs})

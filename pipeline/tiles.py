@@ -100,13 +100,17 @@ class TileGrid:
 
     def keys_for_points(self, xy_m: FloatArray, margin_m: float = 0.0) -> set[TileKey]:
         """Tiles within ``margin_m`` of any of the points (a square neighbourhood per point)."""
-        if len(xy_m) == 0:
+        return self.keys_for_boxes(xy_m, xy_m, margin_m)
+
+    def keys_for_boxes(self, min_xy_m: FloatArray, max_xy_m: FloatArray, margin_m: float = 0.0) -> set[TileKey]:
+        """Tiles meeting any of the boxes ``[min_xy_m, max_xy_m]`` (n, 2) grown by ``margin_m``."""
+        if len(min_xy_m) == 0:
             return set()
         s = self.tile_size_m
-        ix0 = np.floor((xy_m[:, 0] - margin_m) / s).astype(np.int64)
-        ix1 = np.floor((xy_m[:, 0] + margin_m) / s).astype(np.int64)
-        iy0 = np.floor((xy_m[:, 1] - margin_m) / s).astype(np.int64)
-        iy1 = np.floor((xy_m[:, 1] + margin_m) / s).astype(np.int64)
+        ix0 = np.floor((min_xy_m[:, 0] - margin_m) / s).astype(np.int64)
+        ix1 = np.floor((max_xy_m[:, 0] + margin_m) / s).astype(np.int64)
+        iy0 = np.floor((min_xy_m[:, 1] - margin_m) / s).astype(np.int64)
+        iy1 = np.floor((max_xy_m[:, 1] + margin_m) / s).astype(np.int64)
         keys: set[tuple[int, int]] = set()
         for dx in range(int((ix1 - ix0).max()) + 1):
             for dy in range(int((iy1 - iy0).max()) + 1):
@@ -115,11 +119,29 @@ class TileGrid:
         return {TileKey(self.crs, ix, iy) for ix, iy in keys}
 
     def keys_for_elements(self, elements: Iterable[MapElement], with_halo: bool = True) -> set[TileKey]:
-        """Tiles whose (halo) raster an element's geometry may touch."""
+        """Tiles whose (halo) raster an element's geometry may touch (its vertices densified to a
+        quarter tile; a segment that only clips a tile's corner can be missed, see
+        :meth:`keys_covering`)."""
         pts = [densify(element_polyline(e), self.tile_size_m / 4) for e in elements]
         if not pts:
             return set()
         return self.keys_for_points(np.concatenate(pts), self.halo_m if with_halo else 0.0)
+
+    def keys_covering(self, elements: Iterable[MapElement], margin_m: float = 0.0) -> set[TileKey]:
+        """Every tile (no halo) that an element's drawn line passes within ``margin_m`` of.
+
+        Each segment, densified to a quarter tile, contributes the tiles its bounding box grown
+        by ``margin_m`` meets: a superset (a tile near a segment's bounding-box corner may not be
+        touched), but never a miss. Used where a missed tile would bias a score (evaluation).
+        """
+        lo, hi = [], []
+        for e in elements:
+            xy = densify(element_polyline(e), self.tile_size_m / 4)
+            lo.append(np.minimum(xy[:-1], xy[1:]) if len(xy) > 1 else xy)
+            hi.append(np.maximum(xy[:-1], xy[1:]) if len(xy) > 1 else xy)
+        if not lo:
+            return set()
+        return self.keys_for_boxes(np.concatenate(lo), np.concatenate(hi), margin_m)
 
 
 def densify(xy_m: FloatArray, max_step_m: float) -> FloatArray:

@@ -180,7 +180,8 @@ def run_scenario(
     # Every fused map is scored on the same tiles (those any of them or the ground truth touches),
     # so that rows compare recall over the same ground truth and pair up tile by tile.
     t0 = time.perf_counter()
-    common = grid.keys_for_elements([e for m in [gt, *maps.values()] for e in m.elements], with_halo=False)
+    elements = [e for m in [gt, *maps.values()] for e in m.elements]
+    common = grid.keys_covering(elements, margin_m=grid.resolution_m)
     for spec in methods:
         results[spec.row] = evaluate_maps(maps[spec.row], gt, grid, scope=scope, tiles=common)
     seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0

@@ -51,6 +51,23 @@ def test_keys_for_elements_with_and_without_halo() -> None:
     assert g.keys_for_elements([]) == set()
 
 
+def test_keys_covering_catches_a_corner_clip() -> None:
+    """A segment whose vertices lie in tiles (0, 0) and (1, 1) clips the corner of (1, 0):
+    keys_for_elements (vertex samples) misses it, keys_covering does not (exact tile sets)."""
+    g = TileGrid(CRS)  # 51.2 m tiles
+    s = g.tile_size_m
+    corner = MapElement(Category.DIVIDER, np.array([[s - 0.5, s - 1.0], [s + 0.5, s + 0.01]]))
+    assert TileKey(CRS, 1, 0) not in g.keys_for_elements([corner], with_halo=False)
+    keys = g.keys_covering([corner])
+    assert {TileKey(CRS, 0, 0), TileKey(CRS, 1, 0), TileKey(CRS, 1, 1)} <= keys
+    assert keys <= {TileKey(CRS, ix, iy) for ix in (0, 1) for iy in (0, 1)}  # a bounding-box superset
+    far = MapElement(Category.DIVIDER, np.array([[1.0, 10.0], [40.0, 10.0]]))
+    assert g.keys_covering([far]) == {TileKey(CRS, 0, 0)}
+    assert g.keys_covering([far], margin_m=1.5) == {TileKey(CRS, 0, 0), TileKey(CRS, -1, 0)}
+    point_like = MapElement(Category.DIVIDER, np.array([[1.0, 1.0]]))
+    assert g.keys_covering([point_like]) == {TileKey(CRS, 0, 0)} and g.keys_covering([]) == set()
+
+
 def test_densify() -> None:
     pts = densify(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]]), 1.0)
     assert np.allclose(pts, [[0, 0], [1, 0], [1, 1], [1, 2], [1, 3]])
