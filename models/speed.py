@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -68,7 +69,20 @@ def _time(fn: object, repeats: int) -> float:
     return (time.perf_counter() - t0) / repeats
 
 
-def run_speed(onnx_path: Path, batch_size: int = 4, n_tours: int = 5, repeats: int = 5, seed: int = 0) -> SpeedReport:
+def _interleaved_median(fns: Sequence[Callable[[], object]], repeats: int, rounds: int) -> list[float]:
+    """Seconds per call of each function: ``rounds`` rounds, each timing every function for
+    ``repeats`` calls in turn, then the median over rounds. Interleaving keeps a slow spell of a
+    shared machine from landing on one contender only."""
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(rounds):
+        for i, fn in enumerate(fns):
+            times[i].append(_time(fn, repeats))
+    return [float(np.median(t)) for t in times]
+
+
+def run_speed(
+    onnx_path: Path, batch_size: int = 4, n_tours: int = 5, repeats: int = 3, rounds: int = 5, seed: int = 0
+) -> SpeedReport:
     import onnxruntime as ort
 
     from pipeline.fusion.neural import OnnxFusion  # noqa: F401  (checks hash and metadata on load)
@@ -86,11 +100,13 @@ def run_speed(onnx_path: Path, batch_size: int = 4, n_tours: int = 5, repeats: i
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = threads
     session = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
-    ort_s = _time(lambda: session.run(None, {"tours": tours, "tour_mask": mask}), repeats)
     net = GNMapNet(config).eval()
     t_tours, t_mask = torch.from_numpy(tours), torch.from_numpy(mask)
     with torch.no_grad():
-        torch_s = _time(lambda: net.predict_proba(t_tours, t_mask), repeats)
+        feeds = {"tours": tours, "tour_mask": mask}
+        ort_s, torch_s = _interleaved_median(
+            [lambda: session.run(None, feeds), lambda: net.predict_proba(t_tours, t_mask)], repeats, rounds
+        )
     flops = count_flops(net, n_tours, batch_size=1).flops_per_tile
     rate = matmul_gflops_per_s()
     return SpeedReport(
