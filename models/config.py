@@ -92,6 +92,9 @@ class GNMapConfig:
     lr: float = 1e-3
     #: AdamW decoupled weight decay (not applied to biases, norms, embeddings).
     weight_decay: float = 0.05
+    #: Learning-rate multiplier, in finetuning, for the parts initialised from pretraining
+    #: (1 = the same rate as the fresh parts; < 1 keeps more of what pretraining learned).
+    pretrained_lr_scale: float = 1.0
     #: Linear warmup steps before the cosine decay to 0, per phase.
     warmup_steps: int = 100
     #: Gradient clipping threshold on the global L2 norm.
@@ -120,6 +123,8 @@ class GNMapConfig:
             raise ValueError(f"mask_ratio {self.mask_ratio} must keep at least one of {self.num_patches} patches")
         if self.pretrain_input not in PRETRAIN_INPUTS:
             raise ValueError(f"pretrain_input must be one of {PRETRAIN_INPUTS}, got {self.pretrain_input!r}")
+        if self.pretrained_lr_scale <= 0.0:
+            raise ValueError("pretrained_lr_scale must be > 0")
         if self.pretrain_element_weight < 1.0:
             raise ValueError("pretrain_element_weight must be >= 1")
         if len(self.class_weights) != self.num_classes or min(self.class_weights) < 0:

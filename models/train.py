@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from models.config import GNMapConfig
-from models.gnmap_net import GNMapNet
+from models.gnmap_net import GNMapNet, pretrained_prefixes
 from pipeline.environment import cpu_threads
 
 BatchT = TypeVar("BatchT")
@@ -109,14 +109,29 @@ def warmup_cosine(warmup_steps: int, total_steps: int) -> Callable[[int], float]
     return factor
 
 
-def make_optimizer(model: nn.Module, config: GNMapConfig) -> torch.optim.AdamW:
-    """AdamW (betas 0.9, 0.95); no weight decay on biases, norms and other 1-D parameters."""
-    decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
-    no_decay = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
-    groups = [
-        {"params": decay, "weight_decay": config.weight_decay},
-        {"params": no_decay, "weight_decay": 0.0},
-    ]
+def make_optimizer(
+    model: nn.Module, config: GNMapConfig, pretrained_prefixes: tuple[str, ...] = ()
+) -> torch.optim.AdamW:
+    """AdamW (betas 0.9, 0.95); no weight decay on biases, norms and other 1-D parameters.
+
+    Parameters under ``pretrained_prefixes`` (finetuning from a pretraining) learn at
+    ``config.pretrained_lr_scale * lr``; the groups are the same on a fresh start and on resume.
+    """
+
+    def is_pretrained(name: str) -> bool:
+        return bool(pretrained_prefixes) and name.startswith(pretrained_prefixes)
+
+    groups = []
+    for pretrained in (False, True):
+        lr = config.lr * (config.pretrained_lr_scale if pretrained else 1.0)
+        for decay in (True, False):
+            chosen = [
+                p
+                for name, p in model.named_parameters()
+                if p.requires_grad and is_pretrained(name) == pretrained and (p.ndim >= 2) == decay
+            ]
+            if chosen:
+                groups.append({"params": chosen, "weight_decay": config.weight_decay if decay else 0.0, "lr": lr})
     return torch.optim.AdamW(groups, lr=config.lr, betas=(0.9, 0.95))
 
 
@@ -193,7 +208,8 @@ class _Run:
         self.model = GNMapNet(config).to(device)
         if pretrained_state is not None:
             self.model.initialize_from_pretrained(pretrained_state)
-        self.optimizer = make_optimizer(self.model, config)
+        from_pretraining = phase == "finetune" and config.pretrain_steps > 0
+        self.optimizer = make_optimizer(self.model, config, pretrained_prefixes(config) if from_pretraining else ())
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, warmup_cosine(config.warmup_steps, total_steps)
         )

@@ -182,3 +182,38 @@ def test_evaluate_metrics_on_a_perfect_and_an_empty_set() -> None:
     metrics = evaluate(model, [(tours, mask, target)], torch.device("cpu"))
     assert set(metrics) >= {"val_loss", "val_pixel_acc", "val_miou", "val_iou_1", "val_iou_2", "val_iou_3"}
     assert model.training  # evaluate restores the mode
+
+
+def test_optimizer_groups_scale_the_pretrained_parts_only() -> None:
+    from models.gnmap_net import pretrained_prefixes
+    from models.train import make_optimizer
+
+    cfg = dataclasses.replace(CFG, pretrained_lr_scale=0.25)
+    model = GNMapNet(cfg)
+    prefixes = pretrained_prefixes(cfg)
+    opt = make_optimizer(model, cfg, prefixes)
+    by_param = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+    for name, p in model.named_parameters():
+        expected = cfg.lr * (0.25 if name.startswith(prefixes) else 1.0)
+        assert by_param[id(p)] == pytest.approx(expected, rel=1e-12), name
+    assert len(by_param) == len(list(model.parameters()))  # every parameter exactly once
+    assert len(make_optimizer(model, cfg).param_groups) == 2  # no prefixes: decay / no decay
+
+
+def test_scale_one_groups_train_exactly_like_one_group() -> None:
+    """AdamW is elementwise: splitting parameters into more groups at the same rate changes nothing."""
+    from models.gnmap_net import pretrained_prefixes
+    from models.train import make_optimizer
+
+    states = []
+    for prefixes in ((), pretrained_prefixes(CFG)):
+        torch.manual_seed(0)
+        model = GNMapNet(CFG)
+        opt = make_optimizer(model, CFG, prefixes)
+        tours, mask, target = _finetune_batch(0)
+        for _ in range(2):
+            opt.zero_grad()
+            model.forward_seg_loss(model(tours, mask), target).backward()
+            opt.step()
+        states.append(model.state_dict())
+    _assert_same_state(states[0], states[1])
