@@ -74,14 +74,18 @@ class ScenarioResult:
     n_tiles: int
     mean_tours_per_tile: float
     seconds: dict[str, float]
+    _differences: dict[tuple[str, str], F1Difference] = field(default_factory=dict, init=False, repr=False)
 
     def comparisons(self, pairs: Sequence[tuple[str, str]] = COMPARISONS) -> list[tuple[str, str, F1Difference]]:
-        """:func:`paired_f1_difference` of each pair whose two rows are both in the results."""
-        return [
-            (a, b, paired_f1_difference(self.results[a], self.results[b]))
-            for a, b in pairs
-            if a in self.results and b in self.results
-        ]
+        """:func:`paired_f1_difference` of each pair whose two rows are both in the results
+        (each pair bootstrapped once; the JSON and the Markdown report share the result)."""
+        out = []
+        for a, b in pairs:
+            if a in self.results and b in self.results:
+                if (a, b) not in self._differences:
+                    self._differences[(a, b)] = paired_f1_difference(self.results[a], self.results[b])
+                out.append((a, b, self._differences[(a, b)]))
+        return out
 
     def as_dict(self) -> dict[str, Any]:
         return {
