@@ -12,7 +12,7 @@ import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
@@ -176,11 +176,11 @@ def export_with_card(
 def training_config(
     preset_name: str, pretraining: bool, seed: int, overrides: dict[str, Any] | None = None
 ) -> GNMapConfig:
-    base = preset(preset_name)
-    unknown = sorted(set(overrides or {}) - set(base.to_dict()) | ({"format"} & set(overrides or {})))
+    overrides = overrides or {}
+    unknown = sorted(set(overrides) - {f.name for f in fields(GNMapConfig)})
     if unknown:
         raise ValueError(f"unknown GNMapConfig fields {unknown}")
-    config = replace(base, seed=seed, **(overrides or {}))
+    config = replace(preset(preset_name), seed=seed, **overrides)
     return config if pretraining else replace(config, pretrain_steps=0)
 
 

@@ -109,17 +109,15 @@ def warmup_cosine(warmup_steps: int, total_steps: int) -> Callable[[int], float]
     return factor
 
 
-def make_optimizer(
-    model: nn.Module, config: GNMapConfig, pretrained_prefixes: tuple[str, ...] = ()
-) -> torch.optim.AdamW:
+def make_optimizer(model: nn.Module, config: GNMapConfig, scaled_prefixes: tuple[str, ...] = ()) -> torch.optim.AdamW:
     """AdamW (betas 0.9, 0.95); no weight decay on biases, norms and other 1-D parameters.
 
-    Parameters under ``pretrained_prefixes`` (finetuning from a pretraining) learn at
+    Parameters under ``scaled_prefixes`` (finetuning from a pretraining) learn at
     ``config.pretrained_lr_scale * lr``; the groups are the same on a fresh start and on resume.
     """
 
     def is_pretrained(name: str) -> bool:
-        return bool(pretrained_prefixes) and name.startswith(pretrained_prefixes)
+        return bool(scaled_prefixes) and name.startswith(scaled_prefixes)
 
     groups = []
     for pretrained in (False, True):
