@@ -86,6 +86,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for reproduce.json/.md")
     r.add_argument("--margin-f1", type=float, default=2.0, help="equivalence margin, F1 points (default 2)")
     r.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
+    r.add_argument(
+        "--split",
+        choices=["test", "validation"],
+        default="test",
+        help="test: the quality table's scenarios; validation: the cities for choosing a recipe",
+    )
     r.set_defaults(func=_cmd_bench_reproduce)
     m = bsub.add_parser("model-speed", help="ONNX Runtime vs PyTorch eager tiles/s, FLOPs and the FLOP floor")
     m.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped default model)")
@@ -114,14 +120,16 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
 
 def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
     from pipeline.bench.reproduce import compare_models, write_reproduction
-    from pipeline.bench.suite import scenarios
+    from pipeline.bench.suite import scenarios, validation_scenarios
     from pipeline.fusion.neural import default_model_path
 
     reference = args.reference or default_model_path()
     if reference is None:
         raise FileNotFoundError("no --reference given and no model shipped in models/shipped/")
-    report = compare_models(reference, args.model, scenarios(args.quick), margin_f1=args.margin_f1 / 100.0)
-    json_path, md_path = write_reproduction(report, args.out)
+    chosen = validation_scenarios(args.quick) if args.split == "validation" else scenarios(args.quick)
+    report = compare_models(reference, args.model, chosen, margin_f1=args.margin_f1 / 100.0)
+    suffix = "" if args.split == "test" else f"-{args.split}"
+    json_path, md_path = write_reproduction(report, args.out, suffix)
     print(report.markdown())
     print(f"wrote {json_path} and {md_path}")
     return 0 if report.reproduced else 1

@@ -146,10 +146,10 @@ def compare_models(
     )
 
 
-def write_reproduction(report: ReproductionReport, out_dir: Path) -> tuple[Path, Path]:
-    """``reproduce.json`` and ``reproduce.md`` in ``out_dir``."""
+def write_reproduction(report: ReproductionReport, out_dir: Path, suffix: str = "") -> tuple[Path, Path]:
+    """``reproduce<suffix>.json`` and ``reproduce<suffix>.md`` in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    json_path, md_path = out_dir / "reproduce.json", out_dir / "reproduce.md"
+    json_path, md_path = out_dir / f"reproduce{suffix}.json", out_dir / f"reproduce{suffix}.md"
     json_path.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
     md_path.write_text(report.markdown())
     return json_path, md_path

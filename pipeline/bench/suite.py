@@ -1,8 +1,12 @@
 """The committed benchmark commands: ``gnmap bench quality`` and the issue-2 ``gnmap demo``.
 
-Scenarios (all held out from training):
+Test scenarios (all held out from training), :func:`scenarios`:
     * ``karlsruhe-A``: the Karlsruhe test patch (real Lanelet2 map), when the file is available;
     * ``procedural-unseen``: a procedural city with a seed no training run uses.
+
+Validation scenarios, :func:`validation_scenarios`: two other unseen procedural cities, one at
+the nominal noise and one at 1.5 x. Choosing between training recipes is scored there
+(``gnmap bench reproduce --split validation``), so that the test scenarios stay a test.
 """
 
 from __future__ import annotations
@@ -22,9 +26,12 @@ from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.maps.procedural import CityConfig, generate_city
 from pipeline.maps.real_maps import KARLSRUHE, load_karlsruhe, locate_real_map
+from pipeline.simulate import SimulatorConfig
 
 #: Seed of the held-out procedural city (training cities draw their seeds from other streams).
 UNSEEN_CITY_SEED = 90210
+#: (city seed, simulator noise_scale) of the validation scenarios; also unseen in training.
+VALIDATION_CITIES: tuple[tuple[int, float], ...] = ((4242, 1.0), (5151, 1.5))
 
 
 def available_models() -> dict[str, Path]:
@@ -62,6 +69,20 @@ def scenarios(quick: bool = False, log: Callable[[str], None] = print) -> list[S
     city = generate_city(CityConfig(seed=UNSEEN_CITY_SEED, size_m=(size, size)))
     out.append(Scenario("procedural-unseen", city))
     return out
+
+
+def validation_scenarios(quick: bool = False) -> list[Scenario]:
+    """The validation cities (module docstring), 500 m square (300 m with ``quick``)."""
+    size = 300.0 if quick else 500.0
+    return [
+        Scenario(
+            f"validation-{seed}",
+            generate_city(CityConfig(seed=seed, size_m=(size, size))),
+            seed=seed,
+            simulator=SimulatorConfig(noise_scale=noise_scale),
+        )
+        for seed, noise_scale in VALIDATION_CITIES
+    ]
 
 
 def _record_in_model_cards(results: list[ScenarioResult]) -> None:

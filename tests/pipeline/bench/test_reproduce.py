@@ -59,6 +59,8 @@ def test_a_model_reproduces_itself_and_a_blind_one_does_not(tmp_path: Path, scen
     data = json.loads(json_path.read_text())
     assert data["reproduced"] is False and data["scenarios"][0]["verdict"] == "different"
     assert "does not (or not demonstrably) reproduce" in md_path.read_text()
+    suffixed = write_reproduction(report, tmp_path / "out", "-validation")
+    assert [p.name for p in suffixed] == ["reproduce-validation.json", "reproduce-validation.md"]
 
 
 def test_verdicts_follow_the_interval_and_the_margin() -> None:
