@@ -92,6 +92,11 @@ class GNMapConfig:
     lr: float = 1e-3
     #: AdamW decoupled weight decay (not applied to biases, norms, embeddings).
     weight_decay: float = 0.05
+    #: Finetuning data. 0: fresh simulated tours every step (unlimited data, the default).
+    #: N > 0: a fixed set of N batches (N * batch_size tiles) cycled under random square
+    #: symmetries, a stand-in for a small set of real tours with ground truth (the paper's
+    #: setting, where pretraining on ground truth alone pays off). The validation set is unchanged.
+    finetune_pool_batches: int = 0
     #: Learning-rate multiplier, in finetuning, for the parts initialised from pretraining
     #: (1 = the same rate as the fresh parts; < 1 keeps more of what pretraining learned).
     pretrained_lr_scale: float = 1.0
@@ -135,6 +140,8 @@ class GNMapConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
+        if self.finetune_pool_batches < 0:
+            raise ValueError("finetune_pool_batches must be >= 0")
         if self.pretrain_steps < 0 or self.finetune_steps < 0 or self.warmup_steps < 0:
             raise ValueError("step counts must be >= 0")
         if not 0.0 <= self.dropout < 1.0:

@@ -138,9 +138,15 @@ def run_finetuning(
                 f"this run expects {config.pretrain_input!r}"
             )
         pretrained = ckpt["model"]
+
+    def batches_from(step: int) -> Iterator[TrainingBatch]:
+        if config.finetune_pool_batches:
+            return sampler.pooled_batches_from(step, config.batch_size, config.finetune_pool_batches)
+        return sampler.batches_from(step, config.batch_size)
+
     finetune(
         config,
-        lambda step: _prefetch(_to_torch(b) for b in sampler.batches_from(step, config.batch_size)),
+        lambda step: _prefetch(_to_torch(b) for b in batches_from(step)),
         work_dir / "finetune",
         pretrained_state=pretrained,
         val_batches=val_batches,
@@ -193,6 +199,11 @@ def describe_training_data(config: GNMapConfig, name: str, use_real_maps: bool) 
         "real_maps": real,
         "held_out": ["karlsruhe-A", "procedural seed 90210"],
         "simulator": "SimulatorConfig.randomized(spread=2.0) per episode, 1..max_tours tours per tile",
+        "finetuning_data": (
+            f"a fixed pool of {config.finetune_pool_batches * config.batch_size} tiles, cycled under square symmetries"
+            if config.finetune_pool_batches
+            else "fresh simulated tours every step"
+        ),
         "trained_at": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 

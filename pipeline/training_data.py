@@ -10,6 +10,7 @@ exactly the batches it would have seen.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -190,6 +191,33 @@ class TrainingSampler:
                 yield stack_batch([tiles[i] for i in sel])
                 b += 1
             b = (episode + 1) * per_episode
+
+    def pooled_batches_from(self, step: int, batch_size: int, pool_batches: int) -> Iterator[TrainingBatch]:
+        """A *limited* data set: the first ``pool_batches`` batches of :meth:`batches_from`,
+        cycled from ``step`` on, each time under one of the 8 symmetries of the square (seeded by
+        ``(seed, step)``, so a resumed run sees the same batches).
+
+        Stands in for a small set of real tours with ground truth, the setting in which the
+        paper's pretraining on ground truth alone pays off; :meth:`batches_from` instead draws
+        fresh simulated tours for every step.
+        """
+        if pool_batches < 1:
+            raise ValueError("pool_batches must be >= 1")
+        pool = list(itertools.islice(self.batches_from(0, batch_size), pool_batches))
+        for s in itertools.count(step):
+            symmetry = int(np.random.default_rng([self.seed, s, 4]).integers(8))
+            yield square_symmetry(pool[s % pool_batches], symmetry)
+
+
+def square_symmetry(batch: TrainingBatch, k: int) -> TrainingBatch:
+    """One of the 8 symmetries of the square raster, alike on tours, target and GT image:
+    ``k % 4`` quarter turns, mirrored (left-right) first when ``k >= 4``. ``k = 0`` is the identity."""
+
+    def apply(a: npt.NDArray[np.generic]) -> npt.NDArray[np.generic]:
+        a = a[..., ::-1] if k >= 4 else a
+        return np.ascontiguousarray(np.rot90(a, k % 4, axes=(-2, -1)))
+
+    return TrainingBatch(apply(batch.tours), batch.tour_mask, apply(batch.target), apply(batch.gt_image))
 
 
 def stack_batch(tiles: Sequence[tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]]) -> TrainingBatch:

@@ -90,6 +90,8 @@ def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> No
             "finetune_steps=3",
             "--set",
             "cnn_channels=[8, 16, 24]",
+            "--set",
+            "finetune_pool_batches=2",
         ]
     )
     assert rc == 0
@@ -97,6 +99,7 @@ def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> No
     card = read_card(onnx)
     assert card.seed == 0 and card.config["preset"] == "tiny"
     assert card.config["finetune_steps"] == 3 and card.config["cnn_channels"] == [8, 16, 24]
+    assert card.training_data["finetuning_data"].startswith("a fixed pool of 4 tiles")  # 2 batches of 2
     assert card.training_data["onnx_parity_max_abs"] < 1e-4
     assert OnnxFusion(onnx).name == "gnmap"
 

@@ -3,10 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from pipeline.maps.procedural import CityConfig, generate_city
 from pipeline.tiles import TileGrid
-from pipeline.training_data import TrainingDataConfig, TrainingSampler, transform_road_map
+from pipeline.training_data import (
+    TrainingBatch,
+    TrainingDataConfig,
+    TrainingSampler,
+    square_symmetry,
+    transform_road_map,
+)
 
 #: A small grid (48 px tiles + 8 px halo = 64 px) keeps the test fast.
 GRID = TileGrid("EPSG:32632", tile_size_m=9.6, resolution_m=0.2, halo_px=8)
@@ -39,6 +46,43 @@ def test_streams_are_deterministic_and_restartable() -> None:
     np.testing.assert_array_equal(gt0[2], next(b.gt_rasters_from(2, 2)))
     other = next(TrainingSampler(GRID, CONFIG, seed=6).batches_from(0, 2)).target
     assert not np.array_equal(first[0], other)
+
+
+def _same_up_to_symmetry(a: TrainingBatch, b: TrainingBatch) -> bool:
+    return any(np.array_equal(square_symmetry(a, k).target, b.target) for k in range(8))
+
+
+def test_pooled_stream_cycles_a_fixed_set_and_is_restartable() -> None:
+    sampler = TrainingSampler(GRID, CONFIG, seed=5)
+    fresh = [x for _, x in zip(range(3), sampler.batches_from(0, 2), strict=False)]
+    pooled = [x for _, x in zip(range(7), sampler.pooled_batches_from(0, 2, 3), strict=False)]
+    for s, batch in enumerate(pooled):  # batch s is pool item s % 3, under some symmetry
+        assert _same_up_to_symmetry(fresh[s % 3], batch)
+        assert batch.tours.shape == fresh[s % 3].tours.shape
+        np.testing.assert_array_equal(batch.tour_mask, fresh[s % 3].tour_mask)
+    resumed = next(TrainingSampler(GRID, CONFIG, seed=5).pooled_batches_from(5, 2, 3))
+    np.testing.assert_array_equal(resumed.tours, pooled[5].tours)
+    np.testing.assert_array_equal(resumed.target, pooled[5].target)
+
+
+def test_square_symmetries_are_eight_and_move_every_array_alike() -> None:
+    rng = np.random.default_rng(0)
+    tours = rng.integers(0, 2, size=(1, 2, 4, 6, 6), dtype=np.uint8)
+    target = tours[:, 0, 0].astype(np.int64) + 2 * tours[:, 1, 1]  # (1, 6, 6), a function of the tours
+    batch = TrainingBatch(tours, np.ones((1, 2), np.float32), target, tours[:, :1, 2].astype(np.float32))
+    np.testing.assert_array_equal(square_symmetry(batch, 0).tours, tours)  # k = 0 is the identity
+    images = {square_symmetry(batch, k).target.tobytes() for k in range(8)}
+    assert len(images) == 8
+    for k in range(8):
+        moved = square_symmetry(batch, k)
+        np.testing.assert_array_equal(moved.target, moved.tours[:, 0, 0] + 2 * moved.tours[:, 1, 1])
+        np.testing.assert_array_equal(moved.gt_image[:, 0], moved.tours[:, 0, 2])
+        assert moved.tours.flags.c_contiguous
+
+
+def test_pooled_stream_needs_a_pool() -> None:
+    with pytest.raises(ValueError, match="pool_batches"):
+        next(TrainingSampler(GRID, CONFIG, seed=5).pooled_batches_from(0, 2, 0))
 
 
 def test_transform_keeps_geometry_rigid_and_outlines_ccw() -> None:
