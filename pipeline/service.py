@@ -16,7 +16,7 @@ import numpy as np
 import pyproj
 
 from pipeline.elements import Category, MapElement
-from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.base import FusionMethod, has_exclusive_classes
 from pipeline.observations import IndexedTour, RasterConfig, observe_tile, tiles_of_tour
 from pipeline.projection import Projector, utm_crs_for_lonlat
 from pipeline.tiles import TileGrid, TileKey
@@ -161,9 +161,14 @@ def fuse_tiles_from_payloads(
     with timed("model"):
         probs = fuse_batch(live) if fuse_batch is not None and live else [method.fuse(o, grid) for o in live]
     by_key = {o.key: p for o, p in zip(live, probs, strict=True)}
+    exclusive = has_exclusive_classes(method)
     with timed("vectorization"):
         return [
-            vectorize_tile(by_key[o.key], grid, o.key, vectorize_config, clip_to_tile=False) if o.key in by_key else []
+            vectorize_tile(
+                by_key[o.key], grid, o.key, vectorize_config, clip_to_tile=False, exclusive_classes=exclusive
+            )
+            if o.key in by_key
+            else []
             for o in observations
         ]
 

@@ -84,6 +84,11 @@ class VectorizeConfig:
             pixels; :func:`pipeline.raster.rasterize_tile` also draws the outline of a filled
             crossing ``line_width_px`` wide (3 by default), which puts those centres
             ``(3 - 1) / 2 = 1`` px outside the outline: the contour is inset by that much.
+
+        crossing_slit_px: with mutually exclusive classes (``vectorize_tile(...,
+            exclusive_classes=True)``), the widest slit that a line cuts through a crossing mask
+            and that is bridged (:func:`bridge_crossing_slits`); 3 = the training targets'
+            ``line_width_px``; 0 disables it.
     """
 
     high_threshold: tuple[float, float, float] = (0.5, 0.5, 0.5)
@@ -101,6 +106,7 @@ class VectorizeConfig:
     crossing_epsilon_m: float = 0.2
     crossing_rect_fill: float = 0.85
     crossing_inset_px: float = 1.0
+    crossing_slit_px: int = 3
 
     def __post_init__(self) -> None:
         n = len(CATEGORIES)
@@ -120,7 +126,7 @@ class VectorizeConfig:
             self.crossing_epsilon_m,
             self.crossing_inset_px,
         )
-        if min(lengths) < 0 or self.refine_radius_px < 0 or self.end_fit_px < 0:
+        if min(lengths) < 0 or min(self.refine_radius_px, self.end_fit_px, self.crossing_slit_px) < 0:
             raise ValueError("sizes and tolerances must be >= 0")
         if not 0.0 < self.crossing_rect_fill <= 1.0 or not 0.0 <= self.through_angle_deg <= 180.0:
             raise ValueError("crossing_rect_fill must be in (0, 1], through_angle_deg in [0, 180]")
@@ -157,6 +163,25 @@ def _hysteresis(weak: BoolArray, strong: BoolArray) -> BoolArray:
     keep[np.unique(labels[strong & weak])] = True
     keep[0] = False
     return keep[labels]
+
+
+def bridge_crossing_slits(crossing: BoolArray, lines: BoolArray, slit_px: int) -> BoolArray:
+    """(H, W) crossing mask with the line pixels that cut through it given back to it.
+
+    One class per pixel (the neural model's softmax, trained on class maps where lines win over
+    crossing fill) leaves a slit ``line_width`` px wide wherever a divider or boundary crosses a
+    crossing, which splits its polygon in two or notches its outline. A morphological closing
+    with a ``(slit_px + 2)``-px square bridges slits up to ``slit_px + 1`` px wide; only pixels
+    of ``lines`` (H, W) are added, so a crossing never grows into the background. Pixel frame.
+    """
+    crossing = np.asarray(crossing, dtype=bool)
+    if slit_px <= 0 or not crossing.any():
+        return crossing.copy()
+    # pad so that the closing treats the raster edge as open (no bridging against the border)
+    pad = slit_px + 2
+    padded = np.pad(crossing, pad)
+    closed = ndimage.binary_closing(padded, structure=np.ones((slit_px + 2, slit_px + 2), dtype=bool))
+    return crossing | (closed[pad:-pad, pad:-pad] & np.asarray(lines, dtype=bool))
 
 
 def clean_mask(mask: BoolArray, min_area_px: float, max_hole_px: float) -> BoolArray:
@@ -612,8 +637,13 @@ def vectorize_tile(
     key: TileKey,
     config: VectorizeConfig | None = None,
     clip_to_tile: bool = True,
+    exclusive_classes: bool = False,
 ) -> list[MapElement]:
     """(4, H, W) halo-raster probabilities over (background, *CATEGORIES*) -> elements, CRS metres.
+
+    ``exclusive_classes``: the probabilities put one class per pixel (a softmax; see
+    :func:`pipeline.fusion.base.has_exclusive_classes`), so lines have cut slits into crossings
+    that :func:`bridge_crossing_slits` closes before the crossings are traced.
 
     ``score`` is the mean category probability along a polyline (over the interior of a crossing).
     With ``clip_to_tile`` every element is clipped to the tile proper (no halo), so neighbouring
@@ -621,6 +651,12 @@ def vectorize_tile(
     """
     config = config or VectorizeConfig()
     masks = masks_from_probs(probs, config)
+    if exclusive_classes:
+        crossing, lines = (
+            CATEGORIES.index(Category.PED_CROSSING),
+            [i for i, c in enumerate(CATEGORIES) if not c.is_polygon],
+        )
+        masks[crossing] = bridge_crossing_slits(masks[crossing], masks[lines].any(axis=0), config.crossing_slit_px)
     return _vectorize_masks(masks, np.asarray(probs[1:], dtype=np.float32), grid, key, config, clip_to_tile)
 
 

@@ -49,3 +49,16 @@ class FusionMethod(Protocol):
     def fuse(self, tile: TileObservations, grid: TileGrid) -> npt.NDArray[np.float32]:
         """(4, H, W) float32 probabilities summing to 1 over axis 0, same H, W as the rasters."""
         ...
+
+
+def has_exclusive_classes(method: object) -> bool:
+    """Whether a method's classes are mutually exclusive per pixel, declared by an
+    ``exclusive_classes`` attribute (default ``False``).
+
+    The neural model's softmax is trained on class maps in which a divider or boundary drawn
+    across a crossing wins the pixel (:data:`pipeline.raster.CLASS_PRIORITY`), so its crossing
+    probabilities have a line-wide slit there; the vectorizer bridges such slits
+    (:func:`pipeline.vectorize.bridge_crossing_slits`). Vote and GMM decide each category on its
+    own and need no bridging.
+    """
+    return bool(getattr(method, "exclusive_classes", False))

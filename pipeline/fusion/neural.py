@@ -43,6 +43,8 @@ class OnnxFusion:
 
     Attributes:
         name: ``"gnmap"``.
+        exclusive_classes: ``True``: one class per pixel (softmax), see
+            :func:`pipeline.fusion.base.has_exclusive_classes`.
         card: the verified model card.
         config: the model config (JSON dict from the ONNX metadata).
         image_size_px: raster edge H = W the model expects.
@@ -51,6 +53,7 @@ class OnnxFusion:
     """
 
     name: str = "gnmap"
+    exclusive_classes: bool = True
 
     def __init__(
         self,

@@ -13,7 +13,7 @@ import numpy as np
 import shapely
 
 from pipeline.elements import MapElement, VectorMap
-from pipeline.fusion.base import FusionMethod, TileObservations
+from pipeline.fusion.base import FusionMethod, TileObservations, has_exclusive_classes
 from pipeline.observations import RasterConfig, observe_tile, tours_by_tile
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.tours import WorldTour
@@ -60,8 +60,9 @@ def fuse_tiles(
         batch = [observe_tile(index[k], k, grid, raster_config) for k in keys[start : start + batch_size]]
         batch = [obs for obs in batch if obs.n_tours > 0]
         for label, method in methods.items():
+            exclusive = has_exclusive_classes(method)
             for obs, probs in zip(batch, _fuse_all(method, batch, grid), strict=True):
-                out[label].extend(vectorize_tile(probs, grid, obs.key, vectorize_config))
+                out[label].extend(vectorize_tile(probs, grid, obs.key, vectorize_config, exclusive_classes=exclusive))
         if with_single:
             for obs in batch:
                 for i, tour_id in enumerate(obs.tour_ids):

@@ -7,10 +7,11 @@ import pytest
 import shapely
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
-from pipeline.raster import rasterize_tile
+from pipeline.raster import class_map, rasterize_tile
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.vectorize import (
     VectorizeConfig,
+    bridge_crossing_slits,
     clean_mask,
     crossing_polygons,
     masks_from_probs,
@@ -182,6 +183,48 @@ def test_hollow_crossing_mask_gives_its_outer_outline() -> None:
     assert len(polys) == 1
     # contour through the boundary pixel centres (rows 20.5 .. 59.5, cols 30.5 .. 49.5), inset 1 px
     assert shapely.Polygon(polys[0]).area == pytest.approx((39 - 2) * (19 - 2), rel=1e-6)
+
+
+def one_hot_class_probs(elements: list[MapElement]) -> np.ndarray:
+    """(4, H, W) one class per pixel, as the neural model learns it (lines win over crossings)."""
+    return np.eye(4, dtype=np.float32)[class_map(rasterize_tile(elements, GRID, KEY))].transpose(2, 0, 1)
+
+
+def test_exclusive_classes_bridge_the_slit_a_line_cuts_through_a_crossing() -> None:
+    outline = tile_xy((10, 10), (16, 10), (16, 14), (10, 14))
+    divider = tile_xy((13, 2), (13, 30))  # runs straight through the crossing
+    elements = [MapElement(Category.PED_CROSSING, outline), MapElement(Category.DIVIDER, divider)]
+    probs = one_hot_class_probs(elements)
+    cut = lines(vectorize_tile(probs, GRID, KEY), Category.PED_CROSSING)
+    assert len(cut) == 2  # without bridging: two halves
+    out = vectorize_tile(probs, GRID, KEY, exclusive_classes=True)
+    (crossing,) = lines(out, Category.PED_CROSSING)
+    assert iou(crossing.xy_m, outline) > 0.9
+    (line,) = lines(out, Category.DIVIDER)  # the divider itself is untouched
+    assert_on_centre_line(divider, line.xy_m)
+    off = VectorizeConfig(crossing_slit_px=0)
+    assert len(lines(vectorize_tile(probs, GRID, KEY, off, exclusive_classes=True), Category.PED_CROSSING)) == 2
+
+
+def test_bridging_adds_only_line_pixels_inside_narrow_slits() -> None:
+    crossing = np.zeros((40, 60), dtype=bool)
+    crossing[10:30, 10:50] = True
+    line = np.zeros_like(crossing)
+    line[:, 28:31] = True  # a 3 px line through the crossing
+    line[8:10, :] = True  # and one along its top edge, outside it
+    crossing &= ~line
+    bridged = bridge_crossing_slits(crossing, line, 3)
+    assert bridged[10:30, 10:50].all()  # the slit is closed
+    assert not bridged[8:10].any() and not bridged[:, :10].any()  # nothing added outside the crossing
+    assert (bridged & ~crossing).sum() == 20 * 3
+    wide = np.zeros_like(crossing)
+    wide[10:30, 10:20] = wide[10:30, 40:50] = True  # 20 px apart: two crossings, not a slit
+    gap = np.zeros_like(crossing)
+    gap[:, 20:40] = True
+    np.testing.assert_array_equal(bridge_crossing_slits(wide, gap, 3), wide)
+    empty = np.zeros_like(crossing)
+    np.testing.assert_array_equal(bridge_crossing_slits(empty, line, 3), empty)
+    np.testing.assert_array_equal(bridge_crossing_slits(crossing, line, 0), crossing)
 
 
 def test_small_crossing_is_dropped() -> None:

@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.fusion.base import TileObservations
+from pipeline.fusion.base import TileObservations, has_exclusive_classes
+from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.neural import OnnxFusion
+from pipeline.fusion.vote import VoteFusion
 from pipeline.model_card import (
     ModelCard,
     ModelIntegrityError,
@@ -72,6 +74,11 @@ def test_fuse_gives_probabilities(model_path: Path) -> None:
     assert probs.shape == (4, 64, 64) and probs.dtype == np.float32
     assert np.all(probs >= 0)
     np.testing.assert_allclose(probs.sum(axis=0), 1.0, atol=PROB_ATOL)
+
+
+def test_only_the_softmax_model_declares_exclusive_classes(model_path: Path) -> None:
+    assert has_exclusive_classes(OnnxFusion(model_path))
+    assert not has_exclusive_classes(VoteFusion()) and not has_exclusive_classes(GMMFusion())
 
 
 def test_fuse_batch_matches_single_tiles_in_input_order(model_path: Path) -> None:
