@@ -41,6 +41,9 @@ IntArray = npt.NDArray[np.int64]
 
 #: 8-connectivity structuring element.
 _EIGHT = np.ones((3, 3), dtype=bool)
+#: Channels of the category masks: the crossing, and the line categories.
+_CROSSING_CHANNEL = CATEGORIES.index(Category.PED_CROSSING)
+_LINE_CHANNELS = [i for i, c in enumerate(CATEGORIES) if not c.is_polygon]
 
 
 @dataclass(frozen=True)
@@ -652,11 +655,8 @@ def vectorize_tile(
     config = config or VectorizeConfig()
     masks = masks_from_probs(probs, config)
     if exclusive_classes:
-        crossing, lines = (
-            CATEGORIES.index(Category.PED_CROSSING),
-            [i for i, c in enumerate(CATEGORIES) if not c.is_polygon],
-        )
-        masks[crossing] = bridge_crossing_slits(masks[crossing], masks[lines].any(axis=0), config.crossing_slit_px)
+        lines = masks[_LINE_CHANNELS].any(axis=0)
+        masks[_CROSSING_CHANNEL] = bridge_crossing_slits(masks[_CROSSING_CHANNEL], lines, config.crossing_slit_px)
     return _vectorize_masks(masks, np.asarray(probs[1:], dtype=np.float32), grid, key, config, clip_to_tile)
 
 
