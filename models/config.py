@@ -62,6 +62,11 @@ class GNMapConfig:
     cnn_channels: tuple[int, ...] = (16, 32, 64, 96)
     #: Width of the full-resolution 3x3 refinement convs after the patch-wise segmentation head.
     refine_channels: int = 16
+    #: The full-resolution output path: the consensus prior of the tours plus the refinement convs
+    #: (:class:`models.gnmap_net.Refiner`). ``False`` is the paper's output, the patch-wise
+    #: linear head alone: an ablation, to see what the transformer (and its pretraining) does
+    #: when nothing else carries the tours' own evidence to the output.
+    consensus_refiner: bool = True
 
     # --- losses ---
     #: Fraction of ground-truth patches hidden from the encoder in MAE pretraining.

@@ -304,7 +304,8 @@ class GNMapNet(nn.Module):
         self.tour_encoder = TourEncoder(config.in_channels, config.cnn_channels, D)
         self.tour_fusion = TourFusion(D)
         self.seg_head = nn.Linear(D, p * p * config.num_classes)  # tokens -> p*p*C logits
-        self.refiner = Refiner(config.num_classes, config.refine_channels)
+        if config.consensus_refiner:
+            self.refiner = Refiner(config.num_classes, config.refine_channels)
         # --- the shared autoencoder
         pos = sincos_pos_embed_2d(D, config.grid_size)  # (1, N, D)
         self.register_buffer("pos_embed", pos, persistent=False)
@@ -419,9 +420,12 @@ class GNMapNet(nn.Module):
         return self.tour_fusion(feats, tour_mask)
 
     def forward_segmentation(self, decoded: Tensor, tours: Tensor, tour_mask: Tensor) -> Tensor:
-        """decoded (B, N, D) -> per-pixel logits (B, C, H, W): patch head, unpatchify, refine."""
+        """decoded (B, N, D) -> per-pixel logits (B, C, H, W): patch head, unpatchify, refine
+        (the refinement only with ``config.consensus_refiner``)."""
         g = self.config.grid_size
         coarse = unpatchify(self.seg_head(decoded), self.config.patch_size_px, g, g)  # (B, C, H, W)
+        if not self.config.consensus_refiner:  # the paper's output path (an ablation)
+            return coarse
         return self.refiner(coarse, summarize_tours(tours, tour_mask))
 
     def forward(self, tours: Tensor, tour_mask: Tensor) -> Tensor:

@@ -56,6 +56,15 @@ def test_graph_signature_is_dynamic_in_batch_and_tours(exported: tuple[GNMapNet,
     assert not any(init.data_location == onnx.TensorProto.EXTERNAL for init in proto.graph.initializer)
 
 
+def test_parity_without_the_consensus_refiner(tmp_path: Path) -> None:
+    config = dataclasses.replace(CFG, consensus_refiner=False)
+    torch.manual_seed(0)
+    model = GNMapNet(config)
+    path = export_onnx(model, config, tmp_path / "paper-head.onnx")
+    assert read_onnx_config(path) == config
+    assert check_parity(model, path, n_tours_list=(1, 4), batch=2) < PARITY_ATOL
+
+
 def test_export_leaves_the_callers_model_alone(exported: tuple[GNMapNet, Path]) -> None:
     model, _ = exported
     assert model.training  # exported from a copy in eval mode

@@ -39,6 +39,23 @@ def test_finetune_path_shapes_and_probabilities() -> None:
     torch.testing.assert_close(probs.sum(dim=1), torch.ones(2, H, H), atol=1e-5, rtol=0)
 
 
+def test_without_the_consensus_refiner_the_output_is_the_patch_head_alone() -> None:
+    config = dataclasses.replace(TINY, consensus_refiner=False)
+    model = _model(config=config)
+    assert not any(k.startswith("refiner.") for k in model.state_dict())
+    tours, mask = _tours(2, 3), torch.ones(2, 3)
+    logits = model(tours, mask)
+    assert logits.shape == (2, TINY.num_classes, H, H)
+    with torch.no_grad():  # the paper's output path, spelled out
+        x = model.embed_norm(model.forward_tours(tours, mask) + model.pos_embed)
+        decoded = model.forward_decoder(model.forward_encoder(x))
+        g = config.grid_size
+        expected = unpatchify(model.seg_head(decoded), config.patch_size_px, g, g)
+    torch.testing.assert_close(logits, expected, atol=0, rtol=0)
+    # a pretraining state of the full network initialises it (the refiner is never pretrained)
+    assert model.initialize_from_pretrained(_model(seed=3).state_dict())
+
+
 def test_pretrain_path_shapes() -> None:
     model = _model().train()
     gt = (torch.rand(3, 3, H, H) < 0.1).float()
