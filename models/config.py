@@ -100,7 +100,7 @@ class GNMapConfig:
     #: Finetuning data. 0: fresh simulated tours every step (unlimited data, the default).
     #: N > 0: a fixed set of N batches (N * batch_size tiles) cycled under random square
     #: symmetries, a stand-in for a small set of real tours with ground truth (the paper's
-    #: setting, where pretraining on ground truth alone pays off). The validation set is unchanged.
+    #: setting, in which pretraining is meant to pay off). The validation set is unchanged.
     finetune_pool_batches: int = 0
     #: Learning-rate multiplier, in finetuning, for the parts initialised from pretraining
     #: (1 = the same rate as the fresh parts; < 1 keeps more of what pretraining learned).

@@ -197,9 +197,9 @@ class TrainingSampler:
         cycled from ``step`` on, each time under one of the 8 symmetries of the square (seeded by
         ``(seed, step)``, so a resumed run sees the same batches).
 
-        Stands in for a small set of real tours with ground truth, the setting in which the
-        paper's pretraining on ground truth alone pays off; :meth:`batches_from` instead draws
-        fresh simulated tours for every step.
+        Stands in for a small set of real tours with ground truth: the paper's setting, in which
+        pretraining on ground truth alone is meant to pay off (``docs/model.md`` measures whether
+        it does here). :meth:`batches_from` instead draws fresh simulated tours for every step.
         """
         if pool_batches < 1:
             raise ValueError("pool_batches must be >= 1")
