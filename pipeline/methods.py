@@ -11,6 +11,7 @@ from typing import Any
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
+from pipeline.vectorize import VECTORIZER_VERSION
 
 METHODS = ("gnmap", "gmm", "vote")
 
@@ -18,16 +19,16 @@ METHODS = ("gnmap", "gmm", "vote")
 @dataclass(frozen=True, slots=True)
 class MethodChoice:
     method: FusionMethod
-    key: str  #: cache key: name plus model sha256
+    key: str  #: cache key: name, model sha256 (neural), vectorizer version
     model: dict[str, Any] | None  #: {"sha256", "name", "card"} for the neural method
 
 
 def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     """The named method; ``gnmap`` loads (and hash-checks) the given or shipped default model."""
     if name == "vote":
-        return MethodChoice(VoteFusion(), "vote", None)
+        return MethodChoice(VoteFusion(), f"vote|{VECTORIZER_VERSION}", None)
     if name == "gmm":
-        return MethodChoice(GMMFusion(), "gmm", None)
+        return MethodChoice(GMMFusion(), f"gmm|{VECTORIZER_VERSION}", None)
     if name == "gnmap":
         from pipeline.fusion.neural import OnnxFusion, default_model_path
         from pipeline.model_card import load_verified_model
@@ -38,7 +39,7 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
         _, card = load_verified_model(path)
         fusion = OnnxFusion(path)
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
-        return MethodChoice(fusion, f"gnmap:{card.sha256}", info)
+        return MethodChoice(fusion, f"gnmap:{card.sha256}|{VECTORIZER_VERSION}", info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
 
 

@@ -135,11 +135,6 @@ def input_fingerprint(observations: Iterable[tuple[str, str]]) -> str:
     return h.hexdigest()
 
 
-def method_key(method: FusionMethod, model_sha256: str | None = None) -> str:
-    """Cache key of a fusion method: its name plus the model hash for the neural one."""
-    return f"{method.name}:{model_sha256}" if model_sha256 else method.name
-
-
 # ------------------------------------------------------------------------------ fusion
 
 

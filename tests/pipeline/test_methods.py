@@ -1,0 +1,33 @@
+"""Fusion methods by name (pipeline/methods.py): the service's tile-fusion cache keys."""
+
+from __future__ import annotations
+
+import pytest
+
+from pipeline.fusion.neural import default_model_path
+from pipeline.methods import make_method
+from pipeline.model_card import read_card
+from pipeline.vectorize import VECTORIZER_VERSION
+
+#: ``tile_fusions.method_key`` is a VARCHAR(120) (db/models.py).
+KEY_COLUMN_LENGTH = 120
+
+
+def test_classic_keys_carry_the_vectorizer_version() -> None:
+    keys = {name: make_method(name).key for name in ("vote", "gmm")}
+    assert keys == {"vote": f"vote|{VECTORIZER_VERSION}", "gmm": f"gmm|{VECTORIZER_VERSION}"}
+
+
+def test_model_key_carries_its_sha256_and_the_vectorizer_version() -> None:
+    path = default_model_path()
+    if path is None:
+        pytest.skip("no model shipped")
+    choice = make_method("gnmap", path)
+    assert choice.key == f"gnmap:{read_card(path).sha256}|{VECTORIZER_VERSION}"
+    assert len(choice.key) <= KEY_COLUMN_LENGTH
+    assert choice.model is not None and choice.model["sha256"] == read_card(path).sha256
+
+
+def test_unknown_method_is_refused() -> None:
+    with pytest.raises(ValueError, match="unknown method"):
+        make_method("kriging")
