@@ -39,13 +39,13 @@ from pipeline.tiles import TileGrid, TileKey, densify
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
 
-#: 8-connectivity structuring element.
 #: Version of what this module makes of given probabilities. Part of the service's tile-fusion
 #: cache key (:func:`pipeline.methods.make_method`), so tiles cached by an older vectorizer are
 #: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
 #: that alters the output. 2: crossing slits bridged for exclusive classes.
 VECTORIZER_VERSION = "vectorize/2"
 
+#: 8-connectivity structuring element.
 _EIGHT = np.ones((3, 3), dtype=bool)
 #: Channels of the category masks: the crossing, and the line categories.
 _CROSSING_CHANNEL = CATEGORIES.index(Category.PED_CROSSING)
