@@ -10,8 +10,8 @@ from db import queries as q
 from db.operations import release_elements
 from db.session import session_factory
 from pipeline.export import ExportFeature, export_geojson, export_geopackage
-from pipeline.feature_ids import diff_releases, format_diff
 from pipeline.projection import Projector
+from pipeline.release_diff import diff_releases, format_diff
 
 
 def resolve_release(engine: Engine, release_id: int | None) -> int:

@@ -1,4 +1,4 @@
-"""Tests for pipeline.feature_ids: stable ids across releases and release diffs (CRS metres)."""
+"""Tests for pipeline.feature_ids: stable ids across releases (CRS metres)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ from pipeline.feature_ids import (
     MAX_ID_LENGTH,
     IdMatchConfig,
     assign_feature_ids,
-    diff_releases,
-    format_diff,
     match_features,
     new_feature_id,
 )
@@ -22,8 +20,6 @@ from pipeline.tiles import TileKey
 
 #: Large UTM-like coordinates, to catch precision problems.
 ORIGIN = np.array([512_000.0, 5_401_000.0])
-#: Tolerance on reported displacements (segmentized Hausdorff), metres.
-DISPLACEMENT_TOL_M = 0.01
 
 
 def el(cat: Category, *pts: tuple[float, float]) -> MapElement:
@@ -45,46 +41,24 @@ def release() -> list[tuple[str, MapElement]]:
     ]
 
 
-def test_identical_release_keeps_every_id_and_diffs_unchanged() -> None:
+def test_identical_release_keeps_every_id() -> None:
     prev = release()
-    ids = assign_feature_ids([e for _, e in prev], prev)
-    assert ids == [fid for fid, _ in prev]
-    diff = diff_releases(prev, list(zip(ids, [e for _, e in prev], strict=True)))
-    assert diff.unchanged == tuple(sorted(ids)) and not diff.has_changes
-    assert diff.added == diff.removed == diff.moved == ()
+    assert assign_feature_ids([e for _, e in prev], prev) == [fid for fid, _ in prev]
 
 
-def test_shifted_line_keeps_its_id_and_is_reported_moved() -> None:
+def test_shifted_line_keeps_its_id() -> None:
     prev = release()
     new = [e for _, e in prev]
     new[0] = shifted(new[0], 0.0, 0.3)
-    ids = assign_feature_ids(new, prev)
-    assert ids == [fid for fid, _ in prev]
-    diff = diff_releases(prev, list(zip(ids, new, strict=True)))
-    assert [m.feature_id for m in diff.moved] == ["div-a"]
-    assert diff.moved[0].max_displacement_m == pytest.approx(0.3, abs=DISPLACEMENT_TOL_M)
-    assert len(diff.unchanged) == 3
-    text = format_diff(diff)
-    assert "1 moved (max 0.30 m)" in text and "div-a (0.30 m)" in text
+    assert assign_feature_ids(new, prev) == [fid for fid, _ in prev]
 
 
-def test_sub_tolerance_jitter_is_unchanged() -> None:
-    prev = release()
-    new = [(fid, shifted(e, 0.02)) for fid, e in prev]
-    diff = diff_releases(prev, new, tolerance_m=0.05)
-    assert not diff.has_changes and len(diff.unchanged) == 4
-
-
-def test_new_line_is_added_and_deleted_one_removed() -> None:
+def test_new_line_gets_a_new_id_and_the_others_keep_theirs() -> None:
     prev = release()
     new = [e for fid, e in prev if fid != "div-b"] + [el(Category.DIVIDER, (0.0, 20.0), (60.0, 20.0))]
     ids = assign_feature_ids(new, prev)
     assert ids[:3] == ["div-a", "bnd-a", "ped-a"]
     assert re.fullmatch(r"[0-9a-f]{32}", ids[3]) and len(ids[3]) <= MAX_ID_LENGTH
-    diff = diff_releases(prev, list(zip(ids, new, strict=True)))
-    assert diff.added == (ids[3],) and diff.removed == ("div-b",) and diff.moved == ()
-    text = format_diff(diff)
-    assert text.startswith("1 added, 1 removed, 0 moved") and "removed: div-b" in text
 
 
 def test_two_candidates_competing_for_one_id_the_closer_wins() -> None:
@@ -137,9 +111,6 @@ def test_accepts_stitched_features_and_empty_input() -> None:
     assert assign_feature_ids(feats, prev) == [fid for fid, _ in prev]
     assert assign_feature_ids([], prev) == []
     assert assign_feature_ids([], []) == []
-    diff = diff_releases([], prev)
-    assert diff.added == tuple(sorted(fid for fid, _ in prev)) and diff.removed == ()
-    assert format_diff(diff_releases([], [])).startswith("0 added, 0 removed, 0 moved (max 0.00 m), 0 unchanged")
 
 
 def test_degenerate_geometry_does_not_crash() -> None:
@@ -158,10 +129,6 @@ def test_invalid_input_is_rejected() -> None:
         assign_feature_ids([e], [("x", e), ("x", e)])
     with pytest.raises(ValueError, match="characters"):
         assign_feature_ids([e], [("x" * 41, e)])
-    with pytest.raises(ValueError, match="unique"):
-        diff_releases([("x", e), ("x", e)], [])
-    with pytest.raises(ValueError):
-        diff_releases([], [], tolerance_m=-1.0)
     with pytest.raises(ValueError):
         IdMatchConfig(length_ratio=(2.0, 3.0))
     with pytest.raises(ValueError):
