@@ -7,7 +7,6 @@ from pathlib import Path
 from sqlalchemy.engine import Engine
 
 from db import queries as q
-from db.operations import release_elements
 from db.session import session_factory
 from pipeline.export import ExportFeature, export_geojson, export_geopackage
 from pipeline.projection import Projector
@@ -35,8 +34,8 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
         release = q.get_release(session, rid)
         assert release is not None
         features = [
-            ExportFeature(fid, element, rid, row.n_tours, row.confidence)
-            for fid, element, row in release_elements(session, rid)
+            ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence)
+            for row in q.features_of_release(session, rid)
         ]
         crs = release.crs
     if fmt == "geojson":
@@ -54,8 +53,8 @@ def diff_release_ids(engine: Engine, release_a: int, release_b: int) -> str:
         for rid in (release_a, release_b):
             if q.get_release(session, rid) is None:
                 raise ValueError(f"no release {rid}")
-        a = [(fid, e) for fid, e, _ in release_elements(session, release_a)]
-        b = [(fid, e) for fid, e, _ in release_elements(session, release_b)]
+        a = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_a)]
+        b = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_b)]
     return format_diff(diff_releases(a, b))
 
 
@@ -64,5 +63,5 @@ def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: 
     from pipeline.preview import render_preview
 
     with session_factory(engine)() as session:
-        elements = [e for _, e, _ in release_elements(session, release_id)]
+        elements = [row.element() for row in q.features_of_release(session, release_id)]
     return render_preview(elements, path, max_px=max_px)

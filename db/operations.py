@@ -16,16 +16,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import shapely
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from db.models import MapFeature, Region, ReleaseKind
+from db.models import Region, ReleaseKind
 from pipeline.alignment import PoseCorrection, align_tours
-from pipeline.elements import Category, MapElement, element_geometry
-from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.base import FusionMethod
 from pipeline.projection import Projector
+from pipeline.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 from pipeline.service import (
     RegionSpec,
     canonical_json,
@@ -41,7 +39,6 @@ from pipeline.service import (
     world_tour,
     world_tour_from_payload,
 )
-from pipeline.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.timing import timed
 from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
@@ -295,13 +292,13 @@ def publish_features(
     method_key: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    """Stitch, assign stable ids, write the release's features and publish it, in ONE transaction.
+    """Write a release's features (:mod:`pipeline.publish`) and publish it, in ONE transaction.
 
     Full release: every tile's cached (halo) fusion output is stitched into one global layer.
-    Incremental release: the parent's features that do not reach a changed tile are copied
-    exactly (same ids, same geometry); the others are re-stitched with the changed tiles' new
-    outputs (:func:`pipeline.stitch.stitch_incremental`). New and re-stitched features keep the id
-    of the parent feature they match (:func:`pipeline.feature_ids.assign_feature_ids`).
+    Incremental release: the parent's features outside :func:`pipeline.publish.incremental_read_box`
+    of the changed tiles are copied inside the database (same ids, same geometry), so the cost does
+    not grow with the city; the plan re-stitches or keeps the ones inside. The region's row lock
+    serialises concurrent publishers.
     """
     t0 = time.perf_counter()
     with sessions.begin() as session:
@@ -317,65 +314,28 @@ def publish_features(
         if missing:
             raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in changed}
-        rows: list[dict[str, Any]] = []
         copied_in_db = 0
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             release.parent_id = parent.id
-            # Only the parent's features near the re-fused tiles can change; the rest are copied
-            # inside the database, so the cost does not grow with the city.
-            near_box = _changed_bounds(grid, new_tiles)
-            previous = [(f.feature_id, _as_element(f), f) for f in q.features_near(session, parent.id, near_box)]
+            near_box = incremental_read_box(grid, list(new_tiles))
+            near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
-            prev_feats = [
-                StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in previous
-            ]
-            with timed("stitching"):
-                stitched = stitch_incremental(prev_feats, new_tiles, grid)
-            kept = {id(f): row for f, (_, _, row) in zip(prev_feats, previous, strict=True)}
-            rows.extend(_copy_row(kept[id(f)]) for f in stitched if id(f) in kept)
-            fresh = [f for f in stitched if id(f) not in kept]
-            used = {r["feature_id"] for r in rows}
-            candidates = [(fid, e) for fid, e, _ in previous if fid not in used]
+            plan = plan_incremental_release(new_tiles, grid, near)
         else:
-            previous = release_elements(session, parent.id) if parent is not None else []
-            with timed("stitching"):
-                fresh = stitch_tiles(new_tiles, grid)
-            candidates = [(fid, e) for fid, e, _ in previous]
-        with timed("stitching"):
-            ids = assign_feature_ids(fresh, candidates)
-        n_tours = _tour_counts(session, region.crs, {k for f in fresh for k in f.tiles})
-        for fid, feat in zip(ids, fresh, strict=True):
-            anchor = min(feat.tiles)
-            geom = element_geometry(feat.element)
-            x0, y0, x1, y1 = (float(v) for v in shapely.bounds(geom))
-            rows.append(
-                {
-                    "feature_id": fid,
-                    "category": feat.element.category.value,
-                    "geometry_wkb": shapely.to_wkb(geom),
-                    "tile_ix": anchor.ix,
-                    "tile_iy": anchor.iy,
-                    "n_tours": max(n_tours.get((k.ix, k.iy), 0) for k in feat.tiles),
-                    "confidence": float(feat.element.score),
-                    "min_x_m": x0,
-                    "min_y_m": y0,
-                    "max_x_m": x1,
-                    "max_y_m": y1,
-                }
-            )
-        q.add_features(session, release.id, rows)
+            previous = q.features_of_release(session, parent.id) if parent is not None else []
+            plan = plan_full_release(new_tiles, grid, previous)
+        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.crs, plan.tiles_spanned())))
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [j.tile_id for j in changed])
-        full_stats = {
-            **stats,
-            "features": counts,
-            "n_features": sum(counts.values()),
-            "features_copied": len(rows) - len(fresh) + copied_in_db,
-            "features_copied_in_db": copied_in_db,
-            "tiles_changed": len(changed),
-            "tiles_fused_or_cached": len(jobs),
-            "seconds_stitch_publish": round(time.perf_counter() - t0, 3),
-        }
+        full_stats = release_stats(
+            stats,
+            plan,
+            counts,
+            copied_in_db=copied_in_db,
+            tiles_changed=len(changed),
+            tiles_fused_or_cached=len(jobs),
+            seconds=time.perf_counter() - t0,
+        )
         q.publish_release(session, release, full_stats)
     return full_stats
 
@@ -463,45 +423,6 @@ def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[i
     tiles = q.tiles_by_keys(session, crs, {(k.ix, k.iy) for k in keys})
     counts = q.observation_counts(session, [t.id for t in tiles])
     return {(t.ix, t.iy): counts.get(t.id, 0) for t in tiles}
-
-
-def _copy_row(f: MapFeature) -> dict[str, Any]:
-    return {
-        "feature_id": f.feature_id,
-        "category": f.category,
-        "geometry_wkb": f.geometry_wkb,
-        "tile_ix": f.tile_ix,
-        "tile_iy": f.tile_iy,
-        "n_tours": f.n_tours,
-        "confidence": f.confidence,
-        "min_x_m": f.min_x_m,
-        "min_y_m": f.min_y_m,
-        "max_x_m": f.max_x_m,
-        "max_y_m": f.max_y_m,
-    }
-
-
-def _changed_bounds(grid: TileGrid, new_tiles: dict[TileKey, Any]) -> tuple[float, float, float, float]:
-    """Box (CRS metres) around the re-fused tiles, widened by more than the stitching snap distance,
-    that contains every parent feature :func:`pipeline.stitch.stitch_incremental` may touch."""
-    margin = StitchConfig().snap_distance_m + 1.0
-    s = grid.tile_size_m
-    ix = [k.ix for k in new_tiles]
-    iy = [k.iy for k in new_tiles]
-    return min(ix) * s - margin, min(iy) * s - margin, (max(ix) + 1) * s + margin, (max(iy) + 1) * s + margin
-
-
-def release_elements(session: Session, release_id: int) -> list[tuple[str, MapElement, MapFeature]]:
-    """(feature_id, element in the release CRS, row) for every feature of a release."""
-    return [(f.feature_id, _as_element(f), f) for f in q.features_of_release(session, release_id)]
-
-
-def _as_element(f: MapFeature) -> MapElement:
-    geom = shapely.from_wkb(f.geometry_wkb)
-    coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
-    if isinstance(geom, shapely.Polygon):
-        coords = coords[:-1]
-    return MapElement(Category(f.category), coords, f.confidence)
 
 
 def batched(items: Sequence[TileJob], size: int) -> Iterable[list[TileJob]]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 from collections.abc import Iterable, Sequence
+from dataclasses import fields
 from datetime import UTC, datetime
 from typing import Any
 
@@ -27,6 +28,7 @@ from db.models import (
     Tour,
     TourObservation,
 )
+from pipeline.publish import FeatureRow
 
 # ------------------------------------------------------------------------------ regions
 
@@ -384,12 +386,22 @@ def list_releases(session: Session) -> list[MapRelease]:
     return list(session.scalars(select(MapRelease).order_by(MapRelease.id)))
 
 
-def add_features(session: Session, release_id: int, rows: Iterable[dict[str, Any]]) -> int:
-    """Insert features (dicts of MapFeature columns without ``release_id``); returns the count."""
-    objs = [MapFeature(release_id=release_id, **r) for r in rows]
+#: The ``map_features`` columns a :class:`FeatureRow` holds (all but ``id`` and ``release_id``).
+_FEATURE_COLUMNS = tuple(f.name for f in fields(FeatureRow))
+
+
+def add_features(session: Session, release_id: int, rows: Iterable[FeatureRow]) -> int:
+    """Insert a release's features; returns the count."""
+    objs = [MapFeature(release_id=release_id, **{c: getattr(r, c) for c in _FEATURE_COLUMNS}) for r in rows]
     session.add_all(objs)
     session.flush()
     return len(objs)
+
+
+def _feature_rows(session: Session, *where: ColumnElement[bool]) -> list[FeatureRow]:
+    """The features matching ``where``, as plain rows, by feature id."""
+    stmt = select(*(getattr(MapFeature, c) for c in _FEATURE_COLUMNS)).where(*where).order_by(MapFeature.feature_id)
+    return [FeatureRow(*row) for row in session.execute(stmt)]
 
 
 def _near_box(bounds_m: tuple[float, float, float, float]) -> ColumnElement[bool]:
@@ -401,20 +413,9 @@ def _near_box(bounds_m: tuple[float, float, float, float]) -> ColumnElement[bool
     )
 
 
-def features_near(session: Session, release_id: int, bounds_m: tuple[float, float, float, float]) -> list[MapFeature]:
+def features_near(session: Session, release_id: int, bounds_m: tuple[float, float, float, float]) -> list[FeatureRow]:
     """The release's features whose bounding box meets ``bounds_m`` (release CRS metres)."""
-    stmt = (
-        select(MapFeature)
-        .where(MapFeature.release_id == release_id, _near_box(bounds_m))
-        .order_by(MapFeature.feature_id)
-    )
-    return list(session.scalars(stmt))
-
-
-_COPIED_COLUMNS = (
-    "feature_id", "category", "geometry_wkb", "tile_ix", "tile_iy", "n_tours", "confidence",
-    "min_x_m", "min_y_m", "max_x_m", "max_y_m",
-)  # fmt: skip
+    return _feature_rows(session, MapFeature.release_id == release_id, _near_box(bounds_m))
 
 
 def copy_features_not_near(
@@ -422,17 +423,17 @@ def copy_features_not_near(
 ) -> int:
     """Copy, inside the database, every feature of one release that :func:`features_near` would
     not return into another release (same ids, same geometry). Returns the number copied."""
-    cols = [getattr(MapFeature, c) for c in _COPIED_COLUMNS]
+    cols = [getattr(MapFeature, c) for c in _FEATURE_COLUMNS]
     src = select(literal(to_release_id), *cols).where(
         MapFeature.release_id == from_release_id, not_(_near_box(bounds_m))
     )
-    result = session.execute(insert(MapFeature).from_select(["release_id", *_COPIED_COLUMNS], src))
+    result = session.execute(insert(MapFeature).from_select(["release_id", *_FEATURE_COLUMNS], src))
     return int(result.rowcount or 0)
 
 
-def features_of_release(session: Session, release_id: int) -> list[MapFeature]:
-    stmt = select(MapFeature).where(MapFeature.release_id == release_id).order_by(MapFeature.feature_id)
-    return list(session.scalars(stmt))
+def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:
+    """Every feature of a release, by feature id (:meth:`FeatureRow.element` gives its geometry)."""
+    return _feature_rows(session, MapFeature.release_id == release_id)
 
 
 def feature_counts(session: Session, release_id: int) -> dict[str, int]:

@@ -15,9 +15,9 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from db import queries as q
 from db.export import export_release
 from db.migrate import upgrade
-from db.operations import release_elements
 from db.session import make_engine, session_factory
 from flows.service import ingest_flow, rebuild_flow, refuse_flow
 from pipeline.bench.quality import Scenario
@@ -56,12 +56,13 @@ def demo_flow(
     engine = make_engine(db_url)
     export_release(engine, None, "geojson", out_dir / "map.geojson")
     export_release(engine, None, "gpkg", out_dir / "map.gpkg")
+    release_id = inc.get("release_id") or full["release_id"]
     with session_factory(engine)() as session:
-        elements = [e for _, e, _ in release_elements(session, inc.get("release_id") or full["release_id"])]
+        elements = [row.element() for row in q.features_of_release(session, release_id)]
     pred = VectorMap(city.crs, elements, "release")
     result = evaluate_maps(pred, city.elements, TileGrid(city.crs))
     render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
-    table = format_report_table({f"release {inc.get('release_id') or full['release_id']} ({method})": result})
+    table = format_report_table({f"release {release_id} ({method})": result})
     (out_dir / "quality.md").write_text(table)
     create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")
     (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")

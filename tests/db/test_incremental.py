@@ -14,12 +14,11 @@ from db.migrate import downgrade, upgrade
 from db.models import ReleaseKind
 from db.session import make_engine, session_factory
 from pipeline.elements import element_geometry
-from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.vote import VoteFusion
 from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.publish import plan_incremental_release
 from pipeline.service import elements_from_payload, input_fingerprint
 from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.stitch import StitchedFeature, stitch_incremental
 from pipeline.tour_format import write_tours_jsonl
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
@@ -54,27 +53,19 @@ def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tm
         region = q.get_region(s, ops.DEFAULT_REGION)
         assert region is not None
         grid = ops.grid_of(region)
-        parent = ops.release_elements(s, full["release_id"])
+        parent = q.features_of_release(s, full["release_id"])
         obs = ops.tile_inputs(s, [j.tile_id for j in inc["changed"]], grid.crs)
         fps = {tid: input_fingerprint((t, sha) for t, sha, _ in rows) for tid, rows in obs.items()}
         cached = q.cached_fusions(s, list(fps.items()), "vote")
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in inc["changed"]}
         got = {(f.feature_id, f.category, f.geometry_wkb) for f in q.features_of_release(s, inc["release_id"])}
-    # reference: the whole parent through stitch_incremental, then the same id assignment
-    prev = [StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in parent]
-    stitched = stitch_incremental(prev, new_tiles, grid)
-    kept = {id(f): (fid, row) for f, (fid, _, row) in zip(prev, parent, strict=True)}
-    want = {(kept[id(f)][0], f.element.category.value, kept[id(f)][1].geometry_wkb) for f in stitched if id(f) in kept}
-    fresh = [f for f in stitched if id(f) not in kept]
-    used = {fid for fid, _, _ in want}
-    ids = assign_feature_ids(fresh, [(fid, e) for fid, e, _ in parent if fid not in used])
-    fresh_want = {
-        (fid, f.element.category.value, shapely.to_wkb(element_geometry(f.element)))
-        for fid, f in zip(ids, fresh, strict=True)
-    }
+    # reference: the same plan against the whole parent, nothing copied inside the database
+    plan = plan_incremental_release(new_tiles, grid, parent)
+    want = {(r.feature_id, r.category, r.geometry_wkb) for r in plan.kept}
+    fresh_want = {(fid, f.element.category.value, shapely.to_wkb(element_geometry(f.element))) for fid, f in plan.fresh}
     assert got == want | fresh_want  # same ids, same categories, byte-identical geometry
     # most of the city was copied inside the database, not loaded
-    assert inc["features_copied_in_db"] > 0.5 * full["n_features"] > len(fresh)
+    assert inc["features_copied_in_db"] > 0.5 * full["n_features"] > len(plan.fresh)
     assert inc["n_features"] == len(got)
     engine.dispose()
 
