@@ -13,6 +13,7 @@ import json
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,7 @@ from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.alignment import PoseCorrection, align_tours
 from pipeline.fusion.base import FusionMethod
+from pipeline.liveness import builder_gone, this_process
 from pipeline.projection import Projector
 from pipeline.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 from pipeline.service import (
@@ -268,17 +270,27 @@ def fuse_tile_batch(
 def start_release(
     sessions: sessionmaker[Session], region_name: str, kind: ReleaseKind, method: str, model: dict[str, Any] | None
 ) -> int:
-    """A new ``building`` release (committed, so operators see it); stale building ones fail."""
+    """A new ``building`` release owned by this process (committed, so operators see it); building
+    ones whose builder is gone (:func:`pipeline.liveness.builder_gone`) are marked failed."""
     with sessions.begin() as session:
         region = q.get_region(session, region_name)
         assert region is not None
-        q.abandon_building_releases(session, region.crs)
+        now = datetime.now(UTC)
+        for stale in q.building_releases(session, region.crs):
+            if builder_gone((stale.stats or {}).get("builder", {}), stale.created_at, now):
+                q.mark_failed(session, stale.id, "abandoned: the run that built it did not finish")
         model_id = None
         if model is not None:
             model_id = q.register_model_version(session, model["sha256"], model["name"], model["card"]).id
         parent = q.latest_published_release(session, region.crs)
         release = q.create_release(
-            session, kind, method, region.crs, parent.id if parent else None, model_version_id=model_id
+            session,
+            kind,
+            method,
+            region.crs,
+            parent.id if parent else None,
+            model_version_id=model_id,
+            builder=this_process(),
         )
         return release.id
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import socket
 from collections.abc import Iterable, Sequence
 from dataclasses import fields
 from datetime import UTC, datetime
@@ -301,8 +299,11 @@ def create_release(
     crs: str,
     parent_id: int | None = None,
     model_version_id: int | None = None,
+    *,
+    builder: dict[str, Any],
 ) -> MapRelease:
-    """A new ``building`` release, owned by this process (host and pid in its stats)."""
+    """A new ``building`` release; ``builder`` (host and pid, :func:`pipeline.liveness.this_process`)
+    is stored in its stats as its owner."""
     release = MapRelease(
         kind=kind,
         method=method,
@@ -310,7 +311,7 @@ def create_release(
         parent_id=parent_id,
         model_version_id=model_version_id,
         status=ReleaseStatus.BUILDING,
-        stats={"builder": {"host": socket.gethostname(), "pid": os.getpid()}},
+        stats={"builder": builder},
     )
     session.add(release)
     session.flush()
@@ -334,39 +335,10 @@ def mark_failed(session: Session, release_id: int, reason: str) -> None:
     )
 
 
-def abandon_building_releases(session: Session, crs: str, stale_after_s: float = 6 * 3600.0) -> list[int]:
-    """Releases left ``building`` by a dead run are marked failed; returns their ids.
-
-    A builder on this host is dead when its pid is gone; one on another host only after
-    ``stale_after_s`` (no heartbeat reaches across hosts). Live concurrent builders are left alone.
-    """
-    rows = session.scalars(select(MapRelease).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING))
-    now = datetime.now(UTC)
-    dead = []
-    for r in rows:
-        builder = (r.stats or {}).get("builder", {})
-        created = r.created_at if r.created_at.tzinfo else r.created_at.replace(tzinfo=UTC)
-        if builder.get("host") == socket.gethostname():
-            gone = not _pid_alive(int(builder.get("pid", -1)))
-        else:
-            gone = (now - created).total_seconds() > stale_after_s
-        if gone:
-            dead.append(r.id)
-    for rid in dead:
-        mark_failed(session, rid, "abandoned: the run that built it did not finish")
-    return dead
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def building_releases(session: Session, crs: str) -> list[MapRelease]:
+    """The region's releases still ``building`` (their owner is ``stats["builder"]``)."""
+    stmt = select(MapRelease).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING)
+    return list(session.scalars(stmt))
 
 
 def latest_published_release(session: Session, crs: str | None = None) -> MapRelease | None:
