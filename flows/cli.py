@@ -344,7 +344,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from db.session import data_dir
     from flows.prefect_server import configured_or_local_server
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
-    from pipeline.methods import best_available_method
+    from pipeline.fusion.registry import best_available_method
 
     engine = _engine(args)
     address, workers = _tile_workers(args)
@@ -386,7 +386,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import data_dir
     from flows.prefect_server import configured_or_local_server
     from flows.service import rebuild_flow, refuse_flow
-    from pipeline.methods import best_available_method
+    from pipeline.fusion.registry import best_available_method
 
     engine = _engine(args)
     method = args.method or best_available_method()

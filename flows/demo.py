@@ -23,8 +23,8 @@ from flows.service import ingest_flow, rebuild_flow, refuse_flow
 from pipeline.bench.quality import Scenario
 from pipeline.elements import VectorMap
 from pipeline.evaluate import evaluate_maps, format_report_table
+from pipeline.fusion.registry import best_available_method
 from pipeline.maps.loading import default_city
-from pipeline.methods import best_available_method
 from pipeline.preview import render_preview
 from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
 from pipeline.tiles import TileGrid

@@ -79,7 +79,7 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
     from db.migrate import upgrade
     from db.models import ReleaseKind
     from db.session import make_engine, session_factory
-    from pipeline.methods import cached_method
+    from pipeline.fusion.registry import cached_method
     from pipeline.timing import collect_stage_times, timed
 
     engine = make_engine(db_url)

@@ -1,11 +1,11 @@
-"""Fusion methods by name (pipeline/methods.py): the service's tile-fusion cache keys."""
+"""Fusion methods by name (pipeline/fusion/registry.py): the service's tile-fusion cache keys."""
 
 from __future__ import annotations
 
 import pytest
 
 from pipeline.fusion.neural import default_model_path
-from pipeline.methods import make_method
+from pipeline.fusion.registry import make_method
 from pipeline.model_card import read_card
 from pipeline.vectorize import VECTORIZER_VERSION
 
