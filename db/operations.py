@@ -24,23 +24,19 @@ from db.models import MapFeature, Region, ReleaseKind
 from pipeline.alignment import PoseCorrection, align_tours
 from pipeline.elements import Category, MapElement, element_geometry
 from pipeline.feature_ids import assign_feature_ids
+from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
-from pipeline.projection import Projector
-from pipeline.service import (
-    RegionSpec,
+from pipeline.payloads import (
     canonical_json,
     elements_from_payload,
-    first_position,
-    fuse_tiles_from_payloads,
     input_fingerprint,
-    outside_region,
     payload_json,
-    region_for_first_tour,
     tile_payloads,
-    tour_record,
-    world_tour,
     world_tour_from_payload,
 )
+from pipeline.projection import Projector
+from pipeline.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
+from pipeline.service import world_tour
 from pipeline.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.timing import timed
@@ -256,9 +252,11 @@ def fuse_tile_batch(
         todo = [j for j in jobs if j.tile_id not in cached]
         obs = tile_inputs(session, [j.tile_id for j in todo], grid.crs)  # payloads of those only
     tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
-    results = fuse_tiles_from_payloads(tiles, grid, method) if tiles else []
+    # halo elements, unclipped: publication stitches them across tile borders
+    results = driver.fuse_tile_batch(tiles, grid, {method_key: method}, clip_to_tile=False) if tiles else []
     with timed("database"), sessions.begin() as session:
-        for job, elements in zip(todo, results, strict=True):
+        for job, fused in zip(todo, results, strict=True):
+            elements = fused.by_method[method_key]
             q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], method_key, payload_json(elements))
         for job in jobs:
             q.set_fingerprint(session, job.tile_id, fingerprints[job.tile_id])

@@ -40,7 +40,7 @@ BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
 
 #: Version of what this module makes of given probabilities. Part of the service's tile-fusion
-#: cache key (:func:`pipeline.methods.make_method`), so tiles cached by an older vectorizer are
+#: cache key (:func:`pipeline.fusion.registry.make_method`), so tiles cached by an older vectorizer are
 #: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
 #: that alters the output. 2: crossing slits bridged for exclusive classes.
 VECTORIZER_VERSION = "vectorize/2"
@@ -651,7 +651,7 @@ def vectorize_tile(
     """(4, H, W) halo-raster probabilities over (background, *CATEGORIES*) -> elements, CRS metres.
 
     ``exclusive_classes``: the probabilities put one class per pixel (a softmax; see
-    :func:`pipeline.fusion.base.has_exclusive_classes`), so lines have cut slits into crossings
+    :attr:`pipeline.fusion.base.FusionMethod.exclusive_classes`), so lines have cut slits into crossings
     that :func:`bridge_crossing_slits` closes before the crossings are traced.
 
     ``score`` is the mean category probability along a polyline (over the interior of a crossing).

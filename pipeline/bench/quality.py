@@ -9,17 +9,19 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import shapely
 
 from pipeline.alignment import align_tours, apply_corrections
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
 from pipeline.elements import VectorMap
 from pipeline.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.run import footprint_union, fuse_tiles
+from pipeline.fusion.driver import fuse_tiles
 from pipeline.maps.road_map import RoadMap
 from pipeline.observations import tours_by_tile
 from pipeline.projection import Projector
@@ -108,6 +110,12 @@ def comparisons_markdown(result: ScenarioResult) -> str:
         for a, b, d in result.comparisons()
     ]
     return "\n".join(lines) + "\n" if lines else ""
+
+
+def footprint_union(tours: Iterable[WorldTour]) -> shapely.Geometry:
+    """The area sensed by any of the tours (CRS metres): the scope a map is scored in."""
+    polys = [shapely.Polygon(p) for t in tours for p in t.footprints_xy_m if len(p) >= 3]
+    return shapely.union_all(polys) if polys else shapely.Polygon()
 
 
 def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tuple[list[WorldTour], Projector]:

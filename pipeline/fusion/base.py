@@ -5,6 +5,7 @@ A fusion method sees one tile at a time: the rasters of every tour that observed
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -42,23 +43,25 @@ class TileObservations:
 
 
 class FusionMethod(Protocol):
-    """Fuse one tile: per-pixel class probabilities over (background, ped, divider, boundary)."""
+    """Fuse tiles: per-pixel class probabilities over (background, ped, divider, boundary).
+
+    Attributes:
+        name: the method's name (``vote``, ``gmm``, ``gnmap``).
+        exclusive_classes: whether the classes are mutually exclusive per pixel. The neural
+            model's softmax is trained on class maps in which a divider or boundary drawn across a
+            crossing wins the pixel (:data:`pipeline.raster.CLASS_PRIORITY`), so its crossing
+            probabilities have a line-wide slit there that the vectorizer bridges
+            (:func:`pipeline.vectorize.bridge_crossing_slits`). Vote and GMM decide each category
+            on its own and need no bridging.
+    """
 
     name: str
+    exclusive_classes: bool
 
     def fuse(self, tile: TileObservations, grid: TileGrid) -> npt.NDArray[np.float32]:
         """(4, H, W) float32 probabilities summing to 1 over axis 0, same H, W as the rasters."""
         ...
 
-
-def has_exclusive_classes(method: object) -> bool:
-    """Whether a method's classes are mutually exclusive per pixel, declared by an
-    ``exclusive_classes`` attribute (default ``False``).
-
-    The neural model's softmax is trained on class maps in which a divider or boundary drawn
-    across a crossing wins the pixel (:data:`pipeline.raster.CLASS_PRIORITY`), so its crossing
-    probabilities have a line-wide slit there; the vectorizer bridges such slits
-    (:func:`pipeline.vectorize.bridge_crossing_slits`). Vote and GMM decide each category on its
-    own and need no bridging.
-    """
-    return bool(getattr(method, "exclusive_classes", False))
+    def fuse_batch(self, tiles: Sequence[TileObservations], grid: TileGrid) -> list[npt.NDArray[np.float32]]:
+        """:meth:`fuse` of each tile, in input order (a method may share work across the batch)."""
+        ...

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,6 +79,7 @@ class GMMFusion:
     line_width_px: int = 3
     random_state: int = 0
     name: str = field(default="gmm", init=False)
+    exclusive_classes: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_fraction <= 1.0:
@@ -101,6 +103,10 @@ class GMMFusion:
             if len(pts) >= 3:
                 category[ch] = self._fuse_points(cat, pts, tour, footprints, grid, tile)
         return probs_from_categories(category)
+
+    def fuse_batch(self, tiles: Sequence[TileObservations], grid: TileGrid) -> list[Float32Array]:
+        """:meth:`fuse` per tile: each tile's mixtures are fitted on their own."""
+        return [self.fuse(tile, grid) for tile in tiles]
 
     # ----------------------------------------------------------------------------------------
 

@@ -44,7 +44,7 @@ class OnnxFusion:
     Attributes:
         name: ``"gnmap"``.
         exclusive_classes: ``True``: one class per pixel (softmax), see
-            :func:`pipeline.fusion.base.has_exclusive_classes`.
+            :class:`pipeline.fusion.base.FusionMethod`.
         card: the verified model card.
         config: the model config (JSON dict from the ONNX metadata).
         image_size_px: raster edge H = W the model expects.
@@ -107,17 +107,15 @@ class OnnxFusion:
 
     def fuse(self, tile: TileObservations, grid: TileGrid) -> FloatArray32:
         """(4, H, W) float32 probabilities of one tile (sum to 1 over axis 0)."""
-        self._check_grid(grid)
-        return self.fuse_batch([tile])[0]
+        return self.fuse_batch([tile], grid)[0]
 
-    def fuse_batch(self, tiles: Sequence[TileObservations], grid: TileGrid | None = None) -> list[FloatArray32]:
+    def fuse_batch(self, tiles: Sequence[TileObservations], grid: TileGrid) -> list[FloatArray32]:
         """Probabilities (4, H, W) per tile, in input order, batching tiles into ONNX Runtime calls.
 
         Tiles are sorted by tour count so that each call pads T (with ``tour_mask`` 0) to a similar
         maximum. A tile with no tour gets background probability 1 everywhere.
         """
-        if grid is not None:
-            self._check_grid(grid)
+        self._check_grid(grid)
         for tile in tiles:
             self._check_tile(tile)
         H = self.image_size_px

@@ -1,4 +1,4 @@
-"""Classic raster baselines: per-pixel majority vote over tours, and one tour on its own.
+"""Classic raster baseline: per-pixel majority vote over tours (and the probability helpers GMM shares).
 
 Frames: every array is in the tile's halo pixel frame (:mod:`pipeline.tiles`), (T, 4, H, W) tour
 rasters in, (4, H, W) float32 probabilities over (background, *CATEGORIES*) out.
@@ -6,6 +6,7 @@ rasters in, (4, H, W) float32 probabilities over (background, *CATEGORIES*) out.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -72,6 +73,7 @@ class VoteFusion:
     min_fraction: float = 0.5
     dilate_px: int = 1
     name: str = field(default="vote", init=False)
+    exclusive_classes: bool = field(default=False, init=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_fraction <= 1.0:
@@ -96,29 +98,6 @@ class VoteFusion:
         category = calibrate_fraction(fraction, self.min_fraction) * drawn.any(axis=0)
         return probs_from_categories(category)
 
-
-@dataclass(frozen=True)
-class SingleTourFusion:
-    """The 'single' baseline: one tour's raster taken as certain (probability 1 where drawn).
-
-    Attributes:
-        tour_id: the tour to use; ``None`` requires the observations to hold exactly one tour
-            (the flow builds one-tour observations per tour). Selecting by id, not by position,
-            keeps the result independent of tour order.
-    """
-
-    tour_id: str | None = None
-    name: str = field(default="single", init=False)
-
-    def fuse(self, tile: TileObservations, grid: TileGrid) -> Float32Array:
-        """(4, H, W) float32: background 1 off the tour's elements, the drawn categories on them."""
-        if self.tour_id is None:
-            if tile.n_tours != 1:
-                raise ValueError(f"SingleTourFusion without tour_id needs exactly one tour, got {tile.n_tours}")
-            index = 0
-        else:
-            try:
-                index = tile.tour_ids.index(self.tour_id)
-            except ValueError:
-                raise ValueError(f"tour {self.tour_id!r} did not observe tile {tile.key}") from None
-        return probs_from_categories(tile.rasters[index, : len(CATEGORIES)] > 0)
+    def fuse_batch(self, tiles: Sequence[TileObservations], grid: TileGrid) -> list[Float32Array]:
+        """:meth:`fuse` per tile: votes share nothing across tiles."""
+        return [self.fuse(tile, grid) for tile in tiles]

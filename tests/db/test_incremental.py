@@ -17,7 +17,7 @@ from pipeline.elements import element_geometry
 from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.vote import VoteFusion
 from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.service import elements_from_payload, input_fingerprint
+from pipeline.payloads import elements_from_payload, input_fingerprint
 from pipeline.simulate import SimulatorConfig, simulate_tours
 from pipeline.stitch import StitchedFeature, stitch_incremental
 from pipeline.tour_format import write_tours_jsonl

@@ -152,3 +152,13 @@ def test_invalid_parameters() -> None:
     with pytest.raises(ValueError):
         GMMFusion(point_spacing_m=0.0)
     assert GMMFusion().name == "gmm"
+
+
+def test_gmm_declares_independent_classes_and_batches_per_tile() -> None:
+    gmm = GMMFusion()
+    assert not gmm.exclusive_classes
+    rng = np.random.default_rng(5)
+    tiles = [observations([[MapElement(Category.DIVIDER, jittered(LINE, rng))] for _ in range(2)]), observations([])]
+    for tile, probs in zip(tiles, gmm.fuse_batch(tiles, GRID), strict=True):
+        np.testing.assert_array_equal(probs, gmm.fuse(tile, GRID))
+    assert gmm.fuse_batch([], GRID) == []

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.fusion.base import TileObservations, has_exclusive_classes
+from pipeline.fusion.base import TileObservations
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.neural import OnnxFusion
 from pipeline.fusion.vote import VoteFusion
@@ -77,8 +77,8 @@ def test_fuse_gives_probabilities(model_path: Path) -> None:
 
 
 def test_only_the_softmax_model_declares_exclusive_classes(model_path: Path) -> None:
-    assert has_exclusive_classes(OnnxFusion(model_path))
-    assert not has_exclusive_classes(VoteFusion()) and not has_exclusive_classes(GMMFusion())
+    assert OnnxFusion(model_path).exclusive_classes
+    assert not VoteFusion().exclusive_classes and not GMMFusion().exclusive_classes
 
 
 def test_fuse_batch_matches_single_tiles_in_input_order(model_path: Path) -> None:
@@ -92,7 +92,7 @@ def test_fuse_batch_matches_single_tiles_in_input_order(model_path: Path) -> Non
             np.testing.assert_array_equal(probs[1:], 0.0)
         else:
             np.testing.assert_allclose(probs, fusion.fuse(tile, GRID), atol=SAME_ATOL)
-    assert fusion.fuse_batch([]) == []
+    assert fusion.fuse_batch([], GRID) == []
 
 
 def test_fuse_does_not_depend_on_tour_order(model_path: Path) -> None:
@@ -107,7 +107,7 @@ def test_grid_and_raster_size_mismatch_are_clear_errors(model_path: Path) -> Non
     with pytest.raises(ValueError, match=r"288 px.*64 px"):
         fusion.fuse(_tile(1, seed=0), TileGrid("EPSG:32632"))
     with pytest.raises(ValueError, match="rasters"):
-        fusion.fuse_batch([_tile(1, seed=0, size=32)])
+        fusion.fuse_batch([_tile(1, seed=0, size=32)], GRID)
     with pytest.raises(ValueError):
         OnnxFusion(model_path, batch_size=0)
 
@@ -171,12 +171,45 @@ def test_importing_neural_fusion_does_not_import_torch() -> None:
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
 
 
-def test_running_neural_fusion_does_not_import_torch(model_path: Path) -> None:
+#: the shipped model's probabilities sum to 1 within this (float32 softmax over 4 classes)
+SHIPPED_PROB_ATOL = 1e-5
+
+
+def test_shipped_model_fuses_a_real_tile_where_torch_cannot_be_imported() -> None:
+    """The production path end to end on ONNX Runtime: a simulated tour observed on a tile of the
+    default grid, through the shipped model, in a process where ``import torch`` fails."""
+    shipped = REPO / "models" / "shipped" / "gnmap-default.onnx"
+    if not shipped.is_file():
+        pytest.skip("no shipped model")
     code = (
-        "import sys, numpy as np\n"
+        "import sys\n"
+        "sys.modules['torch'] = None  # any import of torch now raises ImportError\n"
+        "import numpy as np\n"
+        "from pipeline.elements import Category, MapElement\n"
         "from pipeline.fusion.neural import OnnxFusion\n"
-        "f = OnnxFusion(sys.argv[1])\n"
-        "f.fuse_batch([])\n"
-        "assert 'torch' not in sys.modules\n"
+        "from pipeline.observations import observe_tile\n"
+        "from pipeline.tiles import TileGrid, TileKey\n"
+        "from pipeline.tours import WorldTour\n"
+        "grid = TileGrid('EPSG:32632')\n"
+        "key = TileKey(grid.crs, 10, 20)\n"
+        "x0, y0, x1, y1 = grid.bounds_xy_m(key)\n"
+        "line = MapElement(Category.DIVIDER, np.array([[x0 + 2.0, y0 + 20.0], [x1 - 2.0, y0 + 24.0]]))\n"
+        "footprint = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])\n"
+        "tours = [WorldTour(f't{i}', grid.crs, [line], [footprint]) for i in range(3)]\n"
+        "(probs,) = OnnxFusion(sys.argv[1]).fuse_batch([observe_tile(tours, key, grid)], grid)\n"
+        "size = grid.raster_size_px\n"
+        "assert probs.shape == (4, size, size) and probs.dtype == np.float32, probs.shape\n"
+        "assert np.all(probs >= 0)\n"
+        "assert np.abs(probs.sum(axis=0) - 1.0).max() <= float(sys.argv[2])\n"
+        "assert (probs.argmax(axis=0) == 2).any()  # the divider is found\n"
+        "print('ok')\n"
     )
-    subprocess.run([sys.executable, "-c", code, str(model_path)], cwd=REPO, check=True, timeout=120)
+    result = subprocess.run(
+        [sys.executable, "-c", code, str(shipped), str(SHIPPED_PROB_ATOL)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "ok"

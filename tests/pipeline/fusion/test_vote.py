@@ -8,7 +8,7 @@ import shapely
 
 from pipeline.elements import Category, FloatArray, MapElement
 from pipeline.fusion.base import TileObservations
-from pipeline.fusion.vote import SingleTourFusion, VoteFusion, calibrate_fraction, probs_from_categories
+from pipeline.fusion.vote import VoteFusion, calibrate_fraction, probs_from_categories
 from pipeline.raster import rasterize_footprint, rasterize_tile
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.vectorize import vectorize_tile
@@ -135,21 +135,14 @@ def test_probs_from_categories_normalises_overlaps() -> None:
     np.testing.assert_allclose(p[:, 0, 2], [0.25, 0, 0.75, 0], atol=1e-6)
 
 
-def test_single_tour_fusion() -> None:
+def test_vote_declares_independent_classes_and_batches_per_tile() -> None:
+    vote = VoteFusion()
+    assert vote.name == "vote" and not vote.exclusive_classes
     els = [MapElement(Category.DIVIDER, LINE), MapElement(Category.PED_CROSSING, CROSSING)]
-    one = observations([els])
-    probs = SingleTourFusion().fuse(one, GRID)
-    np.testing.assert_allclose(probs.sum(axis=0), 1.0, atol=1e-6)
-    np.testing.assert_array_equal(probs[1:] > 0.5, one.rasters[0, :3] > 0)
-    assert SingleTourFusion().name == "single" and VoteFusion().name == "vote"
-    out = vectorize_tile(probs, GRID, KEY)
-    assert len(out) == 2 and {e.category for e in out} == {Category.PED_CROSSING, Category.DIVIDER}
-    two = observations([[], els])
-    np.testing.assert_array_equal(SingleTourFusion("tour-1").fuse(two, GRID), probs)
-    with pytest.raises(ValueError):
-        SingleTourFusion().fuse(two, GRID)
-    with pytest.raises(ValueError):
-        SingleTourFusion("nope").fuse(two, GRID)
+    tiles = [observations([els]), observations([[], els])]
+    for tile, probs in zip(tiles, vote.fuse_batch(tiles, GRID), strict=True):
+        np.testing.assert_array_equal(probs, vote.fuse(tile, GRID))
+    assert vote.fuse_batch([], GRID) == []
 
 
 def test_invalid_parameters() -> None:
