@@ -324,9 +324,7 @@ def publish_features(
             near_box = _changed_bounds(grid, new_tiles)
             previous = [(f.feature_id, _as_element(f), f) for f in q.features_near(session, parent.id, near_box)]
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
-            prev_feats = [
-                StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in previous
-            ]
+            prev_feats = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for _, e, _ in previous]
             with timed("stitching"):
                 stitched = stitch_incremental(prev_feats, new_tiles, grid)
             kept = {id(f): row for f, (_, _, row) in zip(prev_feats, previous, strict=True)}

@@ -16,7 +16,7 @@ import shapely
 from pipeline.elements import MapElement, element_polyline
 from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.raster import rasterize_footprint, rasterize_tile
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tiles import TileGrid, TileKey
 from pipeline.tours import WorldTour
 
 
@@ -37,23 +37,8 @@ class RasterConfig:
 def tiles_of_tour(tour: WorldTour, grid: TileGrid) -> set[TileKey]:
     """Tiles whose halo raster the tour's footprint (or, lacking one, its elements) touches."""
     if tour.footprints_xy_m:
-        # Densified box outlines: a convex box touches exactly the tiles its outline touches, plus
-        # tiles wholly inside it, which the half-tile sampling of the outline cannot miss for boxes
-        # smaller than two tiles; larger boxes also add their interior samples.
-        dense = [_box_samples(p, grid.tile_size_m / 2) for p in tour.footprints_xy_m]
-        return grid.keys_for_points(np.concatenate(dense), grid.halo_m)
-    return grid.keys_for_elements(tour.elements, with_halo=True)
-
-
-def _box_samples(polygon_xy_m: np.ndarray, step_m: float) -> np.ndarray:
-    """Points on a convex polygon's outline and on a grid inside it, at most ``step_m`` apart."""
-    outline = densify(np.concatenate([polygon_xy_m, polygon_xy_m[:1]]), step_m)
-    lo, hi = polygon_xy_m.min(axis=0), polygon_xy_m.max(axis=0)
-    gx = np.arange(lo[0], hi[0] + step_m, step_m)
-    gy = np.arange(lo[1], hi[1] + step_m, step_m)
-    grid_pts = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
-    inside = shapely.contains_xy(shapely.Polygon(polygon_xy_m), grid_pts[:, 0], grid_pts[:, 1])
-    return np.concatenate([outline, grid_pts[inside]])
+        return grid.keys_near_footprints(tour.footprints_xy_m, grid.halo_m)
+    return grid.keys_near_elements(tour.elements, grid.halo_m)
 
 
 def _bounds(polylines: Sequence[np.ndarray]) -> np.ndarray:

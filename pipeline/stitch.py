@@ -50,7 +50,7 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tiles import TileGrid, TileKey
 
 IntArray = npt.NDArray[np.int64]
 #: Ends of two pieces of one element closer than this are the same point (where it was cut).
@@ -207,7 +207,7 @@ def stitch_incremental(
     refused = set(new_tiles)
     if not refused:
         return list(previous)
-    boxes = shapely.union_all([shapely.box(*_tile_bounds(grid, k)) for k in sorted(refused)])
+    boxes = shapely.union_all([shapely.box(*grid.owned_bounds_xy_m(k)) for k in sorted(refused)])
     kept: list[StitchedFeature] = []
     affected: list[StitchedFeature] = []
     geoms = [element_geometry(f.element) for f in previous]
@@ -223,7 +223,7 @@ def stitch_incremental(
     polys: list[_Piece] = []
     old_parts: dict[TileKey, list[tuple[MapElement, int]]] = {}
     for n, feature in enumerate(affected):
-        for key in _keys_touched(feature.element, grid) - refused:
+        for key in grid.keys_near_elements([feature.element], grid.tile_size_m / 8) - refused:
             old_parts.setdefault(key, []).append((feature.element, n))
     for key in sorted(old_parts):
         elements, origins = zip(*old_parts[key], strict=True)
@@ -242,21 +242,6 @@ def stitch_incremental(
 # --------------------------------------------------------------------------------------------
 
 
-def _tile_bounds(grid: TileGrid, key: TileKey) -> tuple[float, float, float, float]:
-    """(x0, y0, x1, y1) of the tile proper, each edge computed as ``index * tile_size_m`` so that
-    a tile's max edge is bit-identical to its neighbour's min edge."""
-    s = grid.tile_size_m
-    return key.ix * s, key.iy * s, (key.ix + 1) * s, (key.iy + 1) * s
-
-
-def _keys_touched(e: MapElement, grid: TileGrid) -> set[TileKey]:
-    """A superset of the tiles an element's geometry intersects (densified to a quarter tile, so a
-    margin of an eighth catches every tile a segment passes through)."""
-    xy = np.concatenate([e.xy_m, e.xy_m[:1]]) if e.category.is_polygon else e.xy_m
-    s = grid.tile_size_m
-    return grid.keys_for_points(densify(xy, s / 4), s / 8)
-
-
 def _cut_to_tile(
     elements: Iterable[MapElement],
     key: TileKey,
@@ -267,7 +252,7 @@ def _cut_to_tile(
 ) -> None:
     """Append the parts of a tile's elements inside the tile proper (half-open) to the lists;
     ``origins`` (one id per element) tags the pieces with the element they were cut from."""
-    x0, y0, x1, y1 = _tile_bounds(grid, key)
+    x0, y0, x1, y1 = grid.owned_bounds_xy_m(key)
     box = shapely.box(x0, y0, x1, y1)
     for e, origin in zip(elements, origins, strict=True):
         if e.category.is_polygon:
@@ -374,7 +359,7 @@ def _drop_border_duplicates(pieces: list[_Piece], grid: TileGrid, config: Stitch
         return pieces
     band = []
     for i, p in enumerate(pieces):
-        x0, y0, x1, y1 = _tile_bounds(grid, p.tile)
+        x0, y0, x1, y1 = grid.owned_bounds_xy_m(p.tile)
         x, y = p.xy_m[:, 0], p.xy_m[:, 1]
         if min((x - x0).max(), (x1 - x).max(), (y - y0).max(), (y1 - y).max()) <= snap:
             band.append(i)

@@ -13,6 +13,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 
 from pipeline.elements import FloatArray, MapElement, element_polyline
 
@@ -81,10 +82,18 @@ class TileGrid:
         return key.ix * self.tile_size_m, key.iy * self.tile_size_m
 
     def bounds_xy_m(self, key: TileKey, with_halo: bool = False) -> tuple[float, float, float, float]:
-        """(xmin, ymin, xmax, ymax) of the tile, optionally grown by the halo."""
+        """(xmin, ymin, xmax, ymax) of the tile, optionally grown by the halo (the raster's extent)."""
         x0, y0 = self.origin_xy_m(key)
         m = self.halo_m if with_halo else 0.0
         return x0 - m, y0 - m, x0 + self.tile_size_m + m, y0 + self.tile_size_m + m
+
+    def owned_bounds_xy_m(self, key: TileKey) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the tile proper as the half-open box it owns when tiles are
+        stitched: each edge is ``index * tile_size_m``, so a tile's max edge is bit-identical to
+        its neighbour's min edge (``x0 + tile_size_m`` of :meth:`bounds_xy_m` can differ from the
+        neighbour's ``x0`` in the last bit)."""
+        s = self.tile_size_m
+        return key.ix * s, key.iy * s, (key.ix + 1) * s, (key.iy + 1) * s
 
     def px_from_xy_m(self, key: TileKey, xy_m: FloatArray) -> FloatArray:
         """(N, 2) CRS metres -> (N, 2) (col, row) pixel coordinates of the halo raster."""
@@ -98,34 +107,31 @@ class TileGrid:
         x0, _, _, y1 = self.bounds_xy_m(key, with_halo=True)
         return np.column_stack([x0 + px[:, 0] * self.resolution_m, y1 - px[:, 1] * self.resolution_m])
 
-    def keys_for_points(self, xy_m: FloatArray, margin_m: float = 0.0) -> set[TileKey]:
-        """Tiles within ``margin_m`` of any of the points (a square neighbourhood per point)."""
-        return self.keys_for_boxes(xy_m, xy_m, margin_m)
+    def keys_near_elements(self, elements: Iterable[MapElement], margin_m: float = 0.0) -> set[TileKey]:
+        """Tiles within ``margin_m`` of an element's drawn vertices, densified to a quarter tile.
 
-    def keys_for_boxes(self, min_xy_m: FloatArray, max_xy_m: FloatArray, margin_m: float = 0.0) -> set[TileKey]:
-        """Tiles meeting any of the boxes ``[min_xy_m, max_xy_m]`` (n, 2) grown by ``margin_m``."""
-        if len(min_xy_m) == 0:
-            return set()
-        s = self.tile_size_m
-        ix0 = np.floor((min_xy_m[:, 0] - margin_m) / s).astype(np.int64)
-        ix1 = np.floor((max_xy_m[:, 0] + margin_m) / s).astype(np.int64)
-        iy0 = np.floor((min_xy_m[:, 1] - margin_m) / s).astype(np.int64)
-        iy1 = np.floor((max_xy_m[:, 1] + margin_m) / s).astype(np.int64)
-        keys: set[tuple[int, int]] = set()
-        for dx in range(int((ix1 - ix0).max()) + 1):
-            for dy in range(int((iy1 - iy0).max()) + 1):
-                ok = (ix0 + dx <= ix1) & (iy0 + dy <= iy1)
-                keys.update(zip((ix0 + dx)[ok].tolist(), (iy0 + dy)[ok].tolist(), strict=True))
-        return {TileKey(self.crs, ix, iy) for ix, iy in keys}
-
-    def keys_for_elements(self, elements: Iterable[MapElement], with_halo: bool = True) -> set[TileKey]:
-        """Tiles whose (halo) raster an element's geometry may touch (its vertices densified to a
-        quarter tile; a segment that only clips a tile's corner can be missed, see
-        :meth:`keys_covering`)."""
+        ``margin_m = halo_m``: the tiles whose halo raster the elements may touch; ``tile_size_m / 8``:
+        a superset of the tiles the geometry intersects. With a smaller margin a segment that only
+        clips a tile's corner can be missed (see :meth:`keys_covering`).
+        """
         pts = [densify(element_polyline(e), self.tile_size_m / 4) for e in elements]
         if not pts:
             return set()
-        return self.keys_for_points(np.concatenate(pts), self.halo_m if with_halo else 0.0)
+        xy = np.concatenate(pts)
+        return self._keys_meeting_boxes(xy, xy, margin_m)
+
+    def keys_near_footprints(self, polygons_xy_m: Iterable[FloatArray], margin_m: float = 0.0) -> set[TileKey]:
+        """Tiles within ``margin_m`` of any of the convex polygons (a tour's sensed boxes).
+
+        Samples the densified outline and a lattice inside, half a tile apart: a convex polygon
+        touches exactly the tiles its outline touches plus those wholly inside it, which the
+        interior samples cannot miss.
+        """
+        dense = [_convex_polygon_samples(p, self.tile_size_m / 2) for p in polygons_xy_m]
+        if not dense:
+            return set()
+        xy = np.concatenate(dense)
+        return self._keys_meeting_boxes(xy, xy, margin_m)
 
     def keys_covering(self, elements: Iterable[MapElement], margin_m: float = 0.0) -> set[TileKey]:
         """Every tile (no halo) that an element's drawn line passes within ``margin_m`` of.
@@ -141,7 +147,34 @@ class TileGrid:
             hi.append(np.maximum(xy[:-1], xy[1:]) if len(xy) > 1 else xy)
         if not lo:
             return set()
-        return self.keys_for_boxes(np.concatenate(lo), np.concatenate(hi), margin_m)
+        return self._keys_meeting_boxes(np.concatenate(lo), np.concatenate(hi), margin_m)
+
+    def _keys_meeting_boxes(self, min_xy_m: FloatArray, max_xy_m: FloatArray, margin_m: float) -> set[TileKey]:
+        """Tiles meeting any of the boxes ``[min_xy_m, max_xy_m]`` (n, 2) grown by ``margin_m``."""
+        if len(min_xy_m) == 0:
+            return set()
+        s = self.tile_size_m
+        ix0 = np.floor((min_xy_m[:, 0] - margin_m) / s).astype(np.int64)
+        ix1 = np.floor((max_xy_m[:, 0] + margin_m) / s).astype(np.int64)
+        iy0 = np.floor((min_xy_m[:, 1] - margin_m) / s).astype(np.int64)
+        iy1 = np.floor((max_xy_m[:, 1] + margin_m) / s).astype(np.int64)
+        keys: set[tuple[int, int]] = set()
+        for dx in range(int((ix1 - ix0).max()) + 1):
+            for dy in range(int((iy1 - iy0).max()) + 1):
+                ok = (ix0 + dx <= ix1) & (iy0 + dy <= iy1)
+                keys.update(zip((ix0 + dx)[ok].tolist(), (iy0 + dy)[ok].tolist(), strict=True))
+        return {TileKey(self.crs, ix, iy) for ix, iy in keys}
+
+
+def _convex_polygon_samples(polygon_xy_m: FloatArray, step_m: float) -> FloatArray:
+    """Points on a convex polygon's outline and on a lattice inside it, at most ``step_m`` apart."""
+    outline = densify(np.concatenate([polygon_xy_m, polygon_xy_m[:1]]), step_m)
+    lo, hi = polygon_xy_m.min(axis=0), polygon_xy_m.max(axis=0)
+    gx = np.arange(lo[0], hi[0] + step_m, step_m)
+    gy = np.arange(lo[1], hi[1] + step_m, step_m)
+    lattice = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
+    inside = shapely.contains_xy(shapely.Polygon(polygon_xy_m), lattice[:, 0], lattice[:, 1])
+    return np.concatenate([outline, lattice[inside]])
 
 
 def densify(xy_m: FloatArray, max_step_m: float) -> FloatArray:

@@ -152,7 +152,7 @@ class TrainingSampler:
         rng = np.random.default_rng([self.seed, index, 2])
         road_map = self.episode_map(rng)
         grid = replace(self.grid_template, crs=road_map.crs)
-        keys = sorted(grid.keys_for_elements(road_map.elements.elements, with_halo=False))
+        keys = sorted(grid.keys_near_elements(road_map.elements.elements))
         chosen = np.sort(rng.choice(len(keys), size=min(self.config.tiles_per_episode, len(keys)), replace=False))
         elements = road_map.elements.elements
         width = self.config.raster.line_width_px

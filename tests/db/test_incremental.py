@@ -61,7 +61,7 @@ def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tm
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in inc["changed"]}
         got = {(f.feature_id, f.category, f.geometry_wkb) for f in q.features_of_release(s, inc["release_id"])}
     # reference: the whole parent through stitch_incremental, then the same id assignment
-    prev = [StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for _, e, _ in parent]
+    prev = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for _, e, _ in parent]
     stitched = stitch_incremental(prev, new_tiles, grid)
     kept = {id(f): (fid, row) for f, (fid, _, row) in zip(prev, parent, strict=True)}
     want = {(kept[id(f)][0], f.element.category.value, kept[id(f)][1].geometry_wkb) for f in stitched if id(f) in kept}

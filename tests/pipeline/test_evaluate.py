@@ -57,7 +57,7 @@ def test_map_against_itself_is_perfect() -> None:
     assert abs(result.pixel.F1 - 1.0) <= TOL
     assert result.pixel.mAP == pytest.approx(1.0, abs=TOL)
     assert result.chamfer.mAP == pytest.approx(1.0, abs=TOL)
-    assert set(result.tiles) == GRID.keys_for_elements(gt.elements, with_halo=False)
+    assert set(result.tiles) == GRID.keys_near_elements(gt.elements)
     assert len(result.tiles) == 8
     assert result.pixel.n_tiles == result.chamfer.n_samples == 8
     d = result.as_dict()

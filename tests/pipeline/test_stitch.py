@@ -42,7 +42,7 @@ def el(cat: Category, *pts: tuple[float, float]) -> MapElement:
 
 def vectorized(gt: list[MapElement], clip_to_tile: bool = False) -> dict[TileKey, list[MapElement]]:
     """Every tile the GT touches: rasterized (3 px lines, halo) and vectorized, CRS metres."""
-    keys = sorted(GRID.keys_for_elements(gt))
+    keys = sorted(GRID.keys_near_elements(gt, GRID.halo_m))
     return {k: vectorize_raster(rasterize_tile(gt, GRID, k), GRID, k, clip_to_tile=clip_to_tile) for k in keys}
 
 
