@@ -144,7 +144,7 @@ def plan_incremental_release(
     the ids of the remaining ones they match.
     """
     elements = [r.element() for r in parent_near]
-    previous = [StitchedFeature(e, frozenset(grid.keys_for_elements([e], with_halo=False)), 1) for e in elements]
+    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
     with timed("stitching"):
         stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
         row_of = {id(f): r for f, r in zip(previous, parent_near, strict=True)}

@@ -16,8 +16,8 @@ from db.session import make_engine, session_factory
 from pipeline.elements import element_geometry
 from pipeline.fusion.vote import VoteFusion
 from pipeline.maps.procedural import CityConfig, generate_city
+from pipeline.payloads import elements_from_payload, input_fingerprint
 from pipeline.publish import plan_incremental_release
-from pipeline.service import elements_from_payload, input_fingerprint
 from pipeline.simulate import SimulatorConfig, simulate_tours
 from pipeline.tour_format import write_tours_jsonl
 
