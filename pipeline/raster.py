@@ -1,12 +1,17 @@
 """Rasterize vector elements into per-tile, per-category rasters (opencv, vectorised).
 
-Conventions (documented in docs/architecture.md):
+Conventions:
     * one channel per category in :data:`pipeline.elements.CATEGORIES` order;
+    * pixel ``(col, row)`` covers ``[col, col + 1) x [row, row + 1)``: its centre is at half-integers;
     * dividers and boundaries are drawn as anti-alias-free lines ``line_width_px`` wide (1, 3 or 5 px
       are exact);
     * crossings are drawn *filled* (the outline polygon's interior plus its outline), which makes
       them robust to vectorise; the metric rasterises them by outline only (``filled=False``);
-    * vertices are drawn with 4 bits of sub-pixel precision.
+    * vertices are handed to opencv in 1/16 px fixed point (``shift``), but only lines 3 px or
+      wider use the sub-pixel position: for fills and 1-px lines opencv (``LINE_8``) rounds each
+      vertex to a whole pixel first, so they equal drawings from the vertices' pixels (each vertex
+      rounded to 1/16 px, then to the nearest pixel; ``tests/pipeline/test_raster.py`` checks this
+      bit for bit on random lines and polygons).
 """
 
 from __future__ import annotations
@@ -30,7 +35,10 @@ CLASS_PRIORITY: tuple[Category, ...] = (Category.PED_CROSSING, Category.DIVIDER,
 
 
 def _to_fixed(px: FloatArray) -> npt.NDArray[np.int32]:
-    # opencv's pixel centres are at integers; ours at half-integers.
+    """(K, 2) pixel coordinates -> opencv's fixed point (``_SHIFT_BITS`` fractional bits).
+
+    opencv's pixel centres are at integers, ours at half-integers.
+    """
     return np.round((px - 0.5) * _SCALE).astype(np.int32)
 
 

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from pipeline.elements import CATEGORIES, CLASS_INDEX, Category, MapElement
-from pipeline.raster import class_map, crop_halo, rasterize_footprint, rasterize_tile
+from pipeline.raster import class_map, crop_halo, draw_polylines, rasterize_footprint, rasterize_tile
 from pipeline.tiles import TileGrid, TileKey
 
 CRS = "EPSG:32632"
@@ -91,3 +92,61 @@ def test_class_map_priority() -> None:
     assert cm[0, 2] == CLASS_INDEX[Category.DIVIDER]
     assert cm[0, 0] == CLASS_INDEX[Category.BOUNDARY]
     assert class_map(np.zeros((3, 2, 2), dtype=np.uint8)).max() == 0
+
+
+def _pixel_of_vertex(px: np.ndarray) -> np.ndarray:
+    """What opencv does with a 1/16 px fixed-point vertex of a fill or 1-px line: round it to a pixel."""
+    fixed = np.round((px - 0.5) * 16).astype(np.int32)
+    return (fixed + 8) >> 4
+
+
+def test_fills_and_one_pixel_lines_equal_drawings_from_rounded_vertices() -> None:
+    """The claim in pipeline/raster.py's docstring, bit for bit, on random polylines and polygons:
+    open and closed, inside and beyond the canvas, with vertices on pixel borders and centres too."""
+    rng = np.random.default_rng(11)
+    for i in range(600):
+        low, high = (4.0, 60.0) if i % 2 else (-40.0, 100.0)
+        px = rng.uniform(low, high, size=(int(rng.integers(2, 8)), 2))
+        if i % 3 == 0:
+            px = np.round(px * 2.0) / 2.0  # on pixel borders (integers) and centres (half-integers)
+        closed = bool(i % 4 == 1)
+        pixels = _pixel_of_vertex(px).reshape(-1, 1, 2)
+        ours = np.zeros((64, 64), dtype=np.uint8)
+        draw_polylines(ours, [px], 1, closed=closed)
+        rounded = np.zeros_like(ours)
+        cv2.polylines(rounded, [pixels], closed, 1, thickness=1, lineType=cv2.LINE_8)
+        np.testing.assert_array_equal(ours, rounded, err_msg=f"line {i}: {px.tolist()}")
+        if len(px) >= 3:  # a filled crossing: the fill plus its closed outline
+            ours[:] = 0
+            draw_polylines(ours, [px], 1, closed=True, filled=True)
+            rounded[:] = 0
+            cv2.fillPoly(rounded, [pixels], 1, lineType=cv2.LINE_8)
+            cv2.polylines(rounded, [pixels], True, 1, thickness=1, lineType=cv2.LINE_8)
+            np.testing.assert_array_equal(ours, rounded, err_msg=f"fill {i}: {px.tolist()}")
+
+
+def test_footprints_equal_fills_from_rounded_vertices() -> None:
+    """rasterize_footprint (fills only, no outline) on random polygons, bit for bit."""
+    rng = np.random.default_rng(12)
+    for i in range(200):
+        xy_m = rng.uniform(-10.0, 60.0, size=(int(rng.integers(3, 8)), 2)) + np.array([X0, Y0])
+        ours = rasterize_footprint([xy_m], GRID, KEY, with_halo=False)
+        pixels = _pixel_of_vertex(GRID.px_from_xy_m(KEY, xy_m) - GRID.halo_px).reshape(-1, 1, 2)
+        rounded = np.zeros_like(ours)
+        cv2.fillPoly(rounded, [pixels], 1, lineType=cv2.LINE_8)
+        np.testing.assert_array_equal(ours, rounded, err_msg=f"polygon {i}: {xy_m.tolist()}")
+
+
+def test_wide_lines_use_the_sub_pixel_vertex_position() -> None:
+    """Moving the vertices by 0.3 px within their pixels leaves 1-px lines and fills alone but
+    moves a 3-px line: why the fixed-point ``shift`` stays."""
+    a = np.array([[2.5, 10.0], [60.5, 12.0], [30.0, 40.0]])
+    b = a + np.array([0.0, 0.3])
+    np.testing.assert_array_equal(_pixel_of_vertex(a), _pixel_of_vertex(b))  # the same pixels
+    for width_px, filled, moves in ((1, False, False), (1, True, False), (3, False, True), (3, True, True)):
+        rasters = []
+        for px in (a, b):
+            canvas = np.zeros((64, 64), dtype=np.uint8)
+            draw_polylines(canvas, [px], width_px, closed=filled, filled=filled)
+            rasters.append(canvas)
+        assert (not np.array_equal(*rasters)) is moves, (width_px, filled)
