@@ -12,10 +12,11 @@ Runs, task runs, logs and artifacts show in the Prefect UI of the server at ``PR
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import tzlocal
 
 from flows.service import TOURS_INGESTED_EVENT, rebuild_flow, refuse_flow
 from flows.train import train_flow
@@ -27,22 +28,11 @@ TRAIN_DEPLOYMENT = "gnmap-train/on-demand"
 
 
 def local_timezone_name() -> str:
-    """The machine's IANA time zone (``TZ``, ``/etc/timezone`` or the ``/etc/localtime`` link), else UTC."""
-    tz = os.environ.get("TZ", "").lstrip(":")
-    if tz and "/" in tz:
-        return tz
-    try:
-        name = Path("/etc/timezone").read_text().strip()
-        if name:
-            return name
-    except OSError:
-        pass
-    link = Path("/etc/localtime")
-    if link.is_symlink():
-        parts = os.readlink(link).split("zoneinfo/")
-        if len(parts) == 2 and parts[1]:
-            return parts[1]
-    return "UTC"
+    """The machine's IANA time zone (``TZ``, else the system setting, found by ``tzlocal``), else UTC.
+
+    The nightly cron is meant in the operators' local time, so the schedule carries their zone.
+    """
+    return tzlocal.get_localzone_name() or "UTC"
 
 
 @dataclass(frozen=True, slots=True)

@@ -171,11 +171,7 @@ def _build_release(
             cached += r["cached"]
             worker_processes.add(r["worker"])
             stages.merge(r["stages"])
-            pct = 100.0 * i / len(batches)
-            update_progress_artifact(artifact_id=artifact, progress=pct)
-            bar = "#" * int(pct // 5)
-            done = fused + cached
-            print(f"release {release_id}: [{bar:<20}] {done}/{len(jobs)} tiles ({fused} fused, {cached} cached)")
+            update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
         "method": method,
         "kind": "incremental" if incremental else "full",

@@ -16,11 +16,19 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import tzlocal
 
 from db.migrate import upgrade
 from db.session import make_engine
 from flows.prefect_server import LocalPrefectServer
-from flows.serve import REBUILD_DEPLOYMENT, REFUSE_DEPLOYMENT, TRAIN_DEPLOYMENT, ServeConfig, build_deployments
+from flows.serve import (
+    REBUILD_DEPLOYMENT,
+    REFUSE_DEPLOYMENT,
+    TRAIN_DEPLOYMENT,
+    ServeConfig,
+    build_deployments,
+    local_timezone_name,
+)
 from flows.service import ingest_flow
 from pipeline.maps.procedural import CityConfig, generate_city
 from pipeline.simulate import SimulatorConfig, simulate_tours
@@ -117,6 +125,21 @@ def test_deployments_have_the_schedule_and_the_trigger() -> None:
     assert rebuild.schedules[0].schedule.timezone == "Europe/Berlin"
     assert refuse.triggers[0].expect == {"gnmap.tours.ingested"}
     assert refuse.parameters["db_url"] == "sqlite:///x.sqlite" and train.name == "on-demand"
+
+
+def test_local_timezone_comes_from_tz_and_falls_back_to_utc() -> None:
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("TZ", "Europe/Berlin")
+            tzlocal.reload_localzone()  # tzlocal caches the zone per process
+            assert local_timezone_name() == "Europe/Berlin"
+            mp.setenv("TZ", ":America/New_York")  # the POSIX ':' prefix
+            tzlocal.reload_localzone()
+            assert local_timezone_name() == "America/New_York"
+            mp.setattr(tzlocal, "get_localzone_name", lambda: None)  # no zone configured anywhere
+            assert local_timezone_name() == "UTC"
+    finally:
+        tzlocal.reload_localzone()  # the machine's own zone again for the other tests
 
 
 @pytest.mark.slow
