@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from models.config import GNMapConfig
 from models.gnmap_net import GNMapNet
+from pipeline.files import atomic_write
 
 CONFIG_METADATA_KEY = "gnmap_config"
 INPUT_NAMES: tuple[str, str] = ("tours", "tour_mask")
@@ -96,12 +97,8 @@ def export_onnx(model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[st
     proto = program.model_proto
     _set_metadata(proto, CONFIG_METADATA_KEY, config.to_json())
     onnx.checker.check_model(proto, full_check=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(out) as tmp:
         onnx.save_model(proto, tmp, save_as_external_data=False)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return out
 
 

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from models.config import GNMapConfig
 from models.gnmap_net import GNMapNet, pretrained_prefixes
 from pipeline.environment import cpu_threads
+from pipeline.files import atomic_write
 
 BatchT = TypeVar("BatchT")
 #: A restartable, deterministic batch source: ``batches_from(step)`` yields batch ``step`` first.
@@ -153,24 +154,6 @@ def latest_checkpoint(ckpt_dir: str | os.PathLike[str], phase: str) -> Path | No
     return max(found)[1] if found else None
 
 
-def _atomic_save(obj: Mapping[str, Any], path: Path) -> None:
-    """``torch.save`` to a temporary file in the same directory, fsync, then ``os.replace``."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(dict(obj), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
-
-
 def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Read a checkpoint (``weights_only``: tensors and plain containers only, no pickled code)."""
     ckpt: dict[str, Any] = torch.load(path, map_location=map_location, weights_only=True)
@@ -240,7 +223,8 @@ class _Run:
             "rng_cpu": torch.get_rng_state(),
             "rng_cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
         }
-        _atomic_save(state, path)
+        with atomic_write(path) as tmp:  # a kill mid-save leaves the previous checkpoints intact
+            torch.save(state, tmp)
         older = sorted(
             (p for p in self.ckpt_dir.glob(f"{self.phase}_step*.pt") if _CKPT_RE.match(p.name)),
             key=lambda p: int(_CKPT_RE.match(p.name)["step"]),  # type: ignore[index]

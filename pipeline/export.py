@@ -24,7 +24,7 @@ import os
 import sqlite3
 import struct
 from collections.abc import Iterable, Iterator, Sequence
-from contextlib import closing, contextmanager
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,7 @@ import shapely
 from pyproj.enums import WktVersion
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, VectorMap
+from pipeline.files import atomic_write
 from pipeline.geojson_io import vector_map_to_geojson
 from pipeline.projection import WGS84, Projector
 
@@ -148,7 +149,7 @@ def export_geojson(
     """
     ids: set[str] = set()
     count = 0
-    with _atomic_target(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
+    with atomic_write(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
         out.write('{"type":"FeatureCollection","features":[')
         for batch in _batches(features, ids):
             vmap = VectorMap(
@@ -196,7 +197,7 @@ def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | o
     ids: set[str] = set()
     next_fid = dict.fromkeys(CATEGORIES, 1)
     bounds: dict[Category, FloatArray] = {}
-    with _atomic_target(path) as tmp, closing(sqlite3.connect(tmp)) as db:
+    with atomic_write(path) as tmp, closing(sqlite3.connect(tmp)) as db:
         db.execute(f"PRAGMA application_id = {GPKG_APPLICATION_ID}")
         db.execute(f"PRAGMA user_version = {GPKG_USER_VERSION}")
         _create_schema(db, srs, srs_id)
@@ -286,22 +287,6 @@ def _batches(features: Iterable[ExportFeature], ids: set[str]) -> Iterator[list[
                 raise ValueError(f"duplicate feature_id {f.feature_id!r}")
             ids.add(f.feature_id)
         yield batch
-
-
-@contextmanager
-def _atomic_target(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """A temporary path beside ``path``, renamed onto it when the block succeeds, removed in every case."""
-    target = Path(path)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    sidecars = [tmp.with_name(tmp.name + suffix) for suffix in ("-journal", "-wal", "-shm")]
-    for stale in (tmp, *sidecars):
-        stale.unlink(missing_ok=True)
-    try:
-        yield tmp
-        os.replace(tmp, target)
-    finally:
-        for leftover in (tmp, *sidecars):
-            leftover.unlink(missing_ok=True)
 
 
 def _dumps(obj: Any) -> str:

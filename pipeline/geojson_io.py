@@ -28,6 +28,7 @@ import shapely
 import shapely.geometry
 
 from pipeline.elements import FloatArray, MapElement, VectorMap
+from pipeline.files import atomic_write
 from pipeline.projection import Projector
 from pipeline.tour_format import LonLatElement, elements_from_feature, lonlat_elements_to_xy_m
 
@@ -171,13 +172,8 @@ def read_region_geojson(
 
 def write_geojson(obj: Mapping[str, Any], path: str | os.PathLike[str]) -> None:
     """Write a GeoJSON object as compact UTF-8 JSON, atomically (temporary file, then rename)."""
-    target = Path(path)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(path) as tmp:
         tmp.write_text(json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False), encoding="utf-8")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def _region_polygon(geometry: object, file: str, index: int | None) -> shapely.Polygon | shapely.MultiPolygon:

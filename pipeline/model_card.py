@@ -18,6 +18,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from pipeline.files import atomic_write
+
 CARD_FORMAT = "gnmap-model-card/1"
 CARD_SUFFIX = ".card.json"
 
@@ -125,12 +127,8 @@ def update_card_quality(model_path: str | os.PathLike[str], quality: dict[str, A
 
 
 def _write_atomically(card: ModelCard, target: Path) -> None:
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    try:
+    with atomic_write(target) as tmp:
         tmp.write_text(card.to_json() + "\n", encoding="utf-8")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def read_card(model_path: str | os.PathLike[str]) -> ModelCard:

@@ -25,18 +25,17 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from itertools import chain
-from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
 import shapely
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
+from pipeline.files import atomic_write
 from pipeline.projection import Pose, Projector
 from pipeline.tours import TOUR_FORMAT, Frame, Tour, WorldTour
 
@@ -438,22 +437,15 @@ def write_tours_jsonl(tours: Iterable[Tour], path: str | os.PathLike[str], *, va
         TourFormatError: a tour that would not read back (``validate``); nothing is written.
         ValueError: a NaN/inf anywhere (JSON has none).
     """
-    target = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     count = 0
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as out:
-            for tour in tours:
-                record = tour_to_json(tour)
-                if validate:
-                    parse_tour(record, file=str(target), line=count + 1)
-                out.write(_compact_json(record))
-                out.write("\n")
-                count += 1
-        os.replace(tmp_name, target)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_write(path) as tmp, open(tmp, "w", encoding="utf-8", newline="\n") as out:
+        for tour in tours:
+            record = tour_to_json(tour)
+            if validate:
+                parse_tour(record, file=str(path), line=count + 1)
+            out.write(_compact_json(record))
+            out.write("\n")
+            count += 1
     return count
 
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import tempfile
 import urllib.request
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from pipeline.files import atomic_write
 from pipeline.maps.lanelet2 import KARLSRUHE_PATCH_CENTRES_LONLAT, read_lanelet2_osm, split_patches
 from pipeline.maps.road_map import RoadMap
 
@@ -151,9 +151,8 @@ def download_real_map(source: RealMapSource, cache_dir: Path | None = None, time
     if actual != source.sha256:
         raise ValueError(f"download of {source.upstream_url}: sha256 {actual} != pinned {source.sha256}")
     target.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=target.parent, delete=False, suffix=".part") as tmp:
-        tmp.write(data)
-    Path(tmp.name).replace(target)
+    with atomic_write(target) as tmp:
+        tmp.write_bytes(data)
     return target
 
 
