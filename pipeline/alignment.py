@@ -20,7 +20,9 @@ Estimation (:func:`align_tours`): robust, supported, point-to-line ICP of every 
 union of the other tours (Jacobi rounds, relaxed), solved in closed form per tour with a weak
 Gaussian prior on every parameter; the gauge (all tours moving together) is fixed by keeping the
 mean translation correction over the tours present at each place (per connected group of
-overlapping tours) at zero.
+overlapping tours) at zero. Each round is a map over spatial blocks (:func:`block_round`, each
+holding only its samples and a halo) and a reduce over tours (:func:`reduce_round`); one block
+is the joint estimate.
 """
 
 from __future__ import annotations
@@ -521,7 +523,8 @@ class BlockSums:
     ``tours`` (``sizes**2`` and ``sizes`` values each, parameter layout of :class:`TourParams`);
     ``pair_tours``/``pair_counts`` count matched neighbour pairs (query tour, neighbour tour);
     ``move_sum_sq_m2`` sums the squared across-line moves of the query samples since the
-    previous parameters (the convergence test).
+    previous parameters (the convergence test). :func:`sum_block_sums` of all blocks is again
+    a ``BlockSums``, listing every tour (then the layout is that of :class:`TourParams`).
     """
 
     tours: IntArray
@@ -535,25 +538,8 @@ class BlockSums:
     pair_tours: IntArray
     pair_counts: IntArray
 
-
-@dataclass(frozen=True, slots=True)
-class RoundTotals:
-    """:class:`BlockSums` of all blocks, per tour (global layout of :class:`TourParams`).
-
-    ``pairs`` is the sparse (T, T) count of matched neighbour pairs (query tour, neighbour tour).
-    """
-
-    n_query: IntArray
-    n_matched: IntArray
-    rms_count: IntArray
-    rms_sum_sq_m2: FloatArray
-    move_sum_sq_m2: FloatArray
-    hessian: FloatArray
-    gradient: FloatArray
-    pairs: csr_matrix
-
     def rms_m(self) -> list[float | None]:
-        """RMS point-to-line residual of each tour's inlier matches (``None`` without)."""
+        """RMS point-to-line residual of each listed tour's inlier matches (``None`` without)."""
         return [
             math.sqrt(ss / n) if n else None
             for ss, n in zip(self.rms_sum_sq_m2.tolist(), self.rms_count.tolist(), strict=True)
@@ -565,7 +551,7 @@ class RoundTotals:
         Moves along a line change nothing in the map (and are often unobservable, e.g. along a
         straight road), so convergence is judged on the normal component only.
         """
-        if len(self.n_query) == 0:
+        if len(self.tours) == 0:
             return 0.0
         return float(np.sqrt(self.move_sum_sq_m2 / np.maximum(self.n_query, 1)).max())
 
@@ -689,7 +675,7 @@ def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = Non
 
 def _run_blocks(
     plan: BlockPlan, params: TourParams, previous: TourParams | None, config: AlignmentConfig, scale_m: float
-) -> RoundTotals:
+) -> BlockSums:
     """One pass over all blocks, in this process (a Dask orchestration maps ``block_round``)."""
     return sum_block_sums(
         [block_round(plan.block(b), params, config, scale_m, previous) for b in range(len(plan))], params
@@ -1153,8 +1139,9 @@ def _normal_equations(
     return hessian, gradient
 
 
-def sum_block_sums(sums: Sequence[BlockSums], params: TourParams) -> RoundTotals:
-    """Add the blocks' contributions per tour (the only step that sees every block's output)."""
+def sum_block_sums(sums: Sequence[BlockSums], params: TourParams) -> BlockSums:
+    """Add block sums per tour: the totals of a round, listing every tour (associative, so a
+    tree reduction works too)."""
     n_tours = len(params.start)
     sizes = params.sizes
     h_start = np.cumsum(sizes**2) - sizes**2
@@ -1176,8 +1163,19 @@ def sum_block_sums(sums: Sequence[BlockSums], params: TourParams) -> RoundTotals
         gradient[_ranges(params.start[s.tours], sizes[s.tours])] += s.gradient
     pair_tours = np.concatenate([s.pair_tours for s in sums] + [np.zeros((0, 2), dtype=np.int64)])
     pair_counts = np.concatenate([s.pair_counts for s in sums] + [np.zeros(0, dtype=np.int64)])
-    pairs = coo_matrix((pair_counts, (pair_tours[:, 0], pair_tours[:, 1])), shape=(n_tours, n_tours)).tocsr()
-    return RoundTotals(n_query, n_matched, rms_count, rms_ss, move_ss, hessian, gradient, pairs)
+    pairs = coo_matrix((pair_counts, (pair_tours[:, 0], pair_tours[:, 1])), shape=(n_tours, n_tours)).tocsr().tocoo()
+    return BlockSums(
+        np.arange(n_tours),
+        n_query,
+        n_matched,
+        rms_count,
+        rms_ss,
+        move_ss,
+        hessian,
+        gradient,
+        np.column_stack([pairs.row, pairs.col]).astype(np.int64),
+        pairs.data.astype(np.int64),
+    )
 
 
 def _ranges(starts: IntArray, lengths: IntArray) -> IntArray:
@@ -1186,14 +1184,19 @@ def _ranges(starts: IntArray, lengths: IntArray) -> IntArray:
     return np.repeat(starts - offsets, lengths) + np.arange(int(lengths.sum()))
 
 
-def reduce_round(totals: RoundTotals, params: TourParams, gauge: GaugeTable, config: AlignmentConfig) -> TourParams:
+def reduce_round(totals: BlockSums, params: TourParams, gauge: GaugeTable, config: AlignmentConfig) -> TourParams:
     """The next parameters: one relaxed Gauss-Newton step per active tour, then the gauge fix.
 
-    A tour is active with at least ``min_points`` supported matches. The step solves its
-    normal equations plus the prior in closed form.
+    ``totals`` is :func:`sum_block_sums` of all blocks. A tour is active with at least
+    ``min_points`` supported matches. The step solves its normal equations plus the prior in
+    closed form.
     """
+    n_tours = len(params.start)
+    if not np.array_equal(totals.tours, np.arange(n_tours)):
+        raise ValueError("reduce_round needs the totals of all blocks (sum_block_sums)")
     active = totals.n_matched >= config.min_points
-    linked = _linked(totals.pairs, active, config)
+    pairs = coo_matrix((totals.pair_counts, (totals.pair_tours[:, 0], totals.pair_tours[:, 1])), (n_tours, n_tours))
+    linked = _linked(pairs.tocsr(), active, config)
     # Jacobi relaxation: a tour moving onto the mean of its m overlapping tours goes m / (m + 1)
     # of the way (exact for equal overlaps; m = 1 would otherwise oscillate forever).
     m_overlap = np.diff(linked.indptr).astype(np.float64)
