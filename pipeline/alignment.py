@@ -717,7 +717,7 @@ def build_tour_samples(tour: WorldTour, model: TourModel, config: AlignmentConfi
     if len(xy) == 0:
         empty = np.zeros((0, 2))
         ints = np.zeros(0, dtype=np.int64)
-        return _tour_samples(empty, empty, ints, np.zeros(0), empty, np.zeros(0), model, config)
+        return _tour_samples((empty, empty, ints, np.zeros(0), empty, np.zeros(0)), model, config)
     n_el = len(tour.elements)
     cnt = np.maximum(np.bincount(elem, minlength=n_el), 1)
     centroids = np.column_stack([np.bincount(elem, xy[:, 0], n_el), np.bincount(elem, xy[:, 1], n_el)]) / cnt[:, None]
@@ -725,20 +725,13 @@ def build_tour_samples(tour: WorldTour, model: TourModel, config: AlignmentConfi
     cats = np.array([cat_index[e.category] for e in tour.elements], dtype=np.int64)
     scores = np.array([e.score for e in tour.elements], dtype=np.float64)
     thinned = _voxel_thin(xy, tangent, cats[elem], scores[elem], pivots[elem], s[elem], config.voxel_m)
-    return _tour_samples(*thinned, model, config)
+    return _tour_samples(thinned, model, config)
 
 
-def _tour_samples(
-    xy: FloatArray,
-    tangent: FloatArray,
-    cat: IntArray,
-    score: FloatArray,
-    pivot: FloatArray,
-    s: FloatArray,
-    model: TourModel,
-    config: AlignmentConfig,
-) -> TourSamples:
-    """Knot locations, the query subset and the gauge design of one tour's thinned samples."""
+def _tour_samples(thinned: tuple[FloatArray, ...], model: TourModel, config: AlignmentConfig) -> TourSamples:
+    """Knot locations, the query subset and the gauge design of one tour's thinned samples
+    (``thinned``: position, direction, category, score, pivot, arc length, as :func:`_voxel_thin`)."""
+    xy, tangent, cat, score, pivot, s = thinned
     n = len(xy)
     knot = np.full(n, -1, dtype=np.int64)
     frac = np.zeros(n)
