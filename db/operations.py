@@ -25,7 +25,7 @@ from pipeline.alignment import PoseCorrection, align_tours
 from pipeline.elements import Category, MapElement, element_geometry
 from pipeline.feature_ids import assign_feature_ids
 from pipeline.fusion.base import FusionMethod
-from pipeline.projection import Projector
+from pipeline.projection import Projector, project_to_world
 from pipeline.service import (
     RegionSpec,
     canonical_json,
@@ -38,7 +38,6 @@ from pipeline.service import (
     region_for_first_tour,
     tile_payloads,
     tour_record,
-    world_tour,
     world_tour_from_payload,
 )
 from pipeline.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
@@ -179,7 +178,7 @@ def _ingest_tour(
             stale_tiles = q.delete_tour(session, existing)
             report.replaced.append(tour.tour_id)
         with timed("projection"):
-            wt = world_tour(tour, projector)
+            wt = project_to_world(tour, projector)
         with timed("tiling"):
             payloads = tile_payloads(wt, grid)
         if not payloads:
@@ -438,7 +437,7 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
         if region is None:
             return {"tours": 0}
         projector = Projector(region.crs)
-        tours = [world_tour(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
+        tours = [project_to_world(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
     corrections = align_tours(tours)
     n_aligned = 0
     with sessions.begin() as session:

@@ -38,6 +38,13 @@ from scipy.spatial import cKDTree
 
 from pipeline.elements import CATEGORIES, FloatArray, MapElement, element_polyline
 from pipeline.environment import cpu_threads
+from pipeline.geometry import (
+    densify_with_tangents,
+    drop_repeated,
+    polyline_length,
+    project_onto_polyline,
+    resample_by_step,
+)
 from pipeline.tours import WorldTour
 
 IntArray = npt.NDArray[np.int64]
@@ -470,7 +477,7 @@ def _build_models(tours: Sequence[WorldTour], config: AlignmentConfig) -> list[_
             pivot = np.concatenate([e.xy_m for e in tour.elements]).mean(axis=0)
         else:
             pivot = np.zeros(2)
-        length = _path_length(path)
+        length = polyline_length(path)
         if config.drift_knot_spacing_m is not None and len(path) >= 2 and length > 0.5 * config.drift_knot_spacing_m:
             n_seg = max(1, math.ceil(length / config.drift_knot_spacing_m))
             knots_s = np.linspace(0.0, length, n_seg + 1)
@@ -493,7 +500,7 @@ def _build_samples(tours: Sequence[WorldTour], models: Sequence[_TourModel], con
     for ti, (tour, model) in enumerate(zip(tours, models, strict=True)):
         if not tour.elements:
             continue
-        xy, tangent, elem = _densify_many([element_polyline(e) for e in tour.elements], config.point_step_m)
+        xy, tangent, elem = densify_with_tangents([element_polyline(e) for e in tour.elements], config.point_step_m)
         if len(xy) == 0:
             continue
         n_el = len(tour.elements)
@@ -903,95 +910,20 @@ def _correction(
     return replace(base, dx_m=float(params[1]), dy_m=float(params[2]), dtheta_deg=math.degrees(float(params[0])))
 
 
-# --------------------------------------------------------------------------------------------
-# Geometry helpers
-# --------------------------------------------------------------------------------------------
-
-
-def _densify_many(polylines: Sequence[FloatArray], max_step_m: float) -> tuple[FloatArray, FloatArray, IntArray]:
-    """Batch :func:`pipeline.tiles.densify` with per-point unit directions.
-
-    Returns (N, 2) points, (N, 2) unit directions of their segments and (N,) polyline index;
-    zero-length segments and single-vertex polylines contribute no points.
-    """
-    if not polylines:
-        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
-    counts = np.array([len(p) for p in polylines], dtype=np.int64)
-    verts = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polylines])
-    owner = np.repeat(np.arange(len(polylines)), counts)
-    is_seg = np.zeros(len(verts), dtype=bool)
-    is_seg[:-1] = owner[:-1] == owner[1:]
-    start = np.flatnonzero(is_seg)
-    seg = verts[start + 1] - verts[start]
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    good = length > 1e-9
-    start, seg, length = start[good], seg[good], length[good]
-    n = np.maximum(1, np.ceil(length / max_step_m).astype(np.int64))
-    rep = np.repeat(np.arange(len(start)), n)
-    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    pts = verts[start[rep]] + seg[rep] * frac[:, None]
-    direction = seg / length[:, None]
-    # Each polyline's last vertex closes it (with the direction of its last segment).
-    last_seg = np.flatnonzero(np.r_[owner[start[1:]] != owner[start[:-1]], True]) if len(start) else start
-    end_pts = verts[start[last_seg] + 1]
-    xy = np.concatenate([pts, end_pts])
-    tangent = np.concatenate([direction[rep], direction[last_seg]])
-    poly = np.concatenate([owner[start[rep]], owner[start[last_seg]]])
-    order = np.argsort(poly, kind="stable")
-    return xy[order], tangent[order], poly[order]
-
-
 def _resample_path(traj: FloatArray, step_m: float) -> FloatArray:
     """Trajectory (F, 2) -> points every ``step_m`` of arc length (ends kept, repeats dropped)."""
     if len(traj) == 0:
         return np.zeros((0, 2))
-    seg = np.hypot(*np.diff(traj, axis=0).T)
-    keep = np.r_[True, seg > 1e-6]
-    traj = traj[keep]
-    if len(traj) == 1:
-        return traj.copy()
-    s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(traj, axis=0).T))]
-    n = max(1, math.ceil(s[-1] / step_m))
-    s_new = np.linspace(0.0, s[-1], n + 1)
-    return np.column_stack([np.interp(s_new, s, traj[:, 0]), np.interp(s_new, s, traj[:, 1])])
-
-
-def _path_length(path: FloatArray) -> float:
-    return float(np.hypot(*np.diff(path, axis=0).T).sum()) if len(path) >= 2 else 0.0
+    traj = drop_repeated(traj, 1e-6)
+    return traj.copy() if len(traj) == 1 else resample_by_step(traj, step_m)
 
 
 def _project_onto_path(path: FloatArray, pts: FloatArray, fallback: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Orthogonal projections (N, 2) of points onto a polyline and their arc lengths (N,).
-
-    Uses the nearest vertex and its two adjacent segments. An empty path projects everything
-    onto ``fallback`` (arc length 0); a one-point path onto that point.
-    """
-    n = len(pts)
-    if n == 0:
-        return np.zeros((0, 2)), np.zeros(0)
+    """:func:`~pipeline.geometry.project_onto_polyline`; an empty path projects everything onto
+    ``fallback`` (arc length 0)."""
     if len(path) == 0:
-        return np.tile(fallback, (n, 1)), np.zeros(n)
-    if len(path) == 1:
-        return np.tile(path[0], (n, 1)), np.zeros(n)
-    s_path = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
-    _, v = cKDTree(path).query(pts)
-    best_xy = path[v].copy()
-    best_s = s_path[v].copy()
-    best_d = np.hypot(*(pts - best_xy).T)
-    for seg_start in (v - 1, v):
-        ok = (seg_start >= 0) & (seg_start < len(path) - 1)
-        i0 = np.clip(seg_start, 0, len(path) - 2)
-        a, b = path[i0], path[i0 + 1]
-        ab = b - a
-        len2 = np.maximum((ab**2).sum(axis=1), 1e-12)
-        t = np.clip(((pts - a) * ab).sum(axis=1) / len2, 0.0, 1.0)
-        proj = a + ab * t[:, None]
-        d = np.hypot(*(pts - proj).T)
-        better = ok & (d < best_d)
-        best_xy[better] = proj[better]
-        best_s[better] = s_path[i0[better]] + t[better] * np.sqrt(len2[better])
-        best_d[better] = d[better]
-    return best_xy, best_s
+        return np.tile(fallback, (len(pts), 1)), np.zeros(len(pts))
+    return project_onto_polyline(path, pts)
 
 
 def _pair(value: Any) -> tuple[float, float]:

@@ -33,6 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.geometry import resample_polyline
 from pipeline.metric import nan_to_none
 
 #: MapTR's evaluation thresholds on the Chamfer distance, metres.
@@ -41,30 +42,6 @@ CHAMFER_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 1.5)
 N_SAMPLE_POINTS = 100
 #: Candidate pairs evaluated per broadcast chunk (bounds memory at ~chunk * n^2 * 8 bytes).
 _PAIR_CHUNK = 64
-
-
-def resample_polyline(xy_m: FloatArray, n_points: int = N_SAMPLE_POINTS, closed: bool = False) -> FloatArray:
-    """(N, 2) vertices -> (n_points, 2) points evenly spaced by arc length (same frame, metres).
-
-    An open polyline keeps both end points; a ``closed`` ring (given without its repeated first
-    vertex) is sampled at ``k * L / n_points`` from its first vertex, so no point is doubled.
-    A zero-length input yields ``n_points`` copies of its first vertex. Raises ``ValueError`` on
-    no vertices or ``n_points < 2``.
-    """
-    pts = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
-    if len(pts) == 0:
-        raise ValueError("cannot resample an empty polyline")
-    if n_points < 2:
-        raise ValueError(f"n_points must be >= 2, got {n_points}")
-    if closed:
-        pts = np.concatenate([pts, pts[:1]], axis=0)
-    seg_len = np.hypot(*np.diff(pts, axis=0).T)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
-    total = float(cum[-1])
-    if total <= 0.0:
-        return np.repeat(pts[:1], n_points, axis=0)
-    s = np.linspace(0.0, total, n_points, endpoint=not closed)
-    return np.column_stack([np.interp(s, cum, pts[:, 0]), np.interp(s, cum, pts[:, 1])])
 
 
 def element_samples(element: MapElement, n_points: int = N_SAMPLE_POINTS) -> FloatArray:

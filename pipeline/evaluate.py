@@ -41,8 +41,13 @@ MIN_PART_LENGTH_M = 1.0
 MIN_PART_AREA_M2 = 1.0
 
 GeometryArray = npt.NDArray[np.object_]
-#: Shapely type ids of MultiPoint, MultiLineString, MultiPolygon and GeometryCollection.
-_MULTI_TYPE_IDS = (4, 5, 6, 7)
+#: Shapely types that hold several parts.
+_MULTI_TYPE_IDS = (
+    shapely.GeometryType.MULTIPOINT,
+    shapely.GeometryType.MULTILINESTRING,
+    shapely.GeometryType.MULTIPOLYGON,
+    shapely.GeometryType.GEOMETRYCOLLECTION,
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,15 +135,15 @@ def clip_elements(
     clipped = geoms.copy()
     if (~inside).any():
         clipped[~inside] = shapely.intersection(geoms[~inside], region)
-        multiline = shapely.get_type_id(clipped) == 5
+        multiline = shapely.get_type_id(clipped) == shapely.GeometryType.MULTILINESTRING
         clipped[multiline] = shapely.line_merge(clipped[multiline])
     parts, index = _flat_parts(clipped)
     type_id = shapely.get_type_id(parts)
     src_poly = is_poly[index]
     keep = np.where(
         src_poly,
-        (type_id == 3) & (shapely.area(parts) >= min_part_area_m2),
-        (type_id == 1) & (shapely.length(parts) >= min_part_length_m),
+        (type_id == shapely.GeometryType.POLYGON) & (shapely.area(parts) >= min_part_area_m2),
+        (type_id == shapely.GeometryType.LINESTRING) & (shapely.length(parts) >= min_part_length_m),
     )
     return _part_elements(elements, parts[keep], index[keep])
 

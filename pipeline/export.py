@@ -62,8 +62,11 @@ _GP_FLAG_EMPTY = 0x10
 _GP_FLAG_EXTENDED = 0x20
 #: Envelope size in bytes by the flags' envelope contents indicator (bits 1-3).
 _GP_ENVELOPE_BYTES = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
-_WKB_LINESTRING, _WKB_POLYGON = 1, 3
-_TYPE_ID = {Category.PED_CROSSING: _WKB_POLYGON, Category.DIVIDER: _WKB_LINESTRING, Category.BOUNDARY: _WKB_LINESTRING}
+_TYPE_ID = {
+    Category.PED_CROSSING: shapely.GeometryType.POLYGON,
+    Category.DIVIDER: shapely.GeometryType.LINESTRING,
+    Category.BOUNDARY: shapely.GeometryType.LINESTRING,
+}
 _BY_VALUE: dict[str, Category] = {c.value: c for c in CATEGORIES}
 
 

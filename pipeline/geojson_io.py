@@ -27,9 +27,10 @@ import pyproj
 import shapely
 import shapely.geometry
 
-from pipeline.elements import FloatArray, MapElement, VectorMap
-from pipeline.projection import Projector
-from pipeline.tour_format import LonLatElement, elements_from_feature, lonlat_elements_to_xy_m
+from pipeline.elements import MapElement, VectorMap
+from pipeline.geometry import oriented_ring
+from pipeline.projection import Projector, lonlat_elements_to_xy_m
+from pipeline.tour_format import LonLatElement, elements_from_feature
 
 #: Per-feature extra properties: one mapping for all, one per element, or ``f(index, element)``.
 ExtraProperties = Mapping[str, Any] | Sequence[Mapping[str, Any]] | Callable[[int, MapElement], Mapping[str, Any]]
@@ -95,7 +96,7 @@ def vector_map_to_geojson(
     lonlat = np.round(projector.lonlat_from_xy_m(np.concatenate([e.xy_m for e in vmap.elements])), decimals)
     for i, (e, ring) in enumerate(zip(vmap.elements, np.split(lonlat, np.cumsum(sizes)[:-1]), strict=True)):
         if e.category.is_polygon:
-            ring = ring if _signed_area(ring) >= 0.0 else ring[::-1]
+            ring = oriented_ring(ring)
             coords = ring.tolist()
             geometry = {"type": "Polygon", "coordinates": [[*coords, coords[0]]]}
         else:
@@ -250,9 +251,3 @@ def _check_reserved(props: Mapping[str, Any]) -> None:
     clash = _RESERVED_PROPERTIES.intersection(props)
     if clash:
         raise ValueError(f"extra properties must not redefine {sorted(clash)}")
-
-
-def _signed_area(ring: FloatArray) -> float:
-    """Shoelace area of an open (N, 2) ring, positive when counter-clockwise (x east, y north)."""
-    x, y = ring[:, 0], ring[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))

@@ -15,8 +15,9 @@ import shapely
 
 from pipeline.elements import MapElement, element_polyline
 from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
+from pipeline.geometry import densify
 from pipeline.raster import rasterize_footprint, rasterize_tile
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tiles import TileGrid, TileKey
 from pipeline.tours import WorldTour
 
 

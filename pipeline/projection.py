@@ -20,15 +20,21 @@ below a millimetre (tested against ``pyproj.Geod``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
 from functools import cached_property
 
 import numpy as np
 import pyproj
+import shapely
 
-from pipeline.elements import FloatArray
+from pipeline.elements import FloatArray, MapElement, element_geometry
+from pipeline.geometry import Affine2D, hole_free_pieces
+from pipeline.tour_format import GeoTour, LonLatElement
+from pipeline.tours import Pose, SensorRange, Tour, WorldTour
 
 WGS84 = "EPSG:4326"
+#: Default buffer around a georeferenced tour's elements that makes its footprint, metres.
+GEO_FOOTPRINT_BUFFER_M = 15.0
 #: Half-width of the central difference used for the Jacobian, degrees (about 1 m).
 _JACOBIAN_STEP_DEG = 1e-5
 
@@ -56,20 +62,6 @@ def utm_crs_for_lonlat(lon_deg: float, lat_deg: float) -> str:
             zone = 37
     zone = min(zone, 60)
     return f"EPSG:{32600 + zone if lat_deg >= 0 else 32700 + zone}"
-
-
-@dataclass(frozen=True, slots=True)
-class Pose:
-    """A vehicle pose in WGS84.
-
-    Attributes:
-        lon_deg, lat_deg: position, degrees.
-        heading_deg: compass bearing of the ego x axis, clockwise from TRUE north, [0, 360).
-    """
-
-    lon_deg: float
-    lat_deg: float
-    heading_deg: float
 
 
 class Projector:
@@ -139,14 +131,15 @@ class Projector:
         north_x, north_y = jac[0, 1], jac[1, 1]
         return math.degrees(math.atan2(north_x, north_y))
 
-    def world_from_ego(self, poses: list[Pose] | FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Affine maps ego -> metric CRS for N poses: ``xy_m = A @ points_ego_m + t``.
+    def world_from_ego(self, poses: Sequence[Pose] | FloatArray) -> Affine2D:
+        """Affine maps ego -> metric CRS for N poses: ``xy_m = linear @ points_ego_m + translation``.
 
         Args:
-            poses: a list of :class:`Pose` or an (N, 3) array of (lon_deg, lat_deg, heading_deg).
+            poses: a sequence of :class:`~pipeline.tours.Pose` or an (N, 3) array of
+                (lon_deg, lat_deg, heading_deg).
 
         Returns:
-            ``A`` (N, 2, 2) and ``t`` (N, 2) in metres of the CRS.
+            N maps (``linear`` (N, 2, 2), ``translation`` (N, 2): the poses in CRS metres).
         """
         arr = _pose_array(poses)
         t = self.xy_m_from_lonlat(arr[:, :2])
@@ -158,13 +151,11 @@ class Projector:
         enu_from_ego[:, 1, 0] = np.cos(h)
         enu_from_ego[:, 0, 1] = -np.cos(h)
         enu_from_ego[:, 1, 1] = np.sin(h)
-        return jac @ enu_from_ego, t
+        return Affine2D(jac @ enu_from_ego, t)
 
-    def ego_from_world(self, poses: list[Pose] | FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Inverse of :meth:`world_from_ego`: ``points_ego_m = B @ xy_m + s``."""
-        a, t = self.world_from_ego(poses)
-        b = np.linalg.inv(a)
-        return b, -np.einsum("nij,nj->ni", b, t)
+    def ego_from_world(self, poses: Sequence[Pose] | FloatArray) -> Affine2D:
+        """The inverse of :meth:`world_from_ego`: metric CRS -> ego for N poses."""
+        return self.world_from_ego(poses).inverse()
 
     def pose_from_xy_yaw(self, xy_m: FloatArray, heading_grid_deg: FloatArray) -> FloatArray:
         """(N, 3) (lon, lat, true heading) from metric positions and *grid* bearings (degrees).
@@ -180,12 +171,76 @@ class Projector:
         return np.column_stack([lonlat, heading_true])
 
 
-def apply_affine(a: FloatArray, t: FloatArray, points_m: FloatArray) -> FloatArray:
-    """Apply one affine map (2, 2), (2,) to (K, 2) points."""
-    return points_m @ a.T + t
-
-
-def _pose_array(poses: list[Pose] | FloatArray) -> FloatArray:
+def _pose_array(poses: Sequence[Pose] | FloatArray) -> FloatArray:
     if isinstance(poses, np.ndarray):
         return poses.reshape(-1, 3).astype(np.float64)
     return np.array([[p.lon_deg, p.lat_deg, p.heading_deg] for p in poses], dtype=np.float64).reshape(-1, 3)
+
+
+# --------------------------------------------------------------------------------------------
+# Tours into the region's CRS
+# --------------------------------------------------------------------------------------------
+
+
+def project_to_world(
+    tour: Tour | GeoTour,
+    projector: Projector,
+    *,
+    sensor: SensorRange | None = None,
+    footprint_buffer_m: float = GEO_FOOTPRINT_BUFFER_M,
+) -> WorldTour:
+    """A tour in the projector's metric CRS, with the area it sensed (one batched transform).
+
+    A :class:`~pipeline.tours.Tour` (ego-frame elements, one pose per frame): every frame's
+    elements mapped by its pose's ``world_from_ego``; footprints are each frame's ``sensor`` box;
+    the trajectory is the poses' positions.
+
+    A :class:`~pipeline.tour_format.GeoTour` (lon/lat elements, no poses): footprint is the union
+    of all elements (crossings as areas, polylines as lines) buffered by ``footprint_buffer_m``
+    CRS metres (grid metres; they differ from ground metres by the UTM scale factor, < 0.1 %),
+    returned as hole-free (K, 2) outlines without the closing repeat. A union with holes (e.g. a
+    block ringed by roads) is cut into hole-free pieces along north-south lines through each
+    hole, so that "inside any outline" keeps the holes unsensed. ``trajectory_xy_m`` is empty.
+    """
+    if isinstance(tour, Tour):
+        return _project_tour(tour, projector, sensor or SensorRange())
+    return _project_geo_tour(tour, projector, footprint_buffer_m)
+
+
+def lonlat_elements_to_xy_m(elements: Sequence[LonLatElement], projector: Projector) -> list[MapElement]:
+    """Project lon/lat elements into the projector's CRS metres (one batched transform)."""
+    if not elements:
+        return []
+    sizes = np.array([len(e.lonlat_deg) for e in elements])
+    xy_m = projector.xy_m_from_lonlat(np.concatenate([e.lonlat_deg for e in elements]))
+    chunks = np.split(xy_m, np.cumsum(sizes)[:-1])
+    return [MapElement(e.category, np.ascontiguousarray(xy), e.score) for e, xy in zip(elements, chunks, strict=True)]
+
+
+def _project_tour(tour: Tour, projector: Projector, sensor: SensorRange) -> WorldTour:
+    if not tour.frames:
+        return WorldTour(tour.tour_id, projector.crs, [])
+    world_from_ego = projector.world_from_ego([f.pose for f in tour.frames])
+    elements: list[MapElement] = []
+    footprints: list[FloatArray] = []
+    box_ego_m = sensor.box_ego_m()
+    for i, frame in enumerate(tour.frames):
+        frame_world_from_ego = world_from_ego[i]
+        elements.extend(e.transformed(frame_world_from_ego.apply(e.xy_m)) for e in frame.elements)
+        footprints.append(frame_world_from_ego.apply(box_ego_m))
+    return WorldTour(tour.tour_id, projector.crs, elements, footprints, world_from_ego.translation.copy())
+
+
+def _project_geo_tour(tour: GeoTour, projector: Projector, footprint_buffer_m: float) -> WorldTour:
+    elements = lonlat_elements_to_xy_m(tour.elements, projector)
+    if not elements:
+        return WorldTour(tour.tour_id, projector.crs, [])
+    geoms = [element_geometry(e) for e in elements]
+    sensed = shapely.union_all(shapely.buffer(np.array(geoms, dtype=object), footprint_buffer_m))
+    footprints = [
+        shapely.get_coordinates(piece.exterior)[:-1]
+        for polygon in shapely.get_parts(sensed)
+        if isinstance(polygon, shapely.Polygon) and not polygon.is_empty
+        for piece in hole_free_pieces(polygon)
+    ]
+    return WorldTour(tour.tour_id, projector.crs, elements, footprints)

@@ -18,11 +18,11 @@ import pyproj
 from pipeline.elements import Category, MapElement
 from pipeline.fusion.base import FusionMethod, has_exclusive_classes
 from pipeline.observations import IndexedTour, RasterConfig, observe_tile, tiles_of_tour
-from pipeline.projection import Projector, utm_crs_for_lonlat
+from pipeline.projection import utm_crs_for_lonlat
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.timing import count, timed
-from pipeline.tour_format import GeoTour, project_geo_tour, tour_to_json
-from pipeline.tours import Tour, WorldTour, project_tour
+from pipeline.tour_format import GeoTour, tour_to_json
+from pipeline.tours import Tour, WorldTour
 from pipeline.vectorize import VectorizeConfig, vectorize_tile
 
 
@@ -74,11 +74,6 @@ def outside_region(tour: Tour | GeoTour, region: RegionSpec) -> str | None:
             f"({region.crs}, lon {lo_lon:.1f}..{hi_lon:.1f}, lat {lo_lat:.1f}..{hi_lat:.1f})"
         )
     return None
-
-
-def world_tour(tour: Tour | GeoTour, projector: Projector) -> WorldTour:
-    """Project a validated tour (pose-based or georeferenced) into the region CRS."""
-    return project_tour(tour, projector) if isinstance(tour, Tour) else project_geo_tour(tour, projector)
 
 
 def tour_record(tour: Tour | GeoTour) -> dict[str, Any]:

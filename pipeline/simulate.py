@@ -30,17 +30,29 @@ import shapely
 from shapely.ops import substring
 
 from pipeline.elements import Category, FloatArray, MapElement, closed_ring
+from pipeline.geometry import (
+    Affine2D,
+    angle_between_deg,
+    cumulative_length,
+    cut_polyline,
+    drop_repeated,
+    end_direction,
+    grouped_arc_length,
+    grouped_cumulative_length,
+    grouped_densify,
+    grouped_resample,
+    points_at,
+)
 from pipeline.maps.road_map import RoadMap
-from pipeline.projection import Pose, Projector
-from pipeline.tours import Frame, SensorRange, Tour
+from pipeline.projection import Projector
+from pipeline.tours import Frame, Pose, SensorRange, Tour
 
 #: The ``gnmap-tour/1`` rule: every point within this distance of its frame's pose, metres.
 MAX_POINT_RANGE_M = 100.0
 #: Number of random Fourier features of the smooth random processes (drift, vertex jitter).
 _N_FEATURES = 16
-#: Shapely geometry type ids.
-_LINESTRING_TYPE = 1
-_POLYGON_TYPE = 3
+#: Reach of the lane end directions that give the turn angle of a lane transition, metres.
+_TURN_REACH_M = 2.0
 #: Source index of a ghost (false positive) in :attr:`SimulatedTour.frame_sources`.
 GHOST = -1
 
@@ -282,11 +294,11 @@ class SimulatedTour:
         tour: the ``gnmap-tour/1`` record as a vehicle would upload it.
         route_xy_m: (M, 2) the driven route polyline, CRS metres.
         arc_m: (F,) route distance of each frame, metres.
-        true_xy_yaw: (F, 3) true pose per frame: x, y in CRS metres, *grid* heading in degrees
+        true_xy_m_grid_heading_deg: (F, 3) true pose per frame: x, y in CRS metres, *grid* heading in degrees
             (clockwise from grid north).
-        reported_xy_yaw: (F, 3) the pose the tour reports, same frame and units.
+        reported_xy_m_grid_heading_deg: (F, 3) the pose the tour reports, same frame and units.
         pose_error: (F, 3) the applied error (dx_m, dy_m, dheading_deg):
-            ``reported_xy_yaw = true_xy_yaw + pose_error`` (heading wrapped to [0, 360)).
+            ``reported_xy_m_grid_heading_deg = true_xy_m_grid_heading_deg + pose_error`` (heading wrapped to [0, 360)).
         pose_bias: (3,) the tour's constant part of ``pose_error`` (drift and jitter are the rest).
         observed_gt: indices into ``road_map.elements.elements`` of the ground-truth elements
             that intersect at least one frame's sensing box (true pose).
@@ -297,8 +309,8 @@ class SimulatedTour:
     tour: Tour
     route_xy_m: FloatArray
     arc_m: FloatArray
-    true_xy_yaw: FloatArray
-    reported_xy_yaw: FloatArray
+    true_xy_m_grid_heading_deg: FloatArray
+    reported_xy_m_grid_heading_deg: FloatArray
     pose_error: FloatArray
     pose_bias: FloatArray
     observed_gt: tuple[int, ...]
@@ -332,14 +344,15 @@ class LaneGraph:
     def from_road_map(cls, road_map: RoadMap) -> LaneGraph:
         """Index the lanes of a road map; raises ``ValueError`` when no lane has a length."""
         lines = tuple(np.asarray(lane.centerline_xy_m, dtype=np.float64).reshape(-1, 2) for lane in road_map.lanes)
-        lengths = np.array([_polyline_length(v) for v in lines], dtype=np.float64)
+        # the cumulative length's end value: sample_route's cuts measure along the lane the same way
+        lengths = np.array([cumulative_length(v)[-1] if len(v) else 0.0 for v in lines], dtype=np.float64)
         if len(lines) == 0 or not lengths.sum() > 0:
             raise ValueError(f"road map {road_map.name!r} has no drivable lane of positive length")
         index = {lane.lane_id: i for i, lane in enumerate(road_map.lanes)}
         succ = tuple(tuple(index[s] for s in lane.successors if s in index) for lane in road_map.lanes)
-        end_dir = [_direction_at(v, end=True) for v in lines]
-        start_dir = [_direction_at(v, end=False) for v in lines]
-        turn = tuple(tuple(_angle_between_deg(end_dir[i], start_dir[j]) for j in succ[i]) for i in range(len(lines)))
+        end_dir = [-end_direction(v, _TURN_REACH_M, at_end=True) for v in lines]
+        start_dir = [end_direction(v, _TURN_REACH_M) for v in lines]
+        turn = tuple(tuple(angle_between_deg(end_dir[i], start_dir[j]) for j in succ[i]) for i in range(len(lines)))
         return cls(lines, lengths, succ, turn)
 
     @property
@@ -362,7 +375,7 @@ class LaneGraph:
         """
         lane = int(rng.choice(len(self.lengths_m), p=self.lengths_m / self.lengths_m.sum()))
         offset = float(rng.uniform(0.0, self.lengths_m[lane]))
-        pieces = [_cut_polyline(self.centerlines[lane], offset, math.inf)]
+        pieces = [cut_polyline(self.centerlines[lane], offset, math.inf)]
         driven = float(self.lengths_m[lane]) - offset
         for _ in range(max_lanes):
             if driven >= length_m:
@@ -376,8 +389,8 @@ class LaneGraph:
             lane = options[int(rng.integers(len(options)))]
             pieces.append(self.centerlines[lane])
             driven += float(self.lengths_m[lane])
-        route = _drop_repeated(np.concatenate(pieces, axis=0))
-        return _cut_polyline(route, 0.0, length_m)
+        route = drop_repeated(np.concatenate(pieces, axis=0), 1e-9)
+        return cut_polyline(route, 0.0, length_m)
 
 
 def routes_covering(
@@ -409,12 +422,12 @@ def frame_stations(
         ``arc_m`` (F,) route distance, ``xy_m`` (F, 2) CRS metres, ``heading_grid_deg`` (F,)
         grid bearing of the chord from ``arc - h`` to ``arc + h`` (clamped to the route), [0, 360).
     """
-    cum = _cumulative_length(route_xy_m)
+    cum = cumulative_length(route_xy_m)
     total = float(cum[-1])
     arc = np.arange(0.0, total + 1e-9, spacing_m) if total > 0 else np.zeros(1)
-    xy = _interp_polyline(route_xy_m, cum, arc)
-    ahead = _interp_polyline(route_xy_m, cum, np.minimum(arc + heading_smoothing_m, total))
-    behind = _interp_polyline(route_xy_m, cum, np.maximum(arc - heading_smoothing_m, 0.0))
+    xy = points_at(route_xy_m, arc, cum)
+    ahead = points_at(route_xy_m, np.minimum(arc + heading_smoothing_m, total), cum)
+    behind = points_at(route_xy_m, np.maximum(arc - heading_smoothing_m, 0.0), cum)
     d = ahead - behind
     heading = _wrap_360(np.degrees(np.arctan2(d[:, 0], d[:, 1])))
     return arc, xy, heading
@@ -462,12 +475,13 @@ def pose_error_along(
     ``config`` must be :meth:`SimulatorConfig.resolved`. Returns ``(error, bias)``: (F, 3) and
     (3,) as (dx_m, dy_m, dheading_deg) in CRS metres and degrees of grid heading.
     """
-    c = config
-    sig_xy = np.array([c.pose_bias_xy_sigma_m, c.pose_bias_xy_sigma_m, c.pose_bias_heading_sigma_deg])
+    sig_xy = np.array([config.pose_bias_xy_sigma_m, config.pose_bias_xy_sigma_m, config.pose_bias_heading_sigma_deg])
     bias = rng.standard_normal(3) * sig_xy
-    drift_xy = smooth_process(arc_m, c.pose_drift_xy_sigma_m, c.pose_drift_corr_length_m, 2, rng)
-    drift_h = smooth_process(arc_m, c.pose_drift_heading_sigma_deg, c.pose_drift_corr_length_m, 1, rng)
-    jitter_sig = np.array([c.pose_jitter_xy_sigma_m, c.pose_jitter_xy_sigma_m, c.pose_jitter_heading_sigma_deg])
+    drift_xy = smooth_process(arc_m, config.pose_drift_xy_sigma_m, config.pose_drift_corr_length_m, 2, rng)
+    drift_h = smooth_process(arc_m, config.pose_drift_heading_sigma_deg, config.pose_drift_corr_length_m, 1, rng)
+    jitter_sig = np.array(
+        [config.pose_jitter_xy_sigma_m, config.pose_jitter_xy_sigma_m, config.pose_jitter_heading_sigma_deg]
+    )
     jitter = rng.standard_normal((len(arc_m), 3)) * jitter_sig
     return bias + np.column_stack([drift_xy, drift_h]) + jitter, bias
 
@@ -538,8 +552,8 @@ def perceive_elements(
     flat, group = _flatten(rings)
     sigma = config.vertex_smooth_sigma_m
     if sigma > 0:
-        flat, group = _grouped_densify(flat, group, config.densify_step_m)
-        arc = _grouped_arc(flat, group)
+        flat, group = grouped_densify(flat, group, config.densify_step_m)
+        arc = grouped_arc_length(flat, group)
         length = np.zeros(len(rings))
         np.maximum.at(length, group, arc)
         om = omega[detected]
@@ -570,32 +584,31 @@ def sample_ghosts(
     along the road +- 20 deg), a laterally shifted piece of a true divider/boundary in range
     (falls back to a random polyline when none), or a crossing box across the road.
     """
-    c = config
-    cum = _cumulative_length(route_xy_m)
+    cum = cumulative_length(route_xy_m)
     total = float(cum[-1])
-    n = int(rng.poisson(c.ghost_rate_per_100m * total / 100.0)) if total > 0 else 0
+    n = int(rng.poisson(config.ghost_rate_per_100m * total / 100.0)) if total > 0 else 0
     if n == 0:
         return []
-    weights = np.asarray(c.ghost_kind_weights, dtype=np.float64)
+    weights = np.asarray(config.ghost_kind_weights, dtype=np.float64)
     kind = rng.choice(3, size=n, p=weights / weights.sum())
     s = rng.uniform(0.0, total, n)
-    lateral = rng.uniform(-c.ghost_lateral_range_m, c.ghost_lateral_range_m, n)
-    length = rng.uniform(*c.ghost_line_length_m, n)
-    half_across = rng.uniform(*c.ghost_crossing_length_m, n) / 2.0
-    half_along = rng.uniform(*c.ghost_crossing_width_m, n) / 2.0
+    lateral = rng.uniform(-config.ghost_lateral_range_m, config.ghost_lateral_range_m, n)
+    length = rng.uniform(*config.ghost_line_length_m, n)
+    half_across = rng.uniform(*config.ghost_crossing_length_m, n) / 2.0
+    half_along = rng.uniform(*config.ghost_crossing_width_m, n) / 2.0
     turn = rng.normal(0.0, math.radians(20.0), n)
     bend = rng.normal(0.0, 0.05, n) * length
     is_divider = rng.random(n) < 0.5
-    shift = rng.uniform(*c.ghost_copy_shift_m, n) * np.where(rng.random(n) < 0.5, 1.0, -1.0)
+    shift = rng.uniform(*config.ghost_copy_shift_m, n) * np.where(rng.random(n) < 0.5, 1.0, -1.0)
     lines = [e for e in truth if not e.category.is_polygon]
     pick = rng.integers(0, max(1, len(lines)), n)
 
-    tangent = _interp_polyline(route_xy_m, cum, np.minimum(s + 2.0, total))
-    tangent -= _interp_polyline(route_xy_m, cum, np.maximum(s - 2.0, 0.0))
+    tangent = points_at(route_xy_m, np.minimum(s + 2.0, total), cum)
+    tangent -= points_at(route_xy_m, np.maximum(s - 2.0, 0.0), cum)
     norm = np.hypot(tangent[:, 0], tangent[:, 1])
     tangent = np.where(norm[:, None] > 0, tangent / np.where(norm > 0, norm, 1.0)[:, None], [1.0, 0.0])
     normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
-    centre = _interp_polyline(route_xy_m, cum, s) + normal * lateral[:, None]
+    centre = points_at(route_xy_m, s, cum) + normal * lateral[:, None]
     angle = np.arctan2(tangent[:, 1], tangent[:, 0]) + turn
     direction = np.column_stack([np.cos(angle), np.sin(angle)])
 
@@ -603,7 +616,9 @@ def sample_ghosts(
     for i in range(n):
         ghost: PerceivedElement | None = None
         if kind[i] == 1 and lines:
-            ghost = _shifted_copy(lines[pick[i]], centre[i], float(length[i]), float(shift[i]), c.min_line_length_m)
+            ghost = _shifted_copy(
+                lines[pick[i]], centre[i], float(length[i]), float(shift[i]), config.min_line_length_m
+            )
         elif kind[i] == 2:
             corners = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
             xy = centre[i] + np.outer(corners[:, 0] * half_along[i], tangent[i])
@@ -619,14 +634,14 @@ def sample_ghosts(
 
 def render_frames(
     perceived: list[PerceivedElement],
-    ego_from_world: tuple[FloatArray, FloatArray],
+    ego_from_world: Affine2D,
     config: SimulatorConfig,
     rng: np.random.Generator,
 ) -> tuple[list[list[MapElement]], list[list[int]]]:
     """Per-frame output of an onboard model: perceived elements in each frame's ego frame.
 
-    Each element is mapped with the frame's (true-pose) ``ego_from_world`` affine (``B`` (F, 2, 2),
-    ``s`` (F, 2)), clipped to the sensing box (lines that leave and re-enter split into parts),
+    Each element is mapped with the frame's (true-pose) ``ego_from_world`` (F maps), clipped to
+    the sensing box (lines that leave and re-enter split into parts),
     then per part: flicker / range-dependent miss, truncation of polyline ends, resampling to a
     fixed vertex count, white vertex noise, and a score. Parts that end up too short, too small
     or invalid are dropped. All parts are processed in batches. ``config`` must be resolved.
@@ -634,8 +649,7 @@ def render_frames(
     Returns:
         per frame, the elements (``xy_m`` = ``points_ego_m``) and their sources.
     """
-    B, s = ego_from_world
-    n_frames = len(B)
+    n_frames = len(ego_from_world)
     out: list[list[MapElement]] = [[] for _ in range(n_frames)]
     out_sources: list[list[int]] = [[] for _ in range(n_frames)]
     if not perceived or n_frames == 0:
@@ -644,18 +658,20 @@ def render_frames(
     box_ego = sensor.box_ego_m()
     is_polygon = np.array([p.category.is_polygon for p in perceived])
     world = _build_geometries(*_flatten([p.xy_m for p in perceived]), is_polygon)
-    pair_frame, pair_elem = shapely.STRtree(world).query(_boxes_world(B, s, sensor), predicate="intersects")
+    pair_frame, pair_elem = shapely.STRtree(world).query(
+        _boxes_world(ego_from_world.inverse(), sensor), predicate="intersects"
+    )
     order = np.lexsort((pair_elem, pair_frame))
     pair_frame, pair_elem = pair_frame[order], pair_elem[order]
     if len(pair_frame) == 0:
         return out, out_sources
 
-    ego = _ego_geometries([p.xy_m for p in perceived], is_polygon, pair_frame, pair_elem, B, s)
+    ego = _ego_geometries([p.xy_m for p in perceived], is_polygon, pair_frame, pair_elem, ego_from_world)
     clipped = shapely.clip_by_rect(ego, sensor.x_min_m, sensor.y_min_m, sensor.x_max_m, sensor.y_max_m)
     parts, part_pair = shapely.get_parts(clipped, return_index=True)
     part_poly = is_polygon[pair_elem[part_pair]]
     type_id = shapely.get_type_id(parts)
-    keep = np.where(part_poly, type_id == _POLYGON_TYPE, type_id == _LINESTRING_TYPE)
+    keep = np.where(part_poly, type_id == shapely.GeometryType.POLYGON, type_id == shapely.GeometryType.LINESTRING)
     keep &= np.where(part_poly, shapely.area(parts) >= config.min_crossing_area_m2, True)
     keep &= np.where(part_poly, True, shapely.length(parts) >= config.min_line_length_m)
     parts, part_pair, part_poly = parts[keep], part_pair[keep], part_poly[keep]
@@ -682,7 +698,7 @@ def render_frames(
             continue
         geoms = shapely.get_exterior_ring(parts[sel]) if poly else parts[sel]
         coords, group = shapely.get_coordinates(geoms, return_index=True)
-        pts, counts = _resample_parts(
+        pts, counts = grouped_resample(
             coords, group, len(sel), poly, cut[sel], None if n_points is None else n_points[sel]
         )
         if config.vertex_noise_sigma_m > 0:
@@ -695,20 +711,6 @@ def render_frames(
         out[frames[k]].append(MapElement(perceived[pair_elem[part_pair[k]]].category, xy_out[k], float(scores[k])))
         out_sources[frames[k]].append(int(sources[k]))
     return out, out_sources
-
-
-def resample_polyline(xy_m: FloatArray, n_points: int) -> FloatArray:
-    """``n_points`` vertices evenly spaced by arc length along a polyline, ends kept."""
-    group = np.zeros(len(xy_m), dtype=np.int64)
-    return _resample_parts(xy_m, group, 1, False, np.zeros((1, 2)), np.array([n_points]))[0]
-
-
-def resample_ring(xy_m: FloatArray, n_points: int) -> FloatArray:
-    """``n_points`` vertices evenly spaced along a closed outline (given without the repeated
-    first vertex), starting at its first vertex; returned without the repeated vertex."""
-    ring = closed_ring(xy_m)
-    group = np.zeros(len(ring), dtype=np.int64)
-    return _resample_parts(ring, group, 1, True, np.zeros((1, 2)), np.array([n_points]))[0]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -752,40 +754,41 @@ def _simulate_one(
     index: int,
     vehicle_prefix: str,
 ) -> SimulatedTour:
-    c = config  # resolved
     route_rng, pose_rng, perception_rng, frame_rng, clock_rng = (
         np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(5)
     )
     route = graph.sample_route(
-        float(route_rng.uniform(*c.route_length_m)), route_rng, c.avoid_u_turns, c.u_turn_angle_deg
+        float(route_rng.uniform(*config.route_length_m)), route_rng, config.avoid_u_turns, config.u_turn_angle_deg
     )
-    arc, xy_true, heading_true = frame_stations(route, c.frame_spacing_m, c.heading_smoothing_m)
-    error, bias = pose_error_along(arc, c, pose_rng)
-    true_xy_yaw = np.column_stack([xy_true, heading_true])
-    reported_xy_yaw = true_xy_yaw + error
-    reported_xy_yaw[:, 2] = _wrap_360(reported_xy_yaw[:, 2])
+    arc, xy_true, heading_true = frame_stations(route, config.frame_spacing_m, config.heading_smoothing_m)
+    error, bias = pose_error_along(arc, config, pose_rng)
+    true_xy_m_grid_heading_deg = np.column_stack([xy_true, heading_true])
+    reported_xy_m_grid_heading_deg = true_xy_m_grid_heading_deg + error
+    reported_xy_m_grid_heading_deg[:, 2] = _wrap_360(reported_xy_m_grid_heading_deg[:, 2])
     true_poses = _sanitize_heading(projector.pose_from_xy_yaw(xy_true, heading_true))
-    reported_poses = _sanitize_heading(projector.pose_from_xy_yaw(reported_xy_yaw[:, :2], reported_xy_yaw[:, 2]))
-    B, s = projector.ego_from_world(true_poses)
+    reported_poses = _sanitize_heading(
+        projector.pose_from_xy_yaw(reported_xy_m_grid_heading_deg[:, :2], reported_xy_m_grid_heading_deg[:, 2])
+    )
+    ego_from_world = projector.ego_from_world(true_poses)
 
-    observed = _observed_ground_truth(truth, B, s, c.sensor)
+    observed = _observed_ground_truth(truth, ego_from_world, config.sensor)
     in_range = [truth.elements[i] for i in observed]
-    perceived, detected = perceive_elements(in_range, observed, c, perception_rng)
-    perceived += sample_ghosts(route, in_range, c, perception_rng)
-    frame_elements, frame_sources = render_frames(perceived, (B, s), c, frame_rng)
+    perceived, detected = perceive_elements(in_range, observed, config, perception_rng)
+    perceived += sample_ghosts(route, in_range, config, perception_rng)
+    frame_elements, frame_sources = render_frames(perceived, ego_from_world, config, frame_rng)
 
     started_ns = (
-        _parse_utc(c.start_time_utc)
-        + round((index + 0.5 * float(clock_rng.random())) * c.tour_interval_s * 1000) * 1_000_000
+        _parse_utc(config.start_time_utc)
+        + round((index + 0.5 * float(clock_rng.random())) * config.tour_interval_s * 1000) * 1_000_000
     )
-    timestamps = started_ns + np.round(arc / c.speed_mps * 1e9).astype(np.int64)
+    timestamps = started_ns + np.round(arc / config.speed_mps * 1e9).astype(np.int64)
     frames = tuple(
         Frame(int(ts), Pose(float(p[0]), float(p[1]), float(p[2])), tuple(els))
         for ts, p, els in zip(timestamps, reported_poses, frame_elements, strict=True)
     )
     tour = Tour(
         tour_id=f"{vehicle_prefix}-{seed}-{index:05d}",
-        vehicle_id=f"{vehicle_prefix}-veh{index % c.n_vehicles:03d}",
+        vehicle_id=f"{vehicle_prefix}-veh{index % config.n_vehicles:03d}",
         started_at=_format_utc(started_ns),
         frames=frames,
     )
@@ -793,8 +796,8 @@ def _simulate_one(
         tour=tour,
         route_xy_m=route,
         arc_m=arc,
-        true_xy_yaw=true_xy_yaw,
-        reported_xy_yaw=reported_xy_yaw,
+        true_xy_m_grid_heading_deg=true_xy_m_grid_heading_deg,
+        reported_xy_m_grid_heading_deg=reported_xy_m_grid_heading_deg,
         pose_error=error,
         pose_bias=bias,
         observed_gt=tuple(observed),
@@ -803,11 +806,11 @@ def _simulate_one(
     )
 
 
-def _observed_ground_truth(truth: _GroundTruth, B: FloatArray, s: FloatArray, sensor: SensorRange) -> list[int]:
+def _observed_ground_truth(truth: _GroundTruth, ego_from_world: Affine2D, sensor: SensorRange) -> list[int]:
     """Sorted indices of ground-truth elements that intersect any frame's sensing box."""
     if len(truth.geoms) == 0:
         return []
-    _, hits = truth.tree.query(_boxes_world(B, s, sensor), predicate="intersects")
+    _, hits = truth.tree.query(_boxes_world(ego_from_world.inverse(), sensor), predicate="intersects")
     return sorted({int(h) for h in hits})
 
 
@@ -844,28 +847,25 @@ def _ego_geometries(
     is_polygon: np.ndarray,
     pair_frame: np.ndarray,
     pair_elem: np.ndarray,
-    B: FloatArray,
-    s: FloatArray,
+    ego_from_world: Affine2D,
 ) -> np.ndarray:
     """(K,) shapely geometries: element ``pair_elem[k]`` (CRS metres) in the ego frame of frame
-    ``pair_frame[k]`` (``points_ego_m = B @ xy_m + s``), all vertices in one batched affine."""
+    ``pair_frame[k]`` (``ego_from_world[pair_frame[k]]``), all vertices in one batched affine."""
     counts = np.array([len(v) for v in vertices], dtype=np.int64)
     starts = np.cumsum(counts) - counts
     flat = np.concatenate(vertices, axis=0)
-    c = counts[pair_elem]
-    vertex_pair = np.repeat(np.arange(len(pair_elem)), c)
-    within = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
+    n_vertices = counts[pair_elem]
+    vertex_pair = np.repeat(np.arange(len(pair_elem)), n_vertices)
+    within = np.arange(n_vertices.sum()) - np.repeat(np.cumsum(n_vertices) - n_vertices, n_vertices)
     world = flat[starts[pair_elem][vertex_pair] + within]
-    frame = pair_frame[vertex_pair]
-    ego = np.einsum("kij,kj->ki", B[frame], world) + s[frame]
+    # one map per vertex: each maps a (1, 2) point set
+    ego = ego_from_world[pair_frame[vertex_pair]].apply(world[:, None, :])[:, 0]
     return _build_geometries(ego, vertex_pair, is_polygon[pair_elem])
 
 
-def _boxes_world(B: FloatArray, s: FloatArray, sensor: SensorRange) -> np.ndarray:
-    """(F,) shapely polygons: the sensing box of each frame in CRS metres, from ``ego_from_world``."""
-    A = np.linalg.inv(B)
-    t = -np.einsum("nij,nj->ni", A, s)
-    return shapely.polygons(np.einsum("nij,kj->nki", A, sensor.box_ego_m()) + t[:, None, :])
+def _boxes_world(world_from_ego: Affine2D, sensor: SensorRange) -> np.ndarray:
+    """(F,) shapely polygons: the sensing box of each frame in CRS metres."""
+    return shapely.polygons(world_from_ego.apply(sensor.box_ego_m()))
 
 
 def _shifted_copy(
@@ -884,87 +884,6 @@ def _shifted_copy(
     return PerceivedElement(shapely.get_coordinates(shifted), line.category, GHOST)
 
 
-def _grouped_densify(xy_m: FloatArray, group: np.ndarray, max_step_m: float) -> tuple[FloatArray, np.ndarray]:
-    """:func:`pipeline.tiles.densify` for many polylines at once (contiguous, sorted ``group`` ids);
-    segments between groups are not densified."""
-    if len(xy_m) < 2:
-        return xy_m, group
-    seg = np.diff(xy_m, axis=0)
-    same = group[1:] == group[:-1]
-    n = np.where(same, np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max_step_m)), 1).astype(np.int64)
-    idx = np.repeat(np.arange(len(seg)), n)
-    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    frac = np.where(same[idx], frac, 0.0)
-    out = np.concatenate([xy_m[idx] + seg[idx] * frac[:, None], xy_m[-1:]], axis=0)
-    return out, np.concatenate([group[idx], group[-1:]])
-
-
-def _grouped_cumulative(xy_m: FloatArray, group: np.ndarray) -> FloatArray:
-    """Cumulative length over all vertices, not counting the jumps between groups."""
-    if len(xy_m) < 2:
-        return np.zeros(len(xy_m))
-    seg = np.hypot(*np.diff(xy_m, axis=0).T)
-    return np.concatenate([[0.0], np.cumsum(np.where(group[1:] == group[:-1], seg, 0.0))])
-
-
-def _grouped_arc(xy_m: FloatArray, group: np.ndarray) -> FloatArray:
-    """Arc length of each vertex from the first vertex of its group (sorted ``group`` ids)."""
-    cum = _grouped_cumulative(xy_m, group)
-    return cum - cum[np.searchsorted(group, group)]
-
-
-def _resample_parts(
-    coords: FloatArray,
-    group: np.ndarray,
-    n_groups: int,
-    closed: bool,
-    cut: FloatArray,
-    n_points: np.ndarray | None,
-) -> tuple[FloatArray, np.ndarray]:
-    """Truncate and resample many polylines (or closed rings) in one pass.
-
-    Args:
-        coords: (V, 2) vertices of all parts, grouped by the sorted ids ``group`` in
-            ``[0, n_groups)``, every group non-empty; rings repeat their first vertex.
-        closed: rings: no truncation, output without the repeated vertex.
-        cut: (n_groups, 2) fraction of each polyline's length removed at its start and end.
-        n_points: (n_groups,) output vertex counts (evenly spaced by arc length, polyline ends
-            kept, rings starting at their first vertex), or ``None`` to keep the vertices
-            (polylines: interpolated new ends plus the vertices between them).
-
-    Returns:
-        ``(points, counts)``: (P, 2) output vertices of all parts in group order and (n_groups,)
-        vertices per part.
-    """
-    ids = np.arange(n_groups)
-    # one monotonic coordinate over all parts: arc length, parts separated by 1 m gaps
-    g = _grouped_cumulative(coords, group) + group
-    first = np.searchsorted(group, ids)
-    last = np.searchsorted(group, ids, side="right") - 1
-    g0, length = g[first], g[last] - g[first]
-    if closed and n_points is None:
-        keep = np.ones(len(coords), dtype=bool)
-        keep[last] = False
-        return coords[keep], last - first
-    start = np.zeros(n_groups) if closed else cut[:, 0] * length
-    end = length if closed else (1.0 - cut[:, 1]) * length
-    if n_points is not None:
-        part = np.repeat(ids, n_points)
-        j = np.arange(n_points.sum()) - np.repeat(np.cumsum(n_points) - n_points, n_points)
-        denom = n_points if closed else np.maximum(n_points - 1, 1)
-        at = g0[part] + start[part] + (end - start)[part] * j / denom[part]
-        counts = n_points
-    else:
-        inner = (g > (g0 + start)[group]) & (g < (g0 + end)[group])
-        at = np.concatenate([g0 + start, g[inner], g0 + end])
-        part = np.concatenate([ids, group[inner], ids])
-        order = np.argsort(at, kind="stable")
-        at, part = at[order], part[order]
-        counts = np.bincount(part, minlength=n_groups)
-    points = np.column_stack([np.interp(at, g, coords[:, 0]), np.interp(at, g, coords[:, 1])])
-    return points, counts
-
-
 def _valid_parts(points: FloatArray, counts: np.ndarray, closed: bool, min_area_m2: float) -> np.ndarray:
     """Per part (grouped by ``counts``): the ``gnmap-tour/1`` rules in the ego frame (finite, within
     :data:`MAX_POINT_RANGE_M`; polylines >= 2 vertices and positive length; crossings >= 3
@@ -974,7 +893,7 @@ def _valid_parts(points: FloatArray, counts: np.ndarray, closed: bool, min_area_
     far = ~np.isfinite(points).all(axis=1) | (np.hypot(points[:, 0], points[:, 1]) >= MAX_POINT_RANGE_M)
     ok = np.bincount(group, weights=far, minlength=n) == 0
     if not closed:
-        length = np.bincount(group, weights=np.diff(_grouped_cumulative(points, group), prepend=0.0), minlength=n)
+        length = np.bincount(group, weights=np.diff(grouped_cumulative_length(points, group), prepend=0.0), minlength=n)
         return ok & (counts >= 2) & (length > 0)
     ok &= counts >= 3
     if ok.any():
@@ -984,58 +903,6 @@ def _valid_parts(points: FloatArray, counts: np.ndarray, closed: bool, min_area_
         polygons = shapely.polygons(shapely.linearrings(points[vsel], indices=rank[group[vsel]]))
         ok[sel] = shapely.is_valid(polygons) & (shapely.area(polygons) >= min_area_m2)
     return ok
-
-
-def _cumulative_length(xy_m: FloatArray) -> FloatArray:
-    seg = np.diff(xy_m, axis=0)
-    return np.concatenate([[0.0], np.cumsum(np.hypot(seg[:, 0], seg[:, 1]))])
-
-
-def _polyline_length(xy_m: FloatArray) -> float:
-    return float(_cumulative_length(xy_m)[-1]) if len(xy_m) >= 2 else 0.0
-
-
-def _interp_polyline(xy_m: FloatArray, cum: FloatArray, at_m: FloatArray) -> FloatArray:
-    """Points at arc lengths ``at_m`` along a polyline with cumulative lengths ``cum``."""
-    return np.column_stack([np.interp(at_m, cum, xy_m[:, 0]), np.interp(at_m, cum, xy_m[:, 1])])
-
-
-def _cut_polyline(xy_m: FloatArray, start_m: float, end_m: float) -> FloatArray:
-    """The part of a polyline between arc lengths ``start_m`` and ``end_m`` (clamped), with
-    interpolated end vertices; at least two vertices."""
-    cum = _cumulative_length(xy_m)
-    start = min(max(start_m, 0.0), float(cum[-1]))
-    end = min(max(end_m, start), float(cum[-1]))
-    inner = xy_m[(cum > start) & (cum < end)]
-    ends = _interp_polyline(xy_m, cum, np.array([start, end]))
-    return np.concatenate([ends[:1], inner, ends[1:]], axis=0)
-
-
-def _drop_repeated(xy_m: FloatArray, tol_m: float = 1e-9) -> FloatArray:
-    seg = np.hypot(*np.diff(xy_m, axis=0).T)
-    return xy_m[np.concatenate([[True], seg > tol_m])]
-
-
-def _direction_at(xy_m: FloatArray, end: bool, reach_m: float = 2.0) -> FloatArray:
-    """Unit direction of a polyline over its first (or last) ``reach_m`` metres."""
-    length = _polyline_length(xy_m)
-    if length == 0:
-        return np.zeros(2)
-    cum = _cumulative_length(xy_m)
-    at = np.array([max(0.0, length - reach_m), length]) if end else np.array([0.0, min(reach_m, length)])
-    p = _interp_polyline(xy_m, cum, at)
-    return _unit(p[1] - p[0])
-
-
-def _angle_between_deg(u: FloatArray, v: FloatArray) -> float:
-    if not (u.any() and v.any()):
-        return 0.0
-    return math.degrees(math.acos(float(np.clip(np.dot(u, v), -1.0, 1.0))))
-
-
-def _unit(v: FloatArray) -> FloatArray:
-    norm = float(np.hypot(v[0], v[1]))
-    return v / norm if norm > 0 else np.array([1.0, 0.0])
 
 
 def _wrap_360(deg: FloatArray) -> FloatArray:

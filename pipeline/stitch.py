@@ -50,7 +50,16 @@ from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.geometry import (
+    ccw_exterior,
+    cross_2d,
+    cumulative_length,
+    densify,
+    end_direction,
+    is_closed_loop,
+    polyline_length,
+)
+from pipeline.tiles import TileGrid, TileKey
 
 IntArray = npt.NDArray[np.int64]
 #: Ends of two pieces of one element closer than this are the same point (where it was cut).
@@ -276,14 +285,14 @@ def _cut_to_tile(
             poly = shapely.make_valid(shapely.Polygon(e.xy_m))
             for part in shapely.get_parts(shapely.intersection(poly, box)):
                 if isinstance(part, shapely.Polygon) and part.area > 0:
-                    polys.append(_Piece(e.category, _ccw_outline(part), key, e.score, False, origin))
+                    polys.append(_Piece(e.category, ccw_exterior(part), key, e.score, False, origin))
             continue
         if len(e.xy_m) < 2:
             continue
         line = shapely.LineString(e.xy_m)
         if line.length <= 0:
             continue
-        loop = _is_loop(e.xy_m)
+        loop = is_closed_loop(e.xy_m)
         if loop and shapely.contains_properly(box, line):
             lines.append(_Piece(e.category, np.asarray(e.xy_m, dtype=np.float64), key, e.score, True, origin))
             continue
@@ -295,7 +304,7 @@ def _cut_to_tile(
             # otherwise the intersection noded the line where it crosses itself
             whole = loop and abs(part.length - line.length) <= _EXACT_M
             for xy in _drop_max_edge_segments(np.asarray(part.coords, dtype=np.float64), x1, y1):
-                lines.append(_Piece(e.category, xy, key, e.score, whole and _is_loop(xy), origin))
+                lines.append(_Piece(e.category, xy, key, e.score, whole and is_closed_loop(xy), origin))
 
 
 def _drop_max_edge_segments(xy: FloatArray, x1: float, y1: float) -> list[FloatArray]:
@@ -309,15 +318,6 @@ def _drop_max_edge_segments(xy: FloatArray, x1: float, y1: float) -> list[FloatA
         return []
     runs = np.split(keep, np.flatnonzero(np.diff(keep) != 1) + 1)
     return [xy[r[0] : r[-1] + 2] for r in runs]
-
-
-def _is_loop(xy: FloatArray) -> bool:
-    return len(xy) >= 4 and bool(np.array_equal(xy[0], xy[-1]))
-
-
-def _ccw_outline(poly: shapely.Polygon) -> FloatArray:
-    """Counter-clockwise exterior vertices without the repeated first one."""
-    return np.asarray(shapely.orient_polygons(poly).exterior.coords, dtype=np.float64)[:-1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -403,13 +403,8 @@ def _end_directions(pieces: list[_Piece], reach_m: float) -> FloatArray:
     """(2P, 2) outward unit directions at each piece's start (row 2i) and end (row 2i+1)."""
     out = np.zeros((2 * len(pieces), 2))
     for i, p in enumerate(pieces):
-        for row, pts in ((2 * i, p.xy_m), (2 * i + 1, p.xy_m[::-1])):
-            d = np.hypot(*(pts - pts[0]).T)
-            far = d >= reach_m
-            k = int(np.argmax(far)) if far.any() else int(np.argmax(d))
-            v = pts[0] - pts[k]
-            n = float(np.hypot(*v))
-            out[row] = v / n if n > 0 else v
+        out[2 * i] = -end_direction(p.xy_m, reach_m)
+        out[2 * i + 1] = -end_direction(p.xy_m, reach_m, at_end=True)
     return out
 
 
@@ -439,7 +434,7 @@ def _join_partners(pieces: list[_Piece], config: StitchConfig) -> tuple[IntArray
     ok = cos >= math.cos(math.radians(config.max_join_angle_deg)) - 1e-12
     # beyond the snap distance, only ends that continue each other's line (shallow crossings)
     gap = xy[pairs[:, 1]] - xy[pairs[:, 0]]
-    lateral = np.maximum(np.abs(_cross(dirs[a], gap)), np.abs(_cross(dirs[b], gap)))
+    lateral = np.maximum(np.abs(cross_2d(dirs[a], gap)), np.abs(cross_2d(dirs[b], gap)))
     ok &= (dist <= config.snap_distance_m) | ((dist <= config.max_end_gap_m) & (lateral <= config.lateral_snap_m))
     ok = same | (ok & (tiles[pairs[:, 0]] != tiles[pairs[:, 1]]))
     a, b, dist, same, cos = a[ok], b[ok], dist[ok], same[ok], cos[ok]
@@ -451,11 +446,6 @@ def _join_partners(pieces: list[_Piece], config: StitchConfig) -> tuple[IntArray
             partner[ea], partner[eb] = eb, ea
             exact[ea] = exact[eb] = bool(same[k])
     return partner, exact
-
-
-def _cross(u: FloatArray, v: FloatArray) -> FloatArray:
-    """(N,) z component of the cross product of (N, 2) vectors."""
-    return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
 
 
 def _join_lines(pieces: list[_Piece], config: StitchConfig) -> list[StitchedFeature]:
@@ -556,10 +546,10 @@ def _chain_feature(
 ) -> StitchedFeature | None:
     for m in joints:
         xy = _smooth_joint(xy, m, closed, config)
-    length = float(np.hypot(*np.diff(xy, axis=0).T).sum())
+    length = polyline_length(xy)
     if len(xy) < 2 or length < config.min_length_m or (closed and len(xy) < 4):
         return None
-    lengths = np.array([float(np.hypot(*np.diff(p.xy_m, axis=0).T).sum()) for p in members])
+    lengths = np.array([polyline_length(p.xy_m) for p in members])
     scores = np.array([p.score for p in members])
     score = float((lengths * scores).sum() / lengths.sum()) if lengths.sum() > 0 else float(scores.mean())
     return StitchedFeature(MapElement(members[0].category, xy, score), frozenset(p.tile for p in members), len(members))
@@ -578,7 +568,7 @@ def _smooth_joint(xy: FloatArray, m: FloatArray, closed: bool, config: StitchCon
         ring = np.roll(ring, shift, axis=0)
         pts = np.concatenate([ring, ring[:1]])
     j = int(np.argmin(np.hypot(*(pts - m).T)))
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    s = cumulative_length(pts)
     before = np.flatnonzero(s[: j + 1] <= s[j] - config.joint_window_m)
     after = np.flatnonzero(s[j:] >= s[j] + config.joint_window_m)
     i0 = int(before[-1]) if before.size else 0
@@ -615,7 +605,7 @@ def _union_crossings(parts: list[_Piece], config: StitchConfig) -> list[Stitched
         for piece in shapely.get_parts(poly):
             if not isinstance(piece, shapely.Polygon) or piece.area < config.min_crossing_area_m2:
                 continue
-            xy = _ccw_outline(piece)
+            xy = ccw_exterior(piece)
             if len(xy) < 3:
                 continue
             areas = np.array([g.area for g in geoms[idx]])

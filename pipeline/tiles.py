@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.elements import FloatArray, MapElement, element_polyline
+from pipeline.geometry import densify
 
 
 @dataclass(frozen=True, slots=True, order=True)
@@ -142,15 +143,3 @@ class TileGrid:
         if not lo:
             return set()
         return self.keys_for_boxes(np.concatenate(lo), np.concatenate(hi), margin_m)
-
-
-def densify(xy_m: FloatArray, max_step_m: float) -> FloatArray:
-    """Insert vertices so no segment is longer than ``max_step_m`` (vectorised)."""
-    if len(xy_m) < 2:
-        return xy_m
-    seg = np.diff(xy_m, axis=0)
-    n = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max_step_m).astype(np.int64))
-    idx = np.repeat(np.arange(len(seg)), n)
-    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    out = xy_m[idx] + seg[idx] * frac[:, None]
-    return np.concatenate([out, xy_m[-1:]], axis=0)

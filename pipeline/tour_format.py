@@ -6,8 +6,8 @@ This module is the input boundary for tours (the contract is in ``docs/tour-form
   whose elements are in each frame's ego frame (``points_ego_m``: x forward, y left, metres,
   origin at the pose);
 * :func:`parse_geo_tours` reads already georeferenced tours from a GeoJSON FeatureCollection
-  (RFC 7946, lon/lat degrees) into :class:`GeoTour` records, and :func:`project_geo_tour` turns one
-  into a :class:`pipeline.tours.WorldTour` in the region's metric CRS;
+  (RFC 7946, lon/lat degrees) into :class:`GeoTour` records (which
+  :func:`pipeline.projection.project_to_world` turns into a :class:`pipeline.tours.WorldTour`);
 * :func:`iter_tour_file` streams a file (JSON Lines line by line, a single object or a
   FeatureCollection whole) and yields a :class:`TourFormatError` for each bad tour instead of
   stopping: a tour is taken whole or not at all;
@@ -26,7 +26,7 @@ import json
 import math
 import os
 import tempfile
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from itertools import chain
@@ -36,14 +36,11 @@ from typing import Any, BinaryIO
 import numpy as np
 import shapely
 
-from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement, element_geometry
-from pipeline.projection import Pose, Projector
-from pipeline.tours import TOUR_FORMAT, Frame, Tour, WorldTour
+from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.tours import TOUR_FORMAT, Frame, Pose, Tour
 
 #: Largest allowed distance of an ego point from its pose, metres (a perception range sanity check).
 MAX_POINT_RANGE_M = 100.0
-#: Default buffer around a georeferenced tour's elements that makes its footprint, metres.
-GEO_FOOTPRINT_BUFFER_M = 15.0
 #: Longest accepted ``tour_id`` / ``vehicle_id``, characters.
 MAX_ID_LENGTH = 256
 
@@ -140,7 +137,7 @@ class LonLatElement:
 class GeoTour:
     """A tour delivered already georeferenced (GeoJSON features sharing a ``tour_id``).
 
-    It has no poses: its footprint is derived from its elements (:func:`project_geo_tour`).
+    It has no poses: its footprint is derived from its elements (:func:`pipeline.projection.project_to_world`).
 
     Attributes:
         tour_id: the tour's id.
@@ -550,58 +547,6 @@ def geo_tour_to_geojson(tour: GeoTour) -> dict[str, Any]:
             props["started_at"] = tour.started_at
         features.append({"type": "Feature", "geometry": geometry, "properties": props})
     return {"type": "FeatureCollection", "features": features}
-
-
-def project_geo_tour(
-    tour: GeoTour, projector: Projector, *, footprint_buffer_m: float = GEO_FOOTPRINT_BUFFER_M
-) -> WorldTour:
-    """A georeferenced tour in the projector's metric CRS (one batched transform).
-
-    Footprint: the union of all elements (crossings as areas, polylines as lines) buffered by
-    ``footprint_buffer_m`` CRS metres (grid metres; they differ from ground metres by the UTM
-    scale factor, < 0.1 %), returned as hole-free (K, 2) outlines without the closing repeat.
-    A union with holes (e.g. a block ringed by roads) is cut into hole-free pieces along
-    north-south lines through each hole, so that "inside any outline" keeps the holes unsensed.
-    The tour has no poses, so ``trajectory_xy_m`` is empty (0, 2).
-    """
-    elements = lonlat_elements_to_xy_m(tour.elements, projector)
-    if not elements:
-        return WorldTour(tour.tour_id, projector.crs, [])
-    geoms = [element_geometry(e) for e in elements]
-    sensed = shapely.union_all(shapely.buffer(np.array(geoms, dtype=object), footprint_buffer_m))
-    footprints = [
-        shapely.get_coordinates(piece.exterior)[:-1]
-        for polygon in shapely.get_parts(sensed)
-        if isinstance(polygon, shapely.Polygon) and not polygon.is_empty
-        for piece in hole_free_pieces(polygon)
-    ]
-    return WorldTour(tour.tour_id, projector.crs, elements, footprints)
-
-
-def lonlat_elements_to_xy_m(elements: Sequence[LonLatElement], projector: Projector) -> list[MapElement]:
-    """Project lon/lat elements into the projector's CRS metres (one batched transform)."""
-    if not elements:
-        return []
-    sizes = np.array([len(e.lonlat_deg) for e in elements])
-    xy_m = projector.xy_m_from_lonlat(np.concatenate([e.lonlat_deg for e in elements]))
-    chunks = np.split(xy_m, np.cumsum(sizes)[:-1])
-    return [MapElement(e.category, np.ascontiguousarray(xy), e.score) for e, xy in zip(elements, chunks, strict=True)]
-
-
-def hole_free_pieces(polygon: shapely.Polygon) -> list[shapely.Polygon]:
-    """Cut a polygon with holes into hole-free polygons of the same union (same frame).
-
-    Each hole is split by a vertical line through an interior point of it; the polygon is
-    intersected with the strips between those lines. A polygon without holes is returned as is.
-    """
-    if not polygon.interiors:
-        return [polygon]
-    xmin, ymin, xmax, ymax = polygon.bounds
-    cuts = sorted({shapely.Polygon(ring).representative_point().x for ring in polygon.interiors})
-    edges = np.array([xmin - 1.0, *cuts, xmax + 1.0])
-    strips = shapely.box(edges[:-1], ymin - 1.0, edges[1:], ymax + 1.0)
-    pieces = shapely.get_parts(shapely.intersection(polygon, strips))
-    return [p for p in pieces if isinstance(p, shapely.Polygon) and not p.is_empty and p.area > 0.0]
 
 
 # --------------------------------------------------------------------------- files

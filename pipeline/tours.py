@@ -2,8 +2,9 @@
 
 A :class:`Tour` is validated input (see :mod:`pipeline.tour_format`); its frame elements are in
 that frame's ego frame (``points_ego_m``: x forward, y left, metres, origin at the pose).
-A :class:`WorldTour` is the tour projected into the region's metric CRS, with the area the
-vehicle sensed (its footprint), ready for tiling and rasterisation.
+A :class:`WorldTour` is the tour projected into the region's metric CRS
+(:func:`pipeline.projection.project_to_world`), with the area the vehicle sensed (its
+footprint), ready for tiling and rasterisation.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.elements import FloatArray, MapElement
-from pipeline.projection import Pose, Projector, apply_affine
 
 TOUR_FORMAT = "gnmap-tour/1"
 
@@ -40,6 +40,20 @@ class SensorRange:
                 [self.x_min_m, self.y_max_m],
             ]
         )
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """A vehicle pose in WGS84.
+
+    Attributes:
+        lon_deg, lat_deg: position, degrees.
+        heading_deg: compass bearing of the ego x axis, clockwise from TRUE north, [0, 360).
+    """
+
+    lon_deg: float
+    lat_deg: float
+    heading_deg: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,18 +92,3 @@ class WorldTour:
     elements: list[MapElement]
     footprints_xy_m: list[FloatArray] = field(default_factory=list)
     trajectory_xy_m: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
-
-
-def project_tour(tour: Tour, projector: Projector, sensor: SensorRange | None = None) -> WorldTour:
-    """Project every frame's ego elements into the projector's CRS (one batched transform)."""
-    sensor = sensor or SensorRange()
-    if not tour.frames:
-        return WorldTour(tour.tour_id, projector.crs, [])
-    a, t = projector.world_from_ego([f.pose for f in tour.frames])
-    elements: list[MapElement] = []
-    footprints: list[FloatArray] = []
-    box = sensor.box_ego_m()
-    for i, frame in enumerate(tour.frames):
-        elements.extend(e.transformed(apply_affine(a[i], t[i], e.xy_m)) for e in frame.elements)
-        footprints.append(apply_affine(a[i], t[i], box))
-    return WorldTour(tour.tour_id, projector.crs, elements, footprints, t.copy())

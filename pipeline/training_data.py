@@ -22,11 +22,10 @@ from pipeline.elements import MapElement, VectorMap
 from pipeline.maps.procedural import CityConfig, generate_city
 from pipeline.maps.road_map import Lane, RoadMap
 from pipeline.observations import RasterConfig, observe_tile, tours_by_tile
-from pipeline.projection import Projector
+from pipeline.projection import Projector, project_to_world
 from pipeline.raster import class_map, rasterize_tile
 from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
 from pipeline.tiles import TileGrid
-from pipeline.tours import project_tour
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,7 +126,9 @@ class TrainingSampler:
         sim = SimulatorConfig.randomized(rng, self.base_simulator, cfg.noise_spread)
         n_tours = routes_covering(road_map, float(rng.uniform(*cfg.tours_per_tile)), sim)
         projector = Projector(road_map.crs)
-        tours = [project_tour(t, projector) for t in simulate_tours(road_map, sim, n_tours, int(rng.integers(1 << 30)))]
+        tours = [
+            project_to_world(t, projector) for t in simulate_tours(road_map, sim, n_tours, int(rng.integers(1 << 30)))
+        ]
         index_by_tile = tours_by_tile(tours, grid)
         keys = sorted(index_by_tile)
         if not keys:

@@ -33,8 +33,9 @@ from scipy.sparse import csgraph
 from skimage.morphology import skeletonize
 
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.geometry import ccw_exterior, densify, end_direction, oriented_ring, polyline_length
 from pipeline.raster import draw_polylines
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tiles import TileGrid, TileKey
 
 BoolArray = npt.NDArray[np.bool_]
 IntArray = npt.NDArray[np.int64]
@@ -232,7 +233,7 @@ class _Branch:
 
     @property
     def length(self) -> float:
-        return _polyline_length(self.pts)
+        return polyline_length(self.pts)
 
 
 @dataclass(slots=True)
@@ -289,19 +290,7 @@ class _BranchGraph:
 
     def direction(self, node: int, inc: tuple[int, bool], reach_px: float) -> FloatArray:
         """Unit vector from ``node`` along the branch end ``inc``, over about ``reach_px``."""
-        b = self.branches[inc[0]]
-        pts = b.pts[::-1] if inc[1] else b.pts
-        d = np.hypot(*(pts - pts[0]).T)
-        far = int(np.argmax(d >= reach_px)) if (d >= reach_px).any() else len(pts) - 1
-        v = pts[far] - pts[0]
-        n = float(np.hypot(*v))
-        return v / n if n > 0 else v
-
-
-def _polyline_length(pts: FloatArray) -> float:
-    if len(pts) < 2:
-        return 0.0
-    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+        return end_direction(self.branches[inc[0]].pts, reach_px, at_end=inc[1], short_line="end")
 
 
 def _skeleton_graph(skel: BoolArray) -> tuple[IntArray, IntArray, sparse.csr_matrix]:
@@ -566,7 +555,7 @@ def trace_skeleton(
         np.array([shapely.linestrings(p) for p in kept]), config.simplify_tolerance_m / resolution_m
     )
     out = [np.asarray(shapely.get_coordinates(g), dtype=np.float64) for g in lines]
-    return [p for p in out if len(p) >= 2 and _polyline_length(p) >= min_px]
+    return [p for p in out if len(p) >= 2 and polyline_length(p) >= min_px]
 
 
 # --------------------------------------------------------------------------------------------
@@ -614,7 +603,8 @@ def crossing_polygons(
             poly = _largest_polygon(poly.simplify(config.crossing_epsilon_m / resolution_m))
         if poly is None or poly.area < min_area_px:
             continue
-        out.append(_ccw_in_crs(poly))
+        # counter-clockwise in the CRS is clockwise in px, where rows point down
+        out.append(oriented_ring(np.asarray(poly.exterior.coords, dtype=np.float64)[:-1], ccw=False))
     return out
 
 
@@ -625,14 +615,6 @@ def _largest_polygon(geom: shapely.Geometry) -> shapely.Polygon | None:
         return None
     best = max(polys, key=lambda g: g.area)
     return best if best.area > 0 else None
-
-
-def _ccw_in_crs(poly: shapely.Polygon) -> FloatArray:
-    """Exterior px vertices (no repeated first vertex), counter-clockwise once rows point up."""
-    xy = np.asarray(poly.exterior.coords, dtype=np.float64)[:-1]
-    col, row = xy[:, 0], xy[:, 1]
-    signed = 0.5 * np.sum(col * np.roll(-row, -1) - np.roll(col, -1) * -row)
-    return xy if signed > 0 else xy[::-1].copy()
 
 
 # --------------------------------------------------------------------------------------------
@@ -731,7 +713,7 @@ def _line_elements(
         ]
     out = []
     for piece in pieces:
-        if len(piece) < 2 or _polyline_length(piece) < config.min_polyline_length_m:
+        if len(piece) < 2 or polyline_length(piece) < config.min_polyline_length_m:
             continue
         samples = grid.px_from_xy_m(key, densify(piece, grid.resolution_m))
         out.append(MapElement(cat, piece, _sample_mean(weight, samples)))
@@ -756,7 +738,7 @@ def _crossing_elements(
     for part in parts:
         if part.area < config.min_crossing_area_m2:
             continue
-        xy_m = np.asarray(shapely.orient_polygons(part).exterior.coords, dtype=np.float64)[:-1]
+        xy_m = ccw_exterior(part)
         if len(xy_m) < 3:
             continue
         canvas = np.zeros(weight.shape, dtype=np.uint8)

@@ -22,11 +22,11 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.run import footprint_union, fuse_tiles
 from pipeline.maps.road_map import RoadMap
 from pipeline.observations import tours_by_tile
-from pipeline.projection import Projector
+from pipeline.projection import Projector, project_to_world
 from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
 from pipeline.tiles import TileGrid
 from pipeline.tour_format import parse_tour, tour_to_json
-from pipeline.tours import WorldTour, project_tour
+from pipeline.tours import WorldTour
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,7 +127,7 @@ def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tupl
     for _ in range(8):
         tours = simulate_tours(scenario.road_map, scenario.simulator, n, scenario.seed)
         records = [parse_tour(tour_to_json(t), file=f"<{scenario.name}>") for t in tours]
-        world = [project_tour(t, projector) for t in records]
+        world = [project_to_world(t, projector) for t in records]
         if n_tours is not None:
             break
         index = tours_by_tile(world, grid)

@@ -25,8 +25,9 @@ from threadpoolctl import threadpool_limits
 from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.fusion.vote import Float32Array, background_probs, calibrate_fraction, probs_from_categories
+from pipeline.geometry import densify
 from pipeline.raster import draw_polylines
-from pipeline.tiles import TileGrid, densify
+from pipeline.tiles import TileGrid
 
 IntArray = npt.NDArray[np.int64]
 

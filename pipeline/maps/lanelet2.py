@@ -36,9 +36,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from shapely.geometry import LineString, MultiPoint, Polygon
-from shapely.geometry.polygon import orient
 
 from pipeline.elements import Category, FloatArray, MapElement, VectorMap, element_geometry
+from pipeline.geometry import ccw_exterior, cumulative_length, drop_repeated, points_at
 from pipeline.maps.road_map import Lane, RoadMap
 from pipeline.projection import Projector
 
@@ -230,15 +230,6 @@ def _parse_osm(root: ET.Element) -> _OsmMap:
     return osm
 
 
-def _dedupe_consecutive(xy_m: FloatArray) -> FloatArray:
-    """Drop vertices equal to their predecessor (zero-length segments)."""
-    if len(xy_m) < 2:
-        return xy_m
-    keep = np.ones(len(xy_m), dtype=bool)
-    keep[1:] = np.any(np.diff(xy_m, axis=0) != 0.0, axis=1)
-    return xy_m[keep]
-
-
 class _Geometry:
     """Projected way geometry: ``xy_m`` per way, in the projector's CRS."""
 
@@ -252,7 +243,7 @@ class _Geometry:
 
     def nodes_xy_m(self, node_ids: Sequence[int]) -> FloatArray:
         """(N, 2) metres of a node sequence, consecutive duplicates removed."""
-        return _dedupe_consecutive(self._node_xy_m[[self._index[n] for n in node_ids]].reshape(-1, 2))
+        return drop_repeated(self._node_xy_m[[self._index[n] for n in node_ids]].reshape(-1, 2))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -274,14 +265,8 @@ def _is_left_of(line_xy_m: FloatArray, point_xy_m: FloatArray) -> bool:
 
 def _midpoint(line_xy_m: FloatArray) -> FloatArray:
     """The point halfway along a polyline's arc length."""
-    s = _arc_length(line_xy_m)
-    half = s[-1] / 2.0
-    return np.array([np.interp(half, s, line_xy_m[:, 0]), np.interp(half, s, line_xy_m[:, 1])])
-
-
-def _arc_length(line_xy_m: FloatArray) -> FloatArray:
-    """(N,) cumulative arc length along a polyline, metres, starting at 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line_xy_m, axis=0), axis=1))])
+    s = cumulative_length(line_xy_m)
+    return points_at(line_xy_m, np.array([s[-1] / 2.0]), s)[0]
 
 
 def align_bounds(left_xy_m: FloatArray, right_xy_m: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -308,11 +293,11 @@ def centerline_from_bounds(left_xy_m: FloatArray, right_xy_m: FloatArray) -> Flo
     t = np.union1d(t_left, t_right)
     left = np.column_stack([np.interp(t, t_left, left_xy_m[:, 0]), np.interp(t, t_left, left_xy_m[:, 1])])
     right = np.column_stack([np.interp(t, t_right, right_xy_m[:, 0]), np.interp(t, t_right, right_xy_m[:, 1])])
-    return _dedupe_consecutive(0.5 * (left + right))
+    return drop_repeated(0.5 * (left + right))
 
 
 def _unit_param(line_xy_m: FloatArray) -> FloatArray:
-    s = _arc_length(line_xy_m)
+    s = cumulative_length(line_xy_m)
     if s[-1] <= 0.0:
         return np.linspace(0.0, 1.0, len(line_xy_m))
     return s / s[-1]
@@ -332,9 +317,7 @@ def _clean_polygon(poly: shapely.Geometry, min_area_m2: float) -> FloatArray | N
     best = max(parts, key=lambda g: g.area)
     if best.area < min_area_m2:
         return None
-    shell = orient(Polygon(best.exterior), sign=1.0)
-    shell = shapely.remove_repeated_points(shell)
-    xy = np.asarray(shell.exterior.coords, dtype=np.float64)[:-1]
+    xy = ccw_exterior(shapely.remove_repeated_points(Polygon(best.exterior)))
     if len(xy) < 3 or not Polygon(xy).is_valid:
         return None
     return xy

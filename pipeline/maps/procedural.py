@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.elements import Category, FloatArray, MapElement, VectorMap
+from pipeline.geometry import cross_2d, cumulative_length, points_at, unit
 from pipeline.maps.road_map import Lane, RoadMap
 from pipeline.projection import Projector, utm_crs_for_lonlat
 
@@ -336,31 +337,15 @@ def _drop_streets(rng: np.random.Generator, edges: list[_Edge], n_nodes: int, p:
 # polyline helpers (local_m or any metric frame)
 
 
-def _unit(v: FloatArray) -> FloatArray:
-    return v / np.hypot(v[..., 0], v[..., 1])[..., None]
-
-
-def _cross(u: FloatArray, v: FloatArray) -> float:
-    return float(u[0] * v[1] - u[1] * v[0])
-
-
-def _arclength(xy: FloatArray) -> FloatArray:
-    """(N,) cumulative length along a polyline, metres."""
-    d = xy[1:] - xy[:-1]
-    out = np.zeros(len(xy))
-    np.cumsum(np.hypot(d[:, 0], d[:, 1]), out=out[1:])
-    return out
-
-
 def _substring(xy: FloatArray, s0: float, s1: float, eps_m: float = 0.2) -> FloatArray:
     """The part of a polyline between arc lengths ``s0 < s1`` (vertices within ``eps_m`` of a cut dropped)."""
     if len(xy) == 2:  # straight: interpolate directly
         d = xy[1] - xy[0]
         length = math.hypot(d[0], d[1])
         return xy[0] + np.array([[s0], [s1]]) / length * d
-    s = _arclength(xy)
+    s = cumulative_length(xy)
     inner = (s > s0 + eps_m) & (s < s1 - eps_m)
-    ends = np.column_stack([np.interp([s0, s1], s, xy[:, 0]), np.interp([s0, s1], s, xy[:, 1])])
+    ends = points_at(xy, np.array([s0, s1]), s)
     return np.concatenate([ends[:1], xy[inner], ends[1:]])
 
 
@@ -370,12 +355,8 @@ def _normals(xy: FloatArray) -> FloatArray:
     d[1:-1] = xy[2:] - xy[:-2]
     d[0] = xy[1] - xy[0]
     d[-1] = xy[-1] - xy[-2]
-    t = _unit(d)
+    t = unit(d)
     return np.column_stack([-t[:, 1], t[:, 0]])
-
-
-def _cross2(u: FloatArray, v: FloatArray) -> FloatArray:
-    return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
 
 
 def _bezier_connect(p: FloatArray, hp: FloatArray, q: FloatArray, hq: FloatArray, step_m: float) -> list[FloatArray]:
@@ -393,15 +374,15 @@ def _bezier_connect(p: FloatArray, hp: FloatArray, q: FloatArray, hq: FloatArray
     dq = q - p
     chord = np.maximum(np.hypot(dq[:, 0], dq[:, 1]), 1e-12)
     straight = (
-        (np.abs(_cross2(hp, dq)) < 1e-4 * chord)
-        & (np.abs(_cross2(hq, dq)) < 1e-4 * chord)
+        (np.abs(cross_2d(hp, dq)) < 1e-4 * chord)
+        & (np.abs(cross_2d(hq, dq)) < 1e-4 * chord)
         & (np.einsum("ij,ij->i", hp, dq) > 0)
         & (np.einsum("ij,ij->i", hq, dq) > 0)
     )
-    det = _cross2(hp, hq)
+    det = cross_2d(hp, hq)
     safe = np.where(np.abs(det) > 0.17, det, 1.0)  # headings differ by more than ~10 degrees
-    t = _cross2(dq, hq) / safe
-    s = _cross2(hp, dq) / safe
+    t = cross_2d(dq, hq) / safe
+    s = cross_2d(hp, dq) / safe
     quad = (np.abs(det) > 0.17) & (t > 0.05 * chord) & (t < 3 * chord) & (s > 0.05 * chord) & (s < 3 * chord)
     # every curve as a cubic; a quadratic with control c is degree-elevated (exactly the same curve)
     corner = p + t[:, None] * hp
@@ -432,8 +413,8 @@ def _crossing_rect(centre: FloatArray, tangent: FloatArray, half_along_m: float,
 def _island(centre_xy: FloatArray, half_m: float) -> FloatArray:
     """Closed outline (N + 1, 2) of a median island around a centre polyline, with round noses."""
     nrm = _normals(centre_xy)
-    t_end = _unit(centre_xy[-1] - centre_xy[-2])
-    t_start = _unit(centre_xy[1] - centre_xy[0])
+    t_end = unit(centre_xy[-1] - centre_xy[-2])
+    t_start = unit(centre_xy[1] - centre_xy[0])
     n_cap = max(3, math.ceil(math.pi * half_m / SAMPLE_STEP_M) + 1)
     phi = np.linspace(math.pi / 2, -math.pi / 2, n_cap)[1:-1, None]
     n_end = np.array([-t_end[1], t_end[0]])
@@ -494,7 +475,7 @@ def _assign_trims(ends: list[list[_End]], edges: list[_Edge], corner_m: FloatArr
     by_key = {(end.edge, end.side): end for lst in ends for end in lst}
     trims: dict[tuple[int, int], float] = {}
     for k, e in enumerate(edges):
-        length = float(_arclength(e.xy_m)[-1])
+        length = float(cumulative_length(e.xy_m)[-1])
         ta, tb = by_key[(k, 0)].curbs_meet_m, by_key[(k, 1)].curbs_meet_m
         room = length - _MIN_SEGMENT_M - ta - tb
         if room < 0.2:
@@ -556,7 +537,7 @@ def generate_city(config: CityConfig) -> RoadMap:
     ext = _CROSSING_GAP_M + cfg.crossing_width_m + _STOP_SETBACK_M
     for k, e in enumerate(edges):
         s = e.street
-        length = float(_arclength(e.xy_m)[-1])
+        length = float(cumulative_length(e.xy_m)[-1])
         centre = _substring(e.xy_m, trims[(k, 0)], length - trims[(k, 1)])
         nrm = _normals(centre)
         fwd = [new_lane(centre - s.lane_offset_m(i) * nrm) for i in range(s.lanes)]
@@ -565,7 +546,7 @@ def generate_city(config: CityConfig) -> RoadMap:
         roads.append(_Road(centre, fwd, bwd, centre + w * nrm, centre - w * nrm))
 
         # crossings at the ends that are real intersections, room permitting
-        seg_len = float(_arclength(centre)[-1])
+        seg_len = float(cumulative_length(centre)[-1])
         cross = [
             degree[e.a] >= 3 and crossing_draw[k, 0] < cfg.crossing_probability,
             degree[e.b] >= 3 and crossing_draw[k, 1] < cfg.crossing_probability,
@@ -577,8 +558,8 @@ def generate_city(config: CityConfig) -> RoadMap:
             if not cross[side]:
                 continue
             c = _substring(centre, max(at - 1.0, 0.0), min(at + 1.0, seg_len), eps_m=0.0)
-            mid = np.array([np.interp(at, _arclength(centre), centre[:, i]) for i in range(2)])
-            rect = _crossing_rect(mid, _unit(c[-1] - c[0]), cfg.crossing_width_m / 2, w - _CROSSING_CURB_GAP_M)
+            mid = np.array([np.interp(at, cumulative_length(centre), centre[:, i]) for i in range(2)])
+            rect = _crossing_rect(mid, unit(c[-1] - c[0]), cfg.crossing_width_m / 2, w - _CROSSING_CURB_GAP_M)
             elements.append((Category.PED_CROSSING, rect))
 
         # dividers (stop before crossings) and the median island
@@ -633,7 +614,7 @@ def generate_city(config: CityConfig) -> RoadMap:
 def _outward(road: _Road, side: int) -> FloatArray:
     """Unit direction from the node into the road at a trimmed road end (``side`` 0: node a, 1: node b)."""
     c = road.centre
-    return _unit(c[1] - c[0]) if side == 0 else _unit(c[-2] - c[-1])
+    return unit(c[1] - c[0]) if side == 0 else unit(c[-2] - c[-1])
 
 
 def _connect_lanes(
@@ -659,7 +640,7 @@ def _connect_lanes(
             for j in range(deg):
                 if j != k:
                     h_in, h_out = -outward[k], outward[j]
-                    turn[k, j] = math.atan2(_cross(h_in, h_out), float(h_in @ h_out))
+                    turn[k, j] = math.atan2(float(cross_2d(h_in, h_out)), float(h_in @ h_out))
         pairs = _lane_pairs(turn, [len(x) for x in incoming], [len(x) for x in outgoing])
         for k, i, j, o in sorted(pairs):
             joins.append((incoming[k][i], outgoing[j][o]))
@@ -667,9 +648,9 @@ def _connect_lanes(
         return
     ids = np.array(joins, dtype=np.int64)
     p = np.array([lane_xy[a][-1] for a in ids[:, 0]])
-    hp = _unit(p - np.array([lane_xy[a][-2] for a in ids[:, 0]]))
+    hp = unit(p - np.array([lane_xy[a][-2] for a in ids[:, 0]]))
     q = np.array([lane_xy[b][0] for b in ids[:, 1]])
-    hq = _unit(np.array([lane_xy[b][1] for b in ids[:, 1]]) - q)
+    hq = unit(np.array([lane_xy[b][1] for b in ids[:, 1]]) - q)
     for (lid_in, lid_out), curve in zip(joins, _bezier_connect(p, hp, q, hq, SAMPLE_STEP_M), strict=True):
         cid = new_lane(curve)
         lane_succ[lid_in].append(cid)
@@ -740,9 +721,9 @@ def _trace_curbs(ends: list[list[_End]], roads: list[_Road]) -> list[FloatArray]
             nxt[h_arr] = 2 * dep.edge if dep.side == 0 else 2 * dep.edge + 1
     has_next = np.flatnonzero(nxt >= 0)
     p = np.array([curb(h)[-1] for h in has_next]).reshape(-1, 2)
-    hp = _unit(p - np.array([curb(h)[-2] for h in has_next]).reshape(-1, 2))
+    hp = unit(p - np.array([curb(h)[-2] for h in has_next]).reshape(-1, 2))
     q = np.array([curb(int(nxt[h]))[0] for h in has_next]).reshape(-1, 2)
-    hq = _unit(np.array([curb(int(nxt[h]))[1] for h in has_next]).reshape(-1, 2) - q)
+    hq = unit(np.array([curb(int(nxt[h]))[1] for h in has_next]).reshape(-1, 2) - q)
     arc: list[FloatArray | None] = [None] * n_half
     for h, curve in zip(has_next, _bezier_connect(p, hp, q, hq, SAMPLE_STEP_M), strict=True):
         arc[h] = curve[1:-1]

@@ -26,13 +26,12 @@ from pipeline.alignment import (
     STATUS_TOO_FEW_MATCHES,
     AlignmentConfig,
     PoseCorrection,
-    _densify_many,
     _project_onto_path,
     align_tours,
     apply_corrections,
 )
 from pipeline.elements import Category, FloatArray, MapElement
-from pipeline.tiles import densify
+from pipeline.geometry import densify
 from pipeline.tours import SensorRange, WorldTour
 
 CRS = "EPSG:32632"
@@ -390,16 +389,6 @@ def test_drift_translation_interpolates() -> None:
     with pytest.raises(ValueError, match="increasing"):
         PoseCorrection("t", drift_knots_s_m=(1.0, 1.0), drift_knots_dxy_m=((0, 0), (0, 0)))
     assert PoseCorrection("t").apply(np.ones((2, 2))).tolist() == [[1.0, 1.0], [1.0, 1.0]]
-
-
-def test_densify_many_matches_densify() -> None:
-    lines = [np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 1.2]]), np.array([[1.0, 1.0]]), np.array([[5.0, 5.0], [5.0, 5.0]])]
-    xy, tangent, owner = _densify_many(lines, 0.5)
-    np.testing.assert_allclose(xy, densify(lines[0], 0.5), atol=1e-12)
-    assert (owner == 0).all()
-    np.testing.assert_allclose(np.linalg.norm(tangent, axis=1), 1.0, atol=1e-12)
-    empty = _densify_many([], 0.5)
-    assert empty[0].shape == (0, 2)
 
 
 def test_project_onto_path() -> None:

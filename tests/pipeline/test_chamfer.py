@@ -11,14 +11,15 @@ from scipy.spatial.distance import cdist
 
 from pipeline.chamfer import (
     CHAMFER_THRESHOLDS_M,
+    N_SAMPLE_POINTS,
     ChamferAP,
     average_precision,
     chamfer_matrix,
     element_samples,
     match_greedy,
-    resample_polyline,
 )
 from pipeline.elements import CATEGORIES, Category, MapElement
+from pipeline.geometry import resample_polyline
 
 TOL_M = 1e-9
 TOL = 1e-12
@@ -33,40 +34,6 @@ def _line(y_m: float, score: float = 1.0, cat: Category = Category.DIVIDER, x0: 
 def _square(dx_m: float = 0.0, score: float = 1.0) -> MapElement:
     xy = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]) + np.array([dx_m, 0.0]) + UTM
     return MapElement(Category.PED_CROSSING, xy, score)
-
-
-# --- resampling -----------------------------------------------------------------------------
-
-
-def test_resample_open_polyline_keeps_ends_and_even_spacing() -> None:
-    pts = resample_polyline(np.array([[0.0, 0.0], [3.0, 0.0], [3.0, 4.0]]), 100)
-    assert pts.shape == (100, 2)
-    np.testing.assert_allclose(pts[0], [0.0, 0.0], atol=TOL_M)
-    np.testing.assert_allclose(pts[-1], [3.0, 4.0], atol=TOL_M)
-    # Arc-length spacing 7/99 everywhere (the corner step is a chord, shorter).
-    step = np.hypot(*np.diff(pts, axis=0).T)
-    assert np.sum(np.abs(step - 7 / 99) > 1e-9) <= 1
-
-
-def test_resample_closed_ring_covers_the_closing_edge_without_duplicates() -> None:
-    sq = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
-    pts = resample_polyline(sq, 100, closed=True)
-    np.testing.assert_allclose(pts[0], [0.0, 0.0], atol=TOL_M)
-    assert len(np.unique(np.round(pts, 9), axis=0)) == 100
-    on_closing_edge = (np.abs(pts[:, 0]) < TOL_M) & (pts[:, 1] > 0.1)
-    assert on_closing_edge.sum() == 25  # s = 12, 12.16, ..., 15.84 m of the 16 m perimeter
-    crossing = element_samples(MapElement(Category.PED_CROSSING, sq))
-    np.testing.assert_allclose(crossing, pts, atol=TOL_M)
-
-
-def test_resample_degenerate_and_invalid() -> None:
-    pts = resample_polyline(np.array([[1.0, 2.0], [1.0, 2.0]]), 10)
-    np.testing.assert_allclose(pts, np.tile([1.0, 2.0], (10, 1)), atol=0)
-    assert resample_polyline(np.array([[1.0, 2.0]]), 5).shape == (5, 2)
-    with pytest.raises(ValueError):
-        resample_polyline(np.zeros((0, 2)), 10)
-    with pytest.raises(ValueError):
-        resample_polyline(np.zeros((3, 2)), 1)
 
 
 # --- distances ------------------------------------------------------------------------------
@@ -218,3 +185,11 @@ def test_invalid_configuration() -> None:
         ChamferAP(thresholds_m=(0.0, 1.0))
     with pytest.raises(ValueError):
         ChamferAP(n_points=1)
+
+
+def test_element_samples_resample_crossings_along_their_closed_outline() -> None:
+    sq = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
+    crossing = element_samples(MapElement(Category.PED_CROSSING, sq))
+    np.testing.assert_array_equal(crossing, resample_polyline(sq, N_SAMPLE_POINTS, closed=True))
+    line = element_samples(MapElement(Category.DIVIDER, sq))
+    np.testing.assert_array_equal(line, resample_polyline(sq, N_SAMPLE_POINTS))

@@ -6,7 +6,8 @@ import numpy as np
 import pyproj
 import pytest
 
-from pipeline.projection import Pose, Projector, apply_affine, utm_crs_for_lonlat
+from pipeline.projection import Projector, utm_crs_for_lonlat
+from pipeline.tours import Pose
 
 GEOD = pyproj.Geod(ellps="WGS84")
 
@@ -45,8 +46,7 @@ def test_world_from_ego_matches_geodesics(
     """An ego point is the geodesic from the pose with bearing heading - atan2(y, x); tolerance 2 cm."""
     projector = _projector(lon, lat, crs)
     ego = _ego_ring()
-    a, t = projector.world_from_ego([Pose(lon, lat, heading_deg)])
-    got = apply_affine(a[0], t[0], ego)
+    got = projector.world_from_ego([Pose(lon, lat, heading_deg)])[0].apply(ego)
     dist_m = np.hypot(ego[:, 0], ego[:, 1])
     bearing_deg = heading_deg - np.degrees(np.arctan2(ego[:, 1], ego[:, 0]))
     lon2, lat2, _ = GEOD.fwd(np.full(len(ego), lon), np.full(len(ego), lat), bearing_deg, dist_m)
@@ -64,11 +64,11 @@ def test_world_from_ego_batched_array_equals_list() -> None:
     poses = [Pose(8.4197, 49.0043, 10.0), Pose(8.4200, 49.0050, 200.0), Pose(8.43, 49.01, 359.0)]
     arr = np.array([[p.lon_deg, p.lat_deg, p.heading_deg] for p in poses])
     projector = Projector("EPSG:32632")
-    a1, t1 = projector.world_from_ego(poses)
-    a2, t2 = projector.world_from_ego(arr)
-    assert a1.shape == (3, 2, 2) and t1.shape == (3, 2)
-    np.testing.assert_allclose(a1, a2, atol=1e-12)
-    np.testing.assert_allclose(t1, t2, atol=1e-9)
+    from_list = projector.world_from_ego(poses)
+    from_array = projector.world_from_ego(arr)
+    assert from_list.linear.shape == (3, 2, 2) and from_list.translation.shape == (3, 2)
+    np.testing.assert_allclose(from_list.linear, from_array.linear, atol=1e-12)
+    np.testing.assert_allclose(from_list.translation, from_array.translation, atol=1e-9)
 
 
 @pytest.mark.parametrize(("label", "lon", "lat", "crs"), PLACES, ids=PLACE_IDS)
@@ -96,13 +96,13 @@ def test_ego_from_world_inverts_world_from_ego(label: str, lon: float, lat: floa
     """Both directions compose to the identity; tolerance 1e-8 m (float64 ulp at 1e7 m northing is 2e-9 m)."""
     projector = _projector(lon, lat, crs)
     poses = np.array([[lon, lat, 12.0], [lon + 1e-4, lat - 1e-4, 300.0]])
-    a, t = projector.world_from_ego(poses)
-    b, s = projector.ego_from_world(poses)
+    world_from_ego = projector.world_from_ego(poses)
+    ego_from_world = projector.ego_from_world(poses)
     ego = _ego_ring()
     for i in range(len(poses)):
-        world = apply_affine(a[i], t[i], ego)
-        np.testing.assert_allclose(apply_affine(b[i], s[i], world), ego, rtol=0, atol=1e-8)
-        np.testing.assert_allclose(b[i] @ a[i], np.eye(2), atol=1e-12)
+        world = world_from_ego[i].apply(ego)
+        np.testing.assert_allclose(ego_from_world[i].apply(world), ego, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(ego_from_world.linear[i] @ world_from_ego.linear[i], np.eye(2), atol=1e-12)
 
 
 @pytest.mark.parametrize(("label", "lon", "lat", "crs"), PLACES, ids=PLACE_IDS)
@@ -142,9 +142,9 @@ def test_pose_from_xy_yaw_round_trip() -> None:
     poses = projector.pose_from_xy_yaw(xy, grid_heading)
     assert poses.shape == (2, 3)
     assert np.all((poses[:, 2] >= 0.0) & (poses[:, 2] < 360.0))
-    a, t = projector.world_from_ego(poses)
-    np.testing.assert_allclose(t, xy, atol=1e-6)
-    forward = a[:, :, 0]  # grid image of the ego x axis
+    world_from_ego = projector.world_from_ego(poses)
+    np.testing.assert_allclose(world_from_ego.translation, xy, atol=1e-6)
+    forward = world_from_ego.linear[:, :, 0]  # grid image of the ego x axis
     np.testing.assert_allclose(np.degrees(np.arctan2(forward[:, 0], forward[:, 1])), grid_heading, atol=1e-6)
 
 

@@ -11,8 +11,9 @@ import pytest
 import shapely
 
 from pipeline.elements import Category, MapElement, VectorMap
+from pipeline.geometry import Affine2D
 from pipeline.maps.road_map import Lane, RoadMap
-from pipeline.projection import Projector, utm_crs_for_lonlat
+from pipeline.projection import Projector, project_to_world, utm_crs_for_lonlat
 from pipeline.simulate import (
     GHOST,
     MAX_POINT_RANGE_M,
@@ -22,14 +23,12 @@ from pipeline.simulate import (
     SimulatorConfig,
     frame_stations,
     render_frames,
-    resample_polyline,
-    resample_ring,
     routes_covering,
     simulate_tours,
     simulate_tours_with_truth,
     smooth_process,
 )
-from pipeline.tours import SensorRange, project_tour
+from pipeline.tours import SensorRange
 
 ORIGIN_LONLAT = (8.4037, 49.0069)  # Karlsruhe
 CRS = utm_crs_for_lonlat(*ORIGIN_LONLAT)
@@ -262,20 +261,9 @@ def test_smooth_process_statistics_and_smoothness() -> None:
     assert np.allclose(smooth_process(s, 0.0, 10.0, 2, np.random.default_rng(0)), 0.0)
 
 
-def test_resample_polyline_and_ring() -> None:
-    line = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
-    out = resample_polyline(line, 5)
-    assert out.shape == (5, 2)
-    assert np.allclose(out, [[0, 0], [5, 0], [10, 0], [10, 5], [10, 10]], atol=1e-12)
-    square = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]])
-    ring = resample_ring(square, 8)
-    assert ring.shape == (8, 2)
-    assert np.allclose(ring[:3], [[0, 0], [2, 0], [4, 0]], atol=1e-12)
-    assert shapely.Polygon(ring).area == pytest.approx(16.0, abs=1e-9)
-
-
-def _identity_frame() -> tuple[np.ndarray, np.ndarray]:
-    return np.eye(2)[None], np.zeros((1, 2))
+def _identity_frame() -> Affine2D:
+    """One frame whose ego frame is the world frame."""
+    return Affine2D(np.eye(2)[None], np.zeros((1, 2)))
 
 
 def test_render_splits_a_line_that_leaves_and_reenters_the_box() -> None:
@@ -325,7 +313,7 @@ def test_range_dependent_miss_drops_far_parts_more() -> None:
 
 
 def _tour_arrays(sim: SimulatedTour) -> list[np.ndarray]:
-    out = [sim.true_xy_yaw, sim.reported_xy_yaw, sim.pose_error]
+    out = [sim.true_xy_m_grid_heading_deg, sim.reported_xy_m_grid_heading_deg, sim.pose_error]
     for frame in sim.tour.frames:
         out.append(np.array([frame.timestamp_ns, frame.pose.lon_deg, frame.pose.lat_deg, frame.pose.heading_deg]))
         out.extend(np.append(e.xy_m.ravel(), e.score) for e in frame.elements)
@@ -370,8 +358,8 @@ def test_noiseless_tours_reproduce_the_ground_truth_within_2cm(straight: RoadMap
         for sim in simulate_tours_with_truth(road, cfg, 3, seed=7):
             assert np.array_equal(sim.pose_error, np.zeros_like(sim.pose_error))
             assert sim.detected_gt == sim.observed_gt
-            world = project_tour(sim.tour, projector)
-            assert np.allclose(world.trajectory_xy_m, sim.true_xy_yaw[:, :2], atol=1e-3)
+            world = project_to_world(sim.tour, projector)
+            assert np.allclose(world.trajectory_xy_m, sim.true_xy_m_grid_heading_deg[:, :2], atol=1e-3)
             for e in world.elements:
                 n_elements += 1
                 if e.category is Category.PED_CROSSING:
@@ -389,7 +377,7 @@ def test_reported_pose_error_displaces_the_projected_elements(straight: RoadMap)
     lines = shapely.union_all([shapely.LineString(e.xy_m) for e in straight.elements.elements])
     for sim in simulate_tours_with_truth(straight, cfg, 3, seed=6):
         assert np.allclose(sim.pose_error, sim.pose_bias, atol=1e-12) and np.abs(sim.pose_bias[:2]).max() > 0.05
-        world = project_tour(sim.tour, projector)
+        world = project_to_world(sim.tour, projector)
         for e in world.elements:
             if e.category.is_polygon:
                 continue
@@ -432,8 +420,12 @@ def test_pose_bias_statistics_and_reported_poses(straight: RoadMap) -> None:
     projector = Projector(CRS)
     for s in sims[:5]:
         lonlat = np.array([[f.pose.lon_deg, f.pose.lat_deg] for f in s.tour.frames])
-        assert np.allclose(projector.xy_m_from_lonlat(lonlat), s.reported_xy_yaw[:, :2], atol=1e-3)
-        assert np.allclose(s.reported_xy_yaw[:, :2], s.true_xy_yaw[:, :2] + s.pose_error[:, :2], atol=1e-9)
+        assert np.allclose(projector.xy_m_from_lonlat(lonlat), s.reported_xy_m_grid_heading_deg[:, :2], atol=1e-3)
+        assert np.allclose(
+            s.reported_xy_m_grid_heading_deg[:, :2],
+            s.true_xy_m_grid_heading_deg[:, :2] + s.pose_error[:, :2],
+            atol=1e-9,
+        )
 
 
 def _assert_valid_tour(sim: SimulatedTour) -> None:

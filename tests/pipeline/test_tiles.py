@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pipeline.elements import Category, MapElement
-from pipeline.tiles import TileGrid, TileKey, densify
+from pipeline.tiles import TileGrid, TileKey
 
 CRS = "EPSG:32632"
 
@@ -66,12 +66,3 @@ def test_keys_covering_catches_a_corner_clip() -> None:
     assert g.keys_covering([far], margin_m=1.5) == {TileKey(CRS, 0, 0), TileKey(CRS, -1, 0)}
     point_like = MapElement(Category.DIVIDER, np.array([[1.0, 1.0]]))
     assert g.keys_covering([point_like]) == {TileKey(CRS, 0, 0)} and g.keys_covering([]) == set()
-
-
-def test_densify() -> None:
-    pts = densify(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 3.0]]), 1.0)
-    assert np.allclose(pts, [[0, 0], [1, 0], [1, 1], [1, 2], [1, 3]])
-    single = np.array([[2.0, 2.0]])
-    assert densify(single, 1.0) is single
-    seg = np.diff(densify(np.array([[0.0, 0.0], [10.0, 10.0]]), 0.5), axis=0)
-    assert np.hypot(seg[:, 0], seg[:, 1]).max() <= 0.5 + 1e-12

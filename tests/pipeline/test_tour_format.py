@@ -15,19 +15,15 @@ import pytest
 import shapely
 
 from pipeline.elements import Category
-from pipeline.projection import Projector
-from pipeline.raster import rasterize_footprint
-from pipeline.tiles import TileGrid
+from pipeline.projection import Projector, project_to_world
 from pipeline.tour_format import (
     GeoTour,
     TourFormatError,
     clean_element_vertices,
     geo_tour_to_geojson,
-    hole_free_pieces,
     iter_tour_file,
     parse_geo_tours,
     parse_tour,
-    project_geo_tour,
     tour_content_sha256,
     tour_to_json,
     write_tours_jsonl,
@@ -596,7 +592,7 @@ def test_geo_tours_from_file_and_hash(tmp_path: Path) -> None:
 def test_project_geo_tour_footprint() -> None:
     (g1,) = [r for r in parse_geo_tours(geo_collection()) if isinstance(r, GeoTour)]
     projector = Projector.for_lonlat(LON, LAT)
-    world = project_geo_tour(g1, projector)
+    world = project_to_world(g1, projector)
     assert world.crs == projector.crs == "EPSG:32632"
     assert world.trajectory_xy_m.shape == (0, 2)
     for e, w in zip(g1.elements, world.elements, strict=True):
@@ -608,22 +604,6 @@ def test_project_geo_tour_footprint() -> None:
         assert not footprint.contains(geom.buffer(16.0))
 
 
-def test_hole_free_pieces_keep_holes_unsensed() -> None:
-    ring = shapely.Point(0.0, 0.0).buffer(50.0).difference(shapely.Point(0.0, 0.0).buffer(20.0))
-    ring = ring.difference(shapely.box(30.0, -5.0, 35.0, 5.0))  # a second hole
-    assert len(ring.interiors) == 2
-    pieces = hole_free_pieces(ring)
-    assert all(not p.interiors for p in pieces)
-    assert abs(sum(p.area for p in pieces) - ring.area) < 1e-6 * ring.area
-    assert shapely.union_all(pieces).symmetric_difference(ring).area < 1e-6 * ring.area
-    assert hole_free_pieces(shapely.box(0, 0, 1, 1))[0].equals(shapely.box(0, 0, 1, 1))
-    # rasterised as "inside any outline", the hole stays empty
-    grid = TileGrid("EPSG:32632", tile_size_m=128.0, resolution_m=1.0, halo_px=0)
-    outlines = [shapely.get_coordinates(p.exterior)[:-1] + 64.0 for p in pieces]
-    raster = rasterize_footprint(outlines, grid, grid.key_at(1.0, 1.0))
-    assert raster[64, 64] == 0 and raster[64, 64 + 35] == 1  # centre of the hole vs inside the ring
-
-
 def test_project_empty_geo_tour() -> None:
-    world = project_geo_tour(GeoTour("e", "", "", ()), Projector("EPSG:32632"))
+    world = project_to_world(GeoTour("e", "", "", ()), Projector("EPSG:32632"))
     assert world.elements == [] and world.footprints_xy_m == []
