@@ -33,10 +33,9 @@ from pipeline.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
-from pipeline.projection import Projector
+from pipeline.projection import Projector, project_to_world
 from pipeline.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 from pipeline.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
-from pipeline.service import world_tour
 from pipeline.tiles import TileGrid, TileKey
 from pipeline.timing import timed
 from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
@@ -174,7 +173,7 @@ def _ingest_tour(
             stale_tiles = q.delete_tour(session, existing)
             report.replaced.append(tour.tour_id)
         with timed("projection"):
-            wt = world_tour(tour, projector)
+            wt = project_to_world(tour, projector)
         with timed("tiling"):
             payloads = tile_payloads(wt, grid)
         if not payloads:
@@ -408,7 +407,7 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
         if region is None:
             return {"tours": 0}
         projector = Projector(region.crs)
-        tours = [world_tour(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
+        tours = [project_to_world(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
     corrections = align_tours(tours)
     n_aligned = 0
     with sessions.begin() as session:

@@ -16,6 +16,7 @@ import numpy as np
 import shapely
 
 from pipeline.elements import FloatArray, MapElement, element_polyline
+from pipeline.geometry import densify
 
 
 @dataclass(frozen=True, slots=True, order=True)
@@ -175,15 +176,3 @@ def _convex_polygon_samples(polygon_xy_m: FloatArray, step_m: float) -> FloatArr
     lattice = np.stack(np.meshgrid(gx, gy), axis=-1).reshape(-1, 2)
     inside = shapely.contains_xy(shapely.Polygon(polygon_xy_m), lattice[:, 0], lattice[:, 1])
     return np.concatenate([outline, lattice[inside]])
-
-
-def densify(xy_m: FloatArray, max_step_m: float) -> FloatArray:
-    """Insert vertices so no segment is longer than ``max_step_m`` (vectorised)."""
-    if len(xy_m) < 2:
-        return xy_m
-    seg = np.diff(xy_m, axis=0)
-    n = np.maximum(1, np.ceil(np.hypot(seg[:, 0], seg[:, 1]) / max_step_m).astype(np.int64))
-    idx = np.repeat(np.arange(len(seg)), n)
-    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
-    out = xy_m[idx] + seg[idx] * frac[:, None]
-    return np.concatenate([out, xy_m[-1:]], axis=0)

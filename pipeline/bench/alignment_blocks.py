@@ -36,16 +36,15 @@ from pipeline.alignment import (
 
 def _simulate(size_km2: float, seed: int, path: Path) -> int:
     from pipeline.maps.procedural import CityConfig, generate_city
-    from pipeline.projection import Projector
+    from pipeline.projection import Projector, project_to_world
     from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-    from pipeline.tours import project_tour
 
     edge_m = 1000.0 * math.sqrt(size_km2)
     city = generate_city(CityConfig(seed=seed, size_m=(edge_m, edge_m)))
     sim = SimulatorConfig()
     tours = simulate_tours(city, sim, routes_covering(city, 5.0, sim), seed=seed)
     projector = Projector(city.crs)
-    world = [project_tour(t, projector) for t in tours]
+    world = [project_to_world(t, projector) for t in tours]
     path.write_bytes(pickle.dumps(world))
     return len(world)
 

@@ -32,9 +32,9 @@ from pipeline.alignment import (
 )
 from pipeline.elements import FloatArray
 from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.projection import Projector
+from pipeline.projection import Projector, project_to_world
 from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-from pipeline.tours import WorldTour, project_tour
+from pipeline.tours import WorldTour
 
 #: Small query subset and 150 m drift knots: fast, and long tours have several knots.
 JOINT = AlignmentConfig(max_query_points_per_tour=400, drift_knot_spacing_m=150.0)
@@ -49,7 +49,7 @@ def city_tours() -> list[WorldTour]:
     tours = simulate_tours(city, sim, routes_covering(city, 3.0, sim), seed=4)
     tours += simulate_tours(city, replace(sim, route_length_m=(2200.0, 2200.0)), 1, seed=4, vehicle_prefix="loop")
     projector = Projector(city.crs)
-    return [project_tour(t, projector) for t in tours]
+    return [project_to_world(t, projector) for t in tours]
 
 
 @pytest.fixture(scope="module")
