@@ -8,9 +8,9 @@ from sqlalchemy.engine import Engine
 
 from db import queries as q
 from db.session import session_factory
-from pipeline.export import ExportFeature, export_geojson, export_geopackage
-from pipeline.projection import Projector
-from pipeline.release_diff import diff_releases, format_diff
+from pipeline.core.projection import Projector
+from pipeline.export.formats import ExportFeature, export_geojson, export_geopackage
+from pipeline.release.diff import diff_releases, format_diff
 
 
 def resolve_release(engine: Engine, release_id: int | None) -> int:
@@ -60,7 +60,7 @@ def diff_release_ids(engine: Engine, release_a: int, release_b: int) -> str:
 
 def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: int = 1200) -> Path:
     """A PNG of a release's features (north up) for dashboards."""
-    from pipeline.preview import render_preview
+    from pipeline.export.preview import render_preview
 
     with session_factory(engine)() as session:
         elements = [row.element() for row in q.features_of_release(session, release_id)]

@@ -21,11 +21,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from db.models import Region, ReleaseKind
-from pipeline.alignment import PoseCorrection, align_tours
+from pipeline.align.estimator import PoseCorrection, align_tours
+from pipeline.core.projection import Projector, project_to_world
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.timing import timed
+from pipeline.core.tours import WorldTour
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
-from pipeline.liveness import builder_gone, this_process
-from pipeline.payloads import (
+from pipeline.ingest.payloads import (
     canonical_json,
     elements_from_payload,
     input_fingerprint,
@@ -33,13 +36,10 @@ from pipeline.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
-from pipeline.projection import Projector, project_to_world
-from pipeline.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
-from pipeline.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
-from pipeline.tiles import TileGrid, TileKey
-from pipeline.timing import timed
-from pipeline.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
-from pipeline.tours import WorldTour
+from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
+from pipeline.ingest.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
+from pipeline.release.liveness import builder_gone, this_process
+from pipeline.release.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 
 DEFAULT_REGION = "default"
 
@@ -268,7 +268,7 @@ def start_release(
     sessions: sessionmaker[Session], region_name: str, kind: ReleaseKind, method: str, model: dict[str, Any] | None
 ) -> int:
     """A new ``building`` release owned by this process (committed, so operators see it); building
-    ones whose builder is gone (:func:`pipeline.liveness.builder_gone`) are marked failed."""
+    ones whose builder is gone (:func:`pipeline.release.liveness.builder_gone`) are marked failed."""
     with sessions.begin() as session:
         region = q.get_region(session, region_name)
         assert region is not None
@@ -301,10 +301,10 @@ def publish_features(
     method_key: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    """Write a release's features (:mod:`pipeline.publish`) and publish it, in ONE transaction.
+    """Write a release's features (:mod:`pipeline.release.publish`) and publish it, in ONE transaction.
 
     Full release: every tile's cached (halo) fusion output is stitched into one global layer.
-    Incremental release: the parent's features outside :func:`pipeline.publish.incremental_read_box`
+    Incremental release: the parent's features outside :func:`pipeline.release.publish.incremental_read_box`
     of the changed tiles are copied inside the database (same ids, same geometry), so the cost does
     not grow with the city; the plan re-stitches or keeps the ones inside. The region's row lock
     serialises concurrent publishers.
@@ -412,14 +412,14 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
     n_aligned = 0
     with sessions.begin() as session:
         for c in corrections:
-            keep = not c.is_identity  # as the benchmark applies them (pipeline.alignment statuses)
+            keep = not c.is_identity  # as the benchmark applies them (pipeline.align.estimator statuses)
             n_aligned += keep
             q.set_pose_correction(session, c.tour_id, c.as_dict() if keep else None)
     return {"tours": len(tours), "aligned": n_aligned, "seconds_align": round(time.perf_counter() - t0, 3)}
 
 
 def _parse_record(raw: str) -> Any:
-    from pipeline.tour_format import parse_geo_tours, parse_tour
+    from pipeline.ingest.tour_format import parse_geo_tours, parse_tour
 
     obj = json.loads(raw)
     if obj.get("type") == "FeatureCollection":

@@ -26,7 +26,7 @@ from db.models import (
     Tour,
     TourObservation,
 )
-from pipeline.publish import FeatureRow
+from pipeline.release.publish import FeatureRow
 
 # ------------------------------------------------------------------------------ regions
 
@@ -302,7 +302,7 @@ def create_release(
     *,
     builder: dict[str, Any],
 ) -> MapRelease:
-    """A new ``building`` release; ``builder`` (host and pid, :func:`pipeline.liveness.this_process`)
+    """A new ``building`` release; ``builder`` (host and pid, :func:`pipeline.release.liveness.this_process`)
     is stored in its stats as its owner."""
     release = MapRelease(
         kind=kind,

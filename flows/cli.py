@@ -28,11 +28,11 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from pipeline.geojson_io import vector_map_to_geojson
-    from pipeline.maps.loading import load_road_map
-    from pipeline.projection import Projector
-    from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-    from pipeline.tour_format import write_tours_jsonl
+    from pipeline.core.geojson import vector_map_to_geojson
+    from pipeline.core.projection import Projector
+    from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.sim.maps.loading import load_road_map
+    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 
     road_map = load_road_map(args.map, city_size_m=args.city_size_m, city_seed=args.city_seed)
     config = replace(SimulatorConfig(), noise_scale=args.noise_scale)
@@ -56,10 +56,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from pipeline.evaluate import evaluate_maps, format_report_table
-    from pipeline.geojson_io import read_region_geojson, vector_map_from_geojson
-    from pipeline.maps.loading import load_ground_truth
-    from pipeline.tiles import TileGrid
+    from pipeline.core.geojson import read_region_geojson, vector_map_from_geojson
+    from pipeline.core.tiles import TileGrid
+    from pipeline.eval.evaluate import evaluate_maps, format_report_table
+    from pipeline.sim.maps.loading import load_ground_truth
 
     gt, projector = load_ground_truth(args.gt)
     pred = vector_map_from_geojson(args.pred, projector)

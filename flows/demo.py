@@ -21,14 +21,14 @@ from db.migrate import upgrade
 from db.session import make_engine, session_factory
 from flows.service import ingest_flow, rebuild_flow, refuse_flow
 from pipeline.bench.quality import Scenario
-from pipeline.elements import VectorMap
-from pipeline.evaluate import evaluate_maps, format_report_table
+from pipeline.core.elements import VectorMap
+from pipeline.core.tiles import TileGrid
+from pipeline.eval.evaluate import evaluate_maps, format_report_table
+from pipeline.export.preview import render_preview
 from pipeline.fusion.registry import best_available_method
-from pipeline.maps.loading import default_city
-from pipeline.preview import render_preview
-from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-from pipeline.tiles import TileGrid
-from pipeline.tour_format import write_tours_jsonl
+from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.maps.loading import default_city
+from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 
 
 @flow(name="gnmap-demo", log_prints=True)

@@ -56,9 +56,9 @@ class CityRun:
 
 
 def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
-    from pipeline.maps.procedural import CityConfig, generate_city
-    from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-    from pipeline.tour_format import write_tours_jsonl
+    from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 
     edge_m = 1000.0 * math.sqrt(size_km2)
     city = generate_city(CityConfig(seed=seed, size_m=(edge_m, edge_m)))
@@ -79,8 +79,8 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
     from db.migrate import upgrade
     from db.models import ReleaseKind
     from db.session import make_engine, session_factory
+    from pipeline.core.timing import collect_stage_times, timed
     from pipeline.fusion.registry import cached_method
-    from pipeline.timing import collect_stage_times, timed
 
     engine = make_engine(db_url)
     upgrade(engine)
@@ -210,7 +210,7 @@ def run_perf(
 ) -> dict[str, Any]:
     """Measure everything (see module docstring); returns the JSON-able report."""
     from db.session import server_reachable
-    from pipeline.environment import cpu_threads
+    from pipeline.core.environment import cpu_threads
 
     if "postgresql" in backends and not server_reachable(PG_ADMIN_URL):
         log(f"PostgreSQL not reachable at {PG_ADMIN_URL}: SQLite only")

@@ -14,7 +14,7 @@ from typing import Any
 
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from pipeline.environment import THREADS_VARIABLE, cpu_threads
+from pipeline.core.environment import THREADS_VARIABLE, cpu_threads
 
 
 def tile_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:

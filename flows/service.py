@@ -30,8 +30,8 @@ from db.export import render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
 from flows.runners import tile_task_runner
+from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
-from pipeline.timing import StageTimes, collect_stage_times
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16

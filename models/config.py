@@ -2,7 +2,7 @@
 
 This module imports no torch: the production side (ONNX Runtime) may read a config too.
 Sizes are in pixels of the tile raster (``_px``); the raster is the tile plus its halo
-(:attr:`pipeline.tiles.TileGrid.raster_size_px`, 256 + 2 * 16 = 288 px at 0.2 m/px by default).
+(:attr:`pipeline.core.tiles.TileGrid.raster_size_px`, 256 + 2 * 16 = 288 px at 0.2 m/px by default).
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from models.config import GNMapConfig
 from models.gnmap_net import GNMapNet
-from pipeline.files import atomic_write
+from pipeline.core.files import atomic_write
 
 CONFIG_METADATA_KEY = "gnmap_config"
 INPUT_NAMES: tuple[str, str] = ("tours", "tour_mask")

@@ -1,7 +1,7 @@
 """The training recipe behind ``gnmap train``: data -> pretraining -> finetuning -> ONNX -> card.
 
 Plain functions (the Prefect flow in :mod:`flows.train` only orchestrates them). Data comes from
-:class:`pipeline.training_data.TrainingSampler`: procedural cities plus the Karlsruhe *training*
+:class:`pipeline.sim.training_data.TrainingSampler`: procedural cities plus the Karlsruhe *training*
 patches when the file is available; the test patch A is never used.
 """
 
@@ -24,10 +24,10 @@ from models.config import GNMapConfig, preset
 from models.config import model_name as default_model_name
 from models.export import check_parity, export_onnx
 from models.train import finetune, latest_checkpoint, load_checkpoint, load_model, pretrain
-from pipeline.maps.real_maps import load_karlsruhe
-from pipeline.model_card import card_path, write_card
-from pipeline.tiles import TileGrid
-from pipeline.training_data import TrainingBatch, TrainingDataConfig, TrainingSampler
+from pipeline.core.tiles import TileGrid
+from pipeline.fusion.model_card import card_path, write_card
+from pipeline.sim.maps.real_maps import load_karlsruhe
+from pipeline.sim.training_data import TrainingBatch, TrainingDataConfig, TrainingSampler
 
 T = TypeVar("T")
 #: Halo of the tile rasters the presets are trained on (tile = image - 2 * halo).
@@ -195,7 +195,7 @@ def describe_training_data(config: GNMapConfig, name: str, use_real_maps: bool) 
     return {
         "name": name,
         "pretraining": config.pretrain_steps > 0,
-        "procedural_cities": "a fresh seeded city per episode (pipeline.training_data defaults)",
+        "procedural_cities": "a fresh seeded city per episode (pipeline.sim.training_data defaults)",
         "real_maps": real,
         "held_out": ["karlsruhe-A", "procedural seed 90210"],
         "simulator": "SimulatorConfig.randomized(spread=2.0) per episode, 1..max_tours tours per tile",

@@ -19,7 +19,7 @@ import torch
 from models.config import GNMapConfig
 from models.flops import count_flops
 from models.gnmap_net import GNMapNet
-from pipeline.environment import cpu_threads
+from pipeline.core.environment import cpu_threads
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,8 +85,8 @@ def run_speed(
 ) -> SpeedReport:
     import onnxruntime as ort
 
+    from pipeline.fusion.model_card import load_verified_model
     from pipeline.fusion.neural import OnnxFusion  # noqa: F401  (checks hash and metadata on load)
-    from pipeline.model_card import load_verified_model
 
     model_bytes, card = load_verified_model(onnx_path)
     config = GNMapConfig.from_dict(card.config)
@@ -135,7 +135,7 @@ def op_profile(onnx_path: Path, batch_size: int = 8, n_tours: int = 12, repeats:
 
     import onnxruntime as ort
 
-    from pipeline.model_card import load_verified_model
+    from pipeline.fusion.model_card import load_verified_model
 
     model_bytes, card = load_verified_model(onnx_path)
     config = GNMapConfig.from_dict(card.config)
@@ -172,8 +172,8 @@ def op_profile_markdown(shares: list[tuple[str, float]], batch_size: int, n_tour
 def model_flop_floor(onnx_path: Path | None = None) -> dict[str, float]:
     """FLOPs per tile as ``flops_base + flops_per_tour * tours`` for a model (default: the shipped
     one), and this machine's matmul rate: the inputs of the service benchmark's FLOP floor."""
+    from pipeline.fusion.model_card import load_verified_model
     from pipeline.fusion.neural import default_model_path
-    from pipeline.model_card import load_verified_model
 
     path = onnx_path or default_model_path()
     if path is None:

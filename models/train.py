@@ -33,8 +33,8 @@ from torch import Tensor, nn
 
 from models.config import GNMapConfig
 from models.gnmap_net import GNMapNet, pretrained_prefixes
-from pipeline.environment import cpu_threads
-from pipeline.files import atomic_write
+from pipeline.core.environment import cpu_threads
+from pipeline.core.files import atomic_write
 
 BatchT = TypeVar("BatchT")
 #: A restartable, deterministic batch source: ``batches_from(step)`` yields batch ``step`` first.

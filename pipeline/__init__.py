@@ -3,6 +3,6 @@
 Importing the package sets the product's privacy defaults: nothing may phone home.
 """
 
-from pipeline.environment import configure_environment
+from pipeline.core.environment import configure_environment
 
 configure_environment()

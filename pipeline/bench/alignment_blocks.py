@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.alignment import (
+from pipeline.align.estimator import (
     AlignmentConfig,
     PoseCorrection,
     align_tours,
@@ -35,9 +35,9 @@ from pipeline.alignment import (
 
 
 def _simulate(size_km2: float, seed: int, path: Path) -> int:
-    from pipeline.maps.procedural import CityConfig, generate_city
-    from pipeline.projection import Projector, project_to_world
-    from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
+    from pipeline.core.projection import Projector, project_to_world
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 
     edge_m = 1000.0 * math.sqrt(size_km2)
     city = generate_city(CityConfig(seed=seed, size_m=(edge_m, edge_m)))

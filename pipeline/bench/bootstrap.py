@@ -1,11 +1,11 @@
 """Is one method's F1 really higher than another's? A paired block bootstrap over tiles.
 
-Two maps scored by :func:`pipeline.evaluate.evaluate_maps` on the same scenario are paired tile by
+Two maps scored by :func:`pipeline.eval.evaluate.evaluate_maps` on the same scenario are paired tile by
 tile (``gnmap bench quality`` scores every method on one common tile list). Neighbouring tiles
 share elements and tours, so they are not independent draws: the tiles are grouped into square
 blocks of ``block_tiles`` x ``block_tiles`` tiles (2 x 2 = about 100 m by default), and each
 resample draws blocks with replacement, the same draw for both maps. The pixel metric's F1 is
-recomputed per resample exactly as :class:`pipeline.metric.PixelMetric` does (per category the
+recomputed per resample exactly as :class:`pipeline.eval.metric.PixelMetric` does (per category the
 mean of the defined per-tile P and R, then the mean over defined categories, then the harmonic
 mean), with each tile weighted by how often its block was drawn. The percentiles of
 ``F1(a) - F1(b)`` give the interval.
@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from pipeline.elements import CATEGORIES, Category
-from pipeline.evaluate import EvaluationResult
-from pipeline.metric import TileScore, nan_to_none
-from pipeline.tiles import TileKey
+from pipeline.core.elements import CATEGORIES, Category
+from pipeline.core.tiles import TileKey
+from pipeline.eval.evaluate import EvaluationResult
+from pipeline.eval.metric import TileScore, nan_to_none
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -106,7 +106,7 @@ def f1_of_samples(precision: FloatArray, recall: FloatArray, weights: FloatArray
     """F1 per resample: per-tile P and R (n_tiles, 3), tile weights (R, n_tiles) -> (R,).
 
     Weight 1 on every tile gives :meth:`PixelMetric.report`'s F1; 0 when mAP or mAR is 0, NaN
-    when one is undefined and the other positive (as :func:`pipeline.metric.f1_score`).
+    when one is undefined and the other positive (as :func:`pipeline.eval.metric.f1_score`).
     """
     m_ap = _mean_over_categories(_weighted_mean_defined(precision, weights))  # (R,)
     m_ar = _mean_over_categories(_weighted_mean_defined(recall, weights))
@@ -134,7 +134,7 @@ def paired_f1_difference(
 ) -> F1Difference:
     """Paired percentile block bootstrap of ``F1(a) - F1(b)`` over the union of both tile sets.
 
-    Both results must come from :func:`pipeline.evaluate.evaluate_maps` (one score per tile).
+    Both results must come from :func:`pipeline.eval.evaluate.evaluate_maps` (one score per tile).
     """
     for result in (a, b):
         if len(result.tile_scores) != len(result.tiles):

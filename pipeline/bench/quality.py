@@ -16,19 +16,19 @@ from typing import Any
 
 import shapely
 
-from pipeline.alignment import align_tours, apply_corrections
+from pipeline.align.estimator import align_tours, apply_corrections
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
-from pipeline.elements import VectorMap
-from pipeline.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
+from pipeline.core.elements import VectorMap
+from pipeline.core.projection import Projector, project_to_world
+from pipeline.core.tiles import TileGrid
+from pipeline.core.tours import WorldTour
+from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.driver import fuse_tiles
-from pipeline.maps.road_map import RoadMap
-from pipeline.observations import tours_by_tile
-from pipeline.projection import Projector, project_to_world
-from pipeline.simulate import SimulatorConfig, routes_covering, simulate_tours
-from pipeline.tiles import TileGrid
-from pipeline.tour_format import parse_tour, tour_to_json
-from pipeline.tours import WorldTour
+from pipeline.ingest.tour_format import parse_tour, tour_to_json
+from pipeline.raster.observations import tours_by_tile
+from pipeline.sim.maps.road_map import RoadMap
+from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 
 
 @dataclass(frozen=True, slots=True)

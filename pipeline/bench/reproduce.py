@@ -25,8 +25,8 @@ from typing import Any
 
 from pipeline.bench.bootstrap import F1Difference
 from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
-from pipeline.metric import nan_to_none
-from pipeline.model_card import ModelCard, read_card
+from pipeline.eval.metric import nan_to_none
+from pipeline.fusion.model_card import ModelCard, read_card
 
 REFERENCE_ROW = "reference"
 CANDIDATE_ROW = "candidate"

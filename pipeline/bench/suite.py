@@ -24,9 +24,9 @@ from pipeline.bench.quality import (
 )
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.maps.real_maps import KARLSRUHE, load_karlsruhe, locate_real_map
-from pipeline.simulate import SimulatorConfig
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.maps.real_maps import KARLSRUHE, load_karlsruhe, locate_real_map
+from pipeline.sim.simulate import SimulatorConfig
 
 #: Seed of the held-out procedural city (training cities draw their seeds from other streams).
 UNSEEN_CITY_SEED = 90210
@@ -87,7 +87,7 @@ def validation_scenarios(quick: bool = False) -> list[Scenario]:
 
 def _record_in_model_cards(results: list[ScenarioResult]) -> None:
     """Each shipped model's rows of the (non-quick) table go into its card."""
-    from pipeline.model_card import update_card_quality
+    from pipeline.fusion.model_card import update_card_quality
 
     for row, path in available_models().items():
         quality = {

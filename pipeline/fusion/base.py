@@ -12,8 +12,8 @@ from typing import Protocol
 import numpy as np
 import numpy.typing as npt
 
-from pipeline.elements import MapElement
-from pipeline.tiles import TileGrid, TileKey
+from pipeline.core.elements import MapElement
+from pipeline.core.tiles import TileGrid, TileKey
 
 #: Channels of a tour raster: the three categories (CATEGORIES order) then the footprint.
 TOUR_CHANNELS: tuple[str, ...] = ("ped_crossing", "divider", "boundary", "footprint")
@@ -49,9 +49,9 @@ class FusionMethod(Protocol):
         name: the method's name (``vote``, ``gmm``, ``gnmap``).
         exclusive_classes: whether the classes are mutually exclusive per pixel. The neural
             model's softmax is trained on class maps in which a divider or boundary drawn across a
-            crossing wins the pixel (:data:`pipeline.raster.CLASS_PRIORITY`), so its crossing
+            crossing wins the pixel (:data:`pipeline.raster.draw.CLASS_PRIORITY`), so its crossing
             probabilities have a line-wide slit there that the vectorizer bridges
-            (:func:`pipeline.vectorize.bridge_crossing_slits`). Vote and GMM decide each category
+            (:func:`pipeline.vectorize.tile.bridge_crossing_slits`). Vote and GMM decide each category
             on its own and need no bridging.
     """
 

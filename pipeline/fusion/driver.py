@@ -3,7 +3,7 @@
 Every path runs tiles through :func:`fuse_tile_batch`: the in-memory path of the benchmarks
 (:func:`fuse_tiles`, elements clipped to their tiles) and the service's tile tasks
 (:func:`db.operations.fuse_tile_batch`, halo elements kept unclipped for
-:func:`pipeline.stitch.stitch_tiles`). Stages are timed with :mod:`pipeline.timing`.
+:func:`pipeline.release.stitch.stitch_tiles`). Stages are timed with :mod:`pipeline.core.timing`.
 
 Frames: everything is in the region's metric CRS (``xy_m``), metres.
 """
@@ -13,13 +13,13 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
-from pipeline.elements import MapElement, VectorMap
+from pipeline.core.elements import MapElement, VectorMap
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.timing import count, timed
+from pipeline.core.tours import WorldTour
 from pipeline.fusion.base import FusionMethod
-from pipeline.observations import IndexedTour, RasterConfig, observe_tile, tours_by_tile
-from pipeline.tiles import TileGrid, TileKey
-from pipeline.timing import count, timed
-from pipeline.tours import WorldTour
-from pipeline.vectorize import VectorizeConfig, vectorize_raster, vectorize_tile
+from pipeline.raster.observations import IndexedTour, RasterConfig, observe_tile, tours_by_tile
+from pipeline.vectorize.tile import VectorizeConfig, vectorize_raster, vectorize_tile
 
 
 @dataclass(slots=True)

@@ -4,8 +4,8 @@ Per tile and category, the tours' points (line vertices densified, or a lattice 
 outlines; CRS metres, within the tile's halo raster) are fitted with a full-covariance
 :class:`sklearn.mixture.GaussianMixture`. A component is one short piece of a line (or a blob of a
 crossing); it is kept when enough of the tours that observed it contributed to it, and the kept
-components are drawn back on the tile's halo pixel grid (:mod:`pipeline.tiles`) the way
-:func:`pipeline.raster.rasterize_tile` draws tour elements, so the shared vectorizer sees the
+components are drawn back on the tile's halo pixel grid (:mod:`pipeline.core.tiles`) the way
+:func:`pipeline.raster.draw.rasterize_tile` draws tour elements, so the shared vectorizer sees the
 same kind of raster as from any other method.
 """
 
@@ -23,12 +23,12 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.mixture import GaussianMixture
 from threadpoolctl import threadpool_limits
 
-from pipeline.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.core.geometry import densify
+from pipeline.core.tiles import TileGrid
 from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.fusion.vote import Float32Array, background_probs, calibrate_fraction, probs_from_categories
-from pipeline.geometry import densify
-from pipeline.raster import draw_polylines
-from pipeline.tiles import TileGrid
+from pipeline.raster.draw import draw_polylines
 
 IntArray = npt.NDArray[np.int64]
 
@@ -61,7 +61,7 @@ class GMMFusion:
             ``line_width_px``.
         crossing_sigmas: Mahalanobis radius of a drawn crossing component (sqrt(3) = 1.73 is the
             edge of a uniform rectangle along its axes).
-        line_width_px: drawing width, as :func:`pipeline.raster.rasterize_tile` (default 3).
+        line_width_px: drawing width, as :func:`pipeline.raster.draw.rasterize_tile` (default 3).
         random_state: seeds the subsample and the mixture's initialisation.
     """
 

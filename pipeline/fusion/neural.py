@@ -18,10 +18,10 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
-from pipeline.environment import cpu_threads
+from pipeline.core.environment import cpu_threads
+from pipeline.core.tiles import TileGrid
 from pipeline.fusion.base import TOUR_CHANNELS, TileObservations
-from pipeline.model_card import ModelCard, ModelIntegrityError, load_verified_model
-from pipeline.tiles import TileGrid
+from pipeline.fusion.model_card import ModelCard, ModelIntegrityError, load_verified_model
 
 #: ONNX metadata key holding the model config JSON (written by ``models.export``).
 CONFIG_METADATA_KEY = "gnmap_config"
@@ -62,7 +62,7 @@ class OnnxFusion:
         max_rasters_per_run: int = 128,
         intra_op_num_threads: int | None = None,
     ) -> None:
-        """Load ``model_path`` through :func:`~pipeline.model_card.load_verified_model`.
+        """Load ``model_path`` through :func:`~pipeline.fusion.model_card.load_verified_model`.
 
         Raises:
             ModelIntegrityError: the file does not match its card, or the card's config differs

@@ -11,7 +11,7 @@ from typing import Any
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
-from pipeline.vectorize import VECTORIZER_VERSION
+from pipeline.vectorize.tile import VECTORIZER_VERSION
 
 METHODS = ("gnmap", "gmm", "vote")
 
@@ -30,8 +30,8 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     if name == "gmm":
         return MethodChoice(GMMFusion(), f"gmm|{VECTORIZER_VERSION}", None)
     if name == "gnmap":
+        from pipeline.fusion.model_card import load_verified_model
         from pipeline.fusion.neural import OnnxFusion, default_model_path
-        from pipeline.model_card import load_verified_model
 
         path = model_path or default_model_path()
         if path is None:

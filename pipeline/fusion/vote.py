@@ -1,6 +1,6 @@
 """Classic raster baseline: per-pixel majority vote over tours (and the probability helpers GMM shares).
 
-Frames: every array is in the tile's halo pixel frame (:mod:`pipeline.tiles`), (T, 4, H, W) tour
+Frames: every array is in the tile's halo pixel frame (:mod:`pipeline.core.tiles`), (T, 4, H, W) tour
 rasters in, (4, H, W) float32 probabilities over (background, *CATEGORIES*) out.
 """
 
@@ -13,9 +13,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy import ndimage
 
-from pipeline.elements import CATEGORIES
+from pipeline.core.elements import CATEGORIES
+from pipeline.core.tiles import TileGrid
 from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
-from pipeline.tiles import TileGrid
 
 Float32Array = npt.NDArray[np.float32]
 

@@ -13,13 +13,13 @@ from db import queries as q
 from db.migrate import downgrade, upgrade
 from db.models import ReleaseKind
 from db.session import make_engine, session_factory
-from pipeline.elements import element_geometry
+from pipeline.core.elements import element_geometry
 from pipeline.fusion.vote import VoteFusion
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.payloads import elements_from_payload, input_fingerprint
-from pipeline.publish import plan_incremental_release
-from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.tour_format import write_tours_jsonl
+from pipeline.ingest.payloads import elements_from_payload, input_fingerprint
+from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.release.publish import plan_incremental_release
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
 

@@ -10,9 +10,9 @@ from pathlib import Path
 from db import queries as q
 from db.migrate import upgrade
 from db.session import make_engine, session_factory
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.tour_format import tour_to_json
+from pipeline.ingest.tour_format import tour_to_json
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 from tests.conftest import REPO_ROOT
 
 TARGET_BYTES = 200 * 1024 * 1024

@@ -18,9 +18,9 @@ from db.migrate import upgrade
 from db.models import MapFeature, RejectedInput, ReleaseKind, ReleaseStatus, Tour
 from db.session import make_engine, session_factory
 from pipeline.fusion.vote import VoteFusion
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.tour_format import tour_to_json, write_tours_jsonl
+from pipeline.ingest.tour_format import tour_to_json, write_tours_jsonl
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 

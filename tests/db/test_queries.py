@@ -12,7 +12,7 @@ from db import queries as q
 from db.migrate import upgrade
 from db.models import ReleaseKind, ReleaseStatus, TileState, Tour
 from db.session import make_engine, session_factory
-from pipeline.publish import FeatureRow
+from pipeline.release.publish import FeatureRow
 
 CRS = "EPSG:32632"
 BUILDER = {"host": "builder-host", "pid": 4242}

@@ -14,7 +14,7 @@ KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
 
 
 def test_simulate_writes_valid_tours_and_ground_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.tour_format import iter_tour_file
+    from pipeline.ingest.tour_format import iter_tour_file
 
     out, gt = tmp_path / "tours.jsonl", tmp_path / "gt.geojson"
     assert main(["simulate", "--city-size-m", "150", "--tours", "3", "--out", str(out), "--gt-out", str(gt)]) == 0
@@ -53,9 +53,9 @@ def test_evaluate_reports_a_clear_error_for_a_bad_prediction(
 @pytest.mark.shared_data
 @pytest.mark.skipif(not KARLSRUHE_OSM.exists(), reason="../shared/data is not available")
 def test_evaluate_against_the_lanelet2_map_with_a_region(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.geojson_io import vector_map_to_geojson
-    from pipeline.maps.lanelet2 import read_lanelet2_osm
-    from pipeline.projection import Projector
+    from pipeline.core.geojson import vector_map_to_geojson
+    from pipeline.core.projection import Projector
+    from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
 
     road_map = read_lanelet2_osm(KARLSRUHE_OSM)
     pred = tmp_path / "pred.geojson"
@@ -71,8 +71,8 @@ def test_evaluate_against_the_lanelet2_map_with_a_region(tmp_path: Path, capsys:
 
 
 def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> None:
+    from pipeline.fusion.model_card import read_card
     from pipeline.fusion.neural import OnnxFusion
-    from pipeline.model_card import read_card
 
     out = tmp_path / "models"
     rc = main(

@@ -15,9 +15,9 @@ from db.models import MapFeature
 from db.session import make_engine, session_factory
 from flows.runners import tile_task_runner
 from flows.service import rebuild_flow
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.tour_format import write_tours_jsonl
+from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 
 CITY = generate_city(CityConfig(seed=5, size_m=(260.0, 260.0)))
 

@@ -30,9 +30,9 @@ from flows.serve import (
     local_timezone_name,
 )
 from flows.service import ingest_flow
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.simulate import SimulatorConfig, simulate_tours
-from pipeline.tour_format import write_tours_jsonl
+from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 
 CITY = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0)))
 BIN = Path(sys.executable).parent

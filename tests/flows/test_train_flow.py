@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pipeline.model_card import load_verified_model
+from pipeline.fusion.model_card import load_verified_model
 
 
 def test_train_flow_runs_the_recipe(tmp_path: Path) -> None:

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline.bench.bootstrap import F1Difference, f1_of_samples, paired_f1_difference, score_matrices, tile_blocks
-from pipeline.elements import Category, MapElement, VectorMap
-from pipeline.evaluate import evaluate_maps, evaluate_pooled
-from pipeline.tiles import TileGrid, TileKey
+from pipeline.core.elements import Category, MapElement, VectorMap
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.eval.evaluate import evaluate_maps, evaluate_pooled
 
 CRS = "EPSG:32632"
 X0, Y0 = 400_000.0, 5_400_000.0

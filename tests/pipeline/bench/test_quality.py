@@ -7,9 +7,9 @@ import json
 import numpy as np
 
 from pipeline.bench.quality import ScenarioResult, comparisons_markdown, markdown_report
-from pipeline.elements import Category, MapElement, VectorMap
-from pipeline.evaluate import evaluate_maps
-from pipeline.tiles import TileGrid
+from pipeline.core.elements import Category, MapElement, VectorMap
+from pipeline.core.tiles import TileGrid
+from pipeline.eval.evaluate import evaluate_maps
 
 CRS = "EPSG:32632"
 X0, Y0 = 400_000.0, 5_400_000.0

@@ -10,8 +10,8 @@ import pytest
 from pipeline.bench.bootstrap import F1Difference
 from pipeline.bench.quality import Scenario
 from pipeline.bench.reproduce import ReproductionReport, ReproductionRow, compare_models, write_reproduction
-from pipeline.maps.procedural import CityConfig, generate_city
-from pipeline.model_card import write_card
+from pipeline.fusion.model_card import write_card
+from pipeline.sim.maps.procedural import CityConfig, generate_city
 
 
 def _export(path: Path, seed: int, draw_nothing: bool = False) -> Path:

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import shapely
 
-from pipeline.elements import Category, FloatArray, MapElement
+from pipeline.core.elements import Category, FloatArray, MapElement
+from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.fusion.base import TileObservations
 from pipeline.fusion.gmm import GMMFusion
-from pipeline.raster import rasterize_footprint, rasterize_tile
-from pipeline.tiles import TileGrid, TileKey
-from pipeline.vectorize import vectorize_tile
+from pipeline.raster.draw import rasterize_footprint, rasterize_tile
+from pipeline.vectorize.tile import vectorize_tile
 
 GRID = TileGrid("EPSG:25832")
 KEY = TileKey("EPSG:25832", 4, -2)

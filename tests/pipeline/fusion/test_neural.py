@@ -11,11 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.fusion.base import TileObservations
 from pipeline.fusion.gmm import GMMFusion
-from pipeline.fusion.neural import OnnxFusion
-from pipeline.fusion.vote import VoteFusion
-from pipeline.model_card import (
+from pipeline.fusion.model_card import (
     ModelCard,
     ModelIntegrityError,
     card_path,
@@ -24,7 +23,8 @@ from pipeline.model_card import (
     sha256_hex,
     write_card,
 )
-from pipeline.tiles import TileGrid, TileKey
+from pipeline.fusion.neural import OnnxFusion
+from pipeline.fusion.vote import VoteFusion
 
 REPO = Path(__file__).resolve().parents[3]
 # the tiny model's 64 px raster: a 6.4 m tile at 0.2 m/px plus a 16 px halo on each side
@@ -167,7 +167,7 @@ def test_write_and_read_card_roundtrip(tmp_path: Path) -> None:
 
 
 def test_importing_neural_fusion_does_not_import_torch() -> None:
-    code = "import pipeline.fusion.neural, pipeline.model_card, sys; assert 'torch' not in sys.modules"
+    code = "import pipeline.fusion.neural, pipeline.fusion.model_card, sys; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], cwd=REPO, check=True, timeout=120)
 
 
@@ -185,11 +185,11 @@ def test_shipped_model_fuses_a_real_tile_where_torch_cannot_be_imported() -> Non
         "import sys\n"
         "sys.modules['torch'] = None  # any import of torch now raises ImportError\n"
         "import numpy as np\n"
-        "from pipeline.elements import Category, MapElement\n"
+        "from pipeline.core.elements import Category, MapElement\n"
         "from pipeline.fusion.neural import OnnxFusion\n"
-        "from pipeline.observations import observe_tile\n"
-        "from pipeline.tiles import TileGrid, TileKey\n"
-        "from pipeline.tours import WorldTour\n"
+        "from pipeline.raster.observations import observe_tile\n"
+        "from pipeline.core.tiles import TileGrid, TileKey\n"
+        "from pipeline.core.tours import WorldTour\n"
         "grid = TileGrid('EPSG:32632')\n"
         "key = TileKey(grid.crs, 10, 20)\n"
         "x0, y0, x1, y1 = grid.bounds_xy_m(key)\n"

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
+from pipeline.fusion.model_card import read_card
 from pipeline.fusion.neural import default_model_path
 from pipeline.fusion.registry import make_method
-from pipeline.model_card import read_card
-from pipeline.vectorize import VECTORIZER_VERSION
+from pipeline.vectorize.tile import VECTORIZER_VERSION
 
 #: ``tile_fusions.method_key`` is a VARCHAR(120) (db/models.py).
 KEY_COLUMN_LENGTH = 120

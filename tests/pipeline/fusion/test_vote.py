@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import shapely
 
-from pipeline.elements import Category, FloatArray, MapElement
+from pipeline.core.elements import Category, FloatArray, MapElement
+from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.fusion.base import TileObservations
 from pipeline.fusion.vote import VoteFusion, calibrate_fraction, probs_from_categories
-from pipeline.raster import rasterize_footprint, rasterize_tile
-from pipeline.tiles import TileGrid, TileKey
-from pipeline.vectorize import vectorize_tile
+from pipeline.raster.draw import rasterize_footprint, rasterize_tile
+from pipeline.vectorize.tile import vectorize_tile
 
 GRID = TileGrid("EPSG:32632")
 KEY = TileKey("EPSG:32632", -3, 7)

@@ -1,0 +1,1 @@
+"""Tour alignment: per-tour pose corrections against the consensus of the other tours."""

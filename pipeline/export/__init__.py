@@ -1,0 +1,1 @@
+"""Read-side outputs of a release: GeoJSON and GeoPackage files, preview images."""

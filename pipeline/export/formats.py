@@ -1,0 +1,560 @@
+"""Map release exports: RFC 7946 GeoJSON (lon/lat) and OGC GeoPackage 1.3 (region CRS, one layer per category).
+
+* :class:`ExportFeature`: one published element with its release attributes; validated on
+  construction (this module is the output boundary of a release).
+* :func:`export_geojson`: a FeatureCollection in WGS84 lon/lat degrees, written feature by feature
+  through :func:`pipeline.core.geojson.vector_map_to_geojson` (bounded memory), atomically.
+* :func:`export_geopackage`: a GeoPackage written with the standard-library ``sqlite3``, following
+  OGC 12-128r18 (GeoPackage 1.3): tables ``ped_crossing`` (POLYGON), ``divider`` and ``boundary``
+  (LINESTRING) in the region's metric CRS (metres), each with an R-tree spatial index
+  (``gpkg_rtree_index`` extension), written atomically.
+* :func:`read_geopackage`: the inverse (GeoPackage binary header parsed, WKB via shapely).
+
+Geometry conventions: a crossing is written as a Polygon whose exterior ring is closed and
+counter-clockwise (x east, y north), so a clockwise outline comes back reversed; dividers and
+boundaries are LineStrings with their vertices unchanged. ``docs/exports.md`` documents the files.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import operator
+import os
+import sqlite3
+import struct
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import closing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyproj
+import shapely
+from pyproj.enums import WktVersion
+
+from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement, VectorMap
+from pipeline.core.files import atomic_write
+from pipeline.core.geojson import vector_map_to_geojson
+from pipeline.core.projection import WGS84, Projector
+
+#: ``PRAGMA application_id`` of a GeoPackage: ASCII "GPKG".
+GPKG_APPLICATION_ID = 0x47504B47
+#: ``PRAGMA user_version`` of a GeoPackage 1.3.0 file.
+GPKG_USER_VERSION = 10300
+#: GeoPackage geometry type name of each layer (also the declared type of its ``geom`` column).
+GEOMETRY_TYPE: dict[Category, str] = {
+    Category.PED_CROSSING: "POLYGON",
+    Category.DIVIDER: "LINESTRING",
+    Category.BOUNDARY: "LINESTRING",
+}
+#: Features converted and written per batch: bounds the memory of both exporters.
+BATCH_SIZE = 4096
+#: ``srs_id`` used for a layer CRS that has no integer authority code.
+CUSTOM_SRS_ID = 100000
+
+# GeoPackage binary header: magic, version, flags, srs_id, envelope [minx, maxx, miny, maxy].
+_GP_MAGIC = b"GP"
+_GP_HEADER = np.dtype([("magic", "S2"), ("version", "u1"), ("flags", "u1"), ("srs_id", "<i4"), ("envelope", "<f8", 4)])
+_GP_FLAG_LITTLE_ENDIAN = 0x01
+_GP_ENVELOPE_XY = 1 << 1
+_GP_FLAG_EMPTY = 0x10
+_GP_FLAG_EXTENDED = 0x20
+#: Envelope size in bytes by the flags' envelope contents indicator (bits 1-3).
+_GP_ENVELOPE_BYTES = {0: 0, 1: 32, 2: 48, 3: 48, 4: 64}
+_TYPE_ID = {
+    Category.PED_CROSSING: shapely.GeometryType.POLYGON,
+    Category.DIVIDER: shapely.GeometryType.LINESTRING,
+    Category.BOUNDARY: shapely.GeometryType.LINESTRING,
+}
+_BY_VALUE: dict[str, Category] = {c.value: c for c in CATEGORIES}
+
+
+class GeoPackageError(ValueError):
+    """A file that is not a GeoPackage as :func:`export_geopackage` writes it (the message says why)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ExportFeature:
+    """One element of a map release.
+
+    Attributes:
+        feature_id: stable, non-empty id, unique within a release.
+        element: category and geometry; ``xy_m`` in the region's metric CRS, metres (a crossing
+            without the repeated first vertex, N >= 3; a polyline N >= 2), all finite.
+            ``element.score`` is not exported: ``confidence`` is.
+        release_id: the release (>= 0).
+        n_tours: how many tours support the element (>= 0).
+        confidence: in [0, 1].
+
+    Integer and float attributes are normalised to ``int`` / ``float`` (numpy scalars accepted).
+
+    Raises:
+        ValueError: on any violation of the above.
+    """
+
+    feature_id: str
+    element: MapElement
+    release_id: int
+    n_tours: int
+    confidence: float
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.feature_id, str) or not self.feature_id:
+            raise ValueError(f"feature_id must be a non-empty string, got {self.feature_id!r}")
+        where = f"feature {self.feature_id!r}"
+        if not isinstance(self.element, MapElement) or not isinstance(self.element.category, Category):
+            raise ValueError(f"{where}: element must be a MapElement with a Category")
+        for name in ("release_id", "n_tours"):
+            value = getattr(self, name)
+            if isinstance(value, bool):
+                raise ValueError(f"{where}: {name} must be an integer, got {value!r}")
+            try:
+                number = operator.index(value)
+            except TypeError:
+                raise ValueError(f"{where}: {name} must be an integer, got {value!r}") from None
+            if number < 0:
+                raise ValueError(f"{where}: {name} must be >= 0, got {number}")
+            object.__setattr__(self, name, number)
+        try:
+            confidence = float(self.confidence)
+        except (TypeError, ValueError):
+            raise ValueError(f"{where}: confidence must be a number, got {self.confidence!r}") from None
+        if not 0.0 <= confidence <= 1.0:  # also rejects NaN
+            raise ValueError(f"{where}: confidence must be in [0, 1], got {confidence}")
+        object.__setattr__(self, "confidence", confidence)
+        _check_vertices(self.element, where)
+
+
+def export_geojson(
+    features: Iterable[ExportFeature], projector: Projector, path: str | os.PathLike[str], *, decimals: int = 9
+) -> int:
+    """Write a release as an RFC 7946 FeatureCollection in WGS84 lon/lat degrees.
+
+    Each feature carries the properties ``category``, ``feature_id``, ``release``, ``n_tours``,
+    ``confidence`` and ``score`` (:func:`~pipeline.core.geojson.vector_map_to_geojson` always writes
+    it; here it equals ``confidence``, so readers of either name agree). Features are converted and
+    written in batches of :data:`BATCH_SIZE`, so memory does not grow with the release when
+    ``features`` is a generator. The file appears whole (temporary file, then rename) or not at all.
+
+    Args:
+        features: the release, in the region's metric CRS (the projector's).
+        projector: the region's projector.
+        path: the output file (``.geojson``).
+        decimals: decimal places of the coordinates (>= 7; 9 keeps a round trip below 1 mm).
+
+    Returns:
+        The number of features written.
+
+    Raises:
+        ValueError: duplicate ``feature_id`` (nothing is written).
+    """
+    ids: set[str] = set()
+    count = 0
+    with atomic_write(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
+        out.write('{"type":"FeatureCollection","features":[')
+        for batch in _batches(features, ids):
+            vmap = VectorMap(
+                projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch]
+            )
+            props = [
+                {"feature_id": f.feature_id, "release": f.release_id, "n_tours": f.n_tours, "confidence": f.confidence}
+                for f in batch
+            ]
+            fc = vector_map_to_geojson(vmap, projector, props, decimals=decimals)
+            for feature in fc["features"]:
+                out.write(("," if count else "") + _dumps(feature))
+                count += 1
+        out.write("]}\n")
+    return count
+
+
+def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | os.PathLike[str]) -> int:
+    """Write a release as a GeoPackage 1.3 with one feature table per category, in the region CRS.
+
+    Tables ``ped_crossing`` (POLYGON), ``divider`` and ``boundary`` (LINESTRING), always all three
+    (possibly empty), each with columns ``fid`` (INTEGER PRIMARY KEY), ``geom`` (GeoPackage binary
+    geometry, srs_id of ``crs``, xy envelope), ``feature_id`` TEXT UNIQUE, ``release`` INTEGER,
+    ``n_tours`` INTEGER, ``confidence`` REAL, plus an R-tree index ``rtree_<table>_geom``.
+    ``gpkg_contents`` holds each layer's bounds (NULL when empty). Crossing rings are closed and
+    written counter-clockwise; geometric validity (e.g. a self-intersecting outline) is not checked,
+    as GeoPackage does not require it. The file appears whole (temporary file, then rename) or not at all.
+
+    Args:
+        features: the release; ``xy_m`` in ``crs`` metres.
+        crs: the region's metric CRS (e.g. ``"EPSG:32632"``); a geographic CRS is refused.
+        path: the output file (``.gpkg``).
+
+    Returns:
+        The number of features written.
+
+    Raises:
+        ValueError: geographic or unknown CRS, or duplicate ``feature_id`` (nothing is written).
+    """
+    layer_crs = pyproj.CRS.from_user_input(crs)
+    if layer_crs.is_geographic:
+        raise ValueError(f"{crs} is geographic: GeoPackage layers are written in the region's metric CRS")
+    srs = _srs_row(layer_crs)
+    srs_id = int(srs[1])
+    ids: set[str] = set()
+    next_fid = dict.fromkeys(CATEGORIES, 1)
+    bounds: dict[Category, FloatArray] = {}
+    with atomic_write(path) as tmp, closing(sqlite3.connect(tmp)) as db:
+        db.execute(f"PRAGMA application_id = {GPKG_APPLICATION_ID}")
+        db.execute(f"PRAGMA user_version = {GPKG_USER_VERSION}")
+        _create_schema(db, srs, srs_id)
+        for batch in _batches(features, ids):
+            for category in CATEGORIES:
+                group = [f for f in batch if f.element.category is category]
+                if not group:
+                    continue
+                box = _insert_rows(db, category, group, srs_id, next_fid[category])
+                next_fid[category] += len(group)
+                old = bounds.get(category)
+                bounds[category] = (
+                    box if old is None else np.r_[np.minimum(old[:2], box[:2]), np.maximum(old[2:], box[2:])]
+                )
+        for category, box in bounds.items():
+            db.execute(
+                "UPDATE gpkg_contents SET min_x = ?, min_y = ?, max_x = ?, max_y = ? WHERE table_name = ?",
+                (*map(float, box), category.value),
+            )
+        for category in CATEGORIES:
+            db.executescript(_rtree_triggers(category.value))
+        db.commit()
+    return sum(n - 1 for n in next_fid.values())
+
+
+def read_geopackage(path: str | os.PathLike[str]) -> dict[Category, list[ExportFeature]]:
+    """Read a GeoPackage written by :func:`export_geopackage` back, layer by layer (in fid order).
+
+    Crossings come back without the repeated closing vertex, counter-clockwise; ``element.score``
+    is the ``confidence``. Every category is a key (an empty layer gives an empty list).
+
+    Raises:
+        FileNotFoundError: no such file.
+        GeoPackageError: not a GeoPackage, a missing layer, or a geometry that is not one
+            non-empty 2D POLYGON (without holes) / LINESTRING in the layer's srs_id.
+    """
+    if not Path(path).is_file():
+        raise FileNotFoundError(path)
+    uri = f"{Path(path).resolve().as_uri()}?mode=ro"
+    with closing(sqlite3.connect(uri, uri=True)) as db:
+        (application_id,) = db.execute("PRAGMA application_id").fetchone()
+        if application_id != GPKG_APPLICATION_ID:
+            raise GeoPackageError(f"{path}: application_id is {application_id:#x}, not 'GPKG'")
+        columns = {
+            row[0]: (row[1], int(row[2]))
+            for row in db.execute("SELECT table_name, column_name, srs_id FROM gpkg_geometry_columns")
+        }
+        out: dict[Category, list[ExportFeature]] = {}
+        for category in CATEGORIES:
+            if category.value not in columns:
+                raise GeoPackageError(f"{path}: no feature table {category.value!r}")
+            geom_column, srs_id = columns[category.value]
+            rows = db.execute(
+                f'SELECT "{geom_column}", feature_id, "release", n_tours, confidence '
+                f'FROM "{category.value}" ORDER BY fid'
+            ).fetchall()
+            out[category] = _features_from_rows(category, rows, srs_id, f"{path}: {category.value}")
+    return out
+
+
+# --- validation and batching ---------------------------------------------------------------------------
+
+
+def _check_vertices(element: MapElement, where: str) -> None:
+    category = element.category
+    try:
+        xy = np.asarray(element.xy_m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: xy_m is not a numeric array") from None
+    minimum = 3 if category.is_polygon else 2
+    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < minimum:
+        raise ValueError(f"{where}: {category.value} needs an (N >= {minimum}, 2) xy_m array, got shape {xy.shape}")
+    if not np.isfinite(xy).all():
+        raise ValueError(f"{where}: xy_m has NaN or inf")
+    if category.is_polygon and np.array_equal(xy[0], xy[-1]):
+        raise ValueError(f"{where}: ped_crossing outline repeats its first vertex (store it open)")
+
+
+def _batches(features: Iterable[ExportFeature], ids: set[str]) -> Iterator[list[ExportFeature]]:
+    """Batches of :data:`BATCH_SIZE` features; refuses non-features and duplicate ids."""
+    iterator = iter(features)
+    while batch := list(itertools.islice(iterator, BATCH_SIZE)):
+        for f in batch:
+            if not isinstance(f, ExportFeature):
+                raise ValueError(f"expected ExportFeature, got {type(f).__name__}")
+            if f.feature_id in ids:
+                raise ValueError(f"duplicate feature_id {f.feature_id!r}")
+            ids.add(f.feature_id)
+        yield batch
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+
+
+# --- GeoPackage writing --------------------------------------------------------------------------------
+
+
+def _srs_row(crs: pyproj.CRS) -> tuple[str, int, str, int, str, str]:
+    """(srs_name, srs_id, organization, organization_coordsys_id, definition, description) of a CRS.
+
+    ``definition`` is WKT 1 (OGC 01-009, as GeoPackage 1.3 specifies; every GDAL reads it), falling
+    back to WKT 2 for a CRS that WKT 1 cannot express.
+    """
+    authority = crs.to_authority()
+    definition = crs.to_wkt(WktVersion.WKT1_GDAL) or crs.to_wkt()
+    if authority is not None and authority[1].isdigit() and int(authority[1]) not in (-1, 0, 4326):
+        organization, code = authority[0].upper(), int(authority[1])
+        srs_id = code
+    else:
+        organization, code, srs_id = "NONE", CUSTOM_SRS_ID, CUSTOM_SRS_ID
+    return crs.name, srs_id, organization, code, definition, crs.to_string()
+
+
+_SCHEMA = """
+CREATE TABLE gpkg_spatial_ref_sys (
+  srs_name TEXT NOT NULL,
+  srs_id INTEGER PRIMARY KEY,
+  organization TEXT NOT NULL,
+  organization_coordsys_id INTEGER NOT NULL,
+  definition TEXT NOT NULL,
+  description TEXT
+);
+CREATE TABLE gpkg_contents (
+  table_name TEXT NOT NULL PRIMARY KEY,
+  data_type TEXT NOT NULL,
+  identifier TEXT UNIQUE,
+  description TEXT DEFAULT '',
+  last_change DATETIME NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ','now')),
+  min_x DOUBLE,
+  min_y DOUBLE,
+  max_x DOUBLE,
+  max_y DOUBLE,
+  srs_id INTEGER,
+  CONSTRAINT fk_gc_r_srs_id FOREIGN KEY (srs_id) REFERENCES gpkg_spatial_ref_sys(srs_id)
+);
+CREATE TABLE gpkg_geometry_columns (
+  table_name TEXT NOT NULL,
+  column_name TEXT NOT NULL,
+  geometry_type_name TEXT NOT NULL,
+  srs_id INTEGER NOT NULL,
+  z TINYINT NOT NULL,
+  m TINYINT NOT NULL,
+  CONSTRAINT pk_geom_cols PRIMARY KEY (table_name, column_name),
+  CONSTRAINT uk_gc_table_name UNIQUE (table_name),
+  CONSTRAINT fk_gc_tn FOREIGN KEY (table_name) REFERENCES gpkg_contents(table_name),
+  CONSTRAINT fk_gc_srs FOREIGN KEY (srs_id) REFERENCES gpkg_spatial_ref_sys (srs_id)
+);
+CREATE TABLE gpkg_extensions (
+  table_name TEXT,
+  column_name TEXT,
+  extension_name TEXT NOT NULL,
+  definition TEXT NOT NULL,
+  scope TEXT NOT NULL,
+  CONSTRAINT ge_tce UNIQUE (table_name, column_name, extension_name)
+);
+"""
+
+
+def _create_schema(db: sqlite3.Connection, srs: tuple[str, int, str, int, str, str], srs_id: int) -> None:
+    db.executescript(_SCHEMA)
+    wgs84 = pyproj.CRS.from_user_input(WGS84)
+    db.executemany(
+        "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
+        [
+            ("Undefined cartesian SRS", -1, "NONE", -1, "undefined", "undefined cartesian coordinate reference system"),
+            ("Undefined geographic SRS", 0, "NONE", 0, "undefined", "undefined geographic coordinate reference system"),
+            (
+                "WGS 84 geodetic",
+                4326,
+                "EPSG",
+                4326,
+                wgs84.to_wkt(WktVersion.WKT1_GDAL),
+                "longitude/latitude coordinates in decimal degrees on the WGS 84 spheroid",
+            ),
+            srs,
+        ],
+    )
+    for category in CATEGORIES:
+        table = category.value
+        db.execute(
+            f'CREATE TABLE "{table}" ('
+            '"fid" INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, '
+            f'"geom" {GEOMETRY_TYPE[category]}, '
+            '"feature_id" TEXT NOT NULL UNIQUE, '
+            '"release" INTEGER NOT NULL, '
+            '"n_tours" INTEGER NOT NULL, '
+            '"confidence" REAL NOT NULL)'
+        )
+        db.execute(
+            "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id) "
+            "VALUES (?, 'features', ?, ?, ?)",
+            (table, table, f"GNMap {table} elements", srs_id),
+        )
+        db.execute(
+            "INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, GEOMETRY_TYPE[category], srs_id)
+        )
+        db.execute(f'CREATE VIRTUAL TABLE "rtree_{table}_geom" USING rtree(id, minx, maxx, miny, maxy)')
+        db.execute(
+            "INSERT INTO gpkg_extensions VALUES (?, 'geom', 'gpkg_rtree_index', "
+            "'http://www.geopackage.org/spec120/#extension_rtree', 'write-only')",
+            (table,),
+        )
+
+
+def _geometries(category: Category, features: Sequence[ExportFeature]) -> np.ndarray:
+    """Shapely geometries of one category's features (crossings as CCW polygons), vectorised."""
+    xy = [np.asarray(f.element.xy_m, dtype=np.float64) for f in features]
+    indices = np.repeat(np.arange(len(xy)), [len(v) for v in xy])
+    coords = np.concatenate(xy)
+    if not category.is_polygon:
+        return shapely.linestrings(coords, indices=indices)
+    rings = shapely.linearrings(coords, indices=indices)  # closes each ring
+    rings = np.where(shapely.is_ccw(rings), rings, shapely.reverse(rings))
+    return shapely.polygons(rings)
+
+
+def _insert_rows(
+    db: sqlite3.Connection, category: Category, features: Sequence[ExportFeature], srs_id: int, first_fid: int
+) -> FloatArray:
+    """Insert one category's rows and their R-tree entries; returns their (xmin, ymin, xmax, ymax)."""
+    geoms = _geometries(category, features)
+    box = shapely.bounds(geoms)  # (n, 4): xmin, ymin, xmax, ymax
+    header = np.zeros(len(features), dtype=_GP_HEADER)
+    header["magic"] = _GP_MAGIC
+    header["flags"] = _GP_FLAG_LITTLE_ENDIAN | _GP_ENVELOPE_XY
+    header["srs_id"] = srs_id
+    header["envelope"] = box[:, [0, 2, 1, 3]]
+    raw = header.tobytes()
+    size = _GP_HEADER.itemsize
+    wkb = shapely.to_wkb(geoms, output_dimension=2, byte_order=1)
+    fids = range(first_fid, first_fid + len(features))
+    table = category.value
+    db.executemany(
+        f'INSERT INTO "{table}" ("fid", "geom", "feature_id", "release", "n_tours", "confidence") '
+        "VALUES (?, ?, ?, ?, ?, ?)",
+        [
+            (fid, raw[i * size : (i + 1) * size] + w, f.feature_id, f.release_id, f.n_tours, f.confidence)
+            for i, (fid, w, f) in enumerate(zip(fids, wkb, features, strict=True))
+        ],
+    )
+    db.executemany(
+        f'INSERT INTO "rtree_{table}_geom" VALUES (?, ?, ?, ?, ?)',
+        zip(fids, *box[:, [0, 2, 1, 3]].T.tolist(), strict=True),
+    )
+    return np.r_[box[:, :2].min(axis=0), box[:, 2:].max(axis=0)]
+
+
+def _rtree_triggers(table: str, column: str = "geom", fid: str = "fid") -> str:
+    """The six triggers of the GeoPackage 1.3 R-tree extension that keep the index in step with edits.
+
+    They call ``ST_IsEmpty``/``ST_MinX``... which GDAL (QGIS) registers; plain ``sqlite3`` does not,
+    so they are created after the rows and the index are written.
+    """
+    t, c, i = table, column, fid
+    rtree = f'"rtree_{t}_{c}"'
+    extent = f"ST_MinX(NEW.{c}), ST_MaxX(NEW.{c}), ST_MinY(NEW.{c}), ST_MaxY(NEW.{c})"
+    insert_new = f"INSERT OR REPLACE INTO {rtree} VALUES (NEW.{i}, {extent});"
+    return f"""
+CREATE TRIGGER "rtree_{t}_{c}_insert" AFTER INSERT ON "{t}"
+  WHEN (NEW.{c} NOT NULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN {insert_new} END;
+CREATE TRIGGER "rtree_{t}_{c}_update1" AFTER UPDATE OF {c} ON "{t}"
+  WHEN OLD.{i} = NEW.{i} AND (NEW.{c} NOTNULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN {insert_new} END;
+CREATE TRIGGER "rtree_{t}_{c}_update2" AFTER UPDATE OF {c} ON "{t}"
+  WHEN OLD.{i} = NEW.{i} AND (NEW.{c} ISNULL OR ST_IsEmpty(NEW.{c}))
+BEGIN DELETE FROM {rtree} WHERE id = OLD.{i}; END;
+CREATE TRIGGER "rtree_{t}_{c}_update3" AFTER UPDATE ON "{t}"
+  WHEN OLD.{i} != NEW.{i} AND (NEW.{c} NOTNULL AND NOT ST_IsEmpty(NEW.{c}))
+BEGIN DELETE FROM {rtree} WHERE id = OLD.{i}; {insert_new} END;
+CREATE TRIGGER "rtree_{t}_{c}_update4" AFTER UPDATE ON "{t}"
+  WHEN OLD.{i} != NEW.{i} AND (NEW.{c} ISNULL OR ST_IsEmpty(NEW.{c}))
+BEGIN DELETE FROM {rtree} WHERE id IN (OLD.{i}, NEW.{i}); END;
+CREATE TRIGGER "rtree_{t}_{c}_delete" AFTER DELETE ON "{t}"
+  WHEN OLD.{c} NOT NULL
+BEGIN DELETE FROM {rtree} WHERE id = OLD.{i}; END;
+"""
+
+
+# --- GeoPackage reading --------------------------------------------------------------------------------
+
+
+def parse_gpkg_header(blob: bytes) -> tuple[int, int, tuple[float, ...]]:
+    """Parse a GeoPackage binary geometry header.
+
+    Returns:
+        ``(srs_id, wkb_offset, envelope)``: the envelope as stored ([minx, maxx, miny, maxy, ...],
+        empty when absent) and the offset where the standard WKB starts.
+
+    Raises:
+        GeoPackageError: bad magic or version, extended or empty geometry, bad envelope indicator.
+    """
+    if len(blob) < 8 or blob[:2] != _GP_MAGIC:
+        raise GeoPackageError("geometry blob does not start with the 'GP' magic")
+    version, flags = blob[2], blob[3]
+    if version != 0:
+        raise GeoPackageError(f"GeoPackage binary version {version} (expected 0)")
+    if flags & _GP_FLAG_EXTENDED:
+        raise GeoPackageError("extended GeoPackage geometry is not supported")
+    if flags & _GP_FLAG_EMPTY:
+        raise GeoPackageError("empty geometry")
+    indicator = (flags >> 1) & 0x07
+    if indicator not in _GP_ENVELOPE_BYTES:
+        raise GeoPackageError(f"invalid envelope contents indicator {indicator}")
+    order = "<" if flags & _GP_FLAG_LITTLE_ENDIAN else ">"
+    n_env = _GP_ENVELOPE_BYTES[indicator] // 8
+    if len(blob) < 8 + 8 * n_env:
+        raise GeoPackageError("geometry blob is shorter than its header")
+    (srs_id,) = struct.unpack_from(f"{order}i", blob, 4)
+    envelope = struct.unpack_from(f"{order}{n_env}d", blob, 8)
+    return srs_id, 8 + 8 * n_env, envelope
+
+
+def _features_from_rows(
+    category: Category, rows: list[tuple[Any, ...]], srs_id: int, where: str
+) -> list[ExportFeature]:
+    if not rows:
+        return []
+    wkb: list[bytes] = []
+    for fid_index, row in enumerate(rows):
+        blob = row[0]
+        if not isinstance(blob, bytes):
+            raise GeoPackageError(f"{where}: row {fid_index} has no geometry blob")
+        try:
+            blob_srs, offset, _ = parse_gpkg_header(blob)
+        except GeoPackageError as exc:
+            raise GeoPackageError(f"{where}: row {fid_index}: {exc}") from None
+        if blob_srs != srs_id:
+            raise GeoPackageError(f"{where}: row {fid_index} has srs_id {blob_srs}, the layer {srs_id}")
+        wkb.append(blob[offset:])
+    try:
+        geoms = shapely.from_wkb(wkb)
+    except shapely.errors.GEOSException as exc:
+        raise GeoPackageError(f"{where}: bad WKB: {exc}") from None
+    bad = np.flatnonzero(
+        (shapely.get_type_id(geoms) != _TYPE_ID[category]) | shapely.has_z(geoms) | shapely.is_empty(geoms)
+    )
+    if category.is_polygon:
+        bad = np.union1d(bad, np.flatnonzero(shapely.get_num_interior_rings(geoms) > 0))
+        geoms = shapely.get_exterior_ring(geoms)
+    if len(bad):
+        raise GeoPackageError(
+            f"{where}: row {int(bad[0])} is not a non-empty 2D {GEOMETRY_TYPE[category]} without holes"
+        )
+    coords, index = shapely.get_coordinates(geoms, return_index=True)
+    parts = np.split(coords, np.flatnonzero(np.diff(index)) + 1)
+    return [
+        ExportFeature(
+            str(feature_id),
+            MapElement(category, xy[:-1] if category.is_polygon else xy, float(confidence)),
+            int(release_id),
+            int(n_tours),
+            float(confidence),
+        )
+        for xy, (_, feature_id, release_id, n_tours, confidence) in zip(parts, rows, strict=True)
+    ]

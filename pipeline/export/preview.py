@@ -1,0 +1,47 @@
+"""A preview image of a map (operators' quick look): ground truth grey, fused map in colour."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from pipeline.core.elements import Category, MapElement, element_polyline
+
+#: BGR colours per category.
+COLOURS: dict[Category, tuple[int, int, int]] = {
+    Category.PED_CROSSING: (0, 200, 255),
+    Category.DIVIDER: (255, 160, 40),
+    Category.BOUNDARY: (60, 60, 230),
+}
+
+
+def render_preview(
+    elements: list[MapElement],
+    path: Path,
+    ground_truth: list[MapElement] | None = None,
+    metres_per_px: float = 0.25,
+    max_px: int = 2400,
+) -> Path:
+    """Draw elements (CRS metres, north up) to a PNG; returns the path."""
+    everything = elements + (ground_truth or [])
+    if not everything:
+        cv2.imwrite(str(path), np.full((64, 64, 3), 255, np.uint8))
+        return path
+    pts = np.concatenate([e.xy_m for e in everything])
+    lo, hi = pts.min(axis=0) - 5.0, pts.max(axis=0) + 5.0
+    scale = max(metres_per_px, float((hi - lo).max()) / max_px)
+    w, h = (np.ceil((hi - lo) / scale).astype(int) + 1).tolist()
+    img = np.full((h, w, 3), 255, np.uint8)
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack([(xy[:, 0] - lo[0]) / scale, (hi[1] - xy[:, 1]) / scale]).round().astype(np.int32)
+
+    for e in ground_truth or []:
+        cv2.polylines(img, [px(element_polyline(e)).reshape(-1, 1, 2)], False, (205, 205, 205), 3, cv2.LINE_AA)
+    for e in elements:
+        cv2.polylines(img, [px(element_polyline(e)).reshape(-1, 1, 2)], False, COLOURS[e.category], 1, cv2.LINE_AA)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img)
+    return path

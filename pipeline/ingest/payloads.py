@@ -1,0 +1,79 @@
+"""What the service stores per tile, as JSON: a tour's contribution to each tile it touches
+(elements and footprints near the tile), a tile's fused elements, and the fingerprint of a
+tile's inputs that keys the fusion cache.
+
+Frames: everything is in the region's metric CRS (``xy_m``), metres; coordinates are rounded
+(elements to 0.1 mm, footprints to 1 mm) so that stored payloads are canonical.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+
+from pipeline.core.elements import Category, MapElement
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.tours import WorldTour
+from pipeline.raster.observations import IndexedTour, tiles_of_tour
+
+
+def element_to_json(e: MapElement) -> dict[str, Any]:
+    return {"category": e.category.value, "xy_m": np.round(e.xy_m, 4).tolist(), "score": round(float(e.score), 4)}
+
+
+def element_from_json(obj: dict[str, Any]) -> MapElement:
+    return MapElement(Category(obj["category"]), np.asarray(obj["xy_m"], dtype=np.float64), float(obj["score"]))
+
+
+def tile_payloads(tour: WorldTour, grid: TileGrid) -> dict[TileKey, dict[str, Any]]:
+    """What a tour contributes to each tile it touches (elements and footprints near the tile)."""
+    indexed = IndexedTour.of(tour)
+    out: dict[TileKey, dict[str, Any]] = {}
+    for key in sorted(tiles_of_tour(tour, grid)):
+        box = grid.bounds_xy_m(key, with_halo=True)
+        elements = indexed.elements_in(box)
+        footprints = indexed.footprints_in(box)
+        if not elements and not footprints:
+            continue
+        out[key] = {
+            "elements": [element_to_json(e) for e in elements],
+            "footprints_xy_m": [np.round(f, 3).tolist() for f in footprints],
+        }
+    return out
+
+
+def world_tour_from_payload(tour_id: str, crs: str, payload: dict[str, Any]) -> WorldTour:
+    """The part of a tour one tile's payload holds, as a world tour (the fusion driver's input)."""
+    return WorldTour(
+        tour_id,
+        crs,
+        [element_from_json(e) for e in payload["elements"]],
+        [np.asarray(f, dtype=np.float64) for f in payload["footprints_xy_m"]],
+    )
+
+
+def payload_json(elements: Sequence[MapElement]) -> dict[str, Any]:
+    """A tile's fused elements as stored in the fusion cache."""
+    return {"elements": [element_to_json(e) for e in elements]}
+
+
+def elements_from_payload(payload: dict[str, Any]) -> list[MapElement]:
+    """Inverse of :func:`payload_json` (up to its rounding)."""
+    return [element_from_json(e) for e in payload["elements"]]
+
+
+def canonical_json(obj: Any) -> str:
+    """Key-sorted, compact JSON: equal objects give equal text (and hashes)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def input_fingerprint(observations: Iterable[tuple[str, str]]) -> str:
+    """sha256 over the sorted (tour_id, content_sha256) pairs observing a tile."""
+    h = hashlib.sha256()
+    for tour_id, sha in sorted(observations):
+        h.update(f"{tour_id}\0{sha}\n".encode())
+    return h.hexdigest()

@@ -1,0 +1,1 @@
+"""From world-frame tours to per-tile raster stacks, the fusion methods' input."""

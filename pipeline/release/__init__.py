@@ -1,0 +1,3 @@
+"""From fused tiles to a published release: stitching across tiles, stable feature ids, release diffs,
+the publish plan.
+"""

@@ -1,0 +1,156 @@
+"""The difference of two map releases, by stable feature id (:mod:`pipeline.release.feature_ids`).
+
+:func:`diff_releases` sorts the ids into ``added`` / ``removed`` / ``moved`` (same id, geometry
+changed by more than a tolerance: the Hausdorff distance, i.e. the largest displacement) /
+``unchanged``; :func:`format_diff` prints it for ``gnmap diff``. Frame: every geometry is in the
+region's metric CRS (metres).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import shapely
+
+from pipeline.core.elements import Category, FloatArray, MapElement
+from pipeline.release.feature_ids import check_feature_ids
+
+
+@dataclass(frozen=True, slots=True)
+class MovedFeature:
+    """A feature present in both releases whose geometry changed.
+
+    Attributes:
+        feature_id: its id.
+        category: its category in the newer release.
+        max_displacement_m: Hausdorff distance between the two geometries, metres.
+        category_changed: the category differs between the releases (should not happen with
+            :func:`assign_feature_ids`, which never matches across categories).
+    """
+
+    feature_id: str
+    category: Category
+    max_displacement_m: float
+    category_changed: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class ReleaseDiff:
+    """What changed from release ``a`` to release ``b``, by feature id (each tuple sorted by id;
+    ``moved`` by decreasing displacement, then id)."""
+
+    added: tuple[str, ...]
+    removed: tuple[str, ...]
+    moved: tuple[MovedFeature, ...]
+    unchanged: tuple[str, ...]
+
+    @property
+    def max_displacement_m(self) -> float:
+        """Largest displacement among moved features (0 when none moved)."""
+        return max((m.max_displacement_m for m in self.moved), default=0.0)
+
+    @property
+    def has_changes(self) -> bool:
+        return bool(self.added or self.removed or self.moved)
+
+
+def diff_releases(
+    a: Sequence[tuple[str, MapElement]],
+    b: Sequence[tuple[str, MapElement]],
+    tolerance_m: float = 0.05,
+) -> ReleaseDiff:
+    """Compare two releases' ``(feature_id, element)`` lists (CRS metres) by id.
+
+    A feature in both is ``moved`` when its Hausdorff distance (largest displacement; crossings
+    by their outline; exact to ``tolerance_m / 4``, see :func:`_directed_hausdorff`) exceeds
+    ``tolerance_m`` or its category changed, else ``unchanged``; identical vertices short-cut
+    to 0. Raises ``ValueError`` on duplicate ids within a release or a
+    negative tolerance.
+    """
+    if not tolerance_m >= 0:
+        raise ValueError("tolerance_m must be >= 0")
+    check_feature_ids([fid for fid, _ in a])
+    check_feature_ids([fid for fid, _ in b])
+    old = dict(a)
+    new = dict(b)
+    added = tuple(sorted(new.keys() - old.keys()))
+    removed = tuple(sorted(old.keys() - new.keys()))
+    common = sorted(old.keys() & new.keys())
+    changed = [
+        fid
+        for fid in common
+        if old[fid].category is not new[fid].category
+        or old[fid].xy_m.shape != new[fid].xy_m.shape
+        or not np.array_equal(old[fid].xy_m, new[fid].xy_m)
+    ]
+    moved: list[MovedFeature] = []
+    if changed:
+        ga = np.array([_boundary_or_line(old[f]) for f in changed], dtype=object)
+        gb = np.array([_boundary_or_line(new[f]) for f in changed], dtype=object)
+        step = max(tolerance_m / 2, 1e-3)
+        dist = np.maximum(_directed_hausdorff(ga, gb, step), _directed_hausdorff(gb, ga, step))
+        for fid, d in zip(changed, dist.tolist(), strict=True):
+            recat = old[fid].category is not new[fid].category
+            if recat or d > tolerance_m:
+                moved.append(MovedFeature(fid, new[fid].category, float(d), recat))
+    moved_ids = {m.feature_id for m in moved}
+    return ReleaseDiff(
+        added=added,
+        removed=removed,
+        moved=tuple(sorted(moved, key=lambda m: (-m.max_displacement_m, m.feature_id))),
+        unchanged=tuple(fid for fid in common if fid not in moved_ids),
+    )
+
+
+def _directed_hausdorff(src: npt.NDArray[np.object_], dst: npt.NDArray[np.object_], step_m: float) -> FloatArray:
+    """(K,) max over points of ``src[k]`` of their distance to ``dst[k]``, metres.
+
+    ``src`` is sampled at its vertices and every ``step_m`` along its segments; distances to
+    ``dst`` are exact point-to-geometry distances, and a distance is 1-Lipschitz along a segment,
+    so the result underestimates by at most ``step_m / 2``. Cost ~ (length / step) x vertices.
+    """
+    out = np.zeros(len(src))
+    coords, owner = shapely.get_coordinates(shapely.segmentize(src, step_m), return_index=True)
+    if len(coords):
+        d = shapely.distance(shapely.points(coords), dst[owner])
+        np.maximum.at(out, owner, np.nan_to_num(d, nan=np.inf))
+    return out
+
+
+def _boundary_or_line(e: MapElement) -> shapely.Geometry:
+    """The outline of a crossing (closed ring), the polyline otherwise: displacement of the drawn
+    geometry."""
+    if e.category.is_polygon and len(e.xy_m) >= 3:
+        return shapely.LinearRing(e.xy_m)
+    if len(e.xy_m) >= 2:
+        return shapely.LineString(e.xy_m)
+    return shapely.Point(e.xy_m[0]) if len(e.xy_m) else shapely.Point()
+
+
+def format_diff(diff: ReleaseDiff, max_listed: int = 10) -> str:
+    """Human-readable summary: counts, then up to ``max_listed`` ids per kind (moved ones with
+    their displacement in metres, largest first)."""
+    lines = [
+        f"{len(diff.added)} added, {len(diff.removed)} removed, {len(diff.moved)} moved"
+        f" (max {diff.max_displacement_m:.2f} m), {len(diff.unchanged)} unchanged"
+    ]
+
+    def listing(label: str, items: Sequence[str]) -> None:
+        if not items:
+            return
+        more = f", ... (+{len(items) - max_listed})" if len(items) > max_listed else ""
+        lines.append(f"  {label}: " + ", ".join(items[:max_listed]) + more)
+
+    listing("added", diff.added)
+    listing("removed", diff.removed)
+    listing(
+        "moved",
+        [
+            f"{m.feature_id} ({m.max_displacement_m:.2f} m{', category changed' if m.category_changed else ''})"
+            for m in diff.moved
+        ],
+    )
+    return "\n".join(lines)

@@ -1,0 +1,194 @@
+"""What a new map release contains: the fused tiles' outputs and the parent release -> the rows to
+write (region CRS metres). Plain code; :func:`db.operations.publish_features` reads the inputs and
+writes the rows and the stats in one transaction.
+
+* Full release (:func:`plan_full_release`): every tile's fused (halo) output is stitched into one
+  layer (:func:`pipeline.release.stitch.stitch_tiles`).
+* Incremental release (:func:`plan_incremental_release`): only the parent's features within
+  :func:`incremental_read_box` of the re-fused tiles are read; those
+  :func:`pipeline.release.stitch.stitch_incremental` keeps are copied as they are (same row), the others are
+  re-stitched with the new outputs. The parent's features outside the box cannot change and are
+  copied inside the database, so the cost does not grow with the city.
+
+New and re-stitched features keep the id of the parent feature they match
+(:func:`pipeline.release.feature_ids.assign_feature_ids`). A plan leaves the features' tour counts open
+(they are read for the tiles the features span, known only after stitching): :meth:`PublishPlan.rows`
+fills them in.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import shapely
+
+from pipeline.core.elements import Category, MapElement, element_geometry
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.timing import timed
+from pipeline.release.feature_ids import IdMatchConfig, assign_feature_ids
+from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
+
+
+@dataclass(frozen=True, slots=True)
+class FeatureRow:
+    """One feature of a release as stored (a ``map_features`` row without ``release_id``).
+
+    Attributes:
+        feature_id: stable id (:mod:`pipeline.release.feature_ids`).
+        category: :class:`pipeline.core.elements.Category` value.
+        geometry_wkb: the geometry in the release CRS (metres), WKB.
+        tile_ix, tile_iy: the anchor tile (the smallest key among the tiles it spans).
+        n_tours: most tours observing one of the tiles it spans.
+        confidence: the element's score.
+        min_x_m, min_y_m, max_x_m, max_y_m: bounding box, release CRS metres (``None`` only in rows
+            written before migration 0002).
+    """
+
+    feature_id: str
+    category: str
+    geometry_wkb: bytes
+    tile_ix: int
+    tile_iy: int
+    n_tours: int
+    confidence: float
+    min_x_m: float | None
+    min_y_m: float | None
+    max_x_m: float | None
+    max_y_m: float | None
+
+    def element(self) -> MapElement:
+        """The feature as a map element in the release CRS (a crossing's outline without its
+        repeated closing vertex, as stitching makes it)."""
+        geom = shapely.from_wkb(self.geometry_wkb)
+        coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
+        if isinstance(geom, shapely.Polygon):
+            coords = coords[:-1]
+        return MapElement(Category(self.category), coords, self.confidence)
+
+
+def feature_row(
+    feature_id: str, feature: StitchedFeature, n_tours_by_tile: Mapping[tuple[int, int], int]
+) -> FeatureRow:
+    """The row of a stitched feature; ``n_tours_by_tile`` maps (ix, iy) to the tours observing it
+    (a tile missing from it counts 0)."""
+    anchor = min(feature.tiles)
+    geom = element_geometry(feature.element)
+    x0, y0, x1, y1 = (float(v) for v in shapely.bounds(geom))
+    return FeatureRow(
+        feature_id=feature_id,
+        category=feature.element.category.value,
+        geometry_wkb=shapely.to_wkb(geom),
+        tile_ix=anchor.ix,
+        tile_iy=anchor.iy,
+        n_tours=max(n_tours_by_tile.get((k.ix, k.iy), 0) for k in feature.tiles),
+        confidence=float(feature.element.score),
+        min_x_m=x0,
+        min_y_m=y0,
+        max_x_m=x1,
+        max_y_m=y1,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class PublishPlan:
+    """The features of a new release.
+
+    Attributes:
+        kept: parent rows that go into the release unchanged (same id, geometry and counts).
+        fresh: (feature id, feature) of every stitched or re-stitched feature.
+    """
+
+    kept: tuple[FeatureRow, ...]
+    fresh: tuple[tuple[str, StitchedFeature], ...]
+
+    def tiles_spanned(self) -> set[TileKey]:
+        """The tiles the fresh features span: the tiles whose tour counts :meth:`rows` needs."""
+        return {k for _, f in self.fresh for k in f.tiles}
+
+    def rows(self, n_tours_by_tile: Mapping[tuple[int, int], int]) -> list[FeatureRow]:
+        """The rows to write: the kept ones, then the fresh ones (``n_tours_by_tile`` as in
+        :func:`feature_row`)."""
+        return [*self.kept, *(feature_row(fid, f, n_tours_by_tile) for fid, f in self.fresh)]
+
+
+def plan_full_release(
+    new_tiles: Mapping[TileKey, Sequence[MapElement]],
+    grid: TileGrid,
+    parent: Sequence[FeatureRow],
+    stitch_config: StitchConfig | None = None,
+    id_config: IdMatchConfig | None = None,
+) -> PublishPlan:
+    """Stitch every tile's fused output (CRS metres) into one layer; features matching one of the
+    ``parent`` release's (all its rows; none for a first release) keep its id."""
+    previous = [(r.feature_id, r.element()) for r in parent]
+    with timed("stitching"):
+        fresh = stitch_tiles(new_tiles, grid, stitch_config)
+        ids = assign_feature_ids(fresh, previous, id_config)
+    return PublishPlan((), tuple(zip(ids, fresh, strict=True)))
+
+
+def plan_incremental_release(
+    new_tiles: Mapping[TileKey, Sequence[MapElement]],
+    grid: TileGrid,
+    parent_near: Sequence[FeatureRow],
+    stitch_config: StitchConfig | None = None,
+    id_config: IdMatchConfig | None = None,
+) -> PublishPlan:
+    """Re-stitch around the re-fused tiles ``new_tiles`` (their new outputs, CRS metres).
+
+    ``parent_near``: the parent's rows within :func:`incremental_read_box` of those tiles (the
+    parent's other features are copied as they are, by the caller). Those that
+    :func:`pipeline.release.stitch.stitch_incremental` keeps are kept rows; the re-stitched features take
+    the ids of the remaining ones they match.
+    """
+    elements = [r.element() for r in parent_near]
+    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
+    with timed("stitching"):
+        stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
+        row_of = {id(f): r for f, r in zip(previous, parent_near, strict=True)}
+        kept = tuple(row_of[id(f)] for f in stitched if id(f) in row_of)
+        fresh = [f for f in stitched if id(f) not in row_of]
+        used = {r.feature_id for r in kept}
+        candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
+        ids = assign_feature_ids(fresh, candidates, id_config)
+    return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
+
+
+def incremental_read_box(
+    grid: TileGrid, refused: Collection[TileKey], stitch_config: StitchConfig | None = None
+) -> tuple[float, float, float, float]:
+    """Box (x0, y0, x1, y1, CRS metres) around the re-fused tiles, widened by more than the
+    stitching snap distance, that contains every parent feature
+    :func:`pipeline.release.stitch.stitch_incremental` may touch. ``refused`` must not be empty."""
+    margin = (stitch_config or StitchConfig()).snap_distance_m + 1.0
+    s = grid.tile_size_m
+    ix = [k.ix for k in refused]
+    iy = [k.iy for k in refused]
+    return min(ix) * s - margin, min(iy) * s - margin, (max(ix) + 1) * s + margin, (max(iy) + 1) * s + margin
+
+
+def release_stats(
+    stats: Mapping[str, Any],
+    plan: PublishPlan,
+    counts: Mapping[str, int],
+    *,
+    copied_in_db: int,
+    tiles_changed: int,
+    tiles_fused_or_cached: int,
+    seconds: float,
+) -> dict[str, Any]:
+    """A published release's stats: ``stats`` (the run's), then its feature ``counts`` per
+    category, how many features were copied from the parent (kept rows and ``copied_in_db``), the
+    tiles re-fused / fused or cached and ``seconds`` of stitching and publication."""
+    return {
+        **stats,
+        "features": dict(counts),
+        "n_features": sum(counts.values()),
+        "features_copied": len(plan.kept) + copied_in_db,
+        "features_copied_in_db": copied_in_db,
+        "tiles_changed": tiles_changed,
+        "tiles_fused_or_cached": tiles_fused_or_cached,
+        "seconds_stitch_publish": round(seconds, 3),
+    }

@@ -1,0 +1,1 @@
+"""Ground-truth maps (real and procedural), the tour simulator, and training samples."""

@@ -1,0 +1,184 @@
+"""Registry of the real HD maps used as ground truth: where to find them and how to check them.
+
+The files are read in place (never copied into the repository). :func:`locate_real_map` looks,
+in order, in an explicit directory, ``$GNMAP_SHARED_DATA``, ``<repo>/../shared/data``,
+``<cwd>/../shared/data`` and the cache directory (``$GNMAP_CACHE_DIR``, else
+``$XDG_CACHE_HOME/gnmap``, else ``~/.cache/gnmap``), and verifies the file's sha256. A machine
+without ``../shared`` fetches the pinned upstream file once with :func:`download_real_map`.
+
+The Karlsruhe split is disjoint by geography: every quality figure is computed on patch ``A``
+(:data:`KARLSRUHE_TEST_PATCHES`); ``B``, ``C``, ``D`` (:data:`KARLSRUHE_TRAIN_PATCHES`) are for
+training only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import urllib.request
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from pipeline.core.files import atomic_write
+from pipeline.sim.maps.lanelet2 import KARLSRUHE_PATCH_CENTRES_LONLAT, read_lanelet2_osm, split_patches
+from pipeline.sim.maps.road_map import RoadMap
+
+#: Environment variable naming the shared data directory (the folder holding ``relpath``).
+SHARED_DATA_ENV = "GNMAP_SHARED_DATA"
+#: Environment variable naming the download cache directory.
+CACHE_DIR_ENV = "GNMAP_CACHE_DIR"
+#: The repository root: the parent of the ``pipeline`` package directory.
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+@dataclass(frozen=True, slots=True)
+class RealMapSource:
+    """One real map file, pinned by content.
+
+    Attributes:
+        name: registry key.
+        relpath: path of the file below a data directory (``shared/data`` or the cache).
+        sha256: hex digest of the exact file.
+        upstream_url: immutable (commit-pinned) download URL.
+        license: licence and copyright line to credit.
+    """
+
+    name: str
+    relpath: str
+    sha256: str
+    upstream_url: str
+    license: str
+
+
+KARLSRUHE = RealMapSource(
+    name="lanelet2_karlsruhe",
+    relpath="lanelet2_karlsruhe/mapping_example.osm",
+    sha256="11561c763ed50322185139ec2dd041d6da72e1bd4e5fc3bb66f6b340d92c088f",
+    upstream_url=(
+        "https://raw.githubusercontent.com/fzi-forschungszentrum-informatik/Lanelet2/"
+        "ae39c8d673264afac2339c4f0252df53a7ba82dd/lanelet2_maps/res/mapping_example.osm"
+    ),
+    license="BSD-3-Clause, Copyright 2018 FZI Forschungszentrum Informatik",
+)
+
+REAL_MAPS: dict[str, RealMapSource] = {KARLSRUHE.name: KARLSRUHE}
+
+#: Held-out patch for every quality figure (largest; has all three classes).
+KARLSRUHE_TEST_PATCHES: tuple[str, ...] = ("A",)
+#: Patches for training only.
+KARLSRUHE_TRAIN_PATCHES: tuple[str, ...] = ("B", "C", "D")
+
+
+def default_cache_dir() -> Path:
+    """``$GNMAP_CACHE_DIR``, else ``$XDG_CACHE_HOME/gnmap``, else ``~/.cache/gnmap``."""
+    if os.environ.get(CACHE_DIR_ENV):
+        return Path(os.environ[CACHE_DIR_ENV])
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "gnmap"
+
+
+def candidate_dirs(data_dir: Path | None = None) -> list[Path]:
+    """The data directories :func:`locate_real_map` searches, in order (duplicates removed)."""
+    dirs: list[Path] = []
+    if data_dir is not None:
+        dirs.append(Path(data_dir))
+    if os.environ.get(SHARED_DATA_ENV):
+        dirs.append(Path(os.environ[SHARED_DATA_ENV]))
+    dirs += [REPO_ROOT.parent / "shared" / "data", Path.cwd().parent / "shared" / "data", default_cache_dir()]
+    unique: list[Path] = []
+    for d in dirs:
+        if d not in unique:
+            unique.append(d)
+    return unique
+
+
+def sha256_of(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def locate_real_map(source: RealMapSource, data_dir: Path | None = None) -> Path:
+    """Find a real map file and verify it.
+
+    Args:
+        source: the registry entry.
+        data_dir: a directory to try first (it holds ``source.relpath``).
+
+    Returns:
+        The path of the first candidate that exists (see :func:`candidate_dirs`).
+
+    Raises:
+        FileNotFoundError: no candidate exists; the message lists the places and the remedies.
+        ValueError: the first existing candidate has the wrong sha256 (a modified or truncated
+            file is never used silently).
+    """
+    tried = []
+    for d in candidate_dirs(data_dir):
+        path = d / source.relpath
+        tried.append(str(path))
+        if path.is_file():
+            actual = sha256_of(path)
+            if actual != source.sha256:
+                raise ValueError(f"{path}: sha256 {actual} does not match the pinned {source.sha256} ({source.name})")
+            return path
+    raise FileNotFoundError(
+        f"real map {source.name!r} not found; tried: {', '.join(tried)}. Provide it by passing data_dir, "
+        f"setting ${SHARED_DATA_ENV} to a folder holding {source.relpath}, placing it in ../shared/data, or "
+        f"downloading it once with pipeline.sim.maps.real_maps.download_real_map (from {source.upstream_url})."
+    )
+
+
+def download_real_map(source: RealMapSource, cache_dir: Path | None = None, timeout_s: float = 60.0) -> Path:
+    """Download the pinned upstream file into the cache and verify its sha256.
+
+    For machines without ``../shared/data``; tests never call it. Writes atomically to
+    ``cache_dir / source.relpath`` (default :func:`default_cache_dir`), which
+    :func:`locate_real_map` then finds.
+
+    Raises:
+        ValueError: the downloaded bytes have the wrong sha256 (nothing is written).
+        urllib.error.URLError: the download failed.
+    """
+    target = (cache_dir or default_cache_dir()) / source.relpath
+    with urllib.request.urlopen(source.upstream_url, timeout=timeout_s) as response:
+        data = response.read()
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != source.sha256:
+        raise ValueError(f"download of {source.upstream_url}: sha256 {actual} != pinned {source.sha256}")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_write(target) as tmp:
+        tmp.write_bytes(data)
+    return target
+
+
+@lru_cache(maxsize=4)
+def _karlsruhe_patches(path: Path) -> dict[str, RoadMap]:
+    road_map = read_lanelet2_osm(path, name="karlsruhe")
+    return split_patches(road_map, KARLSRUHE_PATCH_CENTRES_LONLAT, name_prefix="karlsruhe")
+
+
+def load_karlsruhe_patches(data_dir: Path | None = None) -> dict[str, RoadMap]:
+    """All four Karlsruhe patches ``{"A": RoadMap, ...}`` in ``EPSG:32632`` metres.
+
+    Parsed once per process and file (cached): treat the maps as read-only.
+    """
+    return _karlsruhe_patches(locate_real_map(KARLSRUHE, data_dir))
+
+
+def load_karlsruhe(split: str, data_dir: Path | None = None) -> list[RoadMap]:
+    """The Karlsruhe patches of one split: ``"test"`` (patch A) or ``"train"`` (B, C, D).
+
+    Raises:
+        ValueError: unknown split.
+        FileNotFoundError: the map file is not available (see :func:`locate_real_map`).
+    """
+    letters = {"test": KARLSRUHE_TEST_PATCHES, "train": KARLSRUHE_TRAIN_PATCHES}.get(split)
+    if letters is None:
+        raise ValueError(f"unknown split {split!r}; expected 'train' or 'test'")
+    patches = load_karlsruhe_patches(data_dir)
+    return [patches[k] for k in letters]

@@ -1,0 +1,1 @@
+"""Per-pixel class probabilities of a tile -> vector map elements."""

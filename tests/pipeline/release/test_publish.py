@@ -1,0 +1,143 @@
+"""Tests for pipeline.release.publish: the plan of a release from fused tiles and its parent (CRS metres)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from pipeline.core.elements import Category, MapElement
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.release.feature_ids import new_feature_id
+from pipeline.release.publish import (
+    FeatureRow,
+    PublishPlan,
+    feature_row,
+    incremental_read_box,
+    plan_full_release,
+    plan_incremental_release,
+    release_stats,
+)
+from pipeline.release.stitch import StitchConfig, StitchedFeature
+
+GRID = TileGrid("EPSG:32632")  # 51.2 m tiles, 3.2 m halo
+IX0, IY0 = 10_000, 105_000  # UTM-like coordinates, to catch precision problems
+X0_M, Y0_M = IX0 * GRID.tile_size_m, IY0 * GRID.tile_size_m
+A, B, D = (TileKey(GRID.crs, IX0 + dx, IY0) for dx in (0, 1, 3))
+#: Tours observing each tile.
+N_TOURS = {(A.ix, A.iy): 3, (B.ix, B.iy): 5, (D.ix, D.iy): 1}
+
+
+def el(cat: Category, *pts: tuple[float, float], score: float = 0.8) -> MapElement:
+    return MapElement(cat, np.array(pts, dtype=np.float64) + [X0_M, Y0_M], score)
+
+
+def fused_tiles(dy_m: float = 0.0) -> dict[TileKey, list[MapElement]]:
+    """Halo outputs of three tiles: a divider crossing the A|B border (traced by both, into the
+    halo), a crossing in A 1.2 m from B (inside the incremental read box of B, farther than the snap
+    distance), a boundary alone in D; everything but the crossing ``dy_m`` north."""
+    return {
+        A: [
+            el(Category.DIVIDER, (5.0, 20.0 + dy_m), (54.4, 20.0 + dy_m)),
+            el(Category.PED_CROSSING, (46.0, 30.0), (50.0, 30.0), (50.0, 35.0), (46.0, 35.0)),
+        ],
+        B: [el(Category.DIVIDER, (48.0, 20.0 + dy_m), (95.0, 20.0 + dy_m))],
+        D: [el(Category.BOUNDARY, (160.0, 10.0 + dy_m), (200.0, 10.0 + dy_m))],
+    }
+
+
+def by_category(plan: PublishPlan) -> dict[Category, tuple[str, StitchedFeature]]:
+    return {f.element.category: (fid, f) for fid, f in plan.fresh}
+
+
+def test_first_release_stitches_the_tiles_and_builds_its_rows() -> None:
+    plan = plan_full_release(fused_tiles(), GRID, [])
+    assert plan.kept == () and len(plan.fresh) == 3
+    feats = by_category(plan)
+    _, divider = feats[Category.DIVIDER]
+    assert divider.tiles == {A, B} and divider.n_pieces == 2
+    assert [fid for fid, _ in plan.fresh] == [new_feature_id(f.element) for _, f in plan.fresh]
+    assert plan.tiles_spanned() == {A, B, D}
+    rows = {Category(r.category): r for r in plan.rows(N_TOURS)}
+    assert (rows[Category.DIVIDER].tile_ix, rows[Category.DIVIDER].n_tours) == (A.ix, 5)  # anchor A, most tours B
+    assert (rows[Category.BOUNDARY].tile_ix, rows[Category.BOUNDARY].n_tours) == (D.ix, 1)
+    for cat, (fid, f) in feats.items():
+        row = rows[cat]
+        assert row.feature_id == fid and row.confidence == pytest.approx(0.8, abs=1e-12)
+        # WKB holds float64: the geometry comes back bit for bit, crossings without the closing vertex
+        np.testing.assert_array_equal(row.element().xy_m, f.element.xy_m)
+        assert row.element().category is cat
+        bounds = shapely.bounds(shapely.from_wkb(row.geometry_wkb))
+        assert (row.min_x_m, row.min_y_m, row.max_x_m, row.max_y_m) == tuple(bounds.tolist())
+
+
+def test_a_full_release_keeps_the_parents_ids() -> None:
+    first = plan_full_release(fused_tiles(), GRID, [])
+    parent = first.rows(N_TOURS)
+    again = plan_full_release(fused_tiles(dy_m=0.1), GRID, parent)  # re-fused: moved by 10 cm
+    assert again.kept == ()
+    assert {c: fid for c, (fid, _) in by_category(again).items()} == {
+        c: fid for c, (fid, _) in by_category(first).items()
+    }
+    # without the parent the moved features would get new ids
+    fresh_ids = {fid for fid, _ in plan_full_release(fused_tiles(dy_m=0.1), GRID, []).fresh}
+    assert fresh_ids.isdisjoint(r.feature_id for r in parent if r.category != Category.PED_CROSSING.value)
+
+
+def test_an_incremental_release_keeps_far_rows_and_restitches_near_ones() -> None:
+    parent = plan_full_release(fused_tiles(), GRID, []).rows(N_TOURS)
+    box = incremental_read_box(GRID, [B])
+    margin_m = StitchConfig().snap_distance_m + 1.0
+    assert box == (
+        B.ix * 51.2 - margin_m,
+        B.iy * 51.2 - margin_m,
+        (B.ix + 1) * 51.2 + margin_m,
+        (B.iy + 1) * 51.2 + margin_m,
+    )
+    near = [r for r in parent if r.min_x_m <= box[2] and r.max_x_m >= box[0]]  # type: ignore[operator]
+    assert {r.category for r in near} == {"divider", "ped_crossing"}  # D's boundary is copied by the caller
+    new_b = {B: fused_tiles(dy_m=0.1)[B]}  # B re-fused: its part of the divider moved by 10 cm
+    plan = plan_incremental_release(new_b, GRID, near)
+    crossing = next(r for r in parent if r.category == "ped_crossing")
+    assert plan.kept == (crossing,)  # the very same row: same id, geometry and tour count
+    ((fid, divider),) = plan.fresh
+    assert fid == next(r.feature_id for r in parent if r.category == "divider")
+    assert divider.tiles == {A, B}
+    assert plan.rows(N_TOURS)[0] is crossing
+
+
+def test_empty_inputs_give_an_empty_plan() -> None:
+    for plan in (plan_full_release({}, GRID, []), plan_full_release({A: []}, GRID, [])):
+        assert plan == PublishPlan((), ()) and plan.rows(N_TOURS) == [] and plan.tiles_spanned() == set()
+    assert plan_incremental_release({B: []}, GRID, []) == PublishPlan((), ())
+
+
+def test_a_closed_loop_keeps_its_repeated_vertex_and_unknown_tiles_count_zero_tours() -> None:
+    loop = el(Category.DIVIDER, (1.0, 1.0), (9.0, 1.0), (9.0, 9.0), (1.0, 1.0))
+    row = feature_row("loop", StitchedFeature(loop, frozenset({A}), 1), {})
+    assert row.n_tours == 0 and (row.tile_ix, row.tile_iy) == (A.ix, A.iy)
+    np.testing.assert_array_equal(row.element().xy_m, loop.xy_m)
+
+
+def test_release_stats() -> None:
+    kept = FeatureRow("k", "divider", b"", 0, 0, 1, 1.0, None, None, None, None)
+    plan = PublishPlan((kept,), (("f", StitchedFeature(el(Category.DIVIDER, (0, 0), (5, 0)), frozenset({A}), 1)),))
+    stats = release_stats(
+        {"method": "vote"},
+        plan,
+        {"divider": 7, "ped_crossing": 2},
+        copied_in_db=5,
+        tiles_changed=2,
+        tiles_fused_or_cached=9,
+        seconds=1.23456,
+    )
+    assert stats == {
+        "method": "vote",
+        "features": {"divider": 7, "ped_crossing": 2},
+        "n_features": 9,
+        "features_copied": 6,
+        "features_copied_in_db": 5,
+        "tiles_changed": 2,
+        "tiles_fused_or_cached": 9,
+        "seconds_stitch_publish": 1.235,
+    }

@@ -1,0 +1,358 @@
+"""Tests for pipeline.vectorize.tile: probabilities / tour rasters -> vector elements (CRS metres)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.raster.draw import class_map, rasterize_tile
+from pipeline.vectorize.tile import (
+    VectorizeConfig,
+    bridge_crossing_slits,
+    clean_mask,
+    crossing_polygons,
+    masks_from_probs,
+    trace_skeleton,
+    vectorize_raster,
+    vectorize_tile,
+)
+
+GRID = TileGrid("EPSG:32632")
+KEY = TileKey("EPSG:32632", 10, 20)
+X0, Y0, X1, Y1 = GRID.bounds_xy_m(KEY)
+SIZE = GRID.raster_size_px
+
+#: Centre-line tolerance of interior vertices (half a pixel at 0.2 m/px).
+CENTRE_TOL_M = 0.1
+#: End vertices: the end position along the line is quantised by the drawn round cap.
+END_TOL_M = 0.2
+
+
+def probs_of(elements: list[MapElement], value: float = 1.0) -> np.ndarray:
+    """(4, H, W) probabilities: ``value`` on the rasterised elements (default drawing), else background."""
+    cat = rasterize_tile(elements, GRID, KEY).astype(np.float32) * value
+    out = np.concatenate([1.0 - cat.max(axis=0, keepdims=True), cat])
+    return out / out.sum(axis=0, keepdims=True)
+
+
+def tile_xy(*pts: tuple[float, float]) -> FloatArray:
+    """Points given relative to the tile's lower-left corner -> CRS metres."""
+    return np.array(pts, dtype=np.float64) + np.array([X0, Y0])
+
+
+def distances(reference_xy_m: FloatArray | list[FloatArray], xy_m: FloatArray) -> FloatArray:
+    refs = reference_xy_m if isinstance(reference_xy_m, list) else [reference_xy_m]
+    geom = shapely.union_all([shapely.linestrings(r) for r in refs])
+    return shapely.distance(geom, shapely.points(xy_m))
+
+
+def assert_on_centre_line(reference: FloatArray, xy_m: FloatArray) -> None:
+    d = distances(reference, xy_m)
+    assert d[1:-1].max(initial=0.0) <= CENTRE_TOL_M
+    assert max(d[0], d[-1]) <= END_TOL_M
+
+
+def lines(elements: list[MapElement], cat: Category = Category.DIVIDER) -> list[MapElement]:
+    return [e for e in elements if e.category is cat]
+
+
+# --------------------------------------------------------------------------------------------
+# Polylines
+# --------------------------------------------------------------------------------------------
+
+
+def test_straight_thick_line_gives_one_centred_polyline() -> None:
+    true = tile_xy((3.13, 5.27), (45.71, 30.9))
+    out = vectorize_tile(probs_of([MapElement(Category.DIVIDER, true)]), GRID, KEY)
+    assert len(out) == 1 and out[0].category is Category.DIVIDER
+    assert len(out[0].xy_m) <= 4  # the staircase is simplified away
+    assert_on_centre_line(true, out[0].xy_m)
+    # ends within a pixel or two of the true ends (0.5 m, the metric's tolerance)
+    ends = out[0].xy_m[[0, -1]]
+    assert min(np.hypot(*(ends - true[::-1]).T).max(), np.hypot(*(ends - true).T).max()) < 0.5
+    assert out[0].score == pytest.approx(1.0, abs=1e-6)
+
+
+def test_curved_line_gives_one_centred_polyline() -> None:
+    t = np.linspace(0.2, 2.2, 300)
+    arc = np.column_stack([X0 + 25.6 + 17 * np.cos(t), Y0 + 3 + 15 * np.sin(t)])
+    out = vectorize_tile(probs_of([MapElement(Category.BOUNDARY, arc)]), GRID, KEY)
+    assert len(out) == 1 and out[0].category is Category.BOUNDARY
+    assert_on_centre_line(arc, out[0].xy_m)
+    length = shapely.length(shapely.linestrings(out[0].xy_m))
+    assert length == pytest.approx(shapely.length(shapely.linestrings(arc)), abs=1.0)
+
+
+def test_closed_ring_is_one_closed_polyline() -> None:
+    a = np.linspace(0, 2 * np.pi, 120)
+    ring = np.column_stack([X0 + 25 + 9 * np.cos(a), Y0 + 25 + 7 * np.sin(a)])
+    out = vectorize_tile(probs_of([MapElement(Category.BOUNDARY, ring)]), GRID, KEY)
+    assert len(out) == 1
+    xy = out[0].xy_m
+    np.testing.assert_allclose(xy[0], xy[-1], atol=1e-9)
+    assert distances(ring, xy).max() <= 0.13  # no free end; 0.13 m on the tightest bend
+    assert shapely.length(shapely.linestrings(xy)) == pytest.approx(shapely.length(shapely.linestrings(ring)), rel=0.03)
+
+
+def test_t_junction_has_no_spur_and_joins_the_through_line() -> None:
+    bar = tile_xy((5, 25), (45, 25))
+    stem = tile_xy((25, 25), (25, 5))
+    out = lines(
+        vectorize_tile(probs_of([MapElement(Category.DIVIDER, bar), MapElement(Category.DIVIDER, stem)]), GRID, KEY)
+    )
+    assert 2 <= len(out) <= 3
+    for e in out:  # every vertex on the true geometry: no spur sticks out
+        assert distances([bar, stem], e.xy_m).max() <= 0.25
+    total = sum(shapely.length(shapely.linestrings(e.xy_m)) for e in out)
+    assert total == pytest.approx(60.0, abs=1.5)
+    # the through-line is one polyline spanning the bar
+    longest = max(out, key=lambda e: shapely.length(shapely.linestrings(e.xy_m)))
+    assert shapely.length(shapely.linestrings(longest.xy_m)) == pytest.approx(40.0, abs=1.0)
+
+
+def test_x_junction_gives_two_straight_lines() -> None:
+    a = tile_xy((10, 10), (40, 40))
+    b = tile_xy((10, 40), (40, 10))
+    out = lines(vectorize_tile(probs_of([MapElement(Category.DIVIDER, a), MapElement(Category.DIVIDER, b)]), GRID, KEY))
+    assert len(out) == 2
+    for e in out:
+        assert shapely.length(shapely.linestrings(e.xy_m)) == pytest.approx(30 * np.sqrt(2), abs=1.0)
+        assert distances([a, b], e.xy_m).max() <= 0.25
+
+
+def test_spur_is_pruned_but_long_branch_kept() -> None:
+    mask = np.zeros((120, 120), dtype=bool)
+    mask[58:63, 10:110] = True  # 5 px wide line
+    mask[56:58, 60:63] = True  # a stub: its skeleton branch is 4 px = 0.8 m long
+    out = trace_skeleton(mask)
+    assert len(out) == 1
+    assert np.ptp(out[0][:, 1]) <= 1.0  # stays on the line's rows (px)
+    mask[20:58, 60:63] = True  # now a 7.6 m branch: kept
+    assert len(trace_skeleton(mask)) == 2
+
+
+def test_tiny_noise_blob_gives_nothing() -> None:
+    probs = probs_of([])
+    probs[:, 100:103, 100:103] = np.array([0, 0, 1, 0])[:, None, None]  # 3 x 3 px divider blob
+    probs[:, 150:155, 150:155] = np.array([0, 0, 0, 1])[:, None, None]  # 5 x 5 px: a 1 m^2 dot
+    assert vectorize_tile(probs, GRID, KEY) == []
+
+
+def test_score_is_mean_probability_along_the_line() -> None:
+    true = tile_xy((5, 20), (45, 22))
+    out = vectorize_tile(probs_of([MapElement(Category.DIVIDER, true)], value=0.8), GRID, KEY)
+    assert len(out) == 1
+    assert out[0].score == pytest.approx(0.8, abs=0.02)
+
+
+# --------------------------------------------------------------------------------------------
+# Crossings
+# --------------------------------------------------------------------------------------------
+
+
+def iou(a: FloatArray, b: FloatArray) -> float:
+    pa, pb = shapely.Polygon(a), shapely.Polygon(b)
+    return float(pa.intersection(pb).area / pa.union(pb).area)
+
+
+@pytest.mark.parametrize(
+    "outline",
+    [
+        tile_xy((10, 10), (14, 10), (14, 16), (10, 16)),
+        tile_xy((30, 30), (34, 31.5), (32.5, 37), (28.5, 35.5)),  # rotated rectangle
+    ],
+)
+def test_crossing_rectangle_is_recovered(outline: FloatArray) -> None:
+    out = vectorize_tile(probs_of([MapElement(Category.PED_CROSSING, outline)]), GRID, KEY)
+    assert len(out) == 1 and out[0].category is Category.PED_CROSSING
+    poly = shapely.Polygon(out[0].xy_m)
+    assert 4 <= len(out[0].xy_m) <= 6
+    assert poly.is_valid and poly.exterior.is_ccw
+    assert not np.allclose(out[0].xy_m[0], out[0].xy_m[-1])  # no repeated first vertex
+    assert iou(out[0].xy_m, outline) > 0.9
+
+
+def test_hollow_crossing_mask_gives_its_outer_outline() -> None:
+    mask = np.zeros((100, 100), dtype=bool)
+    mask[20:60, 30:50] = True
+    mask[25:55, 35:45] = False  # a ring (e.g. a model that only found the outline)
+    polys = crossing_polygons(mask)
+    assert len(polys) == 1
+    # contour through the boundary pixel centres (rows 20.5 .. 59.5, cols 30.5 .. 49.5), inset 1 px
+    assert shapely.Polygon(polys[0]).area == pytest.approx((39 - 2) * (19 - 2), rel=1e-6)
+
+
+def one_hot_class_probs(elements: list[MapElement]) -> np.ndarray:
+    """(4, H, W) one class per pixel, as the neural model learns it (lines win over crossings)."""
+    return np.eye(4, dtype=np.float32)[class_map(rasterize_tile(elements, GRID, KEY))].transpose(2, 0, 1)
+
+
+def test_exclusive_classes_bridge_the_slit_a_line_cuts_through_a_crossing() -> None:
+    outline = tile_xy((10, 10), (16, 10), (16, 14), (10, 14))
+    divider = tile_xy((13, 2), (13, 30))  # runs straight through the crossing
+    elements = [MapElement(Category.PED_CROSSING, outline), MapElement(Category.DIVIDER, divider)]
+    probs = one_hot_class_probs(elements)
+    cut = lines(vectorize_tile(probs, GRID, KEY), Category.PED_CROSSING)
+    assert len(cut) == 2  # without bridging: two halves
+    out = vectorize_tile(probs, GRID, KEY, exclusive_classes=True)
+    (crossing,) = lines(out, Category.PED_CROSSING)
+    assert iou(crossing.xy_m, outline) > 0.9
+    (line,) = lines(out, Category.DIVIDER)  # the divider itself is untouched
+    assert_on_centre_line(divider, line.xy_m)
+    off = VectorizeConfig(crossing_slit_px=0)
+    assert len(lines(vectorize_tile(probs, GRID, KEY, off, exclusive_classes=True), Category.PED_CROSSING)) == 2
+
+
+def test_bridging_adds_only_line_pixels_inside_narrow_slits() -> None:
+    crossing = np.zeros((40, 60), dtype=bool)
+    crossing[10:30, 10:50] = True
+    line = np.zeros_like(crossing)
+    line[:, 28:31] = True  # a 3 px line through the crossing
+    line[8:10, :] = True  # and one along its top edge, outside it
+    crossing &= ~line
+    bridged = bridge_crossing_slits(crossing, line, 3)
+    assert bridged[10:30, 10:50].all()  # the slit is closed
+    assert not bridged[8:10].any() and not bridged[:, :10].any()  # nothing added outside the crossing
+    assert (bridged & ~crossing).sum() == 20 * 3
+    wide = np.zeros_like(crossing)
+    wide[10:30, 10:20] = wide[10:30, 40:50] = True  # 20 px apart: two crossings, not a slit
+    gap = np.zeros_like(crossing)
+    gap[:, 20:40] = True
+    np.testing.assert_array_equal(bridge_crossing_slits(wide, gap, 3), wide)
+    empty = np.zeros_like(crossing)
+    np.testing.assert_array_equal(bridge_crossing_slits(empty, line, 3), empty)
+    np.testing.assert_array_equal(bridge_crossing_slits(crossing, line, 0), crossing)
+
+
+def test_small_crossing_is_dropped() -> None:
+    outline = tile_xy((10, 10), (11, 10), (11, 11), (10, 11))  # 1 m^2 < 2 m^2
+    assert vectorize_tile(probs_of([MapElement(Category.PED_CROSSING, outline)]), GRID, KEY) == []
+
+
+# --------------------------------------------------------------------------------------------
+# Tile clipping
+# --------------------------------------------------------------------------------------------
+
+
+def test_line_crossing_the_tile_border_is_clipped() -> None:
+    true = tile_xy((-3.0, 20.0), (30.0, 22.0))  # starts in the halo, left of the tile
+    probs = probs_of([MapElement(Category.DIVIDER, true)])
+    clipped = vectorize_tile(probs, GRID, KEY)
+    unclipped = vectorize_tile(probs, GRID, KEY, clip_to_tile=False)
+    assert len(clipped) == 1 and len(unclipped) == 1
+    xy = clipped[0].xy_m
+    assert xy[:, 0].min() == pytest.approx(X0, abs=1e-9)  # ends on the border
+    assert (xy[:, 0] >= X0 - 1e-9).all() and (xy[:, 1] >= Y0).all() and (xy[:, 1] <= Y1).all()
+    assert unclipped[0].xy_m[:, 0].min() < X0 - 2.0
+    assert_on_centre_line(true, xy[1:])  # the border point is interpolated on the centre line
+
+
+def test_crossing_over_the_tile_border_is_clipped() -> None:
+    outline = tile_xy((49.0, 10.0), (53.0, 10.0), (53.0, 15.0), (49.0, 15.0))
+    out = vectorize_tile(probs_of([MapElement(Category.PED_CROSSING, outline)]), GRID, KEY)
+    assert len(out) == 1
+    xy = out[0].xy_m
+    assert xy[:, 0].max() == pytest.approx(X1, abs=1e-9)
+    assert shapely.Polygon(xy).is_valid and shapely.Polygon(xy).exterior.is_ccw
+    inside = shapely.Polygon(outline).intersection(shapely.box(X0, Y0, X1, Y1))
+    assert iou(xy, np.asarray(inside.exterior.coords)[:-1]) > 0.85
+
+
+def test_piece_clipped_shorter_than_min_length_is_dropped() -> None:
+    true = tile_xy((-3.0, 20.0), (0.5, 20.0))  # only 0.5 m inside the tile
+    assert vectorize_tile(probs_of([MapElement(Category.DIVIDER, true)]), GRID, KEY) == []
+
+
+# --------------------------------------------------------------------------------------------
+# Single tour rasters, masks, degenerate input
+# --------------------------------------------------------------------------------------------
+
+
+def test_vectorize_raster_matches_probabilities_path() -> None:
+    els = [
+        MapElement(Category.DIVIDER, tile_xy((5, 20), (45, 22))),
+        MapElement(Category.PED_CROSSING, tile_xy((10, 30), (14, 30), (14, 36), (10, 36))),
+    ]
+    raster = rasterize_tile(els, GRID, KEY)
+    with_footprint = np.concatenate([raster, np.ones((1, SIZE, SIZE), dtype=np.uint8)])
+    a = vectorize_raster(raster, GRID, KEY)
+    b = vectorize_raster(with_footprint, GRID, KEY)
+    c = vectorize_tile(probs_of(els), GRID, KEY)
+    assert [e.category for e in a] == [Category.PED_CROSSING, Category.DIVIDER]
+    for x, y, z in zip(a, b, c, strict=True):
+        np.testing.assert_allclose(x.xy_m, y.xy_m)
+        np.testing.assert_allclose(x.xy_m, z.xy_m, atol=1e-9)
+    with pytest.raises(ValueError):
+        vectorize_raster(raster[:2], GRID, KEY)
+
+
+def test_masks_from_probs_hysteresis() -> None:
+    probs = np.zeros((4, 20, 20), dtype=np.float32)
+    probs[2, 5, 2:10] = 0.4  # weak ...
+    probs[2, 5, 10] = 0.6  # ... connected to a strong pixel: kept
+    probs[2, 15, 2:10] = 0.4  # weak alone: dropped
+    probs[3, 10, 10] = 0.5  # exactly the high threshold: kept
+    probs[0] = 1.0 - probs[1:].sum(axis=0)
+    masks = masks_from_probs(probs)
+    assert masks.shape == (len(CATEGORIES), 20, 20) and masks.dtype == bool
+    assert masks[1, 5, 2:11].all() and not masks[1, 15].any()
+    assert masks[2, 10, 10] and masks[2].sum() == 1
+    assert not masks[0].any()
+    with pytest.raises(ValueError):
+        masks_from_probs(probs[1:])
+
+
+def test_clean_mask_removes_specks_and_fills_pinholes() -> None:
+    mask = np.zeros((30, 30), dtype=bool)
+    mask[5:15, 5:15] = True
+    mask[9, 9] = False  # 1 px hole
+    mask[25, 25] = True  # 1 px speck
+    out = clean_mask(mask, min_area_px=4, max_hole_px=5)
+    assert out[9, 9] and not out[25, 25] and out.sum() == 100
+
+
+def test_empty_input_gives_nothing() -> None:
+    empty = np.zeros((SIZE, SIZE), dtype=bool)
+    assert trace_skeleton(empty) == []
+    assert crossing_polygons(empty) == []
+    assert vectorize_tile(probs_of([]), GRID, KEY) == []
+    assert vectorize_raster(np.zeros((3, SIZE, SIZE), dtype=np.uint8), GRID, KEY) == []
+
+
+def test_degenerate_masks_do_not_crash() -> None:
+    loose = VectorizeConfig(min_component_area_m2=0.0, min_polyline_length_m=0.0, min_crossing_area_m2=0.0)
+    single = np.zeros((40, 40), dtype=bool)
+    single[10, 10] = True
+    assert trace_skeleton(single, loose) == []  # one pixel has no length
+    assert crossing_polygons(single, loose) == []
+    thin = np.zeros((40, 40), dtype=bool)
+    thin[10, 5:35] = True  # 1 px wide line
+    out = trace_skeleton(thin, loose)
+    assert len(out) == 1
+    np.testing.assert_allclose(out[0], [[5.5, 10.5], [34.5, 10.5]], atol=1e-9)
+    diagonal = np.eye(40, dtype=bool)
+    assert len(trace_skeleton(diagonal, loose)) == 1
+    block = np.zeros((40, 40), dtype=bool)
+    block[10:12, 10:12] = True
+    trace_skeleton(block, loose)
+    crossing_polygons(block, loose)
+    full = np.ones((40, 40), dtype=bool)
+    assert len(crossing_polygons(full)) == 1  # touches every border
+    trace_skeleton(full)
+    border = np.zeros((40, 40), dtype=bool)
+    border[0, :] = True  # along the raster edge
+    assert len(trace_skeleton(border, loose)) == 1
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError):
+        VectorizeConfig(high_threshold=(0.5, 0.5))  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        VectorizeConfig(low_threshold=(0.6, 0.6, 0.6))
+    with pytest.raises(ValueError):
+        VectorizeConfig(spur_length_m=-1.0)
+    with pytest.raises(ValueError):
+        VectorizeConfig(crossing_rect_fill=0.0)
