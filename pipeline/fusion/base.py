@@ -51,7 +51,7 @@ class FusionMethod(Protocol):
             model's softmax is trained on class maps in which a divider or boundary drawn across a
             crossing wins the pixel (:data:`pipeline.raster.draw.CLASS_PRIORITY`), so its crossing
             probabilities have a line-wide slit there that the vectorizer bridges
-            (:func:`pipeline.vectorize.tile.bridge_crossing_slits`). Vote and GMM decide each category
+            (:func:`pipeline.vectorize.masks.bridge_crossing_slits`). Vote and GMM decide each category
             on its own and need no bridging.
     """
 

@@ -19,7 +19,8 @@ from pipeline.core.timing import count, timed
 from pipeline.core.tours import WorldTour
 from pipeline.fusion.base import FusionMethod
 from pipeline.raster.observations import IndexedTour, RasterConfig, observe_tile, tours_by_tile
-from pipeline.vectorize.tile import VectorizeConfig, vectorize_raster, vectorize_tile
+from pipeline.vectorize.config import VectorizeConfig
+from pipeline.vectorize.tile import vectorize_raster, vectorize_tile
 
 
 @dataclass(slots=True)

@@ -11,7 +11,7 @@ from typing import Any
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
-from pipeline.vectorize.tile import VECTORIZER_VERSION
+from pipeline.vectorize.config import VECTORIZER_VERSION
 
 METHODS = ("gnmap", "gmm", "vote")
 

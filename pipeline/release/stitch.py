@@ -29,7 +29,7 @@ crossing one continuous element again:
 4. **Crossings.** Polygon parts of different tiles closer than ``polygon_snap_m`` are grouped
    (transitively) and unioned with a morphological closing of radius ``polygon_snap_m`` (mitre
    joins keep corners); a union that fills at least ``crossing_rect_fill`` of its minimum rotated
-   rectangle becomes that rectangle scaled to its area (as in :mod:`pipeline.vectorize.tile`).
+   rectangle becomes that rectangle scaled to its area (as in :mod:`pipeline.vectorize.crossings`).
 
 The result is deterministic and independent of the order of the mapping and of each tile's list:
 pieces are sorted canonically before anything else. :func:`stitch_incremental` re-stitches only
@@ -144,7 +144,7 @@ class StitchedFeature:
 
     Attributes:
         element: the geometry in region CRS metres. Lines are open polylines; a closed loop repeats
-            its first vertex at the end (like :func:`pipeline.vectorize.tile.trace_skeleton`). Crossings
+            its first vertex at the end (like :func:`pipeline.vectorize.skeleton.trace_skeleton`). Crossings
             are counter-clockwise outlines without the repeated vertex.
         tiles: the tiles whose pieces make it up (the tiles it spans).
         n_pieces: how many per-tile pieces were merged into it.

@@ -7,7 +7,7 @@ import pytest
 from pipeline.fusion.model_card import read_card
 from pipeline.fusion.neural import default_model_path
 from pipeline.fusion.registry import make_method
-from pipeline.vectorize.tile import VECTORIZER_VERSION
+from pipeline.vectorize.config import VECTORIZER_VERSION
 
 #: ``tile_fusions.method_key`` is a VARCHAR(120) (db/models.py).
 KEY_COLUMN_LENGTH = 120

@@ -6,19 +6,11 @@ import numpy as np
 import pytest
 import shapely
 
-from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
+from pipeline.core.elements import Category, FloatArray, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.draw import class_map, rasterize_tile
-from pipeline.vectorize.tile import (
-    VectorizeConfig,
-    bridge_crossing_slits,
-    clean_mask,
-    crossing_polygons,
-    masks_from_probs,
-    trace_skeleton,
-    vectorize_raster,
-    vectorize_tile,
-)
+from pipeline.vectorize.config import VectorizeConfig
+from pipeline.vectorize.tile import vectorize_raster, vectorize_tile
 
 GRID = TileGrid("EPSG:32632")
 KEY = TileKey("EPSG:32632", 10, 20)
@@ -123,17 +115,6 @@ def test_x_junction_gives_two_straight_lines() -> None:
         assert distances([a, b], e.xy_m).max() <= 0.25
 
 
-def test_spur_is_pruned_but_long_branch_kept() -> None:
-    mask = np.zeros((120, 120), dtype=bool)
-    mask[58:63, 10:110] = True  # 5 px wide line
-    mask[56:58, 60:63] = True  # a stub: its skeleton branch is 4 px = 0.8 m long
-    out = trace_skeleton(mask)
-    assert len(out) == 1
-    assert np.ptp(out[0][:, 1]) <= 1.0  # stays on the line's rows (px)
-    mask[20:58, 60:63] = True  # now a 7.6 m branch: kept
-    assert len(trace_skeleton(mask)) == 2
-
-
 def test_tiny_noise_blob_gives_nothing() -> None:
     probs = probs_of([])
     probs[:, 100:103, 100:103] = np.array([0, 0, 1, 0])[:, None, None]  # 3 x 3 px divider blob
@@ -175,16 +156,6 @@ def test_crossing_rectangle_is_recovered(outline: FloatArray) -> None:
     assert iou(out[0].xy_m, outline) > 0.9
 
 
-def test_hollow_crossing_mask_gives_its_outer_outline() -> None:
-    mask = np.zeros((100, 100), dtype=bool)
-    mask[20:60, 30:50] = True
-    mask[25:55, 35:45] = False  # a ring (e.g. a model that only found the outline)
-    polys = crossing_polygons(mask)
-    assert len(polys) == 1
-    # contour through the boundary pixel centres (rows 20.5 .. 59.5, cols 30.5 .. 49.5), inset 1 px
-    assert shapely.Polygon(polys[0]).area == pytest.approx((39 - 2) * (19 - 2), rel=1e-6)
-
-
 def one_hot_class_probs(elements: list[MapElement]) -> np.ndarray:
     """(4, H, W) one class per pixel, as the neural model learns it (lines win over crossings)."""
     return np.eye(4, dtype=np.float32)[class_map(rasterize_tile(elements, GRID, KEY))].transpose(2, 0, 1)
@@ -204,27 +175,6 @@ def test_exclusive_classes_bridge_the_slit_a_line_cuts_through_a_crossing() -> N
     assert_on_centre_line(divider, line.xy_m)
     off = VectorizeConfig(crossing_slit_px=0)
     assert len(lines(vectorize_tile(probs, GRID, KEY, off, exclusive_classes=True), Category.PED_CROSSING)) == 2
-
-
-def test_bridging_adds_only_line_pixels_inside_narrow_slits() -> None:
-    crossing = np.zeros((40, 60), dtype=bool)
-    crossing[10:30, 10:50] = True
-    line = np.zeros_like(crossing)
-    line[:, 28:31] = True  # a 3 px line through the crossing
-    line[8:10, :] = True  # and one along its top edge, outside it
-    crossing &= ~line
-    bridged = bridge_crossing_slits(crossing, line, 3)
-    assert bridged[10:30, 10:50].all()  # the slit is closed
-    assert not bridged[8:10].any() and not bridged[:, :10].any()  # nothing added outside the crossing
-    assert (bridged & ~crossing).sum() == 20 * 3
-    wide = np.zeros_like(crossing)
-    wide[10:30, 10:20] = wide[10:30, 40:50] = True  # 20 px apart: two crossings, not a slit
-    gap = np.zeros_like(crossing)
-    gap[:, 20:40] = True
-    np.testing.assert_array_equal(bridge_crossing_slits(wide, gap, 3), wide)
-    empty = np.zeros_like(crossing)
-    np.testing.assert_array_equal(bridge_crossing_slits(empty, line, 3), empty)
-    np.testing.assert_array_equal(bridge_crossing_slits(crossing, line, 0), crossing)
 
 
 def test_small_crossing_is_dropped() -> None:
@@ -267,7 +217,7 @@ def test_piece_clipped_shorter_than_min_length_is_dropped() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Single tour rasters, masks, degenerate input
+# Single tour rasters, empty input
 # --------------------------------------------------------------------------------------------
 
 
@@ -289,70 +239,6 @@ def test_vectorize_raster_matches_probabilities_path() -> None:
         vectorize_raster(raster[:2], GRID, KEY)
 
 
-def test_masks_from_probs_hysteresis() -> None:
-    probs = np.zeros((4, 20, 20), dtype=np.float32)
-    probs[2, 5, 2:10] = 0.4  # weak ...
-    probs[2, 5, 10] = 0.6  # ... connected to a strong pixel: kept
-    probs[2, 15, 2:10] = 0.4  # weak alone: dropped
-    probs[3, 10, 10] = 0.5  # exactly the high threshold: kept
-    probs[0] = 1.0 - probs[1:].sum(axis=0)
-    masks = masks_from_probs(probs)
-    assert masks.shape == (len(CATEGORIES), 20, 20) and masks.dtype == bool
-    assert masks[1, 5, 2:11].all() and not masks[1, 15].any()
-    assert masks[2, 10, 10] and masks[2].sum() == 1
-    assert not masks[0].any()
-    with pytest.raises(ValueError):
-        masks_from_probs(probs[1:])
-
-
-def test_clean_mask_removes_specks_and_fills_pinholes() -> None:
-    mask = np.zeros((30, 30), dtype=bool)
-    mask[5:15, 5:15] = True
-    mask[9, 9] = False  # 1 px hole
-    mask[25, 25] = True  # 1 px speck
-    out = clean_mask(mask, min_area_px=4, max_hole_px=5)
-    assert out[9, 9] and not out[25, 25] and out.sum() == 100
-
-
 def test_empty_input_gives_nothing() -> None:
-    empty = np.zeros((SIZE, SIZE), dtype=bool)
-    assert trace_skeleton(empty) == []
-    assert crossing_polygons(empty) == []
     assert vectorize_tile(probs_of([]), GRID, KEY) == []
     assert vectorize_raster(np.zeros((3, SIZE, SIZE), dtype=np.uint8), GRID, KEY) == []
-
-
-def test_degenerate_masks_do_not_crash() -> None:
-    loose = VectorizeConfig(min_component_area_m2=0.0, min_polyline_length_m=0.0, min_crossing_area_m2=0.0)
-    single = np.zeros((40, 40), dtype=bool)
-    single[10, 10] = True
-    assert trace_skeleton(single, loose) == []  # one pixel has no length
-    assert crossing_polygons(single, loose) == []
-    thin = np.zeros((40, 40), dtype=bool)
-    thin[10, 5:35] = True  # 1 px wide line
-    out = trace_skeleton(thin, loose)
-    assert len(out) == 1
-    np.testing.assert_allclose(out[0], [[5.5, 10.5], [34.5, 10.5]], atol=1e-9)
-    diagonal = np.eye(40, dtype=bool)
-    assert len(trace_skeleton(diagonal, loose)) == 1
-    block = np.zeros((40, 40), dtype=bool)
-    block[10:12, 10:12] = True
-    trace_skeleton(block, loose)
-    crossing_polygons(block, loose)
-    full = np.ones((40, 40), dtype=bool)
-    assert len(crossing_polygons(full)) == 1  # touches every border
-    trace_skeleton(full)
-    border = np.zeros((40, 40), dtype=bool)
-    border[0, :] = True  # along the raster edge
-    assert len(trace_skeleton(border, loose)) == 1
-
-
-def test_config_is_validated() -> None:
-    with pytest.raises(ValueError):
-        VectorizeConfig(high_threshold=(0.5, 0.5))  # type: ignore[arg-type]
-    with pytest.raises(ValueError):
-        VectorizeConfig(low_threshold=(0.6, 0.6, 0.6))
-    with pytest.raises(ValueError):
-        VectorizeConfig(spur_length_m=-1.0)
-    with pytest.raises(ValueError):
-        VectorizeConfig(crossing_rect_fill=0.0)

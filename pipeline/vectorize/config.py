@@ -1,0 +1,102 @@
+"""How probabilities become vector elements: :class:`VectorizeConfig`, and the vectorizer's version."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from pipeline.core.elements import CATEGORIES
+
+#: Version of what :mod:`pipeline.vectorize` makes of given probabilities. Part of the service's tile-fusion
+#: cache key (:func:`pipeline.fusion.registry.make_method`), so tiles cached by an older vectorizer are
+#: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
+#: that alters the output. 2: crossing slits bridged for exclusive classes.
+VECTORIZER_VERSION = "vectorize/2"
+
+
+@dataclass(frozen=True)
+class VectorizeConfig:
+    """How probabilities become vector elements. Lengths in metres unless the name says ``_px``.
+
+    Attributes:
+        high_threshold: per category (:data:`CATEGORIES` order), a pixel whose probability is
+            ``>=`` this seeds a region (hysteresis "strong" level). 0.5 makes the decision match
+            an argmax for two-way (background vs. category) probabilities.
+        low_threshold: per category, pixels ``>=`` this are kept when 8-connected to a seed
+            (hysteresis "weak" level). 0.3 keeps lines continuous where two categories overlap
+            and a fusion normalised them (e.g. 1.0 and 0.5 -> 0.67 and 0.33).
+        min_component_area_m2: 8-connected regions smaller than this are noise (0.4 m^2 = 10 px
+            at 0.2 m/px; a 3 px wide line of 0.7 m).
+        max_hole_area_m2: holes smaller than this are filled before skeletonising so that they do
+            not turn into tiny loops (0.2 m^2 = 5 px).
+        spur_length_m: branches with a free end shorter than this are pruned at junctions
+            (1.0 m = 5 px, twice the half-width of a vote-fused 5 px line).
+        simplify_tolerance_m: Douglas-Peucker tolerance for polylines (0.1 m = half a pixel:
+            removes the skeleton's staircase without moving the line by more than that).
+        min_polyline_length_m: polylines (and clipped pieces) shorter than this are dropped.
+        refine_radius_px: half-size of the window whose (probability-weighted) centroid moves each
+            skeleton pixel across the line, for sub-pixel centre lines; 0 disables it. Pixels near
+            junctions are not moved. 3 (a 7 x 7 window) spans a vote-fused line (3 px tour lines
+            dilated by 1 px: 5 px) with a pixel to spare.
+        end_fit_px: at a free end, the last this many skeleton pixels are projected onto the line
+            through the next ``2 * end_fit_px`` (the skeleton hooks into the end cap); 0 disables.
+        junction_merge_m: two junctions joined by a branch shorter than this are one junction
+            (two lines crossing at an angle skeletonise as two junctions and a short bridge).
+        through_angle_deg: at a junction of three or more branches, the two branches whose
+            directions differ by at least this much are joined into one polyline (a T-junction
+            becomes a through-line plus a stem); 180 disables it.
+        min_crossing_area_m2: crossing polygons smaller than this (after inset and clipping) are
+            dropped.
+        crossing_epsilon_m: simplification tolerance for crossing outlines that are not
+            rectangular (shapely simplify, 0.2 m = 1 px).
+        crossing_rect_fill: a crossing whose area is at least this fraction of its minimum rotated
+            rectangle is replaced by that rectangle (scaled to the outline's area).
+        crossing_inset_px: the outer contour runs through the centres of the region's boundary
+            pixels; :func:`pipeline.raster.draw.rasterize_tile` also draws the outline of a filled
+            crossing ``line_width_px`` wide (3 by default), which puts those centres
+            ``(3 - 1) / 2 = 1`` px outside the outline: the contour is inset by that much.
+
+        crossing_slit_px: with mutually exclusive classes (``vectorize_tile(...,
+            exclusive_classes=True)``), the widest slit that a line cuts through a crossing mask
+            and that is bridged (:func:`pipeline.vectorize.masks.bridge_crossing_slits`); 3 = the training targets'
+            ``line_width_px``; 0 disables it.
+    """
+
+    high_threshold: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    low_threshold: tuple[float, float, float] = (0.3, 0.3, 0.3)
+    min_component_area_m2: float = 0.4
+    max_hole_area_m2: float = 0.2
+    spur_length_m: float = 1.0
+    simplify_tolerance_m: float = 0.1
+    min_polyline_length_m: float = 1.0
+    refine_radius_px: int = 3
+    end_fit_px: int = 3
+    junction_merge_m: float = 1.0
+    through_angle_deg: float = 150.0
+    min_crossing_area_m2: float = 2.0
+    crossing_epsilon_m: float = 0.2
+    crossing_rect_fill: float = 0.85
+    crossing_inset_px: float = 1.0
+    crossing_slit_px: int = 3
+
+    def __post_init__(self) -> None:
+        n = len(CATEGORIES)
+        if len(self.high_threshold) != n or len(self.low_threshold) != n:
+            raise ValueError(f"thresholds need one value per category ({n})")
+        for lo, hi in zip(self.low_threshold, self.high_threshold, strict=True):
+            if not 0.0 < lo <= hi <= 1.0:
+                raise ValueError("thresholds must satisfy 0 < low <= high <= 1")
+        lengths = (
+            self.min_component_area_m2,
+            self.max_hole_area_m2,
+            self.spur_length_m,
+            self.simplify_tolerance_m,
+            self.min_polyline_length_m,
+            self.junction_merge_m,
+            self.min_crossing_area_m2,
+            self.crossing_epsilon_m,
+            self.crossing_inset_px,
+        )
+        if min(lengths) < 0 or min(self.refine_radius_px, self.end_fit_px, self.crossing_slit_px) < 0:
+            raise ValueError("sizes and tolerances must be >= 0")
+        if not 0.0 < self.crossing_rect_fill <= 1.0 or not 0.0 <= self.through_angle_deg <= 180.0:
+            raise ValueError("crossing_rect_fill must be in (0, 1], through_angle_deg in [0, 180]")
