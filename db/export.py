@@ -9,7 +9,9 @@ from sqlalchemy.engine import Engine
 from db import queries as q
 from db.session import session_factory
 from pipeline.core.projection import Projector
-from pipeline.export.formats import ExportFeature, export_geojson, export_geopackage
+from pipeline.export.features import ExportFeature
+from pipeline.export.geojson import export_geojson
+from pipeline.export.geopackage import export_geopackage
 from pipeline.release.diff import diff_releases, format_diff
 
 

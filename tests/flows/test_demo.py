@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from flows.demo import demo_flow
-from pipeline.export.formats import read_geopackage
+from pipeline.export.geopackage import read_geopackage
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:

@@ -1,9 +1,5 @@
-"""Map release exports: RFC 7946 GeoJSON (lon/lat) and OGC GeoPackage 1.3 (region CRS, one layer per category).
+"""Map release export as an OGC GeoPackage 1.3 (region CRS, one layer per category), and its reader.
 
-* :class:`ExportFeature`: one published element with its release attributes; validated on
-  construction (this module is the output boundary of a release).
-* :func:`export_geojson`: a FeatureCollection in WGS84 lon/lat degrees, written feature by feature
-  through :func:`pipeline.core.geojson.vector_map_to_geojson` (bounded memory), atomically.
 * :func:`export_geopackage`: a GeoPackage written with the standard-library ``sqlite3``, following
   OGC 12-128r18 (GeoPackage 1.3): tables ``ped_crossing`` (POLYGON), ``divider`` and ``boundary``
   (LINESTRING) in the region's metric CRS (metres), each with an R-tree spatial index
@@ -12,20 +8,16 @@
 
 Geometry conventions: a crossing is written as a Polygon whose exterior ring is closed and
 counter-clockwise (x east, y north), so a clockwise outline comes back reversed; dividers and
-boundaries are LineStrings with their vertices unchanged. ``docs/exports.md`` documents the files.
+boundaries are LineStrings with their vertices unchanged. ``docs/exports.md`` documents the file.
 """
 
 from __future__ import annotations
 
-import itertools
-import json
-import operator
 import os
 import sqlite3
 import struct
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from contextlib import closing
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,10 +26,10 @@ import pyproj
 import shapely
 from pyproj.enums import WktVersion
 
-from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement, VectorMap
+from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.files import atomic_write
-from pipeline.core.geojson import vector_map_to_geojson
-from pipeline.core.projection import WGS84, Projector
+from pipeline.core.projection import WGS84
+from pipeline.export.features import ExportFeature, batches
 
 #: ``PRAGMA application_id`` of a GeoPackage: ASCII "GPKG".
 GPKG_APPLICATION_ID = 0x47504B47
@@ -49,8 +41,6 @@ GEOMETRY_TYPE: dict[Category, str] = {
     Category.DIVIDER: "LINESTRING",
     Category.BOUNDARY: "LINESTRING",
 }
-#: Features converted and written per batch: bounds the memory of both exporters.
-BATCH_SIZE = 4096
 #: ``srs_id`` used for a layer CRS that has no integer authority code.
 CUSTOM_SRS_ID = 100000
 
@@ -73,101 +63,6 @@ _BY_VALUE: dict[str, Category] = {c.value: c for c in CATEGORIES}
 
 class GeoPackageError(ValueError):
     """A file that is not a GeoPackage as :func:`export_geopackage` writes it (the message says why)."""
-
-
-@dataclass(frozen=True, slots=True)
-class ExportFeature:
-    """One element of a map release.
-
-    Attributes:
-        feature_id: stable, non-empty id, unique within a release.
-        element: category and geometry; ``xy_m`` in the region's metric CRS, metres (a crossing
-            without the repeated first vertex, N >= 3; a polyline N >= 2), all finite.
-            ``element.score`` is not exported: ``confidence`` is.
-        release_id: the release (>= 0).
-        n_tours: how many tours support the element (>= 0).
-        confidence: in [0, 1].
-
-    Integer and float attributes are normalised to ``int`` / ``float`` (numpy scalars accepted).
-
-    Raises:
-        ValueError: on any violation of the above.
-    """
-
-    feature_id: str
-    element: MapElement
-    release_id: int
-    n_tours: int
-    confidence: float
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.feature_id, str) or not self.feature_id:
-            raise ValueError(f"feature_id must be a non-empty string, got {self.feature_id!r}")
-        where = f"feature {self.feature_id!r}"
-        if not isinstance(self.element, MapElement) or not isinstance(self.element.category, Category):
-            raise ValueError(f"{where}: element must be a MapElement with a Category")
-        for name in ("release_id", "n_tours"):
-            value = getattr(self, name)
-            if isinstance(value, bool):
-                raise ValueError(f"{where}: {name} must be an integer, got {value!r}")
-            try:
-                number = operator.index(value)
-            except TypeError:
-                raise ValueError(f"{where}: {name} must be an integer, got {value!r}") from None
-            if number < 0:
-                raise ValueError(f"{where}: {name} must be >= 0, got {number}")
-            object.__setattr__(self, name, number)
-        try:
-            confidence = float(self.confidence)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}: confidence must be a number, got {self.confidence!r}") from None
-        if not 0.0 <= confidence <= 1.0:  # also rejects NaN
-            raise ValueError(f"{where}: confidence must be in [0, 1], got {confidence}")
-        object.__setattr__(self, "confidence", confidence)
-        _check_vertices(self.element, where)
-
-
-def export_geojson(
-    features: Iterable[ExportFeature], projector: Projector, path: str | os.PathLike[str], *, decimals: int = 9
-) -> int:
-    """Write a release as an RFC 7946 FeatureCollection in WGS84 lon/lat degrees.
-
-    Each feature carries the properties ``category``, ``feature_id``, ``release``, ``n_tours``,
-    ``confidence`` and ``score`` (:func:`~pipeline.core.geojson.vector_map_to_geojson` always writes
-    it; here it equals ``confidence``, so readers of either name agree). Features are converted and
-    written in batches of :data:`BATCH_SIZE`, so memory does not grow with the release when
-    ``features`` is a generator. The file appears whole (temporary file, then rename) or not at all.
-
-    Args:
-        features: the release, in the region's metric CRS (the projector's).
-        projector: the region's projector.
-        path: the output file (``.geojson``).
-        decimals: decimal places of the coordinates (>= 7; 9 keeps a round trip below 1 mm).
-
-    Returns:
-        The number of features written.
-
-    Raises:
-        ValueError: duplicate ``feature_id`` (nothing is written).
-    """
-    ids: set[str] = set()
-    count = 0
-    with atomic_write(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
-        out.write('{"type":"FeatureCollection","features":[')
-        for batch in _batches(features, ids):
-            vmap = VectorMap(
-                projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch]
-            )
-            props = [
-                {"feature_id": f.feature_id, "release": f.release_id, "n_tours": f.n_tours, "confidence": f.confidence}
-                for f in batch
-            ]
-            fc = vector_map_to_geojson(vmap, projector, props, decimals=decimals)
-            for feature in fc["features"]:
-                out.write(("," if count else "") + _dumps(feature))
-                count += 1
-        out.write("]}\n")
-    return count
 
 
 def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | os.PathLike[str]) -> int:
@@ -204,7 +99,7 @@ def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | o
         db.execute(f"PRAGMA application_id = {GPKG_APPLICATION_ID}")
         db.execute(f"PRAGMA user_version = {GPKG_USER_VERSION}")
         _create_schema(db, srs, srs_id)
-        for batch in _batches(features, ids):
+        for batch in batches(features, ids):
             for category in CATEGORIES:
                 group = [f for f in batch if f.element.category is category]
                 if not group:
@@ -259,41 +154,6 @@ def read_geopackage(path: str | os.PathLike[str]) -> dict[Category, list[ExportF
             ).fetchall()
             out[category] = _features_from_rows(category, rows, srs_id, f"{path}: {category.value}")
     return out
-
-
-# --- validation and batching ---------------------------------------------------------------------------
-
-
-def _check_vertices(element: MapElement, where: str) -> None:
-    category = element.category
-    try:
-        xy = np.asarray(element.xy_m, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"{where}: xy_m is not a numeric array") from None
-    minimum = 3 if category.is_polygon else 2
-    if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < minimum:
-        raise ValueError(f"{where}: {category.value} needs an (N >= {minimum}, 2) xy_m array, got shape {xy.shape}")
-    if not np.isfinite(xy).all():
-        raise ValueError(f"{where}: xy_m has NaN or inf")
-    if category.is_polygon and np.array_equal(xy[0], xy[-1]):
-        raise ValueError(f"{where}: ped_crossing outline repeats its first vertex (store it open)")
-
-
-def _batches(features: Iterable[ExportFeature], ids: set[str]) -> Iterator[list[ExportFeature]]:
-    """Batches of :data:`BATCH_SIZE` features; refuses non-features and duplicate ids."""
-    iterator = iter(features)
-    while batch := list(itertools.islice(iterator, BATCH_SIZE)):
-        for f in batch:
-            if not isinstance(f, ExportFeature):
-                raise ValueError(f"expected ExportFeature, got {type(f).__name__}")
-            if f.feature_id in ids:
-                raise ValueError(f"duplicate feature_id {f.feature_id!r}")
-            ids.add(f.feature_id)
-        yield batch
-
-
-def _dumps(obj: Any) -> str:
-    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
 
 
 # --- GeoPackage writing --------------------------------------------------------------------------------

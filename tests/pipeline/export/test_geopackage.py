@@ -1,12 +1,10 @@
-"""Tests for pipeline.export.formats: release exports as GeoJSON (RFC 7946) and GeoPackage 1.3.
+"""Tests for pipeline.export.geopackage: release exports as GeoPackage 1.3, read back, opened by GDAL.
 
-Tolerances: GeoPackage geometry round trips are exact up to 1e-9 m (float64 WKB); GeoJSON
-coordinates carry 9 decimals (about 0.1 mm), so lon/lat round trips are checked to 1 mm.
+Tolerance: geometry round trips are exact up to 1e-9 m (float64 WKB).
 """
 
 from __future__ import annotations
 
-import json
 import sqlite3
 import struct
 import warnings
@@ -20,48 +18,22 @@ import pyproj
 import pytest
 import shapely
 
-import pipeline.export.formats as export_module
+import pipeline.export.features as features_module
 from pipeline.core.elements import CATEGORIES, Category, MapElement
-from pipeline.core.geojson import vector_map_from_geojson
-from pipeline.core.projection import Projector
-from pipeline.export.formats import (
+from pipeline.export.features import ExportFeature
+from pipeline.export.geojson import export_geojson
+from pipeline.export.geopackage import (
     CUSTOM_SRS_ID,
     GPKG_APPLICATION_ID,
     GPKG_USER_VERSION,
-    ExportFeature,
     GeoPackageError,
-    export_geojson,
     export_geopackage,
     parse_gpkg_header,
     read_geopackage,
 )
+from tests.pipeline.export.conftest import CCW_BOX, CRS, CW_BOX, ORIGIN, PROJECTOR, SRS_ID, X0, Y0, release
 
-LON, LAT = 8.4197, 49.0043
-PROJECTOR = Projector.for_lonlat(LON, LAT)
-CRS = PROJECTOR.crs  # EPSG:32632
-SRS_ID = 32632
-X0, Y0 = PROJECTOR.xy_m_from_lonlat(np.array([[LON, LAT]]))[0]
-ORIGIN = np.array([X0, Y0])
 GEOM_TOL_M = 1e-9
-
-CCW_BOX = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 4.0], [0.0, 4.0]])
-CW_BOX = CCW_BOX[::-1] + np.array([20.0, 5.0])
-
-
-def release(release_id: int = 7) -> list[ExportFeature]:
-    """Two features per category in EPSG:32632 metres near Karlsruhe (one crossing clockwise)."""
-    elements = [
-        MapElement(Category.PED_CROSSING, CCW_BOX + ORIGIN),
-        MapElement(Category.DIVIDER, np.array([[0.0, 0.0], [25.123456789, 0.5], [50.0, 3.25]]) + ORIGIN),
-        MapElement(Category.PED_CROSSING, CW_BOX + ORIGIN),
-        MapElement(Category.BOUNDARY, np.array([[-3.0, -7.0], [60.0, -7.5]]) + ORIGIN),
-        MapElement(Category.DIVIDER, np.array([[0.0, 10.0], [40.0, 11.0]]) + ORIGIN),
-        MapElement(Category.BOUNDARY, np.array([[-3.0, 20.0], [30.0, 21.0], [61.0, 22.5]]) + ORIGIN),
-    ]
-    return [
-        ExportFeature(f"f-{i}", e, release_id, n_tours=i + 1, confidence=round(0.5 + 0.08 * i, 2))
-        for i, e in enumerate(elements)
-    ]
 
 
 def _of(features: list[ExportFeature], category: Category) -> list[ExportFeature]:
@@ -75,53 +47,6 @@ def _bounds(features: list[ExportFeature]) -> np.ndarray:
 
 def _db(path: Path) -> closing[sqlite3.Connection]:
     return closing(sqlite3.connect(path))
-
-
-# --- ExportFeature --------------------------------------------------------------------------------------
-
-
-def _line(n: int = 2) -> MapElement:
-    return MapElement(Category.DIVIDER, np.column_stack([np.arange(n, dtype=float), np.zeros(n)]))
-
-
-@pytest.mark.parametrize(
-    ("kwargs", "reason"),
-    [
-        ({"feature_id": ""}, "non-empty string"),
-        ({"feature_id": 3}, "non-empty string"),
-        ({"confidence": 1.5}, r"confidence must be in \[0, 1\]"),
-        ({"confidence": -0.1}, r"confidence must be in \[0, 1\]"),
-        ({"confidence": float("nan")}, r"confidence must be in \[0, 1\]"),
-        ({"confidence": "high"}, "confidence must be a number"),
-        ({"n_tours": -1}, "n_tours must be >= 0"),
-        ({"n_tours": 2.5}, "n_tours must be an integer"),
-        ({"release_id": True}, "release_id must be an integer"),
-        ({"element": "not an element"}, "element must be a MapElement"),
-        ({"element": _line(1)}, r"needs an \(N >= 2, 2\)"),
-        ({"element": MapElement(Category.PED_CROSSING, CCW_BOX[:2])}, r"needs an \(N >= 3, 2\)"),
-        ({"element": MapElement(Category.DIVIDER, np.zeros((3, 3)))}, "shape"),
-        ({"element": MapElement(Category.DIVIDER, np.array([[0.0, 0.0], [np.nan, 1.0]]))}, "NaN or inf"),
-        (
-            {"element": MapElement(Category.PED_CROSSING, np.concatenate([CCW_BOX, CCW_BOX[:1]]))},
-            "repeats its first vertex",
-        ),
-    ],
-)
-def test_export_feature_rejects_invalid(kwargs: dict[str, Any], reason: str) -> None:
-    args: dict[str, Any] = {"feature_id": "a", "element": _line(), "release_id": 1, "n_tours": 1, "confidence": 0.5}
-    with pytest.raises(ValueError, match=reason):
-        ExportFeature(**(args | kwargs))
-
-
-def test_export_feature_normalises_numpy_scalars() -> None:
-    f = ExportFeature("a", _line(), np.int64(3), np.int32(2), np.float32(0.25))
-    assert type(f.release_id) is int and type(f.n_tours) is int and type(f.confidence) is float
-    assert (f.release_id, f.n_tours, f.confidence) == (3, 2, 0.25)
-    assert ExportFeature("b", _line(), 0, 0, 0.0).confidence == 0.0  # closed interval ends are valid
-    assert ExportFeature("c", _line(), 0, 0, 1).confidence == 1.0
-
-
-# --- GeoPackage ----------------------------------------------------------------------------------------
 
 
 def test_geopackage_round_trip(tmp_path: Path) -> None:
@@ -269,7 +194,7 @@ def test_geopackage_empty_release(tmp_path: Path) -> None:
 
 
 def test_geopackage_streams_in_batches(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(export_module, "BATCH_SIZE", 2)
+    monkeypatch.setattr(features_module, "BATCH_SIZE", 2)
     features = release()
 
     def generate() -> Iterator[ExportFeature]:
@@ -388,79 +313,6 @@ def test_parse_gpkg_header_big_endian_and_envelopes() -> None:
         parse_gpkg_header(b"GP\x00\x21" + bytes(4))
     with pytest.raises(GeoPackageError, match="magic"):
         parse_gpkg_header(b"GP")
-
-
-# --- GeoJSON --------------------------------------------------------------------------------------------
-
-
-def _shoelace(ring: np.ndarray) -> float:
-    x, y = ring[:-1, 0], ring[:-1, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
-
-def test_geojson_export(tmp_path: Path) -> None:
-    features = release(release_id=12)
-    path = tmp_path / "release.geojson"
-    assert export_geojson(features, PROJECTOR, path) == len(features)
-    fc = json.loads(path.read_text(encoding="utf-8"))
-    assert fc["type"] == "FeatureCollection" and "crs" not in fc  # RFC 7946: WGS84 implied
-    assert len(fc["features"]) == len(features)
-    counts = {c.value: sum(f["properties"]["category"] == c.value for f in fc["features"]) for c in CATEGORIES}
-    assert counts == {"ped_crossing": 2, "divider": 2, "boundary": 2}
-    for out, f in zip(fc["features"], features, strict=True):
-        props = out["properties"]
-        assert {"category", "feature_id", "release", "n_tours", "confidence"} <= set(props)
-        assert props["category"] == f.element.category.value and props["feature_id"] == f.feature_id
-        assert props["release"] == 12 and props["n_tours"] == f.n_tours
-        assert props["confidence"] == props["score"] == f.confidence
-        geometry = out["geometry"]
-        if f.element.category.is_polygon:
-            assert geometry["type"] == "Polygon" and len(geometry["coordinates"]) == 1
-            ring = np.array(geometry["coordinates"][0])
-            np.testing.assert_array_equal(ring[0], ring[-1])  # closed
-            assert len(ring) == len(f.element.xy_m) + 1
-            assert _shoelace(ring) > 0.0  # counter-clockwise in lon/lat
-        else:
-            assert geometry["type"] == "LineString"
-            ring = np.array(geometry["coordinates"])
-        assert (np.abs(ring[:, 0]) <= 180.0).all() and (np.abs(ring[:, 1]) <= 90.0).all()
-        np.testing.assert_allclose(ring.mean(axis=0), [LON, LAT], atol=1e-3)  # within ~100 m
-        decimals = [len(repr(v).split(".")[-1]) for v in ring.ravel().tolist()]
-        assert max(decimals) <= 9
-
-    back = vector_map_from_geojson(path, PROJECTOR)
-    for e, f in zip(back.elements, features, strict=True):
-        assert e.category is f.element.category and e.score == f.confidence
-        if f.element.category.is_polygon:  # the ring may come back reversed (counter-clockwise)
-            assert len(e.xy_m) == len(f.element.xy_m)
-            assert shapely.hausdorff_distance(shapely.LinearRing(e.xy_m), shapely.LinearRing(f.element.xy_m)) < 1e-3
-        else:
-            np.testing.assert_allclose(e.xy_m, f.element.xy_m, rtol=0.0, atol=1e-3)
-
-
-def test_geojson_empty_and_batched(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    path = tmp_path / "empty.geojson"
-    assert export_geojson(iter([]), PROJECTOR, path) == 0
-    assert json.loads(path.read_text(encoding="utf-8")) == {"type": "FeatureCollection", "features": []}
-
-    monkeypatch.setattr(export_module, "BATCH_SIZE", 4)
-    features = release()
-    batched = tmp_path / "batched.geojson"
-    assert export_geojson((f for f in features), PROJECTOR, batched) == len(features)
-    monkeypatch.setattr(export_module, "BATCH_SIZE", 4096)
-    whole = tmp_path / "whole.geojson"
-    export_geojson(features, PROJECTOR, whole)
-    assert batched.read_bytes() == whole.read_bytes()
-
-
-def test_geojson_failure_is_atomic(tmp_path: Path) -> None:
-    path = tmp_path / "release.geojson"
-    path.write_text("previous", encoding="utf-8")
-    features = release()
-    with pytest.raises(ValueError, match="duplicate feature_id"):
-        export_geojson([*features, features[-1]], PROJECTOR, path)
-    assert path.read_text(encoding="utf-8") == "previous"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["release.geojson"]
 
 
 # --- GDAL (what QGIS uses) ------------------------------------------------------------------------------

@@ -1,0 +1,65 @@
+"""Map release export as RFC 7946 GeoJSON: a FeatureCollection in WGS84 lon/lat degrees.
+
+Written feature by feature through :func:`pipeline.core.geojson.vector_map_to_geojson` (bounded
+memory), atomically. ``docs/exports.md`` documents the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterable
+from typing import Any
+
+from pipeline.core.elements import MapElement, VectorMap
+from pipeline.core.files import atomic_write
+from pipeline.core.geojson import vector_map_to_geojson
+from pipeline.core.projection import Projector
+from pipeline.export.features import ExportFeature, batches
+
+
+def export_geojson(
+    features: Iterable[ExportFeature], projector: Projector, path: str | os.PathLike[str], *, decimals: int = 9
+) -> int:
+    """Write a release as an RFC 7946 FeatureCollection in WGS84 lon/lat degrees.
+
+    Each feature carries the properties ``category``, ``feature_id``, ``release``, ``n_tours``,
+    ``confidence`` and ``score`` (:func:`~pipeline.core.geojson.vector_map_to_geojson` always writes
+    it; here it equals ``confidence``, so readers of either name agree). Features are converted and
+    written in batches of :data:`~pipeline.export.features.BATCH_SIZE`, so memory does not grow with the release when
+    ``features`` is a generator. The file appears whole (temporary file, then rename) or not at all.
+
+    Args:
+        features: the release, in the region's metric CRS (the projector's).
+        projector: the region's projector.
+        path: the output file (``.geojson``).
+        decimals: decimal places of the coordinates (>= 7; 9 keeps a round trip below 1 mm).
+
+    Returns:
+        The number of features written.
+
+    Raises:
+        ValueError: duplicate ``feature_id`` (nothing is written).
+    """
+    ids: set[str] = set()
+    count = 0
+    with atomic_write(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
+        out.write('{"type":"FeatureCollection","features":[')
+        for batch in batches(features, ids):
+            vmap = VectorMap(
+                projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch]
+            )
+            props = [
+                {"feature_id": f.feature_id, "release": f.release_id, "n_tours": f.n_tours, "confidence": f.confidence}
+                for f in batch
+            ]
+            fc = vector_map_to_geojson(vmap, projector, props, decimals=decimals)
+            for feature in fc["features"]:
+                out.write(("," if count else "") + _dumps(feature))
+                count += 1
+        out.write("]}\n")
+    return count
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
