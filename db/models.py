@@ -98,7 +98,7 @@ class Tour(Base):
     n_frames: Mapped[int] = mapped_column(Integer)
     n_elements: Mapped[int] = mapped_column(Integer)
     source_file: Mapped[str] = mapped_column(String(1000), default="")
-    #: the alignment's pose correction (pipeline.align.estimator.PoseCorrection.as_dict()), if estimated
+    #: the alignment's pose correction (pipeline.align.correction.PoseCorrection.as_dict()), if estimated
     pose_correction: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     ingested_at: Mapped[datetime] = mapped_column(default=utcnow)
 

@@ -21,7 +21,8 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from db.models import Region, ReleaseKind
-from pipeline.align.estimator import PoseCorrection, align_tours
+from pipeline.align.correction import PoseCorrection
+from pipeline.align.estimator import align_tours
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
@@ -412,7 +413,7 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
     n_aligned = 0
     with sessions.begin() as session:
         for c in corrections:
-            keep = not c.is_identity  # as the benchmark applies them (pipeline.align.estimator statuses)
+            keep = not c.is_identity  # as the benchmark applies them (pipeline.align.correction statuses)
             n_aligned += keep
             q.set_pose_correction(session, c.tour_id, c.as_dict() if keep else None)
     return {"tours": len(tours), "aligned": n_aligned, "seconds_align": round(time.perf_counter() - t0, 3)}

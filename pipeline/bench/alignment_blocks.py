@@ -24,14 +24,12 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.align.estimator import (
-    AlignmentConfig,
-    PoseCorrection,
-    align_tours,
-    build_tour_model,
-    build_tour_samples,
-    plan_blocks,
-)
+from pipeline.align.blocks import plan_blocks
+from pipeline.align.config import AlignmentConfig
+from pipeline.align.correction import PoseCorrection
+from pipeline.align.estimator import align_tours
+from pipeline.align.model import build_tour_model
+from pipeline.align.samples import build_tour_samples
 
 
 def _simulate(size_km2: float, seed: int, path: Path) -> int:

@@ -16,7 +16,8 @@ from typing import Any
 
 import shapely
 
-from pipeline.align.estimator import align_tours, apply_corrections
+from pipeline.align.correction import apply_corrections
+from pipeline.align.estimator import align_tours
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
 from pipeline.core.elements import VectorMap
 from pipeline.core.projection import Projector, project_to_world

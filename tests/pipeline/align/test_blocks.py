@@ -16,20 +16,12 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.align import estimator as alignment
-from pipeline.align.estimator import (
-    STATUS_ALIGNED,
-    STATUS_SINGLE_TOUR,
-    STATUS_TOO_FEW_MATCHES,
-    AlignmentConfig,
-    PoseCorrection,
-    TourParams,
-    align_tours,
-    build_tour_model,
-    build_tour_samples,
-    correction_bound_m,
-    plan_blocks,
-)
+from pipeline.align.blocks import BlockPlan, _current_positions, correction_bound_m, plan_blocks, replan_blocks
+from pipeline.align.config import AlignmentConfig
+from pipeline.align.correction import STATUS_ALIGNED, STATUS_SINGLE_TOUR, STATUS_TOO_FEW_MATCHES, PoseCorrection
+from pipeline.align.estimator import align_tours
+from pipeline.align.model import TourParams, build_tour_model
+from pipeline.align.samples import TourSamples, build_tour_samples
 from pipeline.core.elements import FloatArray
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tours import WorldTour
@@ -146,13 +138,13 @@ def test_halo_widens_when_corrections_exceed_its_bound(
 ) -> None:
     """A halo bound far below the corrections: the rounds re-plan and still equal joint."""
     calls: list[float] = []
-    real = alignment.replan_blocks
+    real = replan_blocks
 
-    def spy(plan: alignment.BlockPlan, config: AlignmentConfig, max_correction_m: float) -> alignment.BlockPlan:
+    def spy(plan: BlockPlan, config: AlignmentConfig, max_correction_m: float) -> BlockPlan:
         calls.append(max_correction_m)
         return real(plan, config, max_correction_m)
 
-    monkeypatch.setattr(alignment, "replan_blocks", spy)
+    monkeypatch.setattr("pipeline.align.estimator.replan_blocks", spy)  # the name align_tours calls
     blocks = align_tours(city_tours, replace(BLOCKS, max_correction_m=1e-4))
     assert calls and calls == sorted(calls)
     _assert_equal(city_tours, joint, blocks)
@@ -171,7 +163,7 @@ def test_correction_bound_covers_every_sample(city_tours: list[WorldTour], joint
     params = replace(params, values=values)
     plan = plan_blocks(samples, JOINT)
     block = plan.block(0)
-    xy, _ = alignment._current_positions(block, params)
+    xy, _ = _current_positions(block, params)
     moved = np.hypot(*(xy - block.xy).T).max()
     bound = correction_bound_m(params, np.array([s.lever_m for s in samples]))
     assert 0 < moved <= bound + 1e-9
@@ -184,7 +176,7 @@ def test_plan_blocks_homes_and_halo() -> None:
     rng = np.random.default_rng(0)
     xy = rng.uniform(-100.0, 300.0, (800, 2))
     n = len(xy)
-    tour = alignment.TourSamples(
+    tour = TourSamples(
         xy,
         np.tile([1.0, 0.0], (n, 1)),
         xy.copy(),
