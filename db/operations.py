@@ -28,6 +28,7 @@ from pipeline.core.timing import timed
 from pipeline.core.tours import WorldTour
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
+from pipeline.ingest.errors import TourFormatError
 from pipeline.ingest.payloads import (
     canonical_json,
     elements_from_payload,
@@ -36,8 +37,9 @@ from pipeline.ingest.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
-from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
-from pipeline.ingest.tour_format import TourFormatError, iter_tour_file, tour_content_sha256
+from pipeline.ingest.reader import iter_tour_file
+from pipeline.ingest.records import tour_content_sha256, tour_record
+from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 
@@ -419,7 +421,8 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
 
 
 def _parse_record(raw: str) -> Any:
-    from pipeline.ingest.tour_format import parse_geo_tours, parse_tour
+    from pipeline.ingest.geojson_tours import parse_geo_tours
+    from pipeline.ingest.gnmap_tour import parse_tour
 
     obj = json.loads(raw)
     if obj.get("type") == "FeatureCollection":

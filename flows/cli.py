@@ -30,7 +30,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
     from pipeline.core.geojson import vector_map_to_geojson
     from pipeline.core.projection import Projector
-    from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
     from pipeline.sim.maps.loading import load_road_map
     from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 

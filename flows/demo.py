@@ -26,7 +26,7 @@ from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import evaluate_maps, format_report_table
 from pipeline.export.preview import render_preview
 from pipeline.fusion.registry import best_available_method
-from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.maps.loading import default_city
 from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 

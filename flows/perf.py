@@ -56,7 +56,7 @@ class CityRun:
 
 
 def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
-    from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
     from pipeline.sim.maps.procedural import CityConfig, generate_city
     from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
 

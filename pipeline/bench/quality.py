@@ -25,7 +25,7 @@ from pipeline.core.tours import WorldTour
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.driver import fuse_tiles
-from pipeline.ingest.tour_format import parse_tour, tour_to_json
+from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import tours_by_tile
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours

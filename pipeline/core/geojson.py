@@ -9,7 +9,7 @@
 * :func:`read_region_geojson`: a ``--region`` file (Polygon/MultiPolygon feature, collection or
   bare geometry) -> a shapely polygon in CRS metres.
 
-Element geometry follows the same rules as tours (:func:`pipeline.ingest.tour_format.elements_from_feature`).
+Element geometry follows the same rules as tours (:func:`pipeline.ingest.geojson_tours.elements_from_feature`).
 Straight GeoJSON edges are straight in lon/lat; map elements are densely sampled, so their
 vertices are projected as they are, while region outlines are densified before projection.
 """
@@ -31,7 +31,7 @@ from pipeline.core.elements import MapElement, VectorMap
 from pipeline.core.files import atomic_write
 from pipeline.core.geometry import oriented_ring
 from pipeline.core.projection import Projector, lonlat_elements_to_xy_m
-from pipeline.ingest.tour_format import LonLatElement, elements_from_feature
+from pipeline.ingest.geojson_tours import LonLatElement, elements_from_feature
 
 #: Per-feature extra properties: one mapping for all, one per element, or ``f(index, element)``.
 ExtraProperties = Mapping[str, Any] | Sequence[Mapping[str, Any]] | Callable[[int, MapElement], Mapping[str, Any]]
@@ -113,7 +113,7 @@ def vector_map_from_geojson(
     """Read a map layer (FeatureCollection or single Feature, lon/lat) into the projector's CRS.
 
     Every feature needs a ``category`` property and a geometry of the matching type (see
-    :func:`pipeline.ingest.tour_format.elements_from_feature`); the score comes from ``score`` or
+    :func:`pipeline.ingest.geojson_tours.elements_from_feature`); the score comes from ``score`` or
     ``confidence`` (default 1.0). Other properties are ignored. The map is read whole or not at all.
 
     Raises:

@@ -30,7 +30,7 @@ import shapely
 from pipeline.core.elements import FloatArray, MapElement, element_geometry
 from pipeline.core.geometry import Affine2D, hole_free_pieces
 from pipeline.core.tours import Pose, SensorRange, Tour, WorldTour
-from pipeline.ingest.tour_format import GeoTour, LonLatElement
+from pipeline.ingest.geojson_tours import GeoTour, LonLatElement
 
 WGS84 = "EPSG:4326"
 #: Default buffer around a georeferenced tour's elements that makes its footprint, metres.
@@ -195,7 +195,7 @@ def project_to_world(
     elements mapped by its pose's ``world_from_ego``; footprints are each frame's ``sensor`` box;
     the trajectory is the poses' positions.
 
-    A :class:`~pipeline.ingest.tour_format.GeoTour` (lon/lat elements, no poses): footprint is the union
+    A :class:`~pipeline.ingest.geojson_tours.GeoTour` (lon/lat elements, no poses): footprint is the union
     of all elements (crossings as areas, polylines as lines) buffered by ``footprint_buffer_m``
     CRS metres (grid metres; they differ from ground metres by the UTM scale factor, < 0.1 %),
     returned as hole-free (K, 2) outlines without the closing repeat. A union with holes (e.g. a

@@ -1,6 +1,6 @@
 """Tours: what one vehicle drive reports (``gnmap-tour/1``), and the same tour in world frame.
 
-A :class:`Tour` is validated input (see :mod:`pipeline.ingest.tour_format`); its frame elements are in
+A :class:`Tour` is validated input (see :mod:`pipeline.ingest.gnmap_tour`); its frame elements are in
 that frame's ego frame (``points_ego_m``: x forward, y left, metres, origin at the pose).
 A :class:`WorldTour` is the tour projected into the region's metric CRS
 (:func:`pipeline.core.projection.project_to_world`), with the area the vehicle sensed (its

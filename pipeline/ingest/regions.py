@@ -1,6 +1,6 @@
-"""Regions of the service: the CRS chosen once from the first tour, the lon/lat box every tour
-must fall in, and the per-format dispatch (pose-based :class:`~pipeline.core.tours.Tour` or
-georeferenced :class:`~pipeline.ingest.tour_format.GeoTour`) of what ingest reads from a tour.
+"""Regions of the service: the CRS chosen once from the first tour, and the lon/lat box every tour
+must fall in, read per format (pose-based :class:`~pipeline.core.tours.Tour` or georeferenced
+:class:`~pipeline.ingest.geojson_tours.GeoTour`).
 
 Frames: positions are lon/lat degrees (WGS 84).
 """
@@ -8,14 +8,13 @@ Frames: positions are lon/lat degrees (WGS 84).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pyproj
 
 from pipeline.core.projection import utm_crs_for_lonlat
 from pipeline.core.tours import Tour
-from pipeline.ingest.tour_format import GeoTour, geo_tour_to_geojson, tour_to_json
+from pipeline.ingest.geojson_tours import GeoTour
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,8 +65,3 @@ def outside_region(tour: Tour | GeoTour, region: RegionSpec) -> str | None:
             f"({region.crs}, lon {lo_lon:.1f}..{hi_lon:.1f}, lat {lo_lat:.1f}..{hi_lat:.1f})"
         )
     return None
-
-
-def tour_record(tour: Tour | GeoTour) -> dict[str, Any]:
-    """The canonical record stored verbatim (and hashed): gnmap-tour/1 JSON or a GeoJSON tour."""
-    return tour_to_json(tour) if isinstance(tour, Tour) else geo_tour_to_geojson(tour)

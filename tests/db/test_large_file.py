@@ -10,7 +10,7 @@ from pathlib import Path
 from db import queries as q
 from db.migrate import upgrade
 from db.session import make_engine, session_factory
-from pipeline.ingest.tour_format import tour_to_json
+from pipeline.ingest.gnmap_tour import tour_to_json
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 from tests.conftest import REPO_ROOT

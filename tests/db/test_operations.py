@@ -18,7 +18,7 @@ from db.migrate import upgrade
 from db.models import MapFeature, RejectedInput, ReleaseKind, ReleaseStatus, Tour
 from db.session import make_engine, session_factory
 from pipeline.fusion.vote import VoteFusion
-from pipeline.ingest.tour_format import tour_to_json, write_tours_jsonl
+from pipeline.ingest.gnmap_tour import tour_to_json, write_tours_jsonl
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 

@@ -14,7 +14,7 @@ KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
 
 
 def test_simulate_writes_valid_tours_and_ground_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.ingest.tour_format import iter_tour_file
+    from pipeline.ingest.reader import iter_tour_file
 
     out, gt = tmp_path / "tours.jsonl", tmp_path / "gt.geojson"
     assert main(["simulate", "--city-size-m", "150", "--tours", "3", "--out", str(out), "--gt-out", str(gt)]) == 0

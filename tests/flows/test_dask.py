@@ -15,7 +15,7 @@ from db.models import MapFeature
 from db.session import make_engine, session_factory
 from flows.runners import tile_task_runner
 from flows.service import rebuild_flow
-from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 

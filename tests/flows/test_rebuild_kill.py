@@ -19,7 +19,7 @@ from db.migrate import upgrade
 from db.models import ReleaseKind, TileFusion
 from db.session import make_engine, session_factory
 from pipeline.fusion.gmm import GMMFusion
-from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 from tests.conftest import REPO_ROOT

@@ -30,7 +30,7 @@ from flows.serve import (
     local_timezone_name,
 )
 from flows.service import ingest_flow
-from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import SimulatorConfig, simulate_tours
 

@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pyproj
 import pytest
+import shapely
 
-from pipeline.core.projection import Projector, utm_crs_for_lonlat
+from pipeline.core.projection import Projector, project_to_world, utm_crs_for_lonlat
 from pipeline.core.tours import Pose
+from pipeline.ingest.geojson_tours import GeoTour, parse_geo_tours
+from tests.pipeline.ingest.tour_samples import LAT, LON, geo_collection
 
 GEOD = pyproj.Geod(ellps="WGS84")
 
@@ -199,3 +202,23 @@ def test_projector_normalises_crs_and_for_lonlat() -> None:
     assert Projector.for_lonlat(8.4197, 49.0043).crs == "EPSG:32632"
     with pytest.raises(pyproj.exceptions.CRSError):
         Projector("EPSG:999999")
+
+
+def test_project_geo_tour_footprint() -> None:
+    (g1,) = [r for r in parse_geo_tours(geo_collection()) if isinstance(r, GeoTour)]
+    projector = Projector.for_lonlat(LON, LAT)
+    world = project_to_world(g1, projector)
+    assert world.crs == projector.crs == "EPSG:32632"
+    assert world.trajectory_xy_m.shape == (0, 2)
+    for e, w in zip(g1.elements, world.elements, strict=True):
+        np.testing.assert_allclose(w.xy_m, projector.xy_m_from_lonlat(e.lonlat_deg), atol=1e-9)
+    footprint = shapely.union_all([shapely.Polygon(p) for p in world.footprints_xy_m])
+    for w in world.elements:
+        geom = shapely.Polygon(w.xy_m) if w.category.is_polygon else shapely.LineString(w.xy_m)
+        assert footprint.contains(geom.buffer(14.9))  # 15 m buffer, tolerance 0.1 m for arc segments
+        assert not footprint.contains(geom.buffer(16.0))
+
+
+def test_project_empty_geo_tour() -> None:
+    world = project_to_world(GeoTour("e", "", "", ()), Projector("EPSG:32632"))
+    assert world.elements == [] and world.footprints_xy_m == []

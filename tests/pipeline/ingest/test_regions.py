@@ -1,29 +1,15 @@
-"""Regions (pipeline/ingest/regions.py): the CRS chosen from the first tour, the lon/lat box tours must
-fall in, and the record stored per tour. Tolerance 1e-9 deg on positions."""
+"""Regions (pipeline/ingest/regions.py): the CRS chosen from the first tour and the lon/lat box tours must
+fall in. Tolerance 1e-9 deg on positions."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from pipeline.core.elements import Category, MapElement
-from pipeline.core.projection import Pose
-from pipeline.core.tours import Frame, Tour
-from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour, tour_record
-from pipeline.ingest.tour_format import GeoTour, LonLatElement, parse_geo_tours, parse_tour
+from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour
+from tests.pipeline.ingest.tour_samples import geo_tour, pose_tour
 
 KARLSRUHE = (8.40, 49.01)  # lon, lat degrees: UTM zone 32N
-
-
-def pose_tour(*lonlat_deg: tuple[float, float]) -> Tour:
-    line = MapElement(Category.DIVIDER, np.array([[0.0, 0.0], [5.0, 0.0]]))
-    frames = tuple(Frame(1_000 * i, Pose(lon, lat, 90.0), (line,)) for i, (lon, lat) in enumerate(lonlat_deg))
-    return Tour("tour-1", "car-1", "2025-01-02T03:04:05Z", frames)
-
-
-def geo_tour(*lonlat_deg: tuple[float, float]) -> GeoTour:
-    elements = (LonLatElement(Category.BOUNDARY, np.array(lonlat_deg, dtype=np.float64)),) if lonlat_deg else ()
-    return GeoTour("geo-1", "car-2", "2025-01-02T03:04:05Z", elements)
 
 
 def test_region_takes_the_utm_zone_of_the_first_tour_grown_by_one_degree() -> None:
@@ -57,14 +43,3 @@ def test_outside_region_names_the_first_position_outside_the_box() -> None:
     assert outside_region(geo_tour((8.4, 49.0), (15.0, 49.0)), region) is not None
     for empty in (pose_tour(), geo_tour()):
         assert "no frames or elements" in (outside_region(empty, region) or "")
-
-
-def test_tour_record_round_trips_through_its_own_format() -> None:
-    tour = pose_tour((8.4, 49.0), (8.4001, 49.0))
-    record = tour_record(tour)
-    assert record["tour_id"] == "tour-1" and tour_record(parse_tour(record)) == record
-    geo = geo_tour((8.4, 49.0), (8.4001, 49.0))
-    record = tour_record(geo)
-    assert record["type"] == "FeatureCollection"
-    (parsed,) = parse_geo_tours(record)
-    assert isinstance(parsed, GeoTour) and tour_record(parsed) == record

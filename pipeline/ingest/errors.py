@@ -1,0 +1,67 @@
+"""The error of the ingest boundary: a tour (or a whole file) that does not follow its format.
+
+:class:`TourFormatError` names where the problem is (file, line, tour, frame, element, feature)
+and survives pickling, because flows hand rejections between processes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+class TourFormatError(ValueError):
+    """A tour (or a whole file) that does not follow ``gnmap-tour/1``.
+
+    Attributes:
+        file: the file name as given (``"<memory>"`` for in-memory objects).
+        line: 1-based line of a JSON Lines file, ``None`` for single-document files.
+        tour_id: the tour's id when it could be read, else ``None``.
+        frame_index: 0-based frame index, ``None`` for tour- or file-level errors.
+        element_index: 0-based element index within the frame, ``None`` above element level.
+        feature_index: 0-based feature index in a GeoJSON FeatureCollection, else ``None``.
+        reason: what is wrong, for humans.
+    """
+
+    def __init__(
+        self,
+        reason: str,
+        *,
+        file: str = "<memory>",
+        line: int | None = None,
+        tour_id: str | None = None,
+        frame_index: int | None = None,
+        element_index: int | None = None,
+        feature_index: int | None = None,
+    ) -> None:
+        self.reason = reason
+        self.file = file
+        self.line = line
+        self.tour_id = tour_id
+        self.frame_index = frame_index
+        self.element_index = element_index
+        self.feature_index = feature_index
+        super().__init__(self.__str__())
+
+    def __str__(self) -> str:
+        where = self.file if self.line is None else f"{self.file}:{self.line}"
+        parts = [where + ":"]
+        if self.tour_id is not None:
+            parts.append(f"tour {self.tour_id!r}")
+        if self.frame_index is not None:
+            parts.append(f"frame {self.frame_index}")
+        if self.element_index is not None:
+            parts.append(f"element {self.element_index}")
+        if self.feature_index is not None:
+            parts.append(f"feature {self.feature_index}")
+        if len(parts) > 1:
+            parts[-1] += ":"
+        return " ".join([*parts, self.reason])
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Keep the attributes across pickling (flows hand errors between processes).
+        return (_rebuild_error, (self.reason, self.__dict__.copy()))
+
+
+def _rebuild_error(reason: str, attrs: dict[str, Any]) -> TourFormatError:
+    keys = ("file", "line", "tour_id", "frame_index", "element_index", "feature_index")
+    return TourFormatError(reason, **{k: attrs.get(k) for k in keys if attrs.get(k) is not None})

@@ -1,0 +1,134 @@
+"""Reading tour files: sniffing the layout (JSON Lines, a single JSON object, a GeoJSON
+FeatureCollection), streaming JSON Lines line by line, and reporting each bad tour as a
+:class:`~pipeline.ingest.errors.TourFormatError` instead of stopping: a tour is taken whole or
+not at all (the contract is in ``docs/tour-format.md``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping
+from typing import BinaryIO
+
+from pipeline.core.tours import Tour
+from pipeline.ingest.element_checks import json_type_name
+from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.geojson_tours import GeoTour, parse_geo_tours
+from pipeline.ingest.gnmap_tour import parse_tour
+
+_GEOJSON_NON_COLLECTION = {
+    "Feature",
+    "Point",
+    "MultiPoint",
+    "LineString",
+    "MultiLineString",
+    "Polygon",
+    "MultiPolygon",
+    "GeometryCollection",
+}
+_UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | TourFormatError]:
+    """Read every tour of a file, yielding a :class:`TourFormatError` for each bad one.
+
+    Accepted layouts (UTF-8, optional BOM):
+
+    * JSON Lines: one JSON object per line, streamed line by line (memory bounded by the
+      longest line); blank lines are skipped; errors carry the 1-based line number. Chosen
+      when one of the first two non-blank lines is a whole ``{...}`` object on its own.
+    * a single JSON object (e.g. pretty-printed), parsed whole;
+    * a GeoJSON FeatureCollection (whole file or one line of a JSON Lines file), which yields
+      :class:`GeoTour` records grouped by ``tour_id`` (see :func:`parse_geo_tours`).
+
+    A ``tour_id`` seen earlier in the same file is an error for the later record.
+
+    Raises:
+        OSError: the file cannot be opened (a missing file is not a format error).
+    """
+    name = str(path)
+    seen: dict[str, int | None] = {}
+    with open(path, "rb") as stream:
+        for line, record in _iter_located(stream, name):
+            if isinstance(record, (Tour, GeoTour)):
+                if record.tour_id in seen:
+                    first = seen[record.tour_id]
+                    also = f" (first at line {first})" if first is not None else ""
+                    yield TourFormatError(f"duplicate tour_id{also}", file=name, line=line, tour_id=record.tour_id)
+                    continue
+                seen[record.tour_id] = line
+            yield record
+
+
+def _iter_located(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
+    head: list[bytes] = []
+    for raw in stream:
+        stripped = raw.strip()
+        if not head:
+            stripped = stripped.removeprefix(_UTF8_BOM).strip()
+        if stripped:
+            head.append(stripped)
+            if len(head) == 2:
+                break
+    if not head:
+        yield None, TourFormatError("empty file", file=name)
+        return
+    stream.seek(0)
+    if any(_is_object_line(h) for h in head):
+        yield from _iter_jsonl(stream, name)
+        return
+    data = stream.read()
+    try:
+        obj = json.loads(data.removeprefix(_UTF8_BOM).decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        yield None, TourFormatError(f"not UTF-8 text (byte {exc.start})", file=name)
+        return
+    except json.JSONDecodeError as exc:
+        lines = data.splitlines()
+        if len(lines) > 1 and any(_is_object_line(raw.strip()) for raw in lines):
+            # JSON Lines whose first records are broken: read it line by line after all.
+            stream.seek(0)
+            del data, lines
+            yield from _iter_jsonl(stream, name)
+            return
+        yield None, TourFormatError(f"not JSON: {exc.msg} (line {exc.lineno} column {exc.colno})", file=name)
+        return
+    for record in _records_from_object(obj, name, None):
+        yield None, record
+
+
+def _iter_jsonl(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
+    for lineno, raw in enumerate(stream, start=1):
+        raw = raw.removeprefix(_UTF8_BOM) if lineno == 1 else raw
+        if not raw.strip():
+            continue
+        try:
+            obj = json.loads(raw.decode("utf-8"))
+        except UnicodeDecodeError as exc:
+            yield lineno, TourFormatError(f"not UTF-8 text (byte {exc.start})", file=name, line=lineno)
+            continue
+        except json.JSONDecodeError as exc:
+            yield lineno, TourFormatError(f"not JSON: {exc.msg} (column {exc.colno})", file=name, line=lineno)
+            continue
+        for record in _records_from_object(obj, name, lineno):
+            yield lineno, record
+
+
+def _records_from_object(obj: object, name: str, line: int | None) -> list[Tour | GeoTour | TourFormatError]:
+    if isinstance(obj, Mapping) and obj.get("type") == "FeatureCollection":
+        return list(parse_geo_tours(obj, file=name, line=line))
+    kind = obj.get("type") if isinstance(obj, Mapping) and "format" not in obj else None
+    if isinstance(kind, str) and kind in _GEOJSON_NON_COLLECTION:
+        return [TourFormatError(f"GeoJSON tours must be a FeatureCollection, got {kind}", file=name, line=line)]
+    if not isinstance(obj, Mapping):
+        reason = f"wrong type: expected a JSON object (a tour or a FeatureCollection), got {json_type_name(obj)}"
+        return [TourFormatError(reason, file=name, line=line)]
+    try:
+        return [parse_tour(obj, file=name, line=line)]
+    except TourFormatError as exc:
+        return [exc]
+
+
+def _is_object_line(stripped: bytes) -> bool:
+    return len(stripped) >= 2 and stripped.startswith(b"{") and stripped.endswith(b"}")

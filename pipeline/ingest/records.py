@@ -1,0 +1,36 @@
+"""A tour's canonical record, the one the database stores verbatim, and its content hash.
+
+Either format's record: ``gnmap-tour/1`` JSON for a :class:`~pipeline.core.tours.Tour`, a
+GeoJSON FeatureCollection for a :class:`~pipeline.ingest.geojson_tours.GeoTour`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from typing import Any
+
+from pipeline.core.tours import Tour
+from pipeline.ingest.geojson_tours import GeoTour, geo_tour_to_geojson
+from pipeline.ingest.gnmap_tour import tour_to_json
+
+
+def tour_record(tour: Tour | GeoTour) -> dict[str, Any]:
+    """The canonical record stored verbatim (and hashed): gnmap-tour/1 JSON or a GeoJSON tour."""
+    return tour_to_json(tour) if isinstance(tour, Tour) else geo_tour_to_geojson(tour)
+
+
+def tour_content_sha256(obj: Mapping[str, Any] | Tour | GeoTour) -> str:
+    """Hex SHA-256 of a record's canonical JSON (sorted keys, no whitespace, UTF-8).
+
+    A mapping is hashed as given (so ``1`` and ``1.0`` differ, and non-finite numbers hash as
+    the tokens ``NaN``/``Infinity``); a :class:`Tour` is hashed as :func:`tour_to_json` of it and a
+    :class:`GeoTour` as :func:`geo_tour_to_geojson` of it, i.e. by their normalised content.
+    """
+    if isinstance(obj, Tour):
+        obj = tour_to_json(obj)
+    elif isinstance(obj, GeoTour):
+        obj = geo_tour_to_geojson(obj)
+    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
