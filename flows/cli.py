@@ -31,8 +31,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from pipeline.core.geojson import vector_map_to_geojson
     from pipeline.core.projection import Projector
     from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.loading import load_road_map
-    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+    from pipeline.sim.routes import routes_covering
+    from pipeline.sim.simulate import simulate_tours
 
     road_map = load_road_map(args.map, city_size_m=args.city_size_m, city_seed=args.city_seed)
     config = replace(SimulatorConfig(), noise_scale=args.noise_scale)

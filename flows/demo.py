@@ -27,8 +27,10 @@ from pipeline.eval.evaluate import evaluate_maps, format_report_table
 from pipeline.export.preview import render_preview
 from pipeline.fusion.registry import best_available_method
 from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.loading import default_city
-from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.sim.routes import routes_covering
+from pipeline.sim.simulate import simulate_tours
 
 
 @flow(name="gnmap-demo", log_prints=True)

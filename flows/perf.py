@@ -57,8 +57,10 @@ class CityRun:
 
 def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
     from pipeline.ingest.tour_format import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.procedural import CityConfig, generate_city
-    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+    from pipeline.sim.routes import routes_covering
+    from pipeline.sim.simulate import simulate_tours
 
     edge_m = 1000.0 * math.sqrt(size_km2)
     city = generate_city(CityConfig(seed=seed, size_m=(edge_m, edge_m)))

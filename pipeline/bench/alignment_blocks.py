@@ -36,8 +36,10 @@ from pipeline.align.estimator import (
 
 def _simulate(size_km2: float, seed: int, path: Path) -> int:
     from pipeline.core.projection import Projector, project_to_world
+    from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.procedural import CityConfig, generate_city
-    from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+    from pipeline.sim.routes import routes_covering
+    from pipeline.sim.simulate import simulate_tours
 
     edge_m = 1000.0 * math.sqrt(size_km2)
     city = generate_city(CityConfig(seed=seed, size_m=(edge_m, edge_m)))

@@ -27,8 +27,10 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.driver import fuse_tiles
 from pipeline.ingest.tour_format import parse_tour, tour_to_json
 from pipeline.raster.observations import tours_by_tile
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.road_map import RoadMap
-from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.sim.routes import routes_covering
+from pipeline.sim.simulate import simulate_tours
 
 
 @dataclass(frozen=True, slots=True)

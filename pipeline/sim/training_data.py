@@ -23,9 +23,11 @@ from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid
 from pipeline.raster.draw import class_map, rasterize_tile
 from pipeline.raster.observations import RasterConfig, observe_tile, tours_by_tile
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.maps.road_map import Lane, RoadMap
-from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.sim.routes import routes_covering
+from pipeline.sim.simulate import simulate_tours
 
 
 @dataclass(frozen=True, slots=True)

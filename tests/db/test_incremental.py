@@ -18,8 +18,9 @@ from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.payloads import elements_from_payload, input_fingerprint
 from pipeline.ingest.tour_format import write_tours_jsonl
 from pipeline.release.publish import plan_incremental_release
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
 

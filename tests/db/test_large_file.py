@@ -11,8 +11,9 @@ from db import queries as q
 from db.migrate import upgrade
 from db.session import make_engine, session_factory
 from pipeline.ingest.tour_format import tour_to_json
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 from tests.conftest import REPO_ROOT
 
 TARGET_BYTES = 200 * 1024 * 1024

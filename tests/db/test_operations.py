@@ -19,8 +19,9 @@ from db.models import MapFeature, RejectedInput, ReleaseKind, ReleaseStatus, Tou
 from db.session import make_engine, session_factory
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.tour_format import tour_to_json, write_tours_jsonl
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 

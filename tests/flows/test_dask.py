@@ -16,8 +16,9 @@ from db.session import make_engine, session_factory
 from flows.runners import tile_task_runner
 from flows.service import rebuild_flow
 from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=5, size_m=(260.0, 260.0)))
 

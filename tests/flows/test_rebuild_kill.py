@@ -20,8 +20,9 @@ from db.models import ReleaseKind, TileFusion
 from db.session import make_engine, session_factory
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 from tests.conftest import REPO_ROOT
 
 CITY = generate_city(CityConfig(seed=21, size_m=(260.0, 260.0)))

@@ -31,8 +31,9 @@ from flows.serve import (
 )
 from flows.service import ingest_flow
 from pipeline.ingest.tour_format import write_tours_jsonl
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, simulate_tours
+from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0)))
 BIN = Path(sys.executable).parent

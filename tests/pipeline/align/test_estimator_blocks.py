@@ -33,8 +33,10 @@ from pipeline.align.estimator import (
 from pipeline.core.elements import FloatArray
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tours import WorldTour
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.simulate import SimulatorConfig, routes_covering, simulate_tours
+from pipeline.sim.routes import routes_covering
+from pipeline.sim.simulate import simulate_tours
 
 #: Small query subset and 150 m drift knots: fast, and long tours have several knots.
 JOINT = AlignmentConfig(max_query_points_per_tour=400, drift_knot_spacing_m=150.0)
