@@ -26,7 +26,7 @@ from models.export import check_parity, export_onnx
 from models.train import finetune, latest_checkpoint, load_checkpoint, load_model, pretrain
 from pipeline.core.tiles import TileGrid
 from pipeline.fusion.model_card import card_path, write_card
-from pipeline.sim.maps.real_maps import load_karlsruhe
+from pipeline.sim.maps.karlsruhe import load_karlsruhe
 from pipeline.sim.training_data import TrainingBatch, TrainingDataConfig, TrainingSampler
 
 T = TypeVar("T")

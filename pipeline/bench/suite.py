@@ -25,8 +25,9 @@ from pipeline.bench.quality import (
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.maps.karlsruhe import load_karlsruhe
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.maps.real_maps import KARLSRUHE, load_karlsruhe, locate_real_map
+from pipeline.sim.maps.real_maps import KARLSRUHE, locate_real_map
 
 #: Seed of the held-out procedural city (training cities draw their seeds from other streams).
 UNSEEN_CITY_SEED = 90210

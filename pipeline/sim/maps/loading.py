@@ -15,9 +15,9 @@ import numpy as np
 from pipeline.core.elements import VectorMap
 from pipeline.core.geojson import vector_map_from_geojson
 from pipeline.core.projection import Projector
+from pipeline.sim.maps.karlsruhe import load_karlsruhe_patches
 from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.maps.real_maps import load_karlsruhe_patches
 from pipeline.sim.maps.road_map import RoadMap
 
 #: The embedded default: a procedural city no training run has seen (training uses other seeds).

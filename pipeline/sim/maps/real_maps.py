@@ -5,10 +5,6 @@ in order, in an explicit directory, ``$GNMAP_SHARED_DATA``, ``<repo>/../shared/d
 ``<cwd>/../shared/data`` and the cache directory (``$GNMAP_CACHE_DIR``, else
 ``$XDG_CACHE_HOME/gnmap``, else ``~/.cache/gnmap``), and verifies the file's sha256. A machine
 without ``../shared`` fetches the pinned upstream file once with :func:`download_real_map`.
-
-The Karlsruhe split is disjoint by geography: every quality figure is computed on patch ``A``
-(:data:`KARLSRUHE_TEST_PATCHES`); ``B``, ``C``, ``D`` (:data:`KARLSRUHE_TRAIN_PATCHES`) are for
-training only.
 """
 
 from __future__ import annotations
@@ -17,12 +13,9 @@ import hashlib
 import os
 import urllib.request
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 
 from pipeline.core.files import atomic_write
-from pipeline.sim.maps.lanelet2 import KARLSRUHE_PATCH_CENTRES_LONLAT, read_lanelet2_osm, split_patches
-from pipeline.sim.maps.road_map import RoadMap
 
 #: Environment variable naming the shared data directory (the folder holding ``relpath``).
 SHARED_DATA_ENV = "GNMAP_SHARED_DATA"
@@ -63,11 +56,6 @@ KARLSRUHE = RealMapSource(
 )
 
 REAL_MAPS: dict[str, RealMapSource] = {KARLSRUHE.name: KARLSRUHE}
-
-#: Held-out patch for every quality figure (largest; has all three classes).
-KARLSRUHE_TEST_PATCHES: tuple[str, ...] = ("A",)
-#: Patches for training only.
-KARLSRUHE_TRAIN_PATCHES: tuple[str, ...] = ("B", "C", "D")
 
 
 def default_cache_dir() -> Path:
@@ -154,31 +142,3 @@ def download_real_map(source: RealMapSource, cache_dir: Path | None = None, time
     with atomic_write(target) as tmp:
         tmp.write_bytes(data)
     return target
-
-
-@lru_cache(maxsize=4)
-def _karlsruhe_patches(path: Path) -> dict[str, RoadMap]:
-    road_map = read_lanelet2_osm(path, name="karlsruhe")
-    return split_patches(road_map, KARLSRUHE_PATCH_CENTRES_LONLAT, name_prefix="karlsruhe")
-
-
-def load_karlsruhe_patches(data_dir: Path | None = None) -> dict[str, RoadMap]:
-    """All four Karlsruhe patches ``{"A": RoadMap, ...}`` in ``EPSG:32632`` metres.
-
-    Parsed once per process and file (cached): treat the maps as read-only.
-    """
-    return _karlsruhe_patches(locate_real_map(KARLSRUHE, data_dir))
-
-
-def load_karlsruhe(split: str, data_dir: Path | None = None) -> list[RoadMap]:
-    """The Karlsruhe patches of one split: ``"test"`` (patch A) or ``"train"`` (B, C, D).
-
-    Raises:
-        ValueError: unknown split.
-        FileNotFoundError: the map file is not available (see :func:`locate_real_map`).
-    """
-    letters = {"test": KARLSRUHE_TEST_PATCHES, "train": KARLSRUHE_TRAIN_PATCHES}.get(split)
-    if letters is None:
-        raise ValueError(f"unknown split {split!r}; expected 'train' or 'test'")
-    patches = load_karlsruhe_patches(data_dir)
-    return [patches[k] for k in letters]

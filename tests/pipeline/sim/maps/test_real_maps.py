@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from pipeline.sim.maps import real_maps
 from pipeline.sim.maps.real_maps import (
     CACHE_DIR_ENV,
     KARLSRUHE,
@@ -17,7 +18,6 @@ from pipeline.sim.maps.real_maps import (
     candidate_dirs,
     default_cache_dir,
     download_real_map,
-    load_karlsruhe,
     locate_real_map,
     sha256_of,
 )
@@ -40,17 +40,6 @@ def _put(data_dir: Path, content: bytes = CONTENT) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(content)
     return path
-
-
-@pytest.fixture
-def isolated(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """No shared-data variable, an empty cache and a working directory whose ../shared is empty."""
-    monkeypatch.delenv(SHARED_DATA_ENV, raising=False)
-    monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path / "cache"))
-    work = tmp_path / "work"
-    work.mkdir()
-    monkeypatch.chdir(work)
-    return tmp_path
 
 
 def test_the_registry_pins_karlsruhe_by_commit_and_sha256() -> None:
@@ -128,6 +117,31 @@ def test_default_cache_dir_precedence(tmp_path: Path, monkeypatch: pytest.Monkey
     assert default_cache_dir() == tmp_path / "home" / ".cache" / "gnmap"
 
 
-def test_unknown_split_is_refused_before_any_file_is_read(isolated: Path) -> None:
-    with pytest.raises(ValueError, match="unknown split"):
-        load_karlsruhe("validation", data_dir=isolated / "nowhere")
+def _source_for(content: bytes, relpath: str = "toy/map.osm") -> real_maps.RealMapSource:
+    return real_maps.RealMapSource("toy", relpath, hashlib.sha256(content).hexdigest(), "https://example.invalid/x", "")
+
+
+def test_locate_real_map_order_and_checksum(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    content = b"<osm/>"
+    source = _source_for(content)
+    env_dir, explicit = tmp_path / "env", tmp_path / "explicit"
+    for d in (env_dir, explicit):
+        (d / "toy").mkdir(parents=True)
+        (d / "toy" / "map.osm").write_bytes(content)
+    monkeypatch.setenv(real_maps.SHARED_DATA_ENV, str(env_dir))
+    monkeypatch.setenv(real_maps.CACHE_DIR_ENV, str(tmp_path / "cache"))
+    assert real_maps.locate_real_map(source, explicit) == explicit / "toy" / "map.osm"
+    assert real_maps.locate_real_map(source) == env_dir / "toy" / "map.osm"
+    (env_dir / "toy" / "map.osm").write_bytes(b"<osm>tampered</osm>")
+    with pytest.raises(ValueError, match="sha256"):
+        real_maps.locate_real_map(source)
+    assert real_maps.candidate_dirs()[-1] == tmp_path / "cache"
+
+
+def test_locate_real_map_not_found(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(real_maps.SHARED_DATA_ENV, str(tmp_path))
+    monkeypatch.setenv(real_maps.CACHE_DIR_ENV, str(tmp_path / "cache"))
+    source = _source_for(b"x", relpath="does/not/exist-7c1e.osm")
+    with pytest.raises(FileNotFoundError, match="download_real_map") as info:
+        real_maps.locate_real_map(source)
+    assert str(tmp_path / "does/not/exist-7c1e.osm") in str(info.value)
