@@ -28,8 +28,8 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from pipeline.core.geojson import vector_map_to_geojson
     from pipeline.core.projection import Projector
+    from pipeline.ingest.geojson_maps import vector_map_to_geojson
     from pipeline.ingest.gnmap_tour import write_tours_jsonl
     from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.loading import load_road_map
@@ -58,9 +58,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from pipeline.core.geojson import read_region_geojson, vector_map_from_geojson
     from pipeline.core.tiles import TileGrid
     from pipeline.eval.evaluate import evaluate_maps, format_report_table
+    from pipeline.ingest.geojson_maps import read_region_geojson, vector_map_from_geojson
     from pipeline.sim.maps.loading import load_ground_truth
 
     gt, projector = load_ground_truth(args.gt)

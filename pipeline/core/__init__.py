@@ -1,3 +1,3 @@
-"""Shared data model and geometry: map elements, tours, polylines and transforms, projection, the tile
-grid, stage timing, process environment, atomic files, GeoJSON maps.
+"""Shared by every stage: map elements, tours, polyline and ring geometry with affine transforms,
+projection, the tile grid, atomic files, stage timing and the process environment.
 """

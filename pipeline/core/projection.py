@@ -29,8 +29,7 @@ import shapely
 
 from pipeline.core.elements import FloatArray, MapElement, element_geometry
 from pipeline.core.geometry import Affine2D, hole_free_pieces
-from pipeline.core.tours import Pose, SensorRange, Tour, WorldTour
-from pipeline.ingest.geojson_tours import GeoTour, LonLatElement
+from pipeline.core.tours import GeoTour, LonLatElement, Pose, SensorRange, Tour, WorldTour
 
 WGS84 = "EPSG:4326"
 #: Default buffer around a georeferenced tour's elements that makes its footprint, metres.

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.core.elements import FloatArray, MapElement
+from pipeline.core.elements import Category, FloatArray, MapElement
 
 TOUR_FORMAT = "gnmap-tour/1"
 
@@ -73,6 +73,41 @@ class Tour:
     vehicle_id: str
     started_at: str
     frames: tuple[Frame, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class LonLatElement:
+    """A map element in WGS84.
+
+    Attributes:
+        category: what it is.
+        lonlat_deg: (N, 2) float64 longitude, latitude in degrees (lon first); a ``ped_crossing``
+            outline without the repeated first vertex (N >= 3), a polyline otherwise (N >= 2).
+        score: confidence in [0, 1].
+    """
+
+    category: Category
+    lonlat_deg: FloatArray
+    score: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class GeoTour:
+    """A tour delivered already georeferenced (GeoJSON features sharing a ``tour_id``).
+
+    It has no poses: its footprint is derived from its elements (:func:`pipeline.core.projection.project_to_world`).
+
+    Attributes:
+        tour_id: the tour's id.
+        vehicle_id: the ``vehicle_id`` property of its features, ``""`` when absent.
+        started_at: the ``started_at`` property of its features, ``""`` when absent.
+        elements: the elements in lon/lat degrees, in feature order (multi-geometries split).
+    """
+
+    tour_id: str
+    vehicle_id: str
+    started_at: str
+    elements: tuple[LonLatElement, ...]
 
 
 @dataclass(slots=True)

@@ -1,6 +1,6 @@
 """Map release export as RFC 7946 GeoJSON: a FeatureCollection in WGS84 lon/lat degrees.
 
-Written feature by feature through :func:`pipeline.core.geojson.vector_map_to_geojson` (bounded
+Written feature by feature through :func:`pipeline.ingest.geojson_maps.vector_map_to_geojson` (bounded
 memory), atomically. ``docs/exports.md`` documents the file.
 """
 
@@ -13,9 +13,9 @@ from typing import Any
 
 from pipeline.core.elements import MapElement, VectorMap
 from pipeline.core.files import atomic_write
-from pipeline.core.geojson import vector_map_to_geojson
 from pipeline.core.projection import Projector
 from pipeline.export.features import ExportFeature, batches
+from pipeline.ingest.geojson_maps import vector_map_to_geojson
 
 
 def export_geojson(
@@ -24,7 +24,7 @@ def export_geojson(
     """Write a release as an RFC 7946 FeatureCollection in WGS84 lon/lat degrees.
 
     Each feature carries the properties ``category``, ``feature_id``, ``release``, ``n_tours``,
-    ``confidence`` and ``score`` (:func:`~pipeline.core.geojson.vector_map_to_geojson` always writes
+    ``confidence`` and ``score`` (:func:`~pipeline.ingest.geojson_maps.vector_map_to_geojson` always writes
     it; here it equals ``confidence``, so readers of either name agree). Features are converted and
     written in batches of :data:`~pipeline.export.features.BATCH_SIZE`, so memory does not grow with the release when
     ``features`` is a generator. The file appears whole (temporary file, then rename) or not at all.

@@ -58,7 +58,6 @@ _TYPE_ID = {
     Category.DIVIDER: shapely.GeometryType.LINESTRING,
     Category.BOUNDARY: shapely.GeometryType.LINESTRING,
 }
-_BY_VALUE: dict[str, Category] = {c.value: c for c in CATEGORIES}
 
 
 class GeoPackageError(ValueError):

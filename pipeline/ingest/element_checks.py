@@ -2,7 +2,7 @@
 element geometry, and the small field validators (ids, time stamps, numbers, JSON type names).
 
 Each raises ``ValueError`` with a reason; the format readers wrap it in a
-:class:`~pipeline.ingest.errors.TourFormatError` that says where. :mod:`pipeline.core.geojson`
+:class:`~pipeline.ingest.errors.TourFormatError` that says where. :mod:`pipeline.ingest.geojson_maps`
 applies the same element rules to map layers (through
 :func:`pipeline.ingest.geojson_tours.elements_from_feature`).
 """

@@ -1,22 +1,22 @@
 """Georeferenced tours: GeoJSON FeatureCollections (RFC 7946, lon/lat degrees) of map elements
 grouped by ``tour_id`` (the contract is in ``docs/tour-format.md``).
 
-* :func:`parse_geo_tours` reads them into :class:`GeoTour` records (which
+* :func:`parse_geo_tours` reads them into :class:`pipeline.core.tours.GeoTour` records (which
   :func:`pipeline.core.projection.project_to_world` turns into a :class:`pipeline.core.tours.WorldTour`);
 * :func:`geo_tour_to_geojson` is the inverse;
 * :func:`elements_from_feature` reads one feature's element(s); it is public because
-  :mod:`pipeline.core.geojson` applies the same rules to map layers.
+  :mod:`pipeline.ingest.geojson_maps` applies the same rules to map layers.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from pipeline.core.elements import Category, FloatArray
+from pipeline.core.tours import GeoTour, LonLatElement
 from pipeline.ingest.element_checks import (
     clean_element_vertices,
     parse_category,
@@ -27,41 +27,6 @@ from pipeline.ingest.element_checks import (
     required_field,
 )
 from pipeline.ingest.errors import TourFormatError
-
-
-@dataclass(frozen=True, slots=True)
-class LonLatElement:
-    """A map element in WGS84.
-
-    Attributes:
-        category: what it is.
-        lonlat_deg: (N, 2) float64 longitude, latitude in degrees (lon first); a ``ped_crossing``
-            outline without the repeated first vertex (N >= 3), a polyline otherwise (N >= 2).
-        score: confidence in [0, 1].
-    """
-
-    category: Category
-    lonlat_deg: FloatArray
-    score: float = 1.0
-
-
-@dataclass(frozen=True, slots=True)
-class GeoTour:
-    """A tour delivered already georeferenced (GeoJSON features sharing a ``tour_id``).
-
-    It has no poses: its footprint is derived from its elements (:func:`pipeline.core.projection.project_to_world`).
-
-    Attributes:
-        tour_id: the tour's id.
-        vehicle_id: the ``vehicle_id`` property of its features, ``""`` when absent.
-        started_at: the ``started_at`` property of its features, ``""`` when absent.
-        elements: the elements in lon/lat degrees, in feature order (multi-geometries split).
-    """
-
-    tour_id: str
-    vehicle_id: str
-    started_at: str
-    elements: tuple[LonLatElement, ...]
 
 
 def elements_from_feature(feature: object) -> list[LonLatElement]:

@@ -11,10 +11,10 @@ import os
 from collections.abc import Iterator, Mapping
 from typing import BinaryIO
 
-from pipeline.core.tours import Tour
+from pipeline.core.tours import GeoTour, Tour
 from pipeline.ingest.element_checks import json_type_name
 from pipeline.ingest.errors import TourFormatError
-from pipeline.ingest.geojson_tours import GeoTour, parse_geo_tours
+from pipeline.ingest.geojson_tours import parse_geo_tours
 from pipeline.ingest.gnmap_tour import parse_tour
 
 _GEOJSON_NON_COLLECTION = {

@@ -11,8 +11,8 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
-from pipeline.core.tours import Tour
-from pipeline.ingest.geojson_tours import GeoTour, geo_tour_to_geojson
+from pipeline.core.tours import GeoTour, Tour
+from pipeline.ingest.geojson_tours import geo_tour_to_geojson
 from pipeline.ingest.gnmap_tour import tour_to_json
 
 

@@ -13,8 +13,7 @@ import numpy as np
 import pyproj
 
 from pipeline.core.projection import utm_crs_for_lonlat
-from pipeline.core.tours import Tour
-from pipeline.ingest.geojson_tours import GeoTour
+from pipeline.core.tours import GeoTour, Tour
 
 
 @dataclass(frozen=True, slots=True)

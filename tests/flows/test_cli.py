@@ -53,8 +53,8 @@ def test_evaluate_reports_a_clear_error_for_a_bad_prediction(
 @pytest.mark.shared_data
 @pytest.mark.skipif(not KARLSRUHE_OSM.exists(), reason="../shared/data is not available")
 def test_evaluate_against_the_lanelet2_map_with_a_region(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.core.geojson import vector_map_to_geojson
     from pipeline.core.projection import Projector
+    from pipeline.ingest.geojson_maps import vector_map_to_geojson
     from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
 
     road_map = read_lanelet2_osm(KARLSRUHE_OSM)

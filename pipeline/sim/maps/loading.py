@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core.elements import VectorMap
-from pipeline.core.geojson import vector_map_from_geojson
 from pipeline.core.projection import Projector
+from pipeline.ingest.geojson_maps import vector_map_from_geojson
 from pipeline.sim.maps.karlsruhe import load_karlsruhe_patches
 from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
 from pipeline.sim.maps.procedural import CityConfig, generate_city

@@ -8,8 +8,8 @@ import pytest
 import shapely
 
 from pipeline.core.projection import Projector, project_to_world, utm_crs_for_lonlat
-from pipeline.core.tours import Pose
-from pipeline.ingest.geojson_tours import GeoTour, parse_geo_tours
+from pipeline.core.tours import GeoTour, Pose
+from pipeline.ingest.geojson_tours import parse_geo_tours
 from tests.pipeline.ingest.tour_samples import LAT, LON, geo_collection
 
 GEOD = pyproj.Geod(ellps="WGS84")

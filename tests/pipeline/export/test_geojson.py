@@ -14,8 +14,8 @@ import shapely
 
 import pipeline.export.features as features_module
 from pipeline.core.elements import CATEGORIES
-from pipeline.core.geojson import vector_map_from_geojson
 from pipeline.export.geojson import export_geojson
+from pipeline.ingest.geojson_maps import vector_map_from_geojson
 from tests.pipeline.export.conftest import LAT, LON, PROJECTOR, release
 
 

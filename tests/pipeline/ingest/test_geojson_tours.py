@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from pipeline.core.elements import Category
+from pipeline.core.tours import GeoTour
 from pipeline.ingest.errors import TourFormatError
-from pipeline.ingest.geojson_tours import GeoTour, geo_tour_to_geojson, parse_geo_tours
+from pipeline.ingest.geojson_tours import geo_tour_to_geojson, parse_geo_tours
 from pipeline.ingest.reader import iter_tour_file
 from pipeline.ingest.records import tour_content_sha256
 from tests.pipeline.ingest.tour_samples import LAT, LON, geo_collection, geo_feature, lonlat_square

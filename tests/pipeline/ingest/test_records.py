@@ -5,7 +5,8 @@ from __future__ import annotations
 import copy
 import json
 
-from pipeline.ingest.geojson_tours import GeoTour, parse_geo_tours
+from pipeline.core.tours import GeoTour
+from pipeline.ingest.geojson_tours import parse_geo_tours
 from pipeline.ingest.gnmap_tour import parse_tour
 from pipeline.ingest.records import tour_content_sha256, tour_record
 from tests.pipeline.ingest.tour_samples import geo_tour, make_tour, pose_tour

@@ -8,8 +8,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.core.elements import Category, MapElement
-from pipeline.core.tours import Frame, Pose, Tour
-from pipeline.ingest.geojson_tours import GeoTour, LonLatElement
+from pipeline.core.tours import Frame, GeoTour, LonLatElement, Pose, Tour
 
 KARLSRUHE = (8.41970, 49.00430)
 

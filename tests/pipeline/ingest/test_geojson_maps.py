@@ -1,4 +1,4 @@
-"""Tests for pipeline.core.geojson: map layers and regions as RFC 7946 GeoJSON."""
+"""Tests for pipeline.ingest.geojson_maps: map layers and regions as RFC 7946 GeoJSON."""
 
 from __future__ import annotations
 
@@ -13,14 +13,14 @@ import pytest
 import shapely
 
 from pipeline.core.elements import Category, MapElement, VectorMap
-from pipeline.core.geojson import (
+from pipeline.core.projection import Projector
+from pipeline.ingest.geojson_maps import (
     GeoJSONError,
     read_region_geojson,
     vector_map_from_geojson,
     vector_map_to_geojson,
     write_geojson,
 )
-from pipeline.core.projection import Projector
 
 LON, LAT = 8.4197, 49.0043
 PROJECTOR = Projector.for_lonlat(LON, LAT)

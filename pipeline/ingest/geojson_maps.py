@@ -31,7 +31,8 @@ from pipeline.core.elements import MapElement, VectorMap
 from pipeline.core.files import atomic_write
 from pipeline.core.geometry import oriented_ring
 from pipeline.core.projection import Projector, lonlat_elements_to_xy_m
-from pipeline.ingest.geojson_tours import LonLatElement, elements_from_feature
+from pipeline.core.tours import LonLatElement
+from pipeline.ingest.geojson_tours import elements_from_feature
 
 #: Per-feature extra properties: one mapping for all, one per element, or ``f(index, element)``.
 ExtraProperties = Mapping[str, Any] | Sequence[Mapping[str, Any]] | Callable[[int, MapElement], Mapping[str, Any]]
