@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import tracemalloc
 from pathlib import Path
@@ -108,20 +109,24 @@ def test_duplicate_tour_id_in_file(tmp_path: Path) -> None:
 
 
 def test_streaming_memory_is_bounded(tmp_path: Path) -> None:
+    N_LINES = 200  # ~4 MB: large against the collector's slack (60 lines failed under the full suite)
     path = tmp_path / "many.jsonl"
     record = make_tour("x", n_frames=1)
     x = np.linspace(-50.0, 50.0, 500)
     record["frames"][0]["elements"][0]["points_ego_m"] = np.column_stack([x, np.sin(x)]).tolist()
     line = json.dumps(record)  # ~20 kB, cheap to parse
     with path.open("w", encoding="utf-8") as out:
-        for i in range(60):
+        for i in range(N_LINES):
             out.write(line.replace('"x"', f'"t{i}"', 1) + "\n")
     size = path.stat().st_size
+    gc.collect()  # garbage left by earlier tests must not count against this file
     tracemalloc.start()
     try:
         count = sum(isinstance(r, Tour) for r in iter_tour_file(path))
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert count == 60
-    assert peak < size / 3, (peak, size)  # bounded by one line; a whole-file read needs > size
+    assert count == N_LINES
+    # bounded by a line plus what the cyclic collector has not reclaimed yet (a few dozen records
+    # under a full suite), not by the file: a whole-file read needs > size
+    assert peak < size / 3, (peak, size)
