@@ -30,7 +30,10 @@ from pipeline.core.tours import WorldTour
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
 from pipeline.ingest.errors import TourFormatError
-from pipeline.ingest.payloads import (
+from pipeline.ingest.reader import iter_tour_file
+from pipeline.ingest.records import tour_content_sha256, tour_record
+from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour
+from pipeline.raster.payloads import (
     canonical_json,
     elements_from_payload,
     input_fingerprint,
@@ -38,9 +41,6 @@ from pipeline.ingest.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
-from pipeline.ingest.reader import iter_tour_file
-from pipeline.ingest.records import tour_content_sha256, tour_record
-from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 

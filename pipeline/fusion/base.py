@@ -1,45 +1,19 @@
 """The fusion interface shared by the classic baselines and the neural model.
 
-A fusion method sees one tile at a time: the rasters of every tour that observed it, with halo.
+A fusion method sees one tile at a time: the rasters of every tour that observed it, with halo
+(:class:`pipeline.raster.observations.TileObservations`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from pipeline.core.elements import MapElement
-from pipeline.core.tiles import TileGrid, TileKey
-
-#: Channels of a tour raster: the three categories (CATEGORIES order) then the footprint.
-TOUR_CHANNELS: tuple[str, ...] = ("ped_crossing", "divider", "boundary", "footprint")
-FOOTPRINT_CHANNEL = 3
-
-
-@dataclass(slots=True)
-class TileObservations:
-    """Everything the tours saw of one tile.
-
-    Attributes:
-        key: the tile.
-        rasters: (T, 4, H, W) ``uint8`` {0, 1}, one per tour, channels :data:`TOUR_CHANNELS`,
-            ``H = W = grid.raster_size_px`` (tile plus halo).
-        tour_ids: the T tours, in the same order (fusion must not depend on that order).
-        elements: per tour, its elements (CRS metres) that touch the tile's halo raster.
-    """
-
-    key: TileKey
-    rasters: npt.NDArray[np.uint8]
-    tour_ids: list[str]
-    elements: list[list[MapElement]]
-
-    @property
-    def n_tours(self) -> int:
-        return int(self.rasters.shape[0])
+from pipeline.core.tiles import TileGrid
+from pipeline.raster.observations import TileObservations
 
 
 class FusionMethod(Protocol):

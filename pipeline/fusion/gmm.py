@@ -26,9 +26,9 @@ from threadpoolctl import threadpool_limits
 from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.geometry import densify
 from pipeline.core.tiles import TileGrid
-from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.fusion.vote import Float32Array, background_probs, calibrate_fraction, probs_from_categories
 from pipeline.raster.draw import draw_polylines
+from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
 IntArray = npt.NDArray[np.int64]
 

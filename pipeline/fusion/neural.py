@@ -20,8 +20,8 @@ import onnxruntime as ort
 
 from pipeline.core.environment import cpu_threads
 from pipeline.core.tiles import TileGrid
-from pipeline.fusion.base import TOUR_CHANNELS, TileObservations
 from pipeline.fusion.model_card import ModelCard, ModelIntegrityError, load_verified_model
+from pipeline.raster.observations import TOUR_CHANNELS, TileObservations
 
 #: ONNX metadata key holding the model config JSON (written by ``models.export``).
 CONFIG_METADATA_KEY = "gnmap_config"

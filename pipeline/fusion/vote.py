@@ -15,7 +15,7 @@ from scipy import ndimage
 
 from pipeline.core.elements import CATEGORIES
 from pipeline.core.tiles import TileGrid
-from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
+from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
 Float32Array = npt.NDArray[np.float32]
 

@@ -1,1 +1,3 @@
-"""From world-frame tours to per-tile raster stacks, the fusion methods' input."""
+"""From world-frame tours to per-tile raster stacks, the fusion methods' input: what a tour gives
+each tile (stored at ingest), drawing, and the observation stacks.
+"""

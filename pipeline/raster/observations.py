@@ -11,13 +11,39 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 import shapely
 
 from pipeline.core.elements import MapElement, element_polyline
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
-from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.raster.draw import rasterize_footprint, rasterize_tile
+
+#: Channels of a tour raster: the three categories (CATEGORIES order) then the footprint.
+TOUR_CHANNELS: tuple[str, ...] = ("ped_crossing", "divider", "boundary", "footprint")
+FOOTPRINT_CHANNEL = 3
+
+
+@dataclass(slots=True)
+class TileObservations:
+    """Everything the tours saw of one tile.
+
+    Attributes:
+        key: the tile.
+        rasters: (T, 4, H, W) ``uint8`` {0, 1}, one per tour, channels :data:`TOUR_CHANNELS`,
+            ``H = W = grid.raster_size_px`` (tile plus halo).
+        tour_ids: the T tours, in the same order (fusion must not depend on that order).
+        elements: per tour, its elements (CRS metres) that touch the tile's halo raster.
+    """
+
+    key: TileKey
+    rasters: npt.NDArray[np.uint8]
+    tour_ids: list[str]
+    elements: list[list[MapElement]]
+
+    @property
+    def n_tours(self) -> int:
+        return int(self.rasters.shape[0])
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,7 +16,7 @@ from db.session import make_engine, session_factory
 from pipeline.core.elements import element_geometry
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
-from pipeline.ingest.payloads import elements_from_payload, input_fingerprint
+from pipeline.raster.payloads import elements_from_payload, input_fingerprint
 from pipeline.release.publish import plan_incremental_release
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city

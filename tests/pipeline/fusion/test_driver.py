@@ -13,10 +13,10 @@ from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import collect_stage_times
 from pipeline.core.tours import WorldTour
-from pipeline.fusion.base import FOOTPRINT_CHANNEL, TileObservations
 from pipeline.fusion.driver import fuse_tile_batch, fuse_tiles
 from pipeline.fusion.vote import VoteFusion
 from pipeline.raster.draw import class_map
+from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
 CRS = "EPSG:32632"
 GRID = TileGrid(CRS)

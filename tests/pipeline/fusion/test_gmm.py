@@ -8,9 +8,9 @@ import shapely
 
 from pipeline.core.elements import Category, FloatArray, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
-from pipeline.fusion.base import TileObservations
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.raster.draw import rasterize_footprint, rasterize_tile
+from pipeline.raster.observations import TileObservations
 from pipeline.vectorize.tile import vectorize_tile
 
 GRID = TileGrid("EPSG:25832")

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from pipeline.core.tiles import TileGrid, TileKey
-from pipeline.fusion.base import TileObservations
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.model_card import (
     ModelCard,
@@ -25,6 +24,7 @@ from pipeline.fusion.model_card import (
 )
 from pipeline.fusion.neural import OnnxFusion
 from pipeline.fusion.vote import VoteFusion
+from pipeline.raster.observations import TileObservations
 
 REPO = Path(__file__).resolve().parents[3]
 # the tiny model's 64 px raster: a 6.4 m tile at 0.2 m/px plus a 16 px halo on each side

@@ -7,8 +7,7 @@ import numpy as np
 from pipeline.core.elements import CATEGORIES, Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
-from pipeline.fusion.base import FOOTPRINT_CHANNEL
-from pipeline.raster.observations import RasterConfig, observe_tile, tiles_of_tour, tours_by_tile
+from pipeline.raster.observations import FOOTPRINT_CHANNEL, RasterConfig, observe_tile, tiles_of_tour, tours_by_tile
 
 CRS = "EPSG:32632"
 GRID = TileGrid(CRS)

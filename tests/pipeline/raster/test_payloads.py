@@ -1,4 +1,4 @@
-"""Per-tile payloads (pipeline/ingest/payloads.py): what ingest stores per tile, the fused elements'
+"""Per-tile payloads (pipeline/raster/payloads.py): what ingest stores per tile, the fused elements'
 JSON and the input fingerprint. Coordinates are rounded to 1e-4 m (elements) and 1e-3 m
 (footprints): round trips are compared within those."""
 
@@ -11,7 +11,8 @@ import numpy as np
 from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
-from pipeline.ingest.payloads import (
+from pipeline.raster.observations import observe_tile, tiles_of_tour
+from pipeline.raster.payloads import (
     canonical_json,
     element_from_json,
     element_to_json,
@@ -21,7 +22,6 @@ from pipeline.ingest.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
-from pipeline.raster.observations import observe_tile, tiles_of_tour
 
 CRS = "EPSG:32632"
 GRID = TileGrid(CRS)
