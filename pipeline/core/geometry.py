@@ -294,6 +294,12 @@ def angle_between_deg(u: FloatArray, v: FloatArray) -> float:
     return math.degrees(math.acos(float(np.clip(np.dot(u, v), -1.0, 1.0))))
 
 
+def wrap_360(deg: FloatArray) -> FloatArray:
+    """Degrees into [0, 360) (``np.mod`` alone can return 360.0 for tiny negatives)."""
+    wrapped = np.mod(deg, 360.0)
+    return np.where(wrapped >= 360.0, 0.0, wrapped)
+
+
 def cross_2d(u: FloatArray, v: FloatArray) -> FloatArray:
     """z component of the cross product of (..., 2) vectors."""
     return u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]

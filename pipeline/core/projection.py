@@ -28,7 +28,7 @@ import pyproj
 import shapely
 
 from pipeline.core.elements import FloatArray, MapElement, element_geometry
-from pipeline.core.geometry import Affine2D, hole_free_pieces
+from pipeline.core.geometry import Affine2D, hole_free_pieces, wrap_360
 from pipeline.core.tours import GeoTour, LonLatElement, Pose, SensorRange, Tour, WorldTour
 
 WGS84 = "EPSG:4326"
@@ -165,8 +165,7 @@ class Projector:
         lonlat = self.lonlat_from_xy_m(xy)
         jac = self.grid_from_enu(lonlat)
         conv = np.degrees(np.arctan2(jac[:, 0, 1], jac[:, 1, 1]))
-        heading_true = np.mod(np.asarray(heading_grid_deg, dtype=np.float64) - conv, 360.0)
-        heading_true[heading_true >= 360.0] = 0.0  # np.mod(-1e-15, 360) == 360.0
+        heading_true = wrap_360(np.asarray(heading_grid_deg, dtype=np.float64) - conv)
         return np.column_stack([lonlat, heading_true])
 
 
@@ -194,7 +193,7 @@ def project_to_world(
     elements mapped by its pose's ``world_from_ego``; footprints are each frame's ``sensor`` box;
     the trajectory is the poses' positions.
 
-    A :class:`~pipeline.ingest.geojson_tours.GeoTour` (lon/lat elements, no poses): footprint is the union
+    A :class:`~pipeline.core.tours.GeoTour` (lon/lat elements, no poses): footprint is the union
     of all elements (crossings as areas, polylines as lines) buffered by ``footprint_buffer_m``
     CRS metres (grid metres; they differ from ground metres by the UTM scale factor, < 0.1 %),
     returned as hole-free (K, 2) outlines without the closing repeat. A union with holes (e.g. a

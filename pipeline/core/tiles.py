@@ -9,7 +9,7 @@ origin at the top-left corner of the *halo* raster; pixel centres at half-intege
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,6 +95,19 @@ class TileGrid:
         neighbour's ``x0`` in the last bit)."""
         s = self.tile_size_m
         return key.ix * s, key.iy * s, (key.ix + 1) * s, (key.iy + 1) * s
+
+    def owned_bounds_of(self, keys: Collection[TileKey], margin_m: float = 0.0) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the box the tiles own together (:meth:`owned_bounds_xy_m`),
+        grown by ``margin_m``; ``keys`` must not be empty."""
+        s = self.tile_size_m
+        ix = [k.ix for k in keys]
+        iy = [k.iy for k in keys]
+        return (
+            min(ix) * s - margin_m,
+            min(iy) * s - margin_m,
+            (max(ix) + 1) * s + margin_m,
+            (max(iy) + 1) * s + margin_m,
+        )
 
     def px_from_xy_m(self, key: TileKey, xy_m: FloatArray) -> FloatArray:
         """(N, 2) CRS metres -> (N, 2) (col, row) pixel coordinates of the halo raster."""

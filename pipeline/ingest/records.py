@@ -1,7 +1,7 @@
 """A tour's canonical record, the one the database stores verbatim, and its content hash.
 
 Either format's record: ``gnmap-tour/1`` JSON for a :class:`~pipeline.core.tours.Tour`, a
-GeoJSON FeatureCollection for a :class:`~pipeline.ingest.geojson_tours.GeoTour`.
+GeoJSON FeatureCollection for a :class:`~pipeline.core.tours.GeoTour`.
 """
 
 from __future__ import annotations
@@ -28,9 +28,7 @@ def tour_content_sha256(obj: Mapping[str, Any] | Tour | GeoTour) -> str:
     the tokens ``NaN``/``Infinity``); a :class:`Tour` is hashed as :func:`tour_to_json` of it and a
     :class:`GeoTour` as :func:`geo_tour_to_geojson` of it, i.e. by their normalised content.
     """
-    if isinstance(obj, Tour):
-        obj = tour_to_json(obj)
-    elif isinstance(obj, GeoTour):
-        obj = geo_tour_to_geojson(obj)
+    if isinstance(obj, Tour | GeoTour):
+        obj = tour_record(obj)
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()

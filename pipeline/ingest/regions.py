@@ -1,6 +1,6 @@
 """Regions of the service: the CRS chosen once from the first tour, and the lon/lat box every tour
 must fall in, read per format (pose-based :class:`~pipeline.core.tours.Tour` or georeferenced
-:class:`~pipeline.ingest.geojson_tours.GeoTour`).
+:class:`~pipeline.core.tours.GeoTour`).
 
 Frames: positions are lon/lat degrees (WGS 84).
 """

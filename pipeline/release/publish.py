@@ -162,11 +162,7 @@ def incremental_read_box(
     """Box (x0, y0, x1, y1, CRS metres) around the re-fused tiles, widened by more than the
     stitching snap distance, that contains every parent feature
     :func:`pipeline.release.stitch.stitch_incremental` may touch. ``refused`` must not be empty."""
-    margin = (stitch_config or StitchConfig()).snap_distance_m + 1.0
-    s = grid.tile_size_m
-    ix = [k.ix for k in refused]
-    iy = [k.iy for k in refused]
-    return min(ix) * s - margin, min(iy) * s - margin, (max(ix) + 1) * s + margin, (max(iy) + 1) * s + margin
+    return grid.owned_bounds_of(refused, (stitch_config or StitchConfig()).snap_distance_m + 1.0)
 
 
 def release_stats(

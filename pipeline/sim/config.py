@@ -13,9 +13,7 @@ from datetime import UTC, datetime
 import numpy as np
 
 from pipeline.core.tours import SensorRange
-
-#: The ``gnmap-tour/1`` rule: every point within this distance of its frame's pose, metres.
-MAX_POINT_RANGE_M = 100.0
+from pipeline.ingest.gnmap_tour import MAX_POINT_RANGE_M  # the format's rule: simulated tours must pass ingest
 
 
 @dataclass(frozen=True)

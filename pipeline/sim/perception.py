@@ -21,7 +21,8 @@ from pipeline.core.geometry import (
     points_at,
 )
 from pipeline.core.tours import SensorRange
-from pipeline.sim.config import MAX_POINT_RANGE_M, SimulatorConfig
+from pipeline.ingest.gnmap_tour import MAX_POINT_RANGE_M
+from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.error_processes import N_FEATURES
 from pipeline.sim.maps.road_map import RoadMap
 

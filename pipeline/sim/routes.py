@@ -16,6 +16,7 @@ from pipeline.core.geometry import (
     drop_repeated,
     end_direction,
     points_at,
+    wrap_360,
 )
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.road_map import RoadMap
@@ -132,9 +133,3 @@ def frame_stations(
     d = ahead - behind
     heading = wrap_360(np.degrees(np.arctan2(d[:, 0], d[:, 1])))
     return arc, xy, heading
-
-
-def wrap_360(deg: FloatArray) -> FloatArray:
-    """Degrees into [0, 360) (``np.mod`` alone can return 360.0 for tiny negatives)."""
-    wrapped = np.mod(deg, 360.0)
-    return np.where(wrapped >= 360.0, 0.0, wrapped)

@@ -27,13 +27,14 @@ from datetime import UTC, datetime, timedelta
 import numpy as np
 
 from pipeline.core.elements import FloatArray
+from pipeline.core.geometry import wrap_360
 from pipeline.core.projection import Projector
 from pipeline.core.tours import Frame, Pose, Tour
 from pipeline.sim.config import SimulatorConfig, parse_utc
 from pipeline.sim.error_processes import pose_error_along
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.perception import GroundTruth, observed_ground_truth, perceive_elements, render_frames, sample_ghosts
-from pipeline.sim.routes import LaneGraph, frame_stations, wrap_360
+from pipeline.sim.routes import LaneGraph, frame_stations
 
 
 @dataclass(frozen=True, slots=True)

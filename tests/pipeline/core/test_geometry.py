@@ -33,6 +33,7 @@ from pipeline.core.geometry import (
     resample_by_step,
     resample_polyline,
     unit,
+    wrap_360,
 )
 from pipeline.core.tiles import TileGrid
 from pipeline.raster.draw import rasterize_footprint
@@ -328,3 +329,9 @@ def test_affine_composition_equals_sequential_apply() -> None:
     np.testing.assert_allclose((a @ b).apply(pts), a.apply(b.apply(pts)), rtol=0, atol=1e-8)
     a1, b1 = a[0], b[0]
     np.testing.assert_allclose((a1 @ b1).apply(pts), a1.apply(b1.apply(pts)), rtol=0, atol=1e-8)
+
+
+def test_wrap_360_maps_into_the_half_open_range() -> None:
+    deg = np.array([-1e-15, -90.0, 0.0, 359.5, 360.0, 725.0])
+    np.testing.assert_allclose(wrap_360(deg), [0.0, 270.0, 0.0, 359.5, 0.0, 5.0], atol=1e-12)
+    assert (wrap_360(deg) < 360.0).all()  # np.mod(-1e-15, 360) alone gives 360.0

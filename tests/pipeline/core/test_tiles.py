@@ -92,3 +92,12 @@ def test_keys_covering_catches_a_corner_clip() -> None:
     assert g.keys_covering([far], margin_m=1.5) == {TileKey(CRS, 0, 0), TileKey(CRS, -1, 0)}
     point_like = MapElement(Category.DIVIDER, np.array([[1.0, 1.0]]))
     assert g.keys_covering([point_like]) == {TileKey(CRS, 0, 0)} and g.keys_covering([]) == set()
+
+
+def test_owned_bounds_of_keys_is_the_union_of_their_owned_bounds() -> None:
+    g = TileGrid(CRS)
+    keys = [TileKey(CRS, 3, -2), TileKey(CRS, 5, 1), TileKey(CRS, 4, 0)]
+    boxes = np.array([g.owned_bounds_xy_m(k) for k in keys])
+    want = (*boxes[:, :2].min(axis=0), *boxes[:, 2:].max(axis=0))
+    assert g.owned_bounds_of(keys) == want  # exact: the same index * tile_size_m edges
+    assert g.owned_bounds_of(keys, 2.5) == (want[0] - 2.5, want[1] - 2.5, want[2] + 2.5, want[3] + 2.5)
