@@ -94,12 +94,140 @@ class GaugeTable:
         )
 
 
+@dataclass(frozen=True, slots=True)
+class PreparedTour:
+    """What the rounds need of one tour, computed once (per tour, so it can run anywhere)."""
+
+    tour_id: str
+    model: TourModel
+    samples: TourSamples
+
+
+def prepare_tour(tour: WorldTour, config: AlignmentConfig) -> PreparedTour:
+    """A tour's correction model and thinned samples (its reported geometry only)."""
+    model = build_tour_model(tour, config)
+    return PreparedTour(tour.tour_id, model, build_tour_samples(tour, model, config))
+
+
+@dataclass(frozen=True, slots=True)
+class RoundRequest:
+    """What every block of a round needs besides its samples: the parameters to match under,
+    the previous ones (for the convergence test; ``None`` in the first pass), the Cauchy scale
+    and the bound on the corrections that sizes the halo (``max_match_m + 2 max_correction_m``)."""
+
+    params: TourParams
+    previous: TourParams | None
+    scale_m: float
+    max_correction_m: float
+
+    def halo_m(self, config: AlignmentConfig) -> float:
+        return config.max_match_m + 2.0 * self.max_correction_m
+
+
+@dataclass(frozen=True, slots=True)
+class AlignmentState:
+    """The estimator between two passes over the blocks; O(tours), never samples.
+
+    ``reductions`` counts the Gauss-Newton steps taken; ``rms_before_m`` (NaN: no inlier) is
+    set by the first pass. When ``done``, ``request.params`` are the estimate and the totals of
+    the last pass (run on them) give the statuses (:func:`finish_alignment`).
+    """
+
+    request: RoundRequest
+    reductions: int
+    rms_before_m: FloatArray | None
+    converged: bool = False
+    done: bool = False
+
+
+def start_alignment(
+    models: Sequence[TourModel], config: AlignmentConfig, initial: TourParams | None = None
+) -> AlignmentState:
+    """The first pass: every tour at zero correction, or at ``initial`` (a warm start)."""
+    params = initial if initial is not None else TourParams.zeros(models)
+    return AlignmentState(RoundRequest(params, None, _robust_scale(config, 0), config.max_correction_m), 0, None)
+
+
+def advance_alignment(
+    state: AlignmentState, totals: BlockSums, gauge: GaugeTable, lever_m: FloatArray, config: AlignmentConfig
+) -> AlignmentState:
+    """Take the totals of the pass just run on ``state.request``: stop, or the next request.
+
+    The pass after reduction ``r`` (0-based) tests convergence: no query sample moved across
+    its line more than ``tol_m``, no heading more than ``tol_deg``, at the final Cauchy scale.
+    A step whose corrections may exceed the halo's bound doubles it (the blocks re-plan).
+    """
+    request = state.request
+    rms_before = state.rms_before_m
+    if rms_before is None:
+        rms_before = np.array([np.nan if r is None else r for r in totals.rms_m()])
+    else:
+        assert request.previous is not None
+        change_m = totals.normal_change_m()
+        change_deg = math.degrees(float(np.abs(request.params.theta_rad - request.previous.theta_rad).max()))
+        scale = _robust_scale(config, state.reductions - 1)
+        if change_m < config.tol_m and change_deg < config.tol_deg and scale == config.robust_scale_m:
+            return replace(state, converged=True, done=True)
+    if state.reductions >= config.max_rounds:
+        return replace(state, rms_before_m=rms_before, done=True)
+    new = reduce_round(totals, request.params, gauge, config)
+    bound_m = correction_bound_m(new, lever_m)
+    max_correction_m = request.max_correction_m
+    if bound_m > max_correction_m:
+        max_correction_m = 2.0 * bound_m
+    next_request = RoundRequest(new, request.params, _robust_scale(config, state.reductions + 1), max_correction_m)
+    return AlignmentState(next_request, state.reductions + 1, rms_before)
+
+
+def finish_alignment(
+    tour_ids: Sequence[str],
+    models: Sequence[TourModel],
+    state: AlignmentState,
+    totals: BlockSums,
+    config: AlignmentConfig,
+) -> list[PoseCorrection]:
+    """One correction per tour from a ``done`` state and the totals of its last pass."""
+    if not state.done or state.rms_before_m is None:
+        raise ValueError("the alignment is not done")
+    params = state.request.params
+    rms_before = [None if math.isnan(r) else float(r) for r in state.rms_before_m.tolist()]
+    rms_after = totals.rms_m()
+    n_final = totals.n_matched
+    out: list[PoseCorrection] = []
+    for i, tour_id in enumerate(tour_ids):
+        if n_final[i] < config.min_points:
+            status = STATUS_TOO_FEW_MATCHES
+        elif rms_after[i] is not None and rms_before[i] is not None and rms_after[i] > 1.5 * rms_before[i] + 0.02:
+            status = STATUS_DIVERGED
+        else:
+            status = STATUS_ALIGNED if state.converged else STATUS_NOT_CONVERGED
+        out.append(
+            _correction(
+                tour_id,
+                models[i],
+                params.of(i),
+                status=status,
+                zero=status not in (STATUS_ALIGNED, STATUS_NOT_CONVERGED),
+                n_points=int(n_final[i]),
+                rms=(rms_before[i], rms_after[i]),
+            )
+        )
+    return out
+
+
+def single_tour_correction(tour_id: str, model: TourModel) -> PoseCorrection:
+    """A lone tour has nothing to align against: zero correction."""
+    return _correction(tour_id, model, TourParams.zeros([model]).of(0), status=STATUS_SINGLE_TOUR, zero=True)
+
+
 def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = None) -> list[PoseCorrection]:
-    """Estimate every tour's pose correction against the consensus of the others.
+    """Estimate every tour's pose correction against the consensus of the others, in this process.
 
     With ``config.block_size_m`` set, each round runs over square blocks of that size (each
     holding only its samples and a halo, see :func:`plan_blocks`); the result equals the joint
-    estimate (``block_size_m = None``, one block) up to the order of float summations.
+    estimate (``block_size_m = None``, one block) up to the order of float summations. The
+    service runs the same state machine (:func:`start_alignment`, :func:`advance_alignment`,
+    :func:`finish_alignment`) with the blocks as distributed tasks.
 
     Args:
         tours: tours of one region (same CRS, unique ids), elements in CRS metres.
@@ -121,64 +249,31 @@ def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = Non
     if len(set(ids)) != len(ids):
         raise ValueError("tour ids must be unique")
 
-    models = [build_tour_model(t, config) for t in tours]
-    params = TourParams.zeros(models)
+    prepared = [prepare_tour(t, config) for t in tours]
+    models = [p.model for p in prepared]
     if len(tours) == 1:
-        return [_correction(tours[0].tour_id, models[0], params.of(0), status=STATUS_SINGLE_TOUR, zero=True)]
-    samples = [build_tour_samples(t, m, config) for t, m in zip(tours, models, strict=True)]
+        return [single_tour_correction(ids[0], models[0])]
+    samples = [p.samples for p in prepared]
     gauge = GaugeTable.of(samples)
     lever_m = np.array([s.lever_m for s in samples])
     plan = plan_blocks(samples, config)
-    del samples  # the plan holds them (once)
+    del samples, prepared  # the plan holds them (once)
 
-    totals = _run_blocks(plan, params, None, config, _robust_scale(config, 0))
-    rms_before = totals.rms_m()
-    converged = False
-    for round_index in range(config.max_rounds):
-        scale = _robust_scale(config, round_index)
-        new = reduce_round(totals, params, gauge, config)
-        bound_m = correction_bound_m(new, lever_m)
-        if bound_m > plan.max_correction_m:
-            plan = replan_blocks(plan, config, 2.0 * bound_m)
-        totals = _run_blocks(plan, new, params, config, _robust_scale(config, round_index + 1))
-        change_m = totals.normal_change_m()
-        change_deg = math.degrees(float(np.abs(new.theta_rad - params.theta_rad).max()))
-        params = new
-        if change_m < config.tol_m and change_deg < config.tol_deg and scale == config.robust_scale_m:
-            converged = True
-            break
-
-    rms_after = totals.rms_m()
-    n_final = totals.n_matched
-    out: list[PoseCorrection] = []
-    for i, tour in enumerate(tours):
-        if n_final[i] < config.min_points:
-            status = STATUS_TOO_FEW_MATCHES
-        elif rms_after[i] is not None and rms_before[i] is not None and rms_after[i] > 1.5 * rms_before[i] + 0.02:
-            status = STATUS_DIVERGED
-        else:
-            status = STATUS_ALIGNED if converged else STATUS_NOT_CONVERGED
-        out.append(
-            _correction(
-                tour.tour_id,
-                models[i],
-                params.of(i),
-                status=status,
-                zero=status not in (STATUS_ALIGNED, STATUS_NOT_CONVERGED),
-                n_points=int(n_final[i]),
-                rms=(rms_before[i], rms_after[i]),
-            )
-        )
-    return out
+    state = start_alignment(models, config)
+    while True:
+        if state.request.max_correction_m != plan.max_correction_m:
+            plan = replan_blocks(plan, config, state.request.max_correction_m)
+        totals = _run_blocks(plan, state.request, config)
+        state = advance_alignment(state, totals, gauge, lever_m, config)
+        if state.done:
+            return finish_alignment(ids, models, state, totals, config)
 
 
-def _run_blocks(
-    plan: BlockPlan, params: TourParams, previous: TourParams | None, config: AlignmentConfig, scale_m: float
-) -> BlockSums:
-    """One pass over all blocks, in this process (a Dask orchestration maps ``block_round``)."""
-    return sum_block_sums(
-        [block_round(plan.block(b), params, config, scale_m, previous) for b in range(len(plan))], params
-    )
+def _run_blocks(plan: BlockPlan, request: RoundRequest, config: AlignmentConfig) -> BlockSums:
+    """One pass over all blocks, in this process (the service maps ``block_round`` on Dask)."""
+    r = request
+    sums = [block_round(plan.block(b), r.params, config, r.scale_m, r.previous) for b in range(len(plan))]
+    return sum_block_sums(sums, request.params)
 
 
 def _robust_scale(config: AlignmentConfig, round_index: int) -> float:
