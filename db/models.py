@@ -226,3 +226,80 @@ class RejectedInput(Base):
     element_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     reason: Mapped[str] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+# ------------------------------------------------------------- distributed tour alignment
+
+
+class AlignmentTour(Base):
+    """A tour's fixed alignment model and gauge (pipeline.align.codec.encode_tour) for one
+    alignment configuration, computed once per tour content: later runs reuse it."""
+
+    __tablename__ = "alignment_tours"
+    __table_args__ = (UniqueConstraint("tour_pk", "config_key", name="uq_alignment_tours_tour_pk_config_key"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tour_pk: Mapped[int] = mapped_column(ForeignKey("tours.id", ondelete="CASCADE"), index=True)
+    #: sha256 of the AlignmentConfig (blocks included)
+    config_key: Mapped[str] = mapped_column(String(64))
+    n_samples: Mapped[int] = mapped_column(Integer)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class AlignmentChunk(Base):
+    """A tour's alignment samples whose home block is (block_ix, block_iy)
+    (pipeline.align.codec.encode_chunk): a block's task reads only its area's chunks."""
+
+    __tablename__ = "alignment_chunks"
+    __table_args__ = (
+        UniqueConstraint("tour_pk", "config_key", "block_ix", "block_iy", name="uq_alignment_chunks_tour_block"),
+        Index("ix_alignment_chunks_area", "config_key", "block_ix", "block_iy"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    tour_pk: Mapped[int] = mapped_column(ForeignKey("tours.id", ondelete="CASCADE"), index=True)
+    config_key: Mapped[str] = mapped_column(String(64))
+    block_ix: Mapped[int] = mapped_column(Integer)
+    block_iy: Mapped[int] = mapped_column(Integer)
+    n_samples: Mapped[int] = mapped_column(Integer)
+    n_query: Mapped[int] = mapped_column(Integer)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class AlignmentRun(Base):
+    """One alignment of a region: its tours (in parameter order), blocks and the estimator's
+    state between rounds (pipeline.align.codec.encode_state). Tasks receive only its id."""
+
+    __tablename__ = "alignment_runs"
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    region_id: Mapped[int] = mapped_column(ForeignKey("regions.id", ondelete="CASCADE"), index=True)
+    config_key: Mapped[str] = mapped_column(String(64))
+    #: the AlignmentConfig's fields
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    #: preparing, running, done or failed
+    status: Mapped[str] = mapped_column(String(16))
+    #: {"tour_pks": [...]} in parameter order, {"block_keys": [[ix, iy], ...]}
+    tours: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    blocks: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    state: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    stats: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
+
+
+class AlignmentBlockSums(Base):
+    """What one block contributed to one pass of a run (pipeline.align.codec.encode_sums);
+    written again, not twice, when a task is retried."""
+
+    __tablename__ = "alignment_block_sums"
+    __table_args__ = (
+        UniqueConstraint("run_id", "reduction", "block_ix", "block_iy", name="uq_alignment_block_sums_pass_block"),
+    )
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("alignment_runs.id", ondelete="CASCADE"), index=True)
+    reduction: Mapped[int] = mapped_column(Integer)
+    block_ix: Mapped[int] = mapped_column(Integer)
+    block_iy: Mapped[int] = mapped_column(Integer)
+    payload: Mapped[bytes] = mapped_column(LargeBinary)

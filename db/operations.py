@@ -22,7 +22,6 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.align.correction import PoseCorrection
-from pipeline.align.estimator import align_tours
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
@@ -394,42 +393,6 @@ def tile_inputs(session: Session, tile_ids: Sequence[int], crs: str) -> dict[int
             items.append((tour_id, effective, wt))
         out[tile_id] = items
     return out
-
-
-def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str, Any]:
-    """Estimate every tour's pose correction against the consensus of the others and store it.
-
-    Tours are re-projected from their stored records (the CRS of the region, chosen once).
-    Identity corrections (too few matches, a single tour, divergence) are stored as ``None``; the
-    others are stored as estimated, also when the iteration cap stopped them before convergence,
-    exactly as :func:`pipeline.bench.quality.run_scenario` applies them.
-    """
-    t0 = time.perf_counter()
-    with sessions() as session:
-        region = q.get_region(session, region_name)
-        if region is None:
-            return {"tours": 0}
-        projector = Projector(region.crs)
-        tours = [project_to_world(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
-    corrections = align_tours(tours)
-    n_aligned = 0
-    with sessions.begin() as session:
-        for c in corrections:
-            keep = not c.is_identity  # as the benchmark applies them (pipeline.align.correction statuses)
-            n_aligned += keep
-            q.set_pose_correction(session, c.tour_id, c.as_dict() if keep else None)
-    return {"tours": len(tours), "aligned": n_aligned, "seconds_align": round(time.perf_counter() - t0, 3)}
-
-
-def _parse_record(raw: str) -> Any:
-    from pipeline.ingest.geojson_tours import parse_geo_tours
-    from pipeline.ingest.gnmap_tour import parse_tour
-
-    obj = json.loads(raw)
-    if obj.get("type") == "FeatureCollection":
-        parsed = parse_geo_tours(obj)
-        return parsed[0]
-    return parse_tour(obj)
 
 
 def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[int, int], int]:

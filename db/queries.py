@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import fields
 from datetime import UTC, datetime
 from typing import Any
@@ -13,6 +13,10 @@ from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from db.models import (
+    AlignmentBlockSums,
+    AlignmentChunk,
+    AlignmentRun,
+    AlignmentTour,
     MapFeature,
     MapRelease,
     ModelVersion,
@@ -37,6 +41,10 @@ def get_region(session: Session, name: str, *, lock: bool = False) -> Region | N
     if lock:
         stmt = stmt.with_for_update()
     return session.scalars(stmt).one_or_none()
+
+
+def get_region_by_id(session: Session, region_id: int) -> Region | None:
+    return session.get(Region, region_id)
 
 
 def create_region(
@@ -415,3 +423,180 @@ def feature_counts(session: Session, release_id: int) -> dict[str, int]:
         .group_by(MapFeature.category)
     )
     return {cat: int(n) for cat, n in session.execute(stmt)}
+
+
+# ------------------------------------------------------------------- distributed alignment
+
+#: Ids per ``IN (...)`` list: below SQLite's bound on bound parameters, any version.
+_IN_BATCH = 900
+
+
+def _in_batches(ids: Sequence[int]) -> Iterator[list[int]]:
+    for start in range(0, len(ids), _IN_BATCH):
+        yield list(ids[start : start + _IN_BATCH])
+
+
+def tour_keys(session: Session, crs: str) -> list[tuple[int, str]]:
+    """(pk, tour_id) of the region's tours, by tour_id (the parameter order of a run)."""
+    stmt = select(Tour.id, Tour.tour_id).where(Tour.crs == crs).order_by(Tour.tour_id)
+    return [(int(pk), str(tid)) for pk, tid in session.execute(stmt)]
+
+
+def tours_with_alignment(session: Session, crs: str, config_key: str) -> set[int]:
+    """Pks of the region's tours whose alignment model for ``config_key`` is stored."""
+    stmt = (
+        select(AlignmentTour.tour_pk)
+        .join(Tour, Tour.id == AlignmentTour.tour_pk)
+        .where(Tour.crs == crs, AlignmentTour.config_key == config_key)
+    )
+    return set(session.scalars(stmt))
+
+
+def tour_keys_by_pk(session: Session, tour_pks: Sequence[int]) -> dict[int, str]:
+    """tour_id of each given tour pk."""
+    out: dict[int, str] = {}
+    for batch in _in_batches(tour_pks):
+        out.update(
+            (int(pk), str(tid)) for pk, tid in session.execute(select(Tour.id, Tour.tour_id).where(Tour.id.in_(batch)))
+        )
+    return out
+
+
+def tour_records(session: Session, tour_pks: Sequence[int]) -> list[tuple[int, str]]:
+    """(pk, raw record) of the given tours."""
+    out: list[tuple[int, str]] = []
+    for batch in _in_batches(tour_pks):
+        out += [
+            (int(pk), raw) for pk, raw in session.execute(select(Tour.id, Tour.raw_record).where(Tour.id.in_(batch)))
+        ]
+    return out
+
+
+def replace_alignment_tour(
+    session: Session,
+    tour_pk: int,
+    config_key: str,
+    n_samples: int,
+    payload: bytes,
+    chunks: Iterable[tuple[int, int, int, int, bytes]],
+) -> None:
+    """Store a tour's alignment model and its chunks ``(block_ix, block_iy, n_samples, n_query,
+    payload)``, replacing what a previous (e.g. interrupted) attempt stored."""
+    for model in (AlignmentTour, AlignmentChunk):
+        session.execute(delete(model).where(model.tour_pk == tour_pk, model.config_key == config_key))
+    session.add(AlignmentTour(tour_pk=tour_pk, config_key=config_key, n_samples=n_samples, payload=payload))
+    session.add_all(
+        AlignmentChunk(
+            tour_pk=tour_pk, config_key=config_key, block_ix=ix, block_iy=iy, n_samples=n, n_query=nq, payload=blob
+        )
+        for ix, iy, n, nq, blob in chunks
+    )
+    session.flush()
+
+
+def alignment_tour_payloads(session: Session, config_key: str, tour_pks: Sequence[int]) -> dict[int, bytes]:
+    out: dict[int, bytes] = {}
+    for batch in _in_batches(tour_pks):
+        stmt = select(AlignmentTour.tour_pk, AlignmentTour.payload).where(
+            AlignmentTour.config_key == config_key, AlignmentTour.tour_pk.in_(batch)
+        )
+        out.update((int(pk), blob) for pk, blob in session.execute(stmt))
+    return out
+
+
+def query_blocks_of_tours(session: Session, config_key: str, tour_pks: Sequence[int]) -> set[tuple[int, int]]:
+    """Blocks holding query samples of the given tours (the blocks a pass must run)."""
+    out: set[tuple[int, int]] = set()
+    for batch in _in_batches(tour_pks):
+        stmt = (
+            select(AlignmentChunk.block_ix, AlignmentChunk.block_iy)
+            .where(
+                AlignmentChunk.config_key == config_key, AlignmentChunk.n_query > 0, AlignmentChunk.tour_pk.in_(batch)
+            )
+            .distinct()
+        )
+        out.update((int(ix), int(iy)) for ix, iy in session.execute(stmt))
+    return out
+
+
+def chunks_in_area(
+    session: Session, config_key: str, ix_range: tuple[int, int], iy_range: tuple[int, int]
+) -> list[tuple[int, bytes]]:
+    """(tour_pk, payload) of every chunk whose block lies in the inclusive index ranges."""
+    stmt = select(AlignmentChunk.tour_pk, AlignmentChunk.payload).where(
+        AlignmentChunk.config_key == config_key,
+        AlignmentChunk.block_ix.between(*ix_range),
+        AlignmentChunk.block_iy.between(*iy_range),
+    )
+    return [(int(pk), blob) for pk, blob in session.execute(stmt)]
+
+
+def create_alignment_run(
+    session: Session, region_id: int, config_key: str, config: dict[str, Any], tour_pks: Sequence[int]
+) -> AlignmentRun:
+    run = AlignmentRun(
+        region_id=region_id,
+        config_key=config_key,
+        config=config,
+        status="preparing",
+        tours={"tour_pks": list(tour_pks)},
+        blocks={"block_keys": []},
+        stats={},
+    )
+    session.add(run)
+    session.flush()
+    return run
+
+
+def get_alignment_run(session: Session, run_id: int) -> AlignmentRun | None:
+    return session.get(AlignmentRun, run_id)
+
+
+def store_block_sums(session: Session, run_id: int, reduction: int, key: tuple[int, int], payload: bytes) -> None:
+    """One block's sums of one pass; a retried task replaces its earlier row."""
+    session.execute(
+        delete(AlignmentBlockSums).where(
+            AlignmentBlockSums.run_id == run_id,
+            AlignmentBlockSums.reduction == reduction,
+            AlignmentBlockSums.block_ix == key[0],
+            AlignmentBlockSums.block_iy == key[1],
+        )
+    )
+    session.add(
+        AlignmentBlockSums(run_id=run_id, reduction=reduction, block_ix=key[0], block_iy=key[1], payload=payload)
+    )
+    session.flush()
+
+
+def count_block_sums(session: Session, run_id: int, reduction: int) -> int:
+    stmt = select(func.count()).where(AlignmentBlockSums.run_id == run_id, AlignmentBlockSums.reduction == reduction)
+    return int(session.scalar(stmt) or 0)
+
+
+def iter_block_sums(session: Session, run_id: int, reduction: int) -> Iterator[bytes]:
+    """The pass's block sums, streamed (a server-side cursor where the driver has one)."""
+    stmt = (
+        select(AlignmentBlockSums.payload)
+        .where(AlignmentBlockSums.run_id == run_id, AlignmentBlockSums.reduction == reduction)
+        .order_by(AlignmentBlockSums.block_ix, AlignmentBlockSums.block_iy)
+        .execution_options(yield_per=64)
+    )
+    yield from session.scalars(stmt)
+
+
+def delete_block_sums(session: Session, run_id: int) -> None:
+    session.execute(delete(AlignmentBlockSums).where(AlignmentBlockSums.run_id == run_id))
+
+
+def pose_corrections_of(session: Session, tour_pks: Sequence[int]) -> dict[int, dict[str, Any] | None]:
+    out: dict[int, dict[str, Any] | None] = {}
+    for batch in _in_batches(tour_pks):
+        rows = session.execute(select(Tour.id, Tour.pose_correction).where(Tour.id.in_(batch)))
+        out.update((int(pk), c) for pk, c in rows)
+    return out
+
+
+def set_pose_corrections(session: Session, corrections: dict[int, dict[str, Any] | None]) -> None:
+    """Store many tours' corrections by pk (``None``: no correction)."""
+    for pk, correction in corrections.items():
+        session.execute(update(Tour).where(Tour.id == pk).values(pose_correction=correction))

@@ -77,6 +77,7 @@ def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
 
 def _measure(db_url: str, folder: str) -> dict[str, Any]:
     """Ingest, rebuild, one more tour, refuse: through :mod:`db.operations`, in this process."""
+    from db import alignment
     from db import operations as ops
     from db.migrate import upgrade
     from db.models import ReleaseKind
@@ -107,7 +108,7 @@ def _measure(db_url: str, folder: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     with collect_stage_times() as stages:
         with timed("alignment"):
-            ops.align_region(sessions, region)
+            alignment.align_region(sessions, region)
         n_tiles = build(incremental=False)
     rebuild_s = time.perf_counter() - t0
 

@@ -506,3 +506,103 @@ def _ranges(starts: IntArray, lengths: IntArray) -> IntArray:
     """Concatenated ``arange(start, start + length)`` for each pair."""
     offsets = np.cumsum(lengths) - lengths
     return np.repeat(starts - offsets, lengths) + np.arange(int(lengths.sum()))
+
+
+# --------------------------------------------------------------------- blocks stored by area
+
+
+@dataclass(frozen=True, slots=True)
+class SampleChunk:
+    """One tour's samples whose home block (reported position) is ``key``, with each sample's
+    ``index`` in the tour: what the service stores per (tour, block), so that a block's task
+    reads only the chunks of its block and the blocks within its halo."""
+
+    key: tuple[int, int]
+    index: IntArray
+    xy: FloatArray
+    tangent: FloatArray
+    pivot: FloatArray
+    category: IntArray
+    score: FloatArray
+    knot: IntArray
+    frac: FloatArray
+    is_query: BoolArray
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    @property
+    def n_query(self) -> int:
+        return int(self.is_query.sum())
+
+
+def split_into_blocks(samples: TourSamples, block_size_m: float) -> list[SampleChunk]:
+    """A tour's samples grouped by home block of ``block_size_m`` (the bucketing of :func:`plan_blocks`)."""
+    if len(samples) == 0:
+        return []
+    home = np.floor(samples.xy / block_size_m).astype(np.int64)
+    keys, inv = np.unique(home, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    out = []
+    for b in range(len(keys)):
+        idx = np.flatnonzero(inv == b)
+        out.append(
+            SampleChunk(
+                (int(keys[b, 0]), int(keys[b, 1])),
+                idx.astype(np.int64),
+                samples.xy[idx],
+                samples.tangent[idx],
+                samples.pivot[idx],
+                samples.category[idx],
+                samples.score[idx],
+                samples.knot[idx],
+                samples.frac[idx],
+                samples.is_query[idx],
+            )
+        )
+    return out
+
+
+def halo_rings(block_size_m: float, halo_m: float) -> int:
+    """Rings of neighbouring blocks whose samples can lie within ``halo_m`` of a block."""
+    return max(1, math.ceil(halo_m / block_size_m))
+
+
+def assemble_block(
+    key: tuple[int, int], chunks: Sequence[tuple[int, SampleChunk]], block_size_m: float, halo_m: float
+) -> BlockSamples:
+    """Block ``key``'s working set from ``(tour index, chunk)`` pairs of the blocks within
+    :func:`halo_rings` of it: the same samples, flags and (tour-major) order as
+    ``plan_blocks(...).block(b)``, so the block's sums are the same too."""
+    parts = [(t, c) for t, c in chunks if len(c)]
+    if not parts:
+        empty2, ints = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+        nope = np.zeros(0, dtype=bool)
+        return BlockSamples(key, empty2, empty2, empty2, ints, ints, np.zeros(0), ints, np.zeros(0), nope, nope)
+    tour = np.concatenate([np.full(len(c), t, dtype=np.int64) for t, c in parts])
+    index = np.concatenate([c.index for _, c in parts])
+    xy = np.concatenate([c.xy for _, c in parts])
+    # the halo test of _plan, written the same way so that the float comparisons agree
+    lo = np.floor((xy - halo_m) / block_size_m).astype(np.int64)
+    hi = np.floor((xy + halo_m) / block_size_m).astype(np.int64)
+    k = np.array(key, dtype=np.int64)
+    inside = np.flatnonzero(((lo <= k) & (k <= hi)).all(axis=1))
+    pick = inside[np.lexsort((index[inside], tour[inside]))]
+    home = np.concatenate([np.full(len(c), c.key == key, dtype=bool) for _, c in parts])
+
+    def cat(name: str) -> npt.NDArray[Any]:
+        return np.concatenate([getattr(c, name) for _, c in parts])[pick]
+
+    return BlockSamples(
+        key,
+        xy[pick],
+        cat("tangent"),
+        cat("pivot"),
+        tour[pick],
+        cat("category"),
+        cat("score"),
+        cat("knot"),
+        cat("frac"),
+        cat("is_query"),
+        home[pick],
+    )

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+from typing import Any
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,3 +95,11 @@ class AlignmentConfig:
             raise ValueError("min_support_tours >= 1, neighbours >= 2 and min_points >= 1 are required")
         if self.max_query_points_per_tour < 1 or self.max_rounds < 1:
             raise ValueError("max_query_points_per_tour and max_rounds must be >= 1")
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @property
+    def fingerprint(self) -> str:
+        """sha256 of every parameter: stored alignment work is reused only under the same one."""
+        return hashlib.sha256(json.dumps(self.as_dict(), sort_keys=True).encode()).hexdigest()

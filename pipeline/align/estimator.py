@@ -40,7 +40,7 @@ from pipeline.align.correction import (
     PoseCorrection,
 )
 from pipeline.align.model import N_RIGID, TourModel, TourParams, build_tour_model
-from pipeline.align.samples import TourSamples, build_tour_samples
+from pipeline.align.samples import TourGauge, TourSamples, build_tour_samples
 from pipeline.core.elements import FloatArray
 from pipeline.core.tours import WorldTour
 
@@ -72,7 +72,7 @@ class GaugeTable:
     normals: tuple[FloatArray, ...]
 
     @classmethod
-    def of(cls, samples: Sequence[TourSamples]) -> GaugeTable:
+    def of(cls, samples: Sequence[TourSamples | TourGauge]) -> GaugeTable:
         n_rows = np.array([len(s.gauge_count) for s in samples], dtype=np.int64)
         first_row = np.cumsum(n_rows) - n_rows
         rows, cols = [], []
@@ -213,6 +213,20 @@ def finish_alignment(
             )
         )
     return out
+
+
+def params_from_corrections(models: Sequence[TourModel], corrections: Sequence[PoseCorrection | None]) -> TourParams:
+    """Parameters holding stored corrections (a warm start); zero for a tour without one or
+    whose stored drift knots no longer match its model."""
+    params = TourParams.zeros(models)
+    values = params.values.copy()
+    for i, (model, c) in enumerate(zip(models, corrections, strict=True)):
+        if c is None or len(c.drift_knots_dxy_m) != model.n_knots:
+            continue
+        a = int(params.start[i])
+        vector = np.r_[math.radians(c.dtheta_deg), c.dx_m, c.dy_m, np.ravel(c.drift_knots_dxy_m)]
+        values[a : a + len(vector)] = vector
+    return replace(params, values=values)
 
 
 def single_tour_correction(tour_id: str, model: TourModel) -> PoseCorrection:

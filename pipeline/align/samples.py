@@ -56,6 +56,23 @@ class TourSamples:
         return len(self.xy)
 
 
+@dataclass(frozen=True, slots=True)
+class TourGauge:
+    """The fixed part of a tour that the reduce needs (gauge design sums, lever), without samples."""
+
+    gauge_cells_ij: IntArray
+    gauge_count: IntArray
+    gauge_design_sum: FloatArray
+    gauge_normal: FloatArray
+    lever_m: float
+
+    @classmethod
+    def of(cls, samples: TourSamples) -> TourGauge:
+        return cls(
+            samples.gauge_cells_ij, samples.gauge_count, samples.gauge_design_sum, samples.gauge_normal, samples.lever_m
+        )
+
+
 def build_tour_samples(tour: WorldTour, model: TourModel, config: AlignmentConfig) -> TourSamples:
     """Densify, locate pivots and thin one tour's elements (vectorised over its elements).
 

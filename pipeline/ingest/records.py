@@ -12,13 +12,21 @@ from collections.abc import Mapping
 from typing import Any
 
 from pipeline.core.tours import GeoTour, Tour
-from pipeline.ingest.geojson_tours import geo_tour_to_geojson
-from pipeline.ingest.gnmap_tour import tour_to_json
+from pipeline.ingest.geojson_tours import geo_tour_to_geojson, parse_geo_tours
+from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 
 
 def tour_record(tour: Tour | GeoTour) -> dict[str, Any]:
     """The canonical record stored verbatim (and hashed): gnmap-tour/1 JSON or a GeoJSON tour."""
     return tour_to_json(tour) if isinstance(tour, Tour) else geo_tour_to_geojson(tour)
+
+
+def parse_tour_record(raw: str) -> Tour | GeoTour:
+    """A stored record (:func:`tour_record`, as JSON text) back as its tour."""
+    obj = json.loads(raw)
+    if obj.get("type") == "FeatureCollection":
+        return parse_geo_tours(obj)[0]
+    return parse_tour(obj)
 
 
 def tour_content_sha256(obj: Mapping[str, Any] | Tour | GeoTour) -> str:

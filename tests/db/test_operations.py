@@ -12,6 +12,7 @@ import pytest
 import shapely
 from sqlalchemy import func, select
 
+from db import alignment
 from db import operations as ops
 from db import queries as q
 from db.migrate import upgrade
@@ -201,7 +202,7 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
 def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 5, seed=12))
     _build(sessions, incremental=False)
-    stats = ops.align_region(sessions, ops.DEFAULT_REGION)
+    stats = alignment.align_region(sessions, ops.DEFAULT_REGION)
     assert stats["tours"] == 5 and stats["aligned"] >= 1
     with sessions() as s:
         stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, ops.DEFAULT_REGION).crs)]  # type: ignore[union-attr]

@@ -16,12 +16,33 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipeline.align.blocks import BlockPlan, _current_positions, correction_bound_m, plan_blocks, replan_blocks
+from pipeline.align.blocks import (
+    BlockPlan,
+    BlockSamples,
+    SampleChunk,
+    _current_positions,
+    assemble_block,
+    block_round,
+    correction_bound_m,
+    halo_rings,
+    plan_blocks,
+    replan_blocks,
+    split_into_blocks,
+    sum_block_sums,
+)
+from pipeline.align.codec import decode_chunk, decode_state, decode_sums, encode_chunk, encode_state, encode_sums
 from pipeline.align.config import AlignmentConfig
 from pipeline.align.correction import STATUS_ALIGNED, STATUS_SINGLE_TOUR, STATUS_TOO_FEW_MATCHES, PoseCorrection
-from pipeline.align.estimator import align_tours
+from pipeline.align.estimator import (
+    GaugeTable,
+    advance_alignment,
+    align_tours,
+    finish_alignment,
+    prepare_tour,
+    start_alignment,
+)
 from pipeline.align.model import TourParams, build_tour_model
-from pipeline.align.samples import TourSamples, build_tour_samples
+from pipeline.align.samples import TourGauge, TourSamples, build_tour_samples
 from pipeline.core.elements import FloatArray
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tours import WorldTour
@@ -213,3 +234,80 @@ def test_plan_blocks_homes_and_halo() -> None:
     assert set(home_count[~is_query].tolist()) <= {0, 1}
     with pytest.raises(ValueError, match="block_size_m"):
         AlignmentConfig(block_size_m=0.0)
+
+
+def _stored_chunks(
+    samples: list[TourSamples], block_size_m: float
+) -> dict[tuple[int, int], list[tuple[int, SampleChunk]]]:
+    """Every tour's chunks through their stored bytes (pipeline.align.codec), by home block."""
+    by_key: dict[tuple[int, int], list[tuple[int, SampleChunk]]] = {}
+    for t, s in enumerate(samples):
+        for chunk in split_into_blocks(s, block_size_m):
+            by_key.setdefault(chunk.key, []).append((t, decode_chunk(encode_chunk(chunk))))
+    return by_key
+
+
+def _near(by_key: dict, key: tuple[int, int], rings: int) -> list[tuple[int, SampleChunk]]:  # type: ignore[type-arg]
+    return [
+        pair
+        for dx in range(-rings, rings + 1)
+        for dy in range(-rings, rings + 1)
+        for pair in by_key.get((key[0] + dx, key[1] + dy), [])
+    ]
+
+
+@pytest.mark.parametrize("max_correction_m", [3.0, 40.0])  # 40 m: a halo wider than the 64 m block
+def test_blocks_assembled_from_stored_chunks_equal_the_plan(
+    city_tours: list[WorldTour], max_correction_m: float
+) -> None:
+    """What a block's task reads (its and its neighbours' chunks) is exactly the plan's block."""
+    samples = [build_tour_samples(t, build_tour_model(t, BLOCKS), BLOCKS) for t in city_tours]
+    plan = plan_blocks(samples, BLOCKS, max_correction_m)
+    by_key = _stored_chunks(samples, 64.0)
+    query_keys = {k for k, pairs in by_key.items() if any(c.n_query for _, c in pairs)}
+    assert set(plan.keys) == query_keys
+    rings = halo_rings(64.0, plan.halo_m)
+    assert rings == (1 if max_correction_m == 3.0 else 2)
+    for b, key in enumerate(plan.keys):
+        expected = plan.block(b)
+        got = assemble_block(key, _near(by_key, key, rings), 64.0, plan.halo_m)
+        for name in BlockSamples.__slots__:
+            np.testing.assert_array_equal(getattr(got, name), getattr(expected, name), err_msg=name)
+
+
+def test_state_machine_over_stored_chunks_equals_align_tours(city_tours: list[WorldTour]) -> None:
+    """The service's loop (state and sums through their bytes, blocks from chunks) reproduces
+    ``align_tours`` with the same blocks exactly (same float operations in the same order)."""
+    prepared = [prepare_tour(t, BLOCKS) for t in city_tours]
+    models = [p.model for p in prepared]
+    gauges = [TourGauge.of(p.samples) for p in prepared]
+    gauge = GaugeTable.of(gauges)
+    lever_m = np.array([g.lever_m for g in gauges])
+    by_key = _stored_chunks([p.samples for p in prepared], 64.0)
+    keys = sorted(k for k, pairs in by_key.items() if any(c.n_query for _, c in pairs))
+    state = start_alignment(models, BLOCKS)
+    while True:
+        state = decode_state(encode_state(state))
+        r = state.request
+        halo_m = r.halo_m(BLOCKS)
+        rings = halo_rings(64.0, halo_m)
+        sums = [
+            decode_sums(
+                encode_sums(
+                    block_round(
+                        assemble_block(k, _near(by_key, k, rings), 64.0, halo_m),
+                        r.params,
+                        BLOCKS,
+                        r.scale_m,
+                        r.previous,
+                    )
+                )
+            )
+            for k in keys
+        ]
+        totals = sum_block_sums(sums, r.params)
+        state = advance_alignment(state, totals, gauge, lever_m, BLOCKS)
+        if state.done:
+            break
+    got = finish_alignment([t.tour_id for t in city_tours], models, state, totals, BLOCKS)
+    assert got == align_tours(city_tours, BLOCKS)
