@@ -284,6 +284,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
         if name == "rebuild":
             r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
+            r.add_argument("--cold-start", action="store_true", help="align from zero, not from the stored corrections")
         _db_arg(r)
         _tile_workers_args(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
@@ -399,7 +400,14 @@ def _cmd_release(args: argparse.Namespace) -> int:
         if args.incremental:
             stats = refuse_flow(url, method, dask_address=address, workers=workers)
         else:
-            stats = rebuild_flow(url, method, align=not args.no_align, dask_address=address, workers=workers)
+            stats = rebuild_flow(
+                url,
+                method,
+                align=not args.no_align,
+                dask_address=address,
+                workers=workers,
+                warm_start=not args.cold_start,
+            )
     print(json.dumps(stats, indent=2))
     return 0
 

@@ -1,10 +1,12 @@
-"""Where the tile tasks run: in this process, or on a Dask cluster through prefect-dask.
+"""Where the heavy tasks run (alignment preparation and block passes, tile fusion): in this
+process, or on a Dask cluster through prefect-dask.
 
-Design: the database stays the single source of truth. A tile task receives only tile ids; it
-reads its inputs from the database, fuses them and writes the result to the fusion cache in the
-same database (:func:`db.operations.fuse_tile_batch`). Workers therefore need the database URL
-and the model (the worker image ships it), nothing else; a worker lost mid-task loses nothing but
-that batch, which Prefect retries, and the cache lets a rerun skip everything already fused.
+Design: the database stays the single source of truth. A task receives only ids (tours, blocks,
+tiles, a run); it reads its inputs from the database and writes its result there
+(:mod:`db.alignment`, :func:`db.operations.fuse_tile_batch`), so the scheduler moves ids, not
+data. Workers therefore need the database URL and the model (the worker image ships it),
+nothing else; a worker lost mid-task loses nothing but that task, which Dask reschedules, and
+the fusion cache lets a rerun skip everything already fused.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ from prefect.task_runners import ThreadPoolTaskRunner
 from pipeline.core.environment import THREADS_VARIABLE, cpu_threads
 
 
-def tile_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:
-    """The task runner for the tile tasks.
+def cluster_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:
+    """The task runner for the heavy tasks.
 
     Args:
         dask_address: ``tcp://HOST:PORT`` of an existing Dask scheduler; its workers must have
@@ -26,7 +28,7 @@ def tile_task_runner(dask_address: str | None = None, workers: int | None = None
         workers: start a local Dask cluster of this many single-threaded worker processes; each
             gets ``GNMAP_THREADS`` = cores / workers for ONNX Runtime.
 
-    Neither: one tile task at a time in this process (ONNX Runtime uses all cores).
+    Neither: one task at a time in this process (ONNX Runtime uses all cores).
     """
     if dask_address and workers:
         raise ValueError("give either a Dask scheduler address or a number of local workers, not both")

@@ -25,16 +25,21 @@ from prefect.events import emit_event
 from prefect.futures import as_completed
 from sqlalchemy.exc import DBAPIError, OperationalError
 
+from db import alignment
 from db import operations as ops
 from db.export import render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
-from flows.runners import tile_task_runner
+from flows.runners import cluster_task_runner
 from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
+#: Tours per alignment-preparation task, blocks per alignment-pass task: a task costs ~0.1 s of
+#: Prefect bookkeeping, so each should hold a few seconds of work.
+PREPARE_BATCH = 16
+BLOCK_BATCH = 8
 #: The Prefect event ``ingest`` emits when tours were added or replaced; ``gnmap serve``'s
 #: ``refuse`` deployment is triggered by it.
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
@@ -90,9 +95,77 @@ def ingest_flow(
     return rows
 
 
-@task(name="align-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def align_task(db_url: str | None) -> dict[str, Any]:
-    return ops.align_region(_sessions(db_url), ops.DEFAULT_REGION)
+@task(name="plan-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def plan_alignment_task(db_url: str | None) -> alignment.AlignmentPlan | None:
+    return alignment.plan_alignment(_sessions(db_url), ops.DEFAULT_REGION, alignment.SERVICE_ALIGNMENT)
+
+
+@task(name="prepare-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def prepare_tours_task(db_url: str | None, run_id: int, tour_pks: list[int]) -> dict[str, Any]:
+    return {"tours": alignment.prepare_tours(_sessions(db_url), run_id, tour_pks), "worker": _worker()}
+
+
+@task(name="start-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def start_alignment_task(db_url: str | None, run_id: int, warm_start: bool) -> list[tuple[int, int]]:
+    return alignment.start_run(_sessions(db_url), run_id, warm_start=warm_start)
+
+
+@task(name="align-blocks", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def align_blocks_task(db_url: str | None, run_id: int, reduction: int, keys: list[tuple[int, int]]) -> dict[str, Any]:
+    return {"blocks": alignment.align_blocks(_sessions(db_url), run_id, reduction, keys), "worker": _worker()}
+
+
+@task(name="advance-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def advance_alignment_task(db_url: str | None, run_id: int) -> dict[str, Any]:
+    return alignment.advance_run(_sessions(db_url), run_id)
+
+
+def _worker() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Submit every call to the runner and wait for all (a failure raises once all settled)."""
+    futures = [runner.submit(task_fn, params) for params in calls]
+    return [f.result() for f in futures]
+
+
+def _align(db_url: str | None, runner: Any, warm_start: bool) -> dict[str, Any]:
+    """The alignment as tasks: prepare the new tours, then passes over the blocks, each pass
+    followed by the reduce (in this process: it holds the per-tour totals, never samples)."""
+    t0 = time.perf_counter()
+    plan = plan_alignment_task(db_url)
+    if plan is None:
+        return {"tours": 0}
+    workers: set[str] = set()
+    batches = [plan.to_prepare[i : i + PREPARE_BATCH] for i in range(0, len(plan.to_prepare), PREPARE_BATCH)]
+    for r in _run_all(
+        runner, prepare_tours_task, [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batches]
+    ):
+        workers.add(r["worker"])
+    keys = start_alignment_task(db_url, plan.run_id, warm_start)
+    artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id}: passes")
+    step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
+    max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
+    while not step["done"]:
+        calls = [
+            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": keys[i : i + BLOCK_BATCH]}
+            for i in range(0, len(keys), BLOCK_BATCH)
+        ]
+        for r in _run_all(runner, align_blocks_task, calls):
+            workers.add(r["worker"])
+        step = advance_alignment_task(db_url, plan.run_id)
+        update_progress_artifact(
+            artifact_id=artifact, progress=100.0 * min(step["reduction"] + 1, max_passes) / max_passes
+        )
+    update_progress_artifact(artifact_id=artifact, progress=100.0)
+    return {
+        **step,
+        "run_id": plan.run_id,
+        "prepared": len(plan.to_prepare),
+        "align_worker_processes": sorted(workers),
+        "seconds_align": round(time.perf_counter() - t0, 3),
+    }
 
 
 @task(name="plan-tiles")
@@ -111,7 +184,7 @@ def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: st
     choice = cached_method(method_name)
     with collect_stage_times() as stages:
         counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
-    return {**counts, "worker": f"{socket.gethostname()}:{os.getpid()}", "stages": stages.as_dict()}
+    return {**counts, "worker": _worker(), "stages": stages.as_dict()}
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -142,12 +215,7 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
 
 
 def _build_release(
-    db_url: str | None,
-    method: str,
-    incremental: bool,
-    preview_dir: str | None = None,
-    dask_address: str | None = None,
-    workers: int | None = None,
+    db_url: str | None, method: str, incremental: bool, preview_dir: str | None, runner: Any, runner_label: str
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
     jobs, changed = plan_task(db_url, incremental)
@@ -161,17 +229,14 @@ def _build_release(
     stages = StageTimes()
     batches = list(ops.batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
-    with tile_task_runner(dask_address, workers) as runner:
-        futures = [
-            runner.submit(fuse_batch_task, {"db_url": db_url, "jobs": b, "method_name": method}) for b in batches
-        ]
-        for i, future in enumerate(as_completed(futures), start=1):
-            r = future.result()
-            fused += r["fused"]
-            cached += r["cached"]
-            worker_processes.add(r["worker"])
-            stages.merge(r["stages"])
-            update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
+    futures = [runner.submit(fuse_batch_task, {"db_url": db_url, "jobs": b, "method_name": method}) for b in batches]
+    for i, future in enumerate(as_completed(futures), start=1):
+        r = future.result()
+        fused += r["fused"]
+        cached += r["cached"]
+        worker_processes.add(r["worker"])
+        stages.merge(r["stages"])
+        update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
         "method": method,
         "kind": "incremental" if incremental else "full",
@@ -179,7 +244,7 @@ def _build_release(
         "tiles_cached": cached,
         "seconds_plan": round(t_fuse - t0, 3),
         "seconds_fuse": round(time.perf_counter() - t_fuse, 3),
-        "tile_workers": dask_address or (f"{workers} local Dask workers" if workers else "in process"),
+        "tile_workers": runner_label,
         "tile_worker_processes": sorted(worker_processes),
         # summed over tile tasks (with several workers, more than the wall time)
         "seconds_fuse_by_stage": stages.as_dict()["seconds"],
@@ -215,16 +280,24 @@ def rebuild_flow(
     align: bool = True,
     dask_address: str | None = None,
     workers: int | None = None,
+    warm_start: bool = True,
 ) -> dict[str, Any]:
     """Nightly city-wide rebuild: (re-)align every tour against the others and store the pose
     corrections, then every observed tile -> a new full release, published atomically.
 
-    Tile tasks run on the Dask scheduler at ``dask_address``, on ``workers`` local Dask worker
-    processes, or (neither) in this process (:func:`flows.runners.tile_task_runner`)."""
-    alignment = align_task(db_url) if align else {"aligned": 0}
-    stats = _build_release(db_url, method, False, preview_dir, dask_address, workers)
-    stats["alignment"] = alignment
+    The alignment's preparation and block passes and the tile fusion run on the Dask scheduler
+    at ``dask_address``, on ``workers`` local Dask worker processes, or (neither) in this
+    process (:func:`flows.runners.cluster_task_runner`). ``warm_start`` starts the alignment
+    from the stored corrections (fewer passes); tours are prepared once and reused."""
+    with cluster_task_runner(dask_address, workers) as runner:
+        aligned = _align(db_url, runner, warm_start) if align else {"aligned": 0}
+        stats = _build_release(db_url, method, False, preview_dir, runner, _label(dask_address, workers))
+    stats["alignment"] = aligned
     return stats
+
+
+def _label(dask_address: str | None, workers: int | None) -> str:
+    return dask_address or (f"{workers} local Dask workers" if workers else "in process")
 
 
 @flow(name="gnmap-refuse", log_prints=True)
@@ -239,4 +312,5 @@ def refuse_flow(
 
     Stored pose corrections are applied; tours ingested since the last nightly rebuild are used
     as reported until the next rebuild aligns them."""
-    return _build_release(db_url, method, True, preview_dir, dask_address, workers)
+    with cluster_task_runner(dask_address, workers) as runner:
+        return _build_release(db_url, method, True, preview_dir, runner, _label(dask_address, workers))

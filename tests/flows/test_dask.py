@@ -11,9 +11,9 @@ from sqlalchemy import select
 
 from db import operations as ops
 from db.migrate import upgrade
-from db.models import MapFeature
+from db.models import MapFeature, Tour
 from db.session import make_engine, session_factory
-from flows.runners import tile_task_runner
+from flows.runners import cluster_task_runner
 from flows.service import rebuild_flow
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
@@ -41,6 +41,14 @@ def _features(url: str, release_id: int) -> set[tuple[str, str, bytes]]:
     return out
 
 
+def _corrections(url: str) -> list[tuple[str, object]]:
+    engine = make_engine(url)
+    with session_factory(engine)() as session:
+        out = [(t.tour_id, t.pose_correction) for t in session.scalars(select(Tour).order_by(Tour.tour_id))]
+    engine.dispose()
+    return out
+
+
 @pytest.mark.slow
 def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Path, prefect_api, dask_cluster) -> None:  # type: ignore[no-untyped-def]
     tours = tmp_path / "tours.jsonl"
@@ -58,15 +66,19 @@ def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Pat
     assert f"{os.uname().nodename}:{os.getpid()}" not in dist["tile_worker_processes"]
     assert dist["tiles_fused"] == local["tiles_fused"] > 2 * 16  # more batches than workers
     assert _features(dask_url, dist["release_id"]) == _features(local_url, local["release_id"])
+    # the alignment's preparation and block passes ran on the workers too, with the same result
+    assert len(dist["alignment"]["align_worker_processes"]) == 2
+    assert dist["alignment"]["passes"] == local["alignment"]["passes"] > 1
+    assert _corrections(dask_url) == _corrections(local_url)
 
 
 def test_the_tile_runner_needs_a_real_prefect_server_for_dask(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv("PREFECT_API_URL", raising=False)
     with pytest.raises(ValueError, match="PREFECT_API_URL"):
-        tile_task_runner(dask_address="tcp://127.0.0.1:1")
+        cluster_task_runner(dask_address="tcp://127.0.0.1:1")
     with pytest.raises(ValueError, match="either"):
-        tile_task_runner(dask_address="tcp://127.0.0.1:1", workers=2)
-    assert type(tile_task_runner()).__name__ == "ThreadPoolTaskRunner"
+        cluster_task_runner(dask_address="tcp://127.0.0.1:1", workers=2)
+    assert type(cluster_task_runner()).__name__ == "ThreadPoolTaskRunner"
 
 
 @pytest.mark.slow
