@@ -100,13 +100,28 @@ def prepare_tours(sessions: sessionmaker[Session], run_id: int, tour_pks: Sequen
     return len(tour_pks)
 
 
-def start_run(sessions: sessionmaker[Session], run_id: int, *, warm_start: bool = True) -> list[tuple[int, int]]:
+def start_run(
+    sessions: sessionmaker[Session], run_id: int, *, warm_start: bool = True, incremental: bool = False
+) -> list[tuple[int, int]]:
     """The first state and the blocks every pass runs (empty when the run is already done:
-    fewer than two tours). ``warm_start`` starts from the stored corrections."""
+    fewer than two tours, or nothing new). ``warm_start`` starts from the stored corrections.
+
+    ``incremental`` (a refuse): only the tours that the region's last completed run did not
+    align are estimated, against the others held at their stored corrections; only the blocks
+    holding the new tours' samples run (the new tours and their neighbourhood)."""
     with sessions.begin() as session:
         run, config = _run(session, run_id)
         pks = _tour_pks(run)
         models, _ = _models_and_gauges(session, run, pks)
+        free = None
+        if incremental:
+            last = q.latest_done_alignment_run(session, run.region_id, run.id)
+            if last is not None:
+                aligned_before = set(last.tours["tour_pks"])
+                free = np.array([pk not in aligned_before for pk in pks])
+        if free is not None and not free.any():
+            run.status, run.stats = "done", {"tours": len(pks), "new_tours": 0, "aligned": 0, "passes": 0}
+            return []
         if len(pks) < 2:
             if pks:
                 tour_id = q.tour_keys_by_pk(session, pks)[pks[0]]
@@ -114,16 +129,17 @@ def start_run(sessions: sessionmaker[Session], run_id: int, *, warm_start: bool 
             run.status, run.stats = "done", {"tours": len(pks), "aligned": 0, "passes": 0}
             return []
         initial = None
-        if warm_start:
+        if warm_start or free is not None:  # anchors are held at their stored corrections
             stored = q.pose_corrections_of(session, pks)
             corrections = [PoseCorrection.from_dict(c) if (c := stored.get(pk)) else None for pk in pks]
             initial = params_from_corrections(models, corrections)
-        state = start_alignment(models, config, initial)
-        keys = sorted(q.query_blocks_of_tours(session, config.fingerprint, pks))
+        state = start_alignment(models, config, initial, free)
+        estimated = pks if free is None else [pk for pk, f in zip(pks, free, strict=True) if f]
+        keys = sorted(q.query_blocks_of_tours(session, config.fingerprint, estimated))
         run.state = encode_state(state)
         run.blocks = {"block_keys": [list(k) for k in keys]}
         run.status = "running"
-        run.stats = {"tours": len(pks), "blocks": len(keys), "warm_start": warm_start}
+        run.stats = {"tours": len(pks), "new_tours": len(estimated), "blocks": len(keys), "warm_start": warm_start}
         return keys
 
 
@@ -143,7 +159,7 @@ def align_blocks(sessions: sessionmaker[Session], run_id: int, reduction: int, k
         for kx, ky in keys:
             rows = q.chunks_in_area(session, config.fingerprint, (kx - rings, kx + rings), (ky - rings, ky + rings))
             chunks = [(index[pk], decode_chunk(blob)) for pk, blob in rows if pk in index]
-            block = assemble_block((kx, ky), chunks, config.block_size_m, halo_m)
+            block = assemble_block((kx, ky), chunks, config.block_size_m, halo_m, state.free)
             results.append(((kx, ky), block_round(block, r.params, config, r.scale_m, r.previous)))
     with sessions.begin() as session:
         for key, sums in results:
@@ -177,8 +193,10 @@ def advance_run(sessions: sessionmaker[Session], run_id: int) -> dict[str, Any]:
         if state.done:
             ids = q.tour_keys_by_pk(session, pks)
             corrections = finish_alignment([ids[pk] for pk in pks], models, state, totals, config)
-            q.set_pose_corrections(session, {pk: _stored(c) for pk, c in zip(pks, corrections, strict=True)})
-            stats |= {"aligned": sum(not c.is_identity for c in corrections), "converged": state.converged}
+            free = np.ones(len(pks), dtype=bool) if state.free is None else state.free
+            estimated = {pk: _stored(c) for pk, c, f in zip(pks, corrections, free, strict=True) if f}
+            q.set_pose_corrections(session, estimated)  # anchors keep theirs
+            stats |= {"aligned": sum(c is not None for c in estimated.values()), "converged": state.converged}
             run.status = "done"
         run.stats = {**stats, "seconds_reduce": round(stats.get("seconds_reduce", 0.0) + time.perf_counter() - t0, 3)}
         return {"done": state.done, "reduction": state.reductions, **run.stats}
@@ -234,6 +252,7 @@ def align_region(
     config: AlignmentConfig = SERVICE_ALIGNMENT,
     *,
     warm_start: bool = True,
+    incremental: bool = False,
     batch: int = 16,
 ) -> dict[str, Any]:
     """Every step of a run in this process, in order (the flows run the same steps as tasks)."""
@@ -243,7 +262,7 @@ def align_region(
         return {"tours": 0}
     for start in range(0, len(plan.to_prepare), batch):
         prepare_tours(sessions, plan.run_id, plan.to_prepare[start : start + batch])
-    keys = start_run(sessions, plan.run_id, warm_start=warm_start)
+    keys = start_run(sessions, plan.run_id, warm_start=warm_start, incremental=incremental)
     step: dict[str, Any] = {"done": not keys, "reduction": 0}
     while not step["done"]:
         for start in range(0, len(keys), batch):

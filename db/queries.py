@@ -548,6 +548,16 @@ def create_alignment_run(
     return run
 
 
+def latest_done_alignment_run(session: Session, region_id: int, before_id: int) -> AlignmentRun | None:
+    stmt = (
+        select(AlignmentRun)
+        .where(AlignmentRun.region_id == region_id, AlignmentRun.status == "done", AlignmentRun.id < before_id)
+        .order_by(AlignmentRun.id.desc())
+        .limit(1)
+    )
+    return session.scalars(stmt).first()
+
+
 def get_alignment_run(session: Session, run_id: int) -> AlignmentRun | None:
     return session.get(AlignmentRun, run_id)
 

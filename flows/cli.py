@@ -282,8 +282,8 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     ):
         r = sub.add_parser(name, help=helptext)
         r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+        r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         if name == "rebuild":
-            r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
             r.add_argument("--cold-start", action="store_true", help="align from zero, not from the stored corrections")
         _db_arg(r)
         _tile_workers_args(r)
@@ -398,7 +398,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
     # Local Dask workers must all report to one real Prefect server: start one if none is configured.
     with configured_or_local_server(data_dir() / "prefect") if workers else nullcontext():
         if args.incremental:
-            stats = refuse_flow(url, method, dask_address=address, workers=workers)
+            stats = refuse_flow(url, method, dask_address=address, workers=workers, align=not args.no_align)
         else:
             stats = rebuild_flow(
                 url,

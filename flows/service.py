@@ -106,8 +106,8 @@ def prepare_tours_task(db_url: str | None, run_id: int, tour_pks: list[int]) -> 
 
 
 @task(name="start-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def start_alignment_task(db_url: str | None, run_id: int, warm_start: bool) -> list[tuple[int, int]]:
-    return alignment.start_run(_sessions(db_url), run_id, warm_start=warm_start)
+def start_alignment_task(db_url: str | None, run_id: int, warm_start: bool, incremental: bool) -> list[tuple[int, int]]:
+    return alignment.start_run(_sessions(db_url), run_id, warm_start=warm_start, incremental=incremental)
 
 
 @task(name="align-blocks", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -130,9 +130,10 @@ def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[dic
     return [f.result() for f in futures]
 
 
-def _align(db_url: str | None, runner: Any, warm_start: bool) -> dict[str, Any]:
+def _align(db_url: str | None, runner: Any, warm_start: bool, incremental: bool = False) -> dict[str, Any]:
     """The alignment as tasks: prepare the new tours, then passes over the blocks, each pass
-    followed by the reduce (in this process: it holds the per-tour totals, never samples)."""
+    followed by the reduce (in this process: it holds the per-tour totals, never samples).
+    ``incremental``: only the tours new since the last alignment, against the others."""
     t0 = time.perf_counter()
     plan = plan_alignment_task(db_url)
     if plan is None:
@@ -143,7 +144,7 @@ def _align(db_url: str | None, runner: Any, warm_start: bool) -> dict[str, Any]:
         runner, prepare_tours_task, [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batches]
     ):
         workers.add(r["worker"])
-    keys = start_alignment_task(db_url, plan.run_id, warm_start)
+    keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id}: passes")
     step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
@@ -307,10 +308,15 @@ def refuse_flow(
     preview_dir: str | None = None,
     dask_address: str | None = None,
     workers: int | None = None,
+    align: bool = True,
 ) -> dict[str, Any]:
     """Incremental re-fusion of the dirty tiles into a release derived from the previous one.
 
-    Stored pose corrections are applied; tours ingested since the last nightly rebuild are used
-    as reported until the next rebuild aligns them."""
+    With ``align``, the tours ingested since the last alignment are first aligned against the
+    aligned ones (held fixed, so no published geometry elsewhere moves); stored corrections are
+    applied to every tour. The next nightly rebuild re-aligns everything jointly."""
     with cluster_task_runner(dask_address, workers) as runner:
-        return _build_release(db_url, method, True, preview_dir, runner, _label(dask_address, workers))
+        aligned = _align(db_url, runner, True, incremental=True) if align else {"aligned": 0}
+        stats = _build_release(db_url, method, True, preview_dir, runner, _label(dask_address, workers))
+    stats["alignment"] = aligned
+    return stats

@@ -569,11 +569,16 @@ def halo_rings(block_size_m: float, halo_m: float) -> int:
 
 
 def assemble_block(
-    key: tuple[int, int], chunks: Sequence[tuple[int, SampleChunk]], block_size_m: float, halo_m: float
+    key: tuple[int, int],
+    chunks: Sequence[tuple[int, SampleChunk]],
+    block_size_m: float,
+    halo_m: float,
+    free: BoolArray | None = None,
 ) -> BlockSamples:
     """Block ``key``'s working set from ``(tour index, chunk)`` pairs of the blocks within
     :func:`halo_rings` of it: the same samples, flags and (tour-major) order as
-    ``plan_blocks(...).block(b)``, so the block's sums are the same too."""
+    ``plan_blocks(...).block(b)``, so the block's sums are the same too. Samples of tours not
+    ``free`` (anchors of an incremental alignment) are consensus only, never queries."""
     parts = [(t, c) for t, c in chunks if len(c)]
     if not parts:
         empty2, ints = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
@@ -603,6 +608,6 @@ def assemble_block(
         cat("score"),
         cat("knot"),
         cat("frac"),
-        cat("is_query"),
+        cat("is_query") & (True if free is None else free[tour[pick]]),
         home[pick],
     )

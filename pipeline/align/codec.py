@@ -122,6 +122,8 @@ def encode_state(state: AlignmentState) -> bytes:
         arrays["previous"] = r.previous.values
     if state.rms_before_m is not None:
         arrays["rms_before_m"] = state.rms_before_m
+    if state.free is not None:
+        arrays["free"] = state.free
     return pack(**arrays)
 
 
@@ -137,4 +139,5 @@ def decode_state(blob: bytes) -> AlignmentState:
         a.get("rms_before_m"),
         bool(converged),
         bool(done),
+        a.get("free"),
     )

@@ -13,7 +13,7 @@ and its application are in :mod:`pipeline.align.correction` (frames and units th
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -138,14 +138,21 @@ class AlignmentState:
     rms_before_m: FloatArray | None
     converged: bool = False
     done: bool = False
+    #: the tours being estimated (``None``: all); the others are anchors (:func:`reduce_round`)
+    free: BoolArray | None = None
 
 
 def start_alignment(
-    models: Sequence[TourModel], config: AlignmentConfig, initial: TourParams | None = None
+    models: Sequence[TourModel],
+    config: AlignmentConfig,
+    initial: TourParams | None = None,
+    free: BoolArray | None = None,
 ) -> AlignmentState:
-    """The first pass: every tour at zero correction, or at ``initial`` (a warm start)."""
+    """The first pass: every tour at zero correction, or at ``initial`` (a warm start, and the
+    anchors' corrections when ``free`` marks only some tours to estimate)."""
     params = initial if initial is not None else TourParams.zeros(models)
-    return AlignmentState(RoundRequest(params, None, _robust_scale(config, 0), config.max_correction_m), 0, None)
+    request = RoundRequest(params, None, _robust_scale(config, 0), config.max_correction_m)
+    return AlignmentState(request, 0, None, free=free)
 
 
 def advance_alignment(
@@ -170,13 +177,13 @@ def advance_alignment(
             return replace(state, converged=True, done=True)
     if state.reductions >= config.max_rounds:
         return replace(state, rms_before_m=rms_before, done=True)
-    new = reduce_round(totals, request.params, gauge, config)
+    new = reduce_round(totals, request.params, gauge, config, state.free)
     bound_m = correction_bound_m(new, lever_m)
     max_correction_m = request.max_correction_m
     if bound_m > max_correction_m:
         max_correction_m = 2.0 * bound_m
     next_request = RoundRequest(new, request.params, _robust_scale(config, state.reductions + 1), max_correction_m)
-    return AlignmentState(next_request, state.reductions + 1, rms_before)
+    return AlignmentState(next_request, state.reductions + 1, rms_before, free=state.free)
 
 
 def finish_alignment(
@@ -234,7 +241,11 @@ def single_tour_correction(tour_id: str, model: TourModel) -> PoseCorrection:
     return _correction(tour_id, model, TourParams.zeros([model]).of(0), status=STATUS_SINGLE_TOUR, zero=True)
 
 
-def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = None) -> list[PoseCorrection]:
+def align_tours(
+    tours: Sequence[WorldTour],
+    config: AlignmentConfig | None = None,
+    fixed: Mapping[str, PoseCorrection] | None = None,
+) -> list[PoseCorrection]:
     """Estimate every tour's pose correction against the consensus of the others, in this process.
 
     With ``config.block_size_m`` set, each round runs over square blocks of that size (each
@@ -246,6 +257,8 @@ def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = Non
     Args:
         tours: tours of one region (same CRS, unique ids), elements in CRS metres.
         config: parameters; defaults to :class:`AlignmentConfig`.
+        fixed: tours (by id) held at these corrections, as anchors for the others (incremental
+            alignment of new tours against aligned ones); they are returned as given.
 
     Returns:
         One :class:`PoseCorrection` per tour, in input order. Corrections are relative: without
@@ -263,24 +276,35 @@ def align_tours(tours: Sequence[WorldTour], config: AlignmentConfig | None = Non
     if len(set(ids)) != len(ids):
         raise ValueError("tour ids must be unique")
 
+    fixed = fixed or {}
     prepared = [prepare_tour(t, config) for t in tours]
     models = [p.model for p in prepared]
-    if len(tours) == 1:
+    if len(tours) == 1 and not fixed:
         return [single_tour_correction(ids[0], models[0])]
     samples = [p.samples for p in prepared]
     gauge = GaugeTable.of(samples)
     lever_m = np.array([s.lever_m for s in samples])
+    free = np.array([i not in fixed for i in ids])
+    for model, tour_id in zip(models, ids, strict=True):
+        if tour_id in fixed and len(fixed[tour_id].drift_knots_dxy_m) != model.n_knots:
+            raise ValueError(f"the correction of fixed tour {tour_id!r} has other drift knots than its model")
+    initial = params_from_corrections(models, [fixed.get(i) for i in ids]) if fixed else None
+    # anchors are consensus only: none of their samples is matched
+    samples = [
+        s if f else replace(s, is_query=np.zeros(len(s), dtype=bool)) for s, f in zip(samples, free, strict=True)
+    ]
     plan = plan_blocks(samples, config)
     del samples, prepared  # the plan holds them (once)
 
-    state = start_alignment(models, config)
+    state = start_alignment(models, config, initial, free if fixed else None)
     while True:
         if state.request.max_correction_m != plan.max_correction_m:
             plan = replan_blocks(plan, config, state.request.max_correction_m)
         totals = _run_blocks(plan, state.request, config)
         state = advance_alignment(state, totals, gauge, lever_m, config)
         if state.done:
-            return finish_alignment(ids, models, state, totals, config)
+            out = finish_alignment(ids, models, state, totals, config)
+            return [fixed.get(c.tour_id, c) for c in out]
 
 
 def _run_blocks(plan: BlockPlan, request: RoundRequest, config: AlignmentConfig) -> BlockSums:
@@ -295,23 +319,34 @@ def _robust_scale(config: AlignmentConfig, round_index: int) -> float:
     return max(config.robust_scale_m, 0.5 * config.max_match_m * 0.5**round_index)
 
 
-def reduce_round(totals: BlockSums, params: TourParams, gauge: GaugeTable, config: AlignmentConfig) -> TourParams:
+def reduce_round(
+    totals: BlockSums,
+    params: TourParams,
+    gauge: GaugeTable,
+    config: AlignmentConfig,
+    free: BoolArray | None = None,
+) -> TourParams:
     """The next parameters: one relaxed Gauss-Newton step per active tour, then the gauge fix.
 
     ``totals`` is :func:`sum_block_sums` of all blocks. A tour is active with at least
     ``min_points`` supported matches. The step solves its normal equations plus the prior in
-    closed form.
+    closed form. ``free`` (default: every tour) marks the tours to estimate; the others are
+    anchors held at their parameters (incremental alignment): they count as overlapping tours
+    and a group holding one needs no gauge fix.
     """
     n_tours = len(params.start)
     if not np.array_equal(totals.tours, np.arange(n_tours)):
         raise ValueError("reduce_round needs the totals of all blocks (sum_block_sums)")
-    active = totals.n_matched >= config.min_points
+    anchor = np.zeros(n_tours, dtype=bool) if free is None else ~free
+    active = (totals.n_matched >= config.min_points) & ~anchor
     pairs = coo_matrix((totals.pair_counts, (totals.pair_tours[:, 0], totals.pair_tours[:, 1])), (n_tours, n_tours))
-    linked = _linked(pairs.tocsr(), active, config)
+    linked = _linked(pairs.tocsr(), active | anchor, config)
     # Jacobi relaxation: a tour moving onto the mean of its m overlapping tours goes m / (m + 1)
-    # of the way (exact for equal overlaps; m = 1 would otherwise oscillate forever).
+    # of the way (exact for equal overlaps; m = 1 would otherwise oscillate forever). A tour
+    # overlapping only anchors, which do not move, takes the full step.
     m_overlap = np.diff(linked.indptr).astype(np.float64)
-    omega = m_overlap / (m_overlap + 1.0)
+    m_moving = np.asarray(linked[:, np.flatnonzero(~anchor)].sum(axis=1)).reshape(-1) if anchor.any() else m_overlap
+    omega = np.where((m_moving == 0) & (m_overlap > 0), 1.0, m_overlap / (m_overlap + 1.0))
     sizes = params.sizes
     h_start = np.cumsum(sizes**2) - sizes**2
     values = params.values.copy()
@@ -326,7 +361,7 @@ def reduce_round(totals: BlockSums, params: TourParams, gauge: GaugeTable, confi
         prior = priors[k]
         step = np.linalg.solve(h + prior, -(g + prior @ values[a : a + p]))
         values[a : a + p] = values[a : a + p] + omega[ti] * step
-    return _fix_gauge(replace(params, values=values), gauge, linked, active, config)
+    return _fix_gauge(replace(params, values=values), gauge, linked, active | anchor, anchor, config)
 
 
 def _prior_matrix(n_knots: int, config: AlignmentConfig) -> FloatArray:
@@ -356,10 +391,16 @@ def _linked(pairs: csr_matrix, active: BoolArray, config: AlignmentConfig) -> cs
 
 
 def _fix_gauge(
-    params: TourParams, gauge: GaugeTable, linked: csr_matrix, active: BoolArray, config: AlignmentConfig
+    params: TourParams,
+    gauge: GaugeTable,
+    linked: csr_matrix,
+    active: BoolArray,
+    anchor: BoolArray,
+    config: AlignmentConfig,
 ) -> TourParams:
     """Remove the translation common to the tours of each connected group of overlapping tours.
 
+    A group holding an anchor (a tour held fixed) is left alone: the anchors fix its frame.
     Without drift: the mean bias of the group becomes zero. With drift: the mean translation
     over the tours present in each ``drift_knot_spacing_m`` cell becomes (nearly) zero, each tour
     absorbing its share by a least-squares change of bias and knots, so no spatially varying
@@ -374,7 +415,8 @@ def _fix_gauge(
     n_comp, label = connected_components(linked, directed=False)
     group = np.where(active, label, -1)
     counts = np.bincount(group[group >= 0], minlength=n_comp)
-    included = (group >= 0) & (counts[np.maximum(group, 0)] >= 2)
+    anchored = np.bincount(group[(group >= 0) & anchor], minlength=n_comp) > 0  # held by fixed tours
+    included = (group >= 0) & (counts[np.maximum(group, 0)] >= 2) & ~anchored[np.maximum(group, 0)]
     rows = np.flatnonzero(included[gauge.row_tour])
     if len(rows) == 0:
         return params

@@ -113,3 +113,28 @@ def test_a_retried_block_task_replaces_its_sums_and_a_stale_one_is_refused(sessi
 def test_config_without_blocks_is_refused(sessions) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match="block_size_m"):
         alignment.plan_alignment(sessions, ops.DEFAULT_REGION, JOINT)
+
+
+def test_incremental_run_aligns_only_the_new_tours_against_the_others(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A refuse's alignment: the three new tours are estimated against the ten aligned ones
+    held fixed, over only the blocks of the new tours: exactly ``align_tours(..., fixed=)``."""
+    first = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, warm_start=False)
+    _, before = _stored(sessions)
+    write_tours_jsonl(
+        simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 500.0)), 3, seed=9), tmp_path / "new.jsonl"
+    )
+    ops.ingest_file(sessions, tmp_path / "new.jsonl")
+    stats = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, incremental=True)
+    tours, after = _stored(sessions)
+    old = {c.tour_id for c in before if c is not None}  # every one of the ten was aligned
+    assert len(old) == 10
+    assert stats["new_tours"] == 3 and stats["prepared"] == 3 and stats["blocks"] < first["blocks"]
+    by_id = dict(zip([t.tour_id for t in tours], after, strict=True))
+    assert [by_id[c.tour_id] for c in before if c is not None] == [c for c in before if c is not None]  # unmoved
+    fixed = {tid: c for tid, c in by_id.items() if tid in old}
+    expected = align_tours(tours, BLOCKS, fixed=fixed)
+    new = [i for i, t in enumerate(tours) if t.tour_id not in old]
+    assert len(new) == 3 and [after[i] for i in new] == [_as_stored(expected[i]) for i in new]
+    assert all(after[i] is not None for i in new)
+    again = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, incremental=True)
+    assert again["new_tours"] == 0 and again["passes"] == 0  # nothing new: nothing to do

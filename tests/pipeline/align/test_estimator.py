@@ -345,3 +345,24 @@ def test_two_tours_meet_halfway() -> None:
     err_m, err_deg = _errors_mod_gauge(corr, truth)
     assert err_m.max() < 0.1 and err_deg.max() < 0.1
     assert abs(corr[0].dx_m + corr[1].dx_m) < 1e-9  # mean bias zero (1e-9 m)
+
+
+def test_incremental_alignment_of_new_tours_against_fixed_ones(aligned: list[PoseCorrection]) -> None:
+    """Three new tours aligned against the seven aligned ones held fixed (``fixed=``): the new
+    ones land in the fixed tours' frame within 0.1 m and 0.1 deg, the fixed are returned as is."""
+    tours, truth = _make_fleet(10, seed=3)  # the same seven first tours, then three new ones
+    fixed = {c.tour_id: c for c in aligned}
+    out = align_tours(tours, NO_DRIFT, fixed=fixed)
+    assert out[:7] == aligned
+    frame_t = np.mean(
+        [[c.dx_m + t.bias_m[0], c.dy_m + t.bias_m[1]] for c, t in zip(aligned, truth, strict=False)], axis=0
+    )
+    frame_h = np.mean([c.dtheta_deg + t.heading_deg for c, t in zip(aligned, truth, strict=False)])
+    for c, t in zip(out[7:], truth[7:], strict=True):
+        assert c.status == STATUS_ALIGNED and c.residual_rms_after_m < c.residual_rms_before_m
+        err_m = np.hypot(c.dx_m + t.bias_m[0] - frame_t[0], c.dy_m + t.bias_m[1] - frame_t[1])
+        before_m = np.hypot(t.bias_m[0] - frame_t[0], t.bias_m[1] - frame_t[1])
+        assert err_m < 0.1 < before_m, (err_m, before_m)
+        assert abs(c.dtheta_deg + t.heading_deg - frame_h) < 0.1
+    with pytest.raises(ValueError, match="other drift knots"):
+        align_tours(tours, AlignmentConfig(drift_knot_spacing_m=50.0), fixed=fixed)
