@@ -8,7 +8,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import subprocess
 import threading
 import time
 from pathlib import Path
@@ -20,13 +19,12 @@ from db import operations as ops
 from db.migrate import upgrade
 from db.models import AlignmentRun, MapFeature, Tour
 from db.session import make_engine, session_factory
-from flows.prefect_server import LOOPBACK, free_port
+from flows.local_cluster import LocalDaskCluster
 from flows.service import rebuild_flow
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
-from tests.flows.conftest import BIN, _stop, _wait_for_workers
 
 CITY = generate_city(CityConfig(seed=8, size_m=(600.0, 600.0)))
 
@@ -58,18 +56,9 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     reference = rebuild_flow(reference_url, "vote", str(tmp_path / "previews-reference"))
 
     # scheduler + two single-threaded workers without nannies: a killed worker stays dead
-    port = free_port()
-    address = f"tcp://{LOOPBACK}:{port}"
-    env = {**os.environ, "GNMAP_THREADS": "1", "PREFECT_HOME": str(tmp_path / "worker-prefect-home")}
-    common = {"env": env, "stderr": subprocess.STDOUT, "start_new_session": True}
-    cmd = [str(BIN / "dask"), "scheduler", "--host", LOOPBACK, "--port", str(port), "--no-dashboard"]
-    procs = [subprocess.Popen(cmd, stdout=(tmp_path / "scheduler.log").open("wb"), **common)]  # type: ignore[call-overload]
-    time.sleep(1.0)
-    for i in range(2):
-        cmd = [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", "--host", LOOPBACK]
-        procs.append(
-            subprocess.Popen(cmd + ["--no-dashboard"], stdout=(tmp_path / f"worker-{i}.log").open("wb"), **common)  # type: ignore[call-overload]
-        )
+    cluster = LocalDaskCluster(tmp_path / "dask", n_workers=2, env={"PREFECT_HOME": str(tmp_path / "worker-home")})
+    address = cluster.start().address
+    procs = cluster.processes
     killed: dict[str, object] = {}
 
     def kill_a_worker_running_a_block_task() -> None:
@@ -92,7 +81,6 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
         watch.dispose()
 
     try:
-        _wait_for_workers(address, 2)
         killer = threading.Thread(target=kill_a_worker_running_a_block_task, daemon=True)
         killer.start()
         stats = rebuild_flow(url, "vote", str(tmp_path / "previews"), dask_address=address)
@@ -100,7 +88,7 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
         dead = [p for p in procs[1:] if p.poll() is not None]
         assert [p.pid for p in dead] == [killed["pid"]] and dead[0].returncode == -signal.SIGKILL
     finally:
-        _stop(procs)
+        cluster.stop()
     assert any("align_blocks" in str(t) or "align-blocks" in str(t) for t in killed["tasks"]), killed
     assert stats["alignment"]["done"] and stats["alignment"]["passes"] == reference["alignment"]["passes"]
     assert stats["n_features"] == reference["n_features"] > 0
