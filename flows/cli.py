@@ -110,6 +110,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     pf.add_argument("--seed", type=int, default=21)
     pf.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for perf.json/.md/.png")
     pf.add_argument("--render-only", action="store_true", help="re-render perf.md/.png from OUT/perf.json")
+    pf.add_argument(
+        "--cluster",
+        action="store_true",
+        help="the rebuild on a local Dask cluster (1 and 2 workers): time per tile and VmHWM of every process",
+    )
+    pf.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="with --cluster: worker counts")
     pf.set_defaults(func=_cmd_bench_perf)
 
 
@@ -159,6 +165,13 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
 def _cmd_bench_perf(args: argparse.Namespace) -> int:
     from flows.perf import markdown, run_perf, write_perf
 
+    if args.cluster:
+        from flows import perf_cluster
+
+        cluster_report = perf_cluster.run_cluster_perf(tuple(args.sizes_km2), tuple(args.workers), seed=args.seed)
+        perf_cluster.write_cluster_perf(cluster_report, args.out)
+        print(perf_cluster.markdown(cluster_report))
+        return 0
     if args.render_only:
         report = json.loads((args.out / "perf.json").read_text())
         write_perf(report, args.out)

@@ -36,10 +36,11 @@ from pipeline.fusion.registry import cached_method
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
-#: Tours per alignment-preparation task, blocks per alignment-pass task: a task costs ~0.1 s of
-#: Prefect bookkeeping, so each should hold a few seconds of work.
+#: Tours per alignment-preparation task; blocks per alignment-pass task at most, and the tasks a
+#: pass is split into at least (so that a small city's few blocks still spread over the workers).
 PREPARE_BATCH = 16
 BLOCK_BATCH = 8
+MIN_BLOCK_TASKS = 8
 #: The Prefect event ``ingest`` emits when tours were added or replaced; ``gnmap serve``'s
 #: ``refuse`` deployment is triggered by it.
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
@@ -148,10 +149,11 @@ def _align(db_url: str | None, runner: Any, warm_start: bool, incremental: bool 
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id}: passes")
     step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
+    per_task = max(1, min(BLOCK_BATCH, len(keys) // MIN_BLOCK_TASKS))
     while not step["done"]:
         calls = [
-            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": keys[i : i + BLOCK_BATCH]}
-            for i in range(0, len(keys), BLOCK_BATCH)
+            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": keys[i : i + per_task]}
+            for i in range(0, len(keys), per_task)
         ]
         for r in _run_all(runner, align_blocks_task, calls):
             workers.add(r["worker"])

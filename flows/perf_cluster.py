@@ -1,0 +1,171 @@
+"""``gnmap bench perf --cluster``: the nightly rebuild as production runs it, on a real local Dask
+cluster and a real Prefect server, per city size and number of workers.
+
+Per city size (km^2): a procedural city with ~5 tours per tile (as :mod:`flows.perf`), ingested
+into a fresh database; then, for each worker count, a rebuild of the same database (alignment
+cold-started and fusion cache cleared, so each run does all the work) through
+:func:`flows.service.rebuild_flow` on ``dask scheduler`` + N single-threaded ``dask worker``
+processes (:class:`flows.local_cluster.LocalDaskCluster`). Measured: wall time per stage, time
+per tile, and the peak resident memory (VmHWM) of every process: the flow process (a fresh
+child per run), the scheduler and each worker. Scale-out compares 1 x 1 thread with 2 x 1
+thread (like with like). The Prefect server's own memory is not counted (it is shared by all
+flows of a deployment).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from flows.perf import PG_ADMIN_URL, _fresh_pg_database, _in_child, _simulate
+
+
+def _ingest(db_url: str, folder: str) -> dict[str, Any]:
+    from db import operations as ops
+    from db.migrate import upgrade
+    from db.session import make_engine, session_factory
+
+    engine = make_engine(db_url)
+    upgrade(engine)
+    t0 = time.perf_counter()
+    ops.ingest_file(session_factory(engine), Path(folder) / "tours.jsonl")
+    engine.dispose()
+    return {"ingest_s": time.perf_counter() - t0}
+
+
+def _reset(db_url: str) -> None:
+    """Forget the previous run's results, so that each run does all the work: corrections,
+    prepared alignment models and chunks (a nightly run reuses those of unchanged tours),
+    fusion cache and releases."""
+    from sqlalchemy import delete, update
+
+    from db.models import AlignmentChunk, AlignmentTour, MapFeature, MapRelease, TileFusion, Tour
+    from db.session import make_engine, session_factory
+
+    engine = make_engine(db_url)
+    with session_factory(engine).begin() as session:
+        session.execute(delete(TileFusion))
+        session.execute(delete(MapFeature))
+        session.execute(update(MapRelease).values(parent_id=None))
+        session.execute(delete(MapRelease))
+        session.execute(update(Tour).values(pose_correction=None))
+        session.execute(delete(AlignmentTour))
+        session.execute(delete(AlignmentChunk))
+    engine.dispose()
+
+
+def _rebuild_on_cluster(db_url: str, folder: str, n_workers: int, api_url: str) -> dict[str, Any]:
+    """One rebuild on a fresh cluster of ``n_workers``; runs in a fresh child process."""
+    os.environ["PREFECT_API_URL"] = api_url
+    from flows.local_cluster import LocalDaskCluster, vmhwm_mb
+    from flows.service import rebuild_flow
+
+    cluster = LocalDaskCluster(Path(folder) / f"dask-{n_workers}", n_workers=n_workers)
+    cluster.start()
+    try:
+        t0 = time.perf_counter()
+        stats = rebuild_flow(
+            db_url, "gnmap", str(Path(folder) / "previews"), dask_address=cluster.address, warm_start=False
+        )
+        wall_s = time.perf_counter() - t0
+        memory = {
+            "flow_mb": vmhwm_mb(),
+            "scheduler_mb": vmhwm_mb(cluster.scheduler_pid),
+            "workers_mb": [vmhwm_mb(pid) for pid in cluster.worker_pids],
+        }
+    finally:
+        cluster.stop()
+    a = stats["alignment"]
+    return {
+        "workers": n_workers,
+        "wall_s": round(wall_s, 2),
+        "tiles": stats["tiles_fused"] + stats["tiles_cached"],
+        "tours": a.get("tours", 0),
+        "blocks": a.get("blocks", 0),
+        "passes": a.get("passes", 0),
+        "stages_s": {
+            "alignment": a.get("seconds_align", 0.0),
+            "alignment reduce (serial)": a.get("seconds_reduce", 0.0),
+            "fusion": stats["seconds_fuse"],
+            "stitch + publish (serial)": stats.get("seconds_stitch_publish", 0.0),
+            "plan (serial)": stats.get("seconds_plan", 0.0),
+        },
+        "memory": {k: (round(v, 1) if isinstance(v, float) else [round(x, 1) for x in v]) for k, v in memory.items()},
+        "n_features": stats.get("n_features", 0),
+    }
+
+
+def run_cluster_perf(
+    sizes_km2: tuple[float, ...] = (1.0, 4.0),
+    workers: tuple[int, ...] = (1, 2),
+    seed: int = 21,
+    log: Any = print,
+) -> dict[str, Any]:
+    from db.session import server_reachable
+    from flows.prefect_server import local_prefect_server
+
+    backend = "postgresql" if server_reachable(PG_ADMIN_URL) else "sqlite"
+    runs: list[dict[str, Any]] = []
+    with (
+        tempfile.TemporaryDirectory(prefix="gnmap-perf-cluster-") as tmp,
+        local_prefect_server(Path(tmp) / "prefect") as server,
+    ):
+        for size in sizes_km2:
+            folder = Path(tmp) / f"city-{size:g}"
+            folder.mkdir()
+            sim = _in_child(_simulate, size, seed, str(folder))
+            url, drop = (
+                _fresh_pg_database() if backend == "postgresql" else (f"sqlite:///{folder / 'db.sqlite'}", lambda: None)
+            )
+            try:
+                ingest = _in_child(_ingest, url, str(folder))
+                for n in workers:
+                    _in_child(_reset, url)
+                    r = _in_child(_rebuild_on_cluster, url, str(folder), n, server.api_url)
+                    r |= {"size_km2": size, "backend": backend, "ingest_s": round(ingest["ingest_s"], 1), **sim}
+                    r["s_per_tile"] = round(r["wall_s"] / max(1, r["tiles"]), 3)
+                    runs.append(r)
+                    peak = max([r["memory"]["flow_mb"], *r["memory"]["workers_mb"]])
+                    log(
+                        f"{size:g} km^2, {n} worker(s): {r['wall_s']:.0f} s, {r['s_per_tile']:.2f} s/tile,"
+                        f" peak {peak:.0f} MB"
+                    )
+            finally:
+                drop()
+    return {"backend": backend, "runs": runs}
+
+
+def markdown(report: dict[str, Any]) -> str:
+    lines = [
+        f"Nightly rebuild on a local Dask cluster ({report['backend']}; `gnmap bench perf --cluster`):",
+        "",
+        "| km^2 | tours | tiles | workers | rebuild s | s per tile | alignment s (passes) | fusion s |"
+        " serial s (reduce, publish, plan) | VmHWM flow MB | VmHWM workers MB |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in report["runs"]:
+        s = r["stages_s"]
+        serial = s["alignment reduce (serial)"] + s["stitch + publish (serial)"] + s["plan (serial)"]
+        lines.append(
+            f"| {r['size_km2']:g} | {r['tours']} | {r['tiles']} | {r['workers']} | {r['wall_s']:.0f} |"
+            f" {r['s_per_tile']:.2f} | {s['alignment']:.0f} ({r['passes']}) | {s['fusion']:.0f} |"
+            f" {serial:.0f} ({s['alignment reduce (serial)']:.0f}, {s['stitch + publish (serial)']:.0f},"
+            f" {s['plan (serial)']:.0f}) | {r['memory']['flow_mb']:.0f} |"
+            f" {', '.join(f'{m:.0f}' for m in r['memory']['workers_mb'])} |"
+        )
+    by = {(r["size_km2"], r["workers"]): r for r in report["runs"]}
+    for size in sorted({r["size_km2"] for r in report["runs"]}):
+        one, two = by.get((size, 1)), by.get((size, 2))
+        if one and two:
+            lines.append(f"\n{size:g} km^2: 2 x 1 thread vs 1 x 1 thread: {one['wall_s'] / two['wall_s']:.2f}x.")
+    return "\n".join(lines) + "\n"
+
+
+def write_cluster_perf(report: dict[str, Any], out_dir: Path) -> None:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "perf_cluster.json").write_text(json.dumps(report, indent=2) + "\n")
+    (out_dir / "perf_cluster.md").write_text(markdown(report))
