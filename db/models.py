@@ -1,7 +1,8 @@
 """GNMap's data model (SQLAlchemy 2 typed ORM). One ``Base``, one naming convention.
 
 Geometries are stored as WKB in the region's metric CRS (``crs`` column on the row that owns
-them), so SQLite and PostgreSQL share one schema without a spatial extension.
+them), so SQLite and PostgreSQL share one schema without a spatial extension. A database holds
+any number of regions (cities); tours, tiles and releases belong to one each (``region_id``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import Any, ClassVar
 
 from sqlalchemy import (
     JSON,
+    Boolean,
     DateTime,
     Enum,
     Float,
@@ -65,8 +67,10 @@ def _enum(cls: type[enum.Enum], name: str) -> Enum:
 
 
 class Region(Base):
-    """A mapped region: its metric CRS (chosen once, at the first ingest or by configuration),
-    its extent in lon/lat and its tile grid. Every geometry of the region is in ``crs``."""
+    """A mapped region (a city): its metric CRS (chosen once, at its first tour or by
+    configuration), its extent in lon/lat and its tile grid. Every geometry of the region is in
+    ``crs``. ``auto_created``: made for a UTM zone by ingest (box: the CRS's area of use), else
+    configured by an operator (``gnmap regions add``, an explicit box)."""
 
     __tablename__ = "regions"
 
@@ -80,7 +84,17 @@ class Region(Base):
     tile_size_m: Mapped[float] = mapped_column(Float)
     resolution_m: Mapped[float] = mapped_column(Float)
     halo_px: Mapped[int] = mapped_column(Integer)
+    auto_created: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Setting(Base):
+    """A database-wide setting of the service (e.g. ``auto_create_regions``), value as JSON."""
+
+    __tablename__ = "settings"
+
+    key: Mapped[str] = mapped_column(String(100), primary_key=True)
+    value: Mapped[Any] = mapped_column(JSON)
 
 
 class Tour(Base):
@@ -90,6 +104,7 @@ class Tour(Base):
 
     id: Mapped[int] = mapped_column(primary_key=True)
     tour_id: Mapped[str] = mapped_column(String(200), unique=True)
+    region_id: Mapped[int] = mapped_column(ForeignKey("regions.id"), index=True)
     vehicle_id: Mapped[str] = mapped_column(String(200))
     started_at: Mapped[str] = mapped_column(String(40))
     content_sha256: Mapped[str] = mapped_column(String(64), index=True)
@@ -109,9 +124,10 @@ class Tile(Base):
     """A tile of the grid that has observations."""
 
     __tablename__ = "tiles"
-    __table_args__ = (UniqueConstraint("crs", "ix", "iy", name="uq_tiles_crs_ix_iy"),)
+    __table_args__ = (UniqueConstraint("region_id", "ix", "iy", name="uq_tiles_region_id_ix_iy"),)
 
     id: Mapped[int] = mapped_column(primary_key=True)
+    region_id: Mapped[int] = mapped_column(ForeignKey("regions.id"))
     crs: Mapped[str] = mapped_column(String(40))
     ix: Mapped[int] = mapped_column(Integer)
     iy: Mapped[int] = mapped_column(Integer)
@@ -153,11 +169,13 @@ class ModelVersion(Base):
 
 
 class MapRelease(Base):
-    """A version of the global map; readers only ever see ``published`` releases."""
+    """A version of one region's map; readers only ever see ``published`` releases. Its parent
+    is the region's release published before it."""
 
     __tablename__ = "map_releases"
 
     id: Mapped[int] = mapped_column(primary_key=True)
+    region_id: Mapped[int] = mapped_column(ForeignKey("regions.id"), index=True)
     kind: Mapped[ReleaseKind] = mapped_column(_enum(ReleaseKind, "release_kind"))
     parent_id: Mapped[int | None] = mapped_column(ForeignKey("map_releases.id"), nullable=True)
     model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"), nullable=True)

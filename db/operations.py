@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
@@ -32,7 +33,15 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.ingest.errors import TourFormatError
 from pipeline.ingest.reader import iter_tour_file
 from pipeline.ingest.records import tour_content_sha256, tour_record
-from pipeline.ingest.regions import RegionSpec, first_position, outside_region, region_for_first_tour
+from pipeline.ingest.regions import (
+    RegionSpec,
+    assign_region,
+    auto_region,
+    configured_region,
+    no_region_reason,
+    region_for_first_tour,
+    tour_positions_deg,
+)
 from pipeline.raster.payloads import (
     canonical_json,
     elements_from_payload,
@@ -44,7 +53,12 @@ from pipeline.raster.payloads import (
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
 
+#: The name of a database's first region when ingest creates it (as every database before
+#: migration 0003 named its only region); later auto-created regions are named after their UTM
+#: zone (:func:`pipeline.ingest.regions.utm_zone_name`).
 DEFAULT_REGION = "default"
+#: The settings key of :func:`auto_create_regions` (default: on, today's behaviour).
+AUTO_CREATE_REGIONS = "auto_create_regions"
 
 
 def grid_of(region: Region) -> TileGrid:
@@ -53,8 +67,60 @@ def grid_of(region: Region) -> TileGrid:
 
 def region_spec(region: Region) -> RegionSpec:
     return RegionSpec(
-        region.name, region.crs, (region.lon_min_deg, region.lat_min_deg, region.lon_max_deg, region.lat_max_deg)
+        region.name,
+        region.crs,
+        (region.lon_min_deg, region.lat_min_deg, region.lon_max_deg, region.lat_max_deg),
+        region.auto_created,
     )
+
+
+# ------------------------------------------------------------------------------ regions
+
+
+def add_region(
+    sessions: sessionmaker[Session],
+    name: str,
+    lonlat_bounds_deg: tuple[float, float, float, float],
+    crs: str | None = None,
+    grid: TileGrid | None = None,
+) -> Region:
+    """Configure a city: a region with an explicit lon/lat box (CRS default: its UTM zone).
+    Raises ``ValueError`` for a bad box or CRS, or a name already taken."""
+    spec = configured_region(name, lonlat_bounds_deg, crs)
+    g = grid or TileGrid(spec.crs)
+    with sessions.begin() as session:
+        if q.get_region(session, name) is not None:
+            raise ValueError(f"region {name!r} already exists")
+        return q.create_region(
+            session, spec.name, spec.crs, spec.lonlat_bounds_deg, g.tile_size_m, g.resolution_m, g.halo_px
+        )
+
+
+def list_regions(sessions: sessionmaker[Session]) -> list[Region]:
+    with sessions() as session:
+        return q.list_regions(session)
+
+
+def region_names(sessions: sessionmaker[Session], only: str | None = None) -> list[str]:
+    """The regions a release command works on: ``only`` (``ValueError`` if unknown), else all,
+    in creation order."""
+    names = [r.name for r in list_regions(sessions)]
+    if only is None:
+        return names
+    if only not in names:
+        raise ValueError(f"no region {only!r} (regions: {', '.join(names) or 'none yet'})")
+    return [only]
+
+
+def auto_create_regions(sessions: sessionmaker[Session]) -> bool:
+    """Whether ingest creates a region for a tour that lies in none (else rejects the tour)."""
+    with sessions() as session:
+        return bool(q.get_setting(session, AUTO_CREATE_REGIONS, True))
+
+
+def set_auto_create_regions(sessions: sessionmaker[Session], enabled: bool) -> None:
+    with sessions.begin() as session:
+        q.set_setting(session, AUTO_CREATE_REGIONS, enabled)
 
 
 # ------------------------------------------------------------------------------- ingest
@@ -62,73 +128,96 @@ def region_spec(region: Region) -> RegionSpec:
 
 @dataclass(slots=True)
 class IngestReport:
-    """What one ingest did. ``dirty_tiles`` are (ix, iy) keys of tiles whose inputs changed."""
+    """What one ingest did. ``dirty_tiles``: per region name, the (ix, iy) keys of its tiles whose
+    inputs changed; ``regions_created``: the regions ingest created for tours that lay in none."""
 
     ingested: list[str] = field(default_factory=list)
     unchanged: list[str] = field(default_factory=list)
     replaced: list[str] = field(default_factory=list)
     rejected: list[str] = field(default_factory=list)
-    dirty_tiles: set[tuple[int, int]] = field(default_factory=set)
+    dirty_tiles: dict[str, set[tuple[int, int]]] = field(default_factory=dict)
+    #: per region name: how many tours were added or replaced there
+    changed_tours: dict[str, int] = field(default_factory=dict)
+    regions_created: list[str] = field(default_factory=list)
 
     def merge(self, other: IngestReport) -> None:
         self.ingested += other.ingested
         self.unchanged += other.unchanged
         self.replaced += other.replaced
         self.rejected += other.rejected
-        self.dirty_tiles |= other.dirty_tiles
+        for name, keys in other.dirty_tiles.items():
+            self.dirty_tiles.setdefault(name, set()).update(keys)
+        for name, n in other.changed_tours.items():
+            self.changed_tours[name] = self.changed_tours.get(name, 0) + n
+        self.regions_created += other.regions_created
 
 
-def ensure_region(
-    sessions: sessionmaker[Session],
-    name: str,
-    lon_deg: float,
-    lat_deg: float,
-    crs: str | None = None,
-    grid: TileGrid | None = None,
-) -> Region:
-    """The region, created from the first tour's position (or the configured CRS) if new."""
+def _create_auto_region(
+    sessions: sessionmaker[Session], lon_deg: float, lat_deg: float, crs: str | None
+) -> tuple[Region, bool]:
+    """The region for a tour that lay in none: (region, created). Re-read first, in the same
+    transaction, so a region another ingest has just created is used instead of a second one."""
     with sessions.begin() as session:
-        region = q.get_region(session, name)
-        if region is not None:
-            return region
-        spec = region_for_first_tour(name, lon_deg, lat_deg, crs)
-        g = grid or TileGrid(spec.crs)
-        return q.create_region(
-            session, name, spec.crs, spec.lonlat_bounds_deg, g.tile_size_m, g.resolution_m, g.halo_px
+        regions = q.list_regions(session)
+        found = assign_region([[lon_deg, lat_deg]], [region_spec(r) for r in regions])
+        if found is not None:
+            return next(r for r in regions if r.name == found.name), False
+        if not regions:  # the database's first region keeps the name it had before 0003
+            spec = region_for_first_tour(DEFAULT_REGION, lon_deg, lat_deg, crs)
+        else:
+            spec = auto_region(lon_deg, lat_deg, [r.name for r in regions], crs)
+        g = TileGrid(spec.crs)
+        region = q.create_region(
+            session,
+            spec.name,
+            spec.crs,
+            spec.lonlat_bounds_deg,
+            g.tile_size_m,
+            g.resolution_m,
+            g.halo_px,
+            auto_created=True,
         )
+        return region, True
 
 
 def ingest_file(
     sessions: sessionmaker[Session],
     path: Path,
     *,
-    region_name: str = DEFAULT_REGION,
     replace: bool = False,
     crs: str | None = None,
 ) -> IngestReport:
-    """Validate and store every tour of a file, one transaction per tour; bad tours are recorded."""
+    """Validate and store every tour of a file, one transaction per tour, each in its region
+    (:func:`pipeline.ingest.regions.assign_region`); bad tours are recorded. ``crs``: the CRS of a
+    region this ingest creates (default: the tour's UTM zone)."""
     report = IngestReport()
     source = str(path)
-    region: Region | None = None
-    projector: Projector | None = None
+    regions = list_regions(sessions)
+    auto = auto_create_regions(sessions)
+    projectors: dict[str, Projector] = {}
     try:
         items = iter_tour_file(path)
         for item in items:
             if isinstance(item, TourFormatError):
                 _reject(sessions, source, str(item), item.tour_id, item.frame_index, item.element_index, report)
                 continue
-            if region is None:
-                pos = first_position(item)
-                if pos is None:
-                    _reject(sessions, source, "the tour has no frames or elements", item.tour_id, None, None, report)
-                    continue
-                region = ensure_region(sessions, region_name, pos[0], pos[1], crs)
-                projector = Projector(region.crs)
-            assert projector is not None
-            reason = outside_region(item, region_spec(region))
-            if reason is not None:
-                _reject(sessions, source, reason, item.tour_id, None, None, report)
+            positions = tour_positions_deg(item)
+            specs = [region_spec(r) for r in regions]
+            found = assign_region(positions, specs)
+            if found is not None:
+                region = next(r for r in regions if r.name == found.name)
+            elif auto and len(positions):
+                try:
+                    region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
+                except IntegrityError:  # another ingest created the same name meanwhile: use theirs
+                    region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
+                if created:
+                    report.regions_created.append(region.name)
+                regions = list_regions(sessions)
+            else:
+                _reject(sessions, source, no_region_reason(positions, specs), item.tour_id, None, None, report)
                 continue
+            projector = projectors.setdefault(region.name, Projector(region.crs))
             report.merge(_ingest_tour(sessions, item, region, projector, source, replace))
     except OSError as exc:
         _reject(sessions, source, f"cannot read file: {exc}", None, None, None, report)
@@ -174,6 +263,13 @@ def _ingest_tour(
                 report.rejected.append(tour.tour_id)
                 return report
             stale_tiles = q.delete_tour(session, existing)
+            if existing.region_id != region.id:  # the old tour's tiles are another region's
+                old = q.get_region_by_id(session, existing.region_id)
+                q.mark_dirty(session, stale_tiles)
+                stale_keys = {(t.ix, t.iy) for t in q.tiles_by_ids(session, stale_tiles)}
+                if old is not None and stale_keys:
+                    report.dirty_tiles.setdefault(old.name, set()).update(stale_keys)
+                stale_tiles = []
             report.replaced.append(tour.tour_id)
         with timed("projection"):
             wt = project_to_world(tour, projector)
@@ -190,16 +286,18 @@ def _ingest_tour(
             started_at=tour.started_at,
             content_sha256=sha,
             raw_record=json.dumps(record, separators=(",", ":")),
+            region_id=region.id,
             crs=region.crs,
             n_frames=len(getattr(tour, "frames", ())),
             n_elements=len(wt.elements),
             source_file=source,
         )
-        tiles = q.upsert_tiles(session, region.crs, [(k.ix, k.iy) for k in payloads])
+        tiles = q.upsert_tiles(session, region, [(k.ix, k.iy) for k in payloads])
         for key, payload in payloads.items():
             q.add_observation(session, row, tiles[(key.ix, key.iy)], len(payload["elements"]), payload)
         q.mark_dirty(session, [t.id for t in tiles.values()] + stale_tiles)
-        report.dirty_tiles |= set(tiles)
+        report.dirty_tiles.setdefault(region.name, set()).update(tiles)
+        report.changed_tours[region.name] = report.changed_tours.get(region.name, 0) + 1
         if existing is None:
             report.ingested.append(tour.tour_id)
     return report
@@ -224,13 +322,13 @@ def plan_tiles(
         if region is None:
             return [], []
         if not incremental:
-            tiles = q.tiles_with_observations(session, region.crs)
+            tiles = q.tiles_with_observations(session, region.id)
             jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
             return jobs, jobs
-        dirty = q.dirty_tiles(session, region.crs)
+        dirty = q.dirty_tiles(session, region.id)
         dirty_keys = {(t.ix, t.iy) for t in dirty}
         around = {(ix + dx, iy + dy) for ix, iy in dirty_keys for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
-        tiles = q.tiles_by_keys(session, region.crs, around)
+        tiles = q.tiles_by_keys(session, region.id, around)
         jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
         changed = [j for j in jobs if (j.key.ix, j.key.iy) in dirty_keys]
         return jobs, changed
@@ -276,18 +374,18 @@ def start_release(
         region = q.get_region(session, region_name)
         assert region is not None
         now = datetime.now(UTC)
-        for stale in q.building_releases(session, region.crs):
+        for stale in q.building_releases(session, region.id):
             if builder_gone((stale.stats or {}).get("builder", {}), stale.created_at, now):
                 q.mark_failed(session, stale.id, "abandoned: the run that built it did not finish")
         model_id = None
         if model is not None:
             model_id = q.register_model_version(session, model["sha256"], model["name"], model["card"]).id
-        parent = q.latest_published_release(session, region.crs)
+        parent = q.latest_published_release(session, region.id)  # the same region's
         release = q.create_release(
             session,
             kind,
             method,
-            region.crs,
+            region,
             parent.id if parent else None,
             model_version_id=model_id,
             builder=this_process(),
@@ -319,7 +417,9 @@ def publish_features(
         grid = grid_of(region)
         release = q.get_release(session, release_id)
         assert release is not None
-        parent = q.latest_published_release(session, region.crs)
+        if release.region_id != region.id:
+            raise ValueError(f"release {release_id} is not a release of region {region_name!r}")
+        parent = q.latest_published_release(session, region.id)
         fps = tile_fingerprints(session, [j.tile_id for j in changed])
         cached = q.cached_fusions(session, list(fps.items()), method_key)
         missing = [j.key for j in changed if j.tile_id not in cached]
@@ -336,7 +436,7 @@ def publish_features(
         else:
             previous = q.features_of_release(session, parent.id) if parent is not None else []
             plan = plan_full_release(new_tiles, grid, previous)
-        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.crs, plan.tiles_spanned())))
+        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [j.tile_id for j in changed])
         full_stats = release_stats(
@@ -410,7 +510,7 @@ def align_region(sessions: sessionmaker[Session], region_name: str) -> dict[str,
         if region is None:
             return {"tours": 0}
         projector = Projector(region.crs)
-        tours = [project_to_world(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.crs)]
+        tours = [project_to_world(_parse_record(t.raw_record), projector) for t in q.all_tours(session, region.id)]
     corrections = align_tours(tours)
     n_aligned = 0
     with sessions.begin() as session:
@@ -432,8 +532,8 @@ def _parse_record(raw: str) -> Any:
     return parse_tour(obj)
 
 
-def _tour_counts(session: Session, crs: str, keys: set[TileKey]) -> dict[tuple[int, int], int]:
-    tiles = q.tiles_by_keys(session, crs, {(k.ix, k.iy) for k in keys})
+def _tour_counts(session: Session, region_id: int, keys: set[TileKey]) -> dict[tuple[int, int], int]:
+    tiles = q.tiles_by_keys(session, region_id, {(k.ix, k.iy) for k in keys})
     counts = q.observation_counts(session, [t.id for t in tiles])
     return {(t.ix, t.iy): counts.get(t.id, 0) for t in tiles}
 

@@ -20,6 +20,7 @@ from db.models import (
     RejectedInput,
     ReleaseKind,
     ReleaseStatus,
+    Setting,
     Tile,
     TileFusion,
     TileState,
@@ -39,6 +40,15 @@ def get_region(session: Session, name: str, *, lock: bool = False) -> Region | N
     return session.scalars(stmt).one_or_none()
 
 
+def get_region_by_id(session: Session, region_id: int) -> Region | None:
+    return session.get(Region, region_id)
+
+
+def list_regions(session: Session) -> list[Region]:
+    """Every region, in creation order (the order the ingest's assignment rule breaks ties by)."""
+    return list(session.scalars(select(Region).order_by(Region.id)))
+
+
 def create_region(
     session: Session,
     name: str,
@@ -47,6 +57,8 @@ def create_region(
     tile_size_m: float,
     resolution_m: float,
     halo_px: int,
+    *,
+    auto_created: bool = False,
 ) -> Region:
     lo_lon, lo_lat, hi_lon, hi_lat = lonlat_bounds_deg
     region = Region(
@@ -59,10 +71,28 @@ def create_region(
         tile_size_m=tile_size_m,
         resolution_m=resolution_m,
         halo_px=halo_px,
+        auto_created=auto_created,
     )
     session.add(region)
     session.flush()
     return region
+
+
+# ----------------------------------------------------------------------------- settings
+
+
+def get_setting(session: Session, key: str, default: Any = None) -> Any:
+    row = session.get(Setting, key)
+    return default if row is None else row.value
+
+
+def set_setting(session: Session, key: str, value: Any) -> None:
+    row = session.get(Setting, key)
+    if row is None:
+        session.add(Setting(key=key, value=value))
+    else:
+        row.value = value
+    session.flush()
 
 
 # -------------------------------------------------------------------------------- tours
@@ -88,8 +118,11 @@ def add_tour(session: Session, **fields: Any) -> Tour:
     return tour
 
 
-def count_tours(session: Session) -> int:
-    return int(session.scalar(select(func.count()).select_from(Tour)) or 0)
+def count_tours(session: Session, region_id: int | None = None) -> int:
+    stmt = select(func.count()).select_from(Tour)
+    if region_id is not None:
+        stmt = stmt.where(Tour.region_id == region_id)
+    return int(session.scalar(stmt) or 0)
 
 
 def record_rejection(
@@ -115,18 +148,20 @@ def rejections(session: Session) -> list[RejectedInput]:
 # -------------------------------------------------------------------------------- tiles
 
 
-def upsert_tiles(session: Session, crs: str, keys: Iterable[tuple[int, int]]) -> dict[tuple[int, int], Tile]:
-    """Tiles for the (ix, iy) keys, created when missing."""
+def upsert_tiles(session: Session, region: Region, keys: Iterable[tuple[int, int]]) -> dict[tuple[int, int], Tile]:
+    """The region's tiles for the (ix, iy) keys, created when missing."""
     wanted = set(keys)
     if not wanted:
         return {}
     existing = {
         (t.ix, t.iy): t
-        for t in session.scalars(select(Tile).where(Tile.crs == crs, Tile.ix.in_({k[0] for k in wanted})))
+        for t in session.scalars(select(Tile).where(Tile.region_id == region.id, Tile.ix.in_({k[0] for k in wanted})))
         if (t.ix, t.iy) in wanted
     }
     for key in sorted(wanted - set(existing)):
-        tile = Tile(crs=crs, ix=key[0], iy=key[1], state=TileState.DIRTY, input_fingerprint="")
+        tile = Tile(
+            region_id=region.id, crs=region.crs, ix=key[0], iy=key[1], state=TileState.DIRTY, input_fingerprint=""
+        )
         session.add(tile)
         existing[key] = tile
     session.flush()
@@ -149,22 +184,31 @@ def mark_clean(session: Session, tile_ids: Iterable[int]) -> None:
         session.execute(update(Tile).where(Tile.id.in_(ids)).values(state=TileState.CLEAN))
 
 
-def tiles_with_observations(session: Session, crs: str) -> list[Tile]:
-    stmt = select(Tile).where(Tile.crs == crs, Tile.id.in_(select(TourObservation.tile_pk))).order_by(Tile.ix, Tile.iy)
+def tiles_with_observations(session: Session, region_id: int) -> list[Tile]:
+    stmt = (
+        select(Tile)
+        .where(Tile.region_id == region_id, Tile.id.in_(select(TourObservation.tile_pk)))
+        .order_by(Tile.ix, Tile.iy)
+    )
     return list(session.scalars(stmt))
 
 
-def dirty_tiles(session: Session, crs: str) -> list[Tile]:
-    stmt = select(Tile).where(Tile.crs == crs, Tile.state == TileState.DIRTY).order_by(Tile.ix, Tile.iy)
+def dirty_tiles(session: Session, region_id: int) -> list[Tile]:
+    stmt = select(Tile).where(Tile.region_id == region_id, Tile.state == TileState.DIRTY).order_by(Tile.ix, Tile.iy)
     return list(session.scalars(stmt))
 
 
-def tiles_by_keys(session: Session, crs: str, keys: Iterable[tuple[int, int]]) -> list[Tile]:
+def tiles_by_keys(session: Session, region_id: int, keys: Iterable[tuple[int, int]]) -> list[Tile]:
     wanted = set(keys)
     if not wanted:
         return []
-    rows = session.scalars(select(Tile).where(Tile.crs == crs, Tile.ix.in_({k[0] for k in wanted})))
+    rows = session.scalars(select(Tile).where(Tile.region_id == region_id, Tile.ix.in_({k[0] for k in wanted})))
     return sorted((t for t in rows if (t.ix, t.iy) in wanted), key=lambda t: (t.ix, t.iy))
+
+
+def tiles_by_ids(session: Session, tile_ids: Iterable[int]) -> list[Tile]:
+    ids = sorted(set(tile_ids))
+    return list(session.scalars(select(Tile).where(Tile.id.in_(ids)))) if ids else []
 
 
 def observations_of_tiles(
@@ -217,8 +261,8 @@ def observation_counts(session: Session, tile_ids: Sequence[int]) -> dict[int, i
     return {int(t): int(n) for t, n in session.execute(stmt)}
 
 
-def all_tours(session: Session, crs: str) -> list[Tour]:
-    return list(session.scalars(select(Tour).where(Tour.crs == crs).order_by(Tour.tour_id)))
+def all_tours(session: Session, region_id: int) -> list[Tour]:
+    return list(session.scalars(select(Tour).where(Tour.region_id == region_id).order_by(Tour.tour_id)))
 
 
 def set_pose_correction(session: Session, tour_id: str, correction: dict[str, Any] | None) -> None:
@@ -296,18 +340,19 @@ def create_release(
     session: Session,
     kind: ReleaseKind,
     method: str,
-    crs: str,
+    region: Region,
     parent_id: int | None = None,
     model_version_id: int | None = None,
     *,
     builder: dict[str, Any],
 ) -> MapRelease:
-    """A new ``building`` release; ``builder`` (host and pid, :func:`pipeline.release.liveness.this_process`)
-    is stored in its stats as its owner."""
+    """A new ``building`` release of the region (in its CRS); ``builder`` (host and pid,
+    :func:`pipeline.release.liveness.this_process`) is stored in its stats as its owner."""
     release = MapRelease(
         kind=kind,
         method=method,
-        crs=crs,
+        region_id=region.id,
+        crs=region.crs,
         parent_id=parent_id,
         model_version_id=model_version_id,
         status=ReleaseStatus.BUILDING,
@@ -335,17 +380,18 @@ def mark_failed(session: Session, release_id: int, reason: str) -> None:
     )
 
 
-def building_releases(session: Session, crs: str) -> list[MapRelease]:
+def building_releases(session: Session, region_id: int) -> list[MapRelease]:
     """The region's releases still ``building`` (their owner is ``stats["builder"]``)."""
-    stmt = select(MapRelease).where(MapRelease.crs == crs, MapRelease.status == ReleaseStatus.BUILDING)
+    stmt = select(MapRelease).where(MapRelease.region_id == region_id, MapRelease.status == ReleaseStatus.BUILDING)
     return list(session.scalars(stmt))
 
 
-def latest_published_release(session: Session, crs: str | None = None) -> MapRelease | None:
-    """The release published last (by publication time: concurrent builders may finish out of order)."""
+def latest_published_release(session: Session, region_id: int | None = None) -> MapRelease | None:
+    """The region's (or any region's) release published last (by publication time: concurrent
+    builders may finish out of order)."""
     stmt = select(MapRelease).where(MapRelease.status == ReleaseStatus.PUBLISHED)
-    if crs is not None:
-        stmt = stmt.where(MapRelease.crs == crs)
+    if region_id is not None:
+        stmt = stmt.where(MapRelease.region_id == region_id)
     order = (MapRelease.published_at.desc(), MapRelease.id.desc())
     return session.scalars(stmt.order_by(*order).limit(1)).one_or_none()
 
@@ -354,8 +400,17 @@ def get_release(session: Session, release_id: int) -> MapRelease | None:
     return session.get(MapRelease, release_id)
 
 
-def list_releases(session: Session) -> list[MapRelease]:
-    return list(session.scalars(select(MapRelease).order_by(MapRelease.id)))
+def list_releases(session: Session, region_id: int | None = None) -> list[MapRelease]:
+    stmt = select(MapRelease).order_by(MapRelease.id)
+    if region_id is not None:
+        stmt = stmt.where(MapRelease.region_id == region_id)
+    return list(session.scalars(stmt))
+
+
+def regions_with_published_releases(session: Session) -> list[int]:
+    """Ids of the regions that have a published release, in creation order."""
+    stmt = select(MapRelease.region_id).where(MapRelease.status == ReleaseStatus.PUBLISHED).distinct()
+    return sorted(int(r) for r in session.scalars(stmt))
 
 
 #: The ``map_features`` columns a :class:`FeatureRow` holds (all but ``id`` and ``release_id``).

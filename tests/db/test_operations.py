@@ -89,19 +89,23 @@ def test_bad_files_are_recorded_and_good_tours_still_go_in(sessions, tmp_path: P
     far = json.loads(json.dumps(good))
     far["tour_id"] = "far-away"
     for fr in far["frames"]:
-        fr["pose"]["lon"] = -122.4  # San Francisco: outside the region's UTM zone
+        fr["pose"]["lon"] = -122.4  # San Francisco: outside the first region's UTM zone
     (tmp_path / "far.json").write_text(json.dumps(far))
     report = ops.ingest_file(sessions, mixed)
     assert report.ingested == [good["tour_id"]] and report.rejected == ["broken"]
-    for name in ("empty.json", "junk.json", "far.json"):
+    assert report.regions_created == [ops.DEFAULT_REGION]  # the database's first region
+    for name in ("empty.json", "junk.json"):
         r = ops.ingest_file(sessions, tmp_path / name)
         assert r.ingested == [] and len(r.rejected) == 1
+    # a tour in no region gets a region of its own (auto-created regions are on by default)
+    r = ops.ingest_file(sessions, tmp_path / "far.json")
+    assert r.ingested == ["far-away"] and r.regions_created == ["utm10n"]
     with sessions() as s:
         reasons = [row.reason for row in s.scalars(select(RejectedInput).order_by(RejectedInput.id))]
-        assert q.count_tours(s) == 1
+        assert q.count_tours(s) == 2
+        assert q.get_region(s, "utm10n").crs == "EPSG:32610"  # type: ignore[union-attr]
     assert "lane" in reasons[0]
-    assert any("falls in no tile" in r for r in reasons)
-    assert len(reasons) == 4
+    assert len(reasons) == 3
 
 
 def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -111,7 +115,7 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
         release = q.get_release(s, full["release_id"])
         assert release is not None and release.status is ReleaseStatus.PUBLISHED
         before = {f.feature_id: (f.geometry_wkb, f.tile_ix, f.tile_iy) for f in q.features_of_release(s, release.id)}
-        assert before and q.dirty_tiles(s, release.crs) == []
+        assert before and q.dirty_tiles(s, release.region_id) == []
     # a rerun with nothing new fuses nothing and reuses the cache
     jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
     assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] == 0
@@ -124,9 +128,10 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
         }
         parent = q.get_release(s, inc["release_id"])
         assert parent is not None and parent.parent_id == full["release_id"] and parent.kind is ReleaseKind.INCREMENTAL
-    untouched = {fid: v for fid, v in before.items() if (v[1], v[2]) not in report.dirty_tiles}
+    dirty = report.dirty_tiles[ops.DEFAULT_REGION]
+    untouched = {fid: v for fid, v in before.items() if (v[1], v[2]) not in dirty}
     assert untouched and all(after.get(fid) == v for fid, v in untouched.items())
-    assert inc["tiles_changed"] == len(report.dirty_tiles)
+    assert inc["tiles_changed"] == len(dirty)
 
 
 def test_a_release_left_building_never_shows_and_is_marked_failed(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -193,7 +198,7 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
     assert got.keys() == want.keys()
     for cat in want:
         assert abs(got[cat] - want[cat]) <= 0.03 * want[cat], (cat, got[cat], want[cat])
-    assert report.dirty_tiles & tiles_with_features
+    assert report.dirty_tiles[ops.DEFAULT_REGION] & tiles_with_features
     assert statuses.count("published") == 3  # the full one and both incremental runs
     engine.dispose()
 
@@ -204,7 +209,7 @@ def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions
     stats = ops.align_region(sessions, ops.DEFAULT_REGION)
     assert stats["tours"] == 5 and stats["aligned"] >= 1
     with sessions() as s:
-        stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, ops.DEFAULT_REGION).crs)]  # type: ignore[union-attr]
+        stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, ops.DEFAULT_REGION).id)]  # type: ignore[union-attr]
     assert any(c is not None and c["format"] == "gnmap-pose-correction/1" for c in stored)
     # corrected tours have new fingerprints: the next rebuild re-fuses their tiles
     jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)

@@ -58,7 +58,7 @@ def test_killed_rebuild_leaves_the_published_release_and_resumes(tmp_path: Path)
     published_before = _features(url, first)
     ops.ingest_file(sessions, tmp_path / "night2.jsonl")
     with sessions() as s:
-        n_tiles = len(q.tiles_with_observations(s, q.get_region(s, ops.DEFAULT_REGION).crs))  # type: ignore[union-attr]
+        n_tiles = len(q.tiles_with_observations(s, q.get_region(s, ops.DEFAULT_REGION).id))  # type: ignore[union-attr]
         cached_before = s.scalar(select(func.count()).select_from(TileFusion))
     with sqlite3.connect(db_file) as src, sqlite3.connect(tmp_path / "reference.sqlite") as dst:
         src.backup(dst)  # a consistent copy (WAL included) for the uninterrupted run
