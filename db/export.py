@@ -1,10 +1,15 @@
-"""Read-only release access for exports and diffs (no Prefect involved)."""
+"""Read-only release access for exports and diffs (no Prefect involved).
+
+A release belongs to one region (its CRS, its grid). Without a release id, the commands work on
+the latest published release of the given region or, by default, of every region that has one.
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session
 
 from db import queries as q
 from db.session import session_factory
@@ -15,18 +20,64 @@ from pipeline.export.geopackage import export_geopackage
 from pipeline.release.diff import diff_releases, format_diff
 
 
-def resolve_release(engine: Engine, release_id: int | None) -> int:
-    """The given release, or the latest published one; raises ``ValueError`` if there is none."""
+def _region_id(session: Session, region: str | None) -> int | None:
+    if region is None:
+        return None
+    row = q.get_region(session, region)
+    if row is None:
+        names = ", ".join(r.name for r in q.list_regions(session)) or "none yet"
+        raise ValueError(f"no region {region!r} (regions: {names})")
+    return row.id
+
+
+def resolve_releases(engine: Engine, release_id: int | None, region: str | None = None) -> dict[str, int]:
+    """Region name -> release id: the given release (which must be of ``region`` when both are
+    given), else the latest published release of ``region``, else that of every region that has
+    one. Raises ``ValueError`` if there is none."""
     with session_factory(engine)() as session:
+        region_id = _region_id(session, region)
         if release_id is not None:
             release = q.get_release(session, release_id)
             if release is None:
                 raise ValueError(f"no release {release_id}")
-            return release.id
-        latest = q.latest_published_release(session)
-        if latest is None:
-            raise ValueError("no published release yet: run `gnmap rebuild` first")
-        return latest.id
+            if region_id is not None and release.region_id != region_id:
+                raise ValueError(f"release {release_id} is not a release of region {region!r}")
+            owner = q.get_region_by_id(session, release.region_id)
+            assert owner is not None
+            return {owner.name: release.id}
+        ids = [region_id] if region_id is not None else q.regions_with_published_releases(session)
+        out: dict[str, int] = {}
+        for rid in ids:
+            latest = q.latest_published_release(session, rid)
+            owner = q.get_region_by_id(session, rid)
+            if latest is not None and owner is not None:
+                out[owner.name] = latest.id
+        if not out:
+            where = f" of region {region!r}" if region else ""
+            raise ValueError(f"no published release{where} yet: run `gnmap rebuild` first")
+        return out
+
+
+def resolve_release(engine: Engine, release_id: int | None, region: str | None = None) -> int:
+    """One release (see :func:`resolve_releases`); ``ValueError`` if several regions would qualify."""
+    found = resolve_releases(engine, release_id, region)
+    if len(found) > 1:
+        raise ValueError(f"several regions have releases ({', '.join(found)}): pass --region or --release")
+    return next(iter(found.values()))
+
+
+def export_releases(
+    engine: Engine, release_id: int | None, fmt: str, out: Path, region: str | None = None
+) -> list[tuple[str, Path, int]]:
+    """Export the release(s) of :func:`resolve_releases`: (region, path, count) for each. One
+    release is written to ``out``; several (every region's latest) to one file per region,
+    ``out`` with the region name before the suffix (``map.geojson`` -> ``map.karlsruhe.geojson``)."""
+    found = resolve_releases(engine, release_id, region)
+    written = []
+    for name, rid in found.items():
+        path = out if len(found) == 1 else out.with_name(f"{out.stem}.{name}{out.suffix}")
+        written.append((name, *export_release(engine, rid, fmt, path)))
+    return written
 
 
 def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) -> tuple[Path, int]:
@@ -49,12 +100,21 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
     return out, len(features)
 
 
-def diff_release_ids(engine: Engine, release_a: int, release_b: int) -> str:
-    """Human-readable list of features added, removed and moved from release A to release B."""
+def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> str:
+    """Human-readable list of features added, removed and moved from release A to release B, two
+    releases of one region (of ``region``, when given)."""
     with session_factory(engine)() as session:
+        region_id = _region_id(session, region)
+        owners = set()
         for rid in (release_a, release_b):
-            if q.get_release(session, rid) is None:
+            release = q.get_release(session, rid)
+            if release is None:
                 raise ValueError(f"no release {rid}")
+            if region_id is not None and release.region_id != region_id:
+                raise ValueError(f"release {rid} is not a release of region {region!r}")
+            owners.add(release.region_id)
+        if len(owners) > 1:
+            raise ValueError(f"releases {release_a} and {release_b} are of different regions: nothing to compare")
         a = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_a)]
         b = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_b)]
     return format_diff(diff_releases(a, b))
@@ -67,3 +127,18 @@ def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: 
     with session_factory(engine)() as session:
         elements = [row.element() for row in q.features_of_release(session, release_id)]
     return render_preview(elements, path, max_px=max_px)
+
+
+def diff_latest(engine: Engine, region: str | None = None) -> str:
+    """Per region (``region``, else every region with a release): its latest published release
+    against that release's parent."""
+    parts = []
+    for name, rid in resolve_releases(engine, None, region).items():
+        with session_factory(engine)() as session:
+            release = q.get_release(session, rid)
+            parent = release.parent_id if release is not None else None
+        if parent is None:
+            parts.append(f"region {name}: release {rid} has no parent release")
+        else:
+            parts.append(f"region {name}: release {parent} -> {rid}\n{diff_release_ids(engine, parent, rid)}")
+    return "\n\n".join(parts)

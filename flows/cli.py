@@ -255,8 +255,17 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _db_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--db", default=None, help="database URL (default: GNMAP_DB_URL or data/gnmap.sqlite)")
+def _db_arg(p: argparse.ArgumentParser, *, sub: bool = False) -> None:
+    # a sub-command's default must not overwrite a --db given before the sub-command's name
+    p.add_argument(
+        "--db",
+        default=argparse.SUPPRESS if sub else None,
+        help="database URL (default: GNMAP_DB_URL or data/gnmap.sqlite)",
+    )
+
+
+def _region_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument("--region", default=None, metavar="NAME", help=f"{what} (default: every region)")
 
 
 def _engine(args: argparse.Namespace, migrate: bool = True) -> Any:
@@ -273,32 +282,59 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ingest", help="validate and store tour files (JSON, JSON Lines, GeoJSON)")
     p.add_argument("paths", nargs="+", type=Path)
     p.add_argument("--replace", action="store_true", help="supersede tours whose content changed")
-    p.add_argument("--crs", default=None, help="the region CRS (default: UTM zone of the first tour)")
+    p.add_argument("--crs", default=None, help="the CRS of a region this ingest creates (default: the tour's UTM zone)")
     _db_arg(p)
     p.set_defaults(func=_cmd_ingest)
+    reg = sub.add_parser("regions", help="list the regions (cities); configure one; auto-created regions on/off")
+    _db_arg(reg)
+    reg.set_defaults(func=_cmd_regions)
+    rsub = reg.add_subparsers(dest="regions_command")
+    add = rsub.add_parser("add", help="configure a city: a region with an explicit lon/lat box")
+    add.add_argument("name")
+    add.add_argument(
+        "--bbox",
+        type=float,
+        nargs=4,
+        required=True,
+        metavar=("LON_MIN", "LAT_MIN", "LON_MAX", "LAT_MAX"),
+        help="the city's box, WGS84 degrees",
+    )
+    add.add_argument("--crs", default=None, help="its metric CRS (default: the UTM zone of the box centre)")
+    _db_arg(add, sub=True)
+    add.set_defaults(func=_cmd_regions_add)
+    auto = rsub.add_parser("auto-create", help="create a region for a tour in none (on, the default) or reject it")
+    auto.add_argument("state", choices=["on", "off"])
+    _db_arg(auto, sub=True)
+    auto.set_defaults(func=_cmd_regions_auto)
     for name, helptext in (
-        ("rebuild", "nightly full rebuild -> a new full release"),
-        ("refuse", "incremental re-fusion"),
+        ("rebuild", "nightly full rebuild -> a new full release per region"),
+        ("refuse", "incremental re-fusion, a release per region with new tours"),
     ):
         r = sub.add_parser(name, help=helptext)
         r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
         if name == "rebuild":
             r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
+        _region_arg(r, f"{name} this region only")
         _db_arg(r)
         _tile_workers_args(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
     rel = sub.add_parser("releases", help="list map releases")
+    _region_arg(rel, "this region's releases only")
     _db_arg(rel)
     rel.set_defaults(func=_cmd_releases)
     ex = sub.add_parser("export", help="export a release as GeoJSON or GeoPackage")
     ex.add_argument("--format", choices=["geojson", "gpkg"], default="geojson")
-    ex.add_argument("--release", type=int, default=None, help="default: the latest published release")
+    ex.add_argument("--release", type=int, default=None, help="default: the latest published release per region")
+    _region_arg(ex, "the latest release of this region; several regions: one file each, OUT.<region>.<ext>")
     ex.add_argument("--out", type=Path, required=True)
     _db_arg(ex)
     ex.set_defaults(func=_cmd_export)
-    d = sub.add_parser("diff", help="features added, removed and moved between two releases")
-    d.add_argument("release_a", type=int)
-    d.add_argument("release_b", type=int)
+    d = sub.add_parser(
+        "diff", help="features added, removed and moved between two releases (default: each region's latest vs parent)"
+    )
+    d.add_argument("release_a", type=int, nargs="?")
+    d.add_argument("release_b", type=int, nargs="?")
+    _region_arg(d, "releases of this region")
     _db_arg(d)
     d.set_defaults(func=_cmd_diff)
     dbp = sub.add_parser("db", help="database administration")
@@ -338,6 +374,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--port", type=int, default=4200, help="port of the local Prefect server started when PREFECT_API_URL is unset"
     )
+    _region_arg(p, "serve this region only (nightly rebuild and ingest trigger)")
     _tile_workers_args(p)
     p.set_defaults(func=_cmd_serve)
 
@@ -358,6 +395,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         dask_address=address,
         workers=workers,
         train_out=args.train_out,
+        region=args.region,
     )
     with configured_or_local_server(data_dir() / "prefect", args.port) as started:
         if started is not None:
@@ -385,7 +423,8 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 def _cmd_release(args: argparse.Namespace) -> int:
     from contextlib import nullcontext
 
-    from db.session import data_dir
+    from db import operations as ops
+    from db.session import data_dir, session_factory
     from flows.prefect_server import configured_or_local_server
     from flows.service import rebuild_flow, refuse_flow
     from pipeline.fusion.registry import best_available_method
@@ -394,13 +433,56 @@ def _cmd_release(args: argparse.Namespace) -> int:
     method = args.method or best_available_method()
     url = engine.url.render_as_string(hide_password=False)
     address, workers = _tile_workers(args)
+    ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
     # Local Dask workers must all report to one real Prefect server: start one if none is configured.
     with configured_or_local_server(data_dir() / "prefect") if workers else nullcontext():
         if args.incremental:
-            stats = refuse_flow(url, method, dask_address=address, workers=workers)
+            stats = refuse_flow(url, method, dask_address=address, workers=workers, region=args.region)
         else:
-            stats = rebuild_flow(url, method, align=not args.no_align, dask_address=address, workers=workers)
+            stats = rebuild_flow(
+                url, method, align=not args.no_align, dask_address=address, workers=workers, region=args.region
+            )
     print(json.dumps(stats, indent=2))
+    return 0
+
+
+def _cmd_regions(args: argparse.Namespace) -> int:
+    from db import operations as ops
+    from db import queries as q
+    from db.session import session_factory
+
+    sessions = session_factory(_engine(args))
+    auto = ops.auto_create_regions(sessions)
+    with sessions() as session:
+        print("| name | kind | CRS | lon min | lat min | lon max | lat max | tours | releases |")
+        print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+        for r in q.list_regions(session):
+            kind = "auto (UTM zone)" if r.auto_created else "configured"
+            print(
+                f"| {r.name} | {kind} | {r.crs} | {r.lon_min_deg:.4f} | {r.lat_min_deg:.4f} | {r.lon_max_deg:.4f} |"
+                f" {r.lat_max_deg:.4f} | {q.count_tours(session, r.id)} | {len(q.list_releases(session, r.id))} |"
+            )
+    fate = "gets a region for its UTM zone" if auto else "is rejected"
+    print(f"auto-created regions: {'on' if auto else 'off'} (a tour in no region {fate})")
+    return 0
+
+
+def _cmd_regions_add(args: argparse.Namespace) -> int:
+    from db import operations as ops
+    from db.session import session_factory
+
+    region = ops.add_region(session_factory(_engine(args)), args.name, tuple(args.bbox), args.crs)
+    lo_lon, lo_lat, hi_lon, hi_lat = args.bbox
+    print(f"region {region.name!r} configured: {region.crs}, lon {lo_lon}..{hi_lon}, lat {lo_lat}..{hi_lat}")
+    return 0
+
+
+def _cmd_regions_auto(args: argparse.Namespace) -> int:
+    from db import operations as ops
+    from db.session import session_factory
+
+    ops.set_auto_create_regions(session_factory(_engine(args)), args.state == "on")
+    print(f"auto-created regions: {args.state}")
     return 0
 
 
@@ -409,28 +491,40 @@ def _cmd_releases(args: argparse.Namespace) -> int:
     from db.session import session_factory
 
     with session_factory(_engine(args))() as session:
-        print("| id | kind | status | method | parent | features | created |\n|---:|---|---|---|---:|---:|---|")
-        for r in q.list_releases(session):
+        names = {r.id: r.name for r in q.list_regions(session)}
+        region_id = next((i for i, n in names.items() if n == args.region), None)
+        if args.region is not None and region_id is None:
+            raise ValueError(f"no region {args.region!r} (regions: {', '.join(names.values()) or 'none yet'})")
+        print(
+            "| id | region | kind | status | method | parent | features | created |"
+            "\n|---:|---|---|---|---|---:|---:|---|"
+        )
+        for r in q.list_releases(session, region_id):
             n = sum(q.feature_counts(session, r.id).values())
             print(
-                f"| {r.id} | {r.kind.value} | {r.status.value} | {r.method} | {r.parent_id or ''} | {n} |"
-                f" {r.created_at:%Y-%m-%d %H:%M:%S} |"
+                f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} |"
+                f" {r.parent_id or ''} | {n} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
             )
     return 0
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from db.export import export_release
+    from db.export import export_releases
 
-    path, n = export_release(_engine(args), args.release, args.format, args.out)
-    print(f"wrote {n} features to {path}")
+    for region, path, n in export_releases(_engine(args), args.release, args.format, args.out, args.region):
+        print(f"wrote {n} features of region {region} to {path}")
     return 0
 
 
 def _cmd_diff(args: argparse.Namespace) -> int:
-    from db.export import diff_release_ids
+    from db.export import diff_latest, diff_release_ids
 
-    print(diff_release_ids(_engine(args), args.release_a, args.release_b))
+    if (args.release_a is None) != (args.release_b is None):
+        raise ValueError("diff takes two release ids, or none (each region's latest release against its parent)")
+    if args.release_a is None:
+        print(diff_latest(_engine(args), args.region))
+    else:
+        print(diff_release_ids(_engine(args), args.release_a, args.release_b, args.region))
     return 0
 
 

@@ -18,6 +18,7 @@ from prefect.artifacts import create_markdown_artifact
 from db import queries as q
 from db.export import export_release
 from db.migrate import upgrade
+from db.operations import DEFAULT_REGION
 from db.session import make_engine, session_factory
 from flows.service import ingest_flow, rebuild_flow, refuse_flow
 from pipeline.bench.quality import Scenario
@@ -52,9 +53,10 @@ def demo_flow(
     write_tours_jsonl(tours[n:], night2)
     print(f"city {city.name}: {len(city.elements.elements)} ground-truth elements; {n} + 1 tours simulated")
     ingest_flow([str(night1)], db_url)
-    full = rebuild_flow(db_url, method, str(out_dir / "previews"))
+    # one city: the database's one region (the demo's fresh database names it DEFAULT_REGION)
+    full = rebuild_flow(db_url, method, str(out_dir / "previews"))[DEFAULT_REGION]
     ingest_flow([str(night2)], db_url)
-    inc = refuse_flow(db_url, method, str(out_dir / "previews"))
+    inc = refuse_flow(db_url, method, str(out_dir / "previews"))[DEFAULT_REGION]
     engine = make_engine(db_url)
     export_release(engine, None, "geojson", out_dir / "map.geojson")
     export_release(engine, None, "gpkg", out_dir / "map.gpkg")

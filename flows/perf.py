@@ -156,7 +156,9 @@ def _dask_compare(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]
         for workers in (1, 2):
             with sessions.begin() as session:
                 session.execute(delete(TileFusion))
-            stats = rebuild_flow(db_url, "gnmap", str(Path(folder) / "previews"), align=False, workers=workers)
+            stats = rebuild_flow(db_url, "gnmap", str(Path(folder) / "previews"), align=False, workers=workers)[
+                ops.DEFAULT_REGION
+            ]
             out[str(workers)] = {"fuse_s": stats["seconds_fuse"], "tiles": stats["tiles_fused"]}
     engine.dispose()
     return out

@@ -1,10 +1,12 @@
 """``gnmap serve``: the service's Prefect deployments, served from this process.
 
-- ``gnmap-rebuild/nightly``: the full rebuild on a cron schedule (default 02:00 local time).
+- ``gnmap-rebuild/nightly``: the full rebuild on a cron schedule (default 02:00 local time), of
+  every region (one release each) or of the configured one.
 - ``gnmap-refuse/on-ingest``: the incremental re-fusion, triggered by the
-  :data:`flows.service.TOURS_INGESTED_EVENT` event that ``gnmap ingest`` emits when tours were
-  added or replaced. At most one runs at a time; further triggers queue behind it (each finds
-  the tiles still dirty, or nothing to do).
+  :data:`flows.service.TOURS_INGESTED_EVENT` event that ``gnmap ingest`` emits once per region
+  whose tiles changed; the run re-fuses that region only (its ``region`` parameter is templated
+  from the event's payload). At most one runs at a time; further triggers queue behind it (each
+  finds its region's tiles still dirty, or nothing to do).
 - ``gnmap-train/on-demand``: model training, run from the UI or ``prefect deployment run``.
 
 Runs, task runs, logs and artifacts show in the Prefect UI of the server at ``PREFECT_API_URL``.
@@ -47,6 +49,7 @@ class ServeConfig:
         dask_address: run tile tasks on this Dask scheduler (``tcp://HOST:PORT``), if set.
         workers: or on this many local Dask workers, if set.
         train_out: where the on-demand training writes its model and card.
+        region: serve this region only (its nightly rebuild and its ingest events); default all.
     """
 
     db_url: str
@@ -56,6 +59,7 @@ class ServeConfig:
     dask_address: str | None = None
     workers: int | None = None
     train_out: str = "data/models"
+    region: str | None = None
 
 
 def build_deployments(config: ServeConfig) -> list[Any]:
@@ -65,12 +69,13 @@ def build_deployments(config: ServeConfig) -> list[Any]:
     from prefect.schedules import Cron
 
     tiles = {"dask_address": config.dask_address, "workers": config.workers}
-    release = {"db_url": config.db_url, "method": config.method, **tiles}
+    release = {"db_url": config.db_url, "method": config.method, **tiles, "region": config.region}
+    scope = f"region {config.region}" if config.region else "every region"
     rebuild = rebuild_flow.to_deployment(
         name="nightly",
         schedule=Cron(config.cron, timezone=config.timezone),
         parameters=release,
-        description=f"Full rebuild of the map, cron '{config.cron}' ({config.timezone}).",
+        description=f"Full rebuild of {scope} (a release each), cron '{config.cron}' ({config.timezone}).",
         tags=["gnmap", "nightly"],
     )
     refuse = refuse_flow.to_deployment(
@@ -80,11 +85,13 @@ def build_deployments(config: ServeConfig) -> list[Any]:
             DeploymentEventTrigger(
                 name="gnmap: tours ingested -> refuse",
                 expect={TOURS_INGESTED_EVENT},
-                match={"prefect.resource.id": "gnmap.region.*"},
+                match={"prefect.resource.id": f"gnmap.region.{config.region or '*'}"},
+                # rendered by the server from the triggering event: only that region is re-fused
+                parameters={"region": "{{ event.payload.region }}"},
             )
         ],
         concurrency_limit=ConcurrencyLimitConfig(limit=1),
-        description="Incremental re-fusion of the tiles that new tours touched.",
+        description="Incremental re-fusion of the tiles that new tours touched, in the region of the event.",
         tags=["gnmap", "incremental"],
     )
     train = train_flow.to_deployment(

@@ -1,7 +1,8 @@
 """The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and ``refuse`` (incremental).
 
 Orchestration only: every task body calls one function of :mod:`db.operations`; retries on
-transient database errors, batching and progress live here.
+transient database errors, batching and progress live here. ``rebuild`` and ``refuse`` work on
+one region or, by default, on every region in turn, one release per region.
 """
 
 from __future__ import annotations
@@ -35,8 +36,9 @@ from pipeline.fusion.registry import cached_method
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
-#: The Prefect event ``ingest`` emits when tours were added or replaced; ``gnmap serve``'s
-#: ``refuse`` deployment is triggered by it.
+#: The Prefect event ``ingest`` emits, once per region whose tiles changed (resource
+#: ``gnmap.region.<name>``, payload ``{"region", "tours", "dirty_tiles"}``); ``gnmap serve``'s
+#: ``refuse`` deployment is triggered by it and re-fuses that region only.
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
 
 
@@ -66,7 +68,13 @@ def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | No
         "unchanged": len(report.unchanged),
         "replaced": len(report.replaced),
         "rejected": len(report.rejected),
-        "dirty_tiles": len(report.dirty_tiles),
+        "dirty_tiles": sum(len(keys) for keys in report.dirty_tiles.values()),
+        "regions_created": report.regions_created,
+        # per region whose tiles changed: tours added or replaced there, tiles made dirty
+        "regions": {
+            name: {"tours": report.changed_tours.get(name, 0), "dirty_tiles": len(keys)}
+            for name, keys in sorted(report.dirty_tiles.items())
+        },
     }
 
 
@@ -74,49 +82,63 @@ def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | No
 def ingest_flow(
     paths: list[str], db_url: str | None = None, replace: bool = False, crs: str | None = None
 ) -> list[dict[str, Any]]:
-    """Validate and store tour files; bad files are recorded as rejected, good ones still go in."""
+    """Validate and store tour files, each tour in its region; bad files are recorded as rejected,
+    good ones still go in. One :data:`TOURS_INGESTED_EVENT` per region whose tiles changed."""
     rows = [ingest_file_task(db_url, p, replace, crs) for p in paths]
-    create_table_artifact(key="ingest-summary", table=rows, description="Tours ingested per file")
+    table = [r | {"regions": ", ".join(r["regions"]), "regions_created": ", ".join(r["regions_created"])} for r in rows]
+    create_table_artifact(key="ingest-summary", table=table, description="Tours ingested per file")
+    changed: dict[str, dict[str, int]] = {}
     for r in rows:
         counts = ", ".join(f"{r[k]} {k}" for k in ("ingested", "unchanged", "replaced", "rejected"))
-        print(f"{r['file']}: {counts}")
-    new_tours = sum(r["ingested"] + r["replaced"] for r in rows)
-    if new_tours:
+        print(f"{r['file']}: {counts}; regions {', '.join(r['regions']) or '-'}")
+        for name in r["regions_created"]:
+            print(f"created region {name!r} (auto: a tour lay in no region)")
+        for name, c in r["regions"].items():
+            total = changed.setdefault(name, {"tours": 0, "dirty_tiles": 0})
+            total["tours"] += c["tours"]
+            total["dirty_tiles"] += c["dirty_tiles"]  # a tile dirtied by two files counts twice
+    for name, c in sorted(changed.items()):
         emit_event(
             TOURS_INGESTED_EVENT,
-            resource={"prefect.resource.id": f"gnmap.region.{ops.DEFAULT_REGION}"},
-            payload={"tours": new_tours, "dirty_tiles": sum(r["dirty_tiles"] for r in rows)},
+            resource={"prefect.resource.id": f"gnmap.region.{name}", "prefect.resource.name": name},
+            payload={"region": name, **c},
         )
     return rows
 
 
+@task(name="regions", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def regions_task(db_url: str | None, region: str | None) -> list[str]:
+    return ops.region_names(_sessions(db_url), region)
+
+
 @task(name="align-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def align_task(db_url: str | None) -> dict[str, Any]:
-    return ops.align_region(_sessions(db_url), ops.DEFAULT_REGION)
+def align_task(db_url: str | None, region: str) -> dict[str, Any]:
+    return ops.align_region(_sessions(db_url), region)
 
 
 @task(name="plan-tiles")
-def plan_task(db_url: str | None, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
-    return ops.plan_tiles(_sessions(db_url), ops.DEFAULT_REGION, incremental)
+def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
+    return ops.plan_tiles(_sessions(db_url), region, incremental)
 
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def start_release_task(db_url: str | None, kind: str, method_name: str) -> int:
+def start_release_task(db_url: str | None, region: str, kind: str, method_name: str) -> int:
     choice = cached_method(method_name)
-    return ops.start_release(_sessions(db_url), ops.DEFAULT_REGION, ReleaseKind(kind), method_name, choice.model)
+    return ops.start_release(_sessions(db_url), region, ReleaseKind(kind), method_name, choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
+def fuse_batch_task(db_url: str | None, region: str, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
     choice = cached_method(method_name)
     with collect_stage_times() as stages:
-        counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+        counts = ops.fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
     return {**counts, "worker": f"{socket.gethostname()}:{os.getpid()}", "stages": stages.as_dict()}
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def publish_task(
     db_url: str | None,
+    region: str,
     release_id: int,
     jobs: list[ops.TileJob],
     changed: list[ops.TileJob],
@@ -124,7 +146,7 @@ def publish_task(
     stats: dict[str, Any],
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
-    return ops.publish_features(_sessions(db_url), ops.DEFAULT_REGION, release_id, jobs, changed, choice.key, stats)
+    return ops.publish_features(_sessions(db_url), region, release_id, jobs, changed, choice.key, stats)
 
 
 @task(name="preview")
@@ -143,6 +165,7 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
 
 def _build_release(
     db_url: str | None,
+    region: str,
     method: str,
     incremental: bool,
     preview_dir: str | None = None,
@@ -150,12 +173,12 @@ def _build_release(
     workers: int | None = None,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
-    jobs, changed = plan_task(db_url, incremental)
+    jobs, changed = plan_task(db_url, region, incremental)
     if not changed:
-        print("nothing to do: no tiles with new observations")
-        return {"release_id": None, "tiles_changed": 0}
-    release_id = start_release_task(db_url, "incremental" if incremental else "full", method)
-    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id}: tiles fused")
+        print(f"region {region}: nothing to do, no tiles with new observations")
+        return {"region": region, "release_id": None, "tiles_changed": 0}
+    release_id = start_release_task(db_url, region, "incremental" if incremental else "full", method)
+    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): tiles fused")
     fused = cached = 0
     worker_processes: set[str] = set()
     stages = StageTimes()
@@ -163,7 +186,8 @@ def _build_release(
     t_fuse = time.perf_counter()
     with tile_task_runner(dask_address, workers) as runner:
         futures = [
-            runner.submit(fuse_batch_task, {"db_url": db_url, "jobs": b, "method_name": method}) for b in batches
+            runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_name": method})
+            for b in batches
         ]
         for i, future in enumerate(as_completed(futures), start=1):
             r = future.result()
@@ -173,6 +197,7 @@ def _build_release(
             stages.merge(r["stages"])
             update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
+        "region": region,
         "method": method,
         "kind": "incremental" if incremental else "full",
         "tiles_fused": fused,
@@ -184,18 +209,19 @@ def _build_release(
         # summed over tile tasks (with several workers, more than the wall time)
         "seconds_fuse_by_stage": stages.as_dict()["seconds"],
     }
-    stats = publish_task(db_url, release_id, jobs, changed, method, stats)
+    stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
     stats["release_id"] = release_id
     stats["preview"] = preview_task(db_url, release_id, preview_dir)
     stats["seconds_total"] = round(time.perf_counter() - t0, 3)
     create_table_artifact(
         key=f"release-{release_id}-summary",
         table=[{"metric": k, "value": str(v)} for k, v in stats.items()],
-        description=f"GNMap release {release_id} ({stats['kind']}, {method})",
+        description=f"GNMap release {release_id} ({region}, {stats['kind']}, {method})",
     )
     per_category = ", ".join(f"{c} {n}" for c, n in sorted(stats.get("features", {}).items()))
     print(
-        f"release {release_id} published: {stats['kind']}, {stats.get('n_features', 0)} features ({per_category});"
+        f"release {release_id} of region {region} published: {stats['kind']},"
+        f" {stats.get('n_features', 0)} features ({per_category});"
         f" {fused} tiles fused, {cached} cached, {stats['seconds_total']} s"
     )
     create_markdown_artifact(
@@ -215,16 +241,21 @@ def rebuild_flow(
     align: bool = True,
     dask_address: str | None = None,
     workers: int | None = None,
-) -> dict[str, Any]:
-    """Nightly city-wide rebuild: (re-)align every tour against the others and store the pose
-    corrections, then every observed tile -> a new full release, published atomically.
+    region: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Nightly rebuild of ``region`` (default: every region, in turn): (re-)align every tour of
+    the region against the others and store the pose corrections, then every observed tile -> a
+    new full release of the region, published atomically. Returns the stats per region name.
 
     Tile tasks run on the Dask scheduler at ``dask_address``, on ``workers`` local Dask worker
     processes, or (neither) in this process (:func:`flows.runners.tile_task_runner`)."""
-    alignment = align_task(db_url) if align else {"aligned": 0}
-    stats = _build_release(db_url, method, False, preview_dir, dask_address, workers)
-    stats["alignment"] = alignment
-    return stats
+    out: dict[str, dict[str, Any]] = {}
+    for name in regions_task(db_url, region):
+        alignment = align_task(db_url, name) if align else {"aligned": 0}
+        stats = _build_release(db_url, name, method, False, preview_dir, dask_address, workers)
+        stats["alignment"] = alignment
+        out[name] = stats
+    return out
 
 
 @flow(name="gnmap-refuse", log_prints=True)
@@ -234,9 +265,14 @@ def refuse_flow(
     preview_dir: str | None = None,
     dask_address: str | None = None,
     workers: int | None = None,
-) -> dict[str, Any]:
-    """Incremental re-fusion of the dirty tiles into a release derived from the previous one.
+    region: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Incremental re-fusion of the dirty tiles of ``region`` (default: every region, in turn)
+    into a release derived from that region's previous one. Returns the stats per region name.
 
     Stored pose corrections are applied; tours ingested since the last nightly rebuild are used
     as reported until the next rebuild aligns them."""
-    return _build_release(db_url, method, True, preview_dir, dask_address, workers)
+    return {
+        name: _build_release(db_url, name, method, True, preview_dir, dask_address, workers)
+        for name in regions_task(db_url, region)
+    }

@@ -152,3 +152,97 @@ def test_parse_overrides() -> None:
     with pytest.raises(ValueError, match="unknown GNMapConfig fields"):
         training_config("tiny", True, 0, {"finetune_stepz": 3})
     assert training_config("tiny", False, 1, {"finetune_steps": 3}).pretrain_steps == 0
+
+
+def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Two configured cities in one UTM zone through the command line: `regions add`, ingest (one
+    event per region), `rebuild --region` limits the release to that city, export/releases/diff
+    take --region, and a tour in no region is rejected once auto-creation is off."""
+    from sqlalchemy import select
+
+    import flows.service
+    from db import queries as q
+    from db.models import RejectedInput
+    from db.session import make_engine, session_factory
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import simulate_tours
+
+    url = f"sqlite:///{tmp_path / 'cities.sqlite'}"
+    sim = SimulatorConfig(route_length_m=(150.0, 300.0))
+    files = {}
+    origins = {"karlsruhe": (11, (8.40, 49.01)), "stuttgart": (12, (9.18, 48.78)), "berlin": (13, (13.40, 52.52))}
+    for name, (seed, origin) in origins.items():
+        city = generate_city(CityConfig(seed=seed, size_m=(160.0, 160.0), origin_lonlat_deg=origin))
+        files[name] = tmp_path / f"{name}.jsonl"
+        write_tours_jsonl(simulate_tours(city, sim, 3, seed, vehicle_prefix=name[:2]), files[name])
+
+    assert main(["regions", "add", "karlsruhe", "--bbox", "8.38", "49.00", "8.42", "49.02", "--db", url]) == 0
+    assert main(["regions", "--db", url, "add", "stuttgart", "--bbox", "9.16", "48.77", "9.20", "48.79"]) == 0
+    assert main(["regions", "add", "karlsruhe", "--bbox", "8.38", "49.00", "8.42", "49.02", "--db", url]) == 2
+    assert main(["regions", "add", "bad", "--bbox", "8.42", "49.00", "8.38", "49.02", "--db", url]) == 2
+    capsys.readouterr()
+    assert main(["regions", "--db", url]) == 0
+    listing = capsys.readouterr().out
+    assert "| karlsruhe | configured | EPSG:32632 |" in listing and "| stuttgart | configured | EPSG:32632 |" in listing
+    assert "auto-created regions: on" in listing
+
+    events: list[tuple[str, dict, dict]] = []
+    monkeypatch.setattr(flows.service, "emit_event", lambda e, resource, payload: events.append((e, resource, payload)))
+    assert main(["ingest", str(files["karlsruhe"]), str(files["stuttgart"]), "--db", url]) == 0
+    assert [(r["prefect.resource.id"], p["region"], p["tours"]) for _, r, p in events] == [
+        ("gnmap.region.karlsruhe", "karlsruhe", 3),
+        ("gnmap.region.stuttgart", "stuttgart", 3),
+    ]
+    assert all(e == flows.service.TOURS_INGESTED_EVENT and p["dirty_tiles"] > 0 for e, _, p in events)
+
+    sessions = session_factory(make_engine(url))
+
+    def releases_of(region: str) -> list[int]:
+        with sessions() as s:
+            return [r.id for r in q.list_releases(s, q.get_region(s, region).id)]  # type: ignore[union-attr]
+
+    assert main(["rebuild", "--region", "nowhere", "--method", "vote", "--db", url]) == 2
+    assert main(["rebuild", "--region", "karlsruhe", "--method", "vote", "--no-align", "--db", url]) == 0
+    (ka1,) = releases_of("karlsruhe")
+    assert releases_of("stuttgart") == []  # --region limited the rebuild
+    assert main(["export", "--region", "stuttgart", "--out", str(tmp_path / "st.geojson"), "--db", url]) == 2
+    capsys.readouterr()
+    assert main(["export", "--region", "karlsruhe", "--out", str(tmp_path / "ka.geojson"), "--db", url]) == 0
+    assert "region karlsruhe" in capsys.readouterr().out
+    with sessions() as s:
+        n_ka1 = len(q.features_of_release(s, ka1))
+    assert len(json.loads((tmp_path / "ka.geojson").read_text())["features"]) == n_ka1 > 0
+
+    assert main(["rebuild", "--method", "vote", "--no-align", "--db", url]) == 0  # every region
+    ka_releases, (st1,) = releases_of("karlsruhe"), releases_of("stuttgart")
+    assert len(ka_releases) == 2
+    with sessions() as s:  # each region's parent is its own previous release
+        assert q.get_release(s, ka_releases[1]).parent_id == ka1  # type: ignore[union-attr]
+        assert q.get_release(s, st1).parent_id is None  # type: ignore[union-attr]
+        n_st1 = len(q.features_of_release(s, st1))
+    assert main(["export", "--out", str(tmp_path / "map.geojson"), "--db", url]) == 0  # one file per region
+    assert len(json.loads((tmp_path / "map.stuttgart.geojson").read_text())["features"]) == n_st1
+    assert (tmp_path / "map.karlsruhe.geojson").exists() and not (tmp_path / "map.geojson").exists()
+    mismatch = ["--release", str(st1), "--region", "karlsruhe", "--out", str(tmp_path / "x.geojson")]
+    assert main(["export", *mismatch, "--db", url]) == 2
+
+    capsys.readouterr()
+    assert main(["releases", "--region", "stuttgart", "--db", url]) == 0
+    table = capsys.readouterr().out
+    rows = [line for line in table.splitlines() if line.startswith(f"| {st1} ")]
+    assert len(rows) == 1 and "| stuttgart |" in rows[0] and "| karlsruhe |" not in table
+    assert main(["diff", "--region", "karlsruhe", "--db", url]) == 0
+    assert f"release {ka1} -> {ka_releases[1]}" in capsys.readouterr().out
+    assert main(["diff", str(ka1), str(st1), "--db", url]) == 2  # two regions: nothing to compare
+    assert "different regions" in capsys.readouterr().err
+
+    assert main(["regions", "auto-create", "off", "--db", url]) == 0
+    assert main(["ingest", str(files["berlin"]), "--db", url]) == 1  # every tour rejected
+    with sessions() as s:
+        assert [r.name for r in q.list_regions(s)] == ["karlsruhe", "stuttgart"]
+        reasons = list(s.scalars(select(RejectedInput.reason)))
+    assert len(reasons) == 3 and all("auto-created regions are disabled" in r for r in reasons)

@@ -48,8 +48,10 @@ def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Pat
     local_url = _database(tmp_path, "local.sqlite", tours)
     dask_url = _database(tmp_path, "dask.sqlite", tours)
 
-    local = rebuild_flow(local_url, "gnmap", str(tmp_path / "previews"))
-    dist = rebuild_flow(dask_url, "gnmap", str(tmp_path / "previews-dask"), dask_address=dask_cluster.address)
+    local = rebuild_flow(local_url, "gnmap", str(tmp_path / "previews"))[ops.DEFAULT_REGION]
+    dist = rebuild_flow(dask_url, "gnmap", str(tmp_path / "previews-dask"), dask_address=dask_cluster.address)[
+        ops.DEFAULT_REGION
+    ]
 
     assert local["tile_workers"] == "in process"
     assert local["tile_worker_processes"] == [f"{os.uname().nodename}:{os.getpid()}"]
@@ -80,6 +82,6 @@ def test_rebuild_cli_on_a_local_dask_cluster(tmp_path: Path, prefect_api, capsys
     url = _database(tmp_path, "cli.sqlite", tours)
     assert main(["rebuild", "--workers", "2", "--method", "vote", "--no-align", "--db", url]) == 0
     out = capsys.readouterr().out
-    stats = json.loads(out[("\n" + out).rindex("\n{") :])
+    stats = json.loads(out[("\n" + out).rindex("\n{") :])[ops.DEFAULT_REGION]  # per region: the one region
     assert stats["tile_workers"] == "2 local Dask workers"
     assert stats["n_features"] > 0 and len(stats["tile_worker_processes"]) >= 1

@@ -126,6 +126,13 @@ def test_deployments_have_the_schedule_and_the_trigger() -> None:
     assert rebuild.schedules[0].schedule.timezone == "Europe/Berlin"
     assert refuse.triggers[0].expect == {"gnmap.tours.ingested"}
     assert refuse.parameters["db_url"] == "sqlite:///x.sqlite" and train.name == "on-demand"
+    # the triggered run re-fuses the event's region only; by default every region's events match
+    assert refuse.triggers[0].parameters == {"region": "{{ event.payload.region }}"}
+    assert refuse.triggers[0].match.model_dump() == {"prefect.resource.id": "gnmap.region.*"}
+    assert rebuild.parameters["region"] is None  # the nightly rebuild: every region
+    one = build_deployments(ServeConfig("sqlite:///x.sqlite", "vote", region="karlsruhe"))
+    assert one[0].parameters["region"] == "karlsruhe"
+    assert one[1].triggers[0].match.model_dump() == {"prefect.resource.id": "gnmap.region.karlsruhe"}
 
 
 def test_local_timezone_comes_from_tz_and_falls_back_to_utc() -> None:
@@ -161,6 +168,8 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
 
     refuse = _completed_run(REFUSE_DEPLOYMENT, 240)
     assert any(k.endswith("-summary") and k.startswith("release-") for k in _artifacts_of(refuse.id))
+    # the server rendered the trigger's template from the event: the run re-fused that region only
+    assert refuse.parameters["region"] == "default" and refuse.parameters["db_url"] == db_url
 
     rebuild = run_deployment(REBUILD_DEPLOYMENT, timeout=300)
     assert rebuild.state.is_completed(), rebuild.state
