@@ -1,5 +1,5 @@
 """Migrations: empty -> head -> base with data in the tables, single head, both backends; 0002 ->
-0003 (many regions) -> 0002 with data."""
+0004 (many regions) -> 0003 with data."""
 
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ def test_head_matches_models(db_url: str) -> None:
     engine.dispose()
 
 
-# ------------------------------------------------------------------ 0003: many regions
+# ------------------------------------------------------------------ 0004: many regions
 
 # No explicit ids: PostgreSQL's sequences must stay in step for the inserts that follow.
 _REGION_SQL = (
@@ -127,12 +127,12 @@ def _counts(engine: Engine) -> dict[str, int]:
         return {n: int(conn.execute(text(f"SELECT count(*) FROM {n}")).scalar_one()) for n in names}
 
 
-def test_0003_backfills_regions_and_downgrades_to_0002_with_data(db_url: str) -> None:
+def test_0004_backfills_regions_and_downgrades_to_0003_with_data(db_url: str) -> None:
     engine = make_engine(db_url)
-    upgrade(engine, "0002")
+    upgrade(engine, "0003")
     _fill_0002(engine)
     before = _counts(engine)
-    upgrade(engine, "0003")
+    upgrade(engine, "0004")
     assert _counts(engine) == before, "no row lost by the table rebuilds (SQLite cascades)"
     with engine.connect() as conn:
         regions = conn.execute(text("SELECT id, name, crs, auto_created FROM regions ORDER BY id")).all()
@@ -174,12 +174,12 @@ def test_0003_backfills_regions_and_downgrades_to_0002_with_data(db_url: str) ->
         conn.execute(text(city_tile))
     # ... which 0002 cannot represent: the downgrade refuses and leaves the schema as it was
     with pytest.raises(RuntimeError, match="sharing a CRS"):
-        downgrade(engine, "0002")
+        downgrade(engine, "0003")
     assert "region_id" in {c["name"] for c in inspect(engine).get_columns("tiles")}
     with engine.begin() as conn:
         conn.execute(text("DELETE FROM tiles WHERE region_id = (SELECT id FROM regions WHERE name = 'city')"))
 
-    downgrade(engine, "0002")
+    downgrade(engine, "0003")
     assert _counts(engine) == before
     insp = inspect(engine)
     for name in ("tours", "tiles", "map_releases"):

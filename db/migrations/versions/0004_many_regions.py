@@ -1,17 +1,17 @@
 """many regions: tours, tiles and releases belong to a region (region_id), tiles are unique per
 (region_id, ix, iy); regions record whether ingest created them; a settings table
 
-Until 0002 a database held one region and its rows were keyed by their CRS string, so two cities
+Until 0004 a database held one region and its rows were keyed by their CRS string, so two cities
 of one UTM zone shared a grid. The backfill gives every existing row the region of its CRS (the
 oldest region of that CRS; an existing database has 0 or 1). Rows whose CRS no region has (a
 region row deleted by hand) get a region made for that CRS, named ``default`` when free, so the
 new column can be NOT NULL. The ``crs`` columns stay: they are the CRS of the row's geometry.
 
-The downgrade restores the 0002 schema. It refuses (before changing anything) when two regions
-share a CRS and hold rows, since 0002 cannot tell their tiles apart.
+The downgrade restores the 0003 schema. It refuses (before changing anything) when two regions
+share a CRS and hold rows, since 0003 cannot tell their tiles apart.
 
-Revision ID: 0003
-Revises: 0002
+Revision ID: 0004
+Revises: 0003
 """
 
 from __future__ import annotations
@@ -22,13 +22,13 @@ import pyproj
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0003"
-down_revision = "0002"
+revision = "0004"
+down_revision = "0003"
 branch_labels = None
 depends_on = None
 
 _TABLES = ("tours", "tiles", "map_releases")
-# the grid every region had before 0003 (pipeline.core.tiles.TileGrid's defaults then)
+# the grid every region had before 0004 (pipeline.core.tiles.TileGrid's defaults then)
 _TILE_SIZE_M, _RESOLUTION_M, _HALO_PX = 51.2, 0.2, 16
 
 _regions = sa.table(
@@ -46,7 +46,7 @@ def _rows_table(name: str) -> sa.TableClause:
 
 
 def _bounds_of(crs: str) -> tuple[float, float, float, float]:
-    """The CRS's area of use grown by 1 deg, as ingest chose it until 0003; the world if unknown."""
+    """The CRS's area of use grown by 1 deg, as ingest chose it until 0004; the world if unknown."""
     try:
         area = pyproj.CRS.from_user_input(crs).area_of_use
     except pyproj.exceptions.CRSError:
@@ -70,7 +70,7 @@ def upgrade() -> None:
             batch.add_column(sa.Column("region_id", sa.Integer(), nullable=True))
 
     conn = op.get_bind()
-    # every region before 0003 was created by ingest from its first tour
+    # every region before 0004 was created by ingest from its first tour
     conn.execute(_regions.update().values(auto_created=True))
     regions = conn.execute(sa.select(_regions.c.id, _regions.c.crs).order_by(_regions.c.id)).all()
     for name in _TABLES:
