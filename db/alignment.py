@@ -72,8 +72,8 @@ def plan_alignment(sessions: sessionmaker[Session], region_name: str, config: Al
         region = q.get_region(session, region_name)
         if region is None:
             return None
-        tours = q.tour_keys(session, region.crs)
-        prepared = q.tours_with_alignment(session, region.crs, config.fingerprint)
+        tours = q.tour_keys(session, region.id)
+        prepared = q.tours_with_alignment(session, region.id, config.fingerprint)
         pks = [pk for pk, _ in tours]
         run = q.create_alignment_run(session, region.id, config.fingerprint, config.as_dict(), pks)
         return AlignmentPlan(run.id, len(pks), [pk for pk in pks if pk not in prepared])

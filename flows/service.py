@@ -1,7 +1,8 @@
 """The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and ``refuse`` (incremental).
 
 Orchestration only: every task body calls one function of :mod:`db.operations`; retries on
-transient database errors, batching and progress live here.
+transient database errors, batching and progress live here. ``rebuild`` and ``refuse`` work on
+one region or, by default, on every region in turn, one release per region.
 """
 
 from __future__ import annotations
@@ -41,8 +42,9 @@ TILE_BATCH = 16
 PREPARE_BATCH = 16
 BLOCK_BATCH = 8
 MIN_BLOCK_TASKS = 8
-#: The Prefect event ``ingest`` emits when tours were added or replaced; ``gnmap serve``'s
-#: ``refuse`` deployment is triggered by it.
+#: The Prefect event ``ingest`` emits, once per region whose tiles changed (resource
+#: ``gnmap.region.<name>``, payload ``{"region", "tours", "dirty_tiles"}``); ``gnmap serve``'s
+#: ``refuse`` deployment is triggered by it and re-fuses that region only.
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
 
 
@@ -72,7 +74,13 @@ def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | No
         "unchanged": len(report.unchanged),
         "replaced": len(report.replaced),
         "rejected": len(report.rejected),
-        "dirty_tiles": len(report.dirty_tiles),
+        "dirty_tiles": sum(len(keys) for keys in report.dirty_tiles.values()),
+        "regions_created": report.regions_created,
+        # per region whose tiles changed: tours added or replaced there, tiles made dirty
+        "regions": {
+            name: {"tours": report.changed_tours.get(name, 0), "dirty_tiles": len(keys)}
+            for name, keys in sorted(report.dirty_tiles.items())
+        },
     }
 
 
@@ -80,25 +88,38 @@ def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | No
 def ingest_flow(
     paths: list[str], db_url: str | None = None, replace: bool = False, crs: str | None = None
 ) -> list[dict[str, Any]]:
-    """Validate and store tour files; bad files are recorded as rejected, good ones still go in."""
+    """Validate and store tour files, each tour in its region; bad files are recorded as rejected,
+    good ones still go in. One :data:`TOURS_INGESTED_EVENT` per region whose tiles changed."""
     rows = [ingest_file_task(db_url, p, replace, crs) for p in paths]
-    create_table_artifact(key="ingest-summary", table=rows, description="Tours ingested per file")
+    table = [r | {"regions": ", ".join(r["regions"]), "regions_created": ", ".join(r["regions_created"])} for r in rows]
+    create_table_artifact(key="ingest-summary", table=table, description="Tours ingested per file")
+    changed: dict[str, dict[str, int]] = {}
     for r in rows:
         counts = ", ".join(f"{r[k]} {k}" for k in ("ingested", "unchanged", "replaced", "rejected"))
-        print(f"{r['file']}: {counts}")
-    new_tours = sum(r["ingested"] + r["replaced"] for r in rows)
-    if new_tours:
+        print(f"{r['file']}: {counts}; regions {', '.join(r['regions']) or '-'}")
+        for name in r["regions_created"]:
+            print(f"created region {name!r} (auto: a tour lay in no region)")
+        for name, c in r["regions"].items():
+            total = changed.setdefault(name, {"tours": 0, "dirty_tiles": 0})
+            total["tours"] += c["tours"]
+            total["dirty_tiles"] += c["dirty_tiles"]  # a tile dirtied by two files counts twice
+    for name, c in sorted(changed.items()):
         emit_event(
             TOURS_INGESTED_EVENT,
-            resource={"prefect.resource.id": f"gnmap.region.{ops.DEFAULT_REGION}"},
-            payload={"tours": new_tours, "dirty_tiles": sum(r["dirty_tiles"] for r in rows)},
+            resource={"prefect.resource.id": f"gnmap.region.{name}", "prefect.resource.name": name},
+            payload={"region": name, **c},
         )
     return rows
 
 
+@task(name="regions", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def regions_task(db_url: str | None, region: str | None) -> list[str]:
+    return ops.region_names(_sessions(db_url), region)
+
+
 @task(name="plan-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def plan_alignment_task(db_url: str | None) -> alignment.AlignmentPlan | None:
-    return alignment.plan_alignment(_sessions(db_url), ops.DEFAULT_REGION, alignment.SERVICE_ALIGNMENT)
+def plan_alignment_task(db_url: str | None, region: str) -> alignment.AlignmentPlan | None:
+    return alignment.plan_alignment(_sessions(db_url), region, alignment.SERVICE_ALIGNMENT)
 
 
 @task(name="prepare-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -131,12 +152,12 @@ def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[dic
     return [f.result() for f in futures]
 
 
-def _align(db_url: str | None, runner: Any, warm_start: bool, incremental: bool = False) -> dict[str, Any]:
+def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incremental: bool = False) -> dict[str, Any]:
     """The alignment as tasks: prepare the new tours, then passes over the blocks, each pass
     followed by the reduce (in this process: it holds the per-tour totals, never samples).
     ``incremental``: only the tours new since the last alignment, against the others."""
     t0 = time.perf_counter()
-    plan = plan_alignment_task(db_url)
+    plan = plan_alignment_task(db_url, region)
     if plan is None:
         return {"tours": 0}
     workers: set[str] = set()
@@ -146,7 +167,7 @@ def _align(db_url: str | None, runner: Any, warm_start: bool, incremental: bool 
     ):
         workers.add(r["worker"])
     keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
-    artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id}: passes")
+    artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
     step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
     per_task = max(1, min(BLOCK_BATCH, len(keys) // MIN_BLOCK_TASKS))
@@ -172,27 +193,28 @@ def _align(db_url: str | None, runner: Any, warm_start: bool, incremental: bool 
 
 
 @task(name="plan-tiles")
-def plan_task(db_url: str | None, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
-    return ops.plan_tiles(_sessions(db_url), ops.DEFAULT_REGION, incremental)
+def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
+    return ops.plan_tiles(_sessions(db_url), region, incremental)
 
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def start_release_task(db_url: str | None, kind: str, method_name: str) -> int:
+def start_release_task(db_url: str | None, region: str, kind: str, method_name: str) -> int:
     choice = cached_method(method_name)
-    return ops.start_release(_sessions(db_url), ops.DEFAULT_REGION, ReleaseKind(kind), method_name, choice.model)
+    return ops.start_release(_sessions(db_url), region, ReleaseKind(kind), method_name, choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
+def fuse_batch_task(db_url: str | None, region: str, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
     choice = cached_method(method_name)
     with collect_stage_times() as stages:
-        counts = ops.fuse_tile_batch(_sessions(db_url), ops.DEFAULT_REGION, jobs, choice.method, choice.key)
+        counts = ops.fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
     return {**counts, "worker": _worker(), "stages": stages.as_dict()}
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def publish_task(
     db_url: str | None,
+    region: str,
     release_id: int,
     jobs: list[ops.TileJob],
     changed: list[ops.TileJob],
@@ -200,7 +222,7 @@ def publish_task(
     stats: dict[str, Any],
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
-    return ops.publish_features(_sessions(db_url), ops.DEFAULT_REGION, release_id, jobs, changed, choice.key, stats)
+    return ops.publish_features(_sessions(db_url), region, release_id, jobs, changed, choice.key, stats)
 
 
 @task(name="preview")
@@ -218,21 +240,30 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
 
 
 def _build_release(
-    db_url: str | None, method: str, incremental: bool, preview_dir: str | None, runner: Any, runner_label: str
+    db_url: str | None,
+    region: str,
+    method: str,
+    incremental: bool,
+    preview_dir: str | None,
+    runner: Any,
+    runner_label: str,
 ) -> dict[str, Any]:
     t0 = time.perf_counter()
-    jobs, changed = plan_task(db_url, incremental)
+    jobs, changed = plan_task(db_url, region, incremental)
     if not changed:
-        print("nothing to do: no tiles with new observations")
-        return {"release_id": None, "tiles_changed": 0}
-    release_id = start_release_task(db_url, "incremental" if incremental else "full", method)
-    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id}: tiles fused")
+        print(f"region {region}: nothing to do, no tiles with new observations")
+        return {"region": region, "release_id": None, "tiles_changed": 0}
+    release_id = start_release_task(db_url, region, "incremental" if incremental else "full", method)
+    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): tiles fused")
     fused = cached = 0
     worker_processes: set[str] = set()
     stages = StageTimes()
     batches = list(ops.batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
-    futures = [runner.submit(fuse_batch_task, {"db_url": db_url, "jobs": b, "method_name": method}) for b in batches]
+    futures = [
+        runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_name": method})
+        for b in batches
+    ]
     for i, future in enumerate(as_completed(futures), start=1):
         r = future.result()
         fused += r["fused"]
@@ -241,6 +272,7 @@ def _build_release(
         stages.merge(r["stages"])
         update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
+        "region": region,
         "method": method,
         "kind": "incremental" if incremental else "full",
         "tiles_fused": fused,
@@ -252,18 +284,19 @@ def _build_release(
         # summed over tile tasks (with several workers, more than the wall time)
         "seconds_fuse_by_stage": stages.as_dict()["seconds"],
     }
-    stats = publish_task(db_url, release_id, jobs, changed, method, stats)
+    stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
     stats["release_id"] = release_id
     stats["preview"] = preview_task(db_url, release_id, preview_dir)
     stats["seconds_total"] = round(time.perf_counter() - t0, 3)
     create_table_artifact(
         key=f"release-{release_id}-summary",
         table=[{"metric": k, "value": str(v)} for k, v in stats.items()],
-        description=f"GNMap release {release_id} ({stats['kind']}, {method})",
+        description=f"GNMap release {release_id} ({region}, {stats['kind']}, {method})",
     )
     per_category = ", ".join(f"{c} {n}" for c, n in sorted(stats.get("features", {}).items()))
     print(
-        f"release {release_id} published: {stats['kind']}, {stats.get('n_features', 0)} features ({per_category});"
+        f"release {release_id} of region {region} published: {stats['kind']},"
+        f" {stats.get('n_features', 0)} features ({per_category});"
         f" {fused} tiles fused, {cached} cached, {stats['seconds_total']} s"
     )
     create_markdown_artifact(
@@ -284,19 +317,23 @@ def rebuild_flow(
     dask_address: str | None = None,
     workers: int | None = None,
     warm_start: bool = True,
-) -> dict[str, Any]:
-    """Nightly city-wide rebuild: (re-)align every tour against the others and store the pose
-    corrections, then every observed tile -> a new full release, published atomically.
+    region: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Nightly rebuild of ``region`` (default: every region, in turn): (re-)align every tour of
+    the region against the others and store the pose corrections, then every observed tile -> a
+    new full release of the region, published atomically. Returns the stats per region name.
 
     The alignment's preparation and block passes and the tile fusion run on the Dask scheduler
     at ``dask_address``, on ``workers`` local Dask worker processes, or (neither) in this
     process (:func:`flows.runners.cluster_task_runner`). ``warm_start`` starts the alignment
     from the stored corrections (fewer passes); tours are prepared once and reused."""
+    out: dict[str, dict[str, Any]] = {}
     with cluster_task_runner(dask_address, workers) as runner:
-        aligned = _align(db_url, runner, warm_start) if align else {"aligned": 0}
-        stats = _build_release(db_url, method, False, preview_dir, runner, _label(dask_address, workers))
-    stats["alignment"] = aligned
-    return stats
+        for name in regions_task(db_url, region):
+            aligned = _align(db_url, name, runner, warm_start) if align else {"aligned": 0}
+            stats = _build_release(db_url, name, method, False, preview_dir, runner, _label(dask_address, workers))
+            out[name] = stats | {"alignment": aligned}
+    return out
 
 
 def _label(dask_address: str | None, workers: int | None) -> str:
@@ -311,14 +348,18 @@ def refuse_flow(
     dask_address: str | None = None,
     workers: int | None = None,
     align: bool = True,
-) -> dict[str, Any]:
-    """Incremental re-fusion of the dirty tiles into a release derived from the previous one.
+    region: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Incremental re-fusion of the dirty tiles of ``region`` (default: every region, in turn)
+    into a release derived from that region's previous one. Returns the stats per region name.
 
     With ``align``, the tours ingested since the last alignment are first aligned against the
     aligned ones (held fixed, so no published geometry elsewhere moves); stored corrections are
     applied to every tour. The next nightly rebuild re-aligns everything jointly."""
+    out: dict[str, dict[str, Any]] = {}
     with cluster_task_runner(dask_address, workers) as runner:
-        aligned = _align(db_url, runner, True, incremental=True) if align else {"aligned": 0}
-        stats = _build_release(db_url, method, True, preview_dir, runner, _label(dask_address, workers))
-    stats["alignment"] = aligned
-    return stats
+        for name in regions_task(db_url, region):
+            aligned = _align(db_url, name, runner, True, incremental=True) if align else {"aligned": 0}
+            stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
+            out[name] = stats | {"alignment": aligned}
+    return out

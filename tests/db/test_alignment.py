@@ -52,7 +52,7 @@ def sessions(db_url: str, tmp_path: Path):  # type: ignore[no-untyped-def]
 def _stored(sessions) -> tuple[list[WorldTour], list[PoseCorrection | None]]:  # type: ignore[no-untyped-def]
     with sessions() as s:
         region = q.get_region(s, ops.DEFAULT_REGION)
-        rows = q.all_tours(s, region.crs)
+        rows = q.all_tours(s, region.id)
         projector = Projector(region.crs)
         tours = [project_to_world(parse_tour_record(t.raw_record), projector) for t in rows]
         return tours, [PoseCorrection.from_dict(t.pose_correction) if t.pose_correction else None for t in rows]

@@ -53,7 +53,7 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     engine.dispose()
     shutil.copy(tmp_path / "killed.sqlite", tmp_path / "reference.sqlite")
     reference_url = f"sqlite:///{tmp_path / 'reference.sqlite'}"
-    reference = rebuild_flow(reference_url, "vote", str(tmp_path / "previews-reference"))
+    reference = rebuild_flow(reference_url, "vote", str(tmp_path / "previews-reference"))[ops.DEFAULT_REGION]
 
     # scheduler + two single-threaded workers without nannies: a killed worker stays dead
     cluster = LocalDaskCluster(tmp_path / "dask", n_workers=2, env={"PREFECT_HOME": str(tmp_path / "worker-home")})
@@ -83,7 +83,7 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     try:
         killer = threading.Thread(target=kill_a_worker_running_a_block_task, daemon=True)
         killer.start()
-        stats = rebuild_flow(url, "vote", str(tmp_path / "previews"), dask_address=address)
+        stats = rebuild_flow(url, "vote", str(tmp_path / "previews"), dask_address=address)[ops.DEFAULT_REGION]
         killer.join(timeout=5)
         dead = [p for p in procs[1:] if p.poll() is not None]
         assert [p.pid for p in dead] == [killed["pid"]] and dead[0].returncode == -signal.SIGKILL
