@@ -17,7 +17,7 @@ from pipeline.core.projection import Projector
 from pipeline.export.features import ExportFeature
 from pipeline.export.geojson import export_geojson
 from pipeline.export.geopackage import export_geopackage
-from pipeline.release.diff import diff_releases, format_diff
+from pipeline.release.diff import diff_release_streams, format_diff
 
 
 def _region_id(session: Session, region: str | None) -> int | None:
@@ -83,21 +83,22 @@ def export_releases(
 def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) -> tuple[Path, int]:
     """Write a release as GeoJSON (lon/lat) or GeoPackage (region CRS); returns (path, count)."""
     rid = resolve_release(engine, release_id)
+    if fmt not in ("geojson", "gpkg"):
+        raise ValueError(f"unknown format {fmt!r}; expected geojson or gpkg")
     with session_factory(engine)() as session:
         release = q.get_release(session, rid)
         assert release is not None
-        features = [
-            ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence)
-            for row in q.features_of_release(session, rid)
-        ]
         crs = release.crs
-    if fmt == "geojson":
-        export_geojson(features, Projector(crs), out)
-    elif fmt == "gpkg":
-        export_geopackage(features, crs, out)
-    else:
-        raise ValueError(f"unknown format {fmt!r}; expected geojson or gpkg")
-    return out, len(features)
+        # streamed from the database into the writer: memory holds one batch, not the release
+        features = (
+            ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence)
+            for row in q.iter_features_of_release(session, rid)
+        )
+        if fmt == "geojson":
+            count = export_geojson(features, Projector(crs), out)
+        else:
+            count = export_geopackage(features, crs, out)
+    return out, count
 
 
 def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> str:
@@ -115,9 +116,11 @@ def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str
             owners.add(release.region_id)
         if len(owners) > 1:
             raise ValueError(f"releases {release_a} and {release_b} are of different regions: nothing to compare")
-        a = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_a)]
-        b = [(row.feature_id, row.element()) for row in q.features_of_release(session, release_b)]
-    return format_diff(diff_releases(a, b))
+    # two sessions: two cursors streaming at once, merged by feature id
+    with session_factory(engine)() as sa, session_factory(engine)() as sb:
+        a = ((row.feature_id, row.element()) for row in q.iter_features_of_release(sa, release_a))
+        b = ((row.feature_id, row.element()) for row in q.iter_features_of_release(sb, release_b))
+        return format_diff(diff_release_streams(a, b))
 
 
 def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: int = 1200) -> Path:

@@ -467,6 +467,23 @@ def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:
     return _feature_rows(session, MapFeature.release_id == release_id)
 
 
+def iter_features_of_release(session: Session, release_id: int, batch: int = 1000) -> Iterator[FeatureRow]:
+    """Every feature of a release, streamed in ``batch`` rows (a server-side cursor on
+    PostgreSQL), by feature id in code-point order (``COLLATE "C"`` there, SQLite's default
+    binary order), the order a merge of two releases by id needs."""
+    by_id = (
+        MapFeature.feature_id.collate("C") if session.get_bind().dialect.name == "postgresql" else MapFeature.feature_id
+    )
+    stmt = (
+        select(*(getattr(MapFeature, c) for c in _FEATURE_COLUMNS))
+        .where(MapFeature.release_id == release_id)
+        .order_by(by_id)
+        .execution_options(yield_per=batch)
+    )
+    for row in session.execute(stmt):
+        yield FeatureRow(*row)
+
+
 def feature_counts(session: Session, release_id: int) -> dict[str, int]:
     stmt = (
         select(MapFeature.category, func.count())

@@ -8,7 +8,7 @@ region's metric CRS (metres).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,6 +62,81 @@ def diff_releases(
     b: Sequence[tuple[str, MapElement]],
     tolerance_m: float = 0.05,
 ) -> ReleaseDiff:
+    """Compare two releases' ``(feature_id, element)`` lists, in any order
+    (:func:`diff_release_streams` of the lists sorted by id)."""
+    if not tolerance_m >= 0:
+        raise ValueError("tolerance_m must be >= 0")
+    check_feature_ids([fid for fid, _ in a])
+    check_feature_ids([fid for fid, _ in b])
+    return diff_release_streams(sorted(a, key=_id), sorted(b, key=_id), tolerance_m)
+
+
+def _id(item: tuple[str, MapElement]) -> str:
+    return item[0]
+
+
+def diff_release_streams(
+    a: Iterable[tuple[str, MapElement]],
+    b: Iterable[tuple[str, MapElement]],
+    tolerance_m: float = 0.05,
+    batch: int = 1000,
+) -> ReleaseDiff:
+    """Compare two releases streamed as ``(feature_id, element)`` in increasing id order (CRS
+    metres): a merge by id, geometries compared ``batch`` pairs at a time, so memory holds the
+    ids and one batch, not the releases. Rules as :func:`_diff_lists`. Raises ``ValueError`` on
+    a stream out of order or with a repeated id, or a negative tolerance."""
+    if not tolerance_m >= 0:
+        raise ValueError("tolerance_m must be >= 0")
+    added: list[str] = []
+    removed: list[str] = []
+    moved: list[MovedFeature] = []
+    unchanged: list[str] = []
+    pending: list[tuple[str, MapElement, MapElement]] = []
+
+    def flush() -> None:
+        d = _diff_lists([(f, e) for f, e, _ in pending], [(f, e) for f, _, e in pending], tolerance_m)
+        moved.extend(d.moved)
+        unchanged.extend(d.unchanged)
+        pending.clear()
+
+    ia, ib = _ordered(a, "A"), _ordered(b, "B")
+    x, y = next(ia, None), next(ib, None)
+    while x is not None or y is not None:
+        if y is None or (x is not None and x[0] < y[0]):
+            assert x is not None
+            removed.append(x[0])
+            x = next(ia, None)
+        elif x is None or y[0] < x[0]:
+            added.append(y[0])
+            y = next(ib, None)
+        else:
+            pending.append((x[0], x[1], y[1]))
+            if len(pending) >= batch:
+                flush()
+            x, y = next(ia, None), next(ib, None)
+    flush()
+    return ReleaseDiff(
+        added=tuple(added),
+        removed=tuple(removed),
+        moved=tuple(sorted(moved, key=lambda m: (-m.max_displacement_m, m.feature_id))),
+        unchanged=tuple(sorted(unchanged)),
+    )
+
+
+def _ordered(items: Iterable[tuple[str, MapElement]], name: str) -> Iterator[tuple[str, MapElement]]:
+    last: str | None = None
+    for item in items:
+        if last is not None and not item[0] > last:
+            raise ValueError(f"release {name}: feature ids not strictly increasing ({last!r}, then {item[0]!r})")
+        last = item[0]
+        yield item
+
+
+def _diff_lists(
+    a: Sequence[tuple[str, MapElement]],
+    b: Sequence[tuple[str, MapElement]],
+    tolerance_m: float = 0.05,
+) -> ReleaseDiff:
     """Compare two releases' ``(feature_id, element)`` lists (CRS metres) by id.
 
     A feature in both is ``moved`` when its Hausdorff distance (largest displacement; crossings
@@ -70,10 +145,6 @@ def diff_releases(
     to 0. Raises ``ValueError`` on duplicate ids within a release or a
     negative tolerance.
     """
-    if not tolerance_m >= 0:
-        raise ValueError("tolerance_m must be >= 0")
-    check_feature_ids([fid for fid, _ in a])
-    check_feature_ids([fid for fid, _ in b])
     old = dict(a)
     new = dict(b)
     added = tuple(sorted(new.keys() - old.keys()))

@@ -114,3 +114,25 @@ def test_invalid_input_is_rejected(release_a: list[tuple[str, MapElement]]) -> N
         diff_releases([], [("x" * 41, e)])
     with pytest.raises(ValueError):
         diff_releases([], [], tolerance_m=-1.0)
+
+
+def test_streamed_diff_equals_the_list_diff_across_batch_boundaries() -> None:
+    """A merge of two id-sorted streams, geometries compared 3 pairs at a time, gives the same
+    diff as the lists (random releases: shared, added, removed, moved and recategorised ids)."""
+    from pipeline.release.diff import diff_release_streams
+
+    rng = np.random.default_rng(5)
+
+    def line(i: int, dx: float = 0.0) -> MapElement:
+        return MapElement(Category.DIVIDER, np.array([[i, 0.0], [i + 5.0, 1.0]]) + [dx, 0.0])
+
+    a = [(f"f{i:03d}", line(i)) for i in range(40) if i % 7]
+    b = [(f"f{i:03d}", line(i, float(rng.choice([0.0, 0.01, 0.5])))) for i in range(5, 45) if i % 5]
+    b[3] = (b[3][0], MapElement(Category.BOUNDARY, b[3][1].xy_m))
+    streamed = diff_release_streams(a, b, batch=3)
+    assert streamed == diff_releases(list(reversed(a)), b)
+    assert streamed.added and streamed.removed and streamed.moved and streamed.unchanged
+    with pytest.raises(ValueError, match="not strictly increasing"):
+        diff_release_streams(list(reversed(a)), b)
+    with pytest.raises(ValueError, match="not strictly increasing"):
+        diff_release_streams(a, [b[0], b[0]])
