@@ -50,7 +50,15 @@ from pipeline.raster.payloads import (
     world_tour_from_payload,
 )
 from pipeline.release.liveness import builder_gone, this_process
-from pipeline.release.publish import incremental_read_box, plan_full_release, plan_incremental_release, release_stats
+from pipeline.release.publish import (
+    PublishPlan,
+    incremental_read_box,
+    plan_full_release,
+    plan_incremental_release,
+    plan_release_area,
+    release_stats,
+)
+from pipeline.release.publish import release_areas as plan_release_areas
 
 #: The name of a database's first region when ingest creates it (as every database before
 #: migration 0003 named its only region); later auto-created regions are named after their UTM
@@ -446,6 +454,87 @@ def publish_features(
             tiles_changed=len(changed),
             tiles_fused_or_cached=len(jobs),
             seconds=time.perf_counter() - t0,
+        )
+        q.publish_release(session, release, full_stats)
+    return full_stats
+
+
+#: Tiles per side of a publication area (16 x 51.2 m: ~820 m squares).
+AREA_TILES = 16
+
+
+def release_areas(jobs: Sequence[TileJob], area_tiles: int = AREA_TILES) -> list[list[TileJob]]:
+    """A full release's tiles as publication areas, in sweep order (:func:`pipeline.release.publish.release_areas`)."""
+    by_key = {j.key: j for j in jobs}
+    return [[by_key[k] for k in area] for area in plan_release_areas(list(by_key), area_tiles)]
+
+
+def publish_area(
+    sessions: sessionmaker[Session], region_name: str, release_id: int, area: Sequence[TileJob], method_key: str
+) -> dict[str, int]:
+    """Stitch one area's cached fusion outputs into a full release being built (one transaction).
+
+    Reads only the area's tiles and the rows of the release and of its parent near the area, so
+    memory holds one area, whatever the city (:func:`pipeline.release.publish.plan_release_area`).
+    Readers never see the rows: the release stays ``building`` until :func:`finish_full_release`.
+    Rerunning an area after a crash re-stitches it against what the release holds: rows of the
+    area that were written are found near it and rebuilt, not doubled.
+    """
+    with sessions.begin() as session:
+        region = q.get_region(session, region_name)
+        assert region is not None
+        grid = grid_of(region)
+        release = q.get_release(session, release_id)
+        if release is None or release.region_id != region.id or release.kind is not ReleaseKind.FULL:
+            raise ValueError(f"release {release_id} is not a full release of region {region_name!r}")
+        fps = tile_fingerprints(session, [j.tile_id for j in area])
+        cached = q.cached_fusions(session, list(fps.items()), method_key)
+        missing = [j.key for j in area if j.tile_id not in cached]
+        if missing:
+            raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
+        new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in area}
+        box = incremental_read_box(grid, list(new_tiles))
+        building_near = q.features_near(session, release.id, box)
+        parent_near = q.features_near(session, release.parent_id, box) if release.parent_id is not None else []
+        taken = q.feature_ids_in_release(session, release.id, [r.feature_id for r in parent_near])
+        plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken)
+        elsewhere = q.feature_ids_in_release(session, release.id, [fid for fid, _ in plan.fresh]) - set(plan.replaced)
+        if elsewhere:
+            raise RuntimeError(f"feature id {sorted(elsewhere)[0]} is already used in release {release_id}")
+        q.delete_features(session, release.id, plan.replaced)
+        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
+        return {"tiles": len(area), "replaced": len(plan.replaced), "fresh": len(plan.fresh)}
+
+
+def finish_full_release(
+    sessions: sessionmaker[Session],
+    region_name: str,
+    release_id: int,
+    jobs: Sequence[TileJob],
+    stats: dict[str, Any],
+    seconds_areas: float,
+) -> dict[str, Any]:
+    """Publish a full release whose areas are all written (:func:`publish_area`): its tiles are
+    marked clean and its status flips to ``published`` in one transaction, under the region's lock;
+    its parent becomes the latest published release then (ids were matched to the one at start)."""
+    t0 = time.perf_counter()
+    with sessions.begin() as session:
+        region = q.get_region(session, region_name, lock=True)  # serialises concurrent publishers
+        assert region is not None
+        release = q.get_release(session, release_id)
+        assert release is not None and release.region_id == region.id
+        parent = q.latest_published_release(session, region.id)
+        release.parent_id = parent.id if parent is not None else None
+        counts = q.feature_counts(session, release.id)
+        q.mark_clean(session, [j.tile_id for j in jobs])
+        full_stats = release_stats(
+            stats,
+            PublishPlan((), ()),
+            counts,
+            copied_in_db=0,
+            tiles_changed=len(jobs),
+            tiles_fused_or_cached=len(jobs),
+            seconds=seconds_areas + time.perf_counter() - t0,
         )
         q.publish_release(session, release, full_stats)
     return full_stats

@@ -462,6 +462,26 @@ def copy_features_not_near(
     return int(result.rowcount or 0)
 
 
+def feature_ids_in_release(session: Session, release_id: int, ids: Iterable[str]) -> set[str]:
+    """Which of ``ids`` the release's rows hold."""
+    wanted = sorted(set(ids))
+    out: set[str] = set()
+    for start in range(0, len(wanted), _IN_BATCH):
+        batch = wanted[start : start + _IN_BATCH]
+        stmt = select(MapFeature.feature_id).where(
+            MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch)
+        )
+        out.update(session.scalars(stmt))
+    return out
+
+
+def delete_features(session: Session, release_id: int, ids: Iterable[str]) -> None:
+    wanted = sorted(set(ids))
+    for start in range(0, len(wanted), _IN_BATCH):
+        batch = wanted[start : start + _IN_BATCH]
+        session.execute(delete(MapFeature).where(MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch)))
+
+
 def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:
     """Every feature of a release, by feature id (:meth:`FeatureRow.element` gives its geometry)."""
     return _feature_rows(session, MapFeature.release_id == release_id)

@@ -225,6 +225,43 @@ def publish_task(
     return ops.publish_features(_sessions(db_url), region, release_id, jobs, changed, choice.key, stats)
 
 
+@task(name="publish-area", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def publish_area_task(
+    db_url: str | None, region: str, release_id: int, area: list[ops.TileJob], method_name: str
+) -> dict[str, Any]:
+    choice = cached_method(method_name)
+    return ops.publish_area(_sessions(db_url), region, release_id, area, choice.key) | {"worker": _worker()}
+
+
+@task(name="finish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def finish_release_task(
+    db_url: str | None, region: str, release_id: int, jobs: list[ops.TileJob], stats: dict[str, Any], seconds: float
+) -> dict[str, Any]:
+    return ops.finish_full_release(_sessions(db_url), region, release_id, jobs, stats, seconds)
+
+
+def _publish_by_area(
+    db_url: str | None,
+    region: str,
+    release_id: int,
+    jobs: list[ops.TileJob],
+    method: str,
+    runner: Any,
+    stats: dict[str, Any],
+) -> dict[str, Any]:
+    """A full release, one area at a time on the runner (each area sees the ones before it),
+    then published in one transaction."""
+    t0 = time.perf_counter()
+    areas = ops.release_areas(jobs)
+    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): areas published")
+    for i, area in enumerate(areas, start=1):
+        params = {"db_url": db_url, "region": region, "release_id": release_id, "area": area, "method_name": method}
+        runner.submit(publish_area_task, params).result()
+        update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(areas))
+    stats = stats | {"publication_areas": len(areas)}
+    return finish_release_task(db_url, region, release_id, jobs, stats, time.perf_counter() - t0)
+
+
 @task(name="preview")
 def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -> str:
     """Render the release and attach it to the run as a markdown artifact (inline PNG)."""
@@ -284,7 +321,10 @@ def _build_release(
         # summed over tile tasks (with several workers, more than the wall time)
         "seconds_fuse_by_stage": stages.as_dict()["seconds"],
     }
-    stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
+    if incremental:
+        stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
+    else:
+        stats = _publish_by_area(db_url, region, release_id, jobs, method, runner, stats)
     stats["release_id"] = release_id
     stats["preview"] = preview_task(db_url, release_id, preview_dir)
     stats["seconds_total"] = round(time.perf_counter() - t0, 3)

@@ -4,6 +4,9 @@ writes the rows and the stats in one transaction.
 
 * Full release (:func:`plan_full_release`): every tile's fused (halo) output is stitched into one
   layer (:func:`pipeline.release.stitch.stitch_tiles`).
+* Full release by area (:func:`release_areas`, :func:`plan_release_area`): the same, one area of
+  tiles at a time in a sweep, each stitched against the features the release already holds near
+  it (read by bounding box), so memory holds one area, not the city.
 * Incremental release (:func:`plan_incremental_release`): only the parent's features within
   :func:`incremental_read_box` of the re-fused tiles are read; those
   :func:`pipeline.release.stitch.stitch_incremental` keeps are copied as they are (same row), the others are
@@ -154,6 +157,72 @@ def plan_incremental_release(
         candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
         ids = assign_feature_ids(fresh, candidates, id_config)
     return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
+
+
+@dataclass(frozen=True, slots=True)
+class AreaPlan:
+    """What one area changes in a release being built by area.
+
+    Attributes:
+        replaced: feature ids of the release's rows near the area that the area's stitching
+            rebuilt (to delete; their successors are among ``fresh``).
+        fresh: (feature id, feature) of every feature stitched or re-stitched here.
+    """
+
+    replaced: tuple[str, ...]
+    fresh: tuple[tuple[str, StitchedFeature], ...]
+
+    def tiles_spanned(self) -> set[TileKey]:
+        return {k for _, f in self.fresh for k in f.tiles}
+
+    def rows(self, n_tours_by_tile: Mapping[tuple[int, int], int]) -> list[FeatureRow]:
+        return [feature_row(fid, f, n_tours_by_tile) for fid, f in self.fresh]
+
+
+def release_areas(keys: Collection[TileKey], area_tiles: int) -> list[list[TileKey]]:
+    """The tiles grouped into square areas of ``area_tiles`` x ``area_tiles`` tiles, in sweep
+    order (row of areas by row), each area's keys sorted."""
+    if area_tiles < 1:
+        raise ValueError("area_tiles must be >= 1")
+    areas: dict[tuple[int, int], list[TileKey]] = {}
+    for k in keys:
+        areas.setdefault((k.iy // area_tiles, k.ix // area_tiles), []).append(k)
+    return [sorted(areas[a], key=lambda k: (k.ix, k.iy)) for a in sorted(areas)]
+
+
+def plan_release_area(
+    new_tiles: Mapping[TileKey, Sequence[MapElement]],
+    grid: TileGrid,
+    building_near: Sequence[FeatureRow],
+    parent_near: Sequence[FeatureRow],
+    taken_ids: Collection[str],
+    stitch_config: StitchConfig | None = None,
+    id_config: IdMatchConfig | None = None,
+) -> AreaPlan:
+    """Stitch one area's fused tiles into a release being built area by area.
+
+    ``building_near``: the release's rows (from earlier areas) within :func:`incremental_read_box`
+    of the area; :func:`pipeline.release.stitch.stitch_incremental` keeps those that cannot touch
+    it and rebuilds the others together with the area's outputs (so a line crossing the area
+    border becomes one feature again). ``parent_near``: the parent release's rows in the same box;
+    fresh features take the id of the one they match, among those not held by a row of the release
+    that stays (``taken_ids``: ids of the release's rows, at least those among ``parent_near``).
+    """
+    elements = [r.element() for r in building_near]
+    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
+    with timed("stitching"):
+        stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
+        row_of = {id(f): r for f, r in zip(previous, building_near, strict=True)}
+        kept = {row_of[id(f)].feature_id for f in stitched if id(f) in row_of}
+        replaced = tuple(r.feature_id for r in building_near if r.feature_id not in kept)
+        fresh = [f for f in stitched if id(f) not in row_of]
+        held = set(taken_ids) - set(replaced)
+        candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in held]
+        ids = assign_feature_ids(fresh, candidates, id_config)
+    clash = held.intersection(ids)
+    if clash:
+        raise ValueError(f"feature id {sorted(clash)[0]} would be used twice in the release")
+    return AreaPlan(replaced, tuple(zip(ids, fresh, strict=True)))
 
 
 def incremental_read_box(

@@ -141,3 +141,15 @@ def test_release_stats() -> None:
         "tiles_fused_or_cached": 9,
         "seconds_stitch_publish": 1.235,
     }
+
+
+def test_release_areas_group_tiles_in_sweep_order() -> None:
+    from pipeline.release.publish import release_areas
+
+    keys = [TileKey("EPSG:32632", ix, iy) for ix in range(-3, 5) for iy in range(0, 3)]
+    areas = release_areas(keys, 4)
+    assert sorted(k for a in areas for k in a) == sorted(keys)  # each tile once
+    assert [(a[0].ix // 4, a[0].iy // 4) for a in areas] == [(-1, 0), (0, 0), (1, 0)]  # row by row
+    assert all(len({(k.ix // 4, k.iy // 4) for k in a}) == 1 for a in areas)
+    with pytest.raises(ValueError, match="area_tiles"):
+        release_areas(keys, 0)

@@ -1,0 +1,118 @@
+"""A full release published area by area (db.operations.publish_area) against the same release
+stitched in one piece (publish_features), from the same fusion cache.
+
+A 420 m procedural city (~9 x 9 tiles of 51.2 m) in areas of 4 x 4 tiles (12 areas: the tiles
+do not start at a multiple of 4), so many features cross area borders and are rebuilt when the
+next area is stitched. Tolerance: the same number of features per category, each within 5 cm
+(Hausdorff) of a same-category feature of the other release, both ways, and at least 90 % of
+them identical. Where a join competes across an area border, the greedy order can differ from
+the one-piece stitch (measured: at most 2.4 cm with 4 x 4 tiles, 6 mm with the service's
+16 x 16, one feature by 0.96 m with 2 x 2). New feature ids hash the geometry, so a feature
+that moved by a millimetre has another id here; with a parent release, ids follow the parent's.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import shapely
+
+from db import operations as ops
+from db import queries as q
+from db.migrate import upgrade
+from db.models import ReleaseKind, ReleaseStatus
+from db.session import make_engine, session_factory
+from pipeline.core.elements import element_geometry
+from pipeline.fusion.vote import VoteFusion
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
+from pipeline.release.diff import diff_releases
+from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.simulate import simulate_tours
+
+CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
+REGION = ops.DEFAULT_REGION
+
+
+def _fused(url: str, tours: Path) -> list[ops.TileJob]:
+    engine = make_engine(url)
+    upgrade(engine)
+    sessions = session_factory(engine)
+    ops.ingest_file(sessions, tours)
+    jobs, _ = ops.plan_tiles(sessions, REGION, False)
+    for batch in ops.batched(jobs, 16):
+        ops.fuse_tile_batch(sessions, REGION, batch, VoteFusion(), "vote")
+    engine.dispose()
+    return jobs
+
+
+def _by_area(url: str, jobs: list[ops.TileJob], area_tiles: int) -> tuple[int, dict]:  # type: ignore[type-arg]
+    sessions = session_factory(make_engine(url))
+    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = ops.release_areas(jobs, area_tiles)
+    for area in areas:
+        ops.publish_area(sessions, REGION, rid, area, "vote")
+    with sessions() as s:
+        assert q.get_release(s, rid).status is ReleaseStatus.BUILDING  # type: ignore[union-attr]
+        latest = q.latest_published_release(s, q.get_region(s, REGION).id)  # type: ignore[union-attr]
+        assert latest is None or latest.id != rid  # readers do not see it yet
+    stats = ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    return rid, {**stats, "areas": len(areas)}
+
+
+def _nearest_m(a: list, b: list) -> np.ndarray:  # type: ignore[type-arg]
+    """Per feature of ``a``: Hausdorff distance (m) to the nearest same-category feature of ``b``."""
+    gb = [(e.category, element_geometry(e)) for _, e in b]
+    return np.array(
+        [min(shapely.hausdorff_distance(element_geometry(e), g) for c, g in gb if c is e.category) for _, e in a]
+    )
+
+
+def _elements(url: str, rid: int) -> list:  # type: ignore[type-arg]
+    with session_factory(make_engine(url))() as s:
+        return [(r.feature_id, r.element()) for r in q.features_of_release(s, rid)]
+
+
+@pytest.fixture(scope="module")
+def databases(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str, list[ops.TileJob]]:
+    folder = tmp_path_factory.mktemp("areas")
+    tours = folder / "tours.jsonl"
+    write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 600.0)), 14, seed=1), tours)
+    jobs = _fused(f"sqlite:///{folder / 'whole.sqlite'}", tours)
+    shutil.copy(folder / "whole.sqlite", folder / "areas.sqlite")
+    return f"sqlite:///{folder / 'whole.sqlite'}", f"sqlite:///{folder / 'areas.sqlite'}", jobs
+
+
+def test_release_by_area_equals_the_release_in_one_piece(databases: tuple[str, str, list[ops.TileJob]]) -> None:
+    whole_url, areas_url, jobs = databases
+    sessions = session_factory(make_engine(whole_url))
+    rid_whole = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    whole = ops.publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+    rid_areas, by_area = _by_area(areas_url, jobs, 4)
+    assert by_area["areas"] >= 9 and by_area["n_features"] == whole["n_features"] > 20
+    assert by_area["features"] == whole["features"]
+    a, b = _elements(whole_url, rid_whole), _elements(areas_url, rid_areas)
+    ab, ba = _nearest_m(a, b), _nearest_m(b, a)
+    assert ab.max() < 0.05 and ba.max() < 0.05, (ab.max(), ba.max())
+    assert (ab == 0.0).mean() >= 0.9
+
+
+def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[ops.TileJob]], tmp_path: Path) -> None:
+    """An area published twice (a task that Dask ran again) leaves the same release."""
+    _, areas_url, jobs = databases
+    shutil.copy(areas_url.removeprefix("sqlite:///"), tmp_path / "again.sqlite")
+    url = f"sqlite:///{tmp_path / 'again.sqlite'}"
+    sessions = session_factory(make_engine(url))
+    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = ops.release_areas(jobs, 4)
+    for i, area in enumerate(areas):
+        ops.publish_area(sessions, REGION, rid, area, "vote")
+        if i == 4:
+            ops.publish_area(sessions, REGION, rid, area, "vote")
+    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    reference, _ = _by_area(url, jobs, 4)
+    d = diff_releases(_elements(url, reference), _elements(url, rid), tolerance_m=0.05)
+    assert not d.added and not d.removed and not d.moved
