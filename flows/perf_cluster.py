@@ -68,9 +68,8 @@ def _rebuild_on_cluster(db_url: str, folder: str, n_workers: int, api_url: str) 
     cluster.start()
     try:
         t0 = time.perf_counter()
-        stats = rebuild_flow(
-            db_url, "gnmap", str(Path(folder) / "previews"), dask_address=cluster.address, warm_start=False
-        )
+        previews = str(Path(folder) / "previews")
+        (stats,) = rebuild_flow(db_url, "gnmap", previews, dask_address=cluster.address, warm_start=False).values()
         wall_s = time.perf_counter() - t0
         memory = {
             "flow_mb": vmhwm_mb(),
