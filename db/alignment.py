@@ -23,7 +23,15 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from db.models import AlignmentRun
-from pipeline.align.blocks import BlockSums, assemble_block, block_round, halo_rings, split_into_blocks, sum_block_sums
+from pipeline.align.blocks import (
+    BlockSums,
+    assemble_block,
+    block_cells,
+    block_of_cell,
+    block_round,
+    split_into_cells,
+    sum_block_sums,
+)
 from pipeline.align.codec import (
     decode_chunk,
     decode_state,
@@ -88,7 +96,7 @@ def prepare_tours(sessions: sessionmaker[Session], run_id: int, tour_pks: Sequen
         assert config.block_size_m is not None
         for pk, raw in q.tour_records(session, tour_pks):
             prepared = prepare_tour(project_to_world(parse_tour_record(raw), projector), config)
-            chunks = split_into_blocks(prepared.samples, config.block_size_m)
+            chunks = split_into_cells(prepared.samples, config.block_size_m)
             q.replace_alignment_tour(
                 session,
                 pk,
@@ -135,7 +143,7 @@ def start_run(
             initial = params_from_corrections(models, corrections)
         state = start_alignment(models, config, initial, free)
         estimated = pks if free is None else [pk for pk, f in zip(pks, free, strict=True) if f]
-        keys = sorted(q.query_blocks_of_tours(session, config.fingerprint, estimated))
+        keys = sorted({block_of_cell(c) for c in q.query_cells_of_tours(session, config.fingerprint, estimated)})
         run.state = encode_state(state)
         run.blocks = {"block_keys": [list(k) for k in keys]}
         run.status = "running"
@@ -154,10 +162,9 @@ def align_blocks(sessions: sessionmaker[Session], run_id: int, reduction: int, k
         index = {pk: i for i, pk in enumerate(_tour_pks(run))}
         r = state.request
         halo_m = r.halo_m(config)
-        rings = halo_rings(config.block_size_m, halo_m)
         results = []
         for kx, ky in keys:
-            rows = q.chunks_in_area(session, config.fingerprint, (kx - rings, kx + rings), (ky - rings, ky + rings))
+            rows = q.chunks_in_area(session, config.fingerprint, *block_cells((kx, ky), config.block_size_m, halo_m))
             chunks = [(index[pk], decode_chunk(blob)) for pk, blob in rows if pk in index]
             block = assemble_block((kx, ky), chunks, config.block_size_m, halo_m, state.free)
             results.append(((kx, ky), block_round(block, r.params, config, r.scale_m, r.previous)))

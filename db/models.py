@@ -265,20 +265,21 @@ class AlignmentTour(Base):
 
 
 class AlignmentChunk(Base):
-    """A tour's alignment samples whose home block is (block_ix, block_iy)
-    (pipeline.align.codec.encode_chunk): a block's task reads only its area's chunks."""
+    """A tour's alignment samples whose reported position lies in chunk cell (cell_ix, cell_iy)
+    (pipeline.align.codec.encode_chunk; cells of pipeline.align.blocks.chunk_size_m): a block's
+    task reads only the cells of its block and its halo."""
 
     __tablename__ = "alignment_chunks"
     __table_args__ = (
-        UniqueConstraint("tour_pk", "config_key", "block_ix", "block_iy", name="uq_alignment_chunks_tour_block"),
-        Index("ix_alignment_chunks_area", "config_key", "block_ix", "block_iy"),
+        UniqueConstraint("tour_pk", "config_key", "cell_ix", "cell_iy", name="uq_alignment_chunks_tour_cell"),
+        Index("ix_alignment_chunks_area", "config_key", "cell_ix", "cell_iy"),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
     tour_pk: Mapped[int] = mapped_column(ForeignKey("tours.id", ondelete="CASCADE"), index=True)
     config_key: Mapped[str] = mapped_column(String(64))
-    block_ix: Mapped[int] = mapped_column(Integer)
-    block_iy: Mapped[int] = mapped_column(Integer)
+    cell_ix: Mapped[int] = mapped_column(Integer)
+    cell_iy: Mapped[int] = mapped_column(Integer)
     n_samples: Mapped[int] = mapped_column(Integer)
     n_query: Mapped[int] = mapped_column(Integer)
     payload: Mapped[bytes] = mapped_column(LargeBinary)

@@ -568,14 +568,14 @@ def replace_alignment_tour(
     payload: bytes,
     chunks: Iterable[tuple[int, int, int, int, bytes]],
 ) -> None:
-    """Store a tour's alignment model and its chunks ``(block_ix, block_iy, n_samples, n_query,
+    """Store a tour's alignment model and its chunks ``(cell_ix, cell_iy, n_samples, n_query,
     payload)``, replacing what a previous (e.g. interrupted) attempt stored."""
     for model in (AlignmentTour, AlignmentChunk):
         session.execute(delete(model).where(model.tour_pk == tour_pk, model.config_key == config_key))
     session.add(AlignmentTour(tour_pk=tour_pk, config_key=config_key, n_samples=n_samples, payload=payload))
     session.add_all(
         AlignmentChunk(
-            tour_pk=tour_pk, config_key=config_key, block_ix=ix, block_iy=iy, n_samples=n, n_query=nq, payload=blob
+            tour_pk=tour_pk, config_key=config_key, cell_ix=ix, cell_iy=iy, n_samples=n, n_query=nq, payload=blob
         )
         for ix, iy, n, nq, blob in chunks
     )
@@ -592,12 +592,12 @@ def alignment_tour_payloads(session: Session, config_key: str, tour_pks: Sequenc
     return out
 
 
-def query_blocks_of_tours(session: Session, config_key: str, tour_pks: Sequence[int]) -> set[tuple[int, int]]:
-    """Blocks holding query samples of the given tours (the blocks a pass must run)."""
+def query_cells_of_tours(session: Session, config_key: str, tour_pks: Sequence[int]) -> set[tuple[int, int]]:
+    """Chunk cells holding query samples of the given tours."""
     out: set[tuple[int, int]] = set()
     for batch in _in_batches(tour_pks):
         stmt = (
-            select(AlignmentChunk.block_ix, AlignmentChunk.block_iy)
+            select(AlignmentChunk.cell_ix, AlignmentChunk.cell_iy)
             .where(
                 AlignmentChunk.config_key == config_key, AlignmentChunk.n_query > 0, AlignmentChunk.tour_pk.in_(batch)
             )
@@ -610,11 +610,11 @@ def query_blocks_of_tours(session: Session, config_key: str, tour_pks: Sequence[
 def chunks_in_area(
     session: Session, config_key: str, ix_range: tuple[int, int], iy_range: tuple[int, int]
 ) -> list[tuple[int, bytes]]:
-    """(tour_pk, payload) of every chunk whose block lies in the inclusive index ranges."""
+    """(tour_pk, payload) of every chunk whose cell lies in the inclusive index ranges."""
     stmt = select(AlignmentChunk.tour_pk, AlignmentChunk.payload).where(
         AlignmentChunk.config_key == config_key,
-        AlignmentChunk.block_ix.between(*ix_range),
-        AlignmentChunk.block_iy.between(*iy_range),
+        AlignmentChunk.cell_ix.between(*ix_range),
+        AlignmentChunk.cell_iy.between(*iy_range),
     )
     return [(int(pk), blob) for pk, blob in session.execute(stmt)]
 

@@ -40,8 +40,8 @@ TILE_BATCH = 16
 #: Tours per alignment-preparation task; blocks per alignment-pass task at most, and the tasks a
 #: pass is split into at least (so that a small city's few blocks still spread over the workers).
 PREPARE_BATCH = 16
-BLOCK_BATCH = 8
-MIN_BLOCK_TASKS = 8
+BLOCK_BATCH = 16
+MIN_BLOCK_TASKS = 4
 #: The Prefect event ``ingest`` emits, once per region whose tiles changed (resource
 #: ``gnmap.region.<name>``, payload ``{"region", "tours", "dirty_tiles"}``); ``gnmap serve``'s
 #: ``refuse`` deployment is triggered by it and re-fuses that region only.

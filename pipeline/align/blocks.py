@@ -510,12 +510,18 @@ def _ranges(starts: IntArray, lengths: IntArray) -> IntArray:
 
 # --------------------------------------------------------------------- blocks stored by area
 
+#: Chunk cells per block edge: the service stores each tour's samples by cell of
+#: ``block_size_m / CELLS_PER_BLOCK``, so a block's task reads its own cells plus a ring of cells
+#: as wide as the halo (with 256 m blocks and the 7.5 m halo: 36 cells for 16 of its own), not
+#: the whole neighbouring blocks (9 blocks: measured 6x slower passes on a 1 km^2 city).
+CELLS_PER_BLOCK = 4
+
 
 @dataclass(frozen=True, slots=True)
 class SampleChunk:
-    """One tour's samples whose home block (reported position) is ``key``, with each sample's
-    ``index`` in the tour: what the service stores per (tour, block), so that a block's task
-    reads only the chunks of its block and the blocks within its halo."""
+    """One tour's samples in one chunk cell ``key`` (by reported position), with each sample's
+    ``index`` in the tour: what the service stores per (tour, cell), so that a block's task reads
+    only the cells of its block and its halo (:func:`block_cells`)."""
 
     key: tuple[int, int]
     index: IntArray
@@ -536,12 +542,17 @@ class SampleChunk:
         return int(self.is_query.sum())
 
 
-def split_into_blocks(samples: TourSamples, block_size_m: float) -> list[SampleChunk]:
-    """A tour's samples grouped by home block of ``block_size_m`` (the bucketing of :func:`plan_blocks`)."""
+def split_into_cells(samples: TourSamples, block_size_m: float) -> list[SampleChunk]:
+    """A tour's samples grouped by chunk cell: cell ``CELLS_PER_BLOCK * k + j`` per axis, ``k`` the
+    home block of :func:`plan_blocks` (the same float operation) and ``j`` the cell within it, so a
+    cell lies in exactly one block (``cell // CELLS_PER_BLOCK``)."""
     if len(samples) == 0:
         return []
+    c = CELLS_PER_BLOCK
     home = np.floor(samples.xy / block_size_m).astype(np.int64)
-    keys, inv = np.unique(home, axis=0, return_inverse=True)
+    within = np.floor((samples.xy - home * block_size_m) / (block_size_m / c)).astype(np.int64)
+    cell = c * home + np.clip(within, 0, c - 1)
+    keys, inv = np.unique(cell, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     out = []
     for b in range(len(keys)):
@@ -563,9 +574,16 @@ def split_into_blocks(samples: TourSamples, block_size_m: float) -> list[SampleC
     return out
 
 
-def halo_rings(block_size_m: float, halo_m: float) -> int:
-    """Rings of neighbouring blocks whose samples can lie within ``halo_m`` of a block."""
-    return max(1, math.ceil(halo_m / block_size_m))
+def block_of_cell(cell: tuple[int, int]) -> tuple[int, int]:
+    return (cell[0] // CELLS_PER_BLOCK, cell[1] // CELLS_PER_BLOCK)
+
+
+def block_cells(key: tuple[int, int], block_size_m: float, halo_m: float) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The inclusive (x, y) ranges of chunk cells that can hold a sample of block ``key``'s
+    working set: its own cells and a ring as wide as the halo (plus 1 um against rounding)."""
+    c = CELLS_PER_BLOCK
+    ring = math.ceil((halo_m + 1e-6) / (block_size_m / c))
+    return (c * key[0] - ring, c * key[0] + c - 1 + ring), (c * key[1] - ring, c * key[1] + c - 1 + ring)
 
 
 def assemble_block(
@@ -575,8 +593,8 @@ def assemble_block(
     halo_m: float,
     free: BoolArray | None = None,
 ) -> BlockSamples:
-    """Block ``key``'s working set from ``(tour index, chunk)`` pairs of the blocks within
-    :func:`halo_rings` of it: the same samples, flags and (tour-major) order as
+    """Block ``key``'s working set from ``(tour index, chunk)`` pairs of the cells of
+    :func:`block_cells`: the same samples, flags and (tour-major) order as
     ``plan_blocks(...).block(b)``, so the block's sums are the same too. Samples of tours not
     ``free`` (anchors of an incremental alignment) are consensus only, never queries."""
     parts = [(t, c) for t, c in chunks if len(c)]
@@ -587,13 +605,13 @@ def assemble_block(
     tour = np.concatenate([np.full(len(c), t, dtype=np.int64) for t, c in parts])
     index = np.concatenate([c.index for _, c in parts])
     xy = np.concatenate([c.xy for _, c in parts])
-    # the halo test of _plan, written the same way so that the float comparisons agree
+    # the halo and home tests of _plan, written the same way so that the float comparisons agree
     lo = np.floor((xy - halo_m) / block_size_m).astype(np.int64)
     hi = np.floor((xy + halo_m) / block_size_m).astype(np.int64)
     k = np.array(key, dtype=np.int64)
     inside = np.flatnonzero(((lo <= k) & (k <= hi)).all(axis=1))
     pick = inside[np.lexsort((index[inside], tour[inside]))]
-    home = np.concatenate([np.full(len(c), c.key == key, dtype=bool) for _, c in parts])
+    home = (np.floor(xy[pick] / block_size_m).astype(np.int64) == k).all(axis=1)
 
     def cat(name: str) -> npt.NDArray[Any]:
         return np.concatenate([getattr(c, name) for _, c in parts])[pick]
@@ -609,5 +627,5 @@ def assemble_block(
         cat("knot"),
         cat("frac"),
         cat("is_query") & (True if free is None else free[tour[pick]]),
-        home[pick],
+        home,
     )

@@ -1,4 +1,4 @@
-"""alignment work tables: per-tour models and sample chunks by block, runs, block sums
+"""alignment work tables: per-tour models and sample chunks by cell, runs, block sums
 
 The alignment runs as tasks over spatial blocks: each task reads only its area's sample chunks
 and the run's state, and writes its block's sums (docs/alignment.md, "Distributed alignment").
@@ -38,8 +38,8 @@ def upgrade() -> None:
         sa.Column("id", sa.Integer(), nullable=False),
         sa.Column("tour_pk", sa.Integer(), nullable=False),
         sa.Column("config_key", sa.String(length=64), nullable=False),
-        sa.Column("block_ix", sa.Integer(), nullable=False),
-        sa.Column("block_iy", sa.Integer(), nullable=False),
+        sa.Column("cell_ix", sa.Integer(), nullable=False),
+        sa.Column("cell_iy", sa.Integer(), nullable=False),
         sa.Column("n_samples", sa.Integer(), nullable=False),
         sa.Column("n_query", sa.Integer(), nullable=False),
         sa.Column("payload", sa.LargeBinary(), nullable=False),
@@ -47,10 +47,10 @@ def upgrade() -> None:
             ["tour_pk"], ["tours.id"], name=op.f("fk_alignment_chunks_tour_pk_tours"), ondelete="CASCADE"
         ),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_alignment_chunks")),
-        sa.UniqueConstraint("tour_pk", "config_key", "block_ix", "block_iy", name="uq_alignment_chunks_tour_block"),
+        sa.UniqueConstraint("tour_pk", "config_key", "cell_ix", "cell_iy", name="uq_alignment_chunks_tour_cell"),
     )
     op.create_index(op.f("ix_alignment_chunks_tour_pk"), "alignment_chunks", ["tour_pk"])
-    op.create_index("ix_alignment_chunks_area", "alignment_chunks", ["config_key", "block_ix", "block_iy"])
+    op.create_index("ix_alignment_chunks_area", "alignment_chunks", ["config_key", "cell_ix", "cell_iy"])
     op.create_table(
         "alignment_runs",
         sa.Column("id", sa.Integer(), nullable=False),

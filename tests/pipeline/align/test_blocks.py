@@ -22,12 +22,13 @@ from pipeline.align.blocks import (
     SampleChunk,
     _current_positions,
     assemble_block,
+    block_cells,
+    block_of_cell,
     block_round,
     correction_bound_m,
-    halo_rings,
     plan_blocks,
     replan_blocks,
-    split_into_blocks,
+    split_into_cells,
     sum_block_sums,
 )
 from pipeline.align.codec import decode_chunk, decode_state, decode_sums, encode_chunk, encode_state, encode_sums
@@ -239,21 +240,18 @@ def test_plan_blocks_homes_and_halo() -> None:
 def _stored_chunks(
     samples: list[TourSamples], block_size_m: float
 ) -> dict[tuple[int, int], list[tuple[int, SampleChunk]]]:
-    """Every tour's chunks through their stored bytes (pipeline.align.codec), by home block."""
+    """Every tour's chunks through their stored bytes (pipeline.align.codec), by cell."""
     by_key: dict[tuple[int, int], list[tuple[int, SampleChunk]]] = {}
     for t, s in enumerate(samples):
-        for chunk in split_into_blocks(s, block_size_m):
+        for chunk in split_into_cells(s, block_size_m):
             by_key.setdefault(chunk.key, []).append((t, decode_chunk(encode_chunk(chunk))))
     return by_key
 
 
-def _near(by_key: dict, key: tuple[int, int], rings: int) -> list[tuple[int, SampleChunk]]:  # type: ignore[type-arg]
-    return [
-        pair
-        for dx in range(-rings, rings + 1)
-        for dy in range(-rings, rings + 1)
-        for pair in by_key.get((key[0] + dx, key[1] + dy), [])
-    ]
+def _near(by_key: dict, key: tuple[int, int], halo_m: float) -> list[tuple[int, SampleChunk]]:  # type: ignore[type-arg]
+    """The chunks a block's task reads: those of :func:`block_cells`."""
+    (x0, x1), (y0, y1) = block_cells(key, 64.0, halo_m)
+    return [pair for ix in range(x0, x1 + 1) for iy in range(y0, y1 + 1) for pair in by_key.get((ix, iy), [])]
 
 
 @pytest.mark.parametrize("max_correction_m", [3.0, 40.0])  # 40 m: a halo wider than the 64 m block
@@ -264,13 +262,13 @@ def test_blocks_assembled_from_stored_chunks_equal_the_plan(
     samples = [build_tour_samples(t, build_tour_model(t, BLOCKS), BLOCKS) for t in city_tours]
     plan = plan_blocks(samples, BLOCKS, max_correction_m)
     by_key = _stored_chunks(samples, 64.0)
-    query_keys = {k for k, pairs in by_key.items() if any(c.n_query for _, c in pairs)}
+    query_keys = {block_of_cell(k) for k, pairs in by_key.items() if any(c.n_query for _, c in pairs)}
     assert set(plan.keys) == query_keys
-    rings = halo_rings(64.0, plan.halo_m)
-    assert rings == (1 if max_correction_m == 3.0 else 2)
+    (x0, x1), _ = block_cells((0, 0), 64.0, plan.halo_m)
+    assert x1 - x0 + 1 == (6 if max_correction_m == 3.0 else 16)  # 4 own 16 m cells, a ring of 1 or 6
     for b, key in enumerate(plan.keys):
         expected = plan.block(b)
-        got = assemble_block(key, _near(by_key, key, rings), 64.0, plan.halo_m)
+        got = assemble_block(key, _near(by_key, key, plan.halo_m), 64.0, plan.halo_m)
         for name in BlockSamples.__slots__:
             np.testing.assert_array_equal(getattr(got, name), getattr(expected, name), err_msg=name)
 
@@ -284,18 +282,17 @@ def test_state_machine_over_stored_chunks_equals_align_tours(city_tours: list[Wo
     gauge = GaugeTable.of(gauges)
     lever_m = np.array([g.lever_m for g in gauges])
     by_key = _stored_chunks([p.samples for p in prepared], 64.0)
-    keys = sorted(k for k, pairs in by_key.items() if any(c.n_query for _, c in pairs))
+    keys = sorted({block_of_cell(k) for k, pairs in by_key.items() if any(c.n_query for _, c in pairs)})
     state = start_alignment(models, BLOCKS)
     while True:
         state = decode_state(encode_state(state))
         r = state.request
         halo_m = r.halo_m(BLOCKS)
-        rings = halo_rings(64.0, halo_m)
         sums = [
             decode_sums(
                 encode_sums(
                     block_round(
-                        assemble_block(k, _near(by_key, k, rings), 64.0, halo_m),
+                        assemble_block(k, _near(by_key, k, halo_m), 64.0, halo_m),
                         r.params,
                         BLOCKS,
                         r.scale_m,
