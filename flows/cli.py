@@ -168,7 +168,9 @@ def _cmd_bench_perf(args: argparse.Namespace) -> int:
     if args.cluster:
         from flows import perf_cluster
 
-        cluster_report = perf_cluster.run_cluster_perf(tuple(args.sizes_km2), tuple(args.workers), seed=args.seed)
+        cluster_report = perf_cluster.run_cluster_perf(
+            tuple(args.sizes_km2), tuple(args.workers), seed=args.seed, out_dir=args.out
+        )
         perf_cluster.write_cluster_perf(cluster_report, args.out)
         print(perf_cluster.markdown(cluster_report))
         return 0

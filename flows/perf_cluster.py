@@ -103,7 +103,10 @@ def run_cluster_perf(
     workers: tuple[int, ...] = (1, 2),
     seed: int = 21,
     log: Any = print,
+    out_dir: Path | None = None,
 ) -> dict[str, Any]:
+    """Measure (module docstring); with ``out_dir``, the report is rewritten after every run, so
+    an interrupted benchmark keeps what it measured."""
     from db.session import server_reachable
     from flows.prefect_server import local_prefect_server
 
@@ -128,6 +131,8 @@ def run_cluster_perf(
                     r |= {"size_km2": size, "backend": backend, "ingest_s": round(ingest["ingest_s"], 1), **sim}
                     r["s_per_tile"] = round(r["wall_s"] / max(1, r["tiles"]), 3)
                     runs.append(r)
+                    if out_dir is not None:
+                        write_cluster_perf({"backend": backend, "runs": runs}, out_dir)
                     peak = max([r["memory"]["flow_mb"], *r["memory"]["workers_mb"]])
                     log(
                         f"{size:g} km^2, {n} worker(s): {r['wall_s']:.0f} s, {r['s_per_tile']:.2f} s/tile,"
