@@ -168,6 +168,11 @@ def _cmd_bench_perf(args: argparse.Namespace) -> int:
     if args.cluster:
         from flows import perf_cluster
 
+        if args.render_only:
+            cluster_report = json.loads((args.out / "perf_cluster.json").read_text())
+            perf_cluster.write_cluster_perf(cluster_report, args.out)
+            print(perf_cluster.markdown(cluster_report))
+            return 0
         cluster_report = perf_cluster.run_cluster_perf(
             tuple(args.sizes_km2), tuple(args.workers), seed=args.seed, out_dir=args.out
         )

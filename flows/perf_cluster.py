@@ -15,6 +15,7 @@ flows of a deployment).
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -166,10 +167,55 @@ def markdown(report: dict[str, Any]) -> str:
         one, two = by.get((size, 1)), by.get((size, 2))
         if one and two:
             lines.append(f"\n{size:g} km^2: 2 x 1 thread vs 1 x 1 thread: {one['wall_s'] / two['wall_s']:.2f}x.")
+    e = workers_estimate(report)
+    if e:
+        need = (
+            "cannot fit: the serial part alone exceeds 2 h" if math.isinf(e["workers"]) else f"{e['workers']} workers"
+        )
+        lines.append(
+            f"\n1,000 km^2 nightly in 2 h, scaled from the {e['from_size_km2']:g} km^2 run on one worker: task work"
+            f" {e['parallel_s'] / 3600:.0f} worker-hours (alignment blocks and preparation, fusion), serial"
+            f" {e['serial_s'] / 3600:.1f} h (reduce {e['reduce_s'] / 3600:.1f} h, publication areas"
+            f" {e['publish_s'] / 3600:.1f} h, plan): {need}; with the publication areas in parallel too,"
+            f" {e['workers_parallel_publication']} workers."
+        )
     return "\n".join(lines) + "\n"
 
 
+def workers_estimate(report: dict[str, Any], area_km2: float = 1000.0, hours: float = 2.0) -> dict[str, Any]:
+    """Workers (single-threaded, like these) for a nightly rebuild of ``area_km2`` in ``hours``,
+    from the largest city measured on one worker, every stage scaled linearly with the area.
+
+    Task work (alignment minus its reduce, fusion) divides over the workers; the reduce, the
+    publication areas (one after another today) and planning run once, in sequence."""
+    ones = [r for r in report["runs"] if r["workers"] == 1]
+    if not ones:
+        return {}
+    r = max(ones, key=lambda r: r["size_km2"])
+    s = r["stages_s"]
+    scale = area_km2 / r["size_km2"]
+    parallel_s = (s["alignment"] - s["alignment reduce (serial)"] + s["fusion"]) * scale
+    reduce_s = s["alignment reduce (serial)"] * scale
+    publish_s = s["stitch + publish (serial)"] * scale
+    serial_s = reduce_s + publish_s + s["plan (serial)"] * scale
+    budget_s = hours * 3600.0
+
+    def need(serial: float, work: float) -> float:
+        return math.inf if serial >= budget_s else math.ceil(work / (budget_s - serial))
+
+    return {
+        "from_size_km2": r["size_km2"],
+        "parallel_s": parallel_s,
+        "serial_s": serial_s,
+        "reduce_s": reduce_s,
+        "publish_s": publish_s,
+        "workers": need(serial_s, parallel_s),
+        "workers_parallel_publication": need(serial_s - publish_s, parallel_s + publish_s),
+    }
+
+
 def write_cluster_perf(report: dict[str, Any], out_dir: Path) -> None:
+    """perf_cluster.json and perf_cluster.md in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "perf_cluster.json").write_text(json.dumps(report, indent=2) + "\n")
     (out_dir / "perf_cluster.md").write_text(markdown(report))

@@ -1,0 +1,43 @@
+"""The cluster benchmark's report: the 1,000 km^2 estimate and the tables (a synthetic report;
+the measurement itself runs in `gnmap bench perf --cluster`, minutes per city)."""
+
+from __future__ import annotations
+
+import math
+
+from flows.perf_cluster import markdown, workers_estimate
+
+
+def _run(size: float, workers: int, wall: float, align: float, reduce: float, fuse: float, publish: float) -> dict:  # type: ignore[type-arg]
+    return {
+        "size_km2": size,
+        "workers": workers,
+        "wall_s": wall,
+        "tiles": 100,
+        "tours": 10,
+        "blocks": 4,
+        "passes": 21,
+        "s_per_tile": wall / 100,
+        "stages_s": {
+            "alignment": align,
+            "alignment reduce (serial)": reduce,
+            "fusion": fuse,
+            "stitch + publish (serial)": publish,
+            "plan (serial)": 0.0,
+        },
+        "memory": {"flow_mb": 300.0, "scheduler_mb": 100.0, "workers_mb": [1000.0] * workers},
+    }
+
+
+def test_estimate_divides_task_work_and_adds_the_serial_steps() -> None:
+    report = {
+        "backend": "sqlite",
+        "runs": [_run(1.0, 1, 100.0, 60.0, 6.0, 30.0, 3.6), _run(1.0, 2, 60.0, 40, 6, 15, 3.6)],
+    }
+    e = workers_estimate(report, area_km2=1000.0, hours=2.0)
+    assert e["parallel_s"] == (60.0 - 6.0 + 30.0) * 1000  # worker-seconds
+    assert e["serial_s"] == (6.0 + 3.6) * 1000
+    assert math.isinf(e["workers"])  # 2.7 h of serial steps: no number of workers fits 2 h
+    assert e["workers_parallel_publication"] == math.ceil((84_000 + 3600) / (7200 - 6000))
+    text = markdown(report)
+    assert "2 x 1 thread vs 1 x 1 thread: 1.67x" in text and "1,000 km^2" in text
