@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.align.correction import PoseCorrection
+from pipeline.core.elements import MapElement
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
@@ -427,12 +428,7 @@ def publish_features(
         if release.region_id != region.id:
             raise ValueError(f"release {release_id} is not a release of region {region_name!r}")
         parent = q.latest_published_release(session, region.id)
-        fps = tile_fingerprints(session, [j.tile_id for j in changed])
-        cached = q.cached_fusions(session, list(fps.items()), method_key)
-        missing = [j.key for j in changed if j.tile_id not in cached]
-        if missing:
-            raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
-        new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in changed}
+        new_tiles = _fused_outputs(session, changed, method_key)
         copied_in_db = 0
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             release.parent_id = parent.id
@@ -487,12 +483,7 @@ def publish_area(
         release = q.get_release(session, release_id)
         if release is None or release.region_id != region.id or release.kind is not ReleaseKind.FULL:
             raise ValueError(f"release {release_id} is not a full release of region {region_name!r}")
-        fps = tile_fingerprints(session, [j.tile_id for j in area])
-        cached = q.cached_fusions(session, list(fps.items()), method_key)
-        missing = [j.key for j in area if j.tile_id not in cached]
-        if missing:
-            raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
-        new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in area}
+        new_tiles = _fused_outputs(session, area, method_key)
         box = incremental_read_box(grid, list(new_tiles))
         building_near = q.features_near(session, release.id, box)
         parent_near = q.features_near(session, release.parent_id, box) if release.parent_id is not None else []
@@ -538,6 +529,16 @@ def finish_full_release(
         )
         q.publish_release(session, release, full_stats)
     return full_stats
+
+
+def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, list[MapElement]]:
+    """The cached fusion output of each tile for its current inputs; every one must be there."""
+    fps = tile_fingerprints(session, [j.tile_id for j in jobs])
+    cached = q.cached_fusions(session, list(fps.items()), method_key)
+    missing = [j.key for j in jobs if j.tile_id not in cached]
+    if missing:
+        raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
+    return {j.key: elements_from_payload(cached[j.tile_id]) for j in jobs}
 
 
 def _effective_sha(sha: str, correction: dict[str, Any] | None) -> str:
