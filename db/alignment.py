@@ -1,10 +1,10 @@
 """Units of work of the distributed tour alignment (docs/alignment.md, "Distributed alignment").
 
 A run moves through: :func:`plan_alignment` (a run row, the tours to prepare) ->
-:func:`prepare_tours` (per batch of tours: model, gauge and sample chunks by block, stored once
-per tour content and configuration) -> :func:`start_run` (the first state, the blocks to run) ->
-per pass: :func:`align_blocks` (per batch of blocks: read the area's chunks and the state, write
-the blocks' sums) -> :func:`advance_run` (add the sums, one Gauss-Newton step; when done,
+:func:`prepare_tours` (per batch of tours: model, gauge and sample chunks by 64 m cell, stored
+once per tour content and configuration) -> :func:`start_run` (the first state, the blocks to run) ->
+per pass: :func:`align_blocks` (per batch of blocks: read the chunks of each block's cells and
+halo and the state, write the blocks' sums) -> :func:`advance_run` (add the sums, one Gauss-Newton step; when done,
 store every tour's correction in the same transaction).
 
 Every task receives and returns only ids and counts; its inputs are rows. A task that dies is
@@ -23,6 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from db.models import AlignmentRun
+from db.operations import batched
 from pipeline.align.blocks import (
     BlockSums,
     assemble_block,
@@ -91,8 +92,7 @@ def prepare_tours(sessions: sessionmaker[Session], run_id: int, tour_pks: Sequen
     """Compute and store the alignment model and sample chunks of these tours (one transaction)."""
     with sessions.begin() as session:
         run, config = _run(session, run_id)
-        region = run_region_crs(session, run)
-        projector = Projector(region)
+        projector = Projector(_region_crs(session, run))
         assert config.block_size_m is not None
         for pk, raw in q.tour_records(session, tour_pks):
             prepared = prepare_tour(project_to_world(parse_tour_record(raw), projector), config)
@@ -205,11 +205,12 @@ def advance_run(sessions: sessionmaker[Session], run_id: int) -> dict[str, Any]:
             q.set_pose_corrections(session, estimated)  # anchors keep theirs
             stats |= {"aligned": sum(c is not None for c in estimated.values()), "converged": state.converged}
             run.status = "done"
+            run.state = None  # O(tours) per night: a finished run keeps its tours and stats only
         run.stats = {**stats, "seconds_reduce": round(stats.get("seconds_reduce", 0.0) + time.perf_counter() - t0, 3)}
         return {"done": state.done, "reduction": state.reductions, **run.stats}
 
 
-def run_region_crs(session: Session, run: AlignmentRun) -> str:
+def _region_crs(session: Session, run: AlignmentRun) -> str:
     region = q.get_region_by_id(session, run.region_id)
     assert region is not None
     return region.crs
@@ -244,9 +245,9 @@ def _totals(blobs: Any, params: Any) -> BlockSums:
     for blob in blobs:
         batch.append(decode_sums(blob))
         if len(batch) == 32:
-            total = sum_block_sums([*([total] if total else []), *batch], params)
+            total = sum_block_sums([*([] if total is None else [total]), *batch], params)
             batch = []
-    return sum_block_sums([*([total] if total else []), *batch], params)
+    return sum_block_sums([*([] if total is None else [total]), *batch], params)
 
 
 def _stored(c: PoseCorrection) -> dict[str, Any] | None:
@@ -267,13 +268,13 @@ def align_region(
     plan = plan_alignment(sessions, region_name, config)
     if plan is None:
         return {"tours": 0}
-    for start in range(0, len(plan.to_prepare), batch):
-        prepare_tours(sessions, plan.run_id, plan.to_prepare[start : start + batch])
+    for pks in batched(plan.to_prepare, batch):
+        prepare_tours(sessions, plan.run_id, pks)
     keys = start_run(sessions, plan.run_id, warm_start=warm_start, incremental=incremental)
     step: dict[str, Any] = {"done": not keys, "reduction": 0}
     while not step["done"]:
-        for start in range(0, len(keys), batch):
-            align_blocks(sessions, plan.run_id, step["reduction"], keys[start : start + batch])
+        for part in batched(keys, batch):
+            align_blocks(sessions, plan.run_id, step["reduction"], part)
         step = advance_run(sessions, plan.run_id)
     with sessions() as session:
         run, _ = _run(session, plan.run_id)

@@ -15,7 +15,7 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -61,8 +61,10 @@ from pipeline.release.publish import (
 )
 from pipeline.release.publish import release_areas as plan_release_areas
 
+T = TypeVar("T")
+
 #: The name of a database's first region when ingest creates it (as every database before
-#: migration 0003 named its only region); later auto-created regions are named after their UTM
+#: migration 0004 named its only region); later auto-created regions are named after their UTM
 #: zone (:func:`pipeline.ingest.regions.utm_zone_name`).
 DEFAULT_REGION = "default"
 #: The settings key of :func:`auto_create_regions` (default: on, today's behaviour).
@@ -170,7 +172,7 @@ def _create_auto_region(
         found = assign_region([[lon_deg, lat_deg]], [region_spec(r) for r in regions])
         if found is not None:
             return next(r for r in regions if r.name == found.name), False
-        if not regions:  # the database's first region keeps the name it had before 0003
+        if not regions:  # the database's first region keeps the name it had before 0004
             spec = region_for_first_tour(DEFAULT_REGION, lon_deg, lat_deg, crs)
         else:
             spec = auto_region(lon_deg, lat_deg, [r.name for r in regions], crs)
@@ -591,6 +593,7 @@ def _tour_counts(session: Session, region_id: int, keys: set[TileKey]) -> dict[t
     return {(t.ix, t.iy): counts.get(t.id, 0) for t in tiles}
 
 
-def batched(items: Sequence[TileJob], size: int) -> Iterable[list[TileJob]]:
+def batched(items: Sequence[T], size: int) -> Iterable[list[T]]:
+    """Consecutive slices of ``items`` of at most ``size``."""
     for start in range(0, len(items), size):
         yield list(items[start : start + size])

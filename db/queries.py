@@ -33,6 +33,15 @@ from db.models import (
 )
 from pipeline.release.publish import FeatureRow
 
+#: Ids per ``IN (...)`` list: below SQLite's bound on bound parameters, any version.
+_IN_BATCH = 900
+
+
+def _in_batches(ids: Sequence[Any]) -> Iterator[list[Any]]:
+    for start in range(0, len(ids), _IN_BATCH):
+        yield list(ids[start : start + _IN_BATCH])
+
+
 # ------------------------------------------------------------------------------ regions
 
 
@@ -464,21 +473,15 @@ def copy_features_not_near(
 
 def feature_ids_in_release(session: Session, release_id: int, ids: Iterable[str]) -> set[str]:
     """Which of ``ids`` the release's rows hold."""
-    wanted = sorted(set(ids))
     out: set[str] = set()
-    for start in range(0, len(wanted), _IN_BATCH):
-        batch = wanted[start : start + _IN_BATCH]
-        stmt = select(MapFeature.feature_id).where(
-            MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch)
-        )
-        out.update(session.scalars(stmt))
+    for batch in _in_batches(sorted(set(ids))):
+        where = (MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch))
+        out.update(session.scalars(select(MapFeature.feature_id).where(*where)))
     return out
 
 
 def delete_features(session: Session, release_id: int, ids: Iterable[str]) -> None:
-    wanted = sorted(set(ids))
-    for start in range(0, len(wanted), _IN_BATCH):
-        batch = wanted[start : start + _IN_BATCH]
+    for batch in _in_batches(sorted(set(ids))):
         session.execute(delete(MapFeature).where(MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch)))
 
 
@@ -514,14 +517,6 @@ def feature_counts(session: Session, release_id: int) -> dict[str, int]:
 
 
 # ------------------------------------------------------------------- distributed alignment
-
-#: Ids per ``IN (...)`` list: below SQLite's bound on bound parameters, any version.
-_IN_BATCH = 900
-
-
-def _in_batches(ids: Sequence[int]) -> Iterator[list[int]]:
-    for start in range(0, len(ids), _IN_BATCH):
-        yield list(ids[start : start + _IN_BATCH])
 
 
 def tour_keys(session: Session, region_id: int) -> list[tuple[int, str]]:

@@ -161,11 +161,10 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
     if plan is None:
         return {"tours": 0}
     workers: set[str] = set()
-    batches = [plan.to_prepare[i : i + PREPARE_BATCH] for i in range(0, len(plan.to_prepare), PREPARE_BATCH)]
-    for r in _run_all(
-        runner, prepare_tours_task, [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batches]
-    ):
-        workers.add(r["worker"])
+    calls = [
+        {"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in ops.batched(plan.to_prepare, PREPARE_BATCH)
+    ]
+    workers.update(r["worker"] for r in _run_all(runner, prepare_tours_task, calls))
     keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
     step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
@@ -173,11 +172,10 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
     per_task = max(1, min(BLOCK_BATCH, len(keys) // MIN_BLOCK_TASKS))
     while not step["done"]:
         calls = [
-            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": keys[i : i + per_task]}
-            for i in range(0, len(keys), per_task)
+            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": part}
+            for part in ops.batched(keys, per_task)
         ]
-        for r in _run_all(runner, align_blocks_task, calls):
-            workers.add(r["worker"])
+        workers.update(r["worker"] for r in _run_all(runner, align_blocks_task, calls))
         step = advance_alignment_task(db_url, plan.run_id)
         update_progress_artifact(
             artifact_id=artifact, progress=100.0 * min(step["reduction"] + 1, max_passes) / max_passes

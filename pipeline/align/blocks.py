@@ -513,7 +513,7 @@ def _ranges(starts: IntArray, lengths: IntArray) -> IntArray:
 #: Chunk cells per block edge: the service stores each tour's samples by cell of
 #: ``block_size_m / CELLS_PER_BLOCK``, so a block's task reads its own cells plus a ring of cells
 #: as wide as the halo (with 256 m blocks and the 7.5 m halo: 36 cells for 16 of its own), not
-#: the whole neighbouring blocks (9 blocks: measured 6x slower passes on a 1 km^2 city).
+#: the whole neighbouring blocks (9 blocks: ~16 s against ~8 s per pass on a 1 km^2 city).
 CELLS_PER_BLOCK = 4
 
 

@@ -142,8 +142,7 @@ def _diff_lists(
     A feature in both is ``moved`` when its Hausdorff distance (largest displacement; crossings
     by their outline; exact to ``tolerance_m / 4``, see :func:`_directed_hausdorff`) exceeds
     ``tolerance_m`` or its category changed, else ``unchanged``; identical vertices short-cut
-    to 0. Raises ``ValueError`` on duplicate ids within a release or a
-    negative tolerance.
+    to 0. The callers check the ids and the tolerance.
     """
     old = dict(a)
     new = dict(b)

@@ -146,17 +146,27 @@ def plan_incremental_release(
     :func:`pipeline.release.stitch.stitch_incremental` keeps are kept rows; the re-stitched features take
     the ids of the remaining ones they match.
     """
-    elements = [r.element() for r in parent_near]
-    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
     with timed("stitching"):
-        stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
-        row_of = {id(f): r for f, r in zip(previous, parent_near, strict=True)}
-        kept = tuple(row_of[id(f)] for f in stitched if id(f) in row_of)
-        fresh = [f for f in stitched if id(f) not in row_of]
+        kept, fresh = _restitch(new_tiles, grid, parent_near, stitch_config)
         used = {r.feature_id for r in kept}
-        candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
+        candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in used]
         ids = assign_feature_ids(fresh, candidates, id_config)
     return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
+
+
+def _restitch(
+    new_tiles: Mapping[TileKey, Sequence[MapElement]],
+    grid: TileGrid,
+    rows: Sequence[FeatureRow],
+    stitch_config: StitchConfig | None,
+) -> tuple[tuple[FeatureRow, ...], list[StitchedFeature]]:
+    """:func:`pipeline.release.stitch.stitch_incremental` of existing rows with new tile outputs:
+    (the rows it keeps as they are, the features it stitched anew)."""
+    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in (r.element() for r in rows)]
+    stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
+    row_of = {id(f): r for f, r in zip(previous, rows, strict=True)}
+    kept = tuple(row_of[id(f)] for f in stitched if id(f) in row_of)
+    return kept, [f for f in stitched if id(f) not in row_of]
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,14 +218,10 @@ def plan_release_area(
     fresh features take the id of the one they match, among those not held by a row of the release
     that stays (``taken_ids``: ids of the release's rows, at least those among ``parent_near``).
     """
-    elements = [r.element() for r in building_near]
-    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
     with timed("stitching"):
-        stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
-        row_of = {id(f): r for f, r in zip(previous, building_near, strict=True)}
-        kept = {row_of[id(f)].feature_id for f in stitched if id(f) in row_of}
+        kept_rows, fresh = _restitch(new_tiles, grid, building_near, stitch_config)
+        kept = {r.feature_id for r in kept_rows}
         replaced = tuple(r.feature_id for r in building_near if r.feature_id not in kept)
-        fresh = [f for f in stitched if id(f) not in row_of]
         held = set(taken_ids) - set(replaced)
         candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in held]
         ids = assign_feature_ids(fresh, candidates, id_config)
