@@ -191,7 +191,9 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
         if os.environ.get("CI"):
             pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
         pytest.skip("Debian's chromium / chromium-driver are not installed")
-    shot = _screenshot(f"{prefect_api.url}/runs/flow-run/{rebuild.id}", "published", tmp_path, "GNMap release")
+    # the run page lists its logs oldest first and renders only the visible ones, so with ~100 task
+    # runs the 'published' line is off screen: wait for the run's state, the log is checked above
+    shot = _screenshot(f"{prefect_api.url}/runs/flow-run/{rebuild.id}", "Completed", tmp_path, "GNMap release")
     assert shot.stat().st_size > 10_000
     artifact_dir = os.environ.get("GNMAP_TEST_ARTIFACTS")
     if artifact_dir:
@@ -201,8 +203,9 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
 
 def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) -> Path:
     """Open ``url`` in headless Chromium (no network beyond loopback), wait for ``expect_text``
-    in the run's logs, open the run's Artifacts tab and wait for ``artifact_text`` there."""
+    on the run page, open the run's Artifacts tab and wait for ``artifact_text`` there."""
     from selenium import webdriver
+    from selenium.common.exceptions import TimeoutException
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.support.ui import WebDriverWait
 
@@ -227,9 +230,13 @@ def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) 
     try:
         driver.get(url)
         body = lambda d: d.find_element("tag name", "body").text  # noqa: E731
-        WebDriverWait(driver, 60).until(lambda d: expect_text in body(d))
-        driver.find_element("id", "artifacts").click()  # the run page's Artifacts tab
-        WebDriverWait(driver, 30).until(lambda d: artifact_text in body(d))
+        try:
+            WebDriverWait(driver, 60).until(lambda d: expect_text in body(d))
+            driver.find_element("id", "artifacts").click()  # the run page's Artifacts tab
+            WebDriverWait(driver, 30).until(lambda d: artifact_text in body(d))
+        except TimeoutException:
+            driver.save_screenshot(str(tmp_path / "timeout.png"))  # what the page showed instead
+            pytest.fail(f"{url}: no {expect_text!r} / {artifact_text!r} on the page; it shows:\n{body(driver)[:3000]}")
         time.sleep(1.5)  # let the cards render
         path = tmp_path / "prefect-flow-run.png"
         driver.save_screenshot(str(path))
