@@ -214,6 +214,8 @@ class MapFeature(Base):
     __table_args__ = (
         Index("ix_map_features_release_category", "release_id", "category"),
         Index("ix_map_features_release_bbox", "release_id", "min_x_m", "max_x_m"),
+        # concurrent publication areas rely on it (migration 0005)
+        Index("uq_map_features_release_feature", "release_id", "feature_id", unique=True),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)

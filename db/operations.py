@@ -59,6 +59,7 @@ from pipeline.release.publish import (
     plan_release_area,
     release_stats,
 )
+from pipeline.release.publish import area_waves as plan_area_waves
 from pipeline.release.publish import release_areas as plan_release_areas
 
 T = TypeVar("T")
@@ -467,6 +468,30 @@ def release_areas(jobs: Sequence[TileJob], area_tiles: int = AREA_TILES) -> list
     return [[by_key[k] for k in area] for area in plan_release_areas(list(by_key), area_tiles)]
 
 
+def release_waves(
+    sessions: sessionmaker[Session], jobs: Sequence[TileJob], area_tiles: int = AREA_TILES
+) -> list[list[list[TileJob]]]:
+    """A full release's tiles as waves of publication areas: the areas of one wave may be
+    published concurrently (:func:`pipeline.release.publish.area_waves`).
+
+    On SQLite every wave holds one area (the sweep order): it has one writer at a time, and a
+    transaction that read before another one committed cannot write at all, so concurrent
+    areas would only retry each other.
+    """
+    by_key = {j.key: j for j in jobs}
+    waves = [[[by_key[k] for k in area] for area in wave] for wave in plan_area_waves(list(by_key), area_tiles)]
+    with sessions() as session:
+        sqlite = session.get_bind().dialect.name == "sqlite"
+    if sqlite:
+        return [[area] for wave in waves for area in wave]
+    return waves
+
+
+class AreaConflictError(RuntimeError):
+    """A publication area's rows changed under it (a concurrent area rebuilt a feature it read):
+    the transaction is rolled back and the area is stitched again."""
+
+
 def publish_area(
     sessions: sessionmaker[Session], region_name: str, release_id: int, area: Sequence[TileJob], method_key: str
 ) -> dict[str, int]:
@@ -477,7 +502,22 @@ def publish_area(
     Readers never see the rows: the release stays ``building`` until :func:`finish_full_release`.
     Rerunning an area after a crash re-stitches it against what the release holds: rows of the
     area that were written are found near it and rebuilt, not doubled.
+
+    Areas of one wave (:func:`release_waves`) run concurrently. The rows an area read are all it
+    depends on, so it checks at write time that every row it replaces is still there (a
+    concurrent delete waits for the other transaction, then deletes nothing) and the unique
+    ``(release_id, feature_id)`` index refuses an id given twice; either raises
+    :class:`AreaConflictError` after the rollback, and the task retries.
     """
+    try:
+        return _publish_area(sessions, region_name, release_id, area, method_key)
+    except IntegrityError as exc:
+        raise AreaConflictError(f"release {release_id}: a feature id was written concurrently ({exc.orig})") from exc
+
+
+def _publish_area(
+    sessions: sessionmaker[Session], region_name: str, release_id: int, area: Sequence[TileJob], method_key: str
+) -> dict[str, int]:
     with sessions.begin() as session:
         region = q.get_region(session, region_name)
         assert region is not None
@@ -493,8 +533,9 @@ def publish_area(
         plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken)
         elsewhere = q.feature_ids_in_release(session, release.id, [fid for fid, _ in plan.fresh]) - set(plan.replaced)
         if elsewhere:
-            raise RuntimeError(f"feature id {sorted(elsewhere)[0]} is already used in release {release_id}")
-        q.delete_features(session, release.id, plan.replaced)
+            raise AreaConflictError(f"feature id {sorted(elsewhere)[0]} is already used in release {release_id}")
+        if q.delete_features(session, release.id, plan.replaced) != len(set(plan.replaced)):
+            raise AreaConflictError(f"release {release_id}: rows near the area were rebuilt by a concurrent area")
         q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
         return {"tiles": len(area), "replaced": len(plan.replaced), "fresh": len(plan.fresh)}
 
@@ -529,6 +570,7 @@ def finish_full_release(
             tiles_fused_or_cached=len(jobs),
             seconds=seconds_areas + time.perf_counter() - t0,
         )
+        full_stats["seconds_publish_finish"] = round(time.perf_counter() - t0, 3)
         q.publish_release(session, release, full_stats)
     return full_stats
 

@@ -480,9 +480,14 @@ def feature_ids_in_release(session: Session, release_id: int, ids: Iterable[str]
     return out
 
 
-def delete_features(session: Session, release_id: int, ids: Iterable[str]) -> None:
+def delete_features(session: Session, release_id: int, ids: Iterable[str]) -> int:
+    """Delete a release's features by id; returns how many rows went (fewer than asked when some
+    were not there, e.g. deleted by a concurrent writer)."""
+    deleted = 0
     for batch in _in_batches(sorted(set(ids))):
-        session.execute(delete(MapFeature).where(MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch)))
+        stmt = delete(MapFeature).where(MapFeature.release_id == release_id, MapFeature.feature_id.in_(batch))
+        deleted += int(session.execute(stmt).rowcount or 0)
+    return deleted
 
 
 def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:

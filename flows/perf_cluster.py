@@ -91,11 +91,13 @@ def _rebuild_on_cluster(db_url: str, folder: str, n_workers: int, api_url: str) 
             "alignment": a.get("seconds_align", 0.0),
             "alignment reduce (serial)": a.get("seconds_reduce", 0.0),
             "fusion": stats["seconds_fuse"],
-            "stitch + publish (serial)": stats.get("seconds_stitch_publish", 0.0),
+            "publication": stats.get("seconds_stitch_publish", 0.0),
+            "publication finish (serial)": stats.get("seconds_publish_finish", 0.0),
             "plan (serial)": stats.get("seconds_plan", 0.0),
         },
         "memory": {k: (round(v, 1) if isinstance(v, float) else [round(x, 1) for x in v]) for k, v in memory.items()},
         "n_features": stats.get("n_features", 0),
+        "publication_areas": stats.get("publication_areas", 0),
     }
 
 
@@ -149,16 +151,19 @@ def markdown(report: dict[str, Any]) -> str:
         f"Nightly rebuild on a local Dask cluster ({report['backend']}; `gnmap bench perf --cluster`):",
         "",
         "| km^2 | tours | tiles | workers | rebuild s | s per tile | alignment s (passes) | fusion s |"
-        " serial s (reduce, publish, plan) | VmHWM flow MB | VmHWM workers MB |",
-        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        " publication s (areas) | serial s (reduce, publication finish, plan) | VmHWM flow MB |"
+        " VmHWM workers MB |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in report["runs"]:
-        s = r["stages_s"]
-        serial = s["alignment reduce (serial)"] + s["stitch + publish (serial)"] + s["plan (serial)"]
+        s = _stages(r)
+        serial = s["alignment reduce (serial)"] + s["publication finish (serial)"] + s["plan (serial)"]
+        areas = f" ({r['publication_areas']})" if "publication_areas" in r else ""
         lines.append(
             f"| {r['size_km2']:g} | {r['tours']} | {r['tiles']} | {r['workers']} | {r['wall_s']:.0f} |"
             f" {r['s_per_tile']:.2f} | {s['alignment']:.0f} ({r['passes']}) | {s['fusion']:.0f} |"
-            f" {serial:.0f} ({s['alignment reduce (serial)']:.0f}, {s['stitch + publish (serial)']:.0f},"
+            f" {s['publication']:.0f}{areas} |"
+            f" {serial:.0f} ({s['alignment reduce (serial)']:.0f}, {s['publication finish (serial)']:.0f},"
             f" {s['plan (serial)']:.0f}) | {r['memory']['flow_mb']:.0f} |"
             f" {', '.join(f'{m:.0f}' for m in r['memory']['workers_mb'])} |"
         )
@@ -174,10 +179,9 @@ def markdown(report: dict[str, Any]) -> str:
         )
         lines.append(
             f"\n1,000 km^2 nightly in 2 h, scaled from the {e['from_size_km2']:g} km^2 run on one worker: task work"
-            f" {e['parallel_s'] / 3600:.0f} worker-hours (alignment blocks and preparation, fusion), serial"
-            f" {e['serial_s'] / 3600:.1f} h (reduce {e['reduce_s'] / 3600:.1f} h, publication areas"
-            f" {e['publish_s'] / 3600:.1f} h, plan): {need}; with the publication areas in parallel too,"
-            f" {e['workers_parallel_publication']} workers."
+            f" {e['parallel_s'] / 3600:.0f} worker-hours (alignment blocks and preparation, fusion, publication"
+            f" areas), serial {e['serial_s'] / 3600:.1f} h (alignment reduce {e['reduce_s'] / 3600:.1f} h,"
+            f" publication finish and planning): {need}."
         )
     return "\n".join(lines) + "\n"
 
@@ -186,32 +190,39 @@ def workers_estimate(report: dict[str, Any], area_km2: float = 1000.0, hours: fl
     """Workers (single-threaded, like these) for a nightly rebuild of ``area_km2`` in ``hours``,
     from the largest city measured on one worker, every stage scaled linearly with the area.
 
-    Task work (alignment minus its reduce, fusion) divides over the workers; the reduce, the
-    publication areas (one after another today) and planning run once, in sequence."""
+    Task work (alignment minus its reduce, fusion, the publication areas) divides over the
+    workers; the alignment reduce, the publication's finishing transaction and planning run once,
+    in sequence. (The four waves of areas and the passes are barriers; with thousands of tasks
+    per wave at that size, their tails are ignored.)"""
     ones = [r for r in report["runs"] if r["workers"] == 1]
     if not ones:
         return {}
     r = max(ones, key=lambda r: r["size_km2"])
-    s = r["stages_s"]
+    s = _stages(r)
     scale = area_km2 / r["size_km2"]
-    parallel_s = (s["alignment"] - s["alignment reduce (serial)"] + s["fusion"]) * scale
+    parallel_s = (s["alignment"] - s["alignment reduce (serial)"] + s["fusion"] + s["publication"]) * scale - s[
+        "publication finish (serial)"
+    ] * scale
     reduce_s = s["alignment reduce (serial)"] * scale
-    publish_s = s["stitch + publish (serial)"] * scale
-    serial_s = reduce_s + publish_s + s["plan (serial)"] * scale
+    serial_s = reduce_s + (s["publication finish (serial)"] + s["plan (serial)"]) * scale
     budget_s = hours * 3600.0
-
-    def need(serial: float, work: float) -> float:
-        return math.inf if serial >= budget_s else math.ceil(work / (budget_s - serial))
-
+    workers = math.inf if serial_s >= budget_s else math.ceil(parallel_s / (budget_s - serial_s))
     return {
         "from_size_km2": r["size_km2"],
         "parallel_s": parallel_s,
         "serial_s": serial_s,
         "reduce_s": reduce_s,
-        "publish_s": publish_s,
-        "workers": need(serial_s, parallel_s),
-        "workers_parallel_publication": need(serial_s - publish_s, parallel_s + publish_s),
+        "workers": workers,
     }
+
+
+def _stages(run: dict[str, Any]) -> dict[str, float]:
+    """A run's stage seconds; reports from before the publication areas ran in waves (one area
+    after another) count their publication as serial."""
+    s = dict(run["stages_s"])
+    if "stitch + publish (serial)" in s:
+        s["publication"] = s["publication finish (serial)"] = s.pop("stitch + publish (serial)")
+    return s
 
 
 def write_cluster_perf(report: dict[str, Any], out_dir: Path) -> None:

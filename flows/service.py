@@ -49,9 +49,12 @@ TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
 
 
 def _transient(task: Any, task_run: Any, state: Any) -> bool:
-    """Retry only transient database errors (lost connection, lock timeout, serialisation)."""
+    """Retry only transient database errors (lost connection, lock timeout, serialisation) and
+    a publication area that a concurrent one changed the rows of."""
     try:
         state.result()
+    except ops.AreaConflictError:
+        return True
     except (OperationalError, DBAPIError) as exc:
         return bool(getattr(exc, "connection_invalidated", False) or isinstance(exc, OperationalError))
     except Exception:
@@ -247,16 +250,25 @@ def _publish_by_area(
     runner: Any,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    """A full release, one area at a time on the runner (each area sees the ones before it),
-    then published in one transaction."""
+    """A full release by area on the runner, wave after wave (the areas of a wave concurrently,
+    each seeing the waves before it), then published in one transaction."""
     t0 = time.perf_counter()
-    areas = ops.release_areas(jobs)
+    waves = ops.release_waves(_sessions(db_url), jobs)
+    n_areas, done = sum(map(len, waves)), 0
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): areas published")
-    for i, area in enumerate(areas, start=1):
-        params = {"db_url": db_url, "region": region, "release_id": release_id, "area": area, "method_name": method}
-        runner.submit(publish_area_task, params).result()
-        update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(areas))
-    stats = stats | {"publication_areas": len(areas)}
+    for wave in waves:
+        futures = [
+            runner.submit(
+                publish_area_task,
+                {"db_url": db_url, "region": region, "release_id": release_id, "area": area, "method_name": method},
+            )
+            for area in wave
+        ]
+        for future in futures:
+            future.result()
+            done += 1
+            update_progress_artifact(artifact_id=artifact, progress=100.0 * done / n_areas)
+    stats = stats | {"publication_areas": n_areas, "publication_waves": len(waves)}
     return finish_release_task(db_url, region, release_id, jobs, stats, time.perf_counter() - t0)
 
 

@@ -5,8 +5,9 @@ writes the rows and the stats in one transaction.
 * Full release (:func:`plan_full_release`): every tile's fused (halo) output is stitched into one
   layer (:func:`pipeline.release.stitch.stitch_tiles`).
 * Full release by area (:func:`release_areas`, :func:`plan_release_area`): the same, one area of
-  tiles at a time in a sweep, each stitched against the features the release already holds near
-  it (read by bounding box), so memory holds one area, not the city.
+  tiles at a time, each stitched against the features the release already holds near it (read
+  by bounding box), so memory holds one area, not the city. :func:`area_waves` orders the areas
+  in four waves of areas far enough apart to be stitched at the same time.
 * Incremental release (:func:`plan_incremental_release`): only the parent's features within
   :func:`incremental_read_box` of the re-fused tiles are read; those
   :func:`pipeline.release.stitch.stitch_incremental` keeps are copied as they are (same row), the others are
@@ -198,6 +199,23 @@ def release_areas(keys: Collection[TileKey], area_tiles: int) -> list[list[TileK
     for k in keys:
         areas.setdefault((k.iy // area_tiles, k.ix // area_tiles), []).append(k)
     return [sorted(areas[a], key=lambda k: (k.ix, k.iy)) for a in sorted(areas)]
+
+
+def area_waves(keys: Collection[TileKey], area_tiles: int) -> list[list[list[TileKey]]]:
+    """:func:`release_areas` in four waves by the parity of the area's column and row (a 2 x 2
+    checkerboard), each wave's areas in sweep order; empty waves are left out.
+
+    Two areas of one wave are at least one area (``area_tiles`` tiles) apart, while an area reads
+    the release's rows only within the stitching snap distance (+1 m) of its tiles
+    (:func:`incremental_read_box`), so the areas of a wave can be stitched concurrently. Only a
+    feature longer than an area can lie near two of them; a writer then detects that the rows it
+    read have changed (:func:`db.operations.publish_area`) and that area is stitched again.
+    """
+    by_parity: dict[tuple[int, int], list[list[TileKey]]] = {}
+    for area in release_areas(keys, area_tiles):
+        ax, ay = area[0].ix // area_tiles, area[0].iy // area_tiles
+        by_parity.setdefault((ay % 2, ax % 2), []).append(area)
+    return [by_parity[p] for p in sorted(by_parity)]
 
 
 def plan_release_area(

@@ -52,13 +52,17 @@ def test_upgrade_then_downgrade_with_data(db_url: str) -> None:
 
 
 def test_head_matches_models(db_url: str) -> None:
-    """The migrated schema has every column the ORM declares (no drift between models and migrations)."""
+    """The migrated schema has every column and index the ORM declares (no drift between models
+    and migrations)."""
     engine = make_engine(db_url)
     upgrade(engine)
     insp = inspect(engine)
     for name, table in Base.metadata.tables.items():
         cols = {c["name"] for c in insp.get_columns(name)}
         assert {c.name for c in table.columns} == cols, name
+        indexes = {i["name"]: bool(i["unique"]) for i in insp.get_indexes(name)}
+        for index in table.indexes:  # the unique feature ids (0005) among them
+            assert indexes.get(index.name) == bool(index.unique), (name, index.name)
     engine.dispose()
 
 

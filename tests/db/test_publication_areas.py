@@ -1,19 +1,26 @@
 """A full release published area by area (db.operations.publish_area) against the same release
 stitched in one piece (publish_features), from the same fusion cache.
 
+On PostgreSQL the areas of a wave are published concurrently (db.operations.release_waves), and
+an area whose rows a concurrent one rebuilt must notice it (AreaConflictError) instead of writing a
+feature twice.
+
 A 420 m procedural city (~9 x 9 tiles of 51.2 m) in areas of 4 x 4 tiles (12 areas: the tiles
 do not start at a multiple of 4), so many features cross area borders and are rebuilt when the
 next area is stitched. Tolerance: the same number of features per category, each within 5 cm
 (Hausdorff) of a same-category feature of the other release, both ways, and at least 90 % of
 them identical. Where a join competes across an area border, the greedy order can differ from
 the one-piece stitch (measured: at most 2.4 cm with 4 x 4 tiles, 6 mm with the service's
-16 x 16, one feature by 0.96 m with 2 x 2). New feature ids hash the geometry, so a feature
-that moved by a millimetre has another id here; with a parent release, ids follow the parent's.
+16 x 16, one feature by 0.96 m with 2 x 2; in the waves' checkerboard order 9.2 cm with
+4 x 4). New feature ids hash the geometry, so a feature that moved by a millimetre has another
+id here; with a parent release, ids follow the parent's.
 """
 
 from __future__ import annotations
 
 import shutil
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -76,12 +83,22 @@ def _elements(url: str, rid: int) -> list:  # type: ignore[type-arg]
         return [(r.feature_id, r.element()) for r in q.features_of_release(s, rid)]
 
 
+def _tours(folder: Path) -> Path:
+    tours = folder / "tours.jsonl"
+    write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 600.0)), 14, seed=1), tours)
+    return tours
+
+
+def _assert_within(a: list, b: list, tolerance_m: float = 0.05, identical: float = 0.9) -> None:  # type: ignore[type-arg]
+    ab, ba = _nearest_m(a, b), _nearest_m(b, a)
+    assert ab.max() < tolerance_m and ba.max() < tolerance_m, (ab.max(), ba.max())
+    assert (ab == 0.0).mean() >= identical
+
+
 @pytest.fixture(scope="module")
 def databases(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str, list[ops.TileJob]]:
     folder = tmp_path_factory.mktemp("areas")
-    tours = folder / "tours.jsonl"
-    write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 600.0)), 14, seed=1), tours)
-    jobs = _fused(f"sqlite:///{folder / 'whole.sqlite'}", tours)
+    jobs = _fused(f"sqlite:///{folder / 'whole.sqlite'}", _tours(folder))
     shutil.copy(folder / "whole.sqlite", folder / "areas.sqlite")
     return f"sqlite:///{folder / 'whole.sqlite'}", f"sqlite:///{folder / 'areas.sqlite'}", jobs
 
@@ -94,10 +111,7 @@ def test_release_by_area_equals_the_release_in_one_piece(databases: tuple[str, s
     rid_areas, by_area = _by_area(areas_url, jobs, 4)
     assert by_area["areas"] >= 9 and by_area["n_features"] == whole["n_features"] > 20
     assert by_area["features"] == whole["features"]
-    a, b = _elements(whole_url, rid_whole), _elements(areas_url, rid_areas)
-    ab, ba = _nearest_m(a, b), _nearest_m(b, a)
-    assert ab.max() < 0.05 and ba.max() < 0.05, (ab.max(), ba.max())
-    assert (ab == 0.0).mean() >= 0.9
+    _assert_within(_elements(whole_url, rid_whole), _elements(areas_url, rid_areas))
 
 
 def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[ops.TileJob]], tmp_path: Path) -> None:
@@ -115,4 +129,74 @@ def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[ops
     ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
     reference, _ = _by_area(url, jobs, 4)
     d = diff_releases(_elements(url, reference), _elements(url, rid), tolerance_m=0.05)
+    assert not d.added and not d.removed and not d.moved
+
+
+def _publish_retrying(sessions, rid: int, area: list[ops.TileJob]) -> int:  # type: ignore[no-untyped-def]
+    """publish_area as the flow's task runs it: again after an AreaConflictError. Returns the conflicts."""
+    for attempt in range(4):
+        try:
+            ops.publish_area(sessions, REGION, rid, area, "vote")
+            return attempt
+        except ops.AreaConflictError:
+            continue
+    raise AssertionError("an area conflicted four times")
+
+
+def test_concurrent_waves_on_postgresql_equal_the_release_in_one_piece(pg_url: str, tmp_path: Path) -> None:
+    jobs = _fused(pg_url, _tours(tmp_path))
+    sessions = session_factory(make_engine(pg_url))
+    rid_whole = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    ops.publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+
+    waves = ops.release_waves(sessions, jobs, 4)
+    assert len(waves) == 4 and max(map(len, waves)) >= 2  # really concurrent
+    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    with ThreadPoolExecutor(2) as pool:
+        for wave in waves:
+            list(pool.map(lambda area: _publish_retrying(sessions, rid, area), wave))
+    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    # the checkerboard order joins an area to up to four stitched neighbours at once, another
+    # greedy order than the sweep's: measured 9.2 cm on one feature and 89.3 % identical with
+    # 4 x 4 tiles (the same with the waves run one by one), equal to the sweep with 8 x 8 and
+    # 16 x 16 (2.4 cm, 6 mm); the paper's metric matches within 50 cm
+    _assert_within(_elements(pg_url, rid_whole), _elements(pg_url, rid), tolerance_m=0.1, identical=0.85)
+    with sessions() as s:
+        ids = [r.feature_id for r in q.features_of_release(s, rid)]
+    assert len(ids) == len(set(ids))
+
+
+def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
+    pg_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same area published twice at once (a task Dask ran twice): the second transaction
+    read the rows before the first one replaced them; it must roll back, not add its copies."""
+    jobs = _fused(pg_url, _tours(tmp_path))
+    sessions = session_factory(make_engine(pg_url))
+    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = ops.release_areas(jobs, 4)
+    for area in areas[:4]:
+        ops.publish_area(sessions, REGION, rid, area, "vote")
+    target = areas[4]
+    plan = ops.plan_release_area
+    interleaved = threading.Event()
+
+    def plan_then_let_the_other_commit(*args, **kwargs):  # type: ignore[no-untyped-def]
+        result = plan(*args, **kwargs)
+        if not interleaved.is_set() and result.replaced:
+            interleaved.set()  # the other copy of the task runs and commits in between
+            with ThreadPoolExecutor(1) as other:
+                other.submit(ops.publish_area, sessions, REGION, rid, target, "vote").result()
+        return result
+
+    monkeypatch.setattr(ops, "plan_release_area", plan_then_let_the_other_commit)
+    with pytest.raises(ops.AreaConflictError):
+        ops.publish_area(sessions, REGION, rid, target, "vote")
+    assert interleaved.is_set()
+    assert _publish_retrying(sessions, rid, target) == 0  # the retry sees what the other wrote
+    for area in areas[5:]:
+        ops.publish_area(sessions, REGION, rid, area, "vote")
+    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    reference, _ = _by_area(pg_url, jobs, 4)
+    d = diff_releases(_elements(pg_url, reference), _elements(pg_url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved

@@ -153,3 +153,20 @@ def test_release_areas_group_tiles_in_sweep_order() -> None:
     assert all(len({(k.ix // 4, k.iy // 4) for k in a}) == 1 for a in areas)
     with pytest.raises(ValueError, match="area_tiles"):
         release_areas(keys, 0)
+
+
+def test_area_waves_are_a_checkerboard_of_areas_an_area_apart() -> None:
+    from pipeline.release.publish import area_waves, release_areas
+
+    keys = [TileKey("EPSG:32632", ix, iy) for ix in range(-5, 11) for iy in range(-2, 9)]
+    waves = area_waves(keys, 4)
+    assert len(waves) == 4
+    assert sorted(map(tuple, (a for w in waves for a in w))) == sorted(map(tuple, release_areas(keys, 4)))
+    for wave in waves:
+        cells = [(a[0].ix // 4, a[0].iy // 4) for a in wave]
+        assert cells == sorted(cells, key=lambda c: (c[1], c[0]))  # sweep order within a wave
+        for i, (ax, ay) in enumerate(cells):  # any two areas of a wave: one area or more between
+            assert all(max(abs(ax - bx), abs(ay - by)) >= 2 for bx, by in cells[i + 1 :])
+    # one area: one wave; a row of areas: two waves
+    assert area_waves(keys[:1], 4) == [[keys[:1]]]
+    assert len(area_waves([TileKey("EPSG:32632", ix, 0) for ix in range(12)], 4)) == 2
