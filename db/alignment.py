@@ -26,6 +26,7 @@ from db.models import AlignmentRun
 from db.operations import batched
 from pipeline.align.blocks import (
     BlockSums,
+    SampleChunk,
     assemble_block,
     block_cells,
     block_of_cell,
@@ -33,6 +34,7 @@ from pipeline.align.blocks import (
     split_into_cells,
     sum_block_sums,
 )
+from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.align.codec import (
     decode_chunk,
     decode_state,
@@ -151,8 +153,17 @@ def start_run(
         return keys
 
 
-def align_blocks(sessions: sessionmaker[Session], run_id: int, reduction: int, keys: Sequence[tuple[int, int]]) -> int:
-    """One pass over these blocks: each reads its area's chunks, its sums are stored."""
+def align_blocks(
+    sessions: sessionmaker[Session],
+    run_id: int,
+    reduction: int,
+    keys: Sequence[tuple[int, int]],
+    cache: CellCache | None = None,
+) -> int:
+    """One pass over these blocks: each reads its area's chunks, its sums are stored.
+
+    ``cache``: this process's decoded chunks from earlier passes of the run (the same rows,
+    so the same sums); cells not in it are read and offered to it."""
     with sessions() as session:
         run, config = _run(session, run_id)
         assert run.state is not None and config.block_size_m is not None
@@ -160,18 +171,43 @@ def align_blocks(sessions: sessionmaker[Session], run_id: int, reduction: int, k
         if state.reductions != reduction:
             raise RuntimeError(f"alignment run {run_id} is at pass {state.reductions}, not {reduction}")
         index = {pk: i for i, pk in enumerate(_tour_pks(run))}
+        cells = (cache if cache is not None else CellCache(0)).for_run((str(session.get_bind().url), run_id))
         r = state.request
         halo_m = r.halo_m(config)
         results = []
         for kx, ky in keys:
-            rows = q.chunks_in_area(session, config.fingerprint, *block_cells((kx, ky), config.block_size_m, halo_m))
-            chunks = [(index[pk], decode_chunk(blob)) for pk, blob in rows if pk in index]
+            area = block_cells((kx, ky), config.block_size_m, halo_m)
+            chunks = _cells_of_area(session, config.fingerprint, area, index, cells)
             block = assemble_block((kx, ky), chunks, config.block_size_m, halo_m, state.free)
             results.append(((kx, ky), block_round(block, r.params, config, r.scale_m, r.previous)))
     with sessions.begin() as session:
         for key, sums in results:
             q.store_block_sums(session, run_id, reduction, key, encode_sums(sums))
     return len(results)
+
+
+def _cells_of_area(
+    session: Session,
+    config_key: str,
+    area: tuple[tuple[int, int], tuple[int, int]],
+    index: dict[int, int],
+    cache: CellCache,
+) -> list[tuple[int, SampleChunk]]:
+    """The run's (tour index, chunk) pairs of every cell in ``area`` (inclusive ranges), from
+    ``cache`` where it has the cell, else read (the whole area, once) and decoded."""
+    (x0, x1), (y0, y1) = area
+    wanted = [(ix, iy) for ix in range(x0, x1 + 1) for iy in range(y0, y1 + 1)]
+    found = {cell: cache.get(cell) for cell in wanted}
+    missing = {cell for cell, chunks in found.items() if chunks is None}
+    if missing:
+        read: dict[tuple[int, int], list[tuple[int, SampleChunk]]] = {cell: [] for cell in missing}
+        for pk, cell, blob in q.chunks_in_area(session, config_key, *area):
+            if cell in missing and pk in index:
+                read[cell].append((index[pk], decode_chunk(blob)))
+        for cell, chunks in read.items():
+            cache.put(cell, chunks)
+            found[cell] = chunks
+    return [pair for cell in wanted for pair in found[cell] or ()]
 
 
 def advance_run(sessions: sessionmaker[Session], run_id: int) -> dict[str, Any]:
@@ -262,8 +298,10 @@ def align_region(
     warm_start: bool = True,
     incremental: bool = False,
     batch: int = 16,
+    cache_bytes: int = DEFAULT_MAX_BYTES,
 ) -> dict[str, Any]:
-    """Every step of a run in this process, in order (the flows run the same steps as tasks)."""
+    """Every step of a run in this process, in order (the flows run the same steps as tasks),
+    with up to ``cache_bytes`` of decoded chunks kept between passes."""
     t0 = time.perf_counter()
     plan = plan_alignment(sessions, region_name, config)
     if plan is None:
@@ -271,10 +309,11 @@ def align_region(
     for pks in batched(plan.to_prepare, batch):
         prepare_tours(sessions, plan.run_id, pks)
     keys = start_run(sessions, plan.run_id, warm_start=warm_start, incremental=incremental)
+    cache = CellCache(cache_bytes)
     step: dict[str, Any] = {"done": not keys, "reduction": 0}
     while not step["done"]:
         for part in batched(keys, batch):
-            align_blocks(sessions, plan.run_id, step["reduction"], part)
+            align_blocks(sessions, plan.run_id, step["reduction"], part, cache)
         step = advance_run(sessions, plan.run_id)
     with sessions() as session:
         run, _ = _run(session, plan.run_id)

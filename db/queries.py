@@ -609,14 +609,14 @@ def query_cells_of_tours(session: Session, config_key: str, tour_pks: Sequence[i
 
 def chunks_in_area(
     session: Session, config_key: str, ix_range: tuple[int, int], iy_range: tuple[int, int]
-) -> list[tuple[int, bytes]]:
-    """(tour_pk, payload) of every chunk whose cell lies in the inclusive index ranges."""
-    stmt = select(AlignmentChunk.tour_pk, AlignmentChunk.payload).where(
+) -> list[tuple[int, tuple[int, int], bytes]]:
+    """(tour_pk, cell, payload) of every chunk whose cell lies in the inclusive index ranges."""
+    stmt = select(AlignmentChunk.tour_pk, AlignmentChunk.cell_ix, AlignmentChunk.cell_iy, AlignmentChunk.payload).where(
         AlignmentChunk.config_key == config_key,
         AlignmentChunk.cell_ix.between(*ix_range),
         AlignmentChunk.cell_iy.between(*iy_range),
     )
-    return [(int(pk), blob) for pk, blob in session.execute(stmt)]
+    return [(int(pk), (int(ix), int(iy)), blob) for pk, ix, iy, blob in session.execute(stmt)]
 
 
 def create_alignment_run(

@@ -12,8 +12,11 @@ the fusion cache lets a rerun skip everything already fused.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
+import dask
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from pipeline.core.environment import THREADS_VARIABLE, cpu_threads
@@ -57,3 +60,26 @@ def cluster_task_runner(dask_address: str | None = None, workers: int | None = N
             "env": {THREADS_VARIABLE: threads},  # passed to each worker's nanny
         }
     )
+
+
+def worker_addresses(runner: Any) -> list[str]:
+    """The addresses of the runner's Dask workers now, sorted; empty in process."""
+    from prefect_dask import DaskTaskRunner
+
+    if not isinstance(runner, DaskTaskRunner):
+        return []
+    return sorted(runner.client.scheduler_info(n_workers=-1)["workers"])
+
+
+@contextmanager
+def pinned_to_worker(workers: Sequence[str], i: int) -> Iterator[None]:
+    """Tasks submitted in this context prefer worker ``i`` (mod the count) of ``workers``.
+
+    The same task given to the same worker every pass finds its inputs in that worker's cache
+    (:class:`pipeline.align.cell_cache.CellCache`). The restriction is loose: a busy worker's
+    tasks may still be stolen by an idle one, and a dead worker's run elsewhere."""
+    if not workers:
+        yield
+        return
+    with dask.annotate(workers=[workers[i % len(workers)]], allow_other_workers=True):
+        yield

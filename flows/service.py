@@ -12,6 +12,7 @@ import os
 import socket
 import time
 from functools import lru_cache
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,8 @@ from db import operations as ops
 from db.export import render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
-from flows.runners import cluster_task_runner
+from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresses
+from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
 
@@ -42,6 +44,8 @@ TILE_BATCH = 16
 PREPARE_BATCH = 16
 BLOCK_BATCH = 16
 MIN_BLOCK_TASKS = 4
+#: Decoded alignment chunks a worker keeps between passes (MB; 0 turns the cache off).
+CELL_CACHE_MB_VARIABLE = "GNMAP_ALIGN_CACHE_MB"
 #: The Prefect event ``ingest`` emits, once per region whose tiles changed (resource
 #: ``gnmap.region.<name>``, payload ``{"region", "tours", "dirty_tiles"}``); ``gnmap serve``'s
 #: ``refuse`` deployment is triggered by it and re-fuses that region only.
@@ -60,6 +64,15 @@ def _transient(task: Any, task_run: Any, state: Any) -> bool:
     except Exception:
         return False
     return False
+
+
+@lru_cache(maxsize=1)
+def _cell_cache() -> CellCache:
+    """This process's alignment chunk cache. A function, not a module-level object: Prefect
+    pickles a task's function by value with the globals it uses, so a global cache would arrive
+    as a fresh copy with every task (measured: a new object per task, no hits)."""
+    mb = float(os.environ.get(CELL_CACHE_MB_VARIABLE, DEFAULT_MAX_BYTES / 2**20))
+    return CellCache(int(mb * 2**20))
 
 
 @lru_cache(maxsize=16)
@@ -137,7 +150,15 @@ def start_alignment_task(db_url: str | None, run_id: int, warm_start: bool, incr
 
 @task(name="align-blocks", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def align_blocks_task(db_url: str | None, run_id: int, reduction: int, keys: list[tuple[int, int]]) -> dict[str, Any]:
-    return {"blocks": alignment.align_blocks(_sessions(db_url), run_id, reduction, keys), "worker": _worker()}
+    t0 = time.perf_counter()
+    cache = _cell_cache()
+    n = alignment.align_blocks(_sessions(db_url), run_id, reduction, keys, cache)
+    return {
+        "blocks": n,
+        "worker": _worker(),
+        "seconds": time.perf_counter() - t0,
+        "cache_mb": cache.nbytes / 2**20,
+    }
 
 
 @task(name="advance-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -153,6 +174,15 @@ def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[dic
     """Submit every call to the runner and wait for all (a failure raises once all settled)."""
     futures = [runner.submit(task_fn, params) for params in calls]
     return [f.result() for f in futures]
+
+
+def _block_parts(keys: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
+    """The blocks in at least MIN_BLOCK_TASKS tasks of at most BLOCK_BATCH, sizes differing by
+    at most one (4 tasks of 6, 6, 6, 7 blocks balance 2 workers; 5 of 6, 6, 6, 6, 1 did not)."""
+    n = min(len(keys), max(MIN_BLOCK_TASKS, -(-len(keys) // BLOCK_BATCH)))
+    size, extra = divmod(len(keys), n) if n else (0, 0)
+    bounds = [i * size + min(i, extra) for i in range(n + 1)]
+    return [keys[a:b] for a, b in pairwise(bounds)]
 
 
 def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incremental: bool = False) -> dict[str, Any]:
@@ -172,13 +202,21 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
     step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
-    per_task = max(1, min(BLOCK_BATCH, len(keys) // MIN_BLOCK_TASKS))
+    parts = _block_parts(keys)
+    in_tasks_s = passes_s = cache_mb = 0.0
     while not step["done"]:
-        calls = [
-            {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": part}
-            for part in ops.batched(keys, per_task)
-        ]
-        workers.update(r["worker"] for r in _run_all(runner, align_blocks_task, calls))
+        t_pass = time.perf_counter()
+        addresses = worker_addresses(runner)  # again each pass: workers may have died or joined
+        futures = []
+        for i, part in enumerate(parts):  # part i on worker i every pass: its cells are cached there
+            with pinned_to_worker(addresses, i):
+                call = {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": part}
+                futures.append(runner.submit(align_blocks_task, call))
+        results = [f.result() for f in futures]
+        passes_s += time.perf_counter() - t_pass
+        in_tasks_s += sum(r["seconds"] for r in results)
+        cache_mb = max([cache_mb, *(r["cache_mb"] for r in results)])
+        workers.update(r["worker"] for r in results)
         step = advance_alignment_task(db_url, plan.run_id)
         update_progress_artifact(
             artifact_id=artifact, progress=100.0 * min(step["reduction"] + 1, max_passes) / max_passes
@@ -190,6 +228,11 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
         "prepared": len(plan.to_prepare),
         "align_worker_processes": sorted(workers),
         "seconds_align": round(time.perf_counter() - t0, 3),
+        # wall time of the block passes, and the time spent inside the block tasks (summed over
+        # workers): their difference is the task overhead and the waiting at each pass's end
+        "seconds_block_passes": round(passes_s, 3),
+        "seconds_in_block_tasks": round(in_tasks_s, 3),
+        "cell_cache_mb": round(cache_mb, 1),  # the most any worker held
     }
 
 
@@ -206,6 +249,7 @@ def start_release_task(db_url: str | None, region: str, kind: str, method_name: 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def fuse_batch_task(db_url: str | None, region: str, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
+    _cell_cache().clear()  # the alignment is over: its memory is the fusion's now
     choice = cached_method(method_name)
     with collect_stage_times() as stages:
         counts = ops.fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)

@@ -72,6 +72,8 @@ def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Pat
     assert len(dist["alignment"]["align_worker_processes"]) == 2
     assert dist["alignment"]["passes"] == local["alignment"]["passes"] > 1
     assert _corrections(dask_url) == _corrections(local_url)
+    # each worker kept its cells between passes (a cache pickled with the task would stay empty)
+    assert dist["alignment"]["cell_cache_mb"] > 0 and local["alignment"]["cell_cache_mb"] > 0
 
 
 def test_the_tile_runner_needs_a_real_prefect_server_for_dask(monkeypatch: pytest.MonkeyPatch) -> None:
