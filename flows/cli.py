@@ -116,6 +116,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="the rebuild on a local Dask cluster (1 and 2 workers): time per tile and VmHWM of every process",
     )
     pf.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="with --cluster: worker counts")
+    pf.add_argument(
+        "--merge",
+        action="store_true",
+        help="with --cluster: keep the runs of the existing report that this call does not measure again",
+    )
     pf.set_defaults(func=_cmd_bench_perf)
 
 
@@ -173,8 +178,9 @@ def _cmd_bench_perf(args: argparse.Namespace) -> int:
             perf_cluster.write_cluster_perf(cluster_report, args.out)
             print(perf_cluster.markdown(cluster_report))
             return 0
+        earlier = json.loads((args.out / "perf_cluster.json").read_text())["runs"] if args.merge else []
         cluster_report = perf_cluster.run_cluster_perf(
-            tuple(args.sizes_km2), tuple(args.workers), seed=args.seed, out_dir=args.out
+            tuple(args.sizes_km2), tuple(args.workers), seed=args.seed, out_dir=args.out, earlier_runs=tuple(earlier)
         )
         perf_cluster.write_cluster_perf(cluster_report, args.out)
         print(perf_cluster.markdown(cluster_report))

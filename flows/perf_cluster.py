@@ -98,6 +98,11 @@ def _rebuild_on_cluster(db_url: str, folder: str, n_workers: int, api_url: str) 
         "memory": {k: (round(v, 1) if isinstance(v, float) else [round(x, 1) for x in v]) for k, v in memory.items()},
         "n_features": stats.get("n_features", 0),
         "publication_areas": stats.get("publication_areas", 0),
+        "publication_waves": stats.get("publication_waves", 0),
+        # the block passes' wall time against the time inside their tasks (all workers together)
+        "alignment_passes_s": a.get("seconds_block_passes", 0.0),
+        "alignment_in_block_tasks_s": a.get("seconds_in_block_tasks", 0.0),
+        "alignment_cell_cache_mb": a.get("cell_cache_mb", 0.0),
     }
 
 
@@ -107,14 +112,24 @@ def run_cluster_perf(
     seed: int = 21,
     log: Any = print,
     out_dir: Path | None = None,
+    earlier_runs: tuple[dict[str, Any], ...] = (),
 ) -> dict[str, Any]:
     """Measure (module docstring); with ``out_dir``, the report is rewritten after every run, so
-    an interrupted benchmark keeps what it measured."""
+    an interrupted benchmark keeps what it measured. ``earlier_runs`` (``--merge``: those of the
+    report in ``out_dir``) stay in the report unless this call measures the same size and
+    worker count again."""
     from db.session import server_reachable
     from flows.prefect_server import local_prefect_server
 
     backend = "postgresql" if server_reachable(PG_ADMIN_URL) else "sqlite"
     runs: list[dict[str, Any]] = []
+    measured = {(float(z), int(n)) for z in sizes_km2 for n in workers}
+    kept = [r for r in earlier_runs if (float(r["size_km2"]), int(r["workers"])) not in measured]
+
+    def report() -> dict[str, Any]:
+        both = sorted([*kept, *runs], key=lambda r: (r["size_km2"], r["workers"]))
+        return {"backend": backend, "runs": both}
+
     with (
         tempfile.TemporaryDirectory(prefix="gnmap-perf-cluster-") as tmp,
         local_prefect_server(Path(tmp) / "prefect") as server,
@@ -135,7 +150,7 @@ def run_cluster_perf(
                     r["s_per_tile"] = round(r["wall_s"] / max(1, r["tiles"]), 3)
                     runs.append(r)
                     if out_dir is not None:
-                        write_cluster_perf({"backend": backend, "runs": runs}, out_dir)
+                        write_cluster_perf(report(), out_dir)
                     peak = max([r["memory"]["flow_mb"], *r["memory"]["workers_mb"]])
                     log(
                         f"{size:g} km^2, {n} worker(s): {r['wall_s']:.0f} s, {r['s_per_tile']:.2f} s/tile,"
@@ -143,7 +158,7 @@ def run_cluster_perf(
                     )
             finally:
                 drop()
-    return {"backend": backend, "runs": runs}
+    return report()
 
 
 def markdown(report: dict[str, Any]) -> str:
