@@ -453,7 +453,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
     from db import operations as ops
     from db.session import data_dir, session_factory
     from flows.prefect_server import configured_or_local_server
-    from flows.service import rebuild_flow, refuse_flow
+    from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
     from pipeline.fusion.registry import best_available_method
 
     engine = _engine(args)
@@ -463,20 +463,25 @@ def _cmd_release(args: argparse.Namespace) -> int:
     ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
     # Local Dask workers must all report to one real Prefect server: start one if none is configured.
     with configured_or_local_server(data_dir() / "prefect") if workers else nullcontext():
-        if args.incremental:
-            stats = refuse_flow(
-                url, method, dask_address=address, workers=workers, align=not args.no_align, region=args.region
-            )
-        else:
-            stats = rebuild_flow(
-                url,
-                method,
-                align=not args.no_align,
-                dask_address=address,
-                workers=workers,
-                warm_start=not args.cold_start,
-                region=args.region,
-            )
+        try:
+            if args.incremental:
+                stats = refuse_flow(
+                    url, method, dask_address=address, workers=workers, align=not args.no_align, region=args.region
+                )
+            else:
+                stats = rebuild_flow(
+                    url,
+                    method,
+                    align=not args.no_align,
+                    dask_address=address,
+                    workers=workers,
+                    warm_start=not args.cold_start,
+                    region=args.region,
+                )
+        except RegionsFailedError as exc:  # the other regions were published
+            print(json.dumps(exc.published, indent=2))
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     print(json.dumps(stats, indent=2))
     return 0
 

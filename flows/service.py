@@ -16,7 +16,7 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-from prefect import flow, task
+from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
     create_markdown_artifact,
     create_progress_artifact,
@@ -421,12 +421,39 @@ def rebuild_flow(
     at ``dask_address``, on ``workers`` local Dask worker processes, or (neither) in this
     process (:func:`flows.runners.cluster_task_runner`). ``warm_start`` starts the alignment
     from the stored corrections (fewer passes); tours are prepared once and reused."""
-    out: dict[str, dict[str, Any]] = {}
+
+    def rebuild_one(name: str, runner: Any) -> dict[str, Any]:
+        aligned = _align(db_url, name, runner, warm_start) if align else {"aligned": 0}
+        stats = _build_release(db_url, name, method, False, preview_dir, runner, _label(dask_address, workers))
+        return stats | {"alignment": aligned}
+
     with cluster_task_runner(dask_address, workers) as runner:
-        for name in regions_task(db_url, region):
-            aligned = _align(db_url, name, runner, warm_start) if align else {"aligned": 0}
-            stats = _build_release(db_url, name, method, False, preview_dir, runner, _label(dask_address, workers))
-            out[name] = stats | {"alignment": aligned}
+        return _each_region(regions_task(db_url, region), lambda name: rebuild_one(name, runner))
+
+
+class RegionsFailedError(RuntimeError):
+    """Some regions of a run failed; the others were published (``published``: their stats)."""
+
+    def __init__(self, failed: dict[str, BaseException], published: dict[str, dict[str, Any]]) -> None:
+        self.failed, self.published = failed, published
+        detail = "; ".join(f"{name}: {type(e).__name__}: {e}" for name, e in failed.items())
+        super().__init__(f"{len(failed)} of {len(failed) + len(published)} regions failed ({detail})")
+
+
+def _each_region(names: list[str], run_one: Any) -> dict[str, dict[str, Any]]:
+    """``run_one(name)`` for every region in turn; a region that fails does not stop the others
+    (a bad city must not cost the other cities their night), and the run fails at the end,
+    naming each failed region, so that the dashboard shows it."""
+    out: dict[str, dict[str, Any]] = {}
+    failed: dict[str, BaseException] = {}
+    for name in names:
+        try:
+            out[name] = run_one(name)
+        except Exception as exc:  # reported per region below; the run fails at the end
+            get_run_logger().exception("region %s failed; going on with the other regions", name)
+            failed[name] = exc
+    if failed:
+        raise RegionsFailedError(failed, out)
     return out
 
 
@@ -450,10 +477,11 @@ def refuse_flow(
     With ``align``, the tours ingested since the last alignment are first aligned against the
     aligned ones (held fixed, so no published geometry elsewhere moves); stored corrections are
     applied to every tour. The next nightly rebuild re-aligns everything jointly."""
-    out: dict[str, dict[str, Any]] = {}
+
+    def refuse_one(name: str, runner: Any) -> dict[str, Any]:
+        aligned = _align(db_url, name, runner, True, incremental=True) if align else {"aligned": 0}
+        stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
+        return stats | {"alignment": aligned}
+
     with cluster_task_runner(dask_address, workers) as runner:
-        for name in regions_task(db_url, region):
-            aligned = _align(db_url, name, runner, True, incremental=True) if align else {"aligned": 0}
-            stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
-            out[name] = stats | {"alignment": aligned}
-    return out
+        return _each_region(regions_task(db_url, region), lambda name: refuse_one(name, runner))
