@@ -14,6 +14,9 @@ is needed again (a hit rate of 0); this way the first ``max_bytes`` of a worker'
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import gc
 from collections.abc import Sequence
 
 from pipeline.align.blocks import SampleChunk
@@ -52,9 +55,18 @@ class CellCache:
         return self
 
     def clear(self) -> None:
+        """Forget every cell and hand the freed memory back to the operating system.
+
+        Chunks are many small arrays from the C heap, which ``free`` keeps mapped: without the
+        trim, the next stage's peak (the fusion's) would sit on top of the cache's high-water
+        mark instead of reusing it."""
+        held = self.nbytes
         self._cells.clear()
         self.nbytes = 0
         self._run = None
+        if held:
+            gc.collect()
+            _malloc_trim()
 
     def get(self, cell: tuple[int, int]) -> CellChunks | None:
         found = self._cells.get(cell)
@@ -77,3 +89,15 @@ class CellCache:
 
     def __len__(self) -> int:
         return len(self._cells)
+
+
+def _malloc_trim() -> None:
+    """glibc's ``malloc_trim(0)``: return free heap pages to the OS (a no-op elsewhere)."""
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        trim = getattr(libc, "malloc_trim", None)
+    except OSError:
+        return
+    if trim is not None:
+        trim(0)

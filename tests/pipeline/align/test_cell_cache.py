@@ -35,3 +35,24 @@ def test_a_full_cache_admits_no_more_cells_and_keeps_the_first() -> None:
     assert len(CellCache(0).for_run("r")) == 0 and not CellCache(0).put((0, 0), [])
     with pytest.raises(ValueError, match="max_bytes"):
         CellCache(-1)
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+
+
+@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="Linux /proc")
+def test_clearing_hands_the_memory_back() -> None:
+    """~65 MB of small chunks (like a worker's cells): after clear() the process's resident
+    memory drops by most of it (tolerance: at least 60 % returned; measured: 64.5 of 65.5 MB stay
+    resident after a plain free, 0.8 MB after the trim), so the next stage does not
+    peak on top of it."""
+    cache = CellCache(10**9).for_run("run")
+    before = _rss_mb()
+    for i in range(4000):
+        cache.put((i, 0), [(0, _chunk(500))])  # small arrays, as decoded chunks are
+    held = _rss_mb() - before
+    assert held > 50
+    cache.clear()
+    assert _rss_mb() - before < 0.4 * held
