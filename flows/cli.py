@@ -206,7 +206,12 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
     p.add_argument("--city-size-m", type=float, default=400.0)
     p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+    p.add_argument(
+        "--method",
+        default=None,
+        choices=["gnmap", "gmm", "vote"],
+        help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
+    )
     p.set_defaults(func=_cmd_demo)
 
 
@@ -337,7 +342,12 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         ("refuse", "incremental re-fusion, a release per region with new tours"),
     ):
         r = sub.add_parser(name, help=helptext)
-        r.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+        r.add_argument(
+            "--method",
+            default=None,
+            choices=["gnmap", "gmm", "vote"],
+            help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
+        )
         r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         if name == "rebuild":
             r.add_argument("--cold-start", action="store_true", help="align from zero, not from the stored corrections")
@@ -394,7 +404,12 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "serve", help="serve the deployments (nightly rebuild, refuse on ingest, train) on a Prefect server"
     )
     _db_arg(p)
-    p.add_argument("--method", default=None, choices=["gnmap", "gmm", "vote"], help="default: gnmap if shipped")
+    p.add_argument(
+        "--method",
+        default=None,
+        choices=["gnmap", "gmm", "vote"],
+        help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
+    )
     p.add_argument("--cron", default="0 2 * * *", help="the nightly rebuild's schedule (default 02:00)")
     p.add_argument("--timezone", default=None, help="IANA zone of the schedule (default: this machine's)")
     p.add_argument("--train-out", default="data/models", help="where on-demand training writes its model")
@@ -410,13 +425,13 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from db.session import data_dir
     from flows.prefect_server import configured_or_local_server
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
-    from pipeline.fusion.registry import best_available_method
+    from pipeline.fusion.registry import resolve_method
 
     engine = _engine(args)
     address, workers = _tile_workers(args)
     config = ServeConfig(
         db_url=engine.url.render_as_string(hide_password=False),
-        method=args.method or best_available_method(),
+        method=resolve_method(args.method),
         cron=args.cron,
         timezone=args.timezone or local_timezone_name(),
         dask_address=address,
@@ -454,10 +469,10 @@ def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import data_dir, session_factory
     from flows.prefect_server import configured_or_local_server
     from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
-    from pipeline.fusion.registry import best_available_method
+    from pipeline.fusion.registry import resolve_method
 
     engine = _engine(args)
-    method = args.method or best_available_method()
+    method = resolve_method(args.method)
     url = engine.url.render_as_string(hide_password=False)
     address, workers = _tile_workers(args)
     ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run

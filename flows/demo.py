@@ -26,7 +26,7 @@ from pipeline.core.elements import VectorMap
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import evaluate_maps, format_report_table
 from pipeline.export.preview import render_preview
-from pipeline.fusion.registry import best_available_method
+from pipeline.fusion.registry import resolve_method
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.loading import default_city
@@ -43,7 +43,7 @@ def demo_flow(
     out_dir.mkdir(parents=True)
     db_url = f"sqlite:///{(out_dir / 'gnmap.sqlite').resolve()}"
     upgrade(make_engine(db_url))
-    method = method or best_available_method()
+    method = resolve_method(method)
     city = default_city(city_size_m, city_seed)
     sim = SimulatorConfig()
     n = routes_covering(city, Scenario("demo", city).tours_per_tile, sim)

@@ -35,7 +35,10 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
 
         path = model_path or default_model_path()
         if path is None:
-            raise FileNotFoundError("no trained model shipped in models/shipped/; train one or use --method vote")
+            raise FileNotFoundError(
+                "no trained model in models/shipped/ (gnmap-default.onnx): the default method needs it;"
+                " reinstall, train one (gnmap train), or choose a classic fusion explicitly (--method vote)"
+            )
         _, card = load_verified_model(path)
         fusion = OnnxFusion(path)
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
@@ -50,8 +53,15 @@ def cached_method(name: str, model_path: Path | None = None) -> MethodChoice:
     return make_method(name, model_path)
 
 
-def best_available_method() -> str:
-    """``gnmap`` when a trained model is shipped, else ``vote`` (the best classic fusion here)."""
-    from pipeline.fusion.neural import default_model_path
+#: The service's method when none is configured: the shipped model. Never a silent fallback to a
+#: classic fusion: a missing or unloadable model fails the command (issue 13), because a
+#: ``vote`` release published in its place has far fewer features and nobody would notice.
+DEFAULT_METHOD = "gnmap"
 
-    return "gnmap" if default_model_path() is not None else "vote"
+
+def resolve_method(name: str | None) -> str:
+    """The configured method (``DEFAULT_METHOD`` when ``None``), loaded once here so that a
+    missing or corrupt model stops the command before any flow runs, with the reason."""
+    method = name or DEFAULT_METHOD
+    cached_method(method)
+    return method

@@ -246,3 +246,36 @@ def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
         assert [r.name for r in q.list_regions(s)] == ["karlsruhe", "stuttgart"]
         reasons = list(s.scalars(select(RejectedInput.reason)))
     assert len(reasons) == 3 and all("auto-created regions are disabled" in r for r in reasons)
+
+
+def test_a_missing_model_fails_the_rebuild_instead_of_publishing_vote(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 13: with the shipped model gone, a rebuild without --method published a `vote`
+    release (11 features instead of 81) without a word. Now it stops before any flow runs."""
+    from pipeline.fusion import neural, registry
+
+    monkeypatch.setattr(neural, "shipped_models_dir", lambda: tmp_path / "no-models")
+    registry.cached_method.cache_clear()
+    from db import queries as q
+    from db.session import make_engine, session_factory
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import simulate_tours
+
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    city = generate_city(CityConfig(seed=3, size_m=(120.0, 120.0)))
+    write_tours_jsonl(
+        simulate_tours(city, SimulatorConfig(route_length_m=(100.0, 200.0)), 2, seed=1), tmp_path / "t.jsonl"
+    )
+    assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", url]) == 0
+    try:
+        assert main(["rebuild", "--db", url]) == 2
+        assert "no trained model" in capsys.readouterr().err
+        assert main(["rebuild", "--method", "vote", "--no-align", "--db", url]) == 0  # chosen explicitly
+    finally:
+        registry.cached_method.cache_clear()
+    with session_factory(make_engine(url))() as s:  # the failed rebuild started no release
+        releases = [r for region in q.list_regions(s) for r in q.list_releases(s, region.id)]
+        assert [r.method for r in releases] == ["vote"]
