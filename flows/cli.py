@@ -201,17 +201,21 @@ def _cmd_bench_perf(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
-    p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
-    p.add_argument("--city-size-m", type=float, default=400.0)
-    p.add_argument("--seed", type=int, default=7)
+def _method_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--method",
         default=None,
         choices=["gnmap", "gmm", "vote"],
         help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
     )
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
+    p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
+    p.add_argument("--city-size-m", type=float, default=400.0)
+    p.add_argument("--seed", type=int, default=7)
+    _method_arg(p)
     p.set_defaults(func=_cmd_demo)
 
 
@@ -342,12 +346,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         ("refuse", "incremental re-fusion, a release per region with new tours"),
     ):
         r = sub.add_parser(name, help=helptext)
-        r.add_argument(
-            "--method",
-            default=None,
-            choices=["gnmap", "gmm", "vote"],
-            help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
-        )
+        _method_arg(r)
         r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         if name == "rebuild":
             r.add_argument("--cold-start", action="store_true", help="align from zero, not from the stored corrections")
@@ -404,12 +403,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "serve", help="serve the deployments (nightly rebuild, refuse on ingest, train) on a Prefect server"
     )
     _db_arg(p)
-    p.add_argument(
-        "--method",
-        default=None,
-        choices=["gnmap", "gmm", "vote"],
-        help="default: gnmap, the shipped model (a missing model is an error, never a fallback)",
-    )
+    _method_arg(p)
     p.add_argument("--cron", default="0 2 * * *", help="the nightly rebuild's schedule (default 02:00)")
     p.add_argument("--timezone", default=None, help="IANA zone of the schedule (default: this machine's)")
     p.add_argument("--train-out", default="data/models", help="where on-demand training writes its model")

@@ -148,9 +148,10 @@ def plan_incremental_release(
     the ids of the remaining ones they match.
     """
     with timed("stitching"):
-        kept, fresh = _restitch(new_tiles, grid, parent_near, stitch_config)
+        elements = [r.element() for r in parent_near]  # decoded once: stitched, then id candidates
+        kept, fresh = _restitch(new_tiles, grid, parent_near, elements, stitch_config)
         used = {r.feature_id for r in kept}
-        candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in used]
+        candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
         ids = assign_feature_ids(fresh, candidates, id_config)
     return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
 
@@ -159,11 +160,12 @@ def _restitch(
     new_tiles: Mapping[TileKey, Sequence[MapElement]],
     grid: TileGrid,
     rows: Sequence[FeatureRow],
+    elements: Sequence[MapElement],
     stitch_config: StitchConfig | None,
 ) -> tuple[tuple[FeatureRow, ...], list[StitchedFeature]]:
-    """:func:`pipeline.release.stitch.stitch_incremental` of existing rows with new tile outputs:
-    (the rows it keeps as they are, the features it stitched anew)."""
-    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in (r.element() for r in rows)]
+    """:func:`pipeline.release.stitch.stitch_incremental` of existing rows (``elements``: their
+    geometry) with new tile outputs: (the rows it keeps as they are, the features it stitched anew)."""
+    previous = [StitchedFeature(e, frozenset(grid.keys_near_elements([e])), 1) for e in elements]
     stitched = stitch_incremental(previous, new_tiles, grid, stitch_config)
     row_of = {id(f): r for f, r in zip(previous, rows, strict=True)}
     kept = tuple(row_of[id(f)] for f in stitched if id(f) in row_of)
@@ -237,7 +239,9 @@ def plan_release_area(
     that stays (``taken_ids``: ids of the release's rows, at least those among ``parent_near``).
     """
     with timed("stitching"):
-        kept_rows, fresh = _restitch(new_tiles, grid, building_near, stitch_config)
+        kept_rows, fresh = _restitch(
+            new_tiles, grid, building_near, [r.element() for r in building_near], stitch_config
+        )
         kept = {r.feature_id for r in kept_rows}
         replaced = tuple(r.feature_id for r in building_near if r.feature_id not in kept)
         held = set(taken_ids) - set(replaced)
