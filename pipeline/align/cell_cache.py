@@ -1,8 +1,8 @@
 """Decoded sample chunks of one alignment run, kept by a worker process between passes.
 
 A run's chunks do not change once its tours are prepared, but every pass reads them again:
-at 1 km^2 the reads and the decoding were half of a block task (measured with cProfile: 6.6 s
-of queries and 2.8 s of decoding in 19.6 s over four passes), and on a small cluster the
+at 1 km^2 the reads and the decoding were half of a block task (a one-off cProfile of four
+passes: 6.6 s of queries and 2.8 s of decoding in 19.6 s), and on a small cluster the
 database server competes with the workers for the same cores. The flow gives a block task to
 the same worker each pass (:func:`flows.runners.pinned_to_worker`), so a worker sees the
 same cells again.

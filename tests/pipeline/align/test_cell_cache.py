@@ -45,9 +45,9 @@ def _rss_mb() -> float:
 @pytest.mark.skipif(not __import__("os").path.exists("/proc/self/statm"), reason="Linux /proc")
 def test_clearing_hands_the_memory_back() -> None:
     """~65 MB of small chunks (like a worker's cells): after clear() the process's resident
-    memory drops by most of it (tolerance: at least 60 % returned; measured: 64.5 of 65.5 MB stay
-    resident after a plain free, 0.8 MB after the trim), so the next stage does not
-    peak on top of it."""
+    memory drops by most of it (tolerance: at least 60 % returned; without the trim, a plain
+    free returns almost nothing of such small arrays), so the next stage does not peak on top of
+    it."""
     cache = CellCache(10**9).for_run("run")
     before = _rss_mb()
     for i in range(4000):
