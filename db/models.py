@@ -28,6 +28,11 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+# The widths of the columns that hold validated input are the validator's limits, so that both
+# backends accept exactly what the validator accepts (SQLite does not enforce widths at all).
+from pipeline.ingest.element_checks import MAX_ID_LENGTH, MAX_TIMESTAMP_LENGTH
+from pipeline.ingest.regions import MAX_CRS_LENGTH, MAX_REGION_NAME_LENGTH
+
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
     "uq": "uq_%(table_name)s_%(column_0_name)s",
@@ -75,8 +80,8 @@ class Region(Base):
     __tablename__ = "regions"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    name: Mapped[str] = mapped_column(String(100), unique=True)
-    crs: Mapped[str] = mapped_column(String(40))
+    name: Mapped[str] = mapped_column(String(MAX_REGION_NAME_LENGTH), unique=True)
+    crs: Mapped[str] = mapped_column(String(MAX_CRS_LENGTH))
     lon_min_deg: Mapped[float] = mapped_column(Float)
     lat_min_deg: Mapped[float] = mapped_column(Float)
     lon_max_deg: Mapped[float] = mapped_column(Float)
@@ -103,16 +108,16 @@ class Tour(Base):
     __tablename__ = "tours"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    tour_id: Mapped[str] = mapped_column(String(200), unique=True)
+    tour_id: Mapped[str] = mapped_column(String(MAX_ID_LENGTH), unique=True)
     region_id: Mapped[int] = mapped_column(ForeignKey("regions.id"), index=True)
-    vehicle_id: Mapped[str] = mapped_column(String(200))
-    started_at: Mapped[str] = mapped_column(String(40))
+    vehicle_id: Mapped[str] = mapped_column(String(MAX_ID_LENGTH))
+    started_at: Mapped[str] = mapped_column(String(MAX_TIMESTAMP_LENGTH))
     content_sha256: Mapped[str] = mapped_column(String(64), index=True)
     raw_record: Mapped[str] = mapped_column(Text)
-    crs: Mapped[str] = mapped_column(String(40))
+    crs: Mapped[str] = mapped_column(String(MAX_CRS_LENGTH))
     n_frames: Mapped[int] = mapped_column(Integer)
     n_elements: Mapped[int] = mapped_column(Integer)
-    source_file: Mapped[str] = mapped_column(String(1000), default="")
+    source_file: Mapped[str] = mapped_column(Text, default="")
     #: the alignment's pose correction (pipeline.align.correction.PoseCorrection.as_dict()), if estimated
     pose_correction: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     ingested_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -240,8 +245,8 @@ class RejectedInput(Base):
     __tablename__ = "rejected_inputs"
 
     id: Mapped[int] = mapped_column(primary_key=True)
-    source_file: Mapped[str] = mapped_column(String(1000))
-    tour_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    source_file: Mapped[str] = mapped_column(Text)
+    tour_id: Mapped[str | None] = mapped_column(String(MAX_ID_LENGTH), nullable=True)
     frame_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     element_index: Mapped[int | None] = mapped_column(Integer, nullable=True)
     reason: Mapped[str] = mapped_column(Text)

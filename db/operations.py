@@ -17,7 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DataError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
@@ -30,7 +30,8 @@ from pipeline.core.timing import timed
 from pipeline.core.tours import WorldTour
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
-from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.element_checks import MAX_ID_LENGTH
+from pipeline.ingest.errors import MAX_REASON_LENGTH, MAX_SOURCE_LENGTH, TourFormatError, escaped_text
 from pipeline.ingest.reader import iter_tour_file
 from pipeline.ingest.records import tour_content_sha256, tour_record
 from pipeline.ingest.regions import (
@@ -199,40 +200,84 @@ def ingest_file(
     crs: str | None = None,
 ) -> IngestReport:
     """Validate and store every tour of a file, one transaction per tour, each in its region
-    (:func:`pipeline.ingest.regions.assign_region`); bad tours are recorded. ``crs``: the CRS of a
-    region this ingest creates (default: the tour's UTM zone)."""
+    (:func:`pipeline.ingest.regions.assign_region`). ``crs``: the CRS of a region this ingest
+    creates (default: the tour's UTM zone).
+
+    Every bad tour becomes one recorded rejection and the rest of the file still goes in: a
+    format error, a tour that no region can take (no UTM zone beyond 84 deg N, say), a value the
+    database refuses, the same tour committed by a concurrent ingest. Only a database that
+    cannot be reached (or written) stops the file.
+    """
     report = IngestReport()
-    source = str(path)
-    regions = list_regions(sessions)
-    auto = auto_create_regions(sessions)
-    projectors: dict[str, Projector] = {}
+    source = escaped_text(str(path), MAX_SOURCE_LENGTH)
+    state = _IngestState(list_regions(sessions), auto_create_regions(sessions))
     try:
-        items = iter_tour_file(path)
-        for item in items:
+        for item in iter_tour_file(path):
             if isinstance(item, TourFormatError):
                 _reject(sessions, source, str(item), item.tour_id, item.frame_index, item.element_index, report)
                 continue
-            positions = tour_positions_deg(item)
-            specs = [region_spec(r) for r in regions]
-            found = assign_region(positions, specs)
-            if found is not None:
-                region = next(r for r in regions if r.name == found.name)
-            elif auto and len(positions):
-                try:
-                    region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
-                except IntegrityError:  # another ingest created the same name meanwhile: use theirs
-                    region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
-                if created:
-                    report.regions_created.append(region.name)
-                regions = list_regions(sessions)
-            else:
-                _reject(sessions, source, no_region_reason(positions, specs), item.tour_id, None, None, report)
-                continue
-            projector = projectors.setdefault(region.name, Projector(region.crs))
-            report.merge(_ingest_tour(sessions, item, region, projector, source, replace))
+            try:
+                region = _region_for(sessions, item, state, source, crs, report)
+                if region is None:
+                    continue
+                report.merge(_ingest_tour_once_more_on_conflict(sessions, item, region, state, source, replace))
+            except (ValueError, DataError) as exc:  # projection or region set-up, or a refused value
+                reason = f"not accepted: {str(getattr(exc, 'orig', None) or exc).strip()}"
+                _reject(sessions, source, reason, item.tour_id, None, None, report)
     except OSError as exc:
         _reject(sessions, source, f"cannot read file: {exc}", None, None, None, report)
     return report
+
+
+@dataclass(slots=True)
+class _IngestState:
+    """What one file's ingest keeps between tours: the regions (re-read when one is created),
+    whether ingest may create regions, and a projector per region."""
+
+    regions: list[Region]
+    auto: bool
+    projectors: dict[str, Projector] = field(default_factory=dict)
+
+    def projector(self, region: Region) -> Projector:
+        return self.projectors.setdefault(region.name, Projector(region.crs))
+
+
+def _region_for(
+    sessions: sessionmaker[Session],
+    tour: Any,
+    state: _IngestState,
+    source: str,
+    crs: str | None,
+    report: IngestReport,
+) -> Region | None:
+    """The tour's region, created if allowed; ``None`` (and a recorded rejection) if none takes it."""
+    positions = tour_positions_deg(tour)
+    specs = [region_spec(r) for r in state.regions]
+    found = assign_region(positions, specs)
+    if found is not None:
+        return next(r for r in state.regions if r.name == found.name)
+    if not (state.auto and len(positions)):
+        _reject(sessions, source, no_region_reason(positions, specs), tour.tour_id, None, None, report)
+        return None
+    try:
+        region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
+    except IntegrityError:  # another ingest created the same name meanwhile: use theirs
+        region, created = _create_auto_region(sessions, positions[0, 0], positions[0, 1], crs)
+    if created:
+        report.regions_created.append(region.name)
+    state.regions = list_regions(sessions)
+    return region
+
+
+def _ingest_tour_once_more_on_conflict(
+    sessions: sessionmaker[Session], tour: Any, region: Region, state: _IngestState, source: str, replace: bool
+) -> IngestReport:
+    """:func:`_ingest_tour`, and once more if a concurrent ingest committed the same ``tour_id``
+    between our read and our insert: the second try sees their row (unchanged, or a conflict)."""
+    try:
+        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace)
+    except IntegrityError:
+        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace)
 
 
 def _reject(
@@ -244,8 +289,17 @@ def _reject(
     element_index: int | None,
     report: IngestReport,
 ) -> None:
+    """Record one rejection; its texts are cut and escaped (the input they quote may be huge or
+    hold characters no database stores)."""
     with sessions.begin() as session:
-        q.record_rejection(session, source, reason, tour_id, frame_index, element_index)
+        q.record_rejection(
+            session,
+            escaped_text(source, MAX_SOURCE_LENGTH),
+            escaped_text(reason, MAX_REASON_LENGTH),
+            None if tour_id is None else escaped_text(tour_id, MAX_ID_LENGTH),
+            frame_index,
+            element_index,
+        )
     report.rejected.append(tour_id or source)
 
 

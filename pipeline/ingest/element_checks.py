@@ -19,9 +19,12 @@ import numpy as np
 import shapely
 
 from pipeline.core.elements import CATEGORIES, Category, FloatArray
+from pipeline.ingest.errors import short_repr
 
-#: Longest accepted ``tour_id`` / ``vehicle_id``, characters.
+#: Longest accepted ``tour_id`` / ``vehicle_id``, characters (the database columns are this wide).
 MAX_ID_LENGTH = 256
+#: Longest accepted ``started_at`` text, characters (ISO 8601 with nanoseconds and an offset is 35).
+MAX_TIMESTAMP_LENGTH = 64
 
 _CATEGORY_NAMES = ", ".join(c.value for c in CATEGORIES)
 _BY_VALUE: dict[str, Category] = {c.value: c for c in CATEGORIES}
@@ -34,7 +37,7 @@ def parse_category(value: object) -> Category:
     try:
         return _BY_VALUE[value]
     except KeyError:
-        raise ValueError(f"category {value!r} is not one of {_CATEGORY_NAMES}") from None
+        raise ValueError(f"category {short_repr(value)} is not one of {_CATEGORY_NAMES}") from None
 
 
 def parse_score(value: object, name: str = "score") -> float:
@@ -117,10 +120,24 @@ def parse_finite_number(value: object, name: str) -> float:
     """A JSON number (not a boolean) as a finite float; ``ValueError`` otherwise."""
     if not isinstance(value, (int, float)) or isinstance(value, bool):
         raise ValueError(f"wrong type: {name} must be a number, got {json_type_name(value)}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond the float range (JSON allows any number of digits)
+        raise ValueError(f"{name} is {short_number(value)}, out of range") from None
     if not math.isfinite(number):
         raise ValueError(f"{name} is {value!r} (NaN/inf)")
     return number
+
+
+def short_number(value: object) -> str:
+    """A number as a message shows it: plain Python text (never ``np.float64(...)``), and an
+    integer of more than 20 digits by its length instead of all its digits."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return repr(value)
+    if isinstance(value, (int, np.integer)):
+        text = str(int(value))
+        return text if len(text.lstrip("-")) <= 20 else f"an integer of {len(text.lstrip('-'))} digits"
+    return repr(float(value))
 
 
 def parse_identifier(value: object, name: str) -> str:
@@ -129,7 +146,8 @@ def parse_identifier(value: object, name: str) -> str:
         raise ValueError(f"wrong type: {name} must be a string, got {json_type_name(value)}")
     if not value or value != value.strip() or not value.isprintable() or len(value) > MAX_ID_LENGTH:
         raise ValueError(
-            f"{name} {value[:40]!r} must be 1-{MAX_ID_LENGTH} printable characters without surrounding blanks"
+            f"{name} {value[:40]!r}{'...' if len(value) > 40 else ''} must be 1-{MAX_ID_LENGTH} printable"
+            f" characters without surrounding blanks (got {len(value)})"
         )
     return value
 
@@ -138,12 +156,14 @@ def parse_timestamp_text(value: object, name: str) -> str:
     """An ISO 8601 date-time with a time zone, kept verbatim; ``ValueError`` otherwise."""
     if not isinstance(value, str):
         raise ValueError(f"wrong type: {name} must be a string, got {json_type_name(value)}")
+    if len(value) > MAX_TIMESTAMP_LENGTH:
+        raise ValueError(f"{name} {value[:40]!r}... is longer than {MAX_TIMESTAMP_LENGTH} characters")
     try:
         parsed = datetime.fromisoformat(value)
     except ValueError:
         raise ValueError(f"{name} {value[:40]!r} is not an ISO 8601 date-time") from None
     if parsed.tzinfo is None:
-        raise ValueError(f"{name} {value!r} has no time zone (write e.g. '2026-12-01T08:15:00Z')")
+        raise ValueError(f"{name} {short_repr(value)} has no time zone (write e.g. '2026-12-01T08:15:00Z')")
     return value
 
 

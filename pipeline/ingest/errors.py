@@ -8,6 +8,31 @@ from __future__ import annotations
 
 from typing import Any
 
+#: Longest source file name stored, characters (Linux's PATH_MAX).
+MAX_SOURCE_LENGTH = 4096
+#: Longest rejection reason stored, characters (a reason quotes bad input, which may be huge).
+MAX_REASON_LENGTH = 2000
+
+
+def short_repr(value: object, limit: int = 60) -> str:
+    """``repr(value)`` cut to about ``limit`` characters, for quoting bad input in a message."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def escaped_text(value: str, limit: int) -> str:
+    """``value`` as storable text of at most ``limit`` characters: control characters, NULs and
+    unpaired surrogates (from file names that are not UTF-8) written as backslash escapes, the
+    rest kept; longer text is cut and ends in ``...``. PostgreSQL refuses NUL in text, and a
+    rejection must be storable whatever the input held."""
+    out = "".join(
+        c
+        if c.isprintable() and not 0xD800 <= ord(c) <= 0xDFFF
+        else c.encode("unicode_escape", "backslashreplace").decode("ascii")
+        for c in value[: limit + 1]
+    )
+    return out if len(out) <= limit else out[: limit - 3] + "..."
+
 
 class TourFormatError(ValueError):
     """A tour (or a whole file) that does not follow ``gnmap-tour/1``.
@@ -46,7 +71,7 @@ class TourFormatError(ValueError):
         where = self.file if self.line is None else f"{self.file}:{self.line}"
         parts = [where + ":"]
         if self.tour_id is not None:
-            parts.append(f"tour {self.tour_id!r}")
+            parts.append(f"tour {short_repr(self.tour_id, 80)}")
         if self.frame_index is not None:
             parts.append(f"frame {self.frame_index}")
         if self.element_index is not None:

@@ -96,7 +96,8 @@ def _check_lonlat_range(lonlat: FloatArray, name: str) -> None:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise ValueError(
-            f"{name} point {i} ({lonlat[i, 0]!r}, {lonlat[i, 1]!r}) is outside lon [-180, 180], lat [-90, 90]"
+            f"{name} point {i} ({float(lonlat[i, 0])!r}, {float(lonlat[i, 1])!r}) is outside lon [-180, 180],"
+            " lat [-90, 90]"
         )
 
 

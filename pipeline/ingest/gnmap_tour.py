@@ -28,11 +28,14 @@ from pipeline.ingest.element_checks import (
     parse_timestamp_text,
     parse_vertices,
     required_field,
+    short_number,
 )
-from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.errors import TourFormatError, short_repr
 
 #: Largest allowed distance of an ego point from its pose, metres (a perception range sanity check).
 MAX_POINT_RANGE_M = 100.0
+#: Largest frame time stamp: a signed 64-bit integer of nanoseconds, as every consumer stores it.
+MAX_TIMESTAMP_NS = 2**63 - 1
 
 
 def parse_tour(obj: object, *, file: str = "<memory>", line: int | None = None) -> Tour:
@@ -53,7 +56,7 @@ def parse_tour(obj: object, *, file: str = "<memory>", line: int | None = None) 
             raise ValueError(f"wrong type: a tour must be a JSON object, got {json_type_name(obj)}")
         fmt = required_field(obj, "format")
         if fmt != TOUR_FORMAT:
-            raise ValueError(f"unknown format {fmt!r}, expected {TOUR_FORMAT!r}")
+            raise ValueError(f"unknown format {short_repr(fmt)}, expected {TOUR_FORMAT!r}")
         tour_id = parse_identifier(required_field(obj, "tour_id"), "tour_id")
         vehicle_id = parse_identifier(required_field(obj, "vehicle_id"), "vehicle_id")
         started_at = parse_timestamp_text(required_field(obj, "started_at"), "started_at")
@@ -85,7 +88,9 @@ def _frame_header(raw: object) -> tuple[int, Pose, list[Any]]:
     if not isinstance(timestamp_ns, int) or isinstance(timestamp_ns, bool):
         raise ValueError(f"wrong type: timestamp_ns must be an integer, got {json_type_name(timestamp_ns)}")
     if timestamp_ns < 0:
-        raise ValueError(f"timestamp_ns {timestamp_ns} is negative")
+        raise ValueError(f"timestamp_ns {short_number(timestamp_ns)} is negative")
+    if timestamp_ns > MAX_TIMESTAMP_NS:
+        raise ValueError(f"timestamp_ns {short_number(timestamp_ns)} does not fit in 64 bits")
     pose = required_field(raw, "pose")
     if not isinstance(pose, Mapping):
         raise ValueError(f"wrong type: pose must be an object, got {json_type_name(pose)}")

@@ -13,7 +13,7 @@ from typing import BinaryIO
 
 from pipeline.core.tours import GeoTour, Tour
 from pipeline.ingest.element_checks import json_type_name
-from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.errors import TourFormatError, short_repr
 from pipeline.ingest.geojson_tours import parse_geo_tours
 from pipeline.ingest.gnmap_tour import parse_tour
 
@@ -28,6 +28,8 @@ _GEOJSON_NON_COLLECTION = {
     "GeometryCollection",
 }
 _UTF8_BOM = b"\xef\xbb\xbf"
+#: How a rejection starts when the reader itself failed on a record (the fuzz test asserts none).
+READER_BUG = "could not be read (a reader bug, please report it)"
 
 
 def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | TourFormatError]:
@@ -80,9 +82,12 @@ def _iter_located(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tou
         return
     data = stream.read()
     try:
-        obj = json.loads(data.removeprefix(_UTF8_BOM).decode("utf-8"))
+        obj = _decode_json(data.removeprefix(_UTF8_BOM))
     except UnicodeDecodeError as exc:
         yield None, TourFormatError(f"not UTF-8 text (byte {exc.start})", file=name)
+        return
+    except _JsonLimitError as exc:
+        yield None, TourFormatError(str(exc), file=name)
         return
     except json.JSONDecodeError as exc:
         lines = data.splitlines()
@@ -104,9 +109,12 @@ def _iter_jsonl(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour 
         if not raw.strip():
             continue
         try:
-            obj = json.loads(raw.decode("utf-8"))
+            obj = _decode_json(raw)
         except UnicodeDecodeError as exc:
             yield lineno, TourFormatError(f"not UTF-8 text (byte {exc.start})", file=name, line=lineno)
+            continue
+        except _JsonLimitError as exc:
+            yield lineno, TourFormatError(str(exc), file=name, line=lineno)
             continue
         except json.JSONDecodeError as exc:
             yield lineno, TourFormatError(f"not JSON: {exc.msg} (column {exc.colno})", file=name, line=lineno)
@@ -115,7 +123,40 @@ def _iter_jsonl(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour 
             yield lineno, record
 
 
+class _JsonLimitError(ValueError):
+    """Valid JSON that the decoder refuses: nested deeper than the interpreter's recursion limit,
+    or an integer longer than Python's digit limit (a defence against quadratic int parsing)."""
+
+
+def _decode_json(raw: bytes) -> object:
+    """``json.loads`` of UTF-8 bytes, with the decoder's own limits turned into :class:`_JsonLimitError`.
+
+    Raises:
+        UnicodeDecodeError: not UTF-8.
+        json.JSONDecodeError: not JSON.
+        _JsonLimitError: too deeply nested, or an integer with too many digits.
+    """
+    text = raw.decode("utf-8")
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        raise
+    except RecursionError:
+        raise _JsonLimitError("not accepted: JSON nested too deeply") from None
+    except ValueError as exc:  # "Exceeds the limit (4300 digits) for integer string conversion"
+        raise _JsonLimitError(f"not accepted: {str(exc).split(';')[0]}") from None
+
+
 def _records_from_object(obj: object, name: str, line: int | None) -> list[Tour | GeoTour | TourFormatError]:
+    try:
+        return _parse_records(obj, name, line)
+    except Exception as exc:  # a reader bug must cost one recorded tour, never the batch
+        reason = f"{READER_BUG}: {type(exc).__name__}: {short_repr(str(exc), 200)}"
+        tour_id = obj.get("tour_id") if isinstance(obj, Mapping) else None
+        return [TourFormatError(reason, file=name, line=line, tour_id=tour_id if isinstance(tour_id, str) else None)]
+
+
+def _parse_records(obj: object, name: str, line: int | None) -> list[Tour | GeoTour | TourFormatError]:
     if isinstance(obj, Mapping) and obj.get("type") == "FeatureCollection":
         return list(parse_geo_tours(obj, file=name, line=line))
     kind = obj.get("type") if isinstance(obj, Mapping) and "format" not in obj else None

@@ -35,6 +35,9 @@ from pipeline.core.tours import GeoTour, Tour
 #: Margin added around a CRS's area of use for an auto-created region's box, degrees: beyond
 #: it, UTM distortion is no longer negligible for map production.
 AREA_OF_USE_MARGIN_DEG = 1.0
+#: Longest region name and CRS text, characters (the database columns are this wide).
+MAX_REGION_NAME_LENGTH = 100
+MAX_CRS_LENGTH = 40
 
 
 @dataclass(frozen=True, slots=True)
@@ -98,12 +101,16 @@ def configured_region(
     lo_lon, lo_lat, hi_lon, hi_lat = (float(v) for v in lonlat_bounds_deg)
     if not name.strip():
         raise ValueError("a region needs a name")
+    if len(name) > MAX_REGION_NAME_LENGTH or not name.isprintable():
+        raise ValueError(f"a region name is 1-{MAX_REGION_NAME_LENGTH} printable characters, got {len(name)}")
     if not (-180.0 <= lo_lon < hi_lon <= 180.0 and -90.0 <= lo_lat < hi_lat <= 90.0):
         raise ValueError(
             f"bbox {lonlat_bounds_deg} must be LON_MIN LAT_MIN LON_MAX LAT_MAX with min < max,"
             " lon in [-180, 180] and lat in [-90, 90]"
         )
     crs = crs or utm_crs_for_lonlat((lo_lon + hi_lon) / 2.0, (lo_lat + hi_lat) / 2.0)
+    if len(crs) > MAX_CRS_LENGTH:
+        raise ValueError(f"a CRS is given by a code such as 'EPSG:32632' (at most {MAX_CRS_LENGTH} characters)")
     try:
         pyproj.CRS.from_user_input(crs)  # before anything is stored
     except pyproj.exceptions.CRSError as exc:

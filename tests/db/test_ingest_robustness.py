@@ -1,0 +1,156 @@
+"""Issue 13, items 1 and 2: every bad input of a batch becomes one recorded rejection and the
+rest still goes in; the schema takes exactly what the validator takes, on both backends."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+from sqlalchemy import select
+
+from db import operations as ops
+from db import queries as q
+from db.migrate import upgrade
+from db.models import RejectedInput, Tour
+from db.session import make_engine, session_factory
+from pipeline.ingest.element_checks import MAX_ID_LENGTH, MAX_TIMESTAMP_LENGTH
+from pipeline.ingest.errors import MAX_REASON_LENGTH
+from tests.pipeline.ingest.tour_samples import make_tour
+
+
+@pytest.fixture()
+def sessions(db_url: str):  # type: ignore[no-untyped-def]
+    engine = make_engine(db_url)
+    upgrade(engine)
+    yield session_factory(engine)
+    engine.dispose()
+
+
+def _jsonl(path: Path, *records: Any) -> Path:
+    path.write_text("".join((r if isinstance(r, str) else json.dumps(r)) + "\n" for r in records))
+    return path
+
+
+def _rejections(sessions) -> list[RejectedInput]:  # type: ignore[no-untyped-def]
+    with sessions() as s:
+        rows = list(s.scalars(select(RejectedInput).order_by(RejectedInput.id)))
+        s.expunge_all()
+        return rows
+
+
+def test_a_deeply_nested_file_is_one_rejection_and_the_next_file_still_goes_in(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    deep = tmp_path / "b.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    assert ops.ingest_file(sessions, deep).rejected == [str(deep)]
+    good = _jsonl(tmp_path / "good.jsonl", make_tour("t-good"))
+    assert ops.ingest_file(sessions, good).ingested == ["t-good"]
+    [row] = _rejections(sessions)
+    assert "nested too deeply" in row.reason
+
+
+def test_a_deeply_nested_line_costs_only_its_own_line(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"), '{"a": ' + "[" * 50_000 + "]" * 50_000 + "}", make_tour("t3"))
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == ["t1", "t3"] and len(report.rejected) == 1
+
+
+def test_a_nul_in_a_tour_id_is_recorded_escaped(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("bad\x00id"), make_tour("t2"))
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == ["t2"] and len(report.rejected) == 1
+    [row] = _rejections(sessions)
+    assert row.tour_id == "bad\\x00id" and "\x00" not in row.reason
+
+
+def test_a_first_tour_beyond_the_utm_zones_is_rejected_and_the_rest_goes_in(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    arctic = make_tour("t-arctic")
+    for frame in arctic["frames"]:
+        frame["pose"]["lat"] = 85.0
+    path = _jsonl(tmp_path / "t.jsonl", arctic, make_tour("t2"))
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == ["t2"] and report.rejected == ["t-arctic"]
+    [row] = _rejections(sessions)
+    assert row.tour_id == "t-arctic" and "CRS" in row.reason
+
+
+def test_a_huge_tour_id_is_stored_cut_in_its_rejection(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("x" * 5_000_000), make_tour("t2"))
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == ["t2"]
+    [row] = _rejections(sessions)
+    assert len(row.tour_id or "") <= MAX_ID_LENGTH and len(row.reason) <= MAX_REASON_LENGTH
+    assert "5000000" in row.reason  # it says how long the id was
+
+
+def test_the_longest_valid_fields_fit_on_both_backends(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    record = make_tour("t" * MAX_ID_LENGTH)
+    record["vehicle_id"] = "v" * MAX_ID_LENGTH
+    # a valid ISO 8601 time stamp of 42 characters (VARCHAR(40) before migration 0006)
+    record["started_at"] = "2026-12-01T08:15:00.1234567890123456+05:30"
+    assert len(record["started_at"]) == 42 <= MAX_TIMESTAMP_LENGTH
+    deep_dir = tmp_path.joinpath(*["d" * 200] * 6)  # a 1,200-character path (VARCHAR(1000) before)
+    deep_dir.mkdir(parents=True)
+    path = _jsonl(deep_dir / "t.jsonl", record)
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == [record["tour_id"]], _rejections(sessions)
+    with sessions() as s:
+        row = s.scalars(select(Tour)).one()
+        assert (row.vehicle_id, row.started_at, row.source_file) == (
+            record["vehicle_id"],
+            record["started_at"],
+            str(path),
+        )
+
+
+def test_one_character_too_many_is_a_rejection_on_both_backends(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    long_id = make_tour("t" * (MAX_ID_LENGTH + 1))
+    long_vehicle = make_tour("t2")
+    long_vehicle["vehicle_id"] = "v" * (MAX_ID_LENGTH + 1)
+    long_time = make_tour("t3")
+    long_time["started_at"] = "2026-12-01T08:15:00." + "1" * 40 + "+00:00"
+    path = _jsonl(tmp_path / "t.jsonl", long_id, long_vehicle, long_time, make_tour("t4"))
+    report = ops.ingest_file(sessions, path)
+    assert report.ingested == ["t4"] and len(report.rejected) == 3
+    reasons = [r.reason for r in _rejections(sessions)]
+    assert "tour_id" in reasons[0] and "vehicle_id" in reasons[1] and "started_at" in reasons[2]
+
+
+def test_a_tour_committed_meanwhile_by_another_ingest_is_unchanged_not_a_crash(
+    sessions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"), make_tour("t2"))
+    assert ops.ingest_file(sessions, _jsonl(tmp_path / "other.jsonl", make_tour("t1"))).ingested == ["t1"]
+    real_find = q.find_tour
+    calls = {"n": 0}
+
+    def find_before_the_other_commit(session, tour_id):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        return None if calls["n"] == 1 else real_find(session, tour_id)  # the first read misses t1
+
+    monkeypatch.setattr(q, "find_tour", find_before_the_other_commit)
+    report = ops.ingest_file(sessions, path)
+    assert report.unchanged == ["t1"] and report.ingested == ["t2"] and report.rejected == []
+    with sessions() as s:
+        assert q.count_tours(s) == 2
+
+
+def test_fuzzed_files_cost_no_good_tour_on_either_backend(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """The reader fuzz (tests/pipeline/ingest/test_reader_fuzz.py) through ingest and the
+    database: every mutated record is a rejection the database can store, never a crash."""
+    import random
+
+    from tests.pipeline.ingest.test_reader_fuzz import MUTATIONS
+
+    rng = random.Random("fuzz-db")
+    victim = json.dumps(make_tour("victim", n_frames=2)).encode()
+    n_cases = 36
+    for case in range(n_cases):
+        bad = MUTATIONS[case % len(MUTATIONS)](rng, victim)
+        path = tmp_path / f"case{case}.jsonl"
+        path.write_bytes(json.dumps(make_tour(f"good-{case}", n_frames=2)).encode() + b"\n" + bad + b"\n")
+        report = ops.ingest_file(sessions, path)
+        assert report.ingested[:1] == [f"good-{case}"], (case, report)
+    with sessions() as s:
+        assert q.count_tours(s) >= n_cases  # every good tour (and the rare mutation that is still valid)
