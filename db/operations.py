@@ -32,6 +32,7 @@ from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
 from pipeline.ingest.element_checks import MAX_ID_LENGTH
 from pipeline.ingest.errors import MAX_REASON_LENGTH, MAX_SOURCE_LENGTH, TourFormatError, escaped_text
+from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
 from pipeline.ingest.reader import iter_tour_file
 from pipeline.ingest.records import tour_content_sha256, tour_record
 from pipeline.ingest.regions import (
@@ -43,6 +44,7 @@ from pipeline.ingest.regions import (
     region_for_first_tour,
     tour_positions_deg,
 )
+from pipeline.raster.observations import tiles_of_tour
 from pipeline.raster.payloads import (
     canonical_json,
     elements_from_payload,
@@ -198,10 +200,12 @@ def ingest_file(
     *,
     replace: bool = False,
     crs: str | None = None,
+    limits: InputLimits = DEFAULT_LIMITS,
 ) -> IngestReport:
     """Validate and store every tour of a file, one transaction per tour, each in its region
     (:func:`pipeline.ingest.regions.assign_region`). ``crs``: the CRS of a region this ingest
-    creates (default: the tour's UTM zone).
+    creates (default: the tour's UTM zone); ``limits``: the plausibility limits
+    (:mod:`pipeline.ingest.limits`).
 
     Every bad tour becomes one recorded rejection and the rest of the file still goes in: a
     format error, a tour that no region can take (no UTM zone beyond 84 deg N, say), a value the
@@ -210,9 +214,9 @@ def ingest_file(
     """
     report = IngestReport()
     source = escaped_text(str(path), MAX_SOURCE_LENGTH)
-    state = _IngestState(list_regions(sessions), auto_create_regions(sessions))
+    state = _IngestState(list_regions(sessions), auto_create_regions(sessions), limits)
     try:
-        for item in iter_tour_file(path):
+        for item in iter_tour_file(path, limits):
             if isinstance(item, TourFormatError):
                 _reject(sessions, source, str(item), item.tour_id, item.frame_index, item.element_index, report)
                 continue
@@ -221,6 +225,8 @@ def ingest_file(
                 if region is None:
                     continue
                 report.merge(_ingest_tour_once_more_on_conflict(sessions, item, region, state, source, replace))
+            except _TourRefusedError as exc:
+                _reject(sessions, source, str(exc), item.tour_id, None, None, report)
             except (ValueError, DataError) as exc:  # projection or region set-up, or a refused value
                 reason = f"not accepted: {str(getattr(exc, 'orig', None) or exc).strip()}"
                 _reject(sessions, source, reason, item.tour_id, None, None, report)
@@ -236,6 +242,7 @@ class _IngestState:
 
     regions: list[Region]
     auto: bool
+    limits: InputLimits
     projectors: dict[str, Projector] = field(default_factory=dict)
 
     def projector(self, region: Region) -> Projector:
@@ -275,9 +282,14 @@ def _ingest_tour_once_more_on_conflict(
     """:func:`_ingest_tour`, and once more if a concurrent ingest committed the same ``tour_id``
     between our read and our insert: the second try sees their row (unchanged, or a conflict)."""
     try:
-        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace)
+        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace, state.limits)
     except IntegrityError:
-        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace)
+        return _ingest_tour(sessions, tour, region, state.projector(region), source, replace, state.limits)
+
+
+class _TourRefusedError(ValueError):
+    """A valid tour that ingest refuses after projecting it; raised inside the tour's
+    transaction, so that nothing of it (a replaced tour's deletion included) is committed."""
 
 
 def _reject(
@@ -304,7 +316,13 @@ def _reject(
 
 
 def _ingest_tour(
-    sessions: sessionmaker[Session], tour: Any, region: Region, projector: Projector, source: str, replace: bool
+    sessions: sessionmaker[Session],
+    tour: Any,
+    region: Region,
+    projector: Projector,
+    source: str,
+    replace: bool,
+    limits: InputLimits,
 ) -> IngestReport:
     report = IngestReport()
     record = tour_record(tour)
@@ -338,12 +356,14 @@ def _ingest_tour(
             report.replaced.append(tour.tour_id)
         with timed("projection"):
             wt = project_to_world(tour, projector)
+        try:
+            limits.check_tiles(len(tiles_of_tour(wt, grid)))
+        except ValueError as exc:
+            raise _TourRefusedError(str(exc)) from None
         with timed("tiling"):
             payloads = tile_payloads(wt, grid)
         if not payloads:
-            q.record_rejection(session, source, "the tour falls in no tile of the region", tour.tour_id)
-            report.rejected.append(tour.tour_id)
-            return report
+            raise _TourRefusedError("the tour falls in no tile of the region")
         row = q.add_tour(
             session,
             tour_id=tour.tour_id,

@@ -154,8 +154,12 @@ def record_rejection(
     return row
 
 
-def rejections(session: Session) -> list[RejectedInput]:
-    return list(session.scalars(select(RejectedInput).order_by(RejectedInput.id)))
+def rejections(session: Session, last: int | None = None) -> list[RejectedInput]:
+    """Rejected inputs in the order they were recorded; with ``last``, only the newest ``last``."""
+    stmt = select(RejectedInput).order_by(RejectedInput.id.desc() if last is not None else RejectedInput.id)
+    if last is not None:
+        return list(reversed(session.scalars(stmt.limit(last)).all()))
+    return list(session.scalars(stmt))
 
 
 # -------------------------------------------------------------------------------- tiles

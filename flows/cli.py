@@ -11,6 +11,10 @@ from typing import Any
 
 import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
 
+#: Exit status of ``gnmap ingest`` when it finished but rejected some inputs (the others went in);
+#: 1 is a failed command, 2 a usage or configuration error (docs/service.md, "Exit status").
+EXIT_REJECTED = 3
+
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate gnmap-tour/1 records on a ground-truth map")
@@ -318,6 +322,13 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     p.add_argument("paths", nargs="+", type=Path)
     p.add_argument("--replace", action="store_true", help="supersede tours whose content changed")
     p.add_argument("--crs", default=None, help="the CRS of a region this ingest creates (default: the tour's UTM zone)")
+    p.add_argument(
+        "--limit",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="change a plausibility limit for this ingest, e.g. max_line_extent_m=2000 (docs/tour-format.md)",
+    )
     _db_arg(p)
     p.set_defaults(func=_cmd_ingest)
     reg = sub.add_parser("regions", help="list the regions (cities); configure one; auto-created regions on/off")
@@ -354,6 +365,10 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         _db_arg(r)
         _tile_workers_args(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
+    rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
+    rj.add_argument("--last", type=int, default=50, help="how many, newest last (default 50)")
+    _db_arg(rj)
+    rj.set_defaults(func=_cmd_rejections)
     rel = sub.add_parser("releases", help="list map releases")
     _region_arg(rel, "this region's releases only")
     _db_arg(rel)
@@ -448,12 +463,22 @@ def _cmd_db_upgrade(args: argparse.Namespace) -> int:
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
     from flows.service import ingest_flow
+    from pipeline.ingest.limits import DEFAULT_LIMITS
 
+    DEFAULT_LIMITS.with_overrides(args.limit)  # a usage error (exit 2) before the flow starts
     engine = _engine(args)
     rows = ingest_flow(
-        [str(p) for p in args.paths], engine.url.render_as_string(hide_password=False), args.replace, args.crs
+        [str(p) for p in args.paths],
+        engine.url.render_as_string(hide_password=False),
+        args.replace,
+        args.crs,
+        args.limit,
     )
-    return 0 if all(r["ingested"] + r["unchanged"] + r["replaced"] > 0 or r["rejected"] == 0 for r in rows) else 1
+    rejected = sum(r["rejected"] for r in rows)
+    if rejected:
+        print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
+        return EXIT_REJECTED
+    return 0
 
 
 def _cmd_release(args: argparse.Namespace) -> int:
@@ -554,6 +579,22 @@ def _cmd_releases(args: argparse.Namespace) -> int:
                 f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} |"
                 f" {r.parent_id or ''} | {n} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
             )
+    return 0
+
+
+def _cmd_rejections(args: argparse.Namespace) -> int:
+    from db import queries as q
+    from db.session import session_factory
+
+    with session_factory(_engine(args))() as session:
+        rows = q.rejections(session, last=args.last)
+    print("| id | when | file | tour | frame | element | reason |\n|---:|---|---|---|---:|---:|---|")
+    for r in rows:
+        cells = [r.source_file, r.tour_id or "", r.reason]
+        file, tour, reason = (c.replace("|", "\\|") for c in cells)
+        frame = "" if r.frame_index is None else r.frame_index
+        element = "" if r.element_index is None else r.element_index
+        print(f"| {r.id} | {r.created_at:%Y-%m-%d %H:%M:%S} | {file} | {tour} | {frame} | {element} | {reason} |")
     return 0
 
 

@@ -36,6 +36,7 @@ from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresse
 from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
+from pipeline.ingest.limits import DEFAULT_LIMITS
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
 TILE_BATCH = 16
@@ -82,8 +83,11 @@ def _sessions(db_url: str | None) -> Any:
 
 
 @task(name="ingest-file", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | None) -> dict[str, Any]:
-    report = ops.ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs)
+def ingest_file_task(
+    db_url: str | None, path: str, replace: bool, crs: str | None, limits: list[str] | None = None
+) -> dict[str, Any]:
+    limited = DEFAULT_LIMITS.with_overrides(limits or [])
+    report = ops.ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs, limits=limited)
     return {
         "file": path,
         "ingested": len(report.ingested),
@@ -102,11 +106,18 @@ def ingest_file_task(db_url: str | None, path: str, replace: bool, crs: str | No
 
 @flow(name="gnmap-ingest", log_prints=True)
 def ingest_flow(
-    paths: list[str], db_url: str | None = None, replace: bool = False, crs: str | None = None
+    paths: list[str],
+    db_url: str | None = None,
+    replace: bool = False,
+    crs: str | None = None,
+    limits: list[str] | None = None,
 ) -> list[dict[str, Any]]:
-    """Validate and store tour files, each tour in its region; bad files are recorded as rejected,
-    good ones still go in. One :data:`TOURS_INGESTED_EVENT` per region whose tiles changed."""
-    rows = [ingest_file_task(db_url, p, replace, crs) for p in paths]
+    """Validate and store tour files, each tour in its region; bad tours are recorded as rejected,
+    good ones still go in. ``limits``: ``NAME=VALUE`` overrides of the plausibility limits
+    (:class:`pipeline.ingest.limits.InputLimits`). One :data:`TOURS_INGESTED_EVENT` per region
+    whose tiles changed."""
+    DEFAULT_LIMITS.with_overrides(limits or [])  # a bad override fails the run before any file
+    rows = [ingest_file_task(db_url, p, replace, crs, limits) for p in paths]
     table = [r | {"regions": ", ".join(r["regions"]), "regions_created": ", ".join(r["regions_created"])} for r in rows]
     create_table_artifact(key="ingest-summary", table=table, description="Tours ingested per file")
     changed: dict[str, dict[str, int]] = {}

@@ -27,6 +27,7 @@ from pipeline.ingest.element_checks import (
     required_field,
 )
 from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
 
 
 def elements_from_feature(feature: object) -> list[LonLatElement]:
@@ -101,14 +102,16 @@ def _check_lonlat_range(lonlat: FloatArray, name: str) -> None:
         )
 
 
-def parse_geo_tours(obj: object, *, file: str = "<memory>", line: int | None = None) -> list[GeoTour | TourFormatError]:
+def parse_geo_tours(
+    obj: object, *, file: str = "<memory>", line: int | None = None, limits: InputLimits | None = DEFAULT_LIMITS
+) -> list[GeoTour | TourFormatError]:
     """Georeferenced tours from a GeoJSON FeatureCollection (RFC 7946, lon/lat degrees).
 
     Features are grouped by their ``tour_id`` property (in order of first appearance); each
     feature is read by :func:`elements_from_feature`. One bad feature makes its whole tour a
     :class:`TourFormatError` (with the feature index); a feature without a usable ``tour_id``
     is an error of its own. ``vehicle_id`` and ``started_at`` properties are optional but must
-    agree across a tour's features.
+    agree across a tour's features. ``limits``: as for :func:`pipeline.ingest.gnmap_tour.parse_tour`.
     """
     context: dict[str, Any] = {"file": file, "line": line}
     if not isinstance(obj, Mapping) or obj.get("type") != "FeatureCollection":
@@ -132,18 +135,22 @@ def parse_geo_tours(obj: object, *, file: str = "<memory>", line: int | None = N
             continue
         groups.setdefault(tour_id, []).append((i, feature))
     for tour_id, members in groups.items():
-        results.append(_geo_tour(tour_id, members, context))
+        results.append(_geo_tour(tour_id, members, context, limits))
     return results
 
 
 def _geo_tour(
-    tour_id: str, members: list[tuple[int, Mapping[str, Any]]], context: dict[str, Any]
+    tour_id: str, members: list[tuple[int, Mapping[str, Any]]], context: dict[str, Any], limits: InputLimits | None
 ) -> GeoTour | TourFormatError:
     elements: list[LonLatElement] = []
     meta: dict[str, str] = {}
     for i, feature in members:
         try:
-            elements.extend(elements_from_feature(feature))
+            found = elements_from_feature(feature)
+            if limits is not None:
+                for e in found:
+                    limits.check_element(e.category, e.lonlat_deg, lonlat=True)
+            elements.extend(found)
             props = feature["properties"]
             for key in ("vehicle_id", "started_at"):
                 if key not in props:

@@ -31,6 +31,7 @@ from pipeline.ingest.element_checks import (
     short_number,
 )
 from pipeline.ingest.errors import TourFormatError, short_repr
+from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
 
 #: Largest allowed distance of an ego point from its pose, metres (a perception range sanity check).
 MAX_POINT_RANGE_M = 100.0
@@ -38,13 +39,16 @@ MAX_POINT_RANGE_M = 100.0
 MAX_TIMESTAMP_NS = 2**63 - 1
 
 
-def parse_tour(obj: object, *, file: str = "<memory>", line: int | None = None) -> Tour:
+def parse_tour(
+    obj: object, *, file: str = "<memory>", line: int | None = None, limits: InputLimits | None = DEFAULT_LIMITS
+) -> Tour:
     """Validate one ``gnmap-tour/1`` object (as parsed from JSON) into a :class:`Tour`.
 
     Element vertices stay in each frame's ego frame (``points_ego_m``, metres, x forward,
     y left); categories become :class:`Category`; a missing ``score`` becomes 1.0;
     consecutive duplicate points and a crossing's closing repeat are dropped. Unknown members
-    are ignored (forward compatibility).
+    are ignored (forward compatibility). ``limits``: the plausibility limits to apply
+    (:mod:`pipeline.ingest.limits`); ``None`` for a record already stored, which passed them once.
 
     Raises:
         TourFormatError: naming file, line, tour, frame and element, on the first problem.
@@ -69,12 +73,14 @@ def parse_tour(obj: object, *, file: str = "<memory>", line: int | None = None) 
     for fi, raw_frame in enumerate(raw_frames):
         try:
             timestamp_ns, pose, raw_elements = _frame_header(raw_frame)
+            if limits is not None:
+                limits.check_frame(len(raw_elements))
         except ValueError as exc:
             raise TourFormatError(str(exc), frame_index=fi, **context) from None
         elements: list[MapElement] = []
         for ei, raw_element in enumerate(raw_elements):
             try:
-                elements.append(_ego_element(raw_element))
+                elements.append(_ego_element(raw_element, limits))
             except ValueError as exc:
                 raise TourFormatError(str(exc), frame_index=fi, element_index=ei, **context) from None
         frames.append(Frame(timestamp_ns, pose, tuple(elements)))
@@ -109,7 +115,7 @@ def _frame_header(raw: object) -> tuple[int, Pose, list[Any]]:
     return timestamp_ns, Pose(lon, lat, heading), elements
 
 
-def _ego_element(raw: object) -> MapElement:
+def _ego_element(raw: object, limits: InputLimits | None) -> MapElement:
     if not isinstance(raw, Mapping):
         raise ValueError(f"wrong type: an element must be an object, got {json_type_name(raw)}")
     category = parse_category(required_field(raw, "category"))
@@ -119,6 +125,8 @@ def _ego_element(raw: object) -> MapElement:
         far = int(np.argmax(dist_m))
         if dist_m[far] > MAX_POINT_RANGE_M:
             raise ValueError(f"point {far} is {dist_m[far]:.1f} m from its pose (more than {MAX_POINT_RANGE_M:g} m)")
+    if limits is not None:
+        limits.check_element(category, points_ego_m)
     score = parse_score(raw.get("score"))
     return MapElement(category, clean_element_vertices(category, points_ego_m), score)
 

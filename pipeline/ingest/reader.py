@@ -16,6 +16,7 @@ from pipeline.ingest.element_checks import json_type_name
 from pipeline.ingest.errors import TourFormatError, short_repr
 from pipeline.ingest.geojson_tours import parse_geo_tours
 from pipeline.ingest.gnmap_tour import parse_tour
+from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
 
 _GEOJSON_NON_COLLECTION = {
     "Feature",
@@ -32,7 +33,9 @@ _UTF8_BOM = b"\xef\xbb\xbf"
 READER_BUG = "could not be read (a reader bug, please report it)"
 
 
-def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | TourFormatError]:
+def iter_tour_file(
+    path: str | os.PathLike[str], limits: InputLimits = DEFAULT_LIMITS
+) -> Iterator[Tour | GeoTour | TourFormatError]:
     """Read every tour of a file, yielding a :class:`TourFormatError` for each bad one.
 
     Accepted layouts (UTF-8, optional BOM):
@@ -44,7 +47,8 @@ def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | To
     * a GeoJSON FeatureCollection (whole file or one line of a JSON Lines file), which yields
       :class:`GeoTour` records grouped by ``tour_id`` (see :func:`parse_geo_tours`).
 
-    A ``tour_id`` seen earlier in the same file is an error for the later record.
+    A ``tour_id`` seen earlier in the same file is an error for the later record. ``limits``: the
+    plausibility limits (:mod:`pipeline.ingest.limits`).
 
     Raises:
         OSError: the file cannot be opened (a missing file is not a format error).
@@ -52,7 +56,7 @@ def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | To
     name = str(path)
     seen: dict[str, int | None] = {}
     with open(path, "rb") as stream:
-        for line, record in _iter_located(stream, name):
+        for line, record in _iter_located(stream, name, limits):
             if isinstance(record, (Tour, GeoTour)):
                 if record.tour_id in seen:
                     first = seen[record.tour_id]
@@ -63,7 +67,9 @@ def iter_tour_file(path: str | os.PathLike[str]) -> Iterator[Tour | GeoTour | To
             yield record
 
 
-def _iter_located(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
+def _iter_located(
+    stream: BinaryIO, name: str, limits: InputLimits
+) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
     head: list[bytes] = []
     for raw in stream:
         stripped = raw.strip()
@@ -78,7 +84,7 @@ def _iter_located(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tou
         return
     stream.seek(0)
     if any(_is_object_line(h) for h in head):
-        yield from _iter_jsonl(stream, name)
+        yield from _iter_jsonl(stream, name, limits)
         return
     data = stream.read()
     try:
@@ -95,15 +101,17 @@ def _iter_located(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tou
             # JSON Lines whose first records are broken: read it line by line after all.
             stream.seek(0)
             del data, lines
-            yield from _iter_jsonl(stream, name)
+            yield from _iter_jsonl(stream, name, limits)
             return
         yield None, TourFormatError(f"not JSON: {exc.msg} (line {exc.lineno} column {exc.colno})", file=name)
         return
-    for record in _records_from_object(obj, name, None):
+    for record in _records_from_object(obj, name, None, limits):
         yield None, record
 
 
-def _iter_jsonl(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
+def _iter_jsonl(
+    stream: BinaryIO, name: str, limits: InputLimits
+) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
     for lineno, raw in enumerate(stream, start=1):
         raw = raw.removeprefix(_UTF8_BOM) if lineno == 1 else raw
         if not raw.strip():
@@ -119,7 +127,7 @@ def _iter_jsonl(stream: BinaryIO, name: str) -> Iterator[tuple[int | None, Tour 
         except json.JSONDecodeError as exc:
             yield lineno, TourFormatError(f"not JSON: {exc.msg} (column {exc.colno})", file=name, line=lineno)
             continue
-        for record in _records_from_object(obj, name, lineno):
+        for record in _records_from_object(obj, name, lineno, limits):
             yield lineno, record
 
 
@@ -147,18 +155,22 @@ def _decode_json(raw: bytes) -> object:
         raise _JsonLimitError(f"not accepted: {str(exc).split(';')[0]}") from None
 
 
-def _records_from_object(obj: object, name: str, line: int | None) -> list[Tour | GeoTour | TourFormatError]:
+def _records_from_object(
+    obj: object, name: str, line: int | None, limits: InputLimits = DEFAULT_LIMITS
+) -> list[Tour | GeoTour | TourFormatError]:
     try:
-        return _parse_records(obj, name, line)
+        return _parse_records(obj, name, line, limits)
     except Exception as exc:  # a reader bug must cost one recorded tour, never the batch
         reason = f"{READER_BUG}: {type(exc).__name__}: {short_repr(str(exc), 200)}"
         tour_id = obj.get("tour_id") if isinstance(obj, Mapping) else None
         return [TourFormatError(reason, file=name, line=line, tour_id=tour_id if isinstance(tour_id, str) else None)]
 
 
-def _parse_records(obj: object, name: str, line: int | None) -> list[Tour | GeoTour | TourFormatError]:
+def _parse_records(
+    obj: object, name: str, line: int | None, limits: InputLimits = DEFAULT_LIMITS
+) -> list[Tour | GeoTour | TourFormatError]:
     if isinstance(obj, Mapping) and obj.get("type") == "FeatureCollection":
-        return list(parse_geo_tours(obj, file=name, line=line))
+        return list(parse_geo_tours(obj, file=name, line=line, limits=limits))
     kind = obj.get("type") if isinstance(obj, Mapping) and "format" not in obj else None
     if isinstance(kind, str) and kind in _GEOJSON_NON_COLLECTION:
         return [TourFormatError(f"GeoJSON tours must be a FeatureCollection, got {kind}", file=name, line=line)]
@@ -166,7 +178,7 @@ def _parse_records(obj: object, name: str, line: int | None) -> list[Tour | GeoT
         reason = f"wrong type: expected a JSON object (a tour or a FeatureCollection), got {json_type_name(obj)}"
         return [TourFormatError(reason, file=name, line=line)]
     try:
-        return [parse_tour(obj, file=name, line=line)]
+        return [parse_tour(obj, file=name, line=line, limits=limits)]
     except TourFormatError as exc:
         return [exc]
 

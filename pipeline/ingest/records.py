@@ -22,11 +22,12 @@ def tour_record(tour: Tour | GeoTour) -> dict[str, Any]:
 
 
 def parse_tour_record(raw: str) -> Tour | GeoTour:
-    """A stored record (:func:`tour_record`, as JSON text) back as its tour."""
+    """A stored record (:func:`tour_record`, as JSON text) back as its tour. The plausibility
+    limits are not applied again: the record passed those of its ingest."""
     obj = json.loads(raw)
     if obj.get("type") == "FeatureCollection":
-        return parse_geo_tours(obj)[0]
-    return parse_tour(obj)
+        return parse_geo_tours(obj, limits=None)[0]
+    return parse_tour(obj, limits=None)
 
 
 def tour_content_sha256(obj: Mapping[str, Any] | Tour | GeoTour) -> str:

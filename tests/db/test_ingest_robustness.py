@@ -154,3 +154,18 @@ def test_fuzzed_files_cost_no_good_tour_on_either_backend(sessions, tmp_path: Pa
         assert report.ingested[:1] == [f"good-{case}"], (case, report)
     with sessions() as s:
         assert q.count_tours(s) >= n_cases  # every good tour (and the rare mutation that is still valid)
+
+
+def test_a_tour_over_the_tile_limit_is_rejected_and_a_replaced_tour_survives(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.ingest.limits import InputLimits
+
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"))
+    assert ops.ingest_file(sessions, path).ingested == ["t1"]
+    changed = make_tour("t1", n_frames=6)
+    tight = InputLimits(max_tiles_per_tour=1)
+    report = ops.ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", changed), replace=True, limits=tight)
+    assert report.rejected == ["t1"] and report.replaced == []
+    [row] = _rejections(sessions)
+    assert "max_tiles_per_tour = 1" in row.reason
+    with sessions() as s:  # the refused replacement rolled back: the stored tour is the first one
+        assert s.scalars(select(Tour)).one().n_frames == 4

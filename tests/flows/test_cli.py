@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from flows.cli import main
+from flows.cli import EXIT_REJECTED, main
 from tests.conftest import SHARED_DATA
 
 KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
@@ -241,11 +241,17 @@ def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
     assert "different regions" in capsys.readouterr().err
 
     assert main(["regions", "auto-create", "off", "--db", url]) == 0
-    assert main(["ingest", str(files["berlin"]), "--db", url]) == 1  # every tour rejected
+    capsys.readouterr()
+    assert main(["ingest", str(files["berlin"]), "--db", url]) == EXIT_REJECTED  # every tour rejected
+    assert "3 input(s) rejected" in capsys.readouterr().err
     with sessions() as s:
         assert [r.name for r in q.list_regions(s)] == ["karlsruhe", "stuttgart"]
         reasons = list(s.scalars(select(RejectedInput.reason)))
     assert len(reasons) == 3 and all("auto-created regions are disabled" in r for r in reasons)
+    assert main(["rejections", "--last", "2", "--db", url]) == 0
+    listing = capsys.readouterr().out.splitlines()
+    assert len(listing) == 4 and all("auto-created regions are disabled" in line for line in listing[2:])
+    assert main(["ingest", str(files["berlin"]), "--limit", "max_tiles=3", "--db", url]) == 2  # usage error
 
 
 def test_a_missing_model_fails_the_rebuild_instead_of_publishing_vote(

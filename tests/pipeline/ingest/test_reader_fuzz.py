@@ -62,7 +62,7 @@ def _wrong_shapes(rng: random.Random, raw: bytes) -> bytes:
     text = raw.decode("utf-8")
     colons = [i for i, c in enumerate(text) if c == ":"]
     at = rng.choice(colons) + 1
-    value = rng.choice(['null', 'true', '"x"', "{}", "[]", "[[1,2],[3]]", '{"type":"FeatureCollection"}', "-1"])
+    value = rng.choice(["null", "true", '"x"', "{}", "[]", "[[1,2],[3]]", '{"type":"FeatureCollection"}', "-1"])
     end = at
     depth = 0
     while end < len(text):  # skip the old value: up to the ',' or '}' that ends it at this depth
