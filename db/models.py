@@ -139,6 +139,9 @@ class Tile(Base):
     state: Mapped[TileState] = mapped_column(_enum(TileState, "tile_state"), default=TileState.DIRTY, index=True)
     #: hash of the sorted content hashes (and corrections) of the tours observing the tile
     input_fingerprint: Mapped[str] = mapped_column(String(64), default="")
+    #: how many times the tile's inputs changed (every ``mark_dirty``): a release marks the tile
+    #: clean only if it is still the version its plan saw, so a tour ingested meanwhile is kept
+    input_version: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     updated_at: Mapped[datetime] = mapped_column(default=utcnow, onupdate=utcnow)
 
     observations: Mapped[list[TourObservation]] = relationship(back_populates="tile")

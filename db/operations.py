@@ -393,8 +393,12 @@ def _ingest_tour(
 
 @dataclass(frozen=True, slots=True)
 class TileJob:
+    """A tile a release fuses; ``input_version``: its inputs' version when the release was planned
+    (:func:`db.queries.mark_clean` keeps a tile dirty whose inputs changed since)."""
+
     tile_id: int
     key: TileKey
+    input_version: int = 0
 
 
 def plan_tiles(
@@ -408,13 +412,13 @@ def plan_tiles(
             return [], []
         if not incremental:
             tiles = q.tiles_with_observations(session, region.id)
-            jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
+            jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy), t.input_version) for t in tiles]
             return jobs, jobs
         dirty = q.dirty_tiles(session, region.id)
         dirty_keys = {(t.ix, t.iy) for t in dirty}
         around = {(ix + dx, iy + dy) for ix, iy in dirty_keys for dx in (-1, 0, 1) for dy in (-1, 0, 1)}
         tiles = q.tiles_by_keys(session, region.id, around)
-        jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy)) for t in tiles]
+        jobs = [TileJob(t.id, TileKey(t.crs, t.ix, t.iy), t.input_version) for t in tiles]
         changed = [j for j in jobs if (j.key.ix, j.key.iy) in dirty_keys]
         return jobs, changed
 
@@ -518,7 +522,7 @@ def publish_features(
             plan = plan_full_release(new_tiles, grid, previous)
         q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
         counts = q.feature_counts(session, release.id)
-        q.mark_clean(session, [j.tile_id for j in changed])
+        q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         full_stats = release_stats(
             stats,
             plan,
@@ -634,7 +638,7 @@ def finish_full_release(
         parent = q.latest_published_release(session, region.id)
         release.parent_id = parent.id if parent is not None else None
         counts = q.feature_counts(session, release.id)
-        q.mark_clean(session, [j.tile_id for j in jobs])
+        q.mark_clean(session, [(j.tile_id, j.input_version) for j in jobs])
         full_stats = release_stats(
             stats,
             PublishPlan((), ()),
@@ -650,9 +654,14 @@ def finish_full_release(
 
 
 def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, list[MapElement]]:
-    """The cached fusion output of each tile for its current inputs; every one must be there."""
+    """The cached fusion output of each tile: for its current inputs, or, where a tour changed
+    them after the fusion task ran, the newest fusion of the tile (the release publishes the
+    inputs it fused, and the tile stays dirty for the next one). Every tile must have one."""
     fps = tile_fingerprints(session, [j.tile_id for j in jobs])
     cached = q.cached_fusions(session, list(fps.items()), method_key)
+    behind = [j.tile_id for j in jobs if j.tile_id not in cached]
+    if behind:
+        cached |= q.newest_fusions(session, behind, method_key)
     missing = [j.key for j in jobs if j.tile_id not in cached]
     if missing:
         raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")

@@ -7,7 +7,7 @@ from dataclasses import fields
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import ColumnElement, and_, delete, func, insert, literal, not_, or_, select, update
+from sqlalchemy import ColumnElement, and_, bindparam, delete, func, insert, literal, not_, or_, select, update
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
@@ -46,7 +46,22 @@ def _in_batches(ids: Sequence[Any]) -> Iterator[list[Any]]:
 
 
 def get_region(session: Session, name: str, *, lock: bool = False) -> Region | None:
-    """The region by name; ``lock`` takes a row lock (PostgreSQL) to serialise release writers."""
+    """The region by name; ``lock`` serialises release writers until the transaction ends: a row
+    lock on PostgreSQL, the database's write lock on SQLite. Call it first in the transaction.
+
+    SQLite has no ``FOR UPDATE``, and pysqlite begins a transaction only at the first write, so
+    the reads of a publisher (the parent release above all) ran outside any lock and two
+    publishers could both take the same parent. A no-op write of the row takes the write lock
+    before anything is read: the second publisher waits (``busy_timeout``) and then reads what
+    the first one committed.
+    """
+    if lock and session.get_bind().dialect.name == "sqlite":
+        session.execute(
+            update(Region)
+            .where(Region.name == name)
+            .values(name=Region.name)
+            .execution_options(synchronize_session=False)
+        )
     stmt = select(Region).where(Region.name == name)
     if lock:
         stmt = stmt.with_for_update()
@@ -190,15 +205,30 @@ def add_observation(session: Session, tour: Tour, tile: Tile, n_elements: int, p
 
 
 def mark_dirty(session: Session, tile_ids: Iterable[int]) -> None:
+    """The tiles' inputs changed: dirty, and their input version goes up by one."""
     ids = sorted(set(tile_ids))
     if ids:
-        session.execute(update(Tile).where(Tile.id.in_(ids)).values(state=TileState.DIRTY))
+        session.execute(
+            update(Tile)
+            .where(Tile.id.in_(ids))
+            .values(state=TileState.DIRTY, input_version=Tile.input_version + 1)
+            .execution_options(synchronize_session=False)
+        )
 
 
-def mark_clean(session: Session, tile_ids: Iterable[int]) -> None:
-    ids = sorted(set(tile_ids))
-    if ids:
-        session.execute(update(Tile).where(Tile.id.in_(ids)).values(state=TileState.CLEAN))
+def mark_clean(session: Session, versions: Iterable[tuple[int, int]]) -> None:
+    """Mark clean each (tile id, input version) whose tile is still at that version; a tile whose
+    inputs changed since (a tour ingested while the release was built) stays dirty for the next
+    one."""
+    rows = [{"tile": tile_id, "version": version} for tile_id, version in sorted(set(versions))]
+    if not rows:
+        return
+    stmt = (
+        update(Tile.__table__)
+        .where(Tile.__table__.c.id == bindparam("tile"), Tile.__table__.c.input_version == bindparam("version"))
+        .values(state=TileState.CLEAN)
+    )
+    session.execute(stmt, rows)
 
 
 def tiles_with_observations(session: Session, region_id: int) -> list[Tile]:
@@ -304,6 +334,21 @@ def cached_fusions(session: Session, wanted: Sequence[tuple[int, str]], key: str
         TileFusion.input_fingerprint.in_(set(fps.values())),
     )
     return {t: payload for t, fp, payload in session.execute(stmt) if fps.get(t) == fp}
+
+
+def newest_fusions(session: Session, tile_ids: Sequence[int], key: str) -> dict[int, dict[str, Any]]:
+    """Per tile, the payload of its most recently stored fusion under one method key, whatever its
+    inputs were (a tile whose inputs changed after it was fused)."""
+    if not tile_ids:
+        return {}
+    newest = (
+        select(TileFusion.tile_pk, func.max(TileFusion.id).label("id"))
+        .where(TileFusion.method_key == key, TileFusion.tile_pk.in_(list(tile_ids)))
+        .group_by(TileFusion.tile_pk)
+        .subquery()
+    )
+    stmt = select(TileFusion.tile_pk, TileFusion.payload).join(newest, TileFusion.id == newest.c.id)
+    return {tile: payload for tile, payload in session.execute(stmt)}
 
 
 def cached_fusion_tiles(session: Session, wanted: Sequence[tuple[int, str]], key: str) -> set[int]:
