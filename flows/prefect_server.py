@@ -3,6 +3,9 @@
 Used by ``gnmap serve`` when no ``PREFECT_API_URL`` is configured, by ``--workers N`` (every
 Dask worker must report to one real server instead of starting an ephemeral one each), and by
 the tests and the performance benchmark.
+
+The server runs under :mod:`flows._server_guard`, which stops it (and whatever it spawns) when
+the process that started it exits, even by SIGKILL.
 """
 
 from __future__ import annotations
@@ -17,12 +20,13 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import pipeline  # noqa: F401  (privacy defaults)
 
 LOOPBACK = "127.0.0.1"
+GUARD = Path(__file__).with_name("_server_guard.py")
 
 
 def free_port(host: str = LOOPBACK) -> int:
@@ -43,17 +47,21 @@ def api_healthy(api_url: str, timeout_s: float = 2.0) -> bool:
 
 @dataclass(slots=True)
 class LocalPrefectServer:
-    """A ``prefect server start`` child process bound to loopback.
+    """A ``prefect server start`` bound to loopback, under a guard that stops it with this process.
 
     Attributes:
         home: the server's ``PREFECT_HOME`` (its SQLite database and logs live there).
         port: TCP port on 127.0.0.1.
-        process: the child, once started.
+        process: the child once started: the :mod:`flows._server_guard` process, leader of the
+            process group that holds the server and everything it spawns. SIGTERM to it stops
+            the server.
     """
 
     home: Path
     port: int
     process: subprocess.Popen[bytes] | None = None
+    grace_s: float = 15.0
+    _lifeline: int | None = field(default=None, repr=False)
 
     @property
     def url(self) -> str:
@@ -83,11 +91,29 @@ class LocalPrefectServer:
         log = self.log_path.open("ab")
         prefect = Path(sys.executable).with_name("prefect")
         cmd = [str(prefect), "server", "start", "--host", LOOPBACK, "--port", str(self.port)]
-        self.process = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-        log.close()
+        # The guard reads EOF on `read_end` once this process is gone: the kernel closes our write
+        # end however we exit. os.pipe() fds are close-on-exec, so no other child inherits it.
+        read_end, self._lifeline = os.pipe()
+        guard = [sys.executable, "-I", str(GUARD), str(os.getpid()), str(read_end), str(self.grace_s), "--"]
+        try:
+            self.process = subprocess.Popen(
+                guard + cmd,
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,  # its own group: Ctrl-C in a terminal does not reach it
+                pass_fds=(read_end,),
+            )
+        except BaseException:
+            self._close_lifeline()
+            raise
+        finally:
+            os.close(read_end)
+            log.close()
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
+                self._close_lifeline()
                 raise RuntimeError(f"prefect server exited with {self.process.returncode}; see {self.log_path}")
             if api_healthy(self.api_url):
                 return
@@ -96,16 +122,25 @@ class LocalPrefectServer:
         raise TimeoutError(f"prefect server on {self.url} not healthy after {timeout_s:.0f} s; see {self.log_path}")
 
     def stop(self, timeout_s: float = 20.0) -> None:
-        """Stop the server's process group (SIGTERM, then SIGKILL), by the PID we started."""
-        if self.process is None or self.process.poll() is not None:
-            return
-        pgid = os.getpgid(self.process.pid)
-        os.killpg(pgid, signal.SIGTERM)
+        """Stop the server by the PID we started: SIGTERM to the guard, which stops the server's
+        process group (SIGTERM, then SIGKILL after ``grace_s``); SIGKILL to that whole group if
+        the guard has not exited after ``timeout_s``."""
         try:
-            self.process.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(pgid, signal.SIGKILL)
-            self.process.wait(timeout=timeout_s)
+            if self.process is None or self.process.poll() is not None:
+                return
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=max(timeout_s, self.grace_s + 5.0))
+            except subprocess.TimeoutExpired:
+                os.killpg(self.process.pid, signal.SIGKILL)  # the guard leads the group; not yet reaped
+                self.process.wait(timeout=timeout_s)
+        finally:
+            self._close_lifeline()
+
+    def _close_lifeline(self) -> None:
+        if self._lifeline is not None:
+            os.close(self._lifeline)
+            self._lifeline = None
 
 
 def _flush_logs() -> None:
