@@ -3,6 +3,11 @@ single-threaded ``dask worker`` processes, each started here and stopped by its 
 
 Workers run without nannies by default, so a worker process is the process that runs the tasks
 (its VmHWM is theirs, and a killed one stays dead).
+
+Everything listens on 127.0.0.1. ``--no-dashboard`` alone is not enough for that: the scheduler
+and every worker still start an HTTP server, by default on all interfaces (the scheduler's on
+port 8787, with its info pages); ``--dashboard-address 127.0.0.1:0`` puts it on a free loopback
+port, and the scheduler serves ``/health`` only (:data:`flows.runners.NO_DASHBOARD_ROUTES`).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from flows.prefect_server import LOOPBACK, free_port
+from flows.runners import NO_DASHBOARD_ROUTES
 
 BIN = Path(sys.executable).parent
 
@@ -44,18 +50,19 @@ class LocalDaskCluster:
         port = free_port()
         self.address = f"tcp://{LOOPBACK}:{port}"
         env = {**os.environ, "GNMAP_THREADS": "1", **self.env}
+        no_dashboard = ["--no-dashboard", "--dashboard-address", f"{LOOPBACK}:0"]
         self.processes.append(
             subprocess.Popen(
-                [str(BIN / "dask"), "scheduler", "--host", LOOPBACK, "--port", str(port), "--no-dashboard"],
+                [str(BIN / "dask"), "scheduler", "--host", LOOPBACK, "--port", str(port), *no_dashboard],
                 stdout=(self.logs / "scheduler.log").open("wb"),
                 stderr=subprocess.STDOUT,
-                env=env,
+                env={**env, "DASK_DISTRIBUTED__SCHEDULER__HTTP__ROUTES": repr(NO_DASHBOARD_ROUTES)},
                 start_new_session=True,
             )
         )
         time.sleep(1.0)
         for i in range(self.n_workers):
-            cmd = [str(BIN / "dask"), "worker", self.address, "--nthreads", "1", "--host", LOOPBACK, "--no-dashboard"]
+            cmd = [str(BIN / "dask"), "worker", self.address, "--nthreads", "1", "--host", LOOPBACK, *no_dashboard]
             cmd += ["--nworkers", "1"] if self.nanny else ["--no-nanny"]
             self.processes.append(
                 subprocess.Popen(

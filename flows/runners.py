@@ -19,17 +19,46 @@ from typing import Any
 import dask
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from flows.prefect_server import LOOPBACK
 from pipeline.core.environment import THREADS_VARIABLE, cpu_threads
 
+#: The only HTTP route a Dask scheduler without a dashboard serves. ``distributed`` starts the
+#: scheduler's HTTP server whatever the dashboard setting (on port 8787 unless told otherwise),
+#: with its info pages (workers, tasks, logs, call stacks), JSON and Prometheus routes.
+NO_DASHBOARD_ROUTES = ["distributed.http.health"]
 
-def cluster_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:
+
+def local_dask_cluster(*, dashboard: bool = False, **cluster_kwargs: Any) -> Any:
+    """A ``distributed.LocalCluster`` whose scheduler serves no dashboard unless ``dashboard``.
+
+    ``LocalCluster(dashboard_address=None)`` turns off only the Bokeh dashboard: the scheduler
+    still listens on 8787 (the HTTP server's default port) with the info pages. Here that server
+    listens on a free loopback port, and serves ``/health`` only unless ``dashboard`` (then the
+    Bokeh dashboard, if bokeh is installed, and the info pages: the link is logged by
+    prefect-dask). Workers' HTTP servers (``/health``, ``/metrics``) stay on loopback ports of
+    their own, as ``host`` is loopback."""
+    import distributed
+
+    routes = {} if dashboard else {"distributed.scheduler.http.routes": NO_DASHBOARD_ROUTES}
+    scheduler_kwargs = {"dashboard": dashboard, "dashboard_address": f"{LOOPBACK}:0"}
+    with dask.config.set(routes):  # read when the scheduler starts, i.e. in LocalCluster()
+        return distributed.LocalCluster(
+            dashboard_address=None,
+            scheduler_kwargs={**scheduler_kwargs, **cluster_kwargs.pop("scheduler_kwargs", {})},
+            **cluster_kwargs,
+        )
+
+
+def cluster_task_runner(dask_address: str | None = None, workers: int | None = None, *, dashboard: bool = False) -> Any:
     """The task runner for the heavy tasks.
 
     Args:
         dask_address: ``tcp://HOST:PORT`` of an existing Dask scheduler; its workers must have
             ``PREFECT_API_URL`` set to the same Prefect server as this process.
         workers: start a local Dask cluster of this many single-threaded worker processes; each
-            gets ``GNMAP_THREADS`` = cores / workers for ONNX Runtime.
+            gets ``GNMAP_THREADS`` = cores / workers for ONNX Runtime. It listens on 127.0.0.1 only.
+        dashboard: serve the local cluster's Dask dashboard, on a free 127.0.0.1 port (see
+            :func:`local_dask_cluster`); off by default.
 
     Neither: one task at a time in this process (ONNX Runtime uses all cores).
     """
@@ -51,14 +80,15 @@ def cluster_task_runner(dask_address: str | None = None, workers: int | None = N
         raise ValueError(f"--workers must be >= 1, got {workers}")
     threads = os.environ.get(THREADS_VARIABLE) or str(max(1, cpu_threads() // workers))
     return DaskTaskRunner(
+        cluster_class=local_dask_cluster,
         cluster_kwargs={
             "n_workers": workers,
             "threads_per_worker": 1,
             "processes": True,
-            "host": "127.0.0.1",
-            "dashboard_address": None,
+            "host": LOOPBACK,
+            "dashboard": dashboard,
             "env": {THREADS_VARIABLE: threads},  # passed to each worker's nanny
-        }
+        },
     )
 
 
