@@ -6,9 +6,16 @@
 #   docker compose -f docker/compose.yaml up -d --scale dask-worker=4
 #   UI: http://127.0.0.1:4200   (published on the host's loopback only)
 #   ingest: docker compose -f docker/compose.yaml run --rm gnmap ingest /data/incoming/tours.jsonl
+#
+# Trust model (docs/security.md): the Prefect UI/API is the only published port, on the host's
+# loopback. PostgreSQL (5432) and the Dask scheduler (8786) publish nothing: only containers on
+# this compose network reach them, and the Dask protocol runs pickled code without
+# authentication, so everything on that network is trusted. The schedulers' and workers' HTTP
+# servers (no dashboard) listen on each container's own loopback. GNMAP_PG_PASSWORD: the
+# database password; "gnmap" is a development default, set a secret of your own.
 
 x-gnmap-env: &gnmap-env
-  GNMAP_DB_URL: postgresql+psycopg2://gnmap:gnmap@postgres:5432/gnmap
+  GNMAP_DB_URL: postgresql+psycopg2://gnmap:${GNMAP_PG_PASSWORD:-gnmap}@postgres:5432/gnmap
   GNMAP_DATA_DIR: /data
   PREFECT_API_URL: http://prefect-server:4200/api
   PREFECT_SERVER_ANALYTICS_ENABLED: "false"
@@ -20,7 +27,7 @@ services:
     image: postgres:16.6-bookworm
     environment:
       POSTGRES_USER: gnmap
-      POSTGRES_PASSWORD: gnmap
+      POSTGRES_PASSWORD: ${GNMAP_PG_PASSWORD:-gnmap}
       POSTGRES_DB: gnmap
     volumes:
       - ./initdb:/docker-entrypoint-initdb.d:ro
@@ -35,7 +42,7 @@ services:
     image: gnmap-worker:0.1.0
     entrypoint: ["prefect", "server", "start", "--host", "0.0.0.0", "--port", "4200"]
     environment:
-      PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://gnmap:gnmap@postgres:5432/prefect
+      PREFECT_API_DATABASE_CONNECTION_URL: postgresql+asyncpg://gnmap:${GNMAP_PG_PASSWORD:-gnmap}@postgres:5432/prefect
       PREFECT_SERVER_ANALYTICS_ENABLED: "false"
       PREFECT_SERVER_UI_SHOW_PROMOTIONAL_CONTENT: "false"
       PREFECT_UI_API_URL: http://127.0.0.1:4200/api
@@ -47,12 +54,13 @@ services:
 
   dask-scheduler:
     image: gnmap-worker:0.1.0
-    entrypoint: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard"]
+    # --no-dashboard alone leaves an HTTP server (info pages) on 0.0.0.0:8787: keep it in-container
+    entrypoint: ["dask", "scheduler", "--host", "0.0.0.0", "--port", "8786", "--no-dashboard", "--dashboard-address", "127.0.0.1:8787"]
     depends_on: [prefect-server]
 
   dask-worker:
     image: gnmap-worker:0.1.0
-    entrypoint: ["dask", "worker", "tcp://dask-scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--no-dashboard"]
+    entrypoint: ["dask", "worker", "tcp://dask-scheduler:8786", "--nworkers", "1", "--nthreads", "1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0"]
     environment:
       <<: *gnmap-env
       GNMAP_THREADS: "2"  # ONNX Runtime threads per worker: the cores you give each worker container
