@@ -3,6 +3,12 @@
 Resolution order of the database URL: explicit argument (``--db``), ``GNMAP_DB_URL``, then
 ``sqlite:///<data dir>/gnmap.sqlite`` with the data dir from ``GNMAP_DATA_DIR`` (default
 ``./data``).
+
+The password never travels with the URL into a flow run: Prefect stores a run's parameters and
+shows them in its API and UI. Flows get :func:`url_without_password`; the password is in
+:data:`PASSWORD_VARIABLE` in the environment of every process that connects (the command's
+own, its local Dask workers, and, set by the operator, remote workers), and
+:func:`make_engine` puts it back.
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy import create_engine, event
-from sqlalchemy.engine import Engine
+from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 
@@ -32,6 +38,31 @@ def database_url(explicit: str | None = None) -> str:
     return f"sqlite:///{path}"
 
 
+#: The environment variable that holds the database password for URLs given without one.
+PASSWORD_VARIABLE = "GNMAP_DB_PASSWORD"
+
+
+def url_without_password(url: str) -> str:
+    """The URL as flows receive it: without its password. The password, if there was one, is put
+    in :data:`PASSWORD_VARIABLE` in this process's environment, which the processes it starts
+    (local Dask workers) inherit."""
+    parsed = make_url(url)
+    if parsed.password is None:
+        return url
+    os.environ[PASSWORD_VARIABLE] = str(parsed.password)
+    # URL.set(password=None) keeps the password (None means "unchanged"); URL is a NamedTuple.
+    return parsed._replace(password=None).render_as_string(hide_password=False)
+
+
+def _with_password(url: str) -> str:
+    """The URL with the password from :data:`PASSWORD_VARIABLE` when it has none of its own."""
+    password = os.environ.get(PASSWORD_VARIABLE)
+    parsed = make_url(url)
+    if not password or parsed.password is not None or parsed.get_backend_name() == "sqlite":
+        return url
+    return parsed.set(password=password).render_as_string(hide_password=False)
+
+
 def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cur = dbapi_connection.cursor()
     cur.execute("PRAGMA foreign_keys=ON")
@@ -42,7 +73,7 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
 
 def make_engine(url: str | None = None) -> Engine:
     """An engine for the URL; SQLite gets foreign keys, WAL and a busy timeout."""
-    url = database_url(url)
+    url = _with_password(database_url(url))
     if url.startswith("sqlite"):
         engine = create_engine(url, connect_args={"timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)

@@ -15,7 +15,10 @@
 # database password; "gnmap" is a development default, set a secret of your own.
 
 x-gnmap-env: &gnmap-env
-  GNMAP_DB_URL: postgresql+psycopg2://gnmap:${GNMAP_PG_PASSWORD:-gnmap}@postgres:5432/gnmap
+  # No password in the URL: flows pass the URL to their runs, whose parameters Prefect shows;
+  # every process that connects takes the password from GNMAP_DB_PASSWORD (db/session.py).
+  GNMAP_DB_URL: postgresql+psycopg2://gnmap@postgres:5432/gnmap
+  GNMAP_DB_PASSWORD: ${GNMAP_PG_PASSWORD:-gnmap}
   GNMAP_DATA_DIR: /data
   PREFECT_API_URL: http://prefect-server:4200/api
   PREFECT_SERVER_ANALYTICS_ENABLED: "false"

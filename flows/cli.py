@@ -317,6 +317,13 @@ def _engine(args: argparse.Namespace, migrate: bool = True) -> Any:
     return engine
 
 
+def _flow_db_url(engine: Any) -> str:
+    """The database as flow runs receive it: no password in their parameters (db.session)."""
+    from db.session import url_without_password
+
+    return url_without_password(engine.url.render_as_string(hide_password=False))
+
+
 def _add_service(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ingest", help="validate and store tour files (JSON, JSON Lines, GeoJSON)")
     p.add_argument("paths", nargs="+", type=Path)
@@ -439,7 +446,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     engine = _engine(args)
     address, workers = _tile_workers(args)
     config = ServeConfig(
-        db_url=engine.url.render_as_string(hide_password=False),
+        db_url=_flow_db_url(engine),
         method=resolve_method(args.method),
         cron=args.cron,
         timezone=args.timezone or local_timezone_name(),
@@ -469,7 +476,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     engine = _engine(args)
     rows = ingest_flow(
         [str(p) for p in args.paths],
-        engine.url.render_as_string(hide_password=False),
+        _flow_db_url(engine),
         args.replace,
         args.crs,
         args.limit,
@@ -492,7 +499,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
 
     engine = _engine(args)
     method = resolve_method(args.method)
-    url = engine.url.render_as_string(hide_password=False)
+    url = _flow_db_url(engine)
     address, workers = _tile_workers(args)
     ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
     # Local Dask workers must all report to one real Prefect server: start one if none is configured.

@@ -285,3 +285,34 @@ def test_a_missing_model_fails_the_rebuild_instead_of_publishing_vote(
     with session_factory(make_engine(url))() as s:  # the failed rebuild started no release
         releases = [r for region in q.list_regions(s) for r in q.list_releases(s, region.id)]
         assert [r.method for r in releases] == ["vote"]
+
+
+def test_the_database_password_is_in_no_flow_run_parameter(pg_url: str, tmp_path: Path) -> None:
+    """Issue 13: the database URL, password included, was stored in every flow run's parameters
+    (readable through the API). Flows now get the URL without it; the password reaches the
+    connections through GNMAP_DB_PASSWORD (trust authentication here accepts any password)."""
+    import os
+
+    from prefect.client.orchestration import get_client
+
+    from db.session import PASSWORD_VARIABLE, make_engine
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import simulate_tours
+
+    secret = "s3cret-pw-4711"
+    url = pg_url.replace("postgres@", f"postgres:{secret}@", 1)
+    city = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
+    tours = tmp_path / "t.jsonl"
+    write_tours_jsonl(simulate_tours(city, SimulatorConfig(route_length_m=(150.0, 300.0)), 2, 3), tours)
+    assert main(["ingest", str(tours), "--db", url]) == 0
+    assert os.environ[PASSWORD_VARIABLE] == secret
+    with get_client(sync_client=True) as client:
+        runs = [r for r in client.read_flow_runs() if r.flow_id and "gnmap_test" in json.dumps(r.parameters)]
+    assert runs, "the ingest flow run was not found"
+    for run in runs:
+        shown = json.dumps(run.parameters)
+        assert secret not in shown and "postgres@127.0.0.1" in shown
+    with make_engine(pg_url).connect() as conn:  # the tours went in through the password-less URL
+        assert conn.exec_driver_sql("select count(*) from tours").scalar() == 2
