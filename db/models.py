@@ -174,6 +174,9 @@ class ModelVersion(Base):
     name: Mapped[str] = mapped_column(String(200))
     card: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: when an operator approved the model (``gnmap models approve``); shipped models are pinned
+    #: in the package instead (pipeline.fusion.registry.PINNED_MODEL_SHA256)
+    approved_at: Mapped[datetime | None] = mapped_column(nullable=True)
 
 
 class MapRelease(Base):

@@ -395,6 +395,23 @@ def register_model_version(session: Session, sha256: str, name: str, card: dict[
     return row
 
 
+def approve_model_version(session: Session, sha256: str, name: str, card: dict[str, Any]) -> ModelVersion:
+    """Record that an operator trusts the model with this sha256 (idempotent)."""
+    row = register_model_version(session, sha256, name, card)
+    if row.approved_at is None:
+        row.approved_at = datetime.now(UTC)
+        session.flush()
+    return row
+
+
+def approved_model_hashes(session: Session) -> set[str]:
+    return set(session.scalars(select(ModelVersion.sha256).where(ModelVersion.approved_at.is_not(None))))
+
+
+def list_model_versions(session: Session) -> list[ModelVersion]:
+    return list(session.scalars(select(ModelVersion).order_by(ModelVersion.id)))
+
+
 # ---------------------------------------------------------------------------- releases
 
 

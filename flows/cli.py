@@ -214,6 +214,29 @@ def _method_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _model_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="run this ONNX model (with its card) instead of the shipped one; it must be approved"
+        " (gnmap models approve PATH) unless the package pins it",
+    )
+
+
+def _resolved_method(args: argparse.Namespace, engine: Any) -> str:
+    """The method spec to run: the model, if any, checked against the package's pins and the
+    database's approved models (pipeline.fusion.registry)."""
+    from db import queries as q
+    from db.session import session_factory
+    from pipeline.fusion.registry import resolve_method
+
+    model = getattr(args, "model", None)
+    with session_factory(engine)() as session:
+        approved = q.approved_model_hashes(session)
+    return resolve_method(args.method, model, approved)
+
+
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
@@ -365,6 +388,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     ):
         r = sub.add_parser(name, help=helptext)
         _method_arg(r)
+        _model_arg(r)
         r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
         if name == "rebuild":
             r.add_argument("--cold-start", action="store_true", help="align from zero, not from the stored corrections")
@@ -372,6 +396,14 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         _db_arg(r)
         _tile_workers_args(r)
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
+    mo = sub.add_parser("models", help="the models allowed to run: pinned in the package, or approved here")
+    _db_arg(mo)
+    mo.set_defaults(func=_cmd_models)
+    msub = mo.add_subparsers(dest="models_command")
+    ap = msub.add_parser("approve", help="trust this model (ONNX file with its card) to run in this database")
+    ap.add_argument("path", type=Path)
+    _db_arg(ap, sub=True)
+    ap.set_defaults(func=_cmd_models_approve)
     rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
     rj.add_argument("--last", type=int, default=50, help="how many, newest last (default 50)")
     _db_arg(rj)
@@ -433,6 +465,7 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
         "--port", type=int, default=4200, help="port of the local Prefect server started when PREFECT_API_URL is unset"
     )
     _region_arg(p, "serve this region only (nightly rebuild and ingest trigger)")
+    _model_arg(p)
     _tile_workers_args(p)
     p.set_defaults(func=_cmd_serve)
 
@@ -441,13 +474,12 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from db.session import data_dir
     from flows.prefect_server import configured_or_local_server
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
-    from pipeline.fusion.registry import resolve_method
 
     engine = _engine(args)
     address, workers = _tile_workers(args)
     config = ServeConfig(
         db_url=_flow_db_url(engine),
-        method=resolve_method(args.method),
+        method=_resolved_method(args, engine),
         cron=args.cron,
         timezone=args.timezone or local_timezone_name(),
         dask_address=address,
@@ -495,10 +527,9 @@ def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import data_dir, session_factory
     from flows.prefect_server import configured_or_local_server
     from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
-    from pipeline.fusion.registry import resolve_method
 
     engine = _engine(args)
-    method = resolve_method(args.method)
+    method = _resolved_method(args, engine)
     url = _flow_db_url(engine)
     address, workers = _tile_workers(args)
     ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
@@ -576,16 +607,50 @@ def _cmd_releases(args: argparse.Namespace) -> int:
         region_id = next((i for i, n in names.items() if n == args.region), None)
         if args.region is not None and region_id is None:
             raise ValueError(f"no region {args.region!r} (regions: {', '.join(names.values()) or 'none yet'})")
+        models = {m.id: m for m in q.list_model_versions(session)}
         print(
-            "| id | region | kind | status | method | parent | features | created |"
-            "\n|---:|---|---|---|---|---:|---:|---|"
+            "| id | region | kind | status | method | model sha256 | parent | features | created |"
+            "\n|---:|---|---|---|---|---|---:|---:|---|"
         )
         for r in q.list_releases(session, region_id):
             n = sum(q.feature_counts(session, r.id).values())
+            model = models.get(r.model_version_id) if r.model_version_id is not None else None
+            sha = f"{model.sha256[:12]} ({model.name})" if model is not None else ""
             print(
-                f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} |"
+                f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} | {sha} |"
                 f" {r.parent_id or ''} | {n} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
             )
+    return 0
+
+
+def _cmd_models(args: argparse.Namespace) -> int:
+    from db import queries as q
+    from db.session import session_factory
+    from pipeline.fusion.registry import PINNED_MODEL_SHA256
+
+    print("| sha256 | name | trusted |\n|---|---|---|")
+    for name, sha in PINNED_MODEL_SHA256.items():
+        print(f"| {sha} | {name} | pinned in the package |")
+    with session_factory(_engine(args))() as session:
+        for row in q.list_model_versions(session):
+            if row.sha256 in PINNED_MODEL_SHA256.values():
+                continue
+            trusted = f"approved {row.approved_at:%Y-%m-%d %H:%M:%S}" if row.approved_at else "not approved"
+            print(f"| {row.sha256} | {row.name} | {trusted} |")
+    return 0
+
+
+def _cmd_models_approve(args: argparse.Namespace) -> int:
+    import json as _json
+
+    from db import queries as q
+    from db.session import session_factory
+    from pipeline.fusion.model_card import load_verified_model
+
+    _, card = load_verified_model(args.path)  # the card must match the file being approved
+    with session_factory(_engine(args)).begin() as session:
+        q.approve_model_version(session, card.sha256, args.path.stem, _json.loads(card.to_json()))
+    print(f"approved {args.path} (sha256 {card.sha256}): `--model {args.path}` may run it")
     return 0
 
 

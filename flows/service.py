@@ -36,6 +36,7 @@ from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresse
 from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
+from pipeline.fusion.registry import method_name as method_of
 from pipeline.ingest.limits import DEFAULT_LIMITS
 
 #: Tiles per fusion task (one ONNX Runtime batch each).
@@ -254,8 +255,8 @@ def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def start_release_task(db_url: str | None, region: str, kind: str, method_name: str) -> int:
-    choice = cached_method(method_name)
-    return ops.start_release(_sessions(db_url), region, ReleaseKind(kind), method_name, choice.model)
+    choice = cached_method(method_name)  # the release records the method's name and its model
+    return ops.start_release(_sessions(db_url), region, ReleaseKind(kind), method_of(method_name), choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)

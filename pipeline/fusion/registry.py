@@ -1,12 +1,22 @@
-"""Fusion methods by name, for the service: ``gnmap`` (the shipped ONNX model), ``gmm``, ``vote``."""
+"""Fusion methods by name, for the service: ``gnmap`` (the shipped ONNX model), ``gmm``, ``vote``.
+
+Which models run. A model's card vouches for its file (the card's sha256), but both lie in one
+folder: whoever can replace the model can rewrite its card. So a model runs only if its sha256
+is pinned here, in the package's code (:data:`PINNED_MODEL_SHA256`, the shipped models), or was
+approved by an operator into the database (``gnmap models approve PATH``). A command checks
+this once (:func:`resolve_method`) and hands the tasks a *method spec*, ``gnmap?model=PATH&
+sha256=HEX``: every worker loads that file and refuses it unless its sha256 is the approved one.
+"""
 
 from __future__ import annotations
 
 import json
+from collections.abc import Collection
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlencode
 
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.gmm import GMMFusion
@@ -46,11 +56,67 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
 
 
+#: sha256 of each model shipped in ``models/shipped/`` (a test fails when a shipped file and
+#: its pin differ: a retrained model is pinned here in the same commit).
+PINNED_MODEL_SHA256 = {
+    "gnmap-default": "30de7e7a4c3d0e6d718a91e7f43a207a9019ecc603ffdd329e2ce03a9554fa2b",
+    "gnmap-default-nopretrain": "13b9ac8551305dc8ba71ddc0715d0a20224d2db75a47a98b2797688837912b00",
+}
+
+
+class UntrustedModelError(ValueError):
+    """A model whose sha256 is neither pinned in the package nor approved in the database, or a
+    file that changed after the command approved it."""
+
+
+def method_spec(name: str, model_path: Path | None = None, sha256: str | None = None) -> str:
+    """The text that names a method and, for ``gnmap``, the exact model file and its sha256."""
+    if model_path is None:
+        return name
+    return f"{name}?{urlencode({'model': str(model_path), 'sha256': sha256 or ''})}"
+
+
+def parse_method_spec(spec: str) -> tuple[str, Path | None, str | None]:
+    """(name, model path, sha256) of a :func:`method_spec`."""
+    name, _, query = spec.partition("?")
+    if not query:
+        return name, None, None
+    fields = parse_qs(query)
+    path = fields.get("model", [""])[0]
+    return name, Path(path) if path else None, fields.get("sha256", [""])[0] or None
+
+
+def method_name(spec: str) -> str:
+    """The method's name in a spec (what a release records; its model is recorded beside it)."""
+    return parse_method_spec(spec)[0]
+
+
 @lru_cache(maxsize=8)
-def cached_method(name: str, model_path: Path | None = None) -> MethodChoice:
-    """:func:`make_method`, once per process: tile tasks reuse the loaded ONNX Runtime session
-    (loading and hash-checking the model costs about as much as fusing a batch of tiles)."""
-    return make_method(name, model_path)
+def cached_method(spec: str) -> MethodChoice:
+    """The method of a :func:`method_spec`, once per process: tile tasks reuse the loaded ONNX
+    Runtime session (loading and hash-checking the model costs about as much as fusing a batch
+    of tiles). ``gnmap`` without a model is the shipped default, which must be pinned; with a
+    model and sha256, the file must still have that sha256.
+
+    Raises:
+        UntrustedModelError: as above.
+    """
+    name, path, sha256 = parse_method_spec(spec)
+    choice = make_method(name, path)
+    if choice.model is not None:
+        actual = choice.model["sha256"]
+        if sha256 is None and actual not in PINNED_MODEL_SHA256.values():
+            raise UntrustedModelError(_untrusted(path or "the shipped model", actual))
+        if sha256 is not None and actual != sha256:
+            raise UntrustedModelError(f"{path}: sha256 {actual} is not {sha256}, approved when the run started")
+    return choice
+
+
+def _untrusted(path: object, sha256: str) -> str:
+    return (
+        f"{path}: model sha256 {sha256} is neither pinned in this package nor approved in the database;"
+        " approve it with `gnmap models approve PATH` if you trust it"
+    )
 
 
 #: The service's method when none is configured: the shipped model. Never a silent fallback to a
@@ -59,9 +125,35 @@ def cached_method(name: str, model_path: Path | None = None) -> MethodChoice:
 DEFAULT_METHOD = "gnmap"
 
 
-def resolve_method(name: str | None) -> str:
-    """The configured method (``DEFAULT_METHOD`` when ``None``), loaded once here so that a
-    missing or corrupt model stops the command before any flow runs, with the reason."""
+def resolve_method(name: str | None, model_path: Path | None = None, approved_sha256: Collection[str] = ()) -> str:
+    """The configured method as a :func:`method_spec` (``DEFAULT_METHOD`` when ``None``), loaded
+    once here so that a missing, corrupt or untrusted model stops the command before any flow
+    runs, with the reason. ``model_path``: a model other than the shipped default (``--model``);
+    ``approved_sha256``: the models an operator approved (the database's).
+
+    Raises:
+        FileNotFoundError: no model file.
+        ValueError: a model for a classic method; :class:`UntrustedModelError`;
+            :class:`~pipeline.fusion.model_card.ModelIntegrityError` (file and card disagree).
+    """
     method = name or DEFAULT_METHOD
-    cached_method(method)
-    return method
+    if method != "gnmap":
+        if model_path is not None:
+            raise ValueError(f"--model is for the gnmap method, not {method!r}")
+        cached_method(method)
+        return method
+    from pipeline.fusion.model_card import load_verified_model
+    from pipeline.fusion.neural import default_model_path
+
+    path = model_path or default_model_path()
+    if path is None:
+        make_method(method)  # raises FileNotFoundError with the reason
+        raise AssertionError("unreachable")
+    if not Path(path).exists():
+        raise FileNotFoundError(f"no model file {path}")
+    _, card = load_verified_model(path)
+    if card.sha256 not in PINNED_MODEL_SHA256.values() and card.sha256 not in set(approved_sha256):
+        raise UntrustedModelError(_untrusted(path, card.sha256))
+    spec = method_spec(method, Path(path).resolve(), card.sha256)
+    cached_method(spec)
+    return spec

@@ -316,3 +316,50 @@ def test_the_database_password_is_in_no_flow_run_parameter(pg_url: str, tmp_path
         assert secret not in shown and "postgres@127.0.0.1" in shown
     with make_engine(pg_url).connect() as conn:  # the tours went in through the password-less URL
         assert conn.exec_driver_sql("select count(*) from tours").scalar() == 2
+
+
+def test_a_model_runs_only_once_approved_and_the_release_records_it(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 13: a replaced model with a recomputed card sha256 was accepted. `--model` runs an
+    operator's model only after `gnmap models approve`, and the release names the model."""
+    from db import queries as q
+    from db.session import make_engine, session_factory
+    from pipeline.fusion import neural, registry
+    from pipeline.fusion.model_card import read_card
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import simulate_tours
+    from tests.pipeline.fusion.test_trust import retrained_copy
+
+    shipped = neural.default_model_path()
+    if shipped is None:
+        pytest.skip("no model shipped")
+    mine = retrained_copy(shipped, tmp_path / "models" / "mine.onnx")
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    city = generate_city(CityConfig(seed=3, size_m=(120.0, 120.0)))
+    write_tours_jsonl(
+        simulate_tours(city, SimulatorConfig(route_length_m=(100.0, 200.0)), 2, seed=1), tmp_path / "t.jsonl"
+    )
+    registry.cached_method.cache_clear()
+    try:
+        assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", url]) == 0
+        capsys.readouterr()
+        assert main(["rebuild", "--no-align", "--model", str(mine), "--db", url]) == 2
+        assert "gnmap models approve" in capsys.readouterr().err
+        assert main(["models", "approve", str(mine), "--db", url]) == 0
+        assert main(["rebuild", "--no-align", "--model", str(mine), "--db", url]) == 0
+    finally:
+        registry.cached_method.cache_clear()
+    sha = read_card(mine).sha256
+    with session_factory(make_engine(url))() as s:
+        [release] = [r for region in q.list_regions(s) for r in q.list_releases(s, region.id)]
+        models = {m.id: m for m in q.list_model_versions(s)}
+        assert release.method == "gnmap" and models[release.model_version_id].sha256 == sha  # type: ignore[index]
+    capsys.readouterr()
+    assert main(["models", "--db", url]) == 0
+    listing = capsys.readouterr().out
+    assert f"| {sha} | mine | approved" in listing and "pinned in the package" in listing
+    assert main(["releases", "--db", url]) == 0
+    assert f"{sha[:12]} (mine)" in capsys.readouterr().out

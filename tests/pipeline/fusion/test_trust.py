@@ -1,0 +1,94 @@
+"""Which models run (issue 13, item 5): a replaced model with a recomputed card is refused; only
+the package's pinned hashes and operator-approved ones run, and a file swapped after approval
+is refused by every worker."""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import onnx
+import pytest
+
+from pipeline.fusion import neural
+from pipeline.fusion.model_card import read_card, sha256_hex, write_card
+from pipeline.fusion.registry import (
+    PINNED_MODEL_SHA256,
+    UntrustedModelError,
+    cached_method,
+    parse_method_spec,
+    resolve_method,
+)
+
+
+def retrained_copy(source: Path, target: Path, note: str = "replaced") -> Path:
+    """A loadable model that is not the shipped one (another doc string), with a matching card."""
+    model = onnx.load(str(source))
+    model.doc_string = note
+    target.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(model, str(target))
+    card = read_card(source)
+    write_card(target, card.config, card.training_data, card.seed, card.duration_s, card.quality)
+    return target
+
+
+@pytest.fixture()
+def shipped() -> Path:
+    path = neural.default_model_path()
+    if path is None:
+        pytest.skip("no model shipped")
+    return path
+
+
+@pytest.fixture(autouse=True)
+def _fresh_cache() -> Iterator[None]:
+    cached_method.cache_clear()
+    yield
+    cached_method.cache_clear()
+
+
+def test_every_shipped_model_is_pinned() -> None:
+    found = {p.stem: sha256_hex(p.read_bytes()) for p in neural.shipped_models_dir().glob("*.onnx")}
+    assert found == PINNED_MODEL_SHA256  # a retrained shipped model is pinned in the same commit
+
+
+def test_a_replaced_default_model_with_a_recomputed_card_is_refused(
+    shipped: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    folder = tmp_path / "shipped"
+    retrained_copy(shipped, folder / shipped.name)
+    monkeypatch.setattr(neural, "shipped_models_dir", lambda: folder)
+    with pytest.raises(UntrustedModelError, match="neither pinned"):
+        resolve_method(None)
+    with pytest.raises(UntrustedModelError, match="neither pinned"):
+        cached_method("gnmap")  # a worker given the plain name checks the pins too
+
+
+def test_an_approved_model_runs_and_a_swap_after_approval_is_refused(shipped: Path, tmp_path: Path) -> None:
+    path = retrained_copy(shipped, tmp_path / "mine.onnx")
+    sha = read_card(path).sha256
+    with pytest.raises(UntrustedModelError):
+        resolve_method("gnmap", path)
+    spec = resolve_method("gnmap", path, approved_sha256={sha})
+    assert parse_method_spec(spec) == ("gnmap", path.resolve(), sha)
+    assert cached_method(spec).model["sha256"] == sha  # type: ignore[index]
+    retrained_copy(shipped, path, note="swapped after approval")  # file and card replaced together
+    cached_method.cache_clear()  # a worker that loads it now
+    with pytest.raises(UntrustedModelError, match="approved when the run started"):
+        cached_method(spec)
+
+
+def test_the_shipped_model_needs_no_approval_and_a_classic_method_takes_no_model(shipped: Path) -> None:
+    spec = resolve_method(None)
+    assert parse_method_spec(spec)[2] == PINNED_MODEL_SHA256[shipped.stem]
+    assert resolve_method("vote") == "vote"
+    with pytest.raises(ValueError, match="--model is for the gnmap method"):
+        resolve_method("vote", shipped)
+
+
+def test_a_model_copied_elsewhere_keeps_its_pin(shipped: Path, tmp_path: Path) -> None:
+    copy = tmp_path / shipped.name
+    shutil.copy(shipped, copy)
+    shutil.copy(shipped.with_name(shipped.stem + ".card.json"), tmp_path)
+    assert parse_method_spec(resolve_method("gnmap", copy))[1] == copy.resolve()
