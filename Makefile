@@ -1,5 +1,5 @@
 # The two set-up commands of the README: `make demo` (the main job) and `make test` (the suite).
-.PHONY: demo test lint env
+.PHONY: demo test lint env lock
 
 env:
 	scripts/bootstrap.sh
@@ -12,3 +12,7 @@ test: env
 
 lint: env
 	.venv/bin/ruff check . && .venv/bin/ruff format --check .
+
+# Re-resolve requirements.lock and the Docker locks (docs/dependencies.md); `ARGS=--upgrade` for newest.
+lock:
+	scripts/lock.sh $(ARGS)

@@ -1,6 +1,10 @@
 #!/usr/bin/env bash
-# Create the project environment in .venv/ from nothing (idempotent).
-# torch is pinned to the CPU build (constraints.txt); a local wheel directory is used when present.
+# Create the project environment in .venv/ from nothing (idempotent), from the locked versions:
+#   1. every package of requirements.lock, exact version, hash-checked (pip and setuptools included);
+#   2. torch, pinned by version in constraints.txt (the CPU build; a local wheel directory is used when
+#      present), on its own: see docs/dependencies.md for why it has no hash;
+#   3. the project itself, editable, without dependencies and built by the locked setuptools.
+# The stamp hashes these inputs: changing any of them (e.g. `scripts/lock.sh`) reinstalls.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -8,12 +12,17 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.gnmap-installed
-want=$(cat pyproject.toml constraints.txt | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml constraints.txt requirements.lock scripts/bootstrap.sh | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
 extra=()
 [ -d /opt/wheels ] && extra+=(--find-links /opt/wheels)
-.venv/bin/python -m pip install -q --upgrade pip "${extra[@]}"
-.venv/bin/python -m pip install -q -c constraints.txt "${extra[@]}" -e ".[train,postgres,dev]"
+install=(.venv/bin/python -m pip install -q "${extra[@]}")
+"${install[@]}" --require-hashes --no-deps -r requirements.lock
+# torch's own dependencies are in the lock, so this adds torch alone (on a machine without the CPU
+# wheel, PyPI's build and the CUDA packages it pins).
+"${install[@]}" -c constraints.txt "torch==$(sed -n 's/^torch==//p' constraints.txt)"
+"${install[@]}" --no-deps --no-build-isolation --check-build-dependencies -e .
+.venv/bin/python -m pip check
 echo "$want" > "$stamp"
