@@ -19,12 +19,16 @@ RUN apt-get update \
 
 WORKDIR /app
 COPY pyproject.toml README.md constraints.txt ./
+COPY docker/requirements-worker.lock ./docker/
 COPY pipeline ./pipeline
 COPY models ./models
 COPY flows ./flows
 COPY db ./db
-# Base dependencies only: the production path runs the shipped model on ONNX Runtime.
-RUN pip install --no-cache-dir -c constraints.txt ".[postgres]"
+# Base dependencies + postgres only (the production path runs the shipped model on ONNX Runtime), at
+# the exact, hash-checked versions of the lock; then the project, built by the locked setuptools.
+RUN pip install --no-cache-dir --require-hashes --no-deps -r docker/requirements-worker.lock \
+    && pip install --no-cache-dir --no-deps --no-build-isolation . \
+    && pip check
 
 USER gnmap
 VOLUME ["/data"]

@@ -23,6 +23,24 @@ def test_dockerfiles_copy_existing_paths_and_run_real_commands() -> None:
     assert "torch" not in (DOCKER / "Dockerfile").read_text().replace("no torch", "")
 
 
+def test_dockerfiles_install_their_lock_hash_checked() -> None:
+    """Each image installs the exact versions of its own lock (scripts/lock.sh); the only other pip
+    installs are torch by its pinned version and the project itself, with no dependencies."""
+    torch = re.search(r"^torch==\S+$", (REPO_ROOT / "constraints.txt").read_text(), flags=re.M)
+    assert torch
+    for name, lock in (("Dockerfile", "requirements-worker.lock"), ("Dockerfile.train", "requirements-train.lock")):
+        text = (DOCKER / name).read_text().replace("\\\n", " ")
+        assert re.search(rf"^COPY docker/{re.escape(lock)} \./docker/$", text, flags=re.M), f"{name} lacks {lock}"
+        installs = [i.split() for i in re.findall(r"pip install --no-cache-dir ([^&\n]*)", text)]
+        assert installs[0] == ["--require-hashes", "--no-deps", "-r", f"docker/{lock}"], name
+        assert installs[-1] == ["--no-deps", "--no-build-isolation", "."], name  # built by the locked setuptools
+        for args in installs[1:-1]:
+            assert args == ["-c", "constraints.txt", torch.group()], f"{name}: unlocked pip install {args}"
+        assert len(installs) == (3 if name == "Dockerfile.train" else 2), name
+        assert len(re.findall(r"pip install", text)) == len(installs), f"{name}: a pip install without --no-cache-dir"
+        assert "&& pip check" in text, name
+
+
 def test_compose_runs_real_commands_on_images_it_builds() -> None:
     import yaml
 
