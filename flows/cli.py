@@ -246,10 +246,22 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_demo)
 
 
+def _flow_server() -> Any:
+    """Where this command's flow runs report: the Prefect server at ``PREFECT_API_URL``, or one
+    started for the command on loopback, in its own process group led by a guard that stops it
+    when the command dies, SIGKILL included (Prefect's own temporary server outlived a killed
+    command). Local Dask workers report to it as well."""
+    from db.session import data_dir
+    from flows.prefect_server import configured_or_local_server
+
+    return configured_or_local_server(data_dir() / "prefect")
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     from flows.demo import demo_flow
 
-    demo_flow(args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
+    with _flow_server():
+        demo_flow(args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
     return 0
 
 
@@ -312,7 +324,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     else:
         from flows.train import train_flow
 
-        result = train_flow(args.preset, args.out, **kwargs)
+        with _flow_server():
+            result = train_flow(args.preset, args.out, **kwargs)
     print(f"model {result.onnx_path} (card {result.card_path}), ONNX parity {result.parity_max_abs:.1e}")
     return 0
 
@@ -506,13 +519,8 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
     DEFAULT_LIMITS.with_overrides(args.limit)  # a usage error (exit 2) before the flow starts
     engine = _engine(args)
-    rows = ingest_flow(
-        [str(p) for p in args.paths],
-        _flow_db_url(engine),
-        args.replace,
-        args.crs,
-        args.limit,
-    )
+    with _flow_server():
+        rows = ingest_flow([str(p) for p in args.paths], _flow_db_url(engine), args.replace, args.crs, args.limit)
     rejected = sum(r["rejected"] for r in rows)
     if rejected:
         print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
@@ -521,11 +529,8 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _cmd_release(args: argparse.Namespace) -> int:
-    from contextlib import nullcontext
-
     from db import operations as ops
-    from db.session import data_dir, session_factory
-    from flows.prefect_server import configured_or_local_server
+    from db.session import session_factory
     from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
 
     engine = _engine(args)
@@ -533,8 +538,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
     url = _flow_db_url(engine)
     address, workers = _tile_workers(args)
     ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
-    # Local Dask workers must all report to one real Prefect server: start one if none is configured.
-    with configured_or_local_server(data_dir() / "prefect") if workers else nullcontext():
+    with _flow_server():
         try:
             if args.incremental:
                 stats = refuse_flow(

@@ -10,6 +10,10 @@ import pytest
 from flows.cli import EXIT_REJECTED, main
 from tests.conftest import SHARED_DATA
 
+# The commands' flows report to the session's Prefect server (a command starts its own only when
+# none is configured: tests/flows/test_prefect_server.py).
+pytestmark = pytest.mark.usefixtures("prefect_api")
+
 KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
 
 

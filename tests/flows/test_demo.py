@@ -9,7 +9,7 @@ from flows.demo import demo_flow
 from pipeline.export.geopackage import read_geopackage
 
 
-def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
+def test_demo_runs_the_whole_pipeline(tmp_path: Path, prefect_api) -> None:  # type: ignore[no-untyped-def]
     out = tmp_path / "demo"
     summary = demo_flow(out, city_size_m=200.0, city_seed=3, method="vote")
     full, inc = summary["full_release"], summary["incremental_release"]

@@ -168,3 +168,62 @@ def test_sigkilled_parent_leaves_no_prefect_server_running(tmp_path: Path) -> No
             parent.wait(timeout=10)
         if parent.stdout is not None:
             parent.stdout.close()
+
+
+def _descendants(pid: int) -> set[int]:
+    """Live descendants of ``pid`` (through /proc's parent links)."""
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with suppress(OSError, IndexError):
+                fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+                if fields[0] != "Z":
+                    parents[int(entry.name)] = int(fields[1])
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {child for child, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+@pytest.mark.slow
+def test_a_sigkilled_command_leaves_no_prefect_server(tmp_path: Path) -> None:
+    """Issue 13: SIGKILL of a `gnmap` command left its temporary Prefect server running (it was
+    Prefect's own). The command is killed while its server is starting: nothing it started stays."""
+    from tests.pipeline.ingest.tour_samples import make_tour
+
+    tours = tmp_path / "t.jsonl"
+    tours.write_text(json.dumps(make_tour("t1")) + "\n")
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "GNMAP_DATA_DIR": str(tmp_path / "data")}
+    env.pop("PREFECT_API_URL", None)
+    gnmap = Path(sys.executable).with_name("gnmap")
+    command = subprocess.Popen(
+        [str(gnmap), "ingest", str(tours), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"],
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    started: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and command.poll() is None:
+            started = _descendants(command.pid)  # the command starts no process but its server's
+            if started:
+                time.sleep(1.0)  # and whatever the server starts
+                started |= _descendants(command.pid)
+                break
+            time.sleep(0.1)
+        assert command.poll() is None and started, "the command ended before its server started"
+        command.send_signal(signal.SIGKILL)
+        command.wait(timeout=10)
+        left, waited = _wait_gone(started, -1, GONE_WITHIN_S)
+        assert not left, f"processes {left} of the killed command still run {waited:.1f} s later"
+    finally:
+        if command.poll() is None:
+            command.kill()
+            command.wait(timeout=10)
+        for pid in {p for p in started if _alive(p)}:
+            with suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
