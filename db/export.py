@@ -12,6 +12,7 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
 from db import queries as q
+from db.models import ReleaseStatus
 from db.session import session_factory
 from pipeline.core.projection import Projector
 from pipeline.export.features import ExportFeature
@@ -30,10 +31,12 @@ def _region_id(session: Session, region: str | None) -> int | None:
     return row.id
 
 
-def resolve_releases(engine: Engine, release_id: int | None, region: str | None = None) -> dict[str, int]:
+def resolve_releases(
+    engine: Engine, release_id: int | None, region: str | None = None, *, published_only: bool = False
+) -> dict[str, int]:
     """Region name -> release id: the given release (which must be of ``region`` when both are
-    given), else the latest published release of ``region``, else that of every region that has
-    one. Raises ``ValueError`` if there is none."""
+    given, and published with ``published_only``), else the latest published release of
+    ``region``, else that of every region that has one. Raises ``ValueError`` if there is none."""
     with session_factory(engine)() as session:
         region_id = _region_id(session, region)
         if release_id is not None:
@@ -42,6 +45,11 @@ def resolve_releases(engine: Engine, release_id: int | None, region: str | None 
                 raise ValueError(f"no release {release_id}")
             if region_id is not None and release.region_id != region_id:
                 raise ValueError(f"release {release_id} is not a release of region {region!r}")
+            if published_only and release.status is not ReleaseStatus.PUBLISHED:
+                raise ValueError(
+                    f"release {release_id} is {release.status.value}, not published: it is not a map to export"
+                    " (`gnmap releases` lists the published ones)"
+                )
             owner = q.get_region_by_id(session, release.region_id)
             assert owner is not None
             return {owner.name: release.id}
@@ -71,8 +79,9 @@ def export_releases(
 ) -> list[tuple[str, Path, int]]:
     """Export the release(s) of :func:`resolve_releases`: (region, path, count) for each. One
     release is written to ``out``; several (every region's latest) to one file per region,
-    ``out`` with the region name before the suffix (``map.geojson`` -> ``map.karlsruhe.geojson``)."""
-    found = resolve_releases(engine, release_id, region)
+    ``out`` with the region name before the suffix (``map.geojson`` -> ``map.karlsruhe.geojson``).
+    A release that is not published (building, failed) is refused, not written as an empty map."""
+    found = resolve_releases(engine, release_id, region, published_only=True)
     written = []
     for name, rid in found.items():
         path = out if len(found) == 1 else out.with_name(f"{out.stem}.{name}{out.suffix}")

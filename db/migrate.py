@@ -59,6 +59,21 @@ def downgrade(engine: Engine, revision: str = "base") -> None:
         command.downgrade(cfg, revision)
 
 
+def require_head(engine: Engine) -> None:
+    """Raise ``ValueError`` unless the database is at the newest schema (the read-only commands
+    do not migrate: ``gnmap db upgrade`` does)."""
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        current = MigrationContext.configure(conn).get_current_revision()
+    head = heads()[0]
+    if current != head:
+        raise ValueError(
+            f"the database is at schema revision {current or 'none'}, this gnmap reads {head}:"
+            " run `gnmap db upgrade` first (read-only commands never migrate)"
+        )
+
+
 def heads() -> list[str]:
     """The migration heads (there must be exactly one)."""
     return list(ScriptDirectory.from_config(alembic_config("sqlite://")).get_heads())

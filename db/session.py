@@ -71,14 +71,39 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cur.close()
 
 
-def make_engine(url: str | None = None) -> Engine:
-    """An engine for the URL; SQLite gets foreign keys, WAL and a busy timeout."""
+def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
+    """An engine for the URL; SQLite gets foreign keys, WAL and a busy timeout.
+
+    ``read_only`` (the commands that only read): SQLite opens the file with ``mode=ro``, so a
+    database file the user may only read works and nothing can be written; PostgreSQL sessions
+    are read-only transactions.
+
+    Raises:
+        ValueError: ``read_only`` and the SQLite file does not exist.
+    """
     url = _with_password(database_url(url))
     if url.startswith("sqlite"):
+        if read_only:
+            path = make_url(url).database
+            if not path or not Path(path).is_file():
+                raise ValueError(f"no database at {path or url}: ingest tours first (gnmap ingest)")
+            engine = create_engine(
+                f"sqlite:///file:{Path(path).resolve()}?mode=ro&uri=true", connect_args={"timeout": 30}
+            )
+            event.listen(engine, "connect", _sqlite_read_pragmas)
+            return engine
         engine = create_engine(url, connect_args={"timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
+    if read_only:
+        return create_engine(url, pool_pre_ping=True, connect_args={"options": "-c default_transaction_read_only=on"})
     return create_engine(url, pool_pre_ping=True)
+
+
+def _sqlite_read_pragmas(dbapi_connection: Any, _record: Any) -> None:
+    cur = dbapi_connection.cursor()
+    cur.execute("PRAGMA busy_timeout=30000")  # no journal_mode: changing it would write
+    cur.close()
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

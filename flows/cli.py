@@ -353,6 +353,17 @@ def _engine(args: argparse.Namespace, migrate: bool = True) -> Any:
     return engine
 
 
+def _read_engine(args: argparse.Namespace) -> Any:
+    """An engine for the commands that only read: opened read-only, never migrated (a read-only
+    database file works), and refused unless the schema is the newest."""
+    from db.migrate import require_head
+    from db.session import database_url, make_engine
+
+    engine = make_engine(database_url(args.db), read_only=True)
+    require_head(engine)
+    return engine
+
+
 def _flow_db_url(engine: Any) -> str:
     """The database as flow runs receive it: no password in their parameters (db.session)."""
     from db.session import url_without_password
@@ -567,7 +578,7 @@ def _cmd_regions(args: argparse.Namespace) -> int:
     from db import queries as q
     from db.session import session_factory
 
-    sessions = session_factory(_engine(args))
+    sessions = session_factory(_read_engine(args))
     auto = ops.auto_create_regions(sessions)
     with sessions() as session:
         print("| name | kind | CRS | lon min | lat min | lon max | lat max | tours | releases |")
@@ -606,7 +617,7 @@ def _cmd_releases(args: argparse.Namespace) -> int:
     from db import queries as q
     from db.session import session_factory
 
-    with session_factory(_engine(args))() as session:
+    with session_factory(_read_engine(args))() as session:
         names = {r.id: r.name for r in q.list_regions(session)}
         region_id = next((i for i, n in names.items() if n == args.region), None)
         if args.region is not None and region_id is None:
@@ -635,7 +646,7 @@ def _cmd_models(args: argparse.Namespace) -> int:
     print("| sha256 | name | trusted |\n|---|---|---|")
     for name, sha in PINNED_MODEL_SHA256.items():
         print(f"| {sha} | {name} | pinned in the package |")
-    with session_factory(_engine(args))() as session:
+    with session_factory(_read_engine(args))() as session:
         for row in q.list_model_versions(session):
             if row.sha256 in PINNED_MODEL_SHA256.values():
                 continue
@@ -662,7 +673,7 @@ def _cmd_rejections(args: argparse.Namespace) -> int:
     from db import queries as q
     from db.session import session_factory
 
-    with session_factory(_engine(args))() as session:
+    with session_factory(_read_engine(args))() as session:
         rows = q.rejections(session, last=args.last)
     print("| id | when | file | tour | frame | element | reason |\n|---:|---|---|---|---:|---:|---|")
     for r in rows:
@@ -677,7 +688,7 @@ def _cmd_rejections(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from db.export import export_releases
 
-    for region, path, n in export_releases(_engine(args), args.release, args.format, args.out, args.region):
+    for region, path, n in export_releases(_read_engine(args), args.release, args.format, args.out, args.region):
         print(f"wrote {n} features of region {region} to {path}")
     return 0
 
@@ -688,9 +699,9 @@ def _cmd_diff(args: argparse.Namespace) -> int:
     if (args.release_a is None) != (args.release_b is None):
         raise ValueError("diff takes two release ids, or none (each region's latest release against its parent)")
     if args.release_a is None:
-        print(diff_latest(_engine(args), args.region))
+        print(diff_latest(_read_engine(args), args.region))
     else:
-        print(diff_release_ids(_engine(args), args.release_a, args.release_b, args.region))
+        print(diff_release_ids(_read_engine(args), args.release_a, args.release_b, args.region))
     return 0
 
 
@@ -703,12 +714,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; its exit status is in docs/service.md ("Exit status"). Errors are one
+    line, ``gnmap: error: ...``; ``GNMAP_DEBUG=1`` shows the traceback instead."""
+    import os
+
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from pipeline.fusion.model_card import ModelIntegrityError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, ModelIntegrityError) as exc:  # usage or configuration
+        if os.environ.get("GNMAP_DEBUG"):
+            raise
         print(f"gnmap: error: {exc}", file=sys.stderr)
         return 2
+    except (OSError, RuntimeError, SQLAlchemyError) as exc:  # the command failed
+        if os.environ.get("GNMAP_DEBUG"):
+            raise
+        reason = getattr(exc, "orig", None) or exc  # a database error: the driver's message, not the SQL
+        print(f"gnmap: error: {type(exc).__name__}: {str(reason).strip()}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

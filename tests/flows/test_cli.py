@@ -367,3 +367,71 @@ def test_a_model_runs_only_once_approved_and_the_release_records_it(
     assert f"| {sha} | mine | approved" in listing and "pinned in the package" in listing
     assert main(["releases", "--db", url]) == 0
     assert f"{sha[:12]} (mine)" in capsys.readouterr().out
+
+
+def test_read_only_commands_open_the_database_read_only_and_never_migrate(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Issue 13: read-only commands failed on a read-only database file, because every command
+    migrated first. Now they open it read-only (SQLite mode=ro), refuse an old schema instead of
+    migrating it, and export refuses a release that is not published (it wrote an empty map)."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import OperationalError
+
+    from db import queries as q
+    from db.migrate import downgrade, upgrade
+    from db.models import ReleaseKind
+    from db.session import make_engine, session_factory
+    from pipeline.ingest.gnmap_tour import write_tours_jsonl
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+    from pipeline.sim.simulate import simulate_tours
+
+    db_file = tmp_path / "db.sqlite"
+    url = f"sqlite:///{db_file}"
+    assert main(["releases", "--db", url]) == 2 and not db_file.exists()  # nothing created either
+    city = generate_city(CityConfig(seed=3, size_m=(120.0, 120.0)))
+    write_tours_jsonl(simulate_tours(city, SimulatorConfig(route_length_m=(100.0, 200.0)), 2, 1), tmp_path / "t.jsonl")
+    assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", url]) == 0
+    assert main(["rebuild", "--method", "vote", "--no-align", "--db", url]) == 0
+
+    with pytest.raises(OperationalError, match="readonly"), make_engine(url, read_only=True).begin() as conn:
+        conn.execute(text("DELETE FROM map_features"))
+    engine = make_engine(url)
+    downgrade(engine, "0007")
+    capsys.readouterr()
+    assert main(["releases", "--db", url]) == 2
+    assert "gnmap db upgrade" in capsys.readouterr().err
+    with engine.connect() as conn:  # not migrated behind the operator's back
+        assert conn.exec_driver_sql("select version_num from alembic_version").scalar() == "0007"
+    upgrade(engine)
+    assert main(["releases", "--db", url]) == 0
+
+    sessions = session_factory(engine)
+    with sessions.begin() as s:
+        building = q.create_release(s, ReleaseKind.FULL, "vote", q.list_regions(s)[0], None, builder={}).id
+    out = tmp_path / "map.geojson"
+    capsys.readouterr()
+    assert main(["export", "--release", str(building), "--out", str(out), "--db", url]) == 2
+    assert "is building, not published" in capsys.readouterr().err and not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("error", "status"),
+    [(RuntimeError("boom"), 1), (PermissionError(13, "Permission denied"), 1), (ValueError("bad"), 2)],
+)
+def test_errors_are_one_line_not_a_traceback(
+    error: Exception, status: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import flows.cli
+
+    def fail(args):  # type: ignore[no-untyped-def]
+        raise error
+
+    monkeypatch.setattr(flows.cli, "_cmd_releases", fail)
+    assert main(["releases"]) == status
+    err = capsys.readouterr().err
+    assert err.startswith("gnmap: error: ") and "Traceback" not in err and len(err.splitlines()) == 1
+    monkeypatch.setenv("GNMAP_DEBUG", "1")
+    with pytest.raises(type(error)):
+        main(["releases"])
