@@ -17,7 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, TypeVar
 
-from sqlalchemy.exc import DataError, IntegrityError
+from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
@@ -30,6 +30,7 @@ from pipeline.core.timing import timed
 from pipeline.core.tours import WorldTour
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.registry import UntrustedModelError, model_is_trusted
 from pipeline.ingest.element_checks import MAX_ID_LENGTH
 from pipeline.ingest.errors import MAX_REASON_LENGTH, MAX_SOURCE_LENGTH, TourFormatError, escaped_text
 from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
@@ -39,6 +40,7 @@ from pipeline.ingest.regions import (
     RegionSpec,
     assign_region,
     auto_region,
+    check_crs,
     configured_region,
     no_region_reason,
     region_for_first_tour,
@@ -212,6 +214,8 @@ def ingest_file(
     database refuses, the same tour committed by a concurrent ingest. Only a database that
     cannot be reached (or written) stops the file.
     """
+    if crs is not None:
+        check_crs(crs)  # a bad --crs is the caller's error, before any tour
     report = IngestReport()
     source = escaped_text(str(path), MAX_SOURCE_LENGTH)
     state = _IngestState(list_regions(sessions), auto_create_regions(sessions), limits)
@@ -227,8 +231,10 @@ def ingest_file(
                 report.merge(_ingest_tour_once_more_on_conflict(sessions, item, region, state, source, replace))
             except _TourRefusedError as exc:
                 _reject(sessions, source, str(exc), item.tour_id, None, None, report)
-            except (ValueError, DataError) as exc:  # projection or region set-up, or a refused value
-                reason = f"not accepted: {str(getattr(exc, 'orig', None) or exc).strip()}"
+            except (OperationalError, InterfaceError):
+                raise  # the database is unreachable: no tour can go in; the task retries the file
+            except Exception as exc:  # a value the database refuses, a CRS that cannot project it, ...
+                reason = f"not accepted: {type(exc).__name__}: {str(getattr(exc, 'orig', None) or exc).strip()}"
                 _reject(sessions, source, reason, item.tour_id, None, None, report)
     except OSError as exc:
         _reject(sessions, source, f"cannot read file: {exc}", None, None, None, report)
@@ -259,6 +265,10 @@ def _region_for(
 ) -> Region | None:
     """The tour's region, created if allowed; ``None`` (and a recorded rejection) if none takes it."""
     positions = tour_positions_deg(tour)
+    try:
+        state.limits.check_tour_extent(positions)
+    except ValueError as exc:
+        raise _TourRefusedError(str(exc)) from None
     specs = [region_spec(r) for r in state.regions]
     found = assign_region(positions, specs)
     if found is not None:
@@ -398,7 +408,7 @@ class TileJob:
 
     tile_id: int
     key: TileKey
-    input_version: int = 0
+    input_version: int
 
 
 def plan_tiles(
@@ -468,6 +478,13 @@ def start_release(
                 q.mark_failed(session, stale.id, "abandoned: the run that built it did not finish")
         model_id = None
         if model is not None:
+            # Here, not only in the command: a run started through the Prefect API can name any
+            # model file and its sha256 in its method spec; the database says what is approved.
+            if not model_is_trusted(model["sha256"], q.approved_model_hashes(session)):
+                raise UntrustedModelError(
+                    f"model {model['name']} (sha256 {model['sha256']}) is neither pinned in this package nor"
+                    " approved in this database (gnmap models approve PATH): no release is started with it"
+                )
             model_id = q.register_model_version(session, model["sha256"], model["name"], model["card"]).id
         parent = q.latest_published_release(session, region.id)  # the same region's
         release = q.create_release(
@@ -655,13 +672,17 @@ def finish_full_release(
 
 def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, list[MapElement]]:
     """The cached fusion output of each tile: for its current inputs, or, where a tour changed
-    them after the fusion task ran, the newest fusion of the tile (the release publishes the
-    inputs it fused, and the tile stays dirty for the next one). Every tile must have one."""
+    them after the fusion task ran, the fusion of the inputs that task fused (its fingerprint is
+    the tile's ``input_fingerprint``; the newest fusion of the tile if a concurrent run has
+    overwritten that): the release publishes what was fused, and the tile stays dirty for the
+    next one. Every tile must have one."""
     fps = tile_fingerprints(session, [j.tile_id for j in jobs])
     cached = q.cached_fusions(session, list(fps.items()), method_key)
     behind = [j.tile_id for j in jobs if j.tile_id not in cached]
-    if behind:
-        cached |= q.newest_fusions(session, behind, method_key)
+    if behind:  # first the inputs the last fusion task fused (tiles.input_fingerprint), then the newest
+        fused = [(t.id, t.input_fingerprint) for t in q.tiles_by_ids(session, behind) if t.input_fingerprint]
+        cached |= q.cached_fusions(session, fused, method_key)
+        cached |= q.newest_fusions(session, [t for t in behind if t not in cached], method_key)
     missing = [j.key for j in jobs if j.tile_id not in cached]
     if missing:
         raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")

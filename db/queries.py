@@ -313,7 +313,10 @@ def all_tours(session: Session, region_id: int) -> list[Tour]:
 
 
 def set_pose_correction(session: Session, tour_id: str, correction: dict[str, Any] | None) -> None:
-    session.execute(update(Tour).where(Tour.tour_id == tour_id).values(pose_correction=correction))
+    """One tour's correction by id (see :func:`set_pose_corrections`)."""
+    pk = session.scalar(select(Tour.id).where(Tour.tour_id == tour_id))
+    if pk is not None:
+        set_pose_corrections(session, {pk: correction})
 
 
 def set_fingerprint(session: Session, tile_id: int, fingerprint: str) -> None:
@@ -761,6 +764,15 @@ def pose_corrections_of(session: Session, tour_pks: Sequence[int]) -> dict[int, 
 
 
 def set_pose_corrections(session: Session, corrections: dict[int, dict[str, Any] | None]) -> None:
-    """Store many tours' corrections by pk (``None``: no correction)."""
+    """Store many tours' corrections by pk (``None``: no correction). A correction changes the
+    inputs of the tiles the tour observes, so those are marked dirty (:func:`mark_dirty`)."""
     for pk, correction in corrections.items():
         session.execute(update(Tour).where(Tour.id == pk).values(pose_correction=correction))
+    for batch in _in_batches(sorted(corrections)):
+        observed = select(TourObservation.tile_pk).where(TourObservation.tour_pk.in_(batch))
+        session.execute(
+            update(Tile)
+            .where(Tile.id.in_(observed))
+            .values(state=TileState.DIRTY, input_version=Tile.input_version + 1)
+            .execution_options(synchronize_session=False)
+        )

@@ -14,8 +14,10 @@ own, its local Dask workers, and, set by the operator, remote workers), and
 from __future__ import annotations
 
 import os
+import sqlite3
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
@@ -40,25 +42,45 @@ def database_url(explicit: str | None = None) -> str:
 
 #: The environment variable that holds the database password for URLs given without one.
 PASSWORD_VARIABLE = "GNMAP_DB_PASSWORD"
+#: The database that password belongs to (a URL without password); default ``GNMAP_DB_URL``.
+PASSWORD_TARGET_VARIABLE = "GNMAP_DB_PASSWORD_FOR"
 
 
 def url_without_password(url: str) -> str:
     """The URL as flows receive it: without its password. The password, if there was one, is put
     in :data:`PASSWORD_VARIABLE` in this process's environment, which the processes it starts
-    (local Dask workers) inherit."""
+    (local Dask workers) inherit, with the database it belongs to in :data:`PASSWORD_TARGET_VARIABLE`."""
     parsed = make_url(url)
     if parsed.password is None:
         return url
-    os.environ[PASSWORD_VARIABLE] = str(parsed.password)
     # URL.set(password=None) keeps the password (None means "unchanged"); URL is a NamedTuple.
-    return parsed._replace(password=None).render_as_string(hide_password=False)
+    public = parsed._replace(password=None).render_as_string(hide_password=False)
+    os.environ[PASSWORD_VARIABLE] = str(parsed.password)
+    os.environ[PASSWORD_TARGET_VARIABLE] = public
+    return public
+
+
+def _same_database(a: str, b: str) -> bool:
+    ua, ub = make_url(a), make_url(b)
+    return (ua.get_backend_name(), ua.username, ua.host, ua.port, ua.database) == (
+        ub.get_backend_name(),
+        ub.username,
+        ub.host,
+        ub.port,
+        ub.database,
+    )
 
 
 def _with_password(url: str) -> str:
-    """The URL with the password from :data:`PASSWORD_VARIABLE` when it has none of its own."""
+    """The URL with the password from :data:`PASSWORD_VARIABLE` when it has none of its own and
+    names the database the password belongs to: a run started through the Prefect API with
+    another host in its ``db_url`` must not get the password sent there."""
     password = os.environ.get(PASSWORD_VARIABLE)
+    target = os.environ.get(PASSWORD_TARGET_VARIABLE) or os.environ.get("GNMAP_DB_URL")
     parsed = make_url(url)
-    if not password or parsed.password is not None or parsed.get_backend_name() == "sqlite":
+    if not password or not target or parsed.password is not None or parsed.get_backend_name() == "sqlite":
+        return url
+    if not _same_database(url, target):
         return url
     return parsed.set(password=password).render_as_string(hide_password=False)
 
@@ -87,9 +109,10 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
             path = make_url(url).database
             if not path or not Path(path).is_file():
                 raise ValueError(f"no database at {path or url}: ingest tours first (gnmap ingest)")
-            engine = create_engine(
-                f"sqlite:///file:{Path(path).resolve()}?mode=ro&uri=true", connect_args={"timeout": 30}
-            )
+            # A URI, quoted: a '#' or '?' in the path would otherwise end it (and SQLite would
+            # open, read-write, the file named by the part before).
+            uri = f"file:{quote(str(Path(path).resolve()))}?mode=ro"
+            engine = create_engine("sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=30))
             event.listen(engine, "connect", _sqlite_read_pragmas)
             return engine
         engine = create_engine(url, connect_args={"timeout": 30})

@@ -27,6 +27,7 @@ import select
 import signal
 import subprocess
 import sys
+import time
 
 POLL_S = 0.5
 
@@ -38,15 +39,37 @@ def _parent_gone(parent_pid: int, lifeline: int) -> bool:
     return bool(readable) and not os.read(lifeline, 1)  # EOF: every write end is closed
 
 
+def _others_in_group() -> bool:
+    """Whether a live process other than this guard is in its process group (Linux /proc)."""
+    me, group = os.getpid(), os.getpgid(0)
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == me:
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[2]) == group and fields[0] != "Z":
+            return True
+    return False
+
+
 def _stop_group(child: subprocess.Popen[bytes], grace_s: float) -> None:
-    """SIGTERM to the whole group (this guard ignores it), SIGKILL to the group after
-    ``grace_s`` if the command is still running (which ends this guard as well)."""
+    """SIGTERM to the whole group (this guard ignores it), then SIGKILL to the group if the
+    command or anything it spawned is still there after ``grace_s`` (which ends this guard too):
+    a descendant that ignores SIGTERM, or outlives the command, must not survive it."""
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, signal.SIG_IGN)
     os.killpg(0, signal.SIGTERM)  # the command's descendants too, not only the command
+    deadline = time.monotonic() + grace_s
     try:
         child.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
+        os.killpg(0, signal.SIGKILL)
+    while _others_in_group() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if _others_in_group():
         os.killpg(0, signal.SIGKILL)
 
 

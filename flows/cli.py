@@ -214,6 +214,13 @@ def _method_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
 def _model_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
@@ -246,22 +253,45 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_cmd_demo)
 
 
+class FlowFailedError(RuntimeError):
+    """A flow run failed after it started work: exit 1, even for a ``ValueError`` raised inside
+    it (exit 2 is for what is wrong before any work: docs/service.md, "Exit status")."""
+
+
+def _run_flow(flow: Any, *args: Any, **kwargs: Any) -> Any:
+    from pipeline.fusion.model_card import ModelIntegrityError
+
+    try:
+        return flow(*args, **kwargs)
+    except (ValueError, ModelIntegrityError) as exc:  # FileNotFoundError is an OSError: exit 1 already
+        raise FlowFailedError(f"{type(exc).__name__}: {exc}") from exc
+
+
 def _flow_server() -> Any:
     """Where this command's flow runs report: the Prefect server at ``PREFECT_API_URL``, or one
     started for the command on loopback, in its own process group led by a guard that stops it
     when the command dies, SIGKILL included (Prefect's own temporary server outlived a killed
-    command). Local Dask workers report to it as well."""
-    from db.session import data_dir
+    command). Local Dask workers report to it as well. Its database is the command's own, in a
+    temporary folder: two commands at once would otherwise run two servers on one SQLite file.
+    Runs that should stay visible go to a configured server (``gnmap serve``'s, or compose's)."""
+    import tempfile
+    from contextlib import contextmanager
+
     from flows.prefect_server import configured_or_local_server
 
-    return configured_or_local_server(data_dir() / "prefect")
+    @contextmanager
+    def server() -> Any:
+        with tempfile.TemporaryDirectory(prefix="gnmap-prefect-") as home, configured_or_local_server(Path(home)) as s:
+            yield s
+
+    return server()
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from flows.demo import demo_flow
 
     with _flow_server():
-        demo_flow(args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
+        _run_flow(demo_flow, args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
     return 0
 
 
@@ -325,7 +355,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         from flows.train import train_flow
 
         with _flow_server():
-            result = train_flow(args.preset, args.out, **kwargs)
+            result = _run_flow(train_flow, args.preset, args.out, **kwargs)
     print(f"model {result.onnx_path} (card {result.card_path}), ONNX parity {result.parity_max_abs:.1e}")
     return 0
 
@@ -429,7 +459,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     _db_arg(ap, sub=True)
     ap.set_defaults(func=_cmd_models_approve)
     rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
-    rj.add_argument("--last", type=int, default=50, help="how many, newest last (default 50)")
+    rj.add_argument("--last", type=_positive_int, default=50, help="how many, newest last (default 50)")
     _db_arg(rj)
     rj.set_defaults(func=_cmd_rejections)
     rel = sub.add_parser("releases", help="list map releases")
@@ -473,6 +503,13 @@ def _tile_workers(args: argparse.Namespace) -> tuple[str | None, int | None]:
     import os
 
     address = args.dask_address or (None if args.workers else os.environ.get("GNMAP_DASK_ADDRESS") or None)
+    if address and not os.environ.get("PREFECT_API_URL"):
+        # The server a command starts for itself listens on this host's loopback, which the
+        # cluster's workers cannot reach: each would start a temporary server of its own.
+        raise ValueError(
+            f"--dask-address {address}: the cluster's workers and this command must report to one Prefect"
+            " server: set PREFECT_API_URL (to the server the workers have)"
+        )
     return address, args.workers
 
 
@@ -527,11 +564,16 @@ def _cmd_db_upgrade(args: argparse.Namespace) -> int:
 def _cmd_ingest(args: argparse.Namespace) -> int:
     from flows.service import ingest_flow
     from pipeline.ingest.limits import DEFAULT_LIMITS
+    from pipeline.ingest.regions import check_crs
 
-    DEFAULT_LIMITS.with_overrides(args.limit)  # a usage error (exit 2) before the flow starts
+    DEFAULT_LIMITS.with_overrides(args.limit)  # usage errors (exit 2) before the flow starts
+    if args.crs is not None:
+        check_crs(args.crs)
     engine = _engine(args)
     with _flow_server():
-        rows = ingest_flow([str(p) for p in args.paths], _flow_db_url(engine), args.replace, args.crs, args.limit)
+        rows = _run_flow(
+            ingest_flow, [str(p) for p in args.paths], _flow_db_url(engine), args.replace, args.crs, args.limit
+        )
     rejected = sum(r["rejected"] for r in rows)
     if rejected:
         print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
@@ -552,11 +594,18 @@ def _cmd_release(args: argparse.Namespace) -> int:
     with _flow_server():
         try:
             if args.incremental:
-                stats = refuse_flow(
-                    url, method, dask_address=address, workers=workers, align=not args.no_align, region=args.region
+                stats = _run_flow(
+                    refuse_flow,
+                    url,
+                    method,
+                    dask_address=address,
+                    workers=workers,
+                    align=not args.no_align,
+                    region=args.region,
                 )
             else:
-                stats = rebuild_flow(
+                stats = _run_flow(
+                    rebuild_flow,
                     url,
                     method,
                     align=not args.no_align,

@@ -26,7 +26,7 @@ from pipeline.core.elements import VectorMap
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import evaluate_maps, format_report_table
 from pipeline.export.preview import render_preview
-from pipeline.fusion.registry import resolve_method
+from pipeline.fusion.registry import method_name, resolve_method
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.loading import default_city
@@ -66,7 +66,7 @@ def demo_flow(
     pred = VectorMap(city.crs, elements, "release")
     result = evaluate_maps(pred, city.elements, TileGrid(city.crs))
     render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
-    table = format_report_table({f"release {release_id} ({method})": result})
+    table = format_report_table({f"release {release_id} ({method_name(method)})": result})
     (out_dir / "quality.md").write_text(table)
     create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")
     (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")

@@ -376,7 +376,7 @@ def _build_release(
         update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
         "region": region,
-        "method": method,
+        "method": method_of(method),
         "kind": "incremental" if incremental else "full",
         "tiles_fused": fused,
         "tiles_cached": cached,

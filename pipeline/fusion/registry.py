@@ -4,8 +4,10 @@ Which models run. A model's card vouches for its file (the card's sha256), but b
 folder: whoever can replace the model can rewrite its card. So a model runs only if its sha256
 is pinned here, in the package's code (:data:`PINNED_MODEL_SHA256`, the shipped models), or was
 approved by an operator into the database (``gnmap models approve PATH``). A command checks
-this once (:func:`resolve_method`) and hands the tasks a *method spec*, ``gnmap?model=PATH&
-sha256=HEX``: every worker loads that file and refuses it unless its sha256 is the approved one.
+this once (:func:`resolve_method`) and hands the tasks a *method spec*, ``gnmap?sha256=HEX``
+(the shipped default, found by each worker in its own installation) or ``gnmap?model=PATH&
+sha256=HEX``: every worker refuses a file whose sha256 is not that one, and the release refuses
+to start for a hash that is neither pinned nor approved (a spec forged through the Prefect API).
 """
 
 from __future__ import annotations
@@ -40,7 +42,6 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     if name == "gmm":
         return MethodChoice(GMMFusion(), f"gmm|{VECTORIZER_VERSION}", None)
     if name == "gnmap":
-        from pipeline.fusion.model_card import load_verified_model
         from pipeline.fusion.neural import OnnxFusion, default_model_path
 
         path = model_path or default_model_path()
@@ -49,8 +50,8 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
                 "no trained model in models/shipped/ (gnmap-default.onnx): the default method needs it;"
                 " reinstall, train one (gnmap train), or choose a classic fusion explicitly (--method vote)"
             )
-        _, card = load_verified_model(path)
-        fusion = OnnxFusion(path)
+        fusion = OnnxFusion(path)  # one read: the bytes hashed are the bytes the runtime runs
+        card = fusion.card
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
         return MethodChoice(fusion, f"gnmap:{card.sha256}|{VECTORIZER_VERSION}", info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
@@ -70,10 +71,10 @@ class UntrustedModelError(ValueError):
 
 
 def method_spec(name: str, model_path: Path | None = None, sha256: str | None = None) -> str:
-    """The text that names a method and, for ``gnmap``, the exact model file and its sha256."""
-    if model_path is None:
-        return name
-    return f"{name}?{urlencode({'model': str(model_path), 'sha256': sha256 or ''})}"
+    """The text that names a method and, for ``gnmap``, its model's sha256 and, unless it is the
+    shipped default (which each worker finds in its own installation), the model file."""
+    fields = {k: v for k, v in (("model", str(model_path) if model_path else ""), ("sha256", sha256 or "")) if v}
+    return f"{name}?{urlencode(fields)}" if fields else name
 
 
 def parse_method_spec(spec: str) -> tuple[str, Path | None, str | None]:
@@ -96,7 +97,9 @@ def cached_method(spec: str) -> MethodChoice:
     """The method of a :func:`method_spec`, once per process: tile tasks reuse the loaded ONNX
     Runtime session (loading and hash-checking the model costs about as much as fusing a batch
     of tiles). ``gnmap`` without a model is the shipped default, which must be pinned; with a
-    model and sha256, the file must still have that sha256.
+    sha256, the model (the given file, or the default) must still have that sha256. Which
+    hashes an operator approved is checked where the release starts
+    (:func:`db.operations.start_release`), not here.
 
     Raises:
         UntrustedModelError: as above.
@@ -154,6 +157,11 @@ def resolve_method(name: str | None, model_path: Path | None = None, approved_sh
     _, card = load_verified_model(path)
     if card.sha256 not in PINNED_MODEL_SHA256.values() and card.sha256 not in set(approved_sha256):
         raise UntrustedModelError(_untrusted(path, card.sha256))
-    spec = method_spec(method, Path(path).resolve(), card.sha256)
+    spec = method_spec(method, Path(path).resolve() if model_path is not None else None, card.sha256)
     cached_method(spec)
     return spec
+
+
+def model_is_trusted(sha256: str, approved_sha256: Collection[str]) -> bool:
+    """Pinned in the package or approved by an operator."""
+    return sha256 in PINNED_MODEL_SHA256.values() or sha256 in set(approved_sha256)

@@ -37,6 +37,9 @@ class InputLimits:
             tens].
         max_tiles_per_tour: most tiles one tour may touch [5,000 tiles of 51.2 m: about 80 km of
             road].
+        max_tour_extent_m: largest bounding-box diagonal of a tour's positions (its poses, or a
+            GeoJSON tour's vertices) [100 km]: one element 20,000 km away from the rest would
+            otherwise make tiles on the far side of the earth in the tour's region.
     """
 
     max_crossing_extent_m: float = 100.0
@@ -44,6 +47,7 @@ class InputLimits:
     max_points_per_element: int = 10_000
     max_elements_per_frame: int = 1000
     max_tiles_per_tour: int = 5000
+    max_tour_extent_m: float = 100_000.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -92,6 +96,15 @@ class InputLimits:
             raise ValueError(
                 f"implausible: {n_elements} elements in one frame (limit max_elements_per_frame ="
                 f" {self.max_elements_per_frame})"
+            )
+
+    def check_tour_extent(self, lonlat_deg: FloatArray) -> None:
+        """Raise ``ValueError`` if a tour's (N, 2) lon/lat positions spread too far."""
+        extent_m = _extent_m(lonlat_deg, lonlat=True)
+        if extent_m > self.max_tour_extent_m:
+            raise ValueError(
+                f"implausible: the tour's positions span {extent_m / 1000.0:.1f} km (limit max_tour_extent_m ="
+                f" {self.max_tour_extent_m:g} m)"
             )
 
     def check_tiles(self, n_tiles: int) -> None:

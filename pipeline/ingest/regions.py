@@ -108,14 +108,19 @@ def configured_region(
             f"bbox {lonlat_bounds_deg} must be LON_MIN LAT_MIN LON_MAX LAT_MAX with min < max,"
             " lon in [-180, 180] and lat in [-90, 90]"
         )
-    crs = crs or utm_crs_for_lonlat((lo_lon + hi_lon) / 2.0, (lo_lat + hi_lat) / 2.0)
+    crs = check_crs(crs or utm_crs_for_lonlat((lo_lon + hi_lon) / 2.0, (lo_lat + hi_lat) / 2.0))
+    return RegionSpec(name, crs, (lo_lon, lo_lat, hi_lon, hi_lat), auto_created=False)
+
+
+def check_crs(crs: str) -> str:
+    """``crs`` if it is a code pyproj knows that fits the database column; ``ValueError`` otherwise."""
     if len(crs) > MAX_CRS_LENGTH:
         raise ValueError(f"a CRS is given by a code such as 'EPSG:32632' (at most {MAX_CRS_LENGTH} characters)")
     try:
         pyproj.CRS.from_user_input(crs)  # before anything is stored
     except pyproj.exceptions.CRSError as exc:
         raise ValueError(f"unknown CRS {crs!r}: {exc}") from exc
-    return RegionSpec(name, crs, (lo_lon, lo_lat, hi_lon, hi_lat), auto_created=False)
+    return crs
 
 
 def tour_positions_deg(tour: Tour | GeoTour) -> FloatArray:

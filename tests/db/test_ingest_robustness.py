@@ -169,3 +169,29 @@ def test_a_tour_over_the_tile_limit_is_rejected_and_a_replaced_tour_survives(ses
     assert "max_tiles_per_tour = 1" in row.reason
     with sessions() as s:  # the refused replacement rolled back: the stored tour is the first one
         assert s.scalars(select(Tour)).one().n_frames == 4
+
+
+def test_a_bad_crs_is_refused_before_any_tour(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"))
+    for crs in ("EPSG:999999", "+proj=utm +zone=32 +ellps=WGS84 +datum=WGS84 +units=m +no_defs"):  # unknown; too long
+        with pytest.raises(ValueError, match="CRS"):
+            ops.ingest_file(sessions, path, crs=crs)
+    with sessions() as s:
+        assert q.count_tours(s) == 0 and q.list_regions(s) == []
+
+
+def test_an_unexpected_error_in_one_tour_costs_that_tour_only(
+    sessions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    real = ops.project_to_world
+
+    def project(tour, projector):  # type: ignore[no-untyped-def]
+        if tour.tour_id == "t1":
+            raise RuntimeError("cannot project")  # e.g. pyproj's CRSError is a RuntimeError
+        return real(tour, projector)
+
+    monkeypatch.setattr(ops, "project_to_world", project)
+    report = ops.ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1"), make_tour("t2")))
+    assert report.ingested == ["t2"] and report.rejected == ["t1"]
+    [row] = _rejections(sessions)
+    assert "RuntimeError: cannot project" in row.reason

@@ -215,3 +215,19 @@ def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions
     # corrected tours have new fingerprints: the next rebuild re-fuses their tiles
     jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
     assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] > 0
+
+
+def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A run started through the Prefect API can put any model file and sha256 in its method
+    spec; the release refuses to start unless the database approved that hash."""
+    from pipeline.fusion.registry import UntrustedModelError
+
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 1))
+    forged = {"sha256": "f" * 64, "name": "forged", "card": {}}
+    with pytest.raises(UntrustedModelError, match="neither pinned"):
+        ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged)
+    with sessions() as s:
+        assert q.list_releases(s) == []
+    with sessions.begin() as s:
+        q.approve_model_version(s, forged["sha256"], "forged", {})
+    assert ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged) > 0

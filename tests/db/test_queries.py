@@ -116,7 +116,9 @@ def test_tiles_and_observations(sessions: sessionmaker[Session]) -> None:
         q.add_observation(s, t1, tiles[(1, 0)], 3, {"elements": []})
         q.set_pose_correction(s, "t1", {"format": "gnmap-pose-correction/1"})
         q.set_fingerprint(s, a, "fp-a")
-        q.mark_clean(s, [(a, 0), (b, 0)])
+        q.mark_clean(s, [(a, 0), (b, 0)])  # stale: the correction of t1 raised both to version 1
+        assert {t.id for t in q.dirty_tiles(s, ka.id)} >= {a, b}
+        q.mark_clean(s, [(a, 1), (b, 1)])
         q.mark_dirty(s, [b, b])
         q.add_observation(s, _tour(s, "t3", "3" * 64, "other"), theirs[(1, 0)], 1, {"elements": []})
         ka_id, theirs_ids = ka.id, {t.id for t in theirs.values()}

@@ -6,11 +6,12 @@ import os
 
 import pytest
 
-from db.session import PASSWORD_VARIABLE, make_engine, url_without_password
+from db.session import PASSWORD_TARGET_VARIABLE, PASSWORD_VARIABLE, make_engine, url_without_password
 
 
 def test_the_password_moves_to_the_environment_and_back(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delenv(PASSWORD_VARIABLE, raising=False)
+    monkeypatch.delenv(PASSWORD_TARGET_VARIABLE, raising=False)
     public = url_without_password("postgresql+psycopg2://gnmap:p%40ss@db.example:5432/gnmap")
     assert public == "postgresql+psycopg2://gnmap@db.example:5432/gnmap"
     assert os.environ[PASSWORD_VARIABLE] == "p@ss"  # decoded
@@ -20,8 +21,36 @@ def test_the_password_moves_to_the_environment_and_back(monkeypatch: pytest.Monk
     assert make_engine("postgresql+psycopg2://u:other@db.example/x").url.password == "other"
 
 
+def test_the_password_goes_to_its_own_database_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A run started through the Prefect API may name another host in its db_url: the password
+    must not be sent there."""
+    monkeypatch.delenv("GNMAP_DB_URL", raising=False)
+    url_without_password("postgresql+psycopg2://gnmap:pw@db.example:5432/gnmap")
+    assert make_engine("postgresql+psycopg2://gnmap@db.example:5432/gnmap").url.password == "pw"
+    for elsewhere in ("attacker.example:5432/gnmap", "db.example:5433/gnmap", "db.example:5432/other"):
+        assert make_engine(f"postgresql+psycopg2://gnmap@{elsewhere}").url.password is None
+    monkeypatch.delenv(PASSWORD_TARGET_VARIABLE)
+    assert make_engine("postgresql+psycopg2://gnmap@db.example:5432/gnmap").url.password is None
+    monkeypatch.setenv("GNMAP_DB_URL", "postgresql+psycopg2://gnmap@db.example:5432/gnmap")  # compose's way
+    assert make_engine("postgresql+psycopg2://gnmap@db.example:5432/gnmap").url.password == "pw"
+
+
 def test_urls_without_password_and_sqlite_are_left_alone(monkeypatch: pytest.MonkeyPatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
     monkeypatch.setenv(PASSWORD_VARIABLE, "pw")
     assert url_without_password("postgresql+psycopg2://u@h/x") == "postgresql+psycopg2://u@h/x"
     sqlite = f"sqlite:///{tmp_path / 'a.sqlite'}"
     assert make_engine(sqlite).url.password is None
+
+
+def test_a_read_only_sqlite_path_may_hold_uri_characters(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from sqlalchemy import text
+
+    folder = tmp_path / "a#b c%"  # (a "?" ends any SQLAlchemy URL's path, read-write ones too)
+    folder.mkdir()
+    path = folder / "g.sqlite"
+    with make_engine(f"sqlite:///{path}").begin() as conn:
+        conn.execute(text("create table t (x integer)"))
+        conn.execute(text("insert into t values (7)"))
+    with make_engine(f"sqlite:///{path}", read_only=True).connect() as conn:
+        assert conn.execute(text("select x from t")).scalar() == 7
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a#b c%"]  # no stray file at 'a'

@@ -435,3 +435,29 @@ def test_errors_are_one_line_not_a_traceback(
     monkeypatch.setenv("GNMAP_DEBUG", "1")
     with pytest.raises(type(error)):
         main(["releases"])
+
+
+def test_a_dask_address_needs_the_prefect_server_its_workers_have(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The server a command starts for itself is on this host's loopback, out of the cluster's reach."""
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    assert main(["rebuild", "--method", "vote", "--dask-address", "tcp://10.0.0.9:8786", "--db", url]) == 2
+    assert "set PREFECT_API_URL" in capsys.readouterr().err
+
+
+def test_a_value_error_inside_a_flow_is_a_failed_command_not_a_usage_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Exit 2 means nothing was done; an error raised once a flow runs is exit 1."""
+    from db import operations as ops
+
+    def broken(*args, **kwargs):  # type: ignore[no-untyped-def]
+        raise ValueError("something inside the flow")
+
+    monkeypatch.setattr(ops, "ingest_file", broken)
+    (tmp_path / "t.jsonl").write_text("{}\n")
+    assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"]) == 1
+    assert "ValueError: something inside the flow" in capsys.readouterr().err
+    assert main(["ingest", str(tmp_path / "t.jsonl"), "--crs", "EPSG:999999"]) == 2  # checked before the flow

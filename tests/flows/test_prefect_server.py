@@ -111,6 +111,16 @@ def test_guard_stops_on_sigterm_and_kills_a_command_that_ignores_it() -> None:
         os.close(write_end)
 
 
+def test_guard_kills_a_descendant_that_ignores_sigterm_and_outlives_the_command() -> None:
+    """The command ends at once, but its child ignores SIGTERM: the group is SIGKILLed after the grace."""
+    proc, write_end = _guarded(["sh", "-c", "(trap '' TERM; sleep 300) & sleep 0.5; exit 0"], grace_s=1.0)
+    with _killing_group_after([proc.pid]):
+        members = _wait_members(proc.pid, 3)
+        left, waited = _wait_gone(members, proc.pid, 6.0)
+        assert not left, f"a descendant still runs {waited:.1f} s after the command ended: {left}"
+        os.close(write_end)
+
+
 def test_guard_exits_with_the_status_of_a_command_that_ends() -> None:
     proc, write_end = _guarded(["sh", "-c", "exit 3"])
     with _killing_group_after([proc.pid]):

@@ -80,8 +80,9 @@ def test_an_approved_model_runs_and_a_swap_after_approval_is_refused(shipped: Pa
 
 
 def test_the_shipped_model_needs_no_approval_and_a_classic_method_takes_no_model(shipped: Path) -> None:
-    spec = resolve_method(None)
-    assert parse_method_spec(spec)[2] == PINNED_MODEL_SHA256[shipped.stem]
+    spec = resolve_method(None)  # no path: each worker uses its own installation's default model
+    assert parse_method_spec(spec) == ("gnmap", None, PINNED_MODEL_SHA256[shipped.stem])
+    assert cached_method(spec).model["sha256"] == PINNED_MODEL_SHA256[shipped.stem]  # type: ignore[index]
     assert resolve_method("vote") == "vote"
     with pytest.raises(ValueError, match="--model is for the gnmap method"):
         resolve_method("vote", shipped)

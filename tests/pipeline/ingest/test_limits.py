@@ -77,3 +77,10 @@ def test_bad_overrides_are_refused(assignment: str, message: str) -> None:
         DEFAULT_LIMITS.with_overrides([assignment])
     with pytest.raises(ValueError, match="must be positive"):
         DEFAULT_LIMITS.with_overrides(["max_tiles_per_tour=0"])
+
+
+def test_a_tour_spread_over_the_earth_is_rejected_by_name() -> None:
+    positions = np.array([[LON, LAT], [LON + 1e-3, LAT], [-170.0, 0.0]])  # one element 10,000 km away
+    with pytest.raises(ValueError, match="max_tour_extent_m = 100000 m"):
+        DEFAULT_LIMITS.check_tour_extent(positions)
+    DEFAULT_LIMITS.check_tour_extent(positions[:2])

@@ -102,6 +102,7 @@ def _read_all(path: Path) -> list[Tour | GeoTour | TourFormatError]:
 def test_no_mutated_input_raises_or_costs_a_good_tour(layout: str, tmp_path: Path) -> None:
     rng = random.Random(f"fuzz-{layout}")
     good = [json.dumps(make_tour(f"good-{i}", n_frames=2)).encode() for i in range(2)]
+    after = json.dumps(make_tour("good-after", n_frames=2)).encode()
     victim = json.dumps(geo_collection() if layout == "geojson" else make_tour("victim", n_frames=2)).encode()
     path = tmp_path / "t.jsonl"
     for case in range(N_CASES):
@@ -111,7 +112,8 @@ def test_no_mutated_input_raises_or_costs_a_good_tour(layout: str, tmp_path: Pat
             path.write_bytes(bad)
             assert _read_all(path), f"case {case} ({mutation.__name__}): nothing reported"
             continue
-        path.write_bytes(b"\n".join([*good, bad]) + b"\n")
+        path.write_bytes(b"\n".join([*good, bad, after]) + b"\n")
         records = _read_all(path)
         read = [r.tour_id for r in records if isinstance(r, Tour)]
         assert read[:2] == ["good-0", "good-1"], f"case {case} ({mutation.__name__}) lost a good tour"
+        assert read[-1] == "good-after", f"case {case} ({mutation.__name__}): the tour after it was lost"
