@@ -713,7 +713,7 @@ def _cmd_models_approve(args: argparse.Namespace) -> int:
 
     _, card = load_verified_model(args.path)  # the card must match the file being approved
     with session_factory(_engine(args)).begin() as session:
-        q.approve_model_version(session, card.sha256, args.path.stem, _json.loads(card.to_json()))
+        q.approve_model_version(session, card.sha256, args.path.stem[:200], _json.loads(card.to_json()))
     print(f"approved {args.path} (sha256 {card.sha256}): `--model {args.path}` may run it")
     return 0
 
