@@ -5,19 +5,30 @@ Protocol (MapTR, ``projects/mmdet3d_plugin/datasets/map_utils``):
       (crossings along their closed outline, without repeating the first point);
     * the Chamfer distance of a prediction ``A`` and a ground truth ``B`` is
       ``(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2``, metres;
-    * per category and sample (a tile or a frame), predictions in descending score order are matched
-      greedily: each takes the *still unmatched* ground truth with the smallest Chamfer distance
-      ``<= threshold`` (TP), else it is a FP. (MapTR itself looks only at the overall nearest
-      ground truth and counts a FP when that one is taken; the two agree unless instances crowd.)
-    * over all samples, predictions are ranked by score (stable for ties, in the order added),
-      and AP is the area under the precision-recall curve with precision made monotone
-      non-increasing (VOC "area" mode, every point integrated);
+    * per category and sample (a tile or a frame), predictions are taken in descending score
+      order. MapTR's rule (:data:`MAPTR`, the default, ``custom_tpfp_gen``): a prediction looks
+      at the ground truth at the smallest Chamfer distance among *all* of its category in the
+      sample; it is a TP if that distance is ``<= threshold`` and that ground truth is not
+      matched yet, else a FP (it does not fall back to the next-nearest free one). The other
+      rule, :data:`NEAREST_FREE`, takes the nearest *still unmatched* ground truth within the
+      threshold; the two agree unless same-category instances crowd (up to 0.5 AP apart there);
+    * over all samples, predictions are ranked by score and AP is the area under the
+      precision-recall curve with precision made monotone non-increasing (VOC "area" mode,
+      every point integrated);
     * thresholds 0.5, 1.0, 1.5 m; per category the mean AP over thresholds, and the Chamfer mAP is
       the mean of those over the categories.
 
-Undefined values: a category without ground truth in any sample has ``NaN`` AP (``null`` in
-JSON) and is left out of the mAP, as MapTR does; a category with ground truth but no
-predictions has AP 0.
+Ties. Equal scores are ordered as the predictions were added (a stable sort), within a sample
+and over all samples. MapTR sorts with numpy's default (unstable) sort, so its order among
+equal scores is not defined; the reference cases (``../shared/data/maptr_chamfer_reference``)
+avoid ties that change the result, and ``tests/pipeline/eval/test_chamfer.py`` equals them to
+1e-6 per cell and in mAP.
+
+Categories without ground truth. MapTR's reported mAP is the mean over every category, one
+without ground truth in any sample counting as AP 0 (its predictions are all false positives):
+so is :data:`MAPTR`'s. :data:`NEAREST_FREE` gives it ``NaN`` (``null`` in JSON) and leaves it
+out of the mAP. A category with ground truth but no predictions has AP 0 under both; with no
+sample at all, everything is ``NaN``.
 
 Frame: whatever metric frame the elements share (ego or CRS metres); distances in metres.
 """
@@ -40,6 +51,11 @@ from pipeline.eval.metric import nan_to_none
 CHAMFER_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 1.5)
 #: Points per resampled instance (MapTR: ``num_fixed_sample_pts = 100``).
 N_SAMPLE_POINTS = 100
+#: MapTR's matching rule and mAP (the default): the nearest ground truth overall, FP if taken.
+MAPTR = "maptr"
+#: The nearest still-unmatched ground truth within the threshold; undefined categories left out.
+NEAREST_FREE = "nearest-free"
+RULES = (MAPTR, NEAREST_FREE)
 #: Candidate pairs evaluated per broadcast chunk (bounds memory at ~chunk * n^2 * 8 bytes).
 _PAIR_CHUNK = 64
 
@@ -82,6 +98,29 @@ def chamfer_matrix(pred_pts: FloatArray, gt_pts: FloatArray, max_distance_m: flo
         b_to_a = np.sqrt(np.maximum(d2.min(axis=1), 0.0)).mean(axis=1)
         out[pi, gi] = 0.5 * (a_to_b + b_to_a)
     return out
+
+
+def match_nearest(distance_m: FloatArray, order: npt.NDArray[np.intp], threshold_m: float) -> npt.NDArray[np.bool_]:
+    """(P,) TP flags by MapTR's rule: predictions in ``order`` each look at their nearest GT
+    overall (the first on a tie, as ``argmax``); TP if within threshold and not yet matched.
+
+    Args:
+        distance_m: (P, G) Chamfer distances, metres.
+        order: the prediction indices by descending score.
+        threshold_m: inclusive matching threshold, metres.
+    """
+    n_pred, n_gt = distance_m.shape
+    tp = np.zeros(n_pred, dtype=bool)
+    if n_gt == 0:
+        return tp
+    nearest = np.argmin(distance_m, axis=1)
+    within = distance_m[np.arange(n_pred), nearest] <= threshold_m
+    covered = np.zeros(n_gt, dtype=bool)
+    for i in order:  # sequential: a match covers its GT for the predictions after it
+        if within[i] and not covered[nearest[i]]:
+            covered[nearest[i]] = True
+            tp[i] = True
+    return tp
 
 
 def match_greedy(distance_m: FloatArray, order: npt.NDArray[np.intp], threshold_m: float) -> npt.NDArray[np.bool_]:
@@ -140,6 +179,7 @@ class ChamferReport:
         n_gt: per category, ground-truth instances over all samples.
         n_pred: per category, predicted instances over all samples.
         n_samples: samples added.
+        rule: the matching rule (:data:`MAPTR` or :data:`NEAREST_FREE`).
     """
 
     thresholds_m: tuple[float, ...]
@@ -149,6 +189,7 @@ class ChamferReport:
     n_gt: dict[Category, int]
     n_pred: dict[Category, int]
     n_samples: int
+    rule: str = MAPTR
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: category string values and thresholds as ``str(float)`` keys, ``NaN`` as ``None``."""
@@ -160,6 +201,7 @@ class ChamferReport:
             "n_gt": {c.value: n for c, n in self.n_gt.items()},
             "n_pred": {c.value: n for c, n in self.n_pred.items()},
             "n_samples": self.n_samples,
+            "rule": self.rule,
         }
 
 
@@ -169,9 +211,19 @@ class ChamferAP:
     Args:
         thresholds_m: Chamfer thresholds, metres (positive).
         n_points: points per resampled instance.
+        rule: :data:`MAPTR` (default) or :data:`NEAREST_FREE` (module docstring).
     """
 
-    def __init__(self, thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M, n_points: int = N_SAMPLE_POINTS) -> None:
+    def __init__(
+        self,
+        thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M,
+        n_points: int = N_SAMPLE_POINTS,
+        rule: str = MAPTR,
+    ) -> None:
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        self.rule = rule
+        self._match = match_nearest if rule == MAPTR else match_greedy
         self.thresholds_m = tuple(float(t) for t in thresholds_m)
         if not self.thresholds_m or min(self.thresholds_m) <= 0.0:
             raise ValueError(f"thresholds_m must be non-empty and positive, got {thresholds_m}")
@@ -205,7 +257,7 @@ class ChamferAP:
             order = np.argsort(-scores, kind="stable")
             self._scores[cat].append(scores)
             for k, thr in enumerate(self.thresholds_m):
-                self._tp[cat][k].append(match_greedy(distance_m, order, thr))
+                self._tp[cat][k].append(self._match(distance_m, order, thr))
 
     def report(self) -> ChamferReport:
         """AP per category and threshold, means over thresholds and the Chamfer mAP."""
@@ -219,7 +271,9 @@ class ChamferAP:
             for k, thr in enumerate(self.thresholds_m):
                 tp = np.concatenate(self._tp[cat][k]) if self._tp[cat][k] else np.zeros(0, dtype=bool)
                 ap[cat][thr] = average_precision(tp[rank], self._n_gt[cat])
-        ap_mean = {c: math.nan if self._n_gt[c] == 0 else float(np.mean(list(ap[c].values()))) for c in CATEGORIES}
+                if self.rule == MAPTR and self.n_samples and self._n_gt[cat] == 0:
+                    ap[cat][thr] = 0.0  # MapTR: recall over max(n_gt, eps) is 0, and so is the AP
+        ap_mean = {c: float(np.mean(list(ap[c].values()))) for c in CATEGORIES}
         defined = [v for v in ap_mean.values() if not math.isnan(v)]
         return ChamferReport(
             thresholds_m=self.thresholds_m,
@@ -229,4 +283,5 @@ class ChamferAP:
             n_gt=dict(self._n_gt),
             n_pred=n_pred,
             n_samples=self.n_samples,
+            rule=self.rule,
         )

@@ -36,7 +36,11 @@ def test_evaluate_a_map_against_itself_is_perfect(tmp_path: Path, capsys: pytest
     report = json.loads(capsys.readouterr().out)
     assert report["F1"] == pytest.approx(1.0, abs=1e-9)
     assert set(report["AP"]) == {"ped_crossing", "divider", "boundary"}
-    assert report["chamfer"]["mAP"] == pytest.approx(1.0, abs=1e-9)
+    chamfer = report["chamfer"]
+    present = [c for c, n in chamfer["n_gt"].items() if n > 0]
+    assert present and all(chamfer["AP_mean"][c] == pytest.approx(1.0, abs=1e-9) for c in present)
+    # MapTR's mAP: a category without ground truth in this small city counts as AP 0
+    assert chamfer["mAP"] == pytest.approx(len(present) / 3, abs=1e-9)
 
 
 def test_evaluate_reports_a_clear_error_for_a_bad_prediction(
