@@ -2,6 +2,8 @@
 
 Test scenarios (all held out from training), :func:`scenarios`:
     * ``karlsruhe-A``: the Karlsruhe test patch (real Lanelet2 map), when the file is available;
+    * ``av2-pittsburgh``: a real Argoverse 2 map of Pittsburgh (another source, format and
+      labelling convention; no training run sees it), when the file is available;
     * ``procedural-unseen``: a procedural city with a seed no training run uses.
 
 Validation scenarios, :func:`validation_scenarios`: two other unseen procedural cities, one at
@@ -25,9 +27,10 @@ from pipeline.bench.quality import (
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.maps.av2 import read_av2_map_archive
 from pipeline.sim.maps.karlsruhe import load_karlsruhe
 from pipeline.sim.maps.procedural import CityConfig, generate_city
-from pipeline.sim.maps.real_maps import KARLSRUHE, locate_real_map
+from pipeline.sim.maps.real_maps import AV2_PITTSBURGH, KARLSRUHE, locate_real_map
 
 #: Seed of the held-out procedural city (training cities draw their seeds from other streams).
 UNSEEN_CITY_SEED = 90210
@@ -66,6 +69,10 @@ def scenarios(quick: bool = False, log: Callable[[str], None] = print) -> list[S
         out.append(Scenario("karlsruhe-A", test_patch))
     except FileNotFoundError as exc:
         log(f"skipping the Karlsruhe test patch: {exc}")
+    try:
+        out.append(Scenario("av2-pittsburgh", read_av2_map_archive(locate_real_map(AV2_PITTSBURGH))))
+    except FileNotFoundError as exc:
+        log(f"skipping the Argoverse 2 validation city: {exc}")
     size = 300.0 if quick else 600.0
     city = generate_city(CityConfig(seed=UNSEEN_CITY_SEED, size_m=(size, size)))
     out.append(Scenario("procedural-unseen", city))

@@ -1,6 +1,7 @@
 """Load a ground-truth map from what a user names on the command line.
 
-``procedural`` (the embedded default city), a Lanelet2 ``.osm`` file, a GeoJSON map, or a
+``procedural`` (the embedded default city), a Lanelet2 ``.osm`` file, an Argoverse 2 map archive
+(``av2:FILE``, ``av2:CITY:FILE``, or a ``.json`` file that is one), a GeoJSON map, or a
 registered real map (``karlsruhe``, ``karlsruhe-A`` ...). The region's CRS is chosen here, once,
 and returned with the map.
 """
@@ -15,6 +16,7 @@ import numpy as np
 from pipeline.core.elements import VectorMap
 from pipeline.core.projection import Projector
 from pipeline.ingest.geojson_maps import vector_map_from_geojson
+from pipeline.sim.maps.av2 import is_av2_map_archive, read_av2_map_archive
 from pipeline.sim.maps.karlsruhe import load_karlsruhe_patches
 from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
 from pipeline.sim.maps.procedural import CityConfig, generate_city
@@ -30,7 +32,14 @@ def default_city(size_m: float = 500.0, seed: int = DEFAULT_CITY_SEED) -> RoadMa
 
 
 def load_road_map(spec: str, *, city_size_m: float = 500.0, city_seed: int = DEFAULT_CITY_SEED) -> RoadMap:
-    """A drivable ground-truth map: ``procedural``, ``karlsruhe[-X]`` or a Lanelet2 ``.osm`` path."""
+    """A drivable ground-truth map: ``procedural``, ``karlsruhe[-X]``, a Lanelet2 ``.osm`` path or an
+    AV2 map archive (``av2:[CITY:]FILE``, or a ``.json`` archive)."""
+    if spec.startswith("av2:"):
+        rest = spec[len("av2:") :]
+        city, sep, file = rest.partition(":")
+        if sep and len(city) == 3 and city.isalpha():
+            return read_av2_map_archive(Path(file), city)
+        return read_av2_map_archive(Path(rest))
     if spec == "procedural":
         return default_city(city_size_m, city_seed)
     if spec.startswith("karlsruhe"):
@@ -44,18 +53,27 @@ def load_road_map(spec: str, *, city_size_m: float = 500.0, city_seed: int = DEF
     path = Path(spec)
     if path.suffix.lower() == ".osm":
         return read_lanelet2_osm(path)
-    raise ValueError(f"cannot drive on {spec!r}: give 'procedural', 'karlsruhe-A'..'-D' or a Lanelet2 .osm file")
+    if path.suffix.lower() == ".json" and path.is_file() and is_av2_map_archive(json.loads(path.read_text())):
+        return read_av2_map_archive(path)
+    raise ValueError(
+        f"cannot drive on {spec!r}: give 'procedural', 'karlsruhe-A'..'-D', a Lanelet2 .osm file or an AV2 map"
+        " archive (av2:FILE)"
+    )
 
 
 def load_ground_truth(path: Path) -> tuple[VectorMap, Projector]:
-    """Ground truth for evaluation: a Lanelet2 ``.osm`` map or a GeoJSON FeatureCollection.
+    """Ground truth for evaluation: a Lanelet2 ``.osm`` map, an AV2 map archive (sniffed) or a
+    GeoJSON FeatureCollection.
 
-    The CRS is the UTM zone of the map's centre.
+    The CRS is the UTM zone of the map's centre (an AV2 archive's: its city's zone).
     """
     if path.suffix.lower() == ".osm":
         road_map = read_lanelet2_osm(path)
         return road_map.elements, Projector(road_map.crs)
     obj = json.loads(path.read_text())
+    if is_av2_map_archive(obj):
+        road_map = read_av2_map_archive(path)
+        return road_map.elements, Projector(road_map.crs)
     lon, lat = _lonlat_centre(obj)
     projector = Projector.for_lonlat(lon, lat)
     return vector_map_from_geojson(obj, projector), projector

@@ -55,7 +55,19 @@ KARLSRUHE = RealMapSource(
     license="BSD-3-Clause, Copyright 2018 FZI Forschungszentrum Informatik",
 )
 
-REAL_MAPS: dict[str, RealMapSource] = {KARLSRUHE.name: KARLSRUHE}
+AV2_PITTSBURGH = RealMapSource(
+    name="av2_pittsburgh_47896",
+    relpath=("av2_pittsburgh_47896/log_map_archive_7fab2350-7eaf-3b7e-a39d-6937a4c1bede____PIT_city_47896.json"),
+    sha256="f9bdab53ea529e0ebd64a96d5d7051c598d3c0f098df24366696c6ad7b1c0e48",
+    upstream_url=(
+        "https://raw.githubusercontent.com/argoverse/av2-api/b7321d1f/tests/unit/test_data/sensor/val/"
+        "7fab2350-7eaf-3b7e-a39d-6937a4c1bede/map/"
+        "log_map_archive_7fab2350-7eaf-3b7e-a39d-6937a4c1bede____PIT_city_47896.json"
+    ),
+    license="Argoverse 2 map data, CC BY-NC-SA 4.0 (via av2-api test data, MIT, Copyright (c) 2022 Argo AI)",
+)
+
+REAL_MAPS: dict[str, RealMapSource] = {KARLSRUHE.name: KARLSRUHE, AV2_PITTSBURGH.name: AV2_PITTSBURGH}
 
 
 def default_cache_dir() -> Path:
