@@ -19,11 +19,13 @@ import shapely
 from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
+from pipeline.bench.coverage import CoverageRow, by_coverage, coverage_markdown
 from pipeline.core.elements import VectorMap
 from pipeline.core.projection import Projector, project_to_world
-from pipeline.core.tiles import TileGrid
+from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, evaluate_pooled, format_report_table
+from pipeline.eval.metric import nan_to_none
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.driver import fuse_tiles
 from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
@@ -79,6 +81,8 @@ class ScenarioResult:
     n_tiles: int
     mean_tours_per_tile: float
     seconds: dict[str, float]
+    #: tours touching each tile (the coverage buckets of :mod:`pipeline.bench.coverage`)
+    coverage: dict[TileKey, int] = field(default_factory=dict)
     _differences: dict[tuple[str, str], F1Difference] = field(default_factory=dict, init=False, repr=False)
 
     def comparisons(self, pairs: Sequence[tuple[str, str]] = COMPARISONS) -> list[tuple[str, str, F1Difference]]:
@@ -101,7 +105,23 @@ class ScenarioResult:
             "seconds": {k: round(v, 2) for k, v in self.seconds.items()},
             "methods": {row: r.as_dict() for row, r in self.results.items()},
             "comparisons": [{"a": a, "b": b, **d.as_dict()} for a, b, d in self.comparisons()],
+            "by_coverage": [
+                {
+                    "method": r.method,
+                    "tours_per_tile": r.label,
+                    "n_tiles": r.n_tiles,
+                    "AP": {c.value: nan_to_none(v) for c, v in r.AP.items()},
+                    "AR": {c.value: nan_to_none(v) for c, v in r.AR.items()},
+                }
+                for r in self.coverage_rows()
+            ],
         }
+
+    def coverage_rows(self) -> list[CoverageRow]:
+        """:func:`pipeline.bench.coverage.by_coverage` of every row (empty without coverage)."""
+        if not self.coverage:
+            return []
+        return [row for name, r in self.results.items() for row in by_coverage(name, r, self.coverage)]
 
 
 def comparisons_markdown(result: ScenarioResult) -> str:
@@ -201,7 +221,10 @@ def run_scenario(
         results[spec.row] = evaluate_maps(maps[spec.row], gt, grid, scope=scope, tiles=common)
     seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
     order = (["single"] if "single" in results else []) + [s.row for s in methods]
-    return ScenarioResult(scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds)
+    coverage = {key: len(tours) for key, tours in index.items()}
+    return ScenarioResult(
+        scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds, coverage
+    )
 
 
 def write_results(results: Sequence[ScenarioResult], out_dir: Path) -> tuple[Path, Path]:
@@ -211,7 +234,13 @@ def write_results(results: Sequence[ScenarioResult], out_dir: Path) -> tuple[Pat
     md_path = out_dir / "quality.md"
     json_path.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
     md_path.write_text(markdown_report(results))
+    (out_dir / "coverage.md").write_text(coverage_report(results))
     return json_path, md_path
+
+
+def coverage_report(results: Sequence[ScenarioResult]) -> str:
+    """Per scenario, the pixel metric per class by tours per tile (:mod:`pipeline.bench.coverage`)."""
+    return "\n".join(f"### {r.name}\n\n" + coverage_markdown(r.coverage_rows()) for r in results if r.coverage)
 
 
 def markdown_report(results: Sequence[ScenarioResult]) -> str:

@@ -61,12 +61,15 @@ class EvaluationResult:
         tile_scores: the pixel metric's per-tile scores in evaluation order; for
             :func:`evaluate_maps` one per entry of ``tiles``, for :func:`evaluate_pooled` one per
             (map, tile) pair.
+        score_tiles: the tile of each entry of ``tile_scores`` (for :func:`evaluate_pooled` a
+            tile appears once per map that was scored on it).
     """
 
     pixel: MetricReport
     chamfer: ChamferReport
     tiles: tuple[TileKey, ...]
     tile_scores: tuple[Mapping[Category, TileScore], ...] = ()
+    score_tiles: tuple[TileKey, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: ``AP``, ``AR`` (per category), ``mAP``, ``mAR``, ``F1``, ``n_tiles``, ``chamfer``."""
@@ -220,7 +223,7 @@ def evaluate_maps(
     pixel = PixelMetric()
     chamfer = ChamferAP(chamfer_thresholds_m, rule=chamfer_rule)
     keys = _accumulate(pred, gt, grid, scope, tiles, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
-    return EvaluationResult(pixel.report(), chamfer.report(), tuple(keys), tuple(pixel.tile_scores))
+    return EvaluationResult(pixel.report(), chamfer.report(), tuple(keys), tuple(pixel.tile_scores), tuple(keys))
 
 
 def evaluate_pooled(
@@ -252,7 +255,9 @@ def evaluate_pooled(
         keys.extend(
             _accumulate(pred, gt, grid, scope, None, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
         )
-    return EvaluationResult(pixel.report(), chamfer.report(), tuple(sorted(set(keys))), tuple(pixel.tile_scores))
+    return EvaluationResult(
+        pixel.report(), chamfer.report(), tuple(sorted(set(keys))), tuple(pixel.tile_scores), tuple(keys)
+    )
 
 
 def _checked_scope(scope: BaseGeometry) -> BaseGeometry:
