@@ -1,7 +1,8 @@
-"""Robustness sweep: F1 when tours are fewer (1, 2, 3, 5 per tile) or noisier (double pose error).
+"""Robustness sweep: F1 when tours are fewer (1, 2, 3, 5 per tile) or noisier (double pose error),
+and the precision and recall of each class at each coverage.
 
-Run on the first scenario of :func:`pipeline.bench.suite.scenarios` (the Karlsruhe test patch when
-its file is available, else the held-out procedural city).
+Run on every scenario of :func:`pipeline.bench.suite.scenarios` (the Karlsruhe test patch and the
+Argoverse 2 city when their files are available, and the held-out procedural city).
 """
 
 from __future__ import annotations
@@ -10,8 +11,10 @@ import json
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
+from pipeline.eval.metric import nan_to_none
 
 TOURS_PER_TILE = (1.0, 2.0, 3.0, 5.0)
 POSE_ERROR_SCALES = (1.0, 2.0)
@@ -27,8 +30,7 @@ def run_sweep(
         m for m in model_methods() if m.row in ("gnmap w/ pretraining", "gnmap w/ pretraining + alignment")
     ]
     rows: dict[str, list[dict[str, float]]] = {}
-    # One scenario keeps the sweep to minutes: the real test patch when available.
-    for base in scenarios(quick, log)[:1]:
+    for base in scenarios(quick, log):
         for pose_scale in POSE_ERROR_SCALES:
             for tpt in TOURS_PER_TILE:
                 scenario: Scenario = replace(
@@ -42,13 +44,16 @@ def run_sweep(
                             "tours_per_tile": round(result.mean_tours_per_tile, 2),
                             "pose_error_scale": pose_scale,
                             "F1": res.pixel.F1,
+                            "AP": {c.value: nan_to_none(v) for c, v in res.pixel.AP.items()},
+                            "AR": {c.value: nan_to_none(v) for c, v in res.pixel.AR.items()},
                         }
                     )
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "sweep.json").write_text(json.dumps(rows, indent=2) + "\n")
-    (out_dir / "sweep.md").write_text(sweep_markdown(rows))
+    report = sweep_markdown(rows) + "\n" + class_markdown(rows, "AP", "divider")
+    (out_dir / "sweep.md").write_text(report)
     plot_sweep(rows, out_dir / "sweep.png")
-    log(sweep_markdown(rows))
+    log(report)
     return rows
 
 
@@ -63,6 +68,22 @@ def sweep_markdown(rows: dict[str, list[dict[str, float]]]) -> str:
             )
             cells = " | ".join(f"{100 * p['F1']:.1f}" for p in pts)
             lines.append(f"| {scenario} | {method} | x{scale:g} | {cells} |")
+    return "\n".join(lines) + "\n"
+
+
+def class_markdown(rows: dict[str, Any], metric: str, category: str, scale: float = 1.0) -> str:
+    """``metric`` (``AP`` or ``AR``) of one class, %, per scenario and method at each coverage
+    (pose error ``scale``); ``-`` where undefined."""
+    header = f"{metric} {category} (pose error x{scale:g}):\n\n| scenario | method | "
+    header += " | ".join(f"{t:g} tours/tile" for t in TOURS_PER_TILE) + " |"
+    lines = [header, "|" + "---|" * (2 + len(TOURS_PER_TILE))]
+    for key, points in rows.items():
+        scenario, method = key.split("|", 1)
+        pts = sorted((p for p in points if p["pose_error_scale"] == scale), key=lambda p: p["tours_per_tile_target"])
+        values = [p.get(metric, {}).get(category) for p in pts]
+        lines.append(
+            f"| {scenario} | {method} | " + " | ".join("-" if v is None else f"{100 * v:.1f}" for v in values) + " |"
+        )
     return "\n".join(lines) + "\n"
 
 
