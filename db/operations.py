@@ -224,11 +224,13 @@ def ingest_file(
             if isinstance(item, TourFormatError):
                 _reject(sessions, source, str(item), item.tour_id, item.frame_index, item.element_index, report)
                 continue
+            regions_before = len(report.regions_created)
             try:
                 region = _region_for(sessions, item, state, source, crs, report)
                 if region is None:
                     continue
                 report.merge(_ingest_tour_once_more_on_conflict(sessions, item, region, state, source, replace))
+                continue
             except _TourRefusedError as exc:
                 _reject(sessions, source, str(exc), item.tour_id, None, None, report)
             except (OperationalError, InterfaceError):
@@ -236,9 +238,23 @@ def ingest_file(
             except Exception as exc:  # a value the database refuses, a CRS that cannot project it, ...
                 reason = f"not accepted: {type(exc).__name__}: {str(getattr(exc, 'orig', None) or exc).strip()}"
                 _reject(sessions, source, reason, item.tour_id, None, None, report)
+            _drop_regions_left_empty(sessions, report, regions_before, state)
     except OSError as exc:
         _reject(sessions, source, f"cannot read file: {exc}", None, None, None, report)
     return report
+
+
+def _drop_regions_left_empty(
+    sessions: sessionmaker[Session], report: IngestReport, regions_before: int, state: _IngestState
+) -> None:
+    """A region created for a tour that was then refused holds nothing: drop it again (unless a
+    concurrent ingest has put something in it meanwhile)."""
+    for name in report.regions_created[regions_before:]:
+        with sessions.begin() as session:
+            dropped = q.delete_region_if_empty(session, name)
+        if dropped:
+            report.regions_created.remove(name)
+    state.regions = list_regions(sessions)
 
 
 @dataclass(slots=True)

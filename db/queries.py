@@ -72,6 +72,18 @@ def get_region_by_id(session: Session, region_id: int) -> Region | None:
     return session.get(Region, region_id)
 
 
+def delete_region_if_empty(session: Session, name: str) -> bool:
+    """Delete the region if no tour, tile or release refers to it (one statement, so a
+    concurrent writer that has just used it keeps it). Returns whether it was deleted."""
+    used = [
+        select(Tour.id).where(Tour.region_id == Region.id),
+        select(Tile.id).where(Tile.region_id == Region.id),
+        select(MapRelease.id).where(MapRelease.region_id == Region.id),
+    ]
+    stmt = delete(Region).where(Region.name == name, *[~stmt.exists() for stmt in used])
+    return bool(session.execute(stmt.execution_options(synchronize_session=False)).rowcount)
+
+
 def list_regions(session: Session) -> list[Region]:
     """Every region, in creation order (the order the ingest's assignment rule breaks ties by)."""
     return list(session.scalars(select(Region).order_by(Region.id)))

@@ -195,3 +195,15 @@ def test_an_unexpected_error_in_one_tour_costs_that_tour_only(
     assert report.ingested == ["t2"] and report.rejected == ["t1"]
     [row] = _rejections(sessions)
     assert "RuntimeError: cannot project" in row.reason
+
+
+def test_a_region_made_for_a_refused_first_tour_is_dropped_again(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.ingest.limits import InputLimits
+
+    tight = InputLimits(max_tiles_per_tour=1)
+    report = ops.ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1")), limits=tight)
+    assert report.rejected == ["t1"] and report.regions_created == []
+    with sessions() as s:
+        assert q.list_regions(s) == []
+    report = ops.ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", make_tour("t1"), make_tour("t2")))
+    assert report.ingested == ["t1", "t2"] and report.regions_created == [ops.DEFAULT_REGION]
