@@ -251,5 +251,17 @@ def markdown_report(results: Sequence[ScenarioResult]) -> str:
             + format_report_table(r.results)
             + "\n"
             + comparisons_markdown(r)
+            + calibration_markdown(r)
         )
     return "\n".join(parts)
+
+
+def calibration_markdown(result: ScenarioResult) -> str:
+    """One line: each row's expected calibration error of its element scores, an element being
+    real when the Chamfer AP matches it within 1.0 m (:mod:`pipeline.eval.calibration`)."""
+    cells = [f"{row} {r.chamfer.ece:.3f}" for row, r in result.results.items() if r.chamfer.ece == r.chamfer.ece]
+    return (
+        ("\nCalibration error (ECE) of element scores, real = Chamfer match within 1.0 m: " + "; ".join(cells) + "\n")
+        if cells
+        else ""
+    )

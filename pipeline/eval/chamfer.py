@@ -180,6 +180,8 @@ class ChamferReport:
         n_pred: per category, predicted instances over all samples.
         n_samples: samples added.
         rule: the matching rule (:data:`MAPTR` or :data:`NEAREST_FREE`).
+        ece: expected calibration error of the prediction scores against their matches at the
+            middle threshold (1.0 m by default; :mod:`pipeline.eval.calibration`).
     """
 
     thresholds_m: tuple[float, ...]
@@ -190,6 +192,7 @@ class ChamferReport:
     n_pred: dict[Category, int]
     n_samples: int
     rule: str = MAPTR
+    ece: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: category string values and thresholds as ``str(float)`` keys, ``NaN`` as ``None``."""
@@ -202,6 +205,7 @@ class ChamferReport:
             "n_pred": {c.value: n for c, n in self.n_pred.items()},
             "n_samples": self.n_samples,
             "rule": self.rule,
+            "ece": nan_to_none(self.ece),
         }
 
 
@@ -259,6 +263,17 @@ class ChamferAP:
             for k, thr in enumerate(self.thresholds_m):
                 self._tp[cat][k].append(self._match(distance_m, order, thr))
 
+    def matches(self, threshold_m: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Every prediction's score and whether it matched a ground truth within ``threshold_m``
+        (one of the thresholds), over all categories and samples: the data of a reliability
+        diagram (:mod:`pipeline.eval.calibration`)."""
+        k = self.thresholds_m.index(float(threshold_m))
+        scores = [s for c in CATEGORIES for s in self._scores[c]]
+        tps = [t for c in CATEGORIES for t in self._tp[c][k]]
+        if not scores:
+            return np.zeros(0), np.zeros(0, dtype=bool)
+        return np.concatenate(scores), np.concatenate(tps)
+
     def report(self) -> ChamferReport:
         """AP per category and threshold, means over thresholds and the Chamfer mAP."""
         ap: dict[Category, dict[float, float]] = {}
@@ -284,4 +299,12 @@ class ChamferAP:
             n_pred=n_pred,
             n_samples=self.n_samples,
             rule=self.rule,
+            ece=self._ece(),
         )
+
+    def _ece(self) -> float:
+        """ECE of the scores against matches at the middle threshold (1.0 m by default)."""
+        from pipeline.eval.calibration import expected_calibration_error
+
+        middle = self.thresholds_m[len(self.thresholds_m) // 2]
+        return expected_calibration_error(*self.matches(middle))

@@ -1,0 +1,62 @@
+"""Calibration of element scores: do elements published at score p turn out real in a fraction p?
+
+An element is *real* when the Chamfer AP matches it to a ground truth of its category within a
+threshold (:meth:`pipeline.eval.chamfer.ChamferAP.matches`, MapTR's rule). The reliability
+diagram bins the elements by score; the expected calibration error (ECE) is the count-weighted
+mean, over the bins, of ``|fraction real - mean score|`` (Guo et al. 2017, equal-width bins).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from pipeline.core.elements import FloatArray
+
+#: Equal-width score bins of the reliability diagram.
+N_BINS = 10
+
+
+@dataclass(frozen=True, slots=True)
+class ReliabilityBin:
+    """Elements with a score in ``[lo, hi)`` (the last bin includes 1.0)."""
+
+    lo: float
+    hi: float
+    n: int
+    mean_score: float
+    fraction_real: float
+
+
+def reliability_bins(scores: FloatArray, real: npt.NDArray[np.bool_], n_bins: int = N_BINS) -> list[ReliabilityBin]:
+    """The reliability diagram of (N,) scores in [0, 1] and their (N,) real flags."""
+    scores = np.asarray(scores, dtype=np.float64)
+    real = np.asarray(real, dtype=bool)
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    index = np.clip(np.searchsorted(edges, scores, side="right") - 1, 0, n_bins - 1)
+    out = []
+    for b in range(n_bins):
+        in_bin = index == b
+        n = int(in_bin.sum())
+        out.append(
+            ReliabilityBin(
+                float(edges[b]),
+                float(edges[b + 1]),
+                n,
+                float(scores[in_bin].mean()) if n else math.nan,
+                float(real[in_bin].mean()) if n else math.nan,
+            )
+        )
+    return out
+
+
+def expected_calibration_error(scores: FloatArray, real: npt.NDArray[np.bool_], n_bins: int = N_BINS) -> float:
+    """ECE of the scores (``NaN`` without elements)."""
+    bins = reliability_bins(scores, real, n_bins)
+    total = sum(b.n for b in bins)
+    if total == 0:
+        return math.nan
+    return float(sum(b.n * abs(b.fraction_real - b.mean_score) for b in bins if b.n) / total)
