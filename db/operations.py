@@ -249,7 +249,10 @@ def _drop_regions_left_empty(
 ) -> None:
     """A region created for a tour that was then refused holds nothing: drop it again (unless a
     concurrent ingest has put something in it meanwhile)."""
-    for name in report.regions_created[regions_before:]:
+    created = report.regions_created[regions_before:]
+    if not created:
+        return
+    for name in created:
         with sessions.begin() as session:
             dropped = q.delete_region_if_empty(session, name)
         if dropped:
@@ -382,12 +385,13 @@ def _ingest_tour(
             report.replaced.append(tour.tour_id)
         with timed("projection"):
             wt = project_to_world(tour, projector)
-        try:
-            limits.check_tiles(len(tiles_of_tour(wt, grid)))
-        except ValueError as exc:
-            raise _TourRefusedError(str(exc)) from None
         with timed("tiling"):
-            payloads = tile_payloads(wt, grid)
+            keys = tiles_of_tour(wt, grid)
+            try:
+                limits.check_tiles(len(keys))
+            except ValueError as exc:
+                raise _TourRefusedError(str(exc)) from None
+            payloads = tile_payloads(wt, grid, keys)
         if not payloads:
             raise _TourRefusedError("the tour falls in no tile of the region")
         row = q.add_tour(

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pipeline.core.elements import CATEGORIES, Category
 from pipeline.core.tiles import TileKey
 from pipeline.eval.evaluate import EvaluationResult
+from pipeline.eval.metric import PixelMetric
 
 #: Coverage buckets: tiles with exactly 1, 2, 3, 4 tours, and the last one "5 or more".
 COVERAGE_BUCKETS: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -49,34 +50,13 @@ def by_coverage(
 ) -> list[CoverageRow]:
     """The method's per-class AP and AR on each bucket's tiles (tiles no tour covers are left out:
     their ground truth is not in any tour's scope)."""
-    precisions: dict[int, dict[Category, list[float]]] = {b: {c: [] for c in CATEGORIES} for b in buckets}
-    recalls: dict[int, dict[Category, list[float]]] = {b: {c: [] for c in CATEGORIES} for b in buckets}
-    counts = dict.fromkeys(buckets, 0)
+    metrics = {b: PixelMetric() for b in buckets}  # the quality table's own tile means, per bucket
     for key, scores in zip(result.score_tiles, result.tile_scores, strict=True):
         n = coverage.get(key, 0)
-        if n < 1:
-            continue
-        b = bucket_of(n, buckets)
-        counts[b] += 1
-        for cat, s in scores.items():
-            if s.n_pred:
-                precisions[b][cat].append(s.tp / s.n_pred)
-            if s.n_gt:
-                recalls[b][cat].append(s.tp / s.n_gt)
-    return [
-        CoverageRow(
-            method,
-            b,
-            counts[b],
-            {c: _mean(precisions[b][c]) for c in CATEGORIES},
-            {c: _mean(recalls[b][c]) for c in CATEGORIES},
-        )
-        for b in buckets
-    ]
-
-
-def _mean(values: list[float]) -> float:
-    return sum(values) / len(values) if values else math.nan
+        if n >= 1:
+            metrics[bucket_of(n, buckets)].add(scores)
+    reports = {b: m.report() for b, m in metrics.items()}
+    return [CoverageRow(method, b, metrics[b].n_tiles, dict(reports[b].AP), dict(reports[b].AR)) for b in buckets]
 
 
 def coverage_markdown(rows: Sequence[CoverageRow]) -> str:

@@ -29,11 +29,14 @@ def element_from_json(obj: dict[str, Any]) -> MapElement:
     return MapElement(Category(obj["category"]), np.asarray(obj["xy_m"], dtype=np.float64), float(obj["score"]))
 
 
-def tile_payloads(tour: WorldTour, grid: TileGrid) -> dict[TileKey, dict[str, Any]]:
-    """What a tour contributes to each tile it touches (elements and footprints near the tile)."""
+def tile_payloads(
+    tour: WorldTour, grid: TileGrid, keys: Iterable[TileKey] | None = None
+) -> dict[TileKey, dict[str, Any]]:
+    """What a tour contributes to each tile it touches (elements and footprints near the tile).
+    ``keys``: the tiles it touches, if the caller has them already (:func:`tiles_of_tour`)."""
     indexed = IndexedTour.of(tour)
     out: dict[TileKey, dict[str, Any]] = {}
-    for key in sorted(tiles_of_tour(tour, grid)):
+    for key in sorted(tiles_of_tour(tour, grid) if keys is None else keys):
         box = grid.bounds_xy_m(key, with_halo=True)
         elements = indexed.elements_in(box)
         footprints = indexed.footprints_in(box)

@@ -10,13 +10,9 @@ from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
-import pytest
-
 from db import operations as ops
 from db import queries as q
-from db.migrate import upgrade
 from db.models import ReleaseKind, ReleaseStatus
-from db.session import make_engine, session_factory
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
@@ -25,14 +21,6 @@ from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 SIM = SimulatorConfig(route_length_m=(150.0, 300.0))
-
-
-@pytest.fixture()
-def sessions(db_url: str):  # type: ignore[no-untyped-def]
-    engine = make_engine(db_url)
-    upgrade(engine)
-    yield session_factory(engine)
-    engine.dispose()
 
 
 def _tours(tmp_path: Path, name: str, n: int, seed: int) -> Path:

@@ -12,20 +12,10 @@ from sqlalchemy import select
 
 from db import operations as ops
 from db import queries as q
-from db.migrate import upgrade
 from db.models import RejectedInput, Tour
-from db.session import make_engine, session_factory
 from pipeline.ingest.element_checks import MAX_ID_LENGTH, MAX_TIMESTAMP_LENGTH
 from pipeline.ingest.errors import MAX_REASON_LENGTH
 from tests.pipeline.ingest.tour_samples import make_tour
-
-
-@pytest.fixture()
-def sessions(db_url: str):  # type: ignore[no-untyped-def]
-    engine = make_engine(db_url)
-    upgrade(engine)
-    yield session_factory(engine)
-    engine.dispose()
 
 
 def _jsonl(path: Path, *records: Any) -> Path:

@@ -27,14 +27,6 @@ from pipeline.sim.simulate import simulate_tours
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 
 
-@pytest.fixture()
-def sessions(db_url: str):  # type: ignore[no-untyped-def]
-    engine = make_engine(db_url)
-    upgrade(engine)
-    yield session_factory(engine)
-    engine.dispose()
-
-
 def _tours_file(path: Path, n: int, seed: int = 1) -> Path:
     write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(150.0, 300.0)), n, seed), path)
     return path

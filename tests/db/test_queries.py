@@ -2,28 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import shapely
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from db.migrate import upgrade
 from db.models import Region, ReleaseKind, ReleaseStatus, TileState, Tour
-from db.session import make_engine, session_factory
 from pipeline.release.publish import FeatureRow
 
 CRS = "EPSG:32632"
 BUILDER = {"host": "builder-host", "pid": 4242}
-
-
-@pytest.fixture()
-def sessions(db_url: str) -> Iterator[sessionmaker[Session]]:
-    engine = make_engine(db_url)
-    upgrade(engine)
-    yield session_factory(engine)
-    engine.dispose()
 
 
 def _region(session: Session, name: str = "ka") -> Region:

@@ -3,7 +3,6 @@ own region, tile grid and releases; ingest assigns tours by position (pipeline/i
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -13,9 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import operations as ops
 from db import queries as q
-from db.migrate import upgrade
 from db.models import RejectedInput, ReleaseKind, Tile, Tour
-from db.session import make_engine, session_factory
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.ingest.reader import iter_tour_file
@@ -31,14 +28,6 @@ BERLIN = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0), origin_lonlat_
 #: lon/lat boxes of about 2 km around the two zone-32 cities
 KARLSRUHE_BOX = (8.38, 49.00, 8.42, 49.02)
 STUTTGART_BOX = (9.16, 48.77, 9.20, 48.79)
-
-
-@pytest.fixture()
-def sessions(db_url: str) -> Iterator[sessionmaker[Session]]:
-    engine = make_engine(db_url)
-    upgrade(engine)
-    yield session_factory(engine)
-    engine.dispose()
 
 
 def _tours(city, path: Path, n: int, seed: int, prefix: str) -> Path:  # type: ignore[no-untyped-def]
