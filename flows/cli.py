@@ -458,6 +458,13 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     ap.add_argument("path", type=Path)
     _db_arg(ap, sub=True)
     ap.set_defaults(func=_cmd_models_approve)
+    ca = msub.add_parser(
+        "calibrate",
+        help="fit a model's confidence and publish thresholds on the validation cities (NAME.confidence.json)",
+    )
+    ca.add_argument("path", type=Path, nargs="?", help="ONNX model with its card (default: the shipped default)")
+    ca.add_argument("--quick", action="store_true", help="smaller validation cities (a smoke test, not for shipping)")
+    ca.set_defaults(func=_cmd_models_calibrate)
     rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
     rj.add_argument("--last", type=_positive_int, default=50, help="how many, newest last (default 50)")
     _db_arg(rj)
@@ -718,6 +725,27 @@ def _cmd_models_approve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_models_calibrate(args: argparse.Namespace) -> int:
+    from pipeline.bench.calibrate import calibration_scenarios, fit_confidence
+    from pipeline.bench.suite import validation_scenarios
+    from pipeline.fusion.confidence import confidence_path
+    from pipeline.fusion.neural import OnnxFusion, default_model_path
+
+    path = args.path or default_model_path()
+    if path is None:
+        raise FileNotFoundError("no model given and none shipped in models/shipped/")
+    fusion = OnnxFusion(path, calibrated=False)
+    command = "gnmap models calibrate" + (f" {args.path}" if args.path else "") + (" --quick" if args.quick else "")
+    model = fit_confidence(
+        fusion, fusion.calibration_key, calibration_scenarios(validation_scenarios(args.quick)), command=command
+    )
+    out = confidence_path(path)
+    out.write_text(model.to_json() + "\n")
+    fitted = model.fitted_on
+    print(f"wrote {out}: ECE on the validation elements {fitted['ece_raw']:.3f} raw -> {fitted['ece_fitted']:.3f}")
+    return 0
+
+
 def _cmd_rejections(args: argparse.Namespace) -> int:
     from db import queries as q
     from db.session import session_factory
@@ -737,8 +765,9 @@ def _cmd_rejections(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     from db.export import export_releases
 
-    for region, path, n in export_releases(_read_engine(args), args.release, args.format, args.out, args.region):
-        print(f"wrote {n} features of region {region} to {path}")
+    for region, e in export_releases(_read_engine(args), args.release, args.format, args.out, args.region):
+        print(f"wrote {e.count} features of region {region} to {e.path}")
+        print(f"wrote {e.provisional_count} provisional features (below the publish threshold) to {e.provisional_path}")
     return 0
 
 

@@ -218,7 +218,9 @@ def run_scenario(
     elements = [e for m in [gt, *maps.values()] for e in m.elements]
     common = grid.keys_covering(elements, margin_m=grid.resolution_m)
     for spec in methods:
-        results[spec.row] = evaluate_maps(maps[spec.row], gt, grid, scope=scope, tiles=common)
+        results[spec.row] = evaluate_maps(
+            published_map(maps[spec.row], spec.method), gt, grid, scope=scope, tiles=common
+        )
     seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
     order = (["single"] if "single" in results else []) + [s.row for s in methods]
     coverage = {key: len(tours) for key, tours in index.items()}
@@ -227,15 +229,58 @@ def run_scenario(
     )
 
 
+def published_map(fused: VectorMap, method: FusionMethod) -> VectorMap:
+    """What a release of ``fused`` puts in the map: every element whose (calibrated) confidence is
+    at least its category's publish threshold (all of them for a method without a confidence
+    model); the others would go to the provisional layer (:mod:`pipeline.fusion.confidence`)."""
+    if method.confidence is None:
+        return fused
+    return VectorMap(fused.crs, [e for e in fused.elements if method.confidence.published(e)], fused.name)
+
+
 def write_results(results: Sequence[ScenarioResult], out_dir: Path) -> tuple[Path, Path]:
-    """``quality.json`` and ``quality.md`` in ``out_dir``."""
+    """``quality.json``, ``quality.md``, ``coverage.md`` and ``reliability.png`` in ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path = out_dir / "quality.json"
     md_path = out_dir / "quality.md"
     json_path.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
     md_path.write_text(markdown_report(results))
     (out_dir / "coverage.md").write_text(coverage_report(results))
+    plot_reliability(results, out_dir / "reliability.png")
     return json_path, md_path
+
+
+#: Rows drawn in the reliability plot (when present).
+RELIABILITY_ROWS: tuple[str, ...] = ("vote", "gnmap w/ pretraining", "gnmap w/ pretraining + alignment")
+
+
+def plot_reliability(results: Sequence[ScenarioResult], path: Path) -> None:
+    """One reliability diagram per scenario: fraction real against mean confidence per bin, for
+    :data:`RELIABILITY_ROWS`; the diagonal is perfect calibration."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, max(1, len(results)), figsize=(4.2 * max(1, len(results)), 4.4), squeeze=False)
+    for ax, r in zip(axes[0], results, strict=False):
+        ax.plot([0, 1], [0, 1], color="0.7", lw=1, ls="--")
+        for row in RELIABILITY_ROWS:
+            if row not in r.results:
+                continue
+            rep = r.results[row].chamfer
+            bins = [b for b in rep.reliability if b.n]
+            ax.plot(
+                [b.mean_score for b in bins],
+                [b.fraction_real for b in bins],
+                marker="o",
+                label=f"{row} (ECE {rep.ece:.3f})",
+            )
+        ax.set(title=r.name, xlim=(0, 1), ylim=(0, 1), xlabel="confidence (bin mean)", ylabel="fraction real")
+        ax.legend(loc="upper left", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def coverage_report(results: Sequence[ScenarioResult]) -> str:
@@ -257,11 +302,20 @@ def markdown_report(results: Sequence[ScenarioResult]) -> str:
 
 
 def calibration_markdown(result: ScenarioResult) -> str:
-    """One line: each row's expected calibration error of its element scores, an element being
-    real when the Chamfer AP matches it within 1.0 m (:mod:`pipeline.eval.calibration`)."""
-    cells = [f"{row} {r.chamfer.ece:.3f}" for row, r in result.results.items() if r.chamfer.ece == r.chamfer.ece]
+    """One line: each row's expected calibration error of the confidence of its map's elements, an
+    element being real when the Chamfer AP matches it within 1.0 m, with the floor a perfectly
+    calibrated map of as many elements would show by chance (:mod:`pipeline.eval.calibration`)."""
+    cells = [
+        f"{row} {r.chamfer.ece:.3f} (floor {r.chamfer.ece_floor:.3f})"
+        for row, r in result.results.items()
+        if r.chamfer.ece == r.chamfer.ece
+    ]
     return (
-        ("\nCalibration error (ECE) of element scores, real = Chamfer match within 1.0 m: " + "; ".join(cells) + "\n")
+        (
+            "\nCalibration error (ECE) of the map's confidence, real = Chamfer match within 1.0 m: "
+            + "; ".join(cells)
+            + "\n"
+        )
         if cells
         else ""
     )

@@ -52,16 +52,27 @@ class MapElement:
         xy_m: (N, 2) float64 vertices in metres in the frame of the containing object. A
             ``ped_crossing`` is a closed outline stored *without* the repeated first vertex
             (N >= 3); dividers and boundaries are open polylines (N >= 2).
-        score: detection confidence in [0, 1] (1.0 for ground truth).
+        score: detection confidence in [0, 1] (1.0 for ground truth). A fused element's score
+            is the calibrated confidence when its method has a confidence model
+            (:mod:`pipeline.fusion.confidence`), else the mean class probability along it.
+        n_tours: for a fused element, the tours whose own raster drew it (0 when not counted:
+            ground truth, a tour's own elements).
+        n_sensed: for a fused element, the tours whose footprint covered it, drawn or not.
     """
 
     category: Category
     xy_m: FloatArray
     score: float = 1.0
+    n_tours: int = 0
+    n_sensed: int = 0
 
     def transformed(self, xy_m: FloatArray) -> MapElement:
-        """The same element with new vertices (e.g. after a frame change)."""
-        return MapElement(self.category, xy_m, self.score)
+        """The same element with new vertices (e.g. after a frame change, or a clipped part)."""
+        return MapElement(self.category, xy_m, self.score, self.n_tours, self.n_sensed)
+
+    def with_evidence(self, score: float, n_tours: int, n_sensed: int) -> MapElement:
+        """The same geometry with a new score and support counts."""
+        return MapElement(self.category, self.xy_m, score, n_tours, n_sensed)
 
 
 @dataclass(slots=True)

@@ -60,3 +60,17 @@ def expected_calibration_error(scores: FloatArray, real: npt.NDArray[np.bool_], 
     if total == 0:
         return math.nan
     return float(sum(b.n * abs(b.fraction_real - b.mean_score) for b in bins if b.n) / total)
+
+
+def ece_noise_floor(scores: FloatArray, n_bins: int = N_BINS, n_draws: int = 200, seed: int = 0) -> float:
+    """The median ECE of a *perfectly calibrated* predictor with these scores: labels drawn as
+    Bernoulli(score), ``n_draws`` times (seeded). With a few hundred elements, bins hold a few
+    dozen each and their fraction real scatters by several points even when every score is
+    right, so an ECE is only evidence of miscalibration well above this floor (``NaN`` without
+    elements)."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.size == 0:
+        return math.nan
+    rng = np.random.default_rng(seed)
+    draws = [expected_calibration_error(scores, rng.random(scores.size) < scores, n_bins) for _ in range(n_draws)]
+    return float(np.median(draws))

@@ -45,6 +45,7 @@ import numpy.typing as npt
 
 from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.geometry import resample_polyline
+from pipeline.eval.calibration import ReliabilityBin, ece_noise_floor, expected_calibration_error, reliability_bins
 from pipeline.eval.metric import nan_to_none
 
 #: MapTR's evaluation thresholds on the Chamfer distance, metres.
@@ -182,6 +183,9 @@ class ChamferReport:
         rule: the matching rule (:data:`MAPTR` or :data:`NEAREST_FREE`).
         ece: expected calibration error of the prediction scores against their matches at the
             middle threshold (1.0 m by default; :mod:`pipeline.eval.calibration`).
+        reliability: the reliability diagram behind ``ece``.
+        ece_floor: the ECE a perfectly calibrated predictor with these scores would show by
+            chance (:func:`pipeline.eval.calibration.ece_noise_floor`).
     """
 
     thresholds_m: tuple[float, ...]
@@ -193,6 +197,8 @@ class ChamferReport:
     n_samples: int
     rule: str = MAPTR
     ece: float = math.nan
+    reliability: tuple[ReliabilityBin, ...] = ()
+    ece_floor: float = math.nan
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready: category string values and thresholds as ``str(float)`` keys, ``NaN`` as ``None``."""
@@ -206,6 +212,17 @@ class ChamferReport:
             "n_samples": self.n_samples,
             "rule": self.rule,
             "ece": nan_to_none(self.ece),
+            "ece_floor": nan_to_none(self.ece_floor),
+            "reliability": [
+                {
+                    "lo": b.lo,
+                    "hi": b.hi,
+                    "n": b.n,
+                    "mean_score": nan_to_none(b.mean_score),
+                    "fraction_real": nan_to_none(b.fraction_real),
+                }
+                for b in self.reliability
+            ],
         }
 
 
@@ -216,6 +233,7 @@ class ChamferAP:
         thresholds_m: Chamfer thresholds, metres (positive).
         n_points: points per resampled instance.
         rule: :data:`MAPTR` (default) or :data:`NEAREST_FREE` (module docstring).
+        keep_predictions: keep every prediction, for :meth:`labelled_predictions`.
     """
 
     def __init__(
@@ -223,6 +241,7 @@ class ChamferAP:
         thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M,
         n_points: int = N_SAMPLE_POINTS,
         rule: str = MAPTR,
+        keep_predictions: bool = False,
     ) -> None:
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
@@ -241,6 +260,8 @@ class ChamferAP:
         self._tp: dict[Category, list[list[npt.NDArray[np.bool_]]]] = {
             c: [[] for _ in self.thresholds_m] for c in CATEGORIES
         }
+        self._keep = keep_predictions
+        self._preds: dict[Category, list[MapElement]] = {c: [] for c in CATEGORIES}
 
     def _samples(self, elements: Sequence[MapElement]) -> FloatArray:
         if not elements:
@@ -260,6 +281,8 @@ class ChamferAP:
             distance_m = chamfer_matrix(self._samples(preds), self._samples(gts), max(self.thresholds_m))
             order = np.argsort(-scores, kind="stable")
             self._scores[cat].append(scores)
+            if self._keep:
+                self._preds[cat].extend(preds)
             for k, thr in enumerate(self.thresholds_m):
                 self._tp[cat][k].append(self._match(distance_m, order, thr))
 
@@ -273,6 +296,14 @@ class ChamferAP:
         if not scores:
             return np.zeros(0), np.zeros(0, dtype=bool)
         return np.concatenate(scores), np.concatenate(tps)
+
+    def labelled_predictions(self, threshold_m: float) -> tuple[list[MapElement], npt.NDArray[np.bool_]]:
+        """Every prediction (as added: a clipped part, with its support) and whether it matched
+        within ``threshold_m``, in the order of :meth:`matches`; needs ``keep_predictions``."""
+        if not self._keep:
+            raise ValueError("labelled_predictions needs ChamferAP(keep_predictions=True)")
+        _, real = self.matches(threshold_m)
+        return [e for c in CATEGORIES for e in self._preds[c]], real
 
     def report(self) -> ChamferReport:
         """AP per category and threshold, means over thresholds and the Chamfer mAP."""
@@ -299,12 +330,12 @@ class ChamferAP:
             n_pred=n_pred,
             n_samples=self.n_samples,
             rule=self.rule,
-            ece=self._ece(),
+            ece=expected_calibration_error(*self.matches(self._middle)),
+            reliability=tuple(reliability_bins(*self.matches(self._middle))),
+            ece_floor=ece_noise_floor(self.matches(self._middle)[0]),
         )
 
-    def _ece(self) -> float:
-        """ECE of the scores against matches at the middle threshold (1.0 m by default)."""
-        from pipeline.eval.calibration import expected_calibration_error
-
-        middle = self.thresholds_m[len(self.thresholds_m) // 2]
-        return expected_calibration_error(*self.matches(middle))
+    @property
+    def _middle(self) -> float:
+        """The threshold calibration is measured at: the middle one (1.0 m by default)."""
+        return self.thresholds_m[len(self.thresholds_m) // 2]

@@ -104,15 +104,15 @@ def _flat_parts(geoms: GeometryArray) -> tuple[GeometryArray, npt.NDArray[np.int
 def _part_elements(
     elements: Sequence[MapElement], parts: GeometryArray, index: npt.NDArray[np.intp]
 ) -> list[MapElement]:
-    """MapElements (CRS metres) from single-part geometries, inheriting category and score."""
+    """MapElements (CRS metres) from single-part geometries, inheriting category, score and support."""
     out: list[MapElement] = []
     for part, i in zip(parts, index, strict=True):
         src = elements[int(i)]
         if src.category.is_polygon:
             ring = shapely.get_coordinates(shapely.get_exterior_ring(part))
-            out.append(MapElement(src.category, ring[:-1], src.score))
+            out.append(src.transformed(ring[:-1]))
         else:
-            out.append(MapElement(src.category, shapely.get_coordinates(part), src.score))
+            out.append(src.transformed(shapely.get_coordinates(part)))
     return out
 
 
@@ -224,6 +224,26 @@ def evaluate_maps(
     chamfer = ChamferAP(chamfer_thresholds_m, rule=chamfer_rule)
     keys = _accumulate(pred, gt, grid, scope, tiles, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
     return EvaluationResult(pixel.report(), chamfer.report(), tuple(keys), tuple(pixel.tile_scores), tuple(keys))
+
+
+def labelled_elements(
+    pred: VectorMap,
+    gt: VectorMap,
+    grid: TileGrid,
+    scope: BaseGeometry | None = None,
+    tiles: Iterable[TileKey] | None = None,
+    *,
+    threshold_m: float = 1.0,
+) -> tuple[list[MapElement], npt.NDArray[np.bool_]]:
+    """The predicted elements as the Chamfer AP of :func:`evaluate_maps` scores them (clipped per
+    tile) and whether each is *real*: matched by MapTR's rule within ``threshold_m`` (one of the
+    Chamfer thresholds). The data a confidence model is fitted on (:mod:`pipeline.fusion.confidence`)."""
+    scope = _checked_scope(scope) if scope is not None else None
+    chamfer = ChamferAP(keep_predictions=True)
+    _accumulate(
+        pred, gt, grid, scope, tiles, PixelMetric(), chamfer, DEFAULT_TOLERANCE_M, MIN_PART_LENGTH_M, MIN_PART_AREA_M2
+    )
+    return chamfer.labelled_predictions(threshold_m)
 
 
 def evaluate_pooled(

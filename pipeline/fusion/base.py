@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from pipeline.core.tiles import TileGrid
+from pipeline.fusion.confidence import ConfidenceModel
 from pipeline.raster.observations import TileObservations
 
 
@@ -27,10 +28,13 @@ class FusionMethod(Protocol):
             probabilities have a line-wide slit there that the vectorizer bridges
             (:func:`pipeline.vectorize.masks.bridge_crossing_slits`). Vote and GMM decide each category
             on its own and need no bridging.
+        confidence: the calibration of the method's element scores, fitted on validation tiles
+            (:mod:`pipeline.fusion.confidence`); ``None`` leaves the raw scores.
     """
 
     name: str
     exclusive_classes: bool
+    confidence: ConfidenceModel | None
 
     def fuse(self, tile: TileObservations, grid: TileGrid) -> npt.NDArray[np.float32]:
         """(4, H, W) float32 probabilities summing to 1 over axis 0, same H, W as the rasters."""

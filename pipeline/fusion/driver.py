@@ -18,6 +18,7 @@ from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import count, timed
 from pipeline.core.tours import WorldTour
 from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.evidence import count_support
 from pipeline.raster.observations import IndexedTour, RasterConfig, observe_tile, tours_by_tile
 from pipeline.vectorize.config import VectorizeConfig
 from pipeline.vectorize.tile import vectorize_raster, vectorize_tile
@@ -55,7 +56,9 @@ def fuse_tile_batch(
     (e.g. two ONNX models, both named ``gnmap``). Each method sees the tiles that some tour
     really observes in one :meth:`~pipeline.fusion.base.FusionMethod.fuse_batch` call; a method
     with :attr:`~pipeline.fusion.base.FusionMethod.exclusive_classes` gets its crossing slits
-    bridged by the vectorizer. ``clip_to_tile``: clip elements to the tile proper (in-memory
+    bridged by the vectorizer. Every fused element carries its tour support
+    (:func:`pipeline.fusion.evidence.count_support`) and, for a method with a confidence model, its
+    calibrated confidence as its score. ``clip_to_tile``: clip elements to the tile proper (in-memory
     maps), or keep them over the halo raster (the service stitches them later). Results are in
     input order.
     """
@@ -71,7 +74,7 @@ def fuse_tile_batch(
             probs = method.fuse_batch(live, grid) if live else []
         with timed("vectorization"):
             for tile, obs, p in zip(fused, live, probs, strict=True):
-                tile.by_method[label] = vectorize_tile(
+                elements = vectorize_tile(
                     p,
                     grid,
                     obs.key,
@@ -79,6 +82,8 @@ def fuse_tile_batch(
                     clip_to_tile=clip_to_tile,
                     exclusive_classes=method.exclusive_classes,
                 )
+                elements = count_support(elements, obs, grid)
+                tile.by_method[label] = method.confidence.apply(elements) if method.confidence else elements
     if with_single:
         with timed("vectorization"):
             for tile, obs in zip(fused, live, strict=True):

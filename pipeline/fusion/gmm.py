@@ -26,6 +26,7 @@ from threadpoolctl import threadpool_limits
 from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.geometry import densify
 from pipeline.core.tiles import TileGrid
+from pipeline.fusion.confidence import ConfidenceModel
 from pipeline.fusion.vote import Float32Array, background_probs, calibrate_fraction, probs_from_categories
 from pipeline.raster.draw import draw_polylines
 from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
@@ -81,6 +82,8 @@ class GMMFusion:
     random_state: int = 0
     name: str = field(default="gmm", init=False)
     exclusive_classes: bool = field(default=False, init=False)
+    #: calibration of the element scores (:mod:`pipeline.fusion.confidence`); None: raw scores
+    confidence: ConfidenceModel | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_fraction <= 1.0:

@@ -20,8 +20,10 @@ import onnxruntime as ort
 
 from pipeline.core.environment import cpu_threads
 from pipeline.core.tiles import TileGrid
+from pipeline.fusion.confidence import ConfidenceModel, confidence_path, load_confidence
 from pipeline.fusion.model_card import ModelCard, ModelIntegrityError, load_verified_model
 from pipeline.raster.observations import TOUR_CHANNELS, TileObservations
+from pipeline.vectorize.config import VECTORIZER_VERSION
 
 #: ONNX metadata key holding the model config JSON (written by ``models.export``).
 CONFIG_METADATA_KEY = "gnmap_config"
@@ -46,6 +48,9 @@ class OnnxFusion:
         exclusive_classes: ``True``: one class per pixel (softmax), see
             :class:`pipeline.fusion.base.FusionMethod`.
         card: the verified model card.
+        calibration_key: what a confidence model fitted for this model says it calibrates.
+        confidence: the confidence model beside the file (:func:`~pipeline.fusion.confidence.confidence_path`)
+            if one was fitted for this model and vectorizer, else ``None`` (raw scores).
         config: the model config (JSON dict from the ONNX metadata).
         image_size_px: raster edge H = W the model expects.
         batch_size: most tiles per ONNX Runtime call in :meth:`fuse_batch`.
@@ -61,8 +66,11 @@ class OnnxFusion:
         batch_size: int = 8,
         max_rasters_per_run: int = 128,
         intra_op_num_threads: int | None = None,
+        calibrated: bool = True,
     ) -> None:
         """Load ``model_path`` through :func:`~pipeline.fusion.model_card.load_verified_model`.
+
+        ``calibrated``: load the confidence model beside the file (``False``: raw scores, to fit one).
 
         Raises:
             ModelIntegrityError: the file does not match its card, or the card's config differs
@@ -91,6 +99,10 @@ class OnnxFusion:
             raise ValueError(f"model expects {self.config['in_channels']} channels, tiles have {len(TOUR_CHANNELS)}")
         self.batch_size = batch_size
         self.max_rasters_per_run = max_rasters_per_run
+        self.calibration_key = f"gnmap:{card.sha256}|{VECTORIZER_VERSION}"
+        self.confidence: ConfidenceModel | None = (
+            load_confidence(confidence_path(model_path), self.calibration_key) if calibrated else None
+        )
 
     def _check_grid(self, grid: TileGrid) -> None:
         if grid.raster_size_px != self.image_size_px:

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlencode
 
+from pipeline.core.elements import Category
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
@@ -33,6 +34,10 @@ class MethodChoice:
     method: FusionMethod
     key: str  #: cache key: name, model sha256 (neural), vectorizer version
     model: dict[str, Any] | None  #: {"sha256", "name", "card"} for the neural method
+
+    def publish_thresholds(self) -> dict[Category, float]:
+        """The method's publish threshold per category (none without a confidence model)."""
+        return self.method.confidence.thresholds() if self.method.confidence is not None else {}
 
 
 def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
@@ -53,7 +58,11 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
         fusion = OnnxFusion(path)  # one read: the bytes hashed are the bytes the runtime runs
         card = fusion.card
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
-        return MethodChoice(fusion, f"gnmap:{card.sha256}|{VECTORIZER_VERSION}", info)
+        key = fusion.calibration_key
+        if fusion.confidence is not None:  # new weights or thresholds change every tile's output
+            key += f"|confidence:{fusion.confidence.digest}"
+            info["confidence"] = fusion.confidence.digest
+        return MethodChoice(fusion, key, info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
 
 

@@ -15,6 +15,7 @@ from scipy import ndimage
 
 from pipeline.core.elements import CATEGORIES
 from pipeline.core.tiles import TileGrid
+from pipeline.fusion.confidence import ConfidenceModel
 from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
 Float32Array = npt.NDArray[np.float32]
@@ -74,6 +75,8 @@ class VoteFusion:
     dilate_px: int = 1
     name: str = field(default="vote", init=False)
     exclusive_classes: bool = field(default=False, init=False)
+    #: calibration of the element scores (:mod:`pipeline.fusion.confidence`); None: raw scores
+    confidence: ConfidenceModel | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.min_fraction <= 1.0:

@@ -22,11 +22,25 @@ from pipeline.raster.observations import IndexedTour, tiles_of_tour
 
 
 def element_to_json(e: MapElement) -> dict[str, Any]:
-    return {"category": e.category.value, "xy_m": np.round(e.xy_m, 4).tolist(), "score": round(float(e.score), 4)}
+    out: dict[str, Any] = {
+        "category": e.category.value,
+        "xy_m": np.round(e.xy_m, 4).tolist(),
+        "score": round(float(e.score), 4),
+    }
+    if e.n_tours or e.n_sensed:  # fused elements only: tour payloads (and their fingerprints) stay as they were
+        out["n_tours"] = int(e.n_tours)
+        out["n_sensed"] = int(e.n_sensed)
+    return out
 
 
 def element_from_json(obj: dict[str, Any]) -> MapElement:
-    return MapElement(Category(obj["category"]), np.asarray(obj["xy_m"], dtype=np.float64), float(obj["score"]))
+    return MapElement(
+        Category(obj["category"]),
+        np.asarray(obj["xy_m"], dtype=np.float64),
+        float(obj["score"]),
+        int(obj.get("n_tours", 0)),
+        int(obj.get("n_sensed", 0)),
+    )
 
 
 def tile_payloads(

@@ -165,6 +165,8 @@ class _Piece:
     score: float
     closed: bool
     origin: int  # id of the element (or previous feature) it was cut from
+    n_tours: int = 0
+    n_sensed: int = 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -269,7 +271,9 @@ def _cut_to_tile(
             poly = shapely.make_valid(shapely.Polygon(e.xy_m))
             for part in shapely.get_parts(shapely.intersection(poly, box)):
                 if isinstance(part, shapely.Polygon) and part.area > 0:
-                    polys.append(_Piece(e.category, ccw_exterior(part), key, e.score, False, origin))
+                    polys.append(
+                        _Piece(e.category, ccw_exterior(part), key, e.score, False, origin, e.n_tours, e.n_sensed)
+                    )
             continue
         if len(e.xy_m) < 2:
             continue
@@ -278,7 +282,11 @@ def _cut_to_tile(
             continue
         loop = is_closed_loop(e.xy_m)
         if loop and shapely.contains_properly(box, line):
-            lines.append(_Piece(e.category, np.asarray(e.xy_m, dtype=np.float64), key, e.score, True, origin))
+            lines.append(
+                _Piece(
+                    e.category, np.asarray(e.xy_m, dtype=np.float64), key, e.score, True, origin, e.n_tours, e.n_sensed
+                )
+            )
             continue
         merged = shapely.line_merge(shapely.intersection(line, box), directed=True)
         for part in shapely.get_parts(merged):
@@ -288,7 +296,9 @@ def _cut_to_tile(
             # otherwise the intersection noded the line where it crosses itself
             whole = loop and abs(part.length - line.length) <= _EXACT_M
             for xy in _drop_max_edge_segments(np.asarray(part.coords, dtype=np.float64), x1, y1):
-                lines.append(_Piece(e.category, xy, key, e.score, whole and is_closed_loop(xy), origin))
+                lines.append(
+                    _Piece(e.category, xy, key, e.score, whole and is_closed_loop(xy), origin, e.n_tours, e.n_sensed)
+                )
 
 
 def _drop_max_edge_segments(xy: FloatArray, x1: float, y1: float) -> list[FloatArray]:
@@ -536,7 +546,14 @@ def _chain_feature(
     lengths = np.array([polyline_length(p.xy_m) for p in members])
     scores = np.array([p.score for p in members])
     score = float((lengths * scores).sum() / lengths.sum()) if lengths.sum() > 0 else float(scores.mean())
-    return StitchedFeature(MapElement(members[0].category, xy, score), frozenset(p.tile for p in members), len(members))
+    element = MapElement(members[0].category, xy, score, *_support(members))
+    return StitchedFeature(element, frozenset(p.tile for p in members), len(members))
+
+
+def _support(members: Sequence[_Piece]) -> tuple[int, int]:
+    """A stitched feature's (n_tours, n_sensed): the most of any of its pieces (tours are not
+    identified across tiles, so a sum would count one tour once per tile)."""
+    return max(p.n_tours for p in members), max(p.n_sensed for p in members)
 
 
 def _smooth_joint(xy: FloatArray, m: FloatArray, closed: bool, config: StitchConfig) -> FloatArray:
@@ -596,7 +613,9 @@ def _union_crossings(parts: list[_Piece], config: StitchConfig) -> list[Stitched
             score = float((areas * np.array([p.score for p in group])).sum() / areas.sum())
             out.append(
                 StitchedFeature(
-                    MapElement(Category.PED_CROSSING, xy, score), frozenset(p.tile for p in group), len(group)
+                    MapElement(Category.PED_CROSSING, xy, score, *_support(group)),
+                    frozenset(p.tile for p in group),
+                    len(group),
                 )
             )
     return out

@@ -9,8 +9,9 @@ from pipeline.core.elements import CATEGORIES
 #: Version of what :mod:`pipeline.vectorize` makes of given probabilities. Part of the service's tile-fusion
 #: cache key (:func:`pipeline.fusion.registry.make_method`), so tiles cached by an older vectorizer are
 #: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
-#: that alters the output. 2: crossing slits bridged for exclusive classes.
-VECTORIZER_VERSION = "vectorize/2"
+#: that alters the output. 2: crossing slits bridged for exclusive classes. 3: fused elements carry
+#: their tour support (:mod:`pipeline.fusion.evidence`) and, where fitted, a calibrated confidence.
+VECTORIZER_VERSION = "vectorize/3"
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pipeline.core.elements import Category, MapElement
-from pipeline.eval.calibration import expected_calibration_error, reliability_bins
+from pipeline.eval.calibration import ece_noise_floor, expected_calibration_error, reliability_bins
 from pipeline.eval.chamfer import ChamferAP
 
 TOL = 1e-12
@@ -41,3 +41,13 @@ def test_the_chamfer_matches_feed_the_calibration() -> None:
     assert sorted(zip(scores.tolist(), real.tolist(), strict=True)) == [(0.6, False), (0.8, True)]
     # bins of 0.8 (real) and 0.6 (not): |1 - 0.8| and |0 - 0.6|, weighted equally
     assert ap.report().ece == pytest.approx(0.5 * 0.2 + 0.5 * 0.6, abs=TOL)
+
+
+def test_the_noise_floor_is_what_perfect_calibration_shows_by_chance() -> None:
+    scores = np.random.default_rng(1).uniform(0.0, 1.0, 130)
+    floor = ece_noise_floor(scores)
+    # a few hundred elements: bins of about 13, each scattering by sqrt(p (1 - p) / 13)
+    assert 0.04 < floor < 0.12
+    assert ece_noise_floor(np.random.default_rng(1).uniform(0.0, 1.0, 20_000)) < 0.01
+    assert ece_noise_floor(scores) == floor  # seeded
+    assert np.isnan(ece_noise_floor(np.zeros(0)))

@@ -33,6 +33,7 @@ class OneClassPerPixel:
     exclusive_classes: bool
     name: str = "one-class"
     batches: list[int] = field(default_factory=list)
+    confidence: None = None
 
     def fuse(self, tile: TileObservations, grid: TileGrid) -> npt.NDArray[np.float32]:
         classes = class_map(tile.rasters[0, :FOOTPRINT_CHANNEL])

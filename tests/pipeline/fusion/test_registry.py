@@ -23,7 +23,10 @@ def test_model_key_carries_its_sha256_and_the_vectorizer_version() -> None:
     if path is None:
         pytest.skip("no model shipped")
     choice = make_method("gnmap", path)
-    assert choice.key == f"gnmap:{read_card(path).sha256}|{VECTORIZER_VERSION}"
+    base = f"gnmap:{read_card(path).sha256}|{VECTORIZER_VERSION}"
+    confidence = choice.method.confidence
+    # a new confidence model (weights or thresholds) changes every tile's output: a new key
+    assert choice.key == (base if confidence is None else f"{base}|confidence:{confidence.digest}")
     assert len(choice.key) <= KEY_COLUMN_LENGTH
     assert choice.model is not None and choice.model["sha256"] == read_card(path).sha256
 

@@ -1,0 +1,172 @@
+"""Fit a fusion method's confidence model on the validation cities (``gnmap models calibrate``).
+
+The validation scenarios (:func:`pipeline.bench.suite.validation_scenarios`: two unseen
+procedural cities at two noise levels), each at full and at thin coverage, are fused with the
+method's raw scores; every fused element is labelled real or not by MapTR's Chamfer rule within
+1.0 m (:func:`pipeline.eval.evaluate.labelled_elements`), a logistic regression per category is
+fitted (:func:`pipeline.fusion.confidence.fit_logistic`), and each category's publish threshold
+is the one of :data:`THRESHOLDS` that maximises its pixel F1 averaged over the scenarios. No
+test city is used: the quality table stays a test of the result.
+
+Which features the regression uses is chosen by how well it transfers: for each of
+:data:`FEATURE_SETS`, it is fitted on all scenarios but one and its calibration error measured
+on the one left out, in turn; the set with the lowest mean held-out error is fitted on all of
+them. (A feature that only describes the validation cities, such as how long their lines are,
+lowers the error on the data it was fitted on but not on a city it was not.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from shapely.geometry.base import BaseGeometry
+
+from pipeline.bench.quality import Scenario, footprint_union, simulate_world_tours
+from pipeline.core.elements import CATEGORIES, Category, MapElement, VectorMap
+from pipeline.core.tiles import TileGrid
+from pipeline.eval.calibration import expected_calibration_error
+from pipeline.eval.evaluate import evaluate_maps, labelled_elements
+from pipeline.eval.metric import f1_score
+from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.confidence import FEATURES, ClassCalibration, ConfidenceModel, element_features, fit_logistic
+from pipeline.fusion.driver import fuse_tiles
+
+#: Candidate publish thresholds (0: publish everything).
+THRESHOLDS: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
+#: Mean tours per tile of the thin-coverage copy of each validation scenario.
+THIN_TOURS_PER_TILE = 2.0
+#: Candidate feature sets (subsets of :data:`pipeline.fusion.confidence.FEATURES`; the others get
+#: weight 0): all of them, all but the size, and the raw score alone (Platt scaling).
+FEATURE_SETS: dict[str, tuple[str, ...]] = {
+    "all": FEATURES,
+    "without size": tuple(f for f in FEATURES if f != "log_size"),
+    "score only": ("bias", "logit_score"),
+}
+
+
+@dataclass(slots=True)
+class _Fused:
+    name: str
+    pred: VectorMap
+    gt: VectorMap
+    grid: TileGrid
+    scope: BaseGeometry
+
+
+def calibration_scenarios(validation: Sequence[Scenario]) -> list[Scenario]:
+    """Each validation scenario as it is and at :data:`THIN_TOURS_PER_TILE` (a new seed)."""
+    thin = [
+        dataclasses.replace(s, name=f"{s.name}-thin", tours_per_tile=THIN_TOURS_PER_TILE, seed=s.seed + 1)
+        for s in validation
+    ]
+    return [*validation, *thin]
+
+
+def fit_confidence(
+    method: FusionMethod,
+    calibrates: str,
+    scenarios: Sequence[Scenario],
+    *,
+    command: str = "gnmap models calibrate",
+    log: Callable[[str], None] = print,
+) -> ConfidenceModel:
+    """The confidence model of ``method`` (run with raw scores: its ``confidence`` must be None)."""
+    if method.confidence is not None:
+        raise ValueError("fit on raw scores: pass the method without its confidence model")
+    fused: list[_Fused] = []
+    elements: list[MapElement] = []
+    labels: list[np.ndarray] = []
+    origin: list[int] = []  # the scenario of each element
+    for j, s in enumerate(scenarios):
+        world, _ = simulate_world_tours(s)
+        grid = TileGrid(s.road_map.crs)
+        pred = fuse_tiles(world, grid, {"m": method}).maps["m"]
+        scope = footprint_union(world)
+        els, real = labelled_elements(pred, s.road_map.elements, grid, scope)
+        log(f"[{s.name}] {len(world)} tours, {len(els)} elements, {real.mean():.2f} real")
+        fused.append(_Fused(s.name, pred, s.road_map.elements, grid, scope))
+        elements.extend(els)
+        labels.append(real)
+        origin.extend([j] * len(els))
+    real = np.concatenate(labels) if labels else np.zeros(0, dtype=bool)
+    features = element_features(elements)
+    cats = np.array([CATEGORIES.index(e.category) for e in elements])
+    held_out = {
+        name: _held_out_ece(features, real, cats, np.array(origin), used) for name, used in FEATURE_SETS.items()
+    }
+    for name, per_scenario in held_out.items():
+        cells = ", ".join(f"{s.name} {e:.3f}" for s, e in zip(scenarios, per_scenario, strict=True))
+        log(f"features {name!r}: held-out ECE {np.mean(per_scenario):.3f} ({cells})")
+    chosen = min(FEATURE_SETS, key=lambda name: float(np.mean(held_out[name])))
+    weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
+    unthresholded = ConfidenceModel(calibrates, {c: ClassCalibration(w) for c, w in weights.items()})
+    thresholds = _choose_thresholds(unthresholded, fused, log)
+    fitted = unthresholded.confidence(elements)
+    record = {
+        "scenarios": [s.name for s in scenarios],
+        "n_elements": {c.value: int((cats == i).sum()) for i, c in enumerate(CATEGORIES)},
+        "fraction_real": {
+            c.value: round(float(real[cats == i].mean()), 4) for i, c in enumerate(CATEGORIES) if (cats == i).any()
+        },
+        "ece_raw": round(expected_calibration_error(np.array([e.score for e in elements]), real), 4),
+        "ece_fitted": round(expected_calibration_error(fitted, real), 4),
+        "feature_set": chosen,
+        "ece_held_out": {name: round(float(np.mean(v)), 4) for name, v in held_out.items()},
+        "command": command,
+    }
+    classes = {c: ClassCalibration(weights[c], thresholds[c]) for c in CATEGORIES}
+    return ConfidenceModel(calibrates, classes, record)
+
+
+def _fit_weights(
+    features: np.ndarray, real: np.ndarray, cats: np.ndarray, used: Sequence[str]
+) -> dict[Category, tuple[float, ...]]:
+    """Per category, logistic weights over :data:`FEATURES` fitted on the ``used`` ones (0 elsewhere)."""
+    columns = [FEATURES.index(f) for f in used]
+    out = {}
+    for i, c in enumerate(CATEGORIES):
+        w = np.zeros(len(FEATURES))
+        w[columns] = fit_logistic(features[cats == i][:, columns], real[cats == i])
+        out[c] = tuple(float(v) for v in w)
+    return out
+
+
+def _held_out_ece(
+    features: np.ndarray, real: np.ndarray, cats: np.ndarray, origin: np.ndarray, used: Sequence[str]
+) -> list[float]:
+    """Per scenario, the ECE on its elements of the fit on every other scenario's."""
+    out = []
+    for j in np.unique(origin).tolist():
+        test = origin == j
+        weights = _fit_weights(features[~test], real[~test], cats[~test], used)
+        p = np.zeros(int(test.sum()))
+        for i, c in enumerate(CATEGORIES):
+            rows = cats[test] == i
+            p[rows] = ClassCalibration(weights[c]).probability(features[test][rows])
+        out.append(expected_calibration_error(p, real[test]))
+    return out
+
+
+def _choose_thresholds(
+    model: ConfidenceModel, fused: Sequence[_Fused], log: Callable[[str], None]
+) -> dict[Category, float]:
+    """Per category, the :data:`THRESHOLDS` entry with the best mean pixel F1 over the scenarios
+    (the lower one on a tie)."""
+    calibrated = [(f, model.apply(f.pred.elements)) for f in fused]
+    f1 = {c: np.zeros(len(THRESHOLDS)) for c in CATEGORIES}
+    for k, t in enumerate(THRESHOLDS):
+        for f, elements in calibrated:
+            kept = VectorMap(f.pred.crs, [e for e in elements if e.score >= t], f.pred.name)
+            report = evaluate_maps(kept, f.gt, f.grid, scope=f.scope).pixel
+            for c in CATEGORIES:
+                value = f1_score(report.AP[c], report.AR[c])
+                f1[c][k] += (0.0 if math.isnan(value) else value) / len(fused)
+    chosen = {c: THRESHOLDS[int(np.argmax(f1[c]))] for c in CATEGORIES}
+    for c in CATEGORIES:
+        cells = ", ".join(f"{t:.1f}: {100 * v:.1f}" for t, v in zip(THRESHOLDS, f1[c], strict=True))
+        log(f"{c.value} pixel F1 by publish threshold: {cells} -> {chosen[c]:.1f}")
+    return chosen
