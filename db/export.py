@@ -6,6 +6,7 @@ the latest published release of the given region or, by default, of every region
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 from sqlalchemy.engine import Engine
@@ -74,9 +75,26 @@ def resolve_release(engine: Engine, release_id: int | None, region: str | None =
     return next(iter(found.values()))
 
 
+@dataclass(frozen=True, slots=True)
+class ExportedRelease:
+    """What :func:`export_release` wrote: the map (``path``, ``count`` features) and, beside it,
+    the features below their publish threshold (``provisional_path``, ``provisional_count``)."""
+
+    path: Path
+    count: int
+    provisional_path: Path
+    provisional_count: int
+
+
+def provisional_path(out: Path) -> Path:
+    """Where the provisional layer of a release exported to ``out`` goes: ``map.geojson`` ->
+    ``map.provisional.geojson`` (a file of its own, so that a reader of the map never takes it)."""
+    return out.with_name(f"{out.stem}.provisional{out.suffix}")
+
+
 def export_releases(
     engine: Engine, release_id: int | None, fmt: str, out: Path, region: str | None = None
-) -> list[tuple[str, Path, int]]:
+) -> list[tuple[str, ExportedRelease]]:
     """Export the release(s) of :func:`resolve_releases`: (region, path, count) for each. One
     release is written to ``out``; several (every region's latest) to one file per region,
     ``out`` with the region name before the suffix (``map.geojson`` -> ``map.karlsruhe.geojson``).
@@ -85,29 +103,34 @@ def export_releases(
     written = []
     for name, rid in found.items():
         path = out if len(found) == 1 else out.with_name(f"{out.stem}.{name}{out.suffix}")
-        written.append((name, *export_release(engine, rid, fmt, path)))
+        written.append((name, export_release(engine, rid, fmt, path)))
     return written
 
 
-def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) -> tuple[Path, int]:
-    """Write a release as GeoJSON (lon/lat) or GeoPackage (region CRS); returns (path, count)."""
+def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) -> ExportedRelease:
+    """Write a release's map as GeoJSON (lon/lat) or GeoPackage (region CRS) to ``out``, and its
+    provisional layer, in the same format, to :func:`provisional_path` (always, empty or not, so
+    that a file left by an earlier export never passes for this release's)."""
     rid = resolve_release(engine, release_id)
     if fmt not in ("geojson", "gpkg"):
         raise ValueError(f"unknown format {fmt!r}; expected geojson or gpkg")
+    side = provisional_path(out)
+    counts = []
     with session_factory(engine)() as session:
         release = q.get_release(session, rid)
         assert release is not None
         crs = release.crs
-        # streamed from the database into the writer: memory holds one batch, not the release
-        features = (
-            ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence)
-            for row in q.iter_features_of_release(session, rid)
-        )
-        if fmt == "geojson":
-            count = export_geojson(features, Projector(crs), out)
-        else:
-            count = export_geopackage(features, crs, out)
-    return out, count
+        for layer, path in ((False, out), (True, side)):
+            # streamed from the database into the writer: memory holds one batch, not the release
+            features = (
+                ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence, row.n_sensed)
+                for row in q.iter_features_of_release(session, rid, provisional=layer)
+            )
+            if fmt == "geojson":
+                counts.append(export_geojson(features, Projector(crs), path))
+            else:
+                counts.append(export_geopackage(features, crs, path))
+    return ExportedRelease(out, counts[0], side, counts[1])
 
 
 def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> str:

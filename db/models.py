@@ -25,6 +25,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -243,6 +244,10 @@ class MapFeature(Base):
     min_y_m: Mapped[float | None] = mapped_column(Float, nullable=True)
     max_x_m: Mapped[float | None] = mapped_column(Float, nullable=True)
     max_y_m: Mapped[float | None] = mapped_column(Float, nullable=True)
+    #: tours whose footprint covered it (0 in rows written before migration 0009)
+    n_sensed: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    #: below its category's publish threshold: the provisional layer, not the map (migration 0009)
+    provisional: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
 
 
 class RejectedInput(Base):

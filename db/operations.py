@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.align.correction import PoseCorrection
-from pipeline.core.elements import MapElement
+from pipeline.core.elements import Category, MapElement
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
@@ -527,8 +527,12 @@ def publish_features(
     changed: Sequence[TileJob],
     method_key: str,
     stats: dict[str, Any],
+    thresholds: Mapping[Category, float] | None = None,
 ) -> dict[str, Any]:
     """Write a release's features (:mod:`pipeline.release.publish`) and publish it, in ONE transaction.
+
+    ``thresholds``: the method's publish threshold per category (its confidence model's); fresh
+    features below it go to the provisional layer. None publishes every feature in the map.
 
     Full release: every tile's cached (halo) fusion output is stitched into one global layer.
     Incremental release: the parent's features outside :func:`pipeline.release.publish.incremental_read_box`
@@ -557,13 +561,14 @@ def publish_features(
         else:
             previous = q.features_of_release(session, parent.id) if parent is not None else []
             plan = plan_full_release(new_tiles, grid, previous)
-        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
+        q.add_features(session, release.id, plan.rows(thresholds or {}))
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         full_stats = release_stats(
             stats,
             plan,
             counts,
+            provisional=q.feature_counts(session, release.id, provisional=True),
             copied_in_db=copied_in_db,
             tiles_changed=len(changed),
             tiles_fused_or_cached=len(jobs),
@@ -608,7 +613,12 @@ class AreaConflictError(RuntimeError):
 
 
 def publish_area(
-    sessions: sessionmaker[Session], region_name: str, release_id: int, area: Sequence[TileJob], method_key: str
+    sessions: sessionmaker[Session],
+    region_name: str,
+    release_id: int,
+    area: Sequence[TileJob],
+    method_key: str,
+    thresholds: Mapping[Category, float] | None = None,
 ) -> dict[str, int]:
     """Stitch one area's cached fusion outputs into a full release being built (one transaction).
 
@@ -622,16 +632,22 @@ def publish_area(
     depends on, so it checks at write time that every row it replaces is still there (a
     concurrent delete waits for the other transaction, then deletes nothing) and the unique
     ``(release_id, feature_id)`` index refuses an id given twice; either raises
-    :class:`AreaConflictError` after the rollback, and the task retries.
+    :class:`AreaConflictError` after the rollback, and the task retries. ``thresholds`` as in
+    :func:`publish_features`.
     """
     try:
-        return _publish_area(sessions, region_name, release_id, area, method_key)
+        return _publish_area(sessions, region_name, release_id, area, method_key, thresholds or {})
     except IntegrityError as exc:
         raise AreaConflictError(f"release {release_id}: a feature id was written concurrently ({exc.orig})") from exc
 
 
 def _publish_area(
-    sessions: sessionmaker[Session], region_name: str, release_id: int, area: Sequence[TileJob], method_key: str
+    sessions: sessionmaker[Session],
+    region_name: str,
+    release_id: int,
+    area: Sequence[TileJob],
+    method_key: str,
+    thresholds: Mapping[Category, float],
 ) -> dict[str, int]:
     with sessions.begin() as session:
         region = q.get_region(session, region_name)
@@ -651,7 +667,7 @@ def _publish_area(
             raise AreaConflictError(f"feature id {sorted(elsewhere)[0]} is already used in release {release_id}")
         if q.delete_features(session, release.id, plan.replaced) != len(set(plan.replaced)):
             raise AreaConflictError(f"release {release_id}: rows near the area were rebuilt by a concurrent area")
-        q.add_features(session, release.id, plan.rows(_tour_counts(session, region.id, plan.tiles_spanned())))
+        q.add_features(session, release.id, plan.rows(thresholds))
         return {"tiles": len(area), "replaced": len(plan.replaced), "fresh": len(plan.fresh)}
 
 
@@ -680,6 +696,7 @@ def finish_full_release(
             stats,
             PublishPlan((), ()),
             counts,
+            provisional=q.feature_counts(session, release.id, provisional=True),
             copied_in_db=0,
             tiles_changed=len(jobs),
             tiles_fused_or_cached=len(jobs),
@@ -751,12 +768,6 @@ def tile_inputs(session: Session, tile_ids: Sequence[int], crs: str) -> dict[int
             items.append((tour_id, effective, wt))
         out[tile_id] = items
     return out
-
-
-def _tour_counts(session: Session, region_id: int, keys: set[TileKey]) -> dict[tuple[int, int], int]:
-    tiles = q.tiles_by_keys(session, region_id, {(k.ix, k.iy) for k in keys})
-    counts = q.observation_counts(session, [t.id for t in tiles])
-    return {(t.ix, t.iy): counts.get(t.id, 0) for t in tiles}
 
 
 def batched(items: Sequence[T], size: int) -> Iterable[list[T]]:

@@ -576,16 +576,20 @@ def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:
     return _feature_rows(session, MapFeature.release_id == release_id)
 
 
-def iter_features_of_release(session: Session, release_id: int, batch: int = 1000) -> Iterator[FeatureRow]:
-    """Every feature of a release, streamed in ``batch`` rows (a server-side cursor on
-    PostgreSQL), by feature id in code-point order (``COLLATE "C"`` there, SQLite's default
-    binary order), the order a merge of two releases by id needs."""
+def iter_features_of_release(
+    session: Session, release_id: int, batch: int = 1000, provisional: bool | None = None
+) -> Iterator[FeatureRow]:
+    """Every feature of a release (``provisional``: only those of the provisional layer, or only
+    the map's), streamed in ``batch`` rows (a server-side cursor on PostgreSQL), by feature id in
+    code-point order (``COLLATE "C"`` there, SQLite's default binary order), the order a merge of
+    two releases by id needs."""
+    layer = () if provisional is None else (MapFeature.provisional.is_(provisional),)
     by_id = (
         MapFeature.feature_id.collate("C") if session.get_bind().dialect.name == "postgresql" else MapFeature.feature_id
     )
     stmt = (
         select(*(getattr(MapFeature, c) for c in _FEATURE_COLUMNS))
-        .where(MapFeature.release_id == release_id)
+        .where(MapFeature.release_id == release_id, *layer)
         .order_by(by_id)
         .execution_options(yield_per=batch)
     )
@@ -593,10 +597,11 @@ def iter_features_of_release(session: Session, release_id: int, batch: int = 100
         yield FeatureRow(*row)
 
 
-def feature_counts(session: Session, release_id: int) -> dict[str, int]:
+def feature_counts(session: Session, release_id: int, provisional: bool = False) -> dict[str, int]:
+    """Features per category of the release's map (``provisional``: of its provisional layer)."""
     stmt = (
         select(MapFeature.category, func.count())
-        .where(MapFeature.release_id == release_id)
+        .where(MapFeature.release_id == release_id, MapFeature.provisional.is_(provisional))
         .group_by(MapFeature.category)
     )
     return {cat: int(n) for cat, n in session.execute(stmt)}

@@ -279,7 +279,9 @@ def publish_task(
     stats: dict[str, Any],
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
-    return ops.publish_features(_sessions(db_url), region, release_id, jobs, changed, choice.key, stats)
+    return ops.publish_features(
+        _sessions(db_url), region, release_id, jobs, changed, choice.key, stats, choice.publish_thresholds()
+    )
 
 
 @task(name="publish-area", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -287,7 +289,8 @@ def publish_area_task(
     db_url: str | None, region: str, release_id: int, area: list[ops.TileJob], method_name: str
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
-    return ops.publish_area(_sessions(db_url), region, release_id, area, choice.key) | {"worker": _worker()}
+    thresholds = choice.publish_thresholds()
+    return ops.publish_area(_sessions(db_url), region, release_id, area, choice.key, thresholds) | {"worker": _worker()}
 
 
 @task(name="finish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)

@@ -29,8 +29,10 @@ class ExportFeature:
             without the repeated first vertex, N >= 3; a polyline N >= 2), all finite.
             ``element.score`` is not exported: ``confidence`` is.
         release_id: the release (>= 0).
-        n_tours: how many tours support the element (>= 0).
-        confidence: in [0, 1].
+        n_tours: how many tours drew the element (>= 0).
+        confidence: in [0, 1]: the calibrated probability that it is real, where the fusion
+            method has a confidence model (:mod:`pipeline.fusion.confidence`).
+        n_sensed: how many tours passed it, drawn or not (>= 0; 0 in releases before it was counted).
 
     Integer and float attributes are normalised to ``int`` / ``float`` (numpy scalars accepted).
 
@@ -43,6 +45,7 @@ class ExportFeature:
     release_id: int
     n_tours: int
     confidence: float
+    n_sensed: int = 0
 
     def __post_init__(self) -> None:
         if not isinstance(self.feature_id, str) or not self.feature_id:
@@ -50,7 +53,7 @@ class ExportFeature:
         where = f"feature {self.feature_id!r}"
         if not isinstance(self.element, MapElement) or not isinstance(self.element.category, Category):
             raise ValueError(f"{where}: element must be a MapElement with a Category")
-        for name in ("release_id", "n_tours"):
+        for name in ("release_id", "n_tours", "n_sensed"):
             value = getattr(self, name)
             if isinstance(value, bool):
                 raise ValueError(f"{where}: {name} must be an integer, got {value!r}")

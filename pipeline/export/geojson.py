@@ -24,8 +24,9 @@ def export_geojson(
     """Write a release as an RFC 7946 FeatureCollection in WGS84 lon/lat degrees.
 
     Each feature carries the properties ``category``, ``feature_id``, ``release``, ``n_tours``,
-    ``confidence`` and ``score`` (:func:`~pipeline.ingest.geojson_maps.vector_map_to_geojson` always writes
-    it; here it equals ``confidence``, so readers of either name agree). Features are converted and
+    ``n_sensed``, ``confidence`` and ``score``
+    (:func:`~pipeline.ingest.geojson_maps.vector_map_to_geojson` always writes it; here it equals
+    ``confidence``, so readers of either name agree). Features are converted and
     written in batches of :data:`~pipeline.export.features.BATCH_SIZE`, so memory does not grow with the release when
     ``features`` is a generator. The file appears whole (temporary file, then rename) or not at all.
 
@@ -50,7 +51,13 @@ def export_geojson(
                 projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch]
             )
             props = [
-                {"feature_id": f.feature_id, "release": f.release_id, "n_tours": f.n_tours, "confidence": f.confidence}
+                {
+                    "feature_id": f.feature_id,
+                    "release": f.release_id,
+                    "n_tours": f.n_tours,
+                    "n_sensed": f.n_sensed,
+                    "confidence": f.confidence,
+                }
                 for f in batch
             ]
             fc = vector_map_to_geojson(vmap, projector, props, decimals=decimals)

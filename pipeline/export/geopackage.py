@@ -70,7 +70,7 @@ def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | o
     Tables ``ped_crossing`` (POLYGON), ``divider`` and ``boundary`` (LINESTRING), always all three
     (possibly empty), each with columns ``fid`` (INTEGER PRIMARY KEY), ``geom`` (GeoPackage binary
     geometry, srs_id of ``crs``, xy envelope), ``feature_id`` TEXT UNIQUE, ``release`` INTEGER,
-    ``n_tours`` INTEGER, ``confidence`` REAL, plus an R-tree index ``rtree_<table>_geom``.
+    ``n_tours`` INTEGER, ``confidence`` REAL, ``n_sensed`` INTEGER, plus an R-tree index ``rtree_<table>_geom``.
     ``gpkg_contents`` holds each layer's bounds (NULL when empty). Crossing rings are closed and
     written counter-clockwise; geometric validity (e.g. a self-intersecting outline) is not checked,
     as GeoPackage does not require it. The file appears whole (temporary file, then rename) or not at all.
@@ -147,8 +147,10 @@ def read_geopackage(path: str | os.PathLike[str]) -> dict[Category, list[ExportF
             if category.value not in columns:
                 raise GeoPackageError(f"{path}: no feature table {category.value!r}")
             geom_column, srs_id = columns[category.value]
+            names = {row[1] for row in db.execute(f'PRAGMA table_info("{category.value}")')}
+            n_sensed = "n_sensed" if "n_sensed" in names else "0"  # files written before it was counted
             rows = db.execute(
-                f'SELECT "{geom_column}", feature_id, "release", n_tours, confidence '
+                f'SELECT "{geom_column}", feature_id, "release", n_tours, confidence, {n_sensed} '
                 f'FROM "{category.value}" ORDER BY fid'
             ).fetchall()
             out[category] = _features_from_rows(category, rows, srs_id, f"{path}: {category.value}")
@@ -247,7 +249,8 @@ def _create_schema(db: sqlite3.Connection, srs: tuple[str, int, str, int, str, s
             '"feature_id" TEXT NOT NULL UNIQUE, '
             '"release" INTEGER NOT NULL, '
             '"n_tours" INTEGER NOT NULL, '
-            '"confidence" REAL NOT NULL)'
+            '"confidence" REAL NOT NULL, '
+            '"n_sensed" INTEGER NOT NULL DEFAULT 0)'
         )
         db.execute(
             "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id) "
@@ -294,10 +297,10 @@ def _insert_rows(
     fids = range(first_fid, first_fid + len(features))
     table = category.value
     db.executemany(
-        f'INSERT INTO "{table}" ("fid", "geom", "feature_id", "release", "n_tours", "confidence") '
-        "VALUES (?, ?, ?, ?, ?, ?)",
+        f'INSERT INTO "{table}" ("fid", "geom", "feature_id", "release", "n_tours", "confidence", "n_sensed") '
+        "VALUES (?, ?, ?, ?, ?, ?, ?)",
         [
-            (fid, raw[i * size : (i + 1) * size] + w, f.feature_id, f.release_id, f.n_tours, f.confidence)
+            (fid, raw[i * size : (i + 1) * size] + w, f.feature_id, f.release_id, f.n_tours, f.confidence, f.n_sensed)
             for i, (fid, w, f) in enumerate(zip(fids, wkb, features, strict=True))
         ],
     )
@@ -414,6 +417,7 @@ def _features_from_rows(
             int(release_id),
             int(n_tours),
             float(confidence),
+            int(n_sensed),
         )
-        for xy, (_, feature_id, release_id, n_tours, confidence) in zip(parts, rows, strict=True)
+        for xy, (_, feature_id, release_id, n_tours, confidence, n_sensed) in zip(parts, rows, strict=True)
     ]

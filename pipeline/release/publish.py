@@ -15,9 +15,10 @@ writes the rows and the stats in one transaction.
   copied inside the database, so the cost does not grow with the city.
 
 New and re-stitched features keep the id of the parent feature they match
-(:func:`pipeline.release.feature_ids.assign_feature_ids`). A plan leaves the features' tour counts open
-(they are read for the tiles the features span, known only after stitching): :meth:`PublishPlan.rows`
-fills them in.
+(:func:`pipeline.release.feature_ids.assign_feature_ids`). A plan leaves open which features are
+provisional: :meth:`PublishPlan.rows` decides it with the method's publish thresholds
+(:mod:`pipeline.fusion.confidence`): a feature whose confidence is below its category's threshold
+goes to the release's provisional layer instead of the map.
 """
 
 from __future__ import annotations
@@ -44,10 +45,14 @@ class FeatureRow:
         category: :class:`pipeline.core.elements.Category` value.
         geometry_wkb: the geometry in the release CRS (metres), WKB.
         tile_ix, tile_iy: the anchor tile (the smallest key among the tiles it spans).
-        n_tours: most tours observing one of the tiles it spans.
-        confidence: the element's score.
+        n_tours: tours that drew it (the most over its per-tile pieces,
+            :mod:`pipeline.fusion.evidence`; before migration 0009, the most tours observing one
+            of the tiles it spans).
+        confidence: the element's score: calibrated where the method has a confidence model.
         min_x_m, min_y_m, max_x_m, max_y_m: bounding box, release CRS metres (``None`` only in rows
             written before migration 0002).
+        n_sensed: tours whose footprint covered it, drawn or not (0 in rows before migration 0009).
+        provisional: below its category's publish threshold: in the provisional layer, not the map.
     """
 
     feature_id: str
@@ -61,6 +66,8 @@ class FeatureRow:
     min_y_m: float | None
     max_x_m: float | None
     max_y_m: float | None
+    n_sensed: int = 0
+    provisional: bool = False
 
     def element(self) -> MapElement:
         """The feature as a map element in the release CRS (a crossing's outline without its
@@ -69,15 +76,14 @@ class FeatureRow:
         coords = shapely.get_coordinates(geom.exterior if isinstance(geom, shapely.Polygon) else geom)
         if isinstance(geom, shapely.Polygon):
             coords = coords[:-1]
-        return MapElement(Category(self.category), coords, self.confidence)
+        return MapElement(Category(self.category), coords, self.confidence, self.n_tours, self.n_sensed)
 
 
-def feature_row(
-    feature_id: str, feature: StitchedFeature, n_tours_by_tile: Mapping[tuple[int, int], int]
-) -> FeatureRow:
-    """The row of a stitched feature; ``n_tours_by_tile`` maps (ix, iy) to the tours observing it
-    (a tile missing from it counts 0)."""
+def feature_row(feature_id: str, feature: StitchedFeature, thresholds: Mapping[Category, float]) -> FeatureRow:
+    """The row of a stitched feature; provisional when its confidence is below its category's
+    entry of ``thresholds`` (a category missing from it publishes everything)."""
     anchor = min(feature.tiles)
+    e = feature.element
     geom = element_geometry(feature.element)
     x0, y0, x1, y1 = (float(v) for v in shapely.bounds(geom))
     return FeatureRow(
@@ -86,12 +92,14 @@ def feature_row(
         geometry_wkb=shapely.to_wkb(geom),
         tile_ix=anchor.ix,
         tile_iy=anchor.iy,
-        n_tours=max(n_tours_by_tile.get((k.ix, k.iy), 0) for k in feature.tiles),
-        confidence=float(feature.element.score),
+        n_tours=int(e.n_tours),
+        confidence=float(e.score),
         min_x_m=x0,
         min_y_m=y0,
         max_x_m=x1,
         max_y_m=y1,
+        n_sensed=int(e.n_sensed),
+        provisional=bool(e.score < thresholds.get(e.category, 0.0)),
     )
 
 
@@ -107,14 +115,10 @@ class PublishPlan:
     kept: tuple[FeatureRow, ...]
     fresh: tuple[tuple[str, StitchedFeature], ...]
 
-    def tiles_spanned(self) -> set[TileKey]:
-        """The tiles the fresh features span: the tiles whose tour counts :meth:`rows` needs."""
-        return {k for _, f in self.fresh for k in f.tiles}
-
-    def rows(self, n_tours_by_tile: Mapping[tuple[int, int], int]) -> list[FeatureRow]:
-        """The rows to write: the kept ones, then the fresh ones (``n_tours_by_tile`` as in
-        :func:`feature_row`)."""
-        return [*self.kept, *(feature_row(fid, f, n_tours_by_tile) for fid, f in self.fresh)]
+    def rows(self, thresholds: Mapping[Category, float]) -> list[FeatureRow]:
+        """The rows to write: the kept ones (as they were), then the fresh ones (``thresholds``
+        as in :func:`feature_row`)."""
+        return [*self.kept, *(feature_row(fid, f, thresholds) for fid, f in self.fresh)]
 
 
 def plan_full_release(
@@ -185,11 +189,8 @@ class AreaPlan:
     replaced: tuple[str, ...]
     fresh: tuple[tuple[str, StitchedFeature], ...]
 
-    def tiles_spanned(self) -> set[TileKey]:
-        return {k for _, f in self.fresh for k in f.tiles}
-
-    def rows(self, n_tours_by_tile: Mapping[tuple[int, int], int]) -> list[FeatureRow]:
-        return [feature_row(fid, f, n_tours_by_tile) for fid, f in self.fresh]
+    def rows(self, thresholds: Mapping[Category, float]) -> list[FeatureRow]:
+        return [feature_row(fid, f, thresholds) for fid, f in self.fresh]
 
 
 def release_areas(keys: Collection[TileKey], area_tiles: int) -> list[list[TileKey]]:
@@ -267,18 +268,22 @@ def release_stats(
     plan: PublishPlan,
     counts: Mapping[str, int],
     *,
+    provisional: Mapping[str, int],
     copied_in_db: int,
     tiles_changed: int,
     tiles_fused_or_cached: int,
     seconds: float,
 ) -> dict[str, Any]:
-    """A published release's stats: ``stats`` (the run's), then its feature ``counts`` per
-    category, how many features were copied from the parent (kept rows and ``copied_in_db``), the
-    tiles re-fused / fused or cached and ``seconds`` of stitching and publication."""
+    """A published release's stats: ``stats`` (the run's), then its map feature ``counts`` per
+    category, the ``provisional`` ones per category, how many features were copied from the
+    parent (kept rows and ``copied_in_db``), the tiles re-fused / fused or cached and ``seconds``
+    of stitching and publication."""
     return {
         **stats,
         "features": dict(counts),
         "n_features": sum(counts.values()),
+        "provisional": dict(provisional),
+        "n_provisional": sum(provisional.values()),
         "features_copied": len(plan.kept) + copied_in_db,
         "features_copied_in_db": copied_in_db,
         "tiles_changed": tiles_changed,

@@ -223,3 +223,36 @@ def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessi
     with sessions.begin() as s:
         q.approve_model_version(s, forged["sha256"], "forged", {})
     assert ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged) > 0
+
+
+def test_features_below_the_publish_threshold_go_to_the_provisional_layer_and_its_own_file(
+    sessions, tmp_path: Path
+) -> None:  # type: ignore[no-untyped-def]
+    from db.export import export_release, provisional_path
+    from pipeline.core.elements import Category
+    from pipeline.export.geopackage import read_geopackage
+
+    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
+    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    for batch in ops.batched(jobs, 8):
+        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
+    # vote's raw scores: every divider below 1.01 is provisional, the other classes all go in the map
+    stats = ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {}, {Category.DIVIDER: 1.01})
+    with sessions() as s:
+        rows = q.features_of_release(s, rid)
+    provisional = [r for r in rows if r.provisional]
+    assert provisional and {r.category for r in provisional} == {"divider"}
+    assert "divider" not in stats["features"] and stats["provisional"] == {"divider": len(provisional)}
+    assert stats["n_provisional"] == len(provisional) and stats["n_features"] == len(rows) - len(provisional)
+    # every fresh feature carries its support: drawn by at least one tour, passed by at least as many
+    assert all(1 <= r.n_tours <= r.n_sensed <= 4 for r in rows)
+
+    out = tmp_path / "map.gpkg"
+    exported = export_release(sessions.kw["bind"], rid, "gpkg", out)
+    assert exported.provisional_path == provisional_path(out) == tmp_path / "map.provisional.gpkg"
+    assert (exported.count, exported.provisional_count) == (len(rows) - len(provisional), len(provisional))
+    in_map, in_side = read_geopackage(out), read_geopackage(exported.provisional_path)
+    assert not in_map[Category.DIVIDER] and len(in_side[Category.DIVIDER]) == len(provisional)
+    assert {f.feature_id for f in in_side[Category.DIVIDER]} == {r.feature_id for r in provisional}
+    assert all(f.n_sensed >= f.n_tours >= 1 for f in in_side[Category.DIVIDER])

@@ -143,6 +143,7 @@ def test_geopackage_metadata_tables(tmp_path: Path) -> None:
         ("release", "INTEGER", False),
         ("n_tours", "INTEGER", False),
         ("confidence", "REAL", False),
+        ("n_sensed", "INTEGER", False),
     ]
     assert sorted(extensions) == sorted((c.value, "geom", "gpkg_rtree_index", "write-only") for c in CATEGORIES)
     for category in CATEGORIES:
@@ -337,7 +338,7 @@ def test_gdal_opens_the_exports(tmp_path: Path) -> None:
         for category in CATEGORIES:
             info = pyogrio.read_info(gpkg, layer=category.value)
             assert info["driver"] == "GPKG" and info["crs"] == CRS and info["features"] == 2
-            assert list(info["fields"]) == ["feature_id", "release", "n_tours", "confidence"]
+            assert list(info["fields"]) == ["feature_id", "release", "n_tours", "confidence", "n_sensed"]
             assert info["fid_column"] == "fid" and info["geometry_name"] == "geom"
             assert info["capabilities"]["fast_spatial_filter"]  # the R-tree is recognised
             np.testing.assert_allclose(info["total_bounds"], _bounds(_of(features, category)), atol=GEOM_TOL_M)

@@ -24,12 +24,12 @@ GRID = TileGrid("EPSG:32632")  # 51.2 m tiles, 3.2 m halo
 IX0, IY0 = 10_000, 105_000  # UTM-like coordinates, to catch precision problems
 X0_M, Y0_M = IX0 * GRID.tile_size_m, IY0 * GRID.tile_size_m
 A, B, D = (TileKey(GRID.crs, IX0 + dx, IY0) for dx in (0, 1, 3))
-#: Tours observing each tile.
-N_TOURS = {(A.ix, A.iy): 3, (B.ix, B.iy): 5, (D.ix, D.iy): 1}
+#: Publish thresholds that put everything in the map.
+ALL: dict[Category, float] = {}
 
 
-def el(cat: Category, *pts: tuple[float, float], score: float = 0.8) -> MapElement:
-    return MapElement(cat, np.array(pts, dtype=np.float64) + [X0_M, Y0_M], score)
+def el(cat: Category, *pts: tuple[float, float], score: float = 0.8, drawn: int = 3, sensed: int = 4) -> MapElement:
+    return MapElement(cat, np.array(pts, dtype=np.float64) + [X0_M, Y0_M], score, drawn, sensed)
 
 
 def fused_tiles(dy_m: float = 0.0) -> dict[TileKey, list[MapElement]]:
@@ -41,8 +41,8 @@ def fused_tiles(dy_m: float = 0.0) -> dict[TileKey, list[MapElement]]:
             el(Category.DIVIDER, (5.0, 20.0 + dy_m), (54.4, 20.0 + dy_m)),
             el(Category.PED_CROSSING, (46.0, 30.0), (50.0, 30.0), (50.0, 35.0), (46.0, 35.0)),
         ],
-        B: [el(Category.DIVIDER, (48.0, 20.0 + dy_m), (95.0, 20.0 + dy_m))],
-        D: [el(Category.BOUNDARY, (160.0, 10.0 + dy_m), (200.0, 10.0 + dy_m))],
+        B: [el(Category.DIVIDER, (48.0, 20.0 + dy_m), (95.0, 20.0 + dy_m), drawn=5, sensed=5)],
+        D: [el(Category.BOUNDARY, (160.0, 10.0 + dy_m), (200.0, 10.0 + dy_m), score=0.4, drawn=1, sensed=2)],
     }
 
 
@@ -57,13 +57,16 @@ def test_first_release_stitches_the_tiles_and_builds_its_rows() -> None:
     _, divider = feats[Category.DIVIDER]
     assert divider.tiles == {A, B} and divider.n_pieces == 2
     assert [fid for fid, _ in plan.fresh] == [new_feature_id(f.element) for _, f in plan.fresh]
-    assert plan.tiles_spanned() == {A, B, D}
-    rows = {Category(r.category): r for r in plan.rows(N_TOURS)}
-    assert (rows[Category.DIVIDER].tile_ix, rows[Category.DIVIDER].n_tours) == (A.ix, 5)  # anchor A, most tours B
-    assert (rows[Category.BOUNDARY].tile_ix, rows[Category.BOUNDARY].n_tours) == (D.ix, 1)
+    rows = {Category(r.category): r for r in plan.rows(ALL)}
+    divider_row, boundary_row = rows[Category.DIVIDER], rows[Category.BOUNDARY]
+    # anchor A; the support is the most of its pieces' (B's): tours are not identified across tiles
+    assert (divider_row.tile_ix, divider_row.n_tours, divider_row.n_sensed) == (A.ix, 5, 5)
+    assert (boundary_row.tile_ix, boundary_row.n_tours, boundary_row.n_sensed) == (D.ix, 1, 2)
+    assert not any(r.provisional for r in rows.values())
     for cat, (fid, f) in feats.items():
         row = rows[cat]
-        assert row.feature_id == fid and row.confidence == pytest.approx(0.8, abs=1e-12)
+        assert row.feature_id == fid and row.confidence == pytest.approx(f.element.score, abs=1e-12)
+        assert (row.element().n_tours, row.element().n_sensed) == (row.n_tours, row.n_sensed)
         # WKB holds float64: the geometry comes back bit for bit, crossings without the closing vertex
         np.testing.assert_array_equal(row.element().xy_m, f.element.xy_m)
         assert row.element().category is cat
@@ -73,7 +76,7 @@ def test_first_release_stitches_the_tiles_and_builds_its_rows() -> None:
 
 def test_a_full_release_keeps_the_parents_ids() -> None:
     first = plan_full_release(fused_tiles(), GRID, [])
-    parent = first.rows(N_TOURS)
+    parent = first.rows(ALL)
     again = plan_full_release(fused_tiles(dy_m=0.1), GRID, parent)  # re-fused: moved by 10 cm
     assert again.kept == ()
     assert {c: fid for c, (fid, _) in by_category(again).items()} == {
@@ -85,7 +88,7 @@ def test_a_full_release_keeps_the_parents_ids() -> None:
 
 
 def test_an_incremental_release_keeps_far_rows_and_restitches_near_ones() -> None:
-    parent = plan_full_release(fused_tiles(), GRID, []).rows(N_TOURS)
+    parent = plan_full_release(fused_tiles(), GRID, []).rows(ALL)
     box = incremental_read_box(GRID, [B])
     margin_m = StitchConfig().snap_distance_m + 1.0
     assert box == (
@@ -103,20 +106,28 @@ def test_an_incremental_release_keeps_far_rows_and_restitches_near_ones() -> Non
     ((fid, divider),) = plan.fresh
     assert fid == next(r.feature_id for r in parent if r.category == "divider")
     assert divider.tiles == {A, B}
-    assert plan.rows(N_TOURS)[0] is crossing
+    assert plan.rows(ALL)[0] is crossing
 
 
 def test_empty_inputs_give_an_empty_plan() -> None:
     for plan in (plan_full_release({}, GRID, []), plan_full_release({A: []}, GRID, [])):
-        assert plan == PublishPlan((), ()) and plan.rows(N_TOURS) == [] and plan.tiles_spanned() == set()
+        assert plan == PublishPlan((), ()) and plan.rows(ALL) == []
     assert plan_incremental_release({B: []}, GRID, []) == PublishPlan((), ())
 
 
-def test_a_closed_loop_keeps_its_repeated_vertex_and_unknown_tiles_count_zero_tours() -> None:
+def test_a_closed_loop_keeps_its_repeated_vertex() -> None:
     loop = el(Category.DIVIDER, (1.0, 1.0), (9.0, 1.0), (9.0, 9.0), (1.0, 1.0))
     row = feature_row("loop", StitchedFeature(loop, frozenset({A}), 1), {})
-    assert row.n_tours == 0 and (row.tile_ix, row.tile_iy) == (A.ix, A.iy)
+    assert row.n_tours == 3 and (row.tile_ix, row.tile_iy) == (A.ix, A.iy)
     np.testing.assert_array_equal(row.element().xy_m, loop.xy_m)
+
+
+def test_features_below_their_categorys_publish_threshold_are_provisional() -> None:
+    plan = plan_full_release(fused_tiles(), GRID, [])
+    # the boundary (0.4) is below 0.5; the divider (0.8) is at its threshold and stays in the map
+    rows = {r.category: r for r in plan.rows({Category.BOUNDARY: 0.5, Category.DIVIDER: 0.8})}
+    assert rows["boundary"].provisional
+    assert not rows["divider"].provisional and not rows["ped_crossing"].provisional
 
 
 def test_release_stats() -> None:
@@ -126,6 +137,7 @@ def test_release_stats() -> None:
         {"method": "vote"},
         plan,
         {"divider": 7, "ped_crossing": 2},
+        provisional={"divider": 3},
         copied_in_db=5,
         tiles_changed=2,
         tiles_fused_or_cached=9,
@@ -135,6 +147,8 @@ def test_release_stats() -> None:
         "method": "vote",
         "features": {"divider": 7, "ped_crossing": 2},
         "n_features": 9,
+        "provisional": {"divider": 3},
+        "n_provisional": 3,
         "features_copied": 6,
         "features_copied_in_db": 5,
         "tiles_changed": 2,
