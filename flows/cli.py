@@ -86,6 +86,17 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--quick", action="store_true", help="smaller maps, fewer methods (a smoke run)")
     q.add_argument("--no-sweep", action="store_true", help="skip the tours/noise robustness sweep")
     q.set_defaults(func=_cmd_bench_quality)
+    fa = bsub.add_parser("families", help="vote vs the model under each noise family at its held-out setting")
+    fa.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for families.json/.md")
+    fa.add_argument(
+        "--models",
+        type=Path,
+        default=None,
+        help="directory of gnmap-heldout-FAMILY.onnx models trained with the family left out (default: shipped model)",
+    )
+    fa.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'default' too)")
+    fa.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
+    fa.set_defaults(func=_cmd_bench_families)
     r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
     r.add_argument("--reference", type=Path, default=None, help="default: the shipped default model")
@@ -132,6 +143,21 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
     from pipeline.bench.suite import run_quality_suite
 
     run_quality_suite(args.out, quick=args.quick, sweep=not args.no_sweep)
+    return 0
+
+
+def _cmd_bench_families(args: argparse.Namespace) -> int:
+    from pipeline.bench.families import DEFAULT, families_markdown, run_families, shipped_or_held_out, write_families
+    from pipeline.bench.suite import scenarios
+    from pipeline.sim.families import FAMILIES
+
+    unknown = sorted(set(args.family or ()) - {DEFAULT, *FAMILIES})
+    if unknown:
+        raise ValueError(f"unknown family {unknown[0]!r}; expected one of {DEFAULT}, {', '.join(FAMILIES)}")
+    rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models), args.family)
+    json_path, md_path = write_families(rows, args.out)
+    print(families_markdown(rows))
+    print(f"wrote {json_path} and {md_path}")
     return 0
 
 

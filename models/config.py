@@ -116,10 +116,24 @@ class GNMapConfig:
     #: Seed for torch (parameter init, masking noise, dropout).
     seed: int = 0
 
+    #: Training noise: ``randomized`` (every error knob times a log-uniform factor in
+    #: [1/2, 2], :meth:`pipeline.sim.config.SimulatorConfig.randomized`; the shipped models) or
+    #: ``families`` (every noise family of :mod:`pipeline.sim.families` drawn wide).
+    training_noise: str = "randomized"
+    #: With ``training_noise = "families"``: the family left out of training ("" for none), the
+    #: protocol of the held-out-family benchmark (``gnmap bench families``).
+    held_out_family: str = ""
+
     #: Free-form label of the preset this config came from (informational).
     preset: str = field(default="custom")
 
     def __post_init__(self) -> None:
+        from pipeline.sim.families import FAMILIES
+
+        if self.training_noise not in ("randomized", "families"):
+            raise ValueError(f"training_noise must be 'randomized' or 'families', got {self.training_noise!r}")
+        if self.held_out_family and (self.training_noise != "families" or self.held_out_family not in FAMILIES):
+            raise ValueError(f"held_out_family needs training_noise 'families' and one of {', '.join(FAMILIES)}")
         p = self.patch_size_px
         if p < 2 or p & (p - 1):
             raise ValueError(f"patch_size_px must be a power of two >= 2, got {p}")

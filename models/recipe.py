@@ -92,7 +92,9 @@ def make_sampler(
             real = load_karlsruhe("train")
         except FileNotFoundError as exc:
             log(f"training on procedural cities only: {exc}")
-    data = TrainingDataConfig(max_tours=config.max_tours)
+    data = TrainingDataConfig(
+        max_tours=config.max_tours, noise=config.training_noise, held_out_family=config.held_out_family or None
+    )
     return TrainingSampler(grid_for(config), data, real, seed=seed)
 
 
@@ -198,7 +200,13 @@ def describe_training_data(config: GNMapConfig, name: str, use_real_maps: bool) 
         "procedural_cities": "a fresh seeded city per episode (pipeline.sim.training_data defaults)",
         "real_maps": real,
         "held_out": ["karlsruhe-A", "procedural seed 90210"],
-        "simulator": "SimulatorConfig.randomized(spread=2.0) per episode, 1..max_tours tours per tile",
+        "simulator": (
+            "pipeline.sim.families.training_config per episode"
+            + (f" (family {config.held_out_family!r} held out)" if config.held_out_family else "")
+            if config.training_noise == "families"
+            else "SimulatorConfig.randomized(spread=2.0) per episode"
+        )
+        + ", 1..max_tours tours per tile",
         "finetuning_data": (
             f"a fixed pool of {config.finetune_pool_batches * config.batch_size} tiles, cycled under square symmetries"
             if config.finetune_pool_batches

@@ -101,6 +101,14 @@ class SimulatorConfig:
     min_crossing_area_m2: float = 2.0
     #: Beta(a, b) of the scores of true detections.
     true_score_beta: tuple[float, float] = (8.0, 2.0)
+    #: Constant lateral offset of everything a tour perceives, in its ego frame (a camera's
+    #: extrinsic calibration error, which pose correction cannot see), metres (1 sigma; 0: off).
+    lateral_offset_sigma_m: float = 0.0
+    #: Stretches of route where the perception outputs nothing (a truck in front, sun glare), per
+    #: km of route (Poisson; 0: off). Unlike ``flicker_miss_prob`` the misses are contiguous.
+    stretch_miss_rate_per_km: float = 0.0
+    #: (min, max) length of a blind stretch, metres.
+    stretch_miss_length_m: tuple[float, float] = (20.0, 80.0)
 
     # --- ghosts (false positives), placed once per tour in the world ---------------------------
     #: Mean number of ghosts per 100 m of route (Poisson).
@@ -153,7 +161,13 @@ class SimulatorConfig:
                 raise ValueError(f"{name} must be in [0, 1]")
         if not 0.0 <= self.truncation_max_fraction < 1.0:
             raise ValueError("truncation_max_fraction must be in [0, 1)")
-        for name in ("route_length_m", "ghost_line_length_m", "ghost_copy_shift_m", "ghost_crossing_length_m"):
+        for name in (
+            "route_length_m",
+            "ghost_line_length_m",
+            "ghost_copy_shift_m",
+            "ghost_crossing_length_m",
+            "stretch_miss_length_m",
+        ):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be (min, max) with 0 <= min <= max")
@@ -239,6 +253,8 @@ _MAGNITUDE_KNOBS: tuple[str, ...] = (
     "vertex_noise_sigma_m",
     "truncation_max_fraction",
     "ghost_rate_per_100m",
+    "lateral_offset_sigma_m",
+    "stretch_miss_rate_per_km",
 )
 #: Knobs that are error probabilities (scaled and clamped to [0, 1]).
 _RATE_KNOBS: tuple[str, ...] = ("flicker_miss_prob", "range_miss_prob", "confusion_prob")

@@ -26,7 +26,7 @@ from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
-from pipeline.core.elements import FloatArray
+from pipeline.core.elements import FloatArray, MapElement
 from pipeline.core.geometry import wrap_360
 from pipeline.core.projection import Projector
 from pipeline.core.tours import Frame, Pose, Tour
@@ -106,8 +106,10 @@ def _simulate_one(
     index: int,
     vehicle_prefix: str,
 ) -> SimulatedTour:
-    route_rng, pose_rng, perception_rng, frame_rng, clock_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(5)
+    # a sixth stream for the blind stretches and the lateral offset: the first five are those of
+    # the five-stream simulator (spawn keys 0-4), so tours without them are unchanged
+    route_rng, pose_rng, perception_rng, frame_rng, clock_rng, extra_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(6)
     )
     route = graph.sample_route(
         float(route_rng.uniform(*config.route_length_m)), route_rng, config.avoid_u_turns, config.u_turn_angle_deg
@@ -128,6 +130,8 @@ def _simulate_one(
     perceived, detected = perceive_elements(in_range, observed, config, perception_rng)
     perceived += sample_ghosts(route, in_range, config, perception_rng)
     frame_elements, frame_sources = render_frames(perceived, ego_from_world, config, frame_rng)
+    frame_elements, frame_sources = blind_stretches(frame_elements, frame_sources, arc, config, extra_rng)
+    frame_elements = offset_laterally(frame_elements, config, extra_rng)
 
     started_ns = (
         parse_utc(config.start_time_utc)
@@ -156,6 +160,39 @@ def _simulate_one(
         detected_gt=tuple(detected),
         frame_sources=tuple(tuple(f) for f in frame_sources),
     )
+
+
+def blind_stretches(
+    frame_elements: list[list[MapElement]],
+    frame_sources: list[list[int]],
+    arc_m: FloatArray,
+    config: SimulatorConfig,
+    rng: np.random.Generator,
+) -> tuple[list[list[MapElement]], list[list[int]]]:
+    """Empty the frames whose station (``arc_m``, metres along the route) lies in one of the
+    tour's blind stretches: Poisson(``stretch_miss_rate_per_km`` x route km) stretches, uniform
+    along the route, of uniform length in ``stretch_miss_length_m``. ``config`` resolved."""
+    if config.stretch_miss_rate_per_km <= 0 or len(arc_m) == 0:
+        return frame_elements, frame_sources
+    length_km = float(arc_m[-1] - arc_m[0]) / 1000.0
+    n = int(rng.poisson(config.stretch_miss_rate_per_km * max(length_km, 0.0)))
+    starts = rng.uniform(float(arc_m[0]), float(arc_m[-1]), n)
+    ends = starts + rng.uniform(*config.stretch_miss_length_m, n)
+    blind = ((arc_m[:, None] >= starts[None]) & (arc_m[:, None] <= ends[None])).any(axis=1)
+    elements = [[] if b else els for els, b in zip(frame_elements, blind, strict=True)]
+    sources = [[] if b else src for src, b in zip(frame_sources, blind, strict=True)]
+    return elements, sources
+
+
+def offset_laterally(
+    frame_elements: list[list[MapElement]], config: SimulatorConfig, rng: np.random.Generator
+) -> list[list[MapElement]]:
+    """Shift every element a tour perceives by one lateral offset (ego y, metres) drawn from
+    N(0, ``lateral_offset_sigma_m``): a miscalibrated camera. ``config`` resolved."""
+    if config.lateral_offset_sigma_m <= 0:
+        return frame_elements
+    shift = np.array([0.0, float(rng.normal(0.0, config.lateral_offset_sigma_m))])
+    return [[e.transformed(e.xy_m + shift) for e in els] for els in frame_elements]
 
 
 def _sanitize_heading(poses: FloatArray) -> FloatArray:

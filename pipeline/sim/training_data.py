@@ -24,6 +24,7 @@ from pipeline.core.tiles import TileGrid
 from pipeline.raster.draw import class_map, rasterize_tile
 from pipeline.raster.observations import RasterConfig, observe_tile, tours_by_tile
 from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.families import training_config
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.maps.road_map import Lane, RoadMap
 from pipeline.sim.routes import routes_covering
@@ -39,7 +40,11 @@ class TrainingDataConfig:
         tours_per_tile: (min, max) coverage target of an episode's simulation.
         city_size_m: (min, max) edge of an episode's procedural city, metres.
         real_map_probability: chance that an episode uses one of the real training maps (if any).
-        noise_spread: simulator noise knobs vary log-uniformly within [1/spread, spread] x default.
+        noise_spread: simulator noise knobs vary log-uniformly within [1/spread, spread] x default
+            (``noise = "randomized"``).
+        noise: ``randomized`` (:meth:`SimulatorConfig.randomized`) or ``families`` (every noise
+            family of :mod:`pipeline.sim.families` drawn wide, :func:`~pipeline.sim.families.training_config`).
+        held_out_family: with ``families``, the family kept at the base config's values.
         tiles_per_episode: tiles drawn from one episode.
         raster: how tours are drawn (must match inference).
     """
@@ -49,6 +54,8 @@ class TrainingDataConfig:
     city_size_m: tuple[float, float] = (250.0, 450.0)
     real_map_probability: float = 0.3
     noise_spread: float = 2.0
+    noise: str = "randomized"
+    held_out_family: str | None = None
     tiles_per_episode: int = 48
     raster: RasterConfig = field(default_factory=RasterConfig)
 
@@ -125,7 +132,10 @@ class TrainingSampler:
         cfg = self.config
         road_map = self.episode_map(rng)
         grid = replace(self.grid_template, crs=road_map.crs)
-        sim = SimulatorConfig.randomized(rng, self.base_simulator, cfg.noise_spread)
+        if cfg.noise == "families":
+            sim = training_config(rng, self.base_simulator, cfg.held_out_family)
+        else:
+            sim = SimulatorConfig.randomized(rng, self.base_simulator, cfg.noise_spread)
         n_tours = routes_covering(road_map, float(rng.uniform(*cfg.tours_per_tile)), sim)
         projector = Projector(road_map.crs)
         tours = [

@@ -222,3 +222,43 @@ def test_map_without_elements_gives_empty_frames() -> None:
     sims = simulate_tours_with_truth(road, SimulatorConfig(ghost_rate_per_100m=0.0), 2, seed=0)
     assert all(not f.elements for s in sims for f in s.tour.frames)
     assert all(s.observed_gt == () for s in sims)
+
+
+def test_blind_stretches_empty_contiguous_frames_and_change_nothing_else(grid: RoadMap) -> None:
+    base = SimulatorConfig(route_length_m=(800.0, 1200.0), frame_spacing_m=5.0)
+    blind = dataclasses.replace(base, stretch_miss_rate_per_km=6.0, stretch_miss_length_m=(40.0, 60.0))
+    plain, stretched = (
+        simulate_tours_with_truth(grid, base, 4, seed=5),
+        simulate_tours_with_truth(grid, blind, 4, seed=5),
+    )
+    emptied = 0
+    for a, b in zip(plain, stretched, strict=True):
+        assert np.array_equal(a.reported_xy_m_grid_heading_deg, b.reported_xy_m_grid_heading_deg)
+        for fa, fb, sb in zip(a.tour.frames, b.tour.frames, b.frame_sources, strict=True):
+            # a frame is either as it was or empty (with no sources either)
+            same = len(fa.elements) == len(fb.elements) and all(
+                np.array_equal(ea.xy_m, eb.xy_m) for ea, eb in zip(fa.elements, fb.elements, strict=True)
+            )
+            assert (fb.elements == () and sb == ()) or same
+            emptied += bool(fa.elements) and not fb.elements
+    # about 6 stretches per km of 40-60 m (some overlap): several hundred metres of 5 m frames
+    assert emptied >= 20
+
+
+def test_a_lateral_offset_shifts_all_a_tours_elements_by_one_ego_vector(grid: RoadMap) -> None:
+    base = SimulatorConfig(**SHORT)
+    shifted = dataclasses.replace(base, lateral_offset_sigma_m=0.4)
+    a = simulate_tours_with_truth(grid, base, 2, seed=8)
+    b = simulate_tours_with_truth(grid, shifted, 2, seed=8)
+    offsets = []
+    for ta, tb in zip(a, b, strict=True):
+        deltas = [
+            eb.xy_m - ea.xy_m
+            for fa, fb in zip(ta.tour.frames, tb.tour.frames, strict=True)
+            for ea, eb in zip(fa.elements, fb.elements, strict=True)
+        ]
+        d = np.concatenate(deltas)
+        np.testing.assert_allclose(d[:, 0], 0.0, atol=1e-9)  # lateral only (ego y), tolerance: float rounding
+        np.testing.assert_allclose(d[:, 1], d[0, 1], atol=1e-9)  # one offset per tour
+        offsets.append(d[0, 1])
+    assert offsets[0] != offsets[1] and max(abs(o) for o in offsets) > 0.01

@@ -96,3 +96,24 @@ def test_transform_keeps_geometry_rigid_and_outlines_ccw() -> None:
             x, y = e1.xy_m[:, 0], e1.xy_m[:, 1]
             assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0
     assert len(moved.lanes) == len(city.lanes)
+
+
+def test_family_noise_draws_other_episodes_and_the_model_config_checks_it() -> None:
+    import dataclasses
+
+    from models.config import GNMapConfig
+    from models.recipe import make_sampler
+
+    families = dataclasses.replace(CONFIG, noise="families", held_out_family="ghosts")
+    a = next(TrainingSampler(GRID, CONFIG, seed=5).batches_from(0, 2)).tours
+    b = next(TrainingSampler(GRID, families, seed=5).batches_from(0, 2)).tours
+    assert a.shape != b.shape or not np.array_equal(a, b)
+    config = GNMapConfig(training_noise="families", held_out_family="ghosts")
+    data = make_sampler(config, 0, use_real_maps=False, log=lambda _: None).config
+    assert (data.noise, data.held_out_family) == ("families", "ghosts")
+    with pytest.raises(ValueError, match="held_out_family"):
+        GNMapConfig(held_out_family="ghosts")  # needs training_noise='families'
+    with pytest.raises(ValueError, match="held_out_family"):
+        GNMapConfig(training_noise="families", held_out_family="weather")
+    with pytest.raises(ValueError, match="training_noise"):
+        GNMapConfig(training_noise="gaussian")

@@ -1,0 +1,142 @@
+"""The held-out-family benchmark (``gnmap bench families``): is the fused map robust to a tour
+source that errs in a way training did not show?
+
+For each noise family of :mod:`pipeline.sim.families` (and the default noise, for reference),
+every test scenario of :func:`pipeline.bench.suite.scenarios` is simulated with that family at
+its held-out setting and fused by ``vote`` and by the model for that family. The protocol's model
+for a family is one trained with the family left out (``gnmap train --set training_noise=families
+--set held_out_family=NAME``, found as ``gnmap-heldout-NAME.onnx`` in ``models_dir``); where there
+is none, the shipped model stands in, and the report says so: it was trained on
+``SimulatorConfig.randomized`` noise, which varies some families' knobs within a factor of 2 but
+never reaches their held-out settings, and never draws blind stretches or lateral offsets.
+Rows are scored as the quality table's (:func:`pipeline.bench.quality.run_scenario`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
+from pipeline.core.elements import CATEGORIES, Category
+from pipeline.eval.evaluate import EvaluationResult
+from pipeline.eval.metric import f1_score, nan_to_none
+from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.vote import VoteFusion
+from pipeline.sim.families import FAMILIES
+
+#: The reference row: the default noise.
+DEFAULT = "default"
+
+
+@dataclass(frozen=True, slots=True)
+class FamilyRow:
+    """One (family, scenario) cell: vote's and the model's results and where the model came from."""
+
+    family: str
+    scenario: str
+    model_source: str
+    vote: EvaluationResult
+    model: EvaluationResult
+
+    def class_f1(self, result: EvaluationResult) -> dict[Category, float]:
+        return {c: f1_score(result.pixel.AP[c], result.pixel.AR[c]) for c in CATEGORIES}
+
+    @property
+    def beats_vote(self) -> bool:
+        """F1 above vote's, and every class's F1 above vote's (a class undefined for both is skipped)."""
+        if not self.model.pixel.F1 > self.vote.pixel.F1:
+            return False
+        mine, theirs = self.class_f1(self.model), self.class_f1(self.vote)
+        return all(mine[c] > theirs[c] for c in CATEGORIES if not (math.isnan(mine[c]) and math.isnan(theirs[c])))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "family": self.family,
+            "scenario": self.scenario,
+            "model_source": self.model_source,
+            "beats_vote": self.beats_vote,
+            "vote": self.vote.as_dict(),
+            "model": self.model.as_dict(),
+        }
+
+
+def family_scenarios(scenarios: Sequence[Scenario], family: str) -> list[Scenario]:
+    """The scenarios with ``family`` at its held-out setting (as they are for :data:`DEFAULT`)."""
+    if family == DEFAULT:
+        return list(scenarios)
+    held = FAMILIES[family]
+    return [
+        dataclasses.replace(s, name=f"{s.name}/{family}", simulator=held.held_out_config(s.simulator))
+        for s in scenarios
+    ]
+
+
+def run_families(
+    scenarios: Sequence[Scenario],
+    model_for: Callable[[str], tuple[FusionMethod, str]],
+    families: Sequence[str] | None = None,
+    log: Callable[[str], None] = print,
+) -> list[FamilyRow]:
+    """Every (family, scenario) cell; ``model_for(family)`` gives the model and where it came from."""
+    names = [DEFAULT, *FAMILIES] if families is None else list(families)
+    rows = []
+    for family in names:
+        model, source = model_for(family)
+        methods = [MethodSpec("vote", VoteFusion()), MethodSpec("model", model)]
+        for scenario in family_scenarios(scenarios, family):
+            result = run_scenario(scenario, methods, with_single=False, log=log)
+            row = FamilyRow(family, scenario.name, source, result.results["vote"], result.results["model"])
+            rows.append(row)
+            log(f"[{scenario.name}] F1 vote {100 * row.vote.pixel.F1:.1f}, model {100 * row.model.pixel.F1:.1f}")
+    return rows
+
+
+def shipped_or_held_out(models_dir: Path | None) -> Callable[[str], tuple[FusionMethod, str]]:
+    """The protocol's model for a family if ``models_dir`` holds one, else the shipped default."""
+    from pipeline.fusion.neural import OnnxFusion, default_model_path
+
+    def model_for(family: str) -> tuple[FusionMethod, str]:
+        held = models_dir / f"gnmap-heldout-{family}.onnx" if models_dir is not None else None
+        if held is not None and held.is_file():
+            return OnnxFusion(held), f"trained without {family} ({held.name})"
+        path = default_model_path()
+        if path is None:
+            raise FileNotFoundError("no shipped model in models/shipped/ and no held-out model for " + family)
+        return OnnxFusion(path), "shipped model (not trained with the family held out)"
+
+    return model_for
+
+
+def families_markdown(rows: Sequence[FamilyRow]) -> str:
+    """One table: F1 and per-class F1 of vote and the model per (family, scenario)."""
+
+    def pct(v: float) -> str:
+        return "n/a" if math.isnan(v) else f"{100 * v:.1f}"
+
+    head = "| family | scenario | model | F1 vote | F1 model | " + " | ".join(
+        f"{c.value} vote / model" for c in CATEGORIES
+    )
+    lines = [head + " | beats vote |", "|---|---|---|---:|---:|" + "---:|" * len(CATEGORIES) + "---|"]
+    for r in rows:
+        mine, theirs = r.class_f1(r.model), r.class_f1(r.vote)
+        cells = " | ".join(f"{pct(theirs[c])} / {pct(mine[c])}" for c in CATEGORIES)
+        lines.append(
+            f"| {r.family} | {r.scenario.split('/')[0]} | {r.model_source} | {pct(r.vote.pixel.F1)} | "
+            f"{pct(r.model.pixel.F1)} | {cells} | {'yes' if r.beats_vote else 'no'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_families(rows: Sequence[FamilyRow], out_dir: Path) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path, md_path = out_dir / "families.json", out_dir / "families.md"
+    data = [r.as_dict() for r in rows]
+    json_path.write_text(json.dumps(data, indent=2, default=nan_to_none) + "\n")
+    md_path.write_text(families_markdown(rows))
+    return json_path, md_path

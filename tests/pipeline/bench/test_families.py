@@ -1,0 +1,37 @@
+"""The held-out-family benchmark harness (pipeline/bench/families.py), with vote as the model."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline.bench.families import DEFAULT, families_markdown, family_scenarios, run_families, write_families
+from pipeline.bench.quality import Scenario
+from pipeline.fusion.vote import VoteFusion
+from pipeline.sim.families import FAMILIES
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+
+CITY = Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))), tours_per_tile=3.0)
+
+
+def test_family_scenarios_put_the_family_at_its_held_out_setting() -> None:
+    assert family_scenarios([CITY], DEFAULT) == [CITY]
+    (confused,) = family_scenarios([CITY], "confusion")
+    assert confused.name == "city/confusion" and confused.road_map is CITY.road_map
+    assert confused.simulator.confusion_prob == FAMILIES["confusion"].held_out["confusion_prob"]
+
+
+def test_rows_markdown_and_json(tmp_path: Path) -> None:
+    rows = run_families(
+        [CITY], lambda family: (VoteFusion(), "vote stand-in"), [DEFAULT, "lateral-offset"], log=lambda _: None
+    )
+    assert [(r.family, r.scenario) for r in rows] == [(DEFAULT, "city"), ("lateral-offset", "city/lateral-offset")]
+    # the same method on both sides: equal, so it does not beat vote
+    assert all(r.model.pixel.F1 == r.vote.pixel.F1 and not r.beats_vote for r in rows)
+    # the offset family is harder for vote than the default noise
+    assert rows[1].vote.pixel.F1 < rows[0].vote.pixel.F1
+    text = families_markdown(rows)
+    assert text.count("\n") == 4 and "| lateral-offset | city | vote stand-in |" in text
+    json_path, md_path = write_families(rows, tmp_path)
+    data = json.loads(json_path.read_text())
+    assert [d["family"] for d in data] == [DEFAULT, "lateral-offset"] and md_path.read_text() == text
