@@ -62,7 +62,9 @@ def demo_flow(
     export_release(engine, None, "gpkg", out_dir / "map.gpkg")
     release_id = inc.get("release_id") or full["release_id"]
     with session_factory(engine)() as session:
-        elements = [row.element() for row in q.features_of_release(session, release_id)]
+        rows = q.features_of_release(session, release_id)
+    # the map is scored; features below their publish threshold are in the provisional layer
+    elements = [row.element() for row in rows if not row.provisional]
     pred = VectorMap(city.crs, elements, "release")
     result = evaluate_maps(pred, city.elements, TileGrid(city.crs))
     render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
@@ -73,5 +75,7 @@ def demo_flow(
     summary = {"full_release": full, "incremental_release": inc, "quality": result.as_dict()}
     print("release summary:\n" + json.dumps({"full": full, "incremental": inc}, indent=2))
     print("quality against the city's ground truth (pixel metric within 0.5 m, %):\n" + table)
-    print(f"exports: {out_dir / 'map.geojson'}, {out_dir / 'map.gpkg'}; preview: {out_dir / 'preview.png'}")
+    print(f"{len(elements)} features in the map, {len(rows) - len(elements)} provisional (below the publish threshold)")
+    exports = f"{out_dir / 'map.geojson'}, {out_dir / 'map.gpkg'} and their .provisional files"
+    print(f"exports: {exports}; preview: {out_dir / 'preview.png'}")
     return summary

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from shapely.geometry.base import BaseGeometry
 
+from pipeline.align.correction import apply_corrections
+from pipeline.align.estimator import align_tours
 from pipeline.bench.quality import Scenario, footprint_union, simulate_world_tours
 from pipeline.core.elements import CATEGORIES, Category, MapElement, VectorMap
 from pipeline.core.tiles import TileGrid
@@ -71,27 +73,35 @@ def fit_confidence(
     calibrates: str,
     scenarios: Sequence[Scenario],
     *,
+    with_alignment: bool = True,
     command: str = "gnmap models calibrate",
     log: Callable[[str], None] = print,
 ) -> ConfidenceModel:
-    """The confidence model of ``method`` (run with raw scores: its ``confidence`` must be None)."""
+    """The confidence model of ``method`` (run with raw scores: its ``confidence`` must be None).
+
+    ``with_alignment``: fit on each scenario's tours as they come and after tour alignment
+    (``name+aligned``), since the service aligns by default and aligned tours agree more."""
     if method.confidence is not None:
         raise ValueError("fit on raw scores: pass the method without its confidence model")
     fused: list[_Fused] = []
     elements: list[MapElement] = []
     labels: list[np.ndarray] = []
-    origin: list[int] = []  # the scenario of each element
+    origin: list[int] = []  # the scenario of each element (its aligned copy is the same scenario)
     for j, s in enumerate(scenarios):
         world, _ = simulate_world_tours(s)
         grid = TileGrid(s.road_map.crs)
-        pred = fuse_tiles(world, grid, {"m": method}).maps["m"]
         scope = footprint_union(world)
-        els, real = labelled_elements(pred, s.road_map.elements, grid, scope)
-        log(f"[{s.name}] {len(world)} tours, {len(els)} elements, {real.mean():.2f} real")
-        fused.append(_Fused(s.name, pred, s.road_map.elements, grid, scope))
-        elements.extend(els)
-        labels.append(real)
-        origin.extend([j] * len(els))
+        variants = [(s.name, world)]
+        if with_alignment:
+            variants.append((f"{s.name}+aligned", apply_corrections(world, align_tours(world))))
+        for name, tours in variants:
+            pred = fuse_tiles(tours, grid, {"m": method}).maps["m"]
+            els, real = labelled_elements(pred, s.road_map.elements, grid, scope)
+            log(f"[{name}] {len(tours)} tours, {len(els)} elements, {real.mean():.2f} real")
+            origin.extend([j] * len(els))
+            fused.append(_Fused(name, pred, s.road_map.elements, grid, scope))
+            elements.extend(els)
+            labels.append(real)
     real = np.concatenate(labels) if labels else np.zeros(0, dtype=bool)
     features = element_features(elements)
     cats = np.array([CATEGORIES.index(e.category) for e in elements])
@@ -99,7 +109,7 @@ def fit_confidence(
         name: _held_out_ece(features, real, cats, np.array(origin), used) for name, used in FEATURE_SETS.items()
     }
     for name, per_scenario in held_out.items():
-        cells = ", ".join(f"{s.name} {e:.3f}" for s, e in zip(scenarios, per_scenario, strict=True))
+        cells = ", ".join(f"{sc.name} {e:.3f}" for sc, e in zip(scenarios, per_scenario, strict=True))
         log(f"features {name!r}: held-out ECE {np.mean(per_scenario):.3f} ({cells})")
     chosen = min(FEATURE_SETS, key=lambda name: float(np.mean(held_out[name])))
     weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
@@ -107,7 +117,7 @@ def fit_confidence(
     thresholds = _choose_thresholds(unthresholded, fused, log)
     fitted = unthresholded.confidence(elements)
     record = {
-        "scenarios": [s.name for s in scenarios],
+        "scenarios": [f.name for f in fused],
         "n_elements": {c.value: int((cats == i).sum()) for i, c in enumerate(CATEGORIES)},
         "fraction_real": {
             c.value: round(float(real[cats == i].mean()), 4) for i, c in enumerate(CATEGORIES) if (cats == i).any()
@@ -138,7 +148,8 @@ def _fit_weights(
 def _held_out_ece(
     features: np.ndarray, real: np.ndarray, cats: np.ndarray, origin: np.ndarray, used: Sequence[str]
 ) -> list[float]:
-    """Per scenario, the ECE on its elements of the fit on every other scenario's."""
+    """Per scenario, the ECE on its elements of the fit on every other scenario's (a scenario's
+    aligned copy is left out with it: the same city and tours would leak into the fit)."""
     out = []
     for j in np.unique(origin).tolist():
         test = origin == j

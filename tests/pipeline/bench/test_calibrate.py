@@ -30,7 +30,8 @@ def test_fit_on_a_small_city_calibrates_on_its_own_elements_and_picks_listed_thr
     assert model.calibrates == "vote|test" and set(model.classes) == set(CATEGORIES)
     assert all(model.threshold(c) in THRESHOLDS for c in CATEGORIES)
     fitted = model.fitted_on
-    assert fitted["scenarios"] == ["city", "city-thin"] and fitted["command"] == "test"
+    assert fitted["scenarios"] == ["city", "city+aligned", "city-thin", "city-thin+aligned"]
+    assert fitted["command"] == "test"
     # on the elements it was fitted on, the logistic fit is better calibrated than vote's raw fraction
     assert fitted["ece_fitted"] < fitted["ece_raw"]
     # the feature set is the one that transfers best to a scenario left out of the fit
