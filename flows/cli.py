@@ -489,6 +489,12 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
         help="fit a model's confidence and publish thresholds on the validation cities (NAME.confidence.json)",
     )
     ca.add_argument("path", type=Path, nargs="?", help="ONNX model with its card (default: the shipped default)")
+    ca.add_argument(
+        "--method",
+        choices=["gnmap", "vote", "gmm"],
+        default="gnmap",
+        help="calibrate a classic method instead (writes models/shipped/METHOD.confidence.json)",
+    )
     ca.add_argument("--quick", action="store_true", help="smaller validation cities (a smoke test, not for shipping)")
     ca.set_defaults(func=_cmd_models_calibrate)
     rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
@@ -754,18 +760,27 @@ def _cmd_models_approve(args: argparse.Namespace) -> int:
 def _cmd_models_calibrate(args: argparse.Namespace) -> int:
     from pipeline.bench.calibrate import calibration_scenarios, fit_confidence
     from pipeline.bench.suite import validation_scenarios
-    from pipeline.fusion.confidence import confidence_path
+    from pipeline.fusion.confidence import classic_confidence_path, confidence_path
     from pipeline.fusion.neural import OnnxFusion, default_model_path
+    from pipeline.fusion.registry import classic_method
+    from pipeline.vectorize.config import VECTORIZER_VERSION
 
-    path = args.path or default_model_path()
-    if path is None:
-        raise FileNotFoundError("no model given and none shipped in models/shipped/")
-    fusion = OnnxFusion(path, calibrated=False)
     command = "gnmap models calibrate" + (f" {args.path}" if args.path else "") + (" --quick" if args.quick else "")
-    model = fit_confidence(
-        fusion, fusion.calibration_key, calibration_scenarios(validation_scenarios(args.quick)), command=command
-    )
-    out = confidence_path(path)
+    scenarios = calibration_scenarios(validation_scenarios(args.quick))
+    if args.method != "gnmap":
+        if args.path is not None:
+            raise ValueError("a model path goes with --method gnmap only")
+        classic = classic_method(args.method, calibrated=False)
+        command += f" --method {args.method}"
+        model = fit_confidence(classic, f"{args.method}|{VECTORIZER_VERSION}", scenarios, command=command)
+        out = classic_confidence_path(args.method)
+    else:
+        path = args.path or default_model_path()
+        if path is None:
+            raise FileNotFoundError("no model given and none shipped in models/shipped/")
+        fusion = OnnxFusion(path, calibrated=False)
+        model = fit_confidence(fusion, fusion.calibration_key, scenarios, command=command)
+        out = confidence_path(path)
     out.write_text(model.to_json() + "\n")
     fitted = model.fitted_on
     print(f"wrote {out}: ECE on the validation elements {fitted['ece_raw']:.3f} raw -> {fitted['ece_fitted']:.3f}")

@@ -24,8 +24,7 @@ from pipeline.bench.quality import (
     run_scenario,
     write_results,
 )
-from pipeline.fusion.gmm import GMMFusion
-from pipeline.fusion.vote import VoteFusion
+from pipeline.fusion.registry import classic_method
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.av2 import read_av2_map_archive
 from pipeline.sim.maps.karlsruhe import load_karlsruhe
@@ -46,7 +45,8 @@ def available_models() -> dict[str, Path]:
 
 
 def classic_methods() -> list[MethodSpec]:
-    return [MethodSpec("vote", VoteFusion()), MethodSpec("gmm", GMMFusion())]
+    """``vote`` and ``gmm``, each with its shipped confidence model where there is one."""
+    return [MethodSpec("vote", classic_method("vote")), MethodSpec("gmm", classic_method("gmm"))]
 
 
 def model_methods(with_alignment: bool = True) -> list[MethodSpec]:

@@ -168,6 +168,14 @@ def confidence_path(model_path: str | Path) -> Path:
     return p.with_name(p.stem + ".confidence.json")
 
 
+def classic_confidence_path(method: str) -> Path:
+    """Where the shipped confidence model of a classic method (``vote``, ``gmm``) lies:
+    ``models/shipped/METHOD.confidence.json``."""
+    from importlib import resources
+
+    return Path(str(resources.files("models"))) / "shipped" / f"{method}.confidence.json"
+
+
 def load_confidence(path: str | Path, calibrates: str) -> ConfidenceModel | None:
     """The confidence model at ``path`` if it exists and was fitted for ``calibrates`` (a file
     fitted for another model or vectorizer is ignored: its weights mean nothing for this one)."""

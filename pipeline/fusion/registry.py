@@ -22,6 +22,7 @@ from urllib.parse import parse_qs, urlencode
 
 from pipeline.core.elements import Category
 from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.confidence import classic_confidence_path, load_confidence
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.vectorize.config import VECTORIZER_VERSION
@@ -42,10 +43,12 @@ class MethodChoice:
 
 def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     """The named method; ``gnmap`` loads (and hash-checks) the given or shipped default model."""
-    if name == "vote":
-        return MethodChoice(VoteFusion(), f"vote|{VECTORIZER_VERSION}", None)
-    if name == "gmm":
-        return MethodChoice(GMMFusion(), f"gmm|{VECTORIZER_VERSION}", None)
+    if name in ("vote", "gmm"):
+        method = classic_method(name)
+        key = f"{name}|{VECTORIZER_VERSION}"
+        if method.confidence is not None:
+            key += f"|confidence:{method.confidence.digest}"
+        return MethodChoice(method, key, None)
     if name == "gnmap":
         from pipeline.fusion.neural import OnnxFusion, default_model_path
 
@@ -64,6 +67,17 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
             info["confidence"] = fusion.confidence.digest
         return MethodChoice(fusion, key, info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+
+
+def classic_method(name: str, calibrated: bool = True) -> VoteFusion | GMMFusion:
+    """``vote`` or ``gmm`` with its shipped confidence model, if one was fitted for this
+    vectorizer (``calibrated=False``: raw scores, to fit one)."""
+    confidence = load_confidence(classic_confidence_path(name), f"{name}|{VECTORIZER_VERSION}") if calibrated else None
+    if name == "vote":
+        return VoteFusion(confidence=confidence)
+    if name == "gmm":
+        return GMMFusion(confidence=confidence)
+    raise ValueError(f"{name!r} is not a classic method (vote, gmm)")
 
 
 #: sha256 of each model shipped in ``models/shipped/`` (a test fails when a shipped file and

@@ -34,3 +34,20 @@ def test_model_key_carries_its_sha256_and_the_vectorizer_version() -> None:
 def test_unknown_method_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown method"):
         make_method("kriging")
+
+
+def test_a_classic_method_takes_its_shipped_confidence_model(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from pipeline.core.elements import Category
+    from pipeline.fusion import registry
+    from pipeline.fusion.confidence import FEATURES, ClassCalibration, ConfidenceModel
+
+    weights = tuple(1.0 if f == "logit_score" else 0.0 for f in FEATURES)
+    fitted = ConfidenceModel(f"vote|{VECTORIZER_VERSION}", {Category.DIVIDER: ClassCalibration(weights, 0.4)})
+    monkeypatch.setattr(registry, "classic_confidence_path", lambda name: tmp_path / f"{name}.confidence.json")
+    assert registry.make_method("vote").method.confidence is None  # no file: raw scores
+    (tmp_path / "vote.confidence.json").write_text(fitted.to_json())
+    choice = registry.make_method("vote")
+    assert choice.method.confidence is not None and choice.publish_thresholds() == {Category.DIVIDER: 0.4}
+    assert choice.key == f"vote|{VECTORIZER_VERSION}|confidence:{fitted.digest}"
+    assert registry.classic_method("vote", calibrated=False).confidence is None
+    assert registry.make_method("gmm").method.confidence is None  # fitted for vote only
