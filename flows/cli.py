@@ -712,16 +712,17 @@ def _cmd_releases(args: argparse.Namespace) -> int:
             raise ValueError(f"no region {args.region!r} (regions: {', '.join(names.values()) or 'none yet'})")
         models = {m.id: m for m in q.list_model_versions(session)}
         print(
-            "| id | region | kind | status | method | model sha256 | parent | features | created |"
-            "\n|---:|---|---|---|---|---|---:|---:|---|"
+            "| id | region | kind | status | method | model sha256 | parent | features | provisional | created |"
+            "\n|---:|---|---|---|---|---|---:|---:|---:|---|"
         )
         for r in q.list_releases(session, region_id):
             n = sum(q.feature_counts(session, r.id).values())
+            n_provisional = sum(q.feature_counts(session, r.id, provisional=True).values())
             model = models.get(r.model_version_id) if r.model_version_id is not None else None
             sha = f"{model.sha256[:12]} ({model.name})" if model is not None else ""
             print(
                 f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} | {sha} |"
-                f" {r.parent_id or ''} | {n} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
+                f" {r.parent_id or ''} | {n} | {n_provisional} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
             )
     return 0
 

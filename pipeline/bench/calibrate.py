@@ -83,6 +83,41 @@ def fit_confidence(
     (``name+aligned``), since the service aligns by default and aligned tours agree more."""
     if method.confidence is not None:
         raise ValueError("fit on raw scores: pass the method without its confidence model")
+    fused, elements, real, origin = _labelled_validation(method, scenarios, with_alignment, log)
+    features = element_features(elements)
+    cats = np.array([CATEGORIES.index(e.category) for e in elements])
+    held_out = {
+        name: _held_out_ece(features, real, cats, origin, used, len(scenarios)) for name, used in FEATURE_SETS.items()
+    }
+    for name, per_scenario in held_out.items():
+        cells = ", ".join(f"{sc.name} {e:.3f}" for sc, e in zip(scenarios, per_scenario, strict=True))
+        log(f"features {name!r}: held-out ECE {np.nanmean(per_scenario):.3f} ({cells})")
+    chosen = min(FEATURE_SETS, key=lambda name: float(np.nanmean(held_out[name])))
+    weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
+    unthresholded = ConfidenceModel(calibrates, {c: ClassCalibration(w) for c, w in weights.items()})
+    thresholds = _choose_thresholds(unthresholded, fused, log)
+    fitted = unthresholded.confidence(elements)
+    record = {
+        "scenarios": [f.name for f in fused],
+        "n_elements": {c.value: int((cats == i).sum()) for i, c in enumerate(CATEGORIES)},
+        "fraction_real": {
+            c.value: round(float(real[cats == i].mean()), 4) for i, c in enumerate(CATEGORIES) if (cats == i).any()
+        },
+        "ece_raw": round(expected_calibration_error(np.array([e.score for e in elements]), real), 4),
+        "ece_fitted": round(expected_calibration_error(fitted, real), 4),
+        "feature_set": chosen,
+        "ece_held_out": {name: round(float(np.nanmean(v)), 4) for name, v in held_out.items()},
+        "command": command,
+    }
+    classes = {c: ClassCalibration(weights[c], thresholds[c]) for c in CATEGORIES}
+    return ConfidenceModel(calibrates, classes, record)
+
+
+def _labelled_validation(
+    method: FusionMethod, scenarios: Sequence[Scenario], with_alignment: bool, log: Callable[[str], None]
+) -> tuple[list[_Fused], list[MapElement], np.ndarray, np.ndarray]:
+    """Fuse every scenario (and its aligned copy): the fused maps, every element as the Chamfer AP
+    scores it, whether it is real, and the index of its scenario."""
     fused: list[_Fused] = []
     elements: list[MapElement] = []
     labels: list[np.ndarray] = []
@@ -103,33 +138,7 @@ def fit_confidence(
             elements.extend(els)
             labels.append(real)
     real = np.concatenate(labels) if labels else np.zeros(0, dtype=bool)
-    features = element_features(elements)
-    cats = np.array([CATEGORIES.index(e.category) for e in elements])
-    held_out = {
-        name: _held_out_ece(features, real, cats, np.array(origin), used) for name, used in FEATURE_SETS.items()
-    }
-    for name, per_scenario in held_out.items():
-        cells = ", ".join(f"{sc.name} {e:.3f}" for sc, e in zip(scenarios, per_scenario, strict=True))
-        log(f"features {name!r}: held-out ECE {np.mean(per_scenario):.3f} ({cells})")
-    chosen = min(FEATURE_SETS, key=lambda name: float(np.mean(held_out[name])))
-    weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
-    unthresholded = ConfidenceModel(calibrates, {c: ClassCalibration(w) for c, w in weights.items()})
-    thresholds = _choose_thresholds(unthresholded, fused, log)
-    fitted = unthresholded.confidence(elements)
-    record = {
-        "scenarios": [f.name for f in fused],
-        "n_elements": {c.value: int((cats == i).sum()) for i, c in enumerate(CATEGORIES)},
-        "fraction_real": {
-            c.value: round(float(real[cats == i].mean()), 4) for i, c in enumerate(CATEGORIES) if (cats == i).any()
-        },
-        "ece_raw": round(expected_calibration_error(np.array([e.score for e in elements]), real), 4),
-        "ece_fitted": round(expected_calibration_error(fitted, real), 4),
-        "feature_set": chosen,
-        "ece_held_out": {name: round(float(np.mean(v)), 4) for name, v in held_out.items()},
-        "command": command,
-    }
-    classes = {c: ClassCalibration(weights[c], thresholds[c]) for c in CATEGORIES}
-    return ConfidenceModel(calibrates, classes, record)
+    return fused, elements, real, np.array(origin, dtype=np.intp)
 
 
 def _fit_weights(
@@ -146,12 +155,12 @@ def _fit_weights(
 
 
 def _held_out_ece(
-    features: np.ndarray, real: np.ndarray, cats: np.ndarray, origin: np.ndarray, used: Sequence[str]
+    features: np.ndarray, real: np.ndarray, cats: np.ndarray, origin: np.ndarray, used: Sequence[str], n: int
 ) -> list[float]:
     """Per scenario, the ECE on its elements of the fit on every other scenario's (a scenario's
     aligned copy is left out with it: the same city and tours would leak into the fit)."""
     out = []
-    for j in np.unique(origin).tolist():
+    for j in range(n):  # a scenario without elements gives NaN
         test = origin == j
         weights = _fit_weights(features[~test], real[~test], cats[~test], used)
         p = np.zeros(int(test.sum()))
