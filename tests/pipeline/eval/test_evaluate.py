@@ -228,3 +228,19 @@ def test_pooled_scopes_average_over_all_pairs() -> None:
         assert pooled.pixel.AP[cat] == pytest.approx(1.0, abs=TOL)
         assert 0.3 < pooled.pixel.AR[cat] < 0.7
     assert evaluate_pooled([(_map([]), shapely.Polygon())], gt, GRID).pixel.n_tiles == 0
+
+
+def test_labelled_elements_are_the_chamfer_aps_parts_with_their_support_and_match() -> None:
+    from pipeline.eval.chamfer import ChamferAP
+    from pipeline.eval.evaluate import labelled_elements
+
+    gt = _map(_scene())
+    real = _el(Category.DIVIDER, [[1.0, 5.2], [50.0, 5.2]], score=0.9).with_evidence(0.9, 3, 4)
+    ghost = _el(Category.DIVIDER, [[1.0, 8.0], [12.0, 8.0]], score=0.3).with_evidence(0.3, 1, 4)  # 2.9 m off
+    elements, matched = labelled_elements(_map([real, ghost]), gt, GRID)
+    # the 49 m divider is cut into its parts per 12.8 m tile; every part keeps its support
+    assert len(elements) == len(matched) > 2
+    assert {(e.n_tours, e.n_sensed) for e in elements} == {(3, 4), (1, 4)}
+    assert all(m == (e.n_tours == 3) for e, m in zip(elements, matched, strict=True))
+    with pytest.raises(ValueError, match="keep_predictions"):
+        ChamferAP().labelled_predictions(1.0)
