@@ -27,7 +27,7 @@ from pipeline.core.elements import CATEGORIES, Category
 from pipeline.eval.evaluate import EvaluationResult
 from pipeline.eval.metric import f1_score, nan_to_none
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.vote import VoteFusion
+from pipeline.fusion.registry import classic_method
 from pipeline.sim.families import FAMILIES
 
 #: The reference row: the default noise.
@@ -81,14 +81,17 @@ def run_families(
     scenarios: Sequence[Scenario],
     model_for: Callable[[str], tuple[FusionMethod, str]],
     families: Sequence[str] | None = None,
+    vote: FusionMethod | None = None,
     log: Callable[[str], None] = print,
 ) -> list[FamilyRow]:
-    """Every (family, scenario) cell; ``model_for(family)`` gives the model and where it came from."""
+    """Every (family, scenario) cell; ``model_for(family)`` gives the model and where it came from;
+    ``vote`` defaults to the quality table's (with its shipped confidence model)."""
     names = [DEFAULT, *FAMILIES] if families is None else list(families)
+    vote = vote or classic_method("vote")
     rows = []
     for family in names:
         model, source = model_for(family)
-        methods = [MethodSpec("vote", VoteFusion()), MethodSpec("model", model)]
+        methods = [MethodSpec("vote", vote), MethodSpec("model", model)]
         for scenario in family_scenarios(scenarios, family):
             result = run_scenario(scenario, methods, with_single=False, log=log)
             row = FamilyRow(family, scenario.name, source, result.results["vote"], result.results["model"])

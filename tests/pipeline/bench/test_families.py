@@ -23,7 +23,11 @@ def test_family_scenarios_put_the_family_at_its_held_out_setting() -> None:
 
 def test_rows_markdown_and_json(tmp_path: Path) -> None:
     rows = run_families(
-        [CITY], lambda family: (VoteFusion(), "vote stand-in"), [DEFAULT, "lateral-offset"], log=lambda _: None
+        [CITY],
+        lambda family: (VoteFusion(), "vote stand-in"),
+        [DEFAULT, "lateral-offset"],
+        vote=VoteFusion(),
+        log=lambda _: None,
     )
     assert [(r.family, r.scenario) for r in rows] == [(DEFAULT, "city"), ("lateral-offset", "city/lateral-offset")]
     # the same method on both sides: equal, so it does not beat vote
