@@ -486,7 +486,7 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     ap.set_defaults(func=_cmd_models_approve)
     ca = msub.add_parser(
         "calibrate",
-        help="fit a model's confidence and publish thresholds on the validation cities (NAME.confidence.json)",
+        help="fit a model's confidence and publish thresholds (validation cities, Karlsruhe training patches)",
     )
     ca.add_argument("path", type=Path, nargs="?", help="ONNX model with its card (default: the shipped default)")
     ca.add_argument(
@@ -760,14 +760,16 @@ def _cmd_models_approve(args: argparse.Namespace) -> int:
 
 def _cmd_models_calibrate(args: argparse.Namespace) -> int:
     from pipeline.bench.calibrate import calibration_scenarios, fit_confidence
-    from pipeline.bench.suite import validation_scenarios
+    from pipeline.bench.suite import real_calibration_scenarios, validation_scenarios
     from pipeline.fusion.confidence import classic_confidence_path, confidence_path
     from pipeline.fusion.neural import OnnxFusion, default_model_path
     from pipeline.fusion.registry import classic_method
     from pipeline.vectorize.config import VECTORIZER_VERSION
 
     command = "gnmap models calibrate" + (f" {args.path}" if args.path else "") + (" --quick" if args.quick else "")
-    scenarios = calibration_scenarios(validation_scenarios(args.quick))
+    scenarios = calibration_scenarios(
+        validation_scenarios(args.quick) + ([] if args.quick else real_calibration_scenarios())
+    )
     if args.method != "gnmap":
         if args.path is not None:
             raise ValueError("a model path goes with --method gnmap only")

@@ -93,6 +93,21 @@ def validation_scenarios(quick: bool = False) -> list[Scenario]:
     ]
 
 
+def real_calibration_scenarios(log: Callable[[str], None] = print) -> list[Scenario]:
+    """Real maps that confidence models are also fitted on (:mod:`pipeline.bench.calibrate`): the
+    Karlsruhe training patches that can be driven (B, D), when the file is available. The
+    validation cities are procedural; on real maps the fused elements are more often real at the
+    same support, so a fit on procedural cities alone is underconfident there. No test row uses
+    these patches (the model's training does)."""
+    try:
+        locate_real_map(KARLSRUHE)
+        patches = load_karlsruhe("train")
+    except FileNotFoundError as exc:
+        log(f"fitting on the procedural validation cities only: {exc}")
+        return []
+    return [Scenario(m.name, m, seed=3030 + i) for i, m in enumerate(patches) if m.lanes]
+
+
 def _record_in_model_cards(results: list[ScenarioResult]) -> None:
     """Each shipped model's rows of the (non-quick) table go into its card."""
     from pipeline.fusion.model_card import update_card_quality
