@@ -222,8 +222,11 @@ def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
     assert main(["export", "--region", "karlsruhe", "--out", str(tmp_path / "ka.geojson"), "--db", url]) == 0
     assert "region karlsruhe" in capsys.readouterr().out
     with sessions() as s:
-        n_ka1 = len(q.features_of_release(s, ka1))
+        n_ka1 = sum(not r.provisional for r in q.features_of_release(s, ka1))  # the map: export's main file
     assert len(json.loads((tmp_path / "ka.geojson").read_text())["features"]) == n_ka1 > 0
+    with sessions() as s:  # the provisional layer goes to its own file, written even when empty
+        n_side = len(q.features_of_release(s, ka1)) - n_ka1
+    assert len(json.loads((tmp_path / "ka.provisional.geojson").read_text())["features"]) == n_side
 
     assert main(["rebuild", "--method", "vote", "--no-align", "--db", url]) == 0  # every region
     ka_releases, (st1,) = releases_of("karlsruhe"), releases_of("stuttgart")
@@ -231,7 +234,7 @@ def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
     with sessions() as s:  # each region's parent is its own previous release
         assert q.get_release(s, ka_releases[1]).parent_id == ka1  # type: ignore[union-attr]
         assert q.get_release(s, st1).parent_id is None  # type: ignore[union-attr]
-        n_st1 = len(q.features_of_release(s, st1))
+        n_st1 = sum(not r.provisional for r in q.features_of_release(s, st1))
     assert main(["export", "--out", str(tmp_path / "map.geojson"), "--db", url]) == 0  # one file per region
     assert len(json.loads((tmp_path / "map.stuttgart.geojson").read_text())["features"]) == n_st1
     assert (tmp_path / "map.karlsruhe.geojson").exists() and not (tmp_path / "map.geojson").exists()

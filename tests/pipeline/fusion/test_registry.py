@@ -13,9 +13,13 @@ from pipeline.vectorize.config import VECTORIZER_VERSION
 KEY_COLUMN_LENGTH = 120
 
 
-def test_classic_keys_carry_the_vectorizer_version() -> None:
-    keys = {name: make_method(name).key for name in ("vote", "gmm")}
-    assert keys == {"vote": f"vote|{VECTORIZER_VERSION}", "gmm": f"gmm|{VECTORIZER_VERSION}"}
+def test_classic_keys_carry_the_vectorizer_version_and_their_confidence_model() -> None:
+    for name in ("vote", "gmm"):
+        choice = make_method(name)
+        confidence = choice.method.confidence
+        suffix = "" if confidence is None else f"|confidence:{confidence.digest}"
+        assert choice.key == f"{name}|{VECTORIZER_VERSION}{suffix}"
+        assert len(choice.key) <= KEY_COLUMN_LENGTH
 
 
 def test_model_key_carries_its_sha256_and_the_vectorizer_version() -> None:
