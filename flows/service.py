@@ -405,14 +405,18 @@ def _build_release(
     per_category = ", ".join(f"{c} {n}" for c, n in sorted(stats.get("features", {}).items()))
     print(
         f"release {release_id} of region {region} published: {stats['kind']},"
-        f" {stats.get('n_features', 0)} features ({per_category});"
+        f" {stats.get('n_features', 0)} features ({per_category}), {stats.get('n_provisional', 0)} provisional;"
         f" {fused} tiles fused, {cached} cached, {stats['seconds_total']} s"
     )
+    provisional = stats.get("provisional", {})
     create_markdown_artifact(
         key=f"release-{release_id}-features",
-        markdown="| category | features |\n|---|---:|\n"
-        + "".join(f"| {c} | {n} |\n" for c, n in sorted(stats.get("features", {}).items())),
-        description="Features per category",
+        markdown="| category | in the map | provisional |\n|---|---:|---:|\n"
+        + "".join(
+            f"| {c} | {stats.get('features', {}).get(c, 0)} | {provisional.get(c, 0)} |\n"
+            for c in sorted({*stats.get("features", {}), *provisional})
+        ),
+        description="Features per category: in the map, and below the publish threshold (provisional layer)",
     )
     return stats
 
