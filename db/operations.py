@@ -550,10 +550,12 @@ def publish_features(
         if release.region_id != region.id:
             raise ValueError(f"release {release_id} is not a release of region {region_name!r}")
         parent = q.latest_published_release(session, region.id)
+        # the parent is the release published just before this one, under the lock: not the one
+        # that was latest when this release started (a refuse may have published since)
+        release.parent_id = parent.id if parent is not None else None
         new_tiles = _fused_outputs(session, changed, method_key)
         copied_in_db = 0
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
-            release.parent_id = parent.id
             near_box = incremental_read_box(grid, list(new_tiles))
             near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)

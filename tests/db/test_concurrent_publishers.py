@@ -116,6 +116,22 @@ def test_a_tour_ingested_during_a_refuse_goes_in_the_next_release(sessions, tmp_
     _assert_each_parent_is_the_release_published_before(sessions)
 
 
+def test_a_full_release_takes_the_release_published_while_it_was_built_as_its_parent(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A rebuild starts, a refuse publishes meanwhile, then the rebuild publishes: its parent is
+    the refuse's release, not the one that was latest when it started (seen once under load in
+    the three-thread test below)."""
+    ops.ingest_file(sessions, _tours(tmp_path, "a.jsonl", 3, 1))
+    _publish(sessions, *_fuse(sessions, incremental=False))
+    full = _fuse(sessions, incremental=False)  # started: the latest release is the first one
+    ops.ingest_file(sessions, _tours(tmp_path, "b.jsonl", 1, 5))
+    refuse = _fuse(sessions, incremental=True)
+    _publish(sessions, *refuse)
+    _publish(sessions, *full)
+    with sessions() as s:
+        assert q.get_release(s, full[0]).parent_id == refuse[0]  # type: ignore[union-attr]
+    _assert_each_parent_is_the_release_published_before(sessions)
+
+
 def test_ingest_refuse_and_rebuild_interleaved_lose_no_tour(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """Three threads at once: an ingester (three files), a refuser (two incremental releases)
     and a rebuilder (one full release). Every release publishes, each one's parent is the
