@@ -468,3 +468,20 @@ def test_a_value_error_inside_a_flow_is_a_failed_command_not_a_usage_error(
     assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"]) == 1
     assert "ValueError: something inside the flow" in capsys.readouterr().err
     assert main(["ingest", str(tmp_path / "t.jsonl"), "--crs", "EPSG:999999"]) == 2  # checked before the flow
+
+
+def test_models_calibrate_writes_a_confidence_model_that_the_method_then_uses(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from pipeline.fusion import confidence, registry
+    from pipeline.vectorize.config import VECTORIZER_VERSION
+
+    target = tmp_path / "vote.confidence.json"  # never the shipped file
+    monkeypatch.setattr(confidence, "classic_confidence_path", lambda name: tmp_path / f"{name}.confidence.json")
+    monkeypatch.setattr(registry, "classic_confidence_path", lambda name: tmp_path / f"{name}.confidence.json")
+    assert main(["models", "calibrate", "--method", "vote", "--quick"]) == 0
+    assert f"wrote {target}" in capsys.readouterr().out
+    fitted = confidence.ConfidenceModel.from_json(target.read_text())
+    assert fitted.calibrates == f"vote|{VECTORIZER_VERSION}" and fitted.fitted_on["command"].endswith("--method vote")
+    assert registry.make_method("vote").method.confidence == fitted
+    assert main(["models", "calibrate", str(tmp_path / "x.onnx"), "--method", "vote"]) == 2  # a path is for gnmap
