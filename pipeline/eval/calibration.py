@@ -31,12 +31,18 @@ class ReliabilityBin:
     fraction_real: float
 
 
+def _bin_index(scores: FloatArray, n_bins: int) -> npt.NDArray[np.intp]:
+    """The equal-width bin of each score in [0, 1] (the last bin includes 1.0)."""
+    edges = np.linspace(0.0, 1.0, n_bins + 1)
+    return np.clip(np.searchsorted(edges, scores, side="right") - 1, 0, n_bins - 1)
+
+
 def reliability_bins(scores: FloatArray, real: npt.NDArray[np.bool_], n_bins: int = N_BINS) -> list[ReliabilityBin]:
     """The reliability diagram of (N,) scores in [0, 1] and their (N,) real flags."""
     scores = np.asarray(scores, dtype=np.float64)
     real = np.asarray(real, dtype=bool)
     edges = np.linspace(0.0, 1.0, n_bins + 1)
-    index = np.clip(np.searchsorted(edges, scores, side="right") - 1, 0, n_bins - 1)
+    index = _bin_index(scores, n_bins)
     out = []
     for b in range(n_bins):
         in_bin = index == b
@@ -54,12 +60,12 @@ def reliability_bins(scores: FloatArray, real: npt.NDArray[np.bool_], n_bins: in
 
 
 def expected_calibration_error(scores: FloatArray, real: npt.NDArray[np.bool_], n_bins: int = N_BINS) -> float:
-    """ECE of the scores (``NaN`` without elements)."""
-    bins = reliability_bins(scores, real, n_bins)
-    total = sum(b.n for b in bins)
-    if total == 0:
+    """ECE of the scores (``NaN`` without elements). The count-weighted mean of ``|fraction real
+    - mean score|`` over the bins is ``sum |real in bin - score sum in bin| / N``: two bin sums."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if scores.size == 0:
         return math.nan
-    return float(sum(b.n * abs(b.fraction_real - b.mean_score) for b in bins if b.n) / total)
+    return float(_bin_gaps(scores, np.asarray(real, dtype=np.float64)[None], n_bins)[0])
 
 
 def ece_noise_floor(scores: FloatArray, n_bins: int = N_BINS, n_draws: int = 200, seed: int = 0) -> float:
@@ -67,10 +73,16 @@ def ece_noise_floor(scores: FloatArray, n_bins: int = N_BINS, n_draws: int = 200
     Bernoulli(score), ``n_draws`` times (seeded). With a few hundred elements, bins hold a few
     dozen each and their fraction real scatters by several points even when every score is
     right, so an ECE is only evidence of miscalibration well above this floor (``NaN`` without
-    elements)."""
+    elements). Every evaluation reports it, so all draws are binned at once."""
     scores = np.asarray(scores, dtype=np.float64)
     if scores.size == 0:
         return math.nan
-    rng = np.random.default_rng(seed)
-    draws = [expected_calibration_error(scores, rng.random(scores.size) < scores, n_bins) for _ in range(n_draws)]
-    return float(np.median(draws))
+    labels = np.random.default_rng(seed).random((n_draws, scores.size)) < scores
+    return float(np.median(_bin_gaps(scores, labels.astype(np.float64), n_bins)))
+
+
+def _bin_gaps(scores: FloatArray, real: FloatArray, n_bins: int) -> FloatArray:
+    """(D,) ECE of the (N,) scores against each of the (D, N) label rows."""
+    onehot = np.zeros((scores.size, n_bins))
+    onehot[np.arange(scores.size), _bin_index(scores, n_bins)] = 1.0
+    return np.abs(real @ onehot - scores @ onehot).sum(axis=1) / scores.size

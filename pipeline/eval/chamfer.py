@@ -320,6 +320,7 @@ class ChamferAP:
                 if self.rule == MAPTR and self.n_samples and self._n_gt[cat] == 0:
                     ap[cat][thr] = 0.0  # MapTR: recall over max(n_gt, eps) is 0, and so is the AP
         ap_mean = {c: float(np.mean(list(ap[c].values()))) for c in CATEGORIES}
+        matched_scores, real = self.matches(self._middle)  # calibration: at the middle threshold
         defined = [v for v in ap_mean.values() if not math.isnan(v)]
         return ChamferReport(
             thresholds_m=self.thresholds_m,
@@ -330,9 +331,9 @@ class ChamferAP:
             n_pred=n_pred,
             n_samples=self.n_samples,
             rule=self.rule,
-            ece=expected_calibration_error(*self.matches(self._middle)),
-            reliability=tuple(reliability_bins(*self.matches(self._middle))),
-            ece_floor=ece_noise_floor(self.matches(self._middle)[0]),
+            ece=expected_calibration_error(matched_scores, real),
+            reliability=tuple(reliability_bins(matched_scores, real)),
+            ece_floor=ece_noise_floor(matched_scores),
         )
 
     @property

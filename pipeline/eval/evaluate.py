@@ -240,9 +240,7 @@ def labelled_elements(
     Chamfer thresholds). The data a confidence model is fitted on (:mod:`pipeline.fusion.confidence`)."""
     scope = _checked_scope(scope) if scope is not None else None
     chamfer = ChamferAP(keep_predictions=True)
-    _accumulate(
-        pred, gt, grid, scope, tiles, PixelMetric(), chamfer, DEFAULT_TOLERANCE_M, MIN_PART_LENGTH_M, MIN_PART_AREA_M2
-    )
+    _accumulate(pred, gt, grid, scope, tiles, None, chamfer, DEFAULT_TOLERANCE_M, MIN_PART_LENGTH_M, MIN_PART_AREA_M2)
     return chamfer.labelled_predictions(threshold_m)
 
 
@@ -295,13 +293,14 @@ def _accumulate(
     grid: TileGrid,
     scope: BaseGeometry | None,
     tiles: Iterable[TileKey] | None,
-    pixel: PixelMetric,
+    pixel: PixelMetric | None,
     chamfer: ChamferAP,
     tolerance_m: float,
     min_part_length_m: float,
     min_part_area_m2: float,
 ) -> list[TileKey]:
-    """Add every evaluated tile of ``pred`` to the accumulators; returns the tiles."""
+    """Add every evaluated tile of ``pred`` to the accumulators (``pixel`` None: the Chamfer AP
+    only, without rasterising the tiles); returns the tiles."""
     keys = _tiles_to_evaluate(pred, gt, grid, scope, tiles)
 
     pred_geoms = element_geometries(pred.elements)
@@ -315,17 +314,18 @@ def _accumulate(
         # One pixel of margin: a line just outside the box may still light a border pixel.
         raster_box = shapely.box(xmin - res, ymin - res, xmax + res, ymax + res)
         region: BaseGeometry = box
-        mask: npt.NDArray[np.bool_] | None = None
-        if scope is not None and not scope.covers(box):
+        clipped = scope is not None and not scope.covers(box)
+        if clipped:
             region = shapely.intersection(box, scope)
-            mask = _scope_mask(region, grid, key)
         pi = _candidates(pred_tree, raster_box)
         gi = _candidates(gt_tree, raster_box)
         pred_elems = [pred.elements[i] for i in pi]
         gt_elems = [gt.elements[i] for i in gi]
-        pred_r = rasterize_tile(pred_elems, grid, key, line_width_px=1, filled_crossings=False, with_halo=False)
-        gt_r = rasterize_tile(gt_elems, grid, key, line_width_px=1, filled_crossings=False, with_halo=False)
-        pixel.add(tile_scores(pred_r, gt_r, res, tolerance_m, mask))
+        if pixel is not None:
+            mask = _scope_mask(region, grid, key) if clipped else None
+            pred_r = rasterize_tile(pred_elems, grid, key, line_width_px=1, filled_crossings=False, with_halo=False)
+            gt_r = rasterize_tile(gt_elems, grid, key, line_width_px=1, filled_crossings=False, with_halo=False)
+            pixel.add(tile_scores(pred_r, gt_r, res, tolerance_m, mask))
         chamfer.add(
             clip_elements(pred_elems, pred_geoms[pi], region, min_part_length_m, min_part_area_m2),
             clip_elements(gt_elems, gt_geoms[gi], region, min_part_length_m, min_part_area_m2),
