@@ -34,7 +34,14 @@ from pipeline.eval.calibration import expected_calibration_error
 from pipeline.eval.evaluate import evaluate_maps, labelled_elements
 from pipeline.eval.metric import f1_score
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.confidence import FEATURES, ClassCalibration, ConfidenceModel, element_features, fit_logistic
+from pipeline.fusion.confidence import (
+    FEATURES,
+    ClassCalibration,
+    ConfidenceModel,
+    category_indices,
+    element_features,
+    fit_logistic,
+)
 from pipeline.fusion.driver import fuse_tiles
 
 #: Candidate publish thresholds (0: publish everything).
@@ -85,7 +92,7 @@ def fit_confidence(
         raise ValueError("fit on raw scores: pass the method without its confidence model")
     fused, elements, real, origin = _labelled_validation(method, scenarios, with_alignment, log)
     features = element_features(elements)
-    cats = np.array([CATEGORIES.index(e.category) for e in elements])
+    cats = category_indices(elements)
     held_out = {
         name: _held_out_ece(features, real, cats, origin, used, len(scenarios)) for name, used in FEATURE_SETS.items()
     }
@@ -96,14 +103,15 @@ def fit_confidence(
     weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
     unthresholded = ConfidenceModel(calibrates, {c: ClassCalibration(w) for c, w in weights.items()})
     thresholds = _choose_thresholds(unthresholded, fused, log)
-    fitted = unthresholded.confidence(elements)
+    raw = np.array([e.score for e in elements])
+    fitted = unthresholded.confidence_of(features, cats, raw)
     record = {
         "scenarios": [f.name for f in fused],
         "n_elements": {c.value: int((cats == i).sum()) for i, c in enumerate(CATEGORIES)},
         "fraction_real": {
             c.value: round(float(real[cats == i].mean()), 4) for i, c in enumerate(CATEGORIES) if (cats == i).any()
         },
-        "ece_raw": round(expected_calibration_error(np.array([e.score for e in elements]), real), 4),
+        "ece_raw": round(expected_calibration_error(raw, real), 4),
         "ece_fitted": round(expected_calibration_error(fitted, real), 4),
         "feature_set": chosen,
         "ece_held_out": {name: round(float(np.nanmean(v)), 4) for name, v in held_out.items()},
@@ -163,10 +171,8 @@ def _held_out_ece(
     for j in range(n):  # a scenario without elements gives NaN
         test = origin == j
         weights = _fit_weights(features[~test], real[~test], cats[~test], used)
-        p = np.zeros(int(test.sum()))
-        for i, c in enumerate(CATEGORIES):
-            rows = cats[test] == i
-            p[rows] = ClassCalibration(weights[c]).probability(features[test][rows])
+        fold = ConfidenceModel("held out", {c: ClassCalibration(w) for c, w in weights.items()})
+        p = fold.confidence_of(features[test], cats[test], np.zeros(int(test.sum())))
         out.append(expected_calibration_error(p, real[test]))
     return out
 

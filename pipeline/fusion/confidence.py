@@ -63,6 +63,18 @@ def element_features(elements: Sequence[MapElement]) -> FloatArray:
     return out
 
 
+def category_indices(elements: Sequence[MapElement]) -> npt.NDArray[np.intp]:
+    """(N,) index of each element's category in :data:`CATEGORIES`."""
+    return np.array([CATEGORIES.index(e.category) for e in elements], dtype=np.intp)
+
+
+def is_published(element: MapElement, thresholds: Mapping[Category, float]) -> bool:
+    """The publish rule: an element goes into the map when its confidence is at least its
+    category's threshold (a category missing from ``thresholds`` publishes everything), else
+    into the provisional layer."""
+    return element.score >= thresholds.get(element.category, 0.0)
+
+
 @dataclass(frozen=True, slots=True)
 class ClassCalibration:
     """One category's logistic weights (over :data:`FEATURES`) and its publish threshold."""
@@ -92,11 +104,15 @@ class ConfidenceModel:
     def confidence(self, elements: Sequence[MapElement]) -> FloatArray:
         """(N,) calibrated probability that each element is real (a category without a
         calibration keeps its raw score)."""
-        out = np.array([float(e.score) for e in elements], dtype=np.float64)
+        raw = np.array([float(e.score) for e in elements], dtype=np.float64)
         if not elements:
-            return out
-        features = element_features(elements)
-        cats = np.array([CATEGORIES.index(e.category) for e in elements])
+            return raw
+        return self.confidence_of(element_features(elements), category_indices(elements), raw)
+
+    def confidence_of(self, features: FloatArray, cats: npt.NDArray[np.intp], raw: FloatArray) -> FloatArray:
+        """:meth:`confidence` from (N, F) :func:`element_features`, (N,) :func:`category_indices`
+        and (N,) raw scores (kept for a category without a calibration)."""
+        out = np.array(raw, dtype=np.float64)
         for ci, cat in enumerate(CATEGORIES):
             rows = cats == ci
             cal = self.classes.get(cat)
@@ -119,7 +135,7 @@ class ConfidenceModel:
 
     def published(self, element: MapElement) -> bool:
         """Whether a (calibrated) element goes into the map rather than the provisional layer."""
-        return element.score >= self.threshold(element.category)
+        return is_published(element, self.thresholds())
 
     def to_json(self) -> str:
         return json.dumps(

@@ -32,6 +32,7 @@ import shapely
 from pipeline.core.elements import Category, MapElement, element_geometry
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
+from pipeline.fusion.confidence import is_published
 from pipeline.release.feature_ids import IdMatchConfig, assign_feature_ids
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 
@@ -99,7 +100,7 @@ def feature_row(feature_id: str, feature: StitchedFeature, thresholds: Mapping[C
         max_x_m=x1,
         max_y_m=y1,
         n_sensed=int(e.n_sensed),
-        provisional=bool(e.score < thresholds.get(e.category, 0.0)),
+        provisional=not is_published(e, thresholds),
     )
 
 
