@@ -763,8 +763,7 @@ def _cmd_models_calibrate(args: argparse.Namespace) -> int:
     from pipeline.bench.suite import real_calibration_scenarios, validation_scenarios
     from pipeline.fusion.confidence import classic_confidence_path, confidence_path
     from pipeline.fusion.neural import OnnxFusion, default_model_path
-    from pipeline.fusion.registry import classic_method
-    from pipeline.vectorize.config import VECTORIZER_VERSION
+    from pipeline.fusion.registry import classic_calibration_key, classic_method
 
     command = "gnmap models calibrate" + (f" {args.path}" if args.path else "") + (" --quick" if args.quick else "")
     scenarios = calibration_scenarios(
@@ -775,7 +774,7 @@ def _cmd_models_calibrate(args: argparse.Namespace) -> int:
             raise ValueError("a model path goes with --method gnmap only")
         classic = classic_method(args.method, calibrated=False)
         command += f" --method {args.method}"
-        model = fit_confidence(classic, f"{args.method}|{VECTORIZER_VERSION}", scenarios, command=command)
+        model = fit_confidence(classic, classic_calibration_key(args.method), scenarios, command=command)
         out = classic_confidence_path(args.method)
     else:
         path = args.path or default_model_path()

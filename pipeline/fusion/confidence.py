@@ -36,6 +36,7 @@ import shapely
 
 from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.geometry import polyline_length
+from pipeline.fusion.model_card import shipped_models_dir
 
 FORMAT = "gnmap-confidence/1"
 FEATURES: tuple[str, ...] = ("bias", "logit_score", "support", "log_tours", "log_sensed", "log_size")
@@ -187,9 +188,7 @@ def confidence_path(model_path: str | Path) -> Path:
 def classic_confidence_path(method: str) -> Path:
     """Where the shipped confidence model of a classic method (``vote``, ``gmm``) lies:
     ``models/shipped/METHOD.confidence.json``."""
-    from importlib import resources
-
-    return Path(str(resources.files("models"))) / "shipped" / f"{method}.confidence.json"
+    return shipped_models_dir() / f"{method}.confidence.json"
 
 
 def load_confidence(path: str | Path, calibrates: str) -> ConfidenceModel | None:

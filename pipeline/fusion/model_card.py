@@ -15,6 +15,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -80,6 +81,12 @@ class ModelCard:
         if not isinstance(sha, str) or len(sha) != 64 or any(ch not in "0123456789abcdef" for ch in sha):
             raise ValueError("model card sha256 must be 64 lowercase hex digits")
         return card
+
+
+def shipped_models_dir() -> Path:
+    """``models/shipped`` inside the installed ``models`` package (its ``__init__`` imports nothing):
+    the shipped models, their cards and confidence models."""
+    return Path(str(resources.files("models"))) / "shipped"
 
 
 def card_path(model_path: str | os.PathLike[str]) -> Path:

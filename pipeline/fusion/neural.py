@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Sequence
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ import onnxruntime as ort
 from pipeline.core.environment import cpu_threads
 from pipeline.core.tiles import TileGrid
 from pipeline.fusion.confidence import ConfidenceModel, confidence_path, load_confidence
-from pipeline.fusion.model_card import ModelCard, ModelIntegrityError, load_verified_model
+from pipeline.fusion.model_card import ModelCard, ModelIntegrityError, load_verified_model, shipped_models_dir
 from pipeline.raster.observations import TOUR_CHANNELS, TileObservations
 from pipeline.vectorize.config import VECTORIZER_VERSION
 
@@ -167,11 +166,6 @@ class OnnxFusion:
         (probs,) = self._session.run([_OUTPUT], {"tours": tours, "tour_mask": tour_mask})
         for b, i in enumerate(chunk):
             out[i] = np.ascontiguousarray(probs[b], dtype=np.float32)
-
-
-def shipped_models_dir() -> Path:
-    """``models/shipped`` inside the installed ``models`` package (its ``__init__`` imports nothing)."""
-    return Path(str(resources.files("models"))) / "shipped"
 
 
 def shipped_models() -> dict[str, Path]:

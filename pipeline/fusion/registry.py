@@ -22,7 +22,7 @@ from urllib.parse import parse_qs, urlencode
 
 from pipeline.core.elements import Category
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.confidence import classic_confidence_path, load_confidence
+from pipeline.fusion.confidence import ConfidenceModel, classic_confidence_path, load_confidence
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.vectorize.config import VECTORIZER_VERSION
@@ -45,10 +45,7 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
     """The named method; ``gnmap`` loads (and hash-checks) the given or shipped default model."""
     if name in ("vote", "gmm"):
         method = classic_method(name)
-        key = f"{name}|{VECTORIZER_VERSION}"
-        if method.confidence is not None:
-            key += f"|confidence:{method.confidence.digest}"
-        return MethodChoice(method, key, None)
+        return MethodChoice(method, _cache_key(classic_calibration_key(name), method.confidence), None)
     if name == "gnmap":
         from pipeline.fusion.neural import OnnxFusion, default_model_path
 
@@ -61,18 +58,27 @@ def make_method(name: str, model_path: Path | None = None) -> MethodChoice:
         fusion = OnnxFusion(path)  # one read: the bytes hashed are the bytes the runtime runs
         card = fusion.card
         info = {"sha256": card.sha256, "name": Path(path).stem, "card": json.loads(card.to_json())}
-        key = fusion.calibration_key
-        if fusion.confidence is not None:  # new weights or thresholds change every tile's output
-            key += f"|confidence:{fusion.confidence.digest}"
+        if fusion.confidence is not None:
             info["confidence"] = fusion.confidence.digest
-        return MethodChoice(fusion, key, info)
+        return MethodChoice(fusion, _cache_key(fusion.calibration_key, fusion.confidence), info)
     raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+
+
+def _cache_key(calibration_key: str, confidence: ConfidenceModel | None) -> str:
+    """A tile fusion's cache key: the method's calibration key and, with a confidence model, its
+    digest (new weights or thresholds change every tile's output)."""
+    return calibration_key if confidence is None else f"{calibration_key}|confidence:{confidence.digest}"
+
+
+def classic_calibration_key(name: str) -> str:
+    """What a confidence model fitted for ``vote`` or ``gmm`` says it calibrates."""
+    return f"{name}|{VECTORIZER_VERSION}"
 
 
 def classic_method(name: str, calibrated: bool = True) -> VoteFusion | GMMFusion:
     """``vote`` or ``gmm`` with its shipped confidence model, if one was fitted for this
     vectorizer (``calibrated=False``: raw scores, to fit one)."""
-    confidence = load_confidence(classic_confidence_path(name), f"{name}|{VECTORIZER_VERSION}") if calibrated else None
+    confidence = load_confidence(classic_confidence_path(name), classic_calibration_key(name)) if calibrated else None
     if name == "vote":
         return VoteFusion(confidence=confidence)
     if name == "gmm":
