@@ -95,7 +95,7 @@ def provisional_path(out: Path) -> Path:
 def export_releases(
     engine: Engine, release_id: int | None, fmt: str, out: Path, region: str | None = None
 ) -> list[tuple[str, ExportedRelease]]:
-    """Export the release(s) of :func:`resolve_releases`: (region, path, count) for each. One
+    """Export the release(s) of :func:`resolve_releases`: (region, what was written) for each. One
     release is written to ``out``; several (every region's latest) to one file per region,
     ``out`` with the region name before the suffix (``map.geojson`` -> ``map.karlsruhe.geojson``).
     A release that is not published (building, failed) is refused, not written as an empty map."""

@@ -308,18 +308,6 @@ def observation_keys_of_tiles(
     return out
 
 
-def observation_counts(session: Session, tile_ids: Sequence[int]) -> dict[int, int]:
-    """Number of tours observing each tile."""
-    if not tile_ids:
-        return {}
-    stmt = (
-        select(TourObservation.tile_pk, func.count())
-        .where(TourObservation.tile_pk.in_(list(tile_ids)))
-        .group_by(TourObservation.tile_pk)
-    )
-    return {int(t): int(n) for t, n in session.execute(stmt)}
-
-
 def all_tours(session: Session, region_id: int) -> list[Tour]:
     return list(session.scalars(select(Tour).where(Tour.region_id == region_id).order_by(Tour.tour_id)))
 

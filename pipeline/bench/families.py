@@ -24,7 +24,7 @@ from typing import Any
 
 from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
 from pipeline.core.elements import CATEGORIES, Category
-from pipeline.eval.evaluate import EvaluationResult
+from pipeline.eval.evaluate import EvaluationResult, percent_cell
 from pipeline.eval.metric import f1_score, nan_to_none
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.registry import classic_method
@@ -119,19 +119,16 @@ def shipped_or_held_out(models_dir: Path | None) -> Callable[[str], tuple[Fusion
 def families_markdown(rows: Sequence[FamilyRow]) -> str:
     """One table: F1 and per-class F1 of vote and the model per (family, scenario)."""
 
-    def pct(v: float) -> str:
-        return "n/a" if math.isnan(v) else f"{100 * v:.1f}"
-
     head = "| family | scenario | model | F1 vote | F1 model | " + " | ".join(
         f"{c.value} vote / model" for c in CATEGORIES
     )
     lines = [head + " | beats vote |", "|---|---|---|---:|---:|" + "---:|" * len(CATEGORIES) + "---|"]
     for r in rows:
         mine, theirs = r.class_f1(r.model), r.class_f1(r.vote)
-        cells = " | ".join(f"{pct(theirs[c])} / {pct(mine[c])}" for c in CATEGORIES)
+        cells = " | ".join(f"{percent_cell(theirs[c])} / {percent_cell(mine[c])}" for c in CATEGORIES)
         lines.append(
-            f"| {r.family} | {r.scenario.split('/')[0]} | {r.model_source} | {pct(r.vote.pixel.F1)} | "
-            f"{pct(r.model.pixel.F1)} | {cells} | {'yes' if r.beats_vote else 'no'} |"
+            f"| {r.family} | {r.scenario.split('/')[0]} | {r.model_source} | {percent_cell(r.vote.pixel.F1)} | "
+            f"{percent_cell(r.model.pixel.F1)} | {cells} | {'yes' if r.beats_vote else 'no'} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -8,6 +8,7 @@ MapTR's Chamfer mAP. Every scenario is seeded: rerunning the command reproduces 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -308,7 +309,7 @@ def calibration_markdown(result: ScenarioResult) -> str:
     cells = [
         f"{row} {r.chamfer.ece:.3f} (floor {r.chamfer.ece_floor:.3f})"
         for row, r in result.results.items()
-        if r.chamfer.ece == r.chamfer.ece
+        if not math.isnan(r.chamfer.ece)
     ]
     return (
         (

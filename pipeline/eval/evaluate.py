@@ -333,7 +333,8 @@ def _accumulate(
     return list(keys)
 
 
-def _pct(value: float) -> str:
+def percent_cell(value: float) -> str:
+    """A fraction as a table cell: percent to one decimal, ``n/a`` where undefined."""
     return "n/a" if math.isnan(value) else f"{100.0 * value:.1f}"
 
 
@@ -353,5 +354,5 @@ def format_report_table(results: Mapping[str, EvaluationResult]) -> str:
     for name, r in results.items():
         p = r.pixel
         values = [p.AP[c] for c in cats] + [p.AR[c] for c in cats] + [p.mAP, p.mAR, p.F1, r.chamfer.mAP]
-        lines.append("| " + " | ".join([name.replace("|", "\\|"), *map(_pct, values)]) + " |")
+        lines.append("| " + " | ".join([name.replace("|", "\\|"), *map(percent_cell, values)]) + " |")
     return "\n".join(lines) + "\n"

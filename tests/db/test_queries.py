@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import pytest
 import shapely
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from db.models import Region, ReleaseKind, ReleaseStatus, TileState, Tour
+from db.models import Region, ReleaseKind, ReleaseStatus, TileState, Tour, TourObservation
 from pipeline.release.publish import FeatureRow
 
 CRS = "EPSG:32632"
@@ -84,7 +85,8 @@ def test_tours_and_rejections(sessions: sessionmaker[Session]) -> None:
         ]
         assert q.delete_tour(s, found) == [tile.id]  # the tiles it had observed
     with sessions() as s:
-        assert q.count_tours(s, ka) == 0 and q.observation_counts(s, [tile.id]) == {}
+        left = s.scalar(select(func.count()).select_from(TourObservation).where(TourObservation.tile_pk == tile.id))
+        assert q.count_tours(s, ka) == 0 and left == 0  # its observation rows went with it
         got = [(r.source_file, r.reason, r.tour_id, r.frame_index, r.element_index) for r in q.rejections(s)]
     assert got == [("bad.jsonl", "no frames", "t9", 3, 1), ("junk.json", "cannot read file", None, None, None)]
 
@@ -129,8 +131,6 @@ def test_tiles_and_observations(sessions: sessionmaker[Session]) -> None:
             b: [("t1", "1" * 64, correction)],
         }
         assert q.observations_of_tiles(s, []) == {} and q.observation_keys_of_tiles(s, []) == {}
-        assert q.observation_counts(s, [a, b, tiles[(0, 1)].id]) == {a: 2, b: 1}
-        assert q.observation_counts(s, []) == {}
 
 
 def test_fusion_cache(sessions: sessionmaker[Session]) -> None:
