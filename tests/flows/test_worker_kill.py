@@ -72,11 +72,12 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
             while time.monotonic() < deadline and "pid" not in killed:
                 with session_factory(watch)() as s:
                     running = s.scalar(select(func.count()).where(AlignmentRun.status == "running")) or 0
-                busy = [w for w, tasks in client.processing().items() if tasks] if running else []
+                busy = {w: list(tasks) for w, tasks in client.processing().items() if tasks} if running else {}
                 if busy:
-                    pid = pids[busy[0]]
-                    os.kill(pid, signal.SIGKILL)
-                    killed.update(pid=pid, tasks=list(client.processing()[busy[0]]))
+                    # read the victim's tasks before the kill: once it is dead the scheduler drops it
+                    worker, tasks = next(iter(busy.items()))
+                    os.kill(pids[worker], signal.SIGKILL)
+                    killed.update(pid=pids[worker], tasks=tasks)
                 time.sleep(0.02)
         watch.dispose()
 
