@@ -27,7 +27,7 @@ from pipeline.core.elements import Category, MapElement
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
-from pipeline.core.tours import WorldTour
+from pipeline.core.tours import WorldTour, utc_ns
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.registry import UntrustedModelError, model_is_trusted
@@ -759,12 +759,12 @@ def tile_inputs(session: Session, tile_ids: Sequence[int], crs: str) -> dict[int
     out: dict[int, list[tuple[str, str, WorldTour]]] = {}
     for tile_id, rows in q.observations_of_tiles(session, tile_ids).items():
         items = []
-        for tour_id, sha, payload, correction in rows:
+        for tour_id, sha, payload, correction, started_at in rows:
             if tour_id not in corrections:  # once per tour, not per tile
                 pose = PoseCorrection.from_dict(correction) if correction is not None else None
                 corrections[tour_id] = (_effective_sha(sha, correction), pose)
             effective, pose = corrections[tour_id]
-            wt = world_tour_from_payload(tour_id, crs, payload)
+            wt = world_tour_from_payload(tour_id, crs, payload, utc_ns(started_at))
             if pose is not None:
                 wt = pose.apply_to_tour(wt)
             items.append((tour_id, effective, wt))

@@ -272,21 +272,27 @@ def tiles_by_ids(session: Session, tile_ids: Iterable[int]) -> list[Tile]:
 
 def observations_of_tiles(
     session: Session, tile_ids: Sequence[int]
-) -> dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]]:
-    """Per tile id: (tour_id, tour content sha256, payload, tour pose correction) of every observation."""
-    out: dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]] = {i: [] for i in tile_ids}
+) -> dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None, str]]]:
+    """Per tile id: (tour_id, tour content sha256, payload, tour pose correction, tour started_at)
+    of every observation."""
+    out: dict[int, list[tuple[str, str, dict[str, Any], dict[str, Any] | None, str]]] = {i: [] for i in tile_ids}
     if not tile_ids:
         return out
     stmt = (
         select(
-            TourObservation.tile_pk, Tour.tour_id, Tour.content_sha256, TourObservation.payload, Tour.pose_correction
+            TourObservation.tile_pk,
+            Tour.tour_id,
+            Tour.content_sha256,
+            TourObservation.payload,
+            Tour.pose_correction,
+            Tour.started_at,
         )
         .join(Tour, Tour.id == TourObservation.tour_pk)
         .where(TourObservation.tile_pk.in_(list(tile_ids)))
         .order_by(TourObservation.tile_pk, Tour.tour_id)
     )
-    for tile_pk, tour_id, sha, payload, correction in session.execute(stmt):
-        out[tile_pk].append((tour_id, sha, payload, correction))
+    for tile_pk, tour_id, sha, payload, correction, started_at in session.execute(stmt):
+        out[tile_pk].append((tour_id, sha, payload, correction, started_at))
     return out
 
 

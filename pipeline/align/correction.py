@@ -154,6 +154,7 @@ class PoseCorrection:
                 list(tour.elements),
                 [f.copy() for f in tour.footprints_xy_m],
                 traj.copy(),
+                tour.started_ns,
             )
         traj_pivots, traj_s = self.pivots_for(traj)
         new_traj = traj + self.translation_at(traj_s)
@@ -165,7 +166,7 @@ class PoseCorrection:
             footprints = np.split(out, np.cumsum(counts)[:-1])
         else:
             footprints = self._apply_grouped_arrays(tour.footprints_xy_m)
-        return WorldTour(tour.tour_id, tour.crs, elements, footprints, new_traj)
+        return WorldTour(tour.tour_id, tour.crs, elements, footprints, new_traj, tour.started_ns)
 
     def _apply_grouped(self, elements: Sequence[MapElement]) -> list[FloatArray]:
         return self._apply_grouped_arrays([e.xy_m for e in elements])
@@ -259,4 +260,5 @@ def _copy_tour(tour: WorldTour) -> WorldTour:
         list(tour.elements),
         [f.copy() for f in tour.footprints_xy_m],
         np.asarray(tour.trajectory_xy_m, dtype=np.float64).reshape(-1, 2).copy(),
+        tour.started_ns,
     )

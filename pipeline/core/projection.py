@@ -29,7 +29,7 @@ import shapely
 
 from pipeline.core.elements import FloatArray, MapElement, element_geometry
 from pipeline.core.geometry import Affine2D, hole_free_pieces, wrap_360
-from pipeline.core.tours import GeoTour, LonLatElement, Pose, SensorRange, Tour, WorldTour
+from pipeline.core.tours import GeoTour, LonLatElement, Pose, SensorRange, Tour, WorldTour, utc_ns
 
 WGS84 = "EPSG:4326"
 #: Default buffer around a georeferenced tour's elements that makes its footprint, metres.
@@ -226,7 +226,8 @@ def _project_tour(tour: Tour, projector: Projector, sensor: SensorRange) -> Worl
         frame_world_from_ego = world_from_ego[i]
         elements.extend(e.transformed(frame_world_from_ego.apply(e.xy_m)) for e in frame.elements)
         footprints.append(frame_world_from_ego.apply(box_ego_m))
-    return WorldTour(tour.tour_id, projector.crs, elements, footprints, world_from_ego.translation.copy())
+    started_ns = utc_ns(tour.started_at) or tour.frames[0].timestamp_ns
+    return WorldTour(tour.tour_id, projector.crs, elements, footprints, world_from_ego.translation.copy(), started_ns)
 
 
 def _project_geo_tour(tour: GeoTour, projector: Projector, footprint_buffer_m: float) -> WorldTour:
@@ -241,4 +242,4 @@ def _project_geo_tour(tour: GeoTour, projector: Projector, footprint_buffer_m: f
         if isinstance(polygon, shapely.Polygon) and not polygon.is_empty
         for piece in hole_free_pieces(polygon)
     ]
-    return WorldTour(tour.tour_id, projector.crs, elements, footprints)
+    return WorldTour(tour.tour_id, projector.crs, elements, footprints, started_ns=utc_ns(tour.started_at))

@@ -10,6 +10,7 @@ footprint), ready for tiling and rasterisation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 
 import numpy as np
 
@@ -120,6 +121,8 @@ class WorldTour:
         elements: elements in CRS metres (frames merged; duplicates across frames are kept).
         footprints_xy_m: polygons (K, 2) the vehicle sensed, CRS metres.
         trajectory_xy_m: (F, 2) pose positions in CRS metres, in frame order.
+        started_ns: when the tour started, UTC ns since the epoch; 0 when unknown (a GeoJSON tour
+            without ``started_at``). Time-aware fusion (:mod:`pipeline.change`) orders tours by it.
     """
 
     tour_id: str
@@ -127,3 +130,16 @@ class WorldTour:
     elements: list[MapElement]
     footprints_xy_m: list[FloatArray] = field(default_factory=list)
     trajectory_xy_m: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+    started_ns: int = 0
+
+
+def utc_ns(text: str) -> int:
+    """ISO 8601 date-time (``Z`` or an offset; naive means UTC) -> integer ns since the epoch,
+    to the microsecond (Python's ``datetime``); ``""`` -> 0, the unknown time."""
+    if not text:
+        return 0
+    dt = datetime.fromisoformat(text.replace("Z", "+00:00"))
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)
+    delta = dt - datetime(1970, 1, 1, tzinfo=UTC)
+    return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000

@@ -13,6 +13,9 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
+from pipeline.change.config import FreshnessConfig
+from pipeline.change.detect import TileChange, detect_tile_changes
+from pipeline.change.stale import within_window, without_stale
 from pipeline.core.elements import MapElement, VectorMap
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import count, timed
@@ -33,11 +36,13 @@ class FusedTile:
         by_method: method label -> its elements (empty when no tour observed the tile).
         by_tour: tour id -> that tour's own vectorised elements (the 'single' baseline), when
             requested; only the tours that observed the tile.
+        changes: the changes of the world the tile's tours show (:mod:`pipeline.change.detect`).
     """
 
     key: TileKey
     by_method: dict[str, list[MapElement]]
     by_tour: dict[str, list[MapElement]] = field(default_factory=dict)
+    changes: list[TileChange] = field(default_factory=list)
 
 
 def fuse_tile_batch(
@@ -49,6 +54,7 @@ def fuse_tile_batch(
     with_single: bool = False,
     raster_config: RasterConfig | None = None,
     vectorize_config: VectorizeConfig | None = None,
+    freshness: FreshnessConfig | None = None,
 ) -> list[FusedTile]:
     """Fuse a batch of tiles (each with the tours that may observe it) with every method.
 
@@ -59,13 +65,23 @@ def fuse_tile_batch(
     bridged by the vectorizer. Every fused element carries its tour support
     (:func:`pipeline.fusion.evidence.count_support`) and, for a method with a confidence model, its
     calibrated confidence as its score. ``clip_to_tile``: clip elements to the tile proper (in-memory
-    maps), or keep them over the halo raster (the service stitches them later). Results are in
-    input order.
+    maps), or keep them over the halo raster (the service stitches them later). ``freshness``: the
+    age rule (:mod:`pipeline.change`): the tours outside its window and the evidence a detected
+    change made stale are dropped before any method sees the tile (None: every tour counts).
+    Results are in input order.
     """
     with timed("rasterization"):
         observations = [observe_tile(tours, key, grid, raster_config) for key, tours in tiles]
+    tests = []
+    if freshness is not None and not freshness.is_off:
+        with timed("change test"):
+            observations = [within_window(o, freshness) for o in observations]
+            tests = [detect_tile_changes(o, grid, freshness) for o in observations]
+            observations = [without_stale(o, t) for o, t in zip(observations, tests, strict=True)]
     live = [o for o in observations if o.n_tours > 0]
     out = [FusedTile(o.key, {label: [] for label in methods}) for o in observations]
+    for tile, test in zip(out, tests, strict=False):
+        tile.changes = test.changes
     fused = [f for f, o in zip(out, observations, strict=True) if o.n_tours > 0]
     for label, method in methods.items():
         count("model.tiles", len(live))
@@ -104,11 +120,13 @@ class FusedMaps:
         maps: method label -> fused map (elements clipped to their tiles), CRS metres.
         single: tour id -> that tour's own vectorised map (the 'single' baseline), if requested.
         tiles: the tiles processed.
+        changes: the changes of the world the tiles' tours show (with ``freshness``).
     """
 
     maps: dict[str, VectorMap]
     single: dict[str, VectorMap] = field(default_factory=dict)
     tiles: list[TileKey] = field(default_factory=list)
+    changes: list[TileChange] = field(default_factory=list)
 
 
 def fuse_tiles(
@@ -121,6 +139,7 @@ def fuse_tiles(
     vectorize_config: VectorizeConfig | None = None,
     batch_size: int = 16,
     progress: Callable[[int, int], None] | None = None,
+    freshness: FreshnessConfig | None = None,
 ) -> FusedMaps:
     """The in-memory path: every tile the tours touch, in batches of ``batch_size`` through
     :func:`fuse_tile_batch`, elements clipped to their tiles and gathered into one map per label."""
@@ -128,6 +147,7 @@ def fuse_tiles(
     keys = sorted(index)
     out: dict[str, list[MapElement]] = {label: [] for label in methods}
     single: dict[str, list[MapElement]] = {t.tour_id: [] for t in tours} if with_single else {}
+    changes: list[TileChange] = []
     for start in range(0, len(keys), batch_size):
         batch = [(k, index[k]) for k in keys[start : start + batch_size]]
         for tile in fuse_tile_batch(
@@ -138,7 +158,9 @@ def fuse_tiles(
             with_single=with_single,
             raster_config=raster_config,
             vectorize_config=vectorize_config,
+            freshness=freshness,
         ):
+            changes.extend(tile.changes)
             for label, elements in tile.by_method.items():
                 out[label].extend(elements)
             for tour_id, elements in tile.by_tour.items():
@@ -150,4 +172,5 @@ def fuse_tiles(
         maps={name: VectorMap(crs, elems, name) for name, elems in out.items()},
         single={tid: VectorMap(crs, elems, tid) for tid, elems in single.items()},
         tiles=keys,
+        changes=changes,
     )

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import numpy.typing as npt
@@ -34,12 +34,14 @@ class TileObservations:
             ``H = W = grid.raster_size_px`` (tile plus halo).
         tour_ids: the T tours, in the same order (fusion must not depend on that order).
         elements: per tour, its elements (CRS metres) that touch the tile's halo raster.
+        started_ns: (T,) ``int64`` each tour's start, UTC ns (0: unknown); empty when not given.
     """
 
     key: TileKey
     rasters: npt.NDArray[np.uint8]
     tour_ids: list[str]
     elements: list[list[MapElement]]
+    started_ns: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def n_tours(self) -> int:
@@ -126,6 +128,7 @@ def observe_tile(
     rasters: list[np.ndarray] = []
     ids: list[str] = []
     elems: list[list[MapElement]] = []
+    started: list[int] = []
     h = grid.halo_px
     min_px = config.min_footprint_fraction * grid.tile_size_px**2
     for item in tours:
@@ -143,8 +146,9 @@ def observe_tile(
         rasters.append(raster)
         ids.append(tour.tour_id)
         elems.append(near)
+        started.append(tour.started_ns)
     stack = np.stack(rasters) if rasters else np.zeros((0, 4, size, size), dtype=np.uint8)
-    return TileObservations(key, stack, ids, elems)
+    return TileObservations(key, stack, ids, elems, np.array(started, dtype=np.int64))
 
 
 def tours_by_tile(tours: Iterable[WorldTour], grid: TileGrid) -> dict[TileKey, list[IndexedTour]]:

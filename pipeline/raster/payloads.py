@@ -63,13 +63,15 @@ def tile_payloads(
     return out
 
 
-def world_tour_from_payload(tour_id: str, crs: str, payload: dict[str, Any]) -> WorldTour:
-    """The part of a tour one tile's payload holds, as a world tour (the fusion driver's input)."""
+def world_tour_from_payload(tour_id: str, crs: str, payload: dict[str, Any], started_ns: int = 0) -> WorldTour:
+    """The part of a tour one tile's payload holds, as a world tour (the fusion driver's input);
+    ``started_ns``: the tour's start (the payload does not repeat it per tile)."""
     return WorldTour(
         tour_id,
         crs,
         [element_from_json(e) for e in payload["elements"]],
         [np.asarray(f, dtype=np.float64) for f in payload["footprints_xy_m"]],
+        started_ns=started_ns,
     )
 
 

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields, replace
-from datetime import UTC, datetime
 
 import numpy as np
 
-from pipeline.core.tours import SensorRange
+from pipeline.core.tours import SensorRange, utc_ns
 from pipeline.ingest.gnmap_tour import MAX_POINT_RANGE_M  # the format's rule: simulated tours must pass ingest
 
 
@@ -263,8 +262,4 @@ _MAX_TRUNCATION = 0.45
 
 def parse_utc(text: str) -> int:
     """ISO 8601 timestamp (``Z`` or offset; naive means UTC) -> integer ns since the epoch."""
-    dt = datetime.fromisoformat(text.replace("Z", "+00:00"))
-    if dt.tzinfo is None:
-        dt = dt.replace(tzinfo=UTC)
-    delta = dt - datetime(1970, 1, 1, tzinfo=UTC)
-    return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000
+    return utc_ns(text)

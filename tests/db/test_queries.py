@@ -123,8 +123,11 @@ def test_tiles_and_observations(sessions: sessionmaker[Session]) -> None:
         assert clean.state is TileState.CLEAN and clean.input_fingerprint == "fp-a"
         correction = {"format": "gnmap-pose-correction/1"}
         assert q.observations_of_tiles(s, [a, b]) == {
-            a: [("t1", "1" * 64, {"elements": ["y"]}, correction), ("t2", "2" * 64, {"elements": ["x"]}, None)],
-            b: [("t1", "1" * 64, {"elements": []}, correction)],
+            a: [
+                ("t1", "1" * 64, {"elements": ["y"]}, correction, "2024-05-01T02:00:00Z"),
+                ("t2", "2" * 64, {"elements": ["x"]}, None, "2024-05-01T02:00:00Z"),
+            ],
+            b: [("t1", "1" * 64, {"elements": []}, correction, "2024-05-01T02:00:00Z")],
         }
         assert q.observation_keys_of_tiles(s, [a, b]) == {
             a: [("t1", "1" * 64, correction), ("t2", "2" * 64, None)],

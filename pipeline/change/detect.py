@@ -1,0 +1,279 @@
+"""The per-tile change test: do the recent tours of a tile disagree with the older ones, per class,
+consistently and not by noise? (``docs/freshness.md``)
+
+Per class and pixel, with the tours ordered by start time and split at ``k`` (older ``[:k]``,
+newer ``[k:]``), each side's evidence that an element is there is
+``e = drawn * hit_nats - (sensed - drawn) * miss_nats`` (:class:`~pipeline.change.config.FreshnessConfig`).
+The log likelihood ratio of "the pixel switched state at ``k``" against "it kept its state" is
+``min(e_before, -e_after)`` for a removal and ``min(e_after, -e_before)`` for an addition: both
+sides must hold their view strongly. Per class the split whose changed pixels carry the most
+evidence wins; its changed pixels, in connected areas of at least ``min_area_m2``, are the
+changes, and a removed and an added area of the class close together are one ``moved`` change.
+
+Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
+CRS metres. A change is reported by the tile whose proper area holds its centre (neighbours see
+it in their halo too), but its stale evidence is dropped over the whole halo raster.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import shapely
+from scipy import ndimage
+
+from pipeline.change.config import FreshnessConfig
+from pipeline.core.elements import CATEGORIES, Category, FloatArray
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
+
+
+class ChangeKind(StrEnum):
+    ADDED = "added"
+    REMOVED = "removed"
+    MOVED = "moved"
+
+
+@dataclass(frozen=True, slots=True)
+class TileChange:
+    """One change of the world that a tile's tours show.
+
+    Attributes:
+        category: the class that changed.
+        kind: added, removed or moved (a removed and an added area of the class side by side).
+        tile: the tile that reports it.
+        outline_xy_m: (N, 2) ring around the changed place, CRS metres, N >= 3 (not closed).
+        since_ns: start of the first tour after the change (UTC ns): the world changed between
+            ``before_ns`` and ``since_ns``.
+        before_ns: start of the last tour before it.
+        n_before, n_after: tours before / after the split that sensed the place.
+        evidence_nats: the strongest per-pixel log likelihood ratio of the change.
+        area_m2: the changed pixels' area.
+    """
+
+    category: Category
+    kind: ChangeKind
+    tile: TileKey
+    outline_xy_m: FloatArray
+    since_ns: int
+    before_ns: int
+    n_before: int
+    n_after: int
+    evidence_nats: float
+    area_m2: float
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "category": self.category.value,
+            "kind": self.kind.value,
+            "tile": [self.tile.ix, self.tile.iy],
+            "outline_xy_m": np.round(self.outline_xy_m, 3).tolist(),
+            "since_ns": int(self.since_ns),
+            "before_ns": int(self.before_ns),
+            "n_before": int(self.n_before),
+            "n_after": int(self.n_after),
+            "evidence_nats": round(float(self.evidence_nats), 3),
+            "area_m2": round(float(self.area_m2), 3),
+        }
+
+    @classmethod
+    def from_json(cls, obj: dict[str, Any], crs: str) -> TileChange:
+        return cls(
+            Category(obj["category"]),
+            ChangeKind(obj["kind"]),
+            TileKey(crs, int(obj["tile"][0]), int(obj["tile"][1])),
+            np.asarray(obj["outline_xy_m"], dtype=np.float64),
+            int(obj["since_ns"]),
+            int(obj["before_ns"]),
+            int(obj["n_before"]),
+            int(obj["n_after"]),
+            float(obj["evidence_nats"]),
+            float(obj["area_m2"]),
+        )
+
+
+@dataclass(slots=True)
+class ChangeTest:
+    """A tile's change test.
+
+    Attributes:
+        changes: the changes the tile reports (centre in its proper area).
+        stale_px: (T, H, W) bool, per tour of the observations (their order), where its evidence
+            is stale: around every change the test found in the halo raster, for the tours before
+            that change's split. None when nothing is stale.
+    """
+
+    changes: list[TileChange]
+    stale_px: npt.NDArray[np.bool_] | None
+
+
+@dataclass(slots=True)
+class _Area:
+    kind: ChangeKind
+    mask: npt.NDArray[np.bool_]
+    centre_px: tuple[float, float]
+    evidence: float
+    n_before: int
+    n_after: int
+
+
+def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: FreshnessConfig) -> ChangeTest:
+    """Run the change test on one tile's observations (see the module docstring)."""
+    timed = np.flatnonzero(obs.started_ns > 0) if len(obs.started_ns) == obs.n_tours else np.zeros(0, np.int64)
+    n = len(timed)
+    if not config.detect or n < config.min_tours_before + config.min_tours_after:
+        return ChangeTest([], None)
+    order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
+    sensed = obs.rasters[order, FOOTPRINT_CHANNEL].astype(bool)
+    drawn = _dilated(obs.rasters[order, :FOOTPRINT_CHANNEL], config.dilation_px) & sensed[:, None]
+    cum_sensed = np.concatenate([np.zeros((1, *sensed.shape[1:]), np.int16), np.cumsum(sensed, 0, dtype=np.int16)])
+    cum_drawn = np.concatenate([np.zeros((1, *drawn.shape[1:]), np.int16), np.cumsum(drawn, 0, dtype=np.int16)])
+    min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
+    changes: list[TileChange] = []
+    stale = np.zeros((obs.n_tours, *sensed.shape[1:]), dtype=bool)
+    margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
+    for c, category in enumerate(CATEGORIES):
+        best: tuple[int, float, npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
+        for k in range(config.min_tours_before, n - config.min_tours_after + 1):
+            removed, added = _evidence(cum_drawn, cum_sensed, c, k, config)
+            over_r, over_a = removed >= config.min_evidence, added >= config.min_evidence
+            if int(over_r.sum() + over_a.sum()) < min_px:
+                continue
+            # the split the changed pixels support most: a change after tour 6 also shows, weaker,
+            # at every split between 4 and 6 (with misses counted as evidence for the change)
+            total = float(removed[over_r].sum() + added[over_a].sum())
+            if best is None or total > best[1]:
+                best = (k, total, removed, added)
+        if best is None:
+            continue
+        k, _, removed, added = best
+        areas = _areas(removed, ChangeKind.REMOVED, cum_sensed, k, config, min_px)
+        areas += _areas(added, ChangeKind.ADDED, cum_sensed, k, config, min_px)
+        if not areas:
+            continue
+        for area in _pair_moves(areas, config.moved_within_m / grid.resolution_m):
+            stale[order[:k]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
+            if _in_tile_proper(area.centre_px, grid):
+                changes.append(
+                    TileChange(
+                        category,
+                        area.kind,
+                        obs.key,
+                        _outline_xy_m(area.mask, grid, obs.key),
+                        int(obs.started_ns[order[k]]),
+                        int(obs.started_ns[order[k - 1]]),
+                        area.n_before,
+                        area.n_after,
+                        area.evidence,
+                        float(area.mask.sum()) * grid.resolution_m**2,
+                    )
+                )
+    return ChangeTest(changes, stale if stale.any() else None)
+
+
+def _dilated(rasters: npt.NDArray[np.uint8], radius_px: int) -> npt.NDArray[np.bool_]:
+    """(T, C, H, W) {0, 1} -> bool, each image dilated by a square of half-size ``radius_px``."""
+    size = (1, 1, 2 * radius_px + 1, 2 * radius_px + 1)
+    return ndimage.maximum_filter(rasters > 0, size=size, mode="constant", cval=False)
+
+
+def _evidence(
+    cum_drawn: npt.NDArray[np.int16], cum_sensed: npt.NDArray[np.int16], c: int, k: int, config: FreshnessConfig
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """Per pixel of class ``c``: the log likelihood ratios of a removal and of an addition at split ``k``."""
+    a_before, s_before = cum_drawn[k, c].astype(np.float32), cum_sensed[k].astype(np.float32)
+    a_after = (cum_drawn[-1, c] - cum_drawn[k, c]).astype(np.float32)
+    s_after = (cum_sensed[-1] - cum_sensed[k]).astype(np.float32)
+    hit, miss = np.float32(config.hit_nats), np.float32(config.miss_nats)
+    e_before = a_before * hit - (s_before - a_before) * miss
+    e_after = a_after * hit - (s_after - a_after) * miss
+    return np.minimum(e_before, -e_after), np.minimum(e_after, -e_before)
+
+
+def _areas(
+    llr: npt.NDArray[np.float32],
+    kind: ChangeKind,
+    cum_sensed: npt.NDArray[np.int16],
+    k: int,
+    config: FreshnessConfig,
+    min_px: int,
+) -> list[_Area]:
+    """Connected areas (8-neighbourhood) of pixels at or above the evidence, at least ``min_px``."""
+    changed = (llr >= config.min_evidence).astype(np.uint8)
+    n, labels, stats, centroids = cv2.connectedComponentsWithStats(changed, connectivity=8)
+    out: list[_Area] = []
+    for label in range(1, n):
+        if stats[label, cv2.CC_STAT_AREA] < min_px:
+            continue
+        mask = labels == label
+        out.append(
+            _Area(
+                kind,
+                mask,
+                (float(centroids[label, 0]), float(centroids[label, 1])),
+                float(llr[mask].max()),
+                int(np.median(cum_sensed[k][mask])),
+                int(np.median((cum_sensed[-1] - cum_sensed[k])[mask])),
+            )
+        )
+    return out
+
+
+def _pair_moves(areas: list[_Area], within_px: float) -> list[_Area]:
+    """Removed and added areas of one class within ``within_px`` of each other, nearest first,
+    as one ``moved`` area each; the rest as they are."""
+    removed = [a for a in areas if a.kind is ChangeKind.REMOVED]
+    added = [a for a in areas if a.kind is ChangeKind.ADDED]
+    if not removed or not added:
+        return areas
+    pts = [np.argwhere(a.mask) for a in removed], [np.argwhere(a.mask) for a in added]
+    geoms_r = [shapely.multipoints(p) for p in pts[0]]
+    geoms_a = [shapely.multipoints(p) for p in pts[1]]
+    dist = np.array([[shapely.distance(r, a) for a in geoms_a] for r in geoms_r])
+    used_r: set[int] = set()
+    used_a: set[int] = set()
+    out: list[_Area] = []
+    for flat in np.argsort(dist, axis=None):
+        i, j = np.unravel_index(flat, dist.shape)
+        if dist[i, j] > within_px:
+            break
+        if i in used_r or j in used_a:
+            continue
+        used_r.add(int(i))
+        used_a.add(int(j))
+        r, a = removed[i], added[j]
+        mask = r.mask | a.mask
+        rows, cols = np.nonzero(mask)
+        out.append(
+            _Area(
+                ChangeKind.MOVED,
+                mask,
+                (float(cols.mean()), float(rows.mean())),
+                max(r.evidence, a.evidence),
+                max(r.n_before, a.n_before),
+                max(r.n_after, a.n_after),
+            )
+        )
+    out += [a for i, a in enumerate(removed) if i not in used_r]
+    out += [a for j, a in enumerate(added) if j not in used_a]
+    return out
+
+
+def _in_tile_proper(centre_px: tuple[float, float], grid: TileGrid) -> bool:
+    lo, hi = grid.halo_px, grid.halo_px + grid.tile_size_px
+    return lo <= centre_px[0] < hi and lo <= centre_px[1] < hi
+
+
+def _outline_xy_m(mask: npt.NDArray[np.bool_], grid: TileGrid, key: TileKey) -> FloatArray:
+    """A ring around the area (its pixels' convex hull, pixel edges included), CRS metres."""
+    rows, cols = np.nonzero(mask)
+    corners = np.concatenate(
+        [np.column_stack([cols + dx, rows + dy]) for dx in (0.0, 1.0) for dy in (0.0, 1.0)]
+    ).astype(np.float32)
+    hull = cv2.convexHull(corners).reshape(-1, 2).astype(np.float64)
+    return grid.xy_m_from_px(key, hull)

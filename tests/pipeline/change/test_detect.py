@@ -1,0 +1,126 @@
+"""The per-tile change test on synthetic tile observations (a tile, a few lines, exact patterns)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from pipeline.change.config import FreshnessConfig
+from pipeline.change.detect import ChangeKind, TileChange, detect_tile_changes
+from pipeline.core.elements import Category
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.raster.observations import TileObservations
+
+GRID = TileGrid("EPSG:32632")
+KEY = TileKey("EPSG:32632", 3, 5)
+SIZE = GRID.raster_size_px
+DIVIDER = 1
+DAY_NS = 86_400 * 10**9
+
+
+def _tours(rows_per_tour: list[list[int]], cols: tuple[int, int] = (60, 230), sensed: bool = True) -> TileObservations:
+    """One tour per entry, a day apart; tour i draws a 3 px divider at each row of its entry."""
+    rasters = np.zeros((len(rows_per_tour), 4, SIZE, SIZE), np.uint8)
+    rasters[:, 3] = 1 if sensed else 0
+    for i, rows in enumerate(rows_per_tour):
+        for r in rows:
+            rasters[i, DIVIDER, r - 1 : r + 2, cols[0] : cols[1]] = 1
+    times = (np.arange(len(rows_per_tour), dtype=np.int64) + 1) * DAY_NS
+    return TileObservations(KEY, rasters, [f"t{i}" for i in range(len(rows_per_tour))], [], times)
+
+
+def _only(changes: list[TileChange]) -> TileChange:
+    assert len(changes) == 1, changes
+    return changes[0]
+
+
+def test_a_removed_line_is_one_removal_since_the_first_tour_without_it() -> None:
+    obs = _tours([[140]] * 8 + [[]] * 5)
+    test = detect_tile_changes(obs, GRID, FreshnessConfig())
+    change = _only(test.changes)
+    assert change.kind is ChangeKind.REMOVED and change.category is Category.DIVIDER
+    assert change.since_ns == 9 * DAY_NS and change.before_ns == 8 * DAY_NS
+    assert (change.n_before, change.n_after) == (8, 5)
+    line = shapely.LineString(GRID.xy_m_from_px(KEY, np.array([[60.0, 140.5], [229.0, 140.5]])))
+    assert shapely.Polygon(change.outline_xy_m).buffer(1e-6).contains(line)
+    # the old tours' evidence around the line is stale, the new tours' is not
+    assert test.stale_px is not None and test.stale_px[:8, 140, 100].all() and not test.stale_px[8:].any()
+    assert not test.stale_px[:, 20, 20].any()  # far from the change
+
+
+def test_an_added_line_is_one_addition() -> None:
+    change = _only(detect_tile_changes(_tours([[]] * 6 + [[100]] * 3), GRID, FreshnessConfig()).changes)
+    assert change.kind is ChangeKind.ADDED and change.since_ns == 7 * DAY_NS and change.n_after == 3
+
+
+def test_a_line_moved_by_two_metres_is_one_move() -> None:
+    change = _only(detect_tile_changes(_tours([[140]] * 6 + [[150]] * 5), GRID, FreshnessConfig()).changes)
+    assert change.kind is ChangeKind.MOVED
+    outline = shapely.Polygon(change.outline_xy_m)
+    for row in (140.5, 150.5):
+        assert outline.buffer(1e-6).contains(shapely.Point(GRID.xy_m_from_px(KEY, np.array([[140.0, row]]))[0]))
+
+
+def test_moves_farther_than_moved_within_are_an_addition_and_a_removal() -> None:
+    changes = detect_tile_changes(_tours([[100]] * 6 + [[200]] * 5), GRID, FreshnessConfig()).changes
+    assert sorted(c.kind for c in changes) == [ChangeKind.ADDED, ChangeKind.REMOVED]
+
+
+def test_an_unchanged_line_missed_now_and_then_is_no_change() -> None:
+    # drawn by two of every three tours, never three misses in a row: what an unchanged world looks like
+    pattern = [[140] if i % 3 else [] for i in range(30)]
+    assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
+
+
+def test_one_tour_is_never_a_change_however_sure() -> None:
+    assert detect_tile_changes(_tours([[140]] * 10 + [[]]), GRID, FreshnessConfig()).changes == []
+    assert detect_tile_changes(_tours([[]] * 10 + [[140]]), GRID, FreshnessConfig()).changes == []
+
+
+def test_tours_that_did_not_pass_say_nothing() -> None:
+    # the post-change tours' footprints miss the tile: no evidence of a removal
+    obs = _tours([[140]] * 8 + [[]] * 5)
+    obs.rasters[8:, 3] = 0
+    assert detect_tile_changes(obs, GRID, FreshnessConfig()).changes == []
+
+
+def test_without_times_or_switched_off_there_is_no_test() -> None:
+    obs = _tours([[140]] * 8 + [[]] * 5)
+    assert detect_tile_changes(obs, GRID, FreshnessConfig(detect=False)).changes == []
+    obs.started_ns[:] = 0
+    assert detect_tile_changes(obs, GRID, FreshnessConfig()).changes == []
+
+
+def test_a_change_centred_in_the_halo_is_reported_by_the_neighbour_but_its_evidence_is_dropped_here() -> None:
+    obs = _tours([[5]] * 8 + [[]] * 5, cols=(0, 12))  # top-left halo corner
+    test = detect_tile_changes(obs, GRID, FreshnessConfig(min_area_m2=0.5))
+    assert test.changes == [] and test.stale_px is not None and test.stale_px[:8, 5, 5].all()
+
+
+def test_small_areas_are_noise() -> None:
+    obs = _tours([[140]] * 8 + [[]] * 5, cols=(100, 103))  # 3 x 3 px (+ dilation): 0.6 m^2
+    assert detect_tile_changes(obs, GRID, FreshnessConfig(min_area_m2=2.0)).changes == []
+
+
+def test_json_round_trip() -> None:
+    change = _only(detect_tile_changes(_tours([[140]] * 8 + [[]] * 5), GRID, FreshnessConfig()).changes)
+    back = TileChange.from_json(change.to_json(), KEY.crs)
+    assert back.kind is change.kind and back.tile == change.tile and back.since_ns == change.since_ns
+    np.testing.assert_allclose(back.outline_xy_m, change.outline_xy_m, atol=1e-3)  # rounded to 1 mm
+
+
+@pytest.mark.parametrize("bad", [{"hit_prob": 0.01}, {"window_days": 0}, {"min_tours_after": 0}, {"min_evidence": 0}])
+def test_config_refuses_nonsense(bad: dict[str, float]) -> None:
+    with pytest.raises(ValueError):
+        FreshnessConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_config_json_and_overrides() -> None:
+    config = FreshnessConfig().with_overrides(["window_days=30", "detect=false"])
+    assert config.window_days == 30 and not config.detect
+    assert FreshnessConfig.from_json(config.to_json()) == config and config.digest() != FreshnessConfig().digest()
+    with pytest.raises(ValueError, match="unknown"):
+        FreshnessConfig.from_json({"windw_days": 3})
+    with pytest.raises(ValueError, match="NAME=VALUE"):
+        FreshnessConfig().with_overrides(["speed=3"])
