@@ -13,6 +13,7 @@ from typing import Any, ClassVar
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Enum,
@@ -92,6 +93,9 @@ class Region(Base):
     halo_px: Mapped[int] = mapped_column(Integer)
     auto_created: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    #: the age rule of its fusion (pipeline.change.config.FreshnessConfig fields that differ from
+    #: the defaults; NULL: the defaults), ``gnmap regions freshness`` (migration 0010)
+    freshness: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
 
 class Setting(Base):
@@ -212,8 +216,8 @@ class TileFusion(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     tile_pk: Mapped[int] = mapped_column(ForeignKey("tiles.id", ondelete="CASCADE"), index=True)
     input_fingerprint: Mapped[str] = mapped_column(String(64))
-    #: method name plus model sha256 for the neural method
-    method_key: Mapped[str] = mapped_column(String(120))
+    #: method name plus model sha256 for the neural method, confidence and age rule digests
+    method_key: Mapped[str] = mapped_column(String(200))
     #: vectorised elements with halo, before stitching: {"elements": [...]}
     payload: Mapped[dict[str, Any]] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -248,6 +252,34 @@ class MapFeature(Base):
     n_sensed: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     #: below its category's publish threshold: the provisional layer, not the map (migration 0009)
     provisional: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+
+
+class MapChange(Base):
+    """A change of the world that a release's tours show (pipeline.change.detect.TileChange), in
+    the tile that reports it; ``first_release_id``: the release that first listed it (a change
+    stays listed while its pre-change tours are in the tiles' window)."""
+
+    __tablename__ = "map_changes"
+    __table_args__ = (Index("ix_map_changes_release_tile", "release_id", "tile_ix", "tile_iy"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    release_id: Mapped[int] = mapped_column(ForeignKey("map_releases.id", ondelete="CASCADE"), index=True)
+    first_release_id: Mapped[int] = mapped_column(Integer)
+    category: Mapped[str] = mapped_column(String(20))
+    #: added, removed or moved
+    kind: Mapped[str] = mapped_column(String(16))
+    tile_ix: Mapped[int] = mapped_column(Integer)
+    tile_iy: Mapped[int] = mapped_column(Integer)
+    #: the ring around the changed place, WKB polygon, release CRS metres
+    outline_wkb: Mapped[bytes] = mapped_column(LargeBinary)
+    #: the world changed between the start of the last tour before (``before_ns``) and of the
+    #: first tour after (``since_ns``), UTC ns since the epoch
+    since_ns: Mapped[int] = mapped_column(BigInteger)
+    before_ns: Mapped[int] = mapped_column(BigInteger)
+    n_before: Mapped[int] = mapped_column(Integer)
+    n_after: Mapped[int] = mapped_column(Integer)
+    evidence_nats: Mapped[float] = mapped_column(Float)
+    area_m2: Mapped[float] = mapped_column(Float)
 
 
 class RejectedInput(Base):

@@ -23,6 +23,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.align.correction import PoseCorrection
+from pipeline.change.config import FreshnessConfig
+from pipeline.change.detect import TileChange
 from pipeline.core.elements import Category, MapElement
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
@@ -55,6 +57,7 @@ from pipeline.raster.payloads import (
     tile_payloads,
     world_tour_from_payload,
 )
+from pipeline.release.changes import change_rows
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import (
     PublishPlan,
@@ -431,6 +434,16 @@ class TileJob:
     input_version: int
 
 
+def freshness_of(region: Region) -> FreshnessConfig:
+    """The region's age rule (its stored settings over the defaults)."""
+    return FreshnessConfig.from_json(region.freshness)
+
+
+def fusion_key(method_key: str, freshness: FreshnessConfig) -> str:
+    """A tile fusion's cache key in a region: the method's, and the region's age rule."""
+    return f"{method_key}|age:{freshness.digest()}"
+
+
 def plan_tiles(
     sessions: sessionmaker[Session], region_name: str, incremental: bool
 ) -> tuple[list[TileJob], list[TileJob]]:
@@ -465,17 +478,20 @@ def fuse_tile_batch(
         region = q.get_region(session, region_name)
         assert region is not None
         grid = grid_of(region)
+        freshness = freshness_of(region)
+        key = fusion_key(method_key, freshness)
         fingerprints = tile_fingerprints(session, [j.tile_id for j in jobs])
-        cached = q.cached_fusion_tiles(session, list(fingerprints.items()), method_key)
+        cached = q.cached_fusion_tiles(session, list(fingerprints.items()), key)
         todo = [j for j in jobs if j.tile_id not in cached]
         obs = tile_inputs(session, [j.tile_id for j in todo], grid.crs)  # payloads of those only
     tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
     # halo elements, unclipped: publication stitches them across tile borders
-    results = driver.fuse_tile_batch(tiles, grid, {method_key: method}, clip_to_tile=False) if tiles else []
+    methods = {method_key: method}
+    results = driver.fuse_tile_batch(tiles, grid, methods, clip_to_tile=False, freshness=freshness) if tiles else []
     with timed("database"), sessions.begin() as session:
         for job, fused in zip(todo, results, strict=True):
-            elements = fused.by_method[method_key]
-            q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], method_key, payload_json(elements))
+            payload = payload_json(fused.by_method[method_key], [c.to_json() for c in fused.changes])
+            q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], key, payload)
         for job in jobs:
             q.set_fingerprint(session, job.tile_id, fingerprints[job.tile_id])
     return {"fused": len(todo), "cached": len(jobs) - len(todo)}
@@ -553,17 +569,23 @@ def publish_features(
         # the parent is the release published just before this one, under the lock: not the one
         # that was latest when this release started (a refuse may have published since)
         release.parent_id = parent.id if parent is not None else None
-        new_tiles = _fused_outputs(session, changed, method_key)
+        fused = _fused_outputs(session, changed, fusion_key(method_key, freshness_of(region)))
+        new_tiles = {k: f.elements for k, f in fused.items()}
         copied_in_db = 0
+        parent_changes = q.changes_of_release(session, parent.id) if parent is not None else []
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             near_box = incremental_read_box(grid, list(new_tiles))
             near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
             plan = plan_incremental_release(new_tiles, grid, near)
+            refused = {(k.ix, k.iy) for k in new_tiles}  # the other tiles' changes stay as they were
+            q.add_changes(session, release.id, [r for r in parent_changes if r.tile not in refused])
         else:
             previous = q.features_of_release(session, parent.id) if parent is not None else []
             plan = plan_full_release(new_tiles, grid, previous)
         q.add_features(session, release.id, plan.rows(thresholds or {}))
+        tile_changes = [c for f in fused.values() for c in f.changes]
+        q.add_changes(session, release.id, change_rows(tile_changes, release.id, parent_changes))
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         full_stats = release_stats(
@@ -576,8 +598,13 @@ def publish_features(
             tiles_fused_or_cached=len(jobs),
             seconds=time.perf_counter() - t0,
         )
-        q.publish_release(session, release, full_stats)
-    return full_stats
+        q.publish_release(session, release, full_stats | _change_stats(session, release.id))
+    return full_stats | _change_stats(session, release.id)
+
+
+def _change_stats(session: Session, release_id: int) -> dict[str, Any]:
+    """A release's changes per kind, and those it is the first to list."""
+    return {"changes": q.change_counts(session, release_id), "new_changes": q.change_counts(session, release_id, True)}
 
 
 #: Tiles per side of a publication area (16 x 51.2 m: ~820 m squares).
@@ -658,7 +685,8 @@ def _publish_area(
         release = q.get_release(session, release_id)
         if release is None or release.region_id != region.id or release.kind is not ReleaseKind.FULL:
             raise ValueError(f"release {release_id} is not a full release of region {region_name!r}")
-        new_tiles = _fused_outputs(session, area, method_key)
+        fused = _fused_outputs(session, area, fusion_key(method_key, freshness_of(region)))
+        new_tiles = {k: f.elements for k, f in fused.items()}
         box = incremental_read_box(grid, list(new_tiles))
         building_near = q.features_near(session, release.id, box)
         parent_near = q.features_near(session, release.parent_id, box) if release.parent_id is not None else []
@@ -670,6 +698,11 @@ def _publish_area(
         if q.delete_features(session, release.id, plan.replaced) != len(set(plan.replaced)):
             raise AreaConflictError(f"release {release_id}: rows near the area were rebuilt by a concurrent area")
         q.add_features(session, release.id, plan.rows(thresholds))
+        tiles = [(k.ix, k.iy) for k in new_tiles]
+        q.delete_changes(session, release.id, tiles)  # an area run again lists its changes once
+        parent_changes = q.changes_of_release(session, release.parent_id, tiles) if release.parent_id else []
+        tile_changes = [c for f in fused.values() for c in f.changes]
+        q.add_changes(session, release.id, change_rows(tile_changes, release.id, parent_changes))
         return {"tiles": len(area), "replaced": len(plan.replaced), "fresh": len(plan.fresh)}
 
 
@@ -705,11 +738,20 @@ def finish_full_release(
             seconds=seconds_areas + time.perf_counter() - t0,
         )
         full_stats["seconds_publish_finish"] = round(time.perf_counter() - t0, 3)
+        full_stats |= _change_stats(session, release.id)
         q.publish_release(session, release, full_stats)
     return full_stats
 
 
-def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, list[MapElement]]:
+@dataclass(frozen=True, slots=True)
+class FusedOutput:
+    """A tile's cached fusion: its (halo) elements and the changes of the world its tours show."""
+
+    elements: list[MapElement]
+    changes: list[TileChange]
+
+
+def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, FusedOutput]:
     """The cached fusion output of each tile: for its current inputs, or, where a tour changed
     them after the fusion task ran, the fusion of the inputs that task fused (its fingerprint is
     the tile's ``input_fingerprint``; the newest fusion of the tile if a concurrent run has
@@ -725,7 +767,13 @@ def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -
     missing = [j.key for j in jobs if j.tile_id not in cached]
     if missing:
         raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
-    return {j.key: elements_from_payload(cached[j.tile_id]) for j in jobs}
+    return {
+        j.key: FusedOutput(
+            elements_from_payload(cached[j.tile_id]),
+            [TileChange.from_json(c, j.key.crs) for c in cached[j.tile_id].get("changes", [])],
+        )
+        for j in jobs
+    }
 
 
 def _effective_sha(sha: str, correction: dict[str, Any] | None) -> str:

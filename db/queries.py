@@ -17,6 +17,7 @@ from db.models import (
     AlignmentChunk,
     AlignmentRun,
     AlignmentTour,
+    MapChange,
     MapFeature,
     MapRelease,
     ModelVersion,
@@ -31,6 +32,7 @@ from db.models import (
     Tour,
     TourObservation,
 )
+from pipeline.release.changes import ChangeRow
 from pipeline.release.publish import FeatureRow
 
 #: Ids per ``IN (...)`` list: below SQLite's bound on bound parameters, any version.
@@ -589,6 +591,54 @@ def iter_features_of_release(
     )
     for row in session.execute(stmt):
         yield FeatureRow(*row)
+
+
+_CHANGE_COLUMNS = tuple(f.name for f in fields(ChangeRow))
+
+
+def add_changes(session: Session, release_id: int, rows: Iterable[ChangeRow]) -> int:
+    """Insert a release's changes; returns the count."""
+    objs = [MapChange(release_id=release_id, **{c: getattr(r, c) for c in _CHANGE_COLUMNS}) for r in rows]
+    session.add_all(objs)
+    session.flush()
+    return len(objs)
+
+
+def changes_of_release(
+    session: Session, release_id: int, tiles: Iterable[tuple[int, int]] | None = None
+) -> list[ChangeRow]:
+    """A release's changes (only those reported by ``tiles``, if given), by tile and time."""
+    stmt = select(*(getattr(MapChange, c) for c in _CHANGE_COLUMNS)).where(MapChange.release_id == release_id)
+    stmt = stmt.order_by(MapChange.tile_ix, MapChange.tile_iy, MapChange.since_ns, MapChange.id)
+    rows = [ChangeRow(*row) for row in session.execute(stmt)]
+    if tiles is None:
+        return rows
+    wanted = set(tiles)
+    return [r for r in rows if (r.tile_ix, r.tile_iy) in wanted]
+
+
+def delete_changes(session: Session, release_id: int, tiles: Iterable[tuple[int, int]]) -> int:
+    """Delete a release's changes reported by ``tiles``; returns how many rows went."""
+    deleted = 0
+    for ix, iy in sorted(set(tiles)):
+        stmt = delete(MapChange).where(MapChange.release_id == release_id, MapChange.tile_ix == ix)
+        deleted += int(session.execute(stmt.where(MapChange.tile_iy == iy)).rowcount or 0)
+    return deleted
+
+
+def change_counts(session: Session, release_id: int, new: bool = False) -> dict[str, int]:
+    """Per kind: a release's changes (``new``: only those it is the first to list)."""
+    where = [MapChange.release_id == release_id]
+    if new:
+        where.append(MapChange.first_release_id == release_id)
+    stmt = select(MapChange.kind, func.count()).where(*where).group_by(MapChange.kind)
+    return {kind: int(n) for kind, n in session.execute(stmt)}
+
+
+def set_region_freshness(session: Session, region: Region, settings: dict[str, Any] | None) -> None:
+    """Store a region's age rule (the settings that differ from the defaults; None: the defaults)."""
+    region.freshness = settings or None
+    session.flush()
 
 
 def feature_counts(session: Session, release_id: int, provisional: bool = False) -> dict[str, int]:

@@ -75,9 +75,13 @@ def world_tour_from_payload(tour_id: str, crs: str, payload: dict[str, Any], sta
     )
 
 
-def payload_json(elements: Sequence[MapElement]) -> dict[str, Any]:
-    """A tile's fused elements as stored in the fusion cache."""
-    return {"elements": [element_to_json(e) for e in elements]}
+def payload_json(elements: Sequence[MapElement], changes: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
+    """A tile's fused elements as stored in the fusion cache, with the changes of the world its
+    tours show (as JSON, :meth:`pipeline.change.detect.TileChange.to_json`) when there are any."""
+    out: dict[str, Any] = {"elements": [element_to_json(e) for e in elements]}
+    if changes:
+        out["changes"] = list(changes)
+    return out
 
 
 def elements_from_payload(payload: dict[str, Any]) -> list[MapElement]:

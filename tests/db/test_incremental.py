@@ -57,7 +57,7 @@ def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tm
         parent = q.features_of_release(s, full["release_id"])
         obs = ops.tile_inputs(s, [j.tile_id for j in inc["changed"]], grid.crs)
         fps = {tid: input_fingerprint((t, sha) for t, sha, _ in rows) for tid, rows in obs.items()}
-        cached = q.cached_fusions(s, list(fps.items()), "vote")
+        cached = q.cached_fusions(s, list(fps.items()), ops.fusion_key("vote", ops.freshness_of(region)))
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in inc["changed"]}
         got = {(f.feature_id, f.category, f.geometry_wkb) for f in q.features_of_release(s, inc["release_id"])}
     # reference: the same plan against the whole parent, nothing copied inside the database
