@@ -21,6 +21,7 @@ See ``docs/simulator.md`` for the error model, every knob and what is not modell
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
@@ -35,6 +36,10 @@ from pipeline.sim.error_processes import pose_error_along
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.perception import GroundTruth, observed_ground_truth, perceive_elements, render_frames, sample_ghosts
 from pipeline.sim.routes import LaneGraph, frame_stations
+
+#: Random streams per tour (children of ``SeedSequence([seed, index])``) and the clock's place among them.
+_N_STREAMS = 6
+_CLOCK_STREAM = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,15 +84,52 @@ def simulate_tours_with_truth(
     ``f"{vehicle_prefix}-{seed}-{i:05d}"``; vehicles ``f"{vehicle_prefix}-veh{i % n_vehicles:03d}"``.
     Raises ``ValueError`` for a negative count or seed, or a map without a drivable lane.
     """
-    if n_tours < 0 or seed < 0:
+    if n_tours < 0:
         raise ValueError("n_tours and seed must be >= 0")
-    if n_tours == 0:
+    return simulate_tour_indices(road_map, config, range(n_tours), seed, vehicle_prefix)
+
+
+def simulate_tour_indices(
+    road_map: RoadMap, config: SimulatorConfig, indices: Iterable[int], seed: int, vehicle_prefix: str = "sim"
+) -> list[SimulatedTour]:
+    """Tours ``indices`` (in the given order) of :func:`simulate_tours_with_truth` on ``road_map``.
+
+    Tour ``i`` is bit-identical to ``simulate_tours_with_truth(road_map, ...)[i]``: it depends only
+    on ``(seed, i)``, the config and the map, so a caller may simulate some tours on one world and
+    the others on another (:func:`pipeline.sim.changes.simulate_tours_over_time`). Raises
+    ``ValueError`` for a negative index or seed, or (when ``indices`` is not empty) a map without a
+    drivable lane.
+    """
+    indices = list(indices)
+    if seed < 0 or any(i < 0 for i in indices):
+        raise ValueError("tour indices and seed must be >= 0")
+    if not indices:
         return []
     graph = LaneGraph.from_road_map(road_map)
     truth = GroundTruth.from_road_map(road_map)
     projector = Projector(road_map.crs)
     resolved = config.resolved()
-    return [_simulate_one(graph, truth, projector, resolved, seed, i, vehicle_prefix) for i in range(n_tours)]
+    return [_simulate_one(graph, truth, projector, resolved, seed, i, vehicle_prefix) for i in indices]
+
+
+def tour_start_ns(config: SimulatorConfig, seed: int, index: int) -> int:
+    """When tour ``index`` of ``seed`` starts, integer UTC ns since the epoch (whole milliseconds).
+
+    ``start_time_utc + (index + u / 2) * tour_interval_s`` with ``u`` uniform in [0, 1) drawn from
+    the tour's clock stream (child 4 of ``SeedSequence([seed, index])``): the value the simulated
+    tour carries, known before the tour is simulated.
+    """
+    if seed < 0 or index < 0:
+        raise ValueError("seed and index must be >= 0")
+    clock_rng = np.random.default_rng(np.random.SeedSequence([seed, index]).spawn(_N_STREAMS)[_CLOCK_STREAM])
+    return _start_ns(config, index, clock_rng)
+
+
+def _start_ns(config: SimulatorConfig, index: int, clock_rng: np.random.Generator) -> int:
+    return (
+        parse_utc(config.start_time_utc)
+        + round((index + 0.5 * float(clock_rng.random())) * config.tour_interval_s * 1000) * 1_000_000
+    )
 
 
 def simulate_tours(
@@ -109,7 +151,7 @@ def _simulate_one(
     # a sixth stream for the blind stretches and the lateral offset: the first five are those of
     # the five-stream simulator (spawn keys 0-4), so tours without them are unchanged
     route_rng, pose_rng, perception_rng, frame_rng, clock_rng, extra_rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(6)
+        np.random.default_rng(s) for s in np.random.SeedSequence([seed, index]).spawn(_N_STREAMS)
     )
     route = graph.sample_route(
         float(route_rng.uniform(*config.route_length_m)), route_rng, config.avoid_u_turns, config.u_turn_angle_deg
@@ -133,10 +175,7 @@ def _simulate_one(
     frame_elements, frame_sources = blind_stretches(frame_elements, frame_sources, arc, config, extra_rng)
     frame_elements = offset_laterally(frame_elements, config, extra_rng)
 
-    started_ns = (
-        parse_utc(config.start_time_utc)
-        + round((index + 0.5 * float(clock_rng.random())) * config.tour_interval_s * 1000) * 1_000_000
-    )
+    started_ns = _start_ns(config, index, clock_rng)
     timestamps = started_ns + np.round(arc / config.speed_mps * 1e9).astype(np.int64)
     frames = tuple(
         Frame(int(ts), Pose(float(p[0]), float(p[1]), float(p[2])), tuple(els))
