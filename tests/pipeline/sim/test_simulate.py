@@ -12,10 +12,16 @@ import shapely
 
 from pipeline.core.elements import Category
 from pipeline.core.projection import Projector, project_to_world
-from pipeline.sim.config import MAX_POINT_RANGE_M, SimulatorConfig
+from pipeline.sim.config import MAX_POINT_RANGE_M, SimulatorConfig, parse_utc
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.perception import GHOST
-from pipeline.sim.simulate import SimulatedTour, simulate_tours, simulate_tours_with_truth
+from pipeline.sim.simulate import (
+    SimulatedTour,
+    simulate_tour_indices,
+    simulate_tours,
+    simulate_tours_with_truth,
+    tour_start_ns,
+)
 from tests.pipeline.sim.conftest import CRS, loop_road_map
 
 SHORT = {"route_length_m": (150.0, 400.0)}
@@ -44,6 +50,22 @@ def test_same_seed_same_output_and_tours_independent_of_count(grid: RoadMap) -> 
     assert simulate_tours(grid, cfg, 0, seed=1) == []
     with pytest.raises(ValueError):
         simulate_tours(grid, cfg, 1, seed=-1)
+
+
+def test_start_times_are_known_up_front_and_any_subset_of_tours_is_the_same(grid: RoadMap) -> None:
+    cfg = SimulatorConfig(**SHORT)
+    tours = simulate_tours_with_truth(grid, cfg, 4, seed=11)
+    for i, sim in enumerate(tours):
+        assert tour_start_ns(cfg, 11, i) == parse_utc(sim.tour.started_at) == sim.tour.frames[0].timestamp_ns
+    subset = simulate_tour_indices(grid, cfg, [3, 1], seed=11)
+    for x, y in zip(subset, [tours[3], tours[1]], strict=True):
+        assert x.tour.tour_id == y.tour.tour_id and x.frame_sources == y.frame_sources
+        assert all(np.array_equal(p, q) for p, q in zip(_tour_arrays(x), _tour_arrays(y), strict=True))
+    assert simulate_tour_indices(grid, cfg, [], seed=11) == []
+    with pytest.raises(ValueError):
+        simulate_tour_indices(grid, cfg, [-1], seed=11)
+    with pytest.raises(ValueError):
+        tour_start_ns(cfg, -1, 0)
 
 
 def test_noise_sweep_keeps_routes_and_scales_the_same_pose_error(grid: RoadMap) -> None:
