@@ -16,7 +16,7 @@ there is no ``ChangeKind`` for it.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -361,34 +361,27 @@ class _Planner:
         ]
         return [ks[j] for j in self.rng.permutation(len(ks))]
 
-    def _first_separated(self, changes: Sequence[Callable[[], WorldChange | None]]) -> WorldChange | None:
-        for make in changes:
-            change = make()
-            if change is not None and self._separated(change.where_xy_m()):
-                return change
-        return None
+    def _first_separated(self, changes: Iterable[WorldChange | None]) -> WorldChange | None:
+        """The first candidate change (made lazily, in order) whose place keeps its distance to the others."""
+        return next((c for c in changes if c is not None and self._separated(c.where_xy_m())), None)
 
     # --- crossings -------------------------------------------------------------------------
 
     def crossing_removed(self) -> WorldChange | None:
         ks = self._candidates(Category.PED_CROSSING)
         return self._first_separated(
-            [lambda k=k: WorldChange(ChangeKind.CROSSING_REMOVED, self.at_ns, removed=(self.elements[k],)) for k in ks]
+            WorldChange(ChangeKind.CROSSING_REMOVED, self.at_ns, removed=(self.elements[k],)) for k in ks
         )
 
     def crossing_added(self) -> WorldChange | None:
         order = self.rng.permutation(len(self.road_map.lanes))
         stations = self.rng.random(len(order))
-        for j in order:
-            rect = self._crossing_across(int(j), float(stations[j]))
-            if rect is None:
-                continue
-            change = WorldChange(
-                ChangeKind.CROSSING_ADDED, self.at_ns, added=(MapElement(Category.PED_CROSSING, rect),)
-            )
-            if self._separated(change.where_xy_m()):
-                return change
-        return None
+        rects = (self._crossing_across(int(j), float(stations[j])) for j in order)
+        return self._first_separated(
+            WorldChange(ChangeKind.CROSSING_ADDED, self.at_ns, added=(MapElement(Category.PED_CROSSING, r),))
+            for r in rects
+            if r is not None
+        )
 
     def _crossing_across(self, lane: int, u: float) -> FloatArray | None:
         """A crossing rectangle (4 vertices, counter-clockwise) across lane ``lane``'s road at a
@@ -405,10 +398,10 @@ class _Planner:
         n = np.array([-t[1], t[0]])
         if self._near(shapely.Point(p), Category.PED_CROSSING, CROSSING_CLEARANCE_M):
             return None
-        reach = [self._curb_distance(p, side * n) for side in (1.0, -1.0)]
-        if any(r is None or r < 1.0 for r in reach):
+        left_curb_m, right_curb_m = self._curb_distance(p, n), self._curb_distance(p, -n)
+        if left_curb_m is None or right_curb_m is None or min(left_curb_m, right_curb_m) < 1.0:
             return None
-        left, right = reach[0] - _CROSSING_CURB_GAP_M, reach[1] - _CROSSING_CURB_GAP_M  # type: ignore[operator]
+        left, right = left_curb_m - _CROSSING_CURB_GAP_M, right_curb_m - _CROSSING_CURB_GAP_M
         h = _CROSSING_WIDTH_M / 2
         rect = np.array([p - h * t - right * n, p + h * t - right * n, p + h * t + left * n, p - h * t + left * n])
         polygon = shapely.Polygon(rect)
@@ -440,15 +433,13 @@ class _Planner:
     def divider_removed(self) -> WorldChange | None:
         ks = self._candidates(Category.DIVIDER, _MIN_DIVIDER_M)
         return self._first_separated(
-            [lambda k=k: WorldChange(ChangeKind.DIVIDER_REMOVED, self.at_ns, removed=(self.elements[k],)) for k in ks]
+            WorldChange(ChangeKind.DIVIDER_REMOVED, self.at_ns, removed=(self.elements[k],)) for k in ks
         )
 
     def divider_moved(self) -> WorldChange | None:
         ks = self._candidates(Category.DIVIDER, _MIN_DIVIDER_M)
         shifts = self.rng.uniform(*DIVIDER_SHIFT_M, len(ks)) * self.rng.choice([-1.0, 1.0], len(ks))
-        return self._first_separated(
-            [lambda k=k, d=d: self._moved_divider(k, float(d)) for k, d in zip(ks, shifts, strict=True)]
-        )
+        return self._first_separated(self._moved_divider(k, float(d)) for k, d in zip(ks, shifts, strict=True))
 
     def _moved_divider(self, k: int, shift_m: float) -> WorldChange | None:
         """Divider ``k`` shifted by ``shift_m`` to its left (negative: right), same direction."""
@@ -510,13 +501,9 @@ class _Planner:
     # --- closed stretches ------------------------------------------------------------------
 
     def stretch_closed(self) -> WorldChange | None:
-        lanes = self.road_map.lanes
-        order = [int(j) for j in self.rng.permutation(len(lanes)) if self.lane_lines[j].length >= _MIN_CLOSED_LANE_M]
-        for j in order:
-            change = self._closed_stretch(j)
-            if change is not None and self._separated(change.where_xy_m()):
-                return change
-        return None
+        order = self.rng.permutation(len(self.road_map.lanes))
+        long_enough = [int(j) for j in order if self.lane_lines[j].length >= _MIN_CLOSED_LANE_M]
+        return self._first_separated(self._closed_stretch(j) for j in long_enough)
 
     def _closed_stretch(self, anchor: int) -> WorldChange | None:
         """Close lane ``anchor``'s road: it and the lanes along it (parallel or opposite, within
