@@ -1,0 +1,403 @@
+"""The freshness benchmark (``gnmap bench freshness``): does the map follow the world when roads change?
+
+A procedural city gets a set of changes of every kind (:mod:`pipeline.sim.changes`) at one time;
+tours arrive before (about ``tours_per_tile`` per tile) and after it, one an hour, each simulated
+from the world at its start. Three questions, each with its own numbers:
+
+* **Detection and latency**, per change kind: after each post-change tour that passed the changed
+  place, the change test (:mod:`pipeline.change.detect`) runs on the tiles around it with the
+  tours so far; a change is detected once a reported change of its class meets its place (2 m).
+  The latency is the number of post-change tours over the place by then. Changes whose place fewer
+  than ``max_latency`` post-change tours passed are reported apart (not enough tours to tell).
+* **False changes**, on the same city unchanged with the same tours: nights of 24 tours; at each
+  of the last ``false_nights`` nights the test runs on the tiles that night's tours touched, and a
+  change that the night before did not list is a false change (an operator would get an event).
+  Reported per km^2 and night.
+* **The map after the change**: the changed tiles (those whose proper area meets a changed place)
+  fused from every tour by today's fusion (every tour counts the same) and by time-aware fusion,
+  against the map fused from the post-change tours only, scored against the new world; and the
+  unchanged tiles by both, against the same ground truth.
+
+Frames: CRS metres of the city. Everything is seeded.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+
+from pipeline.change.config import FreshnessConfig
+from pipeline.change.detect import TileChange, detect_tile_changes
+from pipeline.core.elements import VectorMap
+from pipeline.core.projection import Projector, project_to_world
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.tours import WorldTour
+from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, percent_cell
+from pipeline.fusion.base import FusionMethod
+from pipeline.fusion.driver import fuse_tiles
+from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
+from pipeline.raster.observations import TileObservations, observe_tile, tours_by_tile
+from pipeline.sim.changes import (
+    ALL_KINDS,
+    ChangeKind,
+    WorldChange,
+    apply_changes,
+    change_time_between,
+    plan_changes,
+    simulate_tours_over_time,
+)
+from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+from pipeline.sim.maps.road_map import RoadMap
+from pipeline.sim.routes import routes_covering
+
+#: A reported change matches a true one when its outline is this close to the changed place, metres.
+MATCH_M = 2.0
+#: Tours per night (one an hour).
+TOURS_PER_NIGHT = 24
+#: Seeds of the benchmark cities: seeds no training run and no other benchmark draws.
+FRESHNESS_CITY_SEEDS: tuple[int, ...] = (31337, 27182)
+
+
+@dataclass(frozen=True, slots=True)
+class FreshnessScenario:
+    """A city, its changes and its tours.
+
+    Attributes:
+        name: label for reports.
+        road_map: the world before the changes.
+        seed: seeds the changes' placement and the tours.
+        tours_per_tile: tours per tile before the change, and as many after (a mean).
+        per_kind: changes of each kind.
+        simulator: the tours' noise (the default).
+    """
+
+    name: str
+    road_map: RoadMap
+    seed: int
+    tours_per_tile: float = 6.0
+    per_kind: int = 2
+    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+
+
+@dataclass(frozen=True, slots=True)
+class ChangeOutcome:
+    """What the test made of one true change.
+
+    Attributes:
+        kind: the change's kind.
+        passes_after: post-change tours that passed the place (up to the benchmark's maximum).
+        latency: post-change tours over the place when first detected (None: not detected).
+        reported_kinds: the kinds of the reported changes that matched it then.
+    """
+
+    kind: ChangeKind
+    passes_after: int
+    latency: int | None
+    reported_kinds: tuple[str, ...] = ()
+
+
+@dataclass(slots=True)
+class FreshnessResult:
+    """One scenario's numbers (see the module docstring)."""
+
+    scenario: str
+    area_km2: float
+    n_tours_before: int
+    n_tours_after: int
+    outcomes: list[ChangeOutcome]
+    false_changes: int
+    false_nights: int
+    maps_changed: dict[str, EvaluationResult]
+    maps_unchanged: dict[str, EvaluationResult]
+    n_changed_tiles: int
+    seconds: dict[str, float]
+
+    @property
+    def false_per_10km2_night(self) -> float:
+        return 10.0 * self.false_changes / max(self.area_km2 * self.false_nights, 1e-12)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario,
+            "area_km2": self.area_km2,
+            "n_tours_before": self.n_tours_before,
+            "n_tours_after": self.n_tours_after,
+            "outcomes": [
+                {
+                    "kind": o.kind.value,
+                    "passes_after": o.passes_after,
+                    "latency": o.latency,
+                    "reported": o.reported_kinds,
+                }
+                for o in self.outcomes
+            ],
+            "false_changes": self.false_changes,
+            "false_nights": self.false_nights,
+            "false_per_10km2_night": self.false_per_10km2_night,
+            "maps_changed": {k: v.as_dict() for k, v in self.maps_changed.items()},
+            "maps_unchanged": {k: v.as_dict() for k, v in self.maps_unchanged.items()},
+            "n_changed_tiles": self.n_changed_tiles,
+            "seconds": self.seconds,
+        }
+
+
+def freshness_scenarios(quick: bool = False) -> list[FreshnessScenario]:
+    """The benchmark cities: 800 m square (400 m and one city with ``quick``)."""
+    size = 400.0 if quick else 800.0
+    seeds = FRESHNESS_CITY_SEEDS[:1] if quick else FRESHNESS_CITY_SEEDS
+    return [
+        FreshnessScenario(f"procedural-{seed}", generate_city(CityConfig(seed=seed, size_m=(size, size))), seed)
+        for seed in seeds
+    ]
+
+
+def simulate_scenario(
+    scenario: FreshnessScenario, changed: bool = True
+) -> tuple[list[WorldChange], list[WorldTour], int, Projector]:
+    """(the changes, the tours in time order through the public record format, projected; how
+    many came before the change, the projector). ``changed=False``: the same tours on the
+    unchanged world (the changes are still returned, for reference)."""
+    config = replace(scenario.simulator, tour_interval_s=3600.0)
+    n_before = routes_covering(scenario.road_map, scenario.tours_per_tile, config)
+    at_ns = change_time_between(config, scenario.seed, n_before)
+    changes = plan_changes(scenario.road_map, scenario.seed, at_ns, ALL_KINDS, scenario.per_kind, strict=False)
+    sims = simulate_tours_over_time(scenario.road_map, changes if changed else [], config, 2 * n_before, scenario.seed)
+    projector = Projector(scenario.road_map.crs)
+    world = [project_to_world(parse_tour(tour_to_json(s.tour), file=f"<{scenario.name}>"), projector) for s in sims]
+    return changes, world, n_before, projector
+
+
+def _passed(tour: WorldTour, place: shapely.Geometry) -> bool:
+    return any(shapely.intersects(shapely.Polygon(f), place) for f in tour.footprints_xy_m if len(f) >= 3)
+
+
+def _subset(obs: TileObservations, keep: set[str]) -> TileObservations:
+    idx = np.array([i for i, t in enumerate(obs.tour_ids) if t in keep], dtype=np.int64)
+    return TileObservations(obs.key, obs.rasters[idx], [obs.tour_ids[i] for i in idx], [], obs.started_ns[idx])
+
+
+def _keys_meeting(grid: TileGrid, geom: shapely.Geometry, with_halo: bool) -> list[TileKey]:
+    x0, y0, x1, y1 = shapely.bounds(geom)
+    s = grid.tile_size_m
+    keys = [
+        TileKey(grid.crs, ix, iy)
+        for ix in range(int(np.floor((x0 - grid.halo_m) / s)), int(np.floor((x1 + grid.halo_m) / s)) + 1)
+        for iy in range(int(np.floor((y0 - grid.halo_m) / s)), int(np.floor((y1 + grid.halo_m) / s)) + 1)
+    ]
+    return [k for k in keys if shapely.intersects(shapely.box(*grid.bounds_xy_m(k, with_halo=with_halo)), geom)]
+
+
+def detection_outcomes(
+    changes: Sequence[WorldChange],
+    world: Sequence[WorldTour],
+    n_before: int,
+    grid: TileGrid,
+    config: FreshnessConfig,
+    max_latency: int = 8,
+) -> list[ChangeOutcome]:
+    """Per true change: after each post-change tour over its place (up to ``max_latency``), the
+    change test on the tiles around it with the tours so far (module docstring)."""
+    index = tours_by_tile(world, grid)
+    out = []
+    for change in changes:
+        place = shapely.buffer(change.where_xy_m(), MATCH_M)
+        keys = [k for k in _keys_meeting(grid, place, with_halo=False) if k in index]
+        observed = {k: observe_tile(index[k], k, grid) for k in keys}
+        before = {t.tour_id for t in world[:n_before]}
+        passing = [t.tour_id for t in world[n_before:] if _passed(t, place)][:max_latency]
+        latency, reported = None, ()
+        for m in range(1, len(passing) + 1):
+            # every post-change tour up to the m-th that passed the place
+            last = next(i for i, t in enumerate(world) if t.tour_id == passing[m - 1])
+            keep = before | {t.tour_id for t in world[n_before : last + 1]}
+            found = [
+                c
+                for k, obs in observed.items()
+                for c in detect_tile_changes(_subset(obs, keep), grid, config).changes
+                if c.category is change.category and shapely.intersects(shapely.Polygon(c.outline_xy_m), place)
+            ]
+            if found:
+                latency, reported = m, tuple(sorted({c.kind.value for c in found}))
+                break
+        out.append(ChangeOutcome(change.kind, len(passing), latency, reported))
+    return out
+
+
+def false_changes(
+    world: Sequence[WorldTour], grid: TileGrid, config: FreshnessConfig, nights: int
+) -> tuple[int, list[TileChange]]:
+    """(changes new at each of the last ``nights`` nights on an unchanged world, summed; them)."""
+    index = tours_by_tile(world, grid)
+    observed = {k: observe_tile(v, k, grid) for k, v in sorted(index.items())}
+    n_nights = len(world) // TOURS_PER_NIGHT
+    first = max(1, n_nights - nights)
+    found: list[TileChange] = []
+    for night in range(first, n_nights):
+        upto = {t.tour_id for t in world[: (night + 1) * TOURS_PER_NIGHT]}
+        before = {t.tour_id for t in world[: night * TOURS_PER_NIGHT]}
+        new_tours = upto - before
+        for obs in observed.values():
+            if not new_tours.intersection(obs.tour_ids):
+                continue  # nothing new here tonight: last night's result stands
+            tonight = detect_tile_changes(_subset(obs, upto), grid, config).changes
+            last_night = detect_tile_changes(_subset(obs, before), grid, config).changes
+            for c in tonight:
+                outline = shapely.Polygon(c.outline_xy_m)
+                seen = any(
+                    p.category is c.category and shapely.intersects(shapely.Polygon(p.outline_xy_m), outline)
+                    for p in last_night
+                )
+                if not seen:
+                    found.append(c)
+    return len(found), found
+
+
+def _map_results(
+    scenario: FreshnessScenario,
+    changes: Sequence[WorldChange],
+    world: Sequence[WorldTour],
+    n_before: int,
+    grid: TileGrid,
+    method: FusionMethod,
+    config: FreshnessConfig,
+) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int]:
+    """The changed and the unchanged tiles: today's fusion, time-aware fusion, post-change tours only."""
+    gt = apply_changes(scenario.road_map, changes, max(c.at_ns for c in changes)).elements if changes else None
+    assert gt is not None
+    places = shapely.union_all([shapely.buffer(c.where_xy_m(), MATCH_M) for c in changes])
+    changed_keys = set(_keys_meeting(grid, places, with_halo=False))
+    variants = {
+        "today (every tour)": (list(world), FreshnessConfig(detect=False)),
+        "time-aware": (list(world), config),
+        "post-change tours only": (list(world[n_before:]), FreshnessConfig(detect=False)),
+    }
+    maps: dict[str, VectorMap] = {}
+    for label, (tours, cfg) in variants.items():
+        maps[label] = fuse_tiles(tours, grid, {label: method}, freshness=cfg).maps[label]
+    all_keys = set(tours_by_tile(world[n_before:], grid))
+    unchanged_keys = all_keys - changed_keys
+    on_changed = {k: evaluate_maps(m, gt, grid, tiles=sorted(changed_keys & all_keys)) for k, m in maps.items()}
+    on_unchanged = {
+        k: evaluate_maps(maps[k], gt, grid, tiles=sorted(unchanged_keys)) for k in ("today (every tour)", "time-aware")
+    }
+    return on_changed, on_unchanged, len(changed_keys & all_keys)
+
+
+def _area_km2(road_map: RoadMap) -> float:
+    """The map's extent (the bounding box of its elements), km^2."""
+    xy = np.concatenate([e.xy_m for e in road_map.elements.elements])
+    (x0, y0), (x1, y1) = xy.min(axis=0), xy.max(axis=0)
+    return float((x1 - x0) * (y1 - y0) / 1e6)
+
+
+def run_freshness(
+    scenarios: Sequence[FreshnessScenario],
+    method: FusionMethod,
+    config: FreshnessConfig | None = None,
+    *,
+    false_nights: int = 4,
+    with_maps: bool = True,
+    log: Callable[[str], None] = print,
+) -> list[FreshnessResult]:
+    """Run every scenario (module docstring)."""
+    config = config or FreshnessConfig()
+    out = []
+    for scenario in scenarios:
+        seconds: dict[str, float] = {}
+        t0 = time.perf_counter()
+        changes, world, n_before, _ = simulate_scenario(scenario)
+        _, unchanged_world, _, _ = simulate_scenario(scenario, changed=False)
+        seconds["simulate"] = time.perf_counter() - t0
+        grid = TileGrid(scenario.road_map.crs)
+        log(f"[{scenario.name}] {len(changes)} changes, {n_before} tours before, {len(world) - n_before} after")
+        t0 = time.perf_counter()
+        outcomes = detection_outcomes(changes, world, n_before, grid, config)
+        seconds["detect"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        n_false, _ = false_changes(unchanged_world, grid, config, false_nights)
+        seconds["false_changes"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        on_changed, on_unchanged, n_changed = (
+            _map_results(scenario, changes, world, n_before, grid, method, config) if with_maps else ({}, {}, 0)
+        )
+        seconds["maps"] = time.perf_counter() - t0
+        area_km2 = _area_km2(scenario.road_map)
+        nights = min(false_nights, len(unchanged_world) // TOURS_PER_NIGHT - 1)
+        out.append(
+            FreshnessResult(
+                scenario.name,
+                area_km2,
+                n_before,
+                len(world) - n_before,
+                outcomes,
+                n_false,
+                nights,
+                on_changed,
+                on_unchanged,
+                n_changed,
+                {k: round(v, 1) for k, v in seconds.items()},
+            )
+        )
+        log(f"[{scenario.name}] {markdown_report(out[-1:])}")
+    return out
+
+
+def markdown_report(results: Sequence[FreshnessResult], within: int = 3) -> str:
+    """Per change kind: detected within ``within`` post-change tours, ever, median latency; the false
+    changes; the maps."""
+    lines = [
+        f"| change | changes | with >= {within} tours after | detected within {within} | detected (<= 8) |"
+        " median latency (tours) | reported as |",
+        "|---|---:|---:|---:|---:|---:|---|",
+    ]
+    outcomes = [o for r in results for o in r.outcomes]
+    for kind in [*ALL_KINDS, None]:
+        mine = [o for o in outcomes if kind is None or o.kind is kind]
+        if not mine:
+            continue
+        enough = [o for o in mine if o.passes_after >= within]
+        soon = [o for o in enough if o.latency is not None and o.latency <= within]
+        ever = [o for o in mine if o.latency is not None]
+        lat = [o.latency for o in ever if o.latency is not None]
+        as_kinds = sorted({k for o in ever for k in o.reported_kinds})
+        share = f"{100 * len(soon) / len(enough):.0f} %" if enough else "-"
+        lines.append(
+            f"| {'all' if kind is None else kind.value} | {len(mine)} | {len(enough)} | {len(soon)} ({share}) |"
+            f" {len(ever)} | {np.median(lat) if lat else float('nan'):.1f} | {', '.join(as_kinds) or '-'} |"
+        )
+    lines += ["", "| city | area km^2 | nights | false changes | per 10 km^2 and night |", "|---|---:|---:|---:|---:|"]
+    for r in results:
+        lines.append(
+            f"| {r.scenario} | {r.area_km2:.2f} | {r.false_nights} | {r.false_changes} | {r.false_per_10km2_night:.1f} |"
+        )
+    if any(r.maps_changed for r in results):
+        lines += ["", "| city | tiles | map | F1 changed tiles | F1 unchanged tiles |", "|---|---:|---|---:|---:|"]
+        for r in results:
+            for label, res in r.maps_changed.items():
+                other = r.maps_unchanged.get(label)
+                lines.append(
+                    f"| {r.scenario} | {r.n_changed_tiles} | {label} | {percent_cell(res.pixel.F1)} |"
+                    f" {percent_cell(other.pixel.F1) if other else '-'} |"
+                )
+    return "\n".join(lines)
+
+
+def write_freshness(results: Sequence[FreshnessResult], config: FreshnessConfig, out_dir: Path) -> tuple[Path, Path]:
+    """``freshness.json`` and ``freshness.md`` in ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    js = out_dir / "freshness.json"
+    js.write_text(json.dumps({"config": config.to_json(), "results": [r.as_dict() for r in results]}, indent=1))
+    md = out_dir / "freshness.md"
+    md.write_text(
+        "# Freshness benchmark (`gnmap bench freshness`)\n\n"
+        f"Age rule: `{json.dumps(config.to_json())}`\n\n" + markdown_report(results) + "\n"
+    )
+    return js, md
