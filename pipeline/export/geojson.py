@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 from pipeline.core.elements import MapElement, VectorMap
@@ -47,25 +47,49 @@ def export_geojson(
     with atomic_write(path) as tmp, tmp.open("w", encoding="utf-8", newline="\n") as out:
         out.write('{"type":"FeatureCollection","features":[')
         for batch in batches(features, ids):
-            vmap = VectorMap(
-                projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch]
-            )
-            props = [
-                {
-                    "feature_id": f.feature_id,
-                    "release": f.release_id,
-                    "n_tours": f.n_tours,
-                    "n_sensed": f.n_sensed,
-                    "confidence": f.confidence,
-                }
-                for f in batch
-            ]
-            fc = vector_map_to_geojson(vmap, projector, props, decimals=decimals)
-            for feature in fc["features"]:
+            for feature in geojson_features(batch, projector, decimals=decimals):
                 out.write(("," if count else "") + _dumps(feature))
                 count += 1
         out.write("]}\n")
     return count
+
+
+def feature_collection(
+    features: Iterable[ExportFeature],
+    projector: Projector,
+    extra_properties: Mapping[str, Mapping[str, Any]] | None = None,
+    *,
+    decimals: int = 9,
+) -> dict[str, Any]:
+    """The features as one in-memory RFC 7946 FeatureCollection (lon/lat degrees), properties as
+    :func:`export_geojson` writes them plus ``extra_properties[feature_id]`` where given (for a
+    page that shows a release, not for a file). Raises ``ValueError`` on a duplicate id."""
+    extra = extra_properties or {}
+    out: list[dict[str, Any]] = []
+    for batch in batches(features, set()):
+        for f, feature in zip(batch, geojson_features(batch, projector, decimals=decimals), strict=True):
+            feature["properties"].update(extra.get(f.feature_id, {}))
+            out.append(feature)
+    return {"type": "FeatureCollection", "features": out}
+
+
+def geojson_features(
+    batch: Sequence[ExportFeature], projector: Projector, *, decimals: int = 9
+) -> list[dict[str, Any]]:
+    """One batch of features (region CRS metres) as GeoJSON Feature objects in lon/lat degrees
+    with the properties of :func:`export_geojson`."""
+    vmap = VectorMap(projector.crs, [MapElement(f.element.category, f.element.xy_m, f.confidence) for f in batch])
+    props = [
+        {
+            "feature_id": f.feature_id,
+            "release": f.release_id,
+            "n_tours": f.n_tours,
+            "n_sensed": f.n_sensed,
+            "confidence": f.confidence,
+        }
+        for f in batch
+    ]
+    return list(vector_map_to_geojson(vmap, projector, props, decimals=decimals)["features"])
 
 
 def _dumps(obj: Any) -> str:

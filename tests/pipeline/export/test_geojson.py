@@ -14,7 +14,7 @@ import shapely
 
 import pipeline.export.features as features_module
 from pipeline.core.elements import CATEGORIES
-from pipeline.export.geojson import export_geojson
+from pipeline.export.geojson import export_geojson, feature_collection
 from pipeline.ingest.geojson_maps import vector_map_from_geojson
 from tests.pipeline.export.conftest import LAT, LON, PROJECTOR, release
 
@@ -87,3 +87,15 @@ def test_geojson_failure_is_atomic(tmp_path: Path) -> None:
         export_geojson([*features, features[-1]], PROJECTOR, path)
     assert path.read_text(encoding="utf-8") == "previous"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["release.geojson"]
+
+
+def test_feature_collection_matches_the_file_and_adds_extra_properties(tmp_path: Path) -> None:
+    features = release(release_id=3)
+    export_geojson(features, PROJECTOR, tmp_path / "r.geojson")
+    on_disk = json.loads((tmp_path / "r.geojson").read_text(encoding="utf-8"))
+    in_memory = feature_collection(features, PROJECTOR, {"f-1": {"kind": "moved"}})
+    assert in_memory["features"][1]["properties"].pop("kind") == "moved"
+    assert in_memory == on_disk
+    assert feature_collection([], PROJECTOR) == {"type": "FeatureCollection", "features": []}
+    with pytest.raises(ValueError, match="duplicate"):
+        feature_collection([features[0], features[0]], PROJECTOR)
