@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
@@ -17,9 +18,10 @@ from db.models import ReleaseStatus
 from db.session import session_factory
 from pipeline.core.projection import Projector
 from pipeline.export.features import ExportFeature
-from pipeline.export.geojson import export_geojson
+from pipeline.export.geojson import export_geojson, feature_collection
 from pipeline.export.geopackage import export_geopackage
-from pipeline.release.diff import diff_release_streams, format_diff
+from pipeline.release.diff import ReleaseDiff, diff_release_streams, format_diff
+from pipeline.release.publish import FeatureRow
 
 
 def _region_id(session: Session, region: str | None) -> int | None:
@@ -67,9 +69,11 @@ def resolve_releases(
         return out
 
 
-def resolve_release(engine: Engine, release_id: int | None, region: str | None = None) -> int:
+def resolve_release(
+    engine: Engine, release_id: int | None, region: str | None = None, *, published_only: bool = False
+) -> int:
     """One release (see :func:`resolve_releases`); ``ValueError`` if several regions would qualify."""
-    found = resolve_releases(engine, release_id, region)
+    found = resolve_releases(engine, release_id, region, published_only=published_only)
     if len(found) > 1:
         raise ValueError(f"several regions have releases ({', '.join(found)}): pass --region or --release")
     return next(iter(found.values()))
@@ -123,8 +127,7 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
         for layer, path in ((False, out), (True, side)):
             # streamed from the database into the writer: memory holds one batch, not the release
             features = (
-                ExportFeature(row.feature_id, row.element(), rid, row.n_tours, row.confidence, row.n_sensed)
-                for row in q.iter_features_of_release(session, rid, provisional=layer)
+                _export_feature(row, rid) for row in q.iter_features_of_release(session, rid, provisional=layer)
             )
             if fmt == "geojson":
                 counts.append(export_geojson(features, Projector(crs), path))
@@ -136,6 +139,12 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
 def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> str:
     """Human-readable list of features added, removed and moved from release A to release B, two
     releases of one region (of ``region``, when given)."""
+    return format_diff(release_diff(engine, release_a, release_b, region))
+
+
+def release_diff(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> ReleaseDiff:
+    """Features added, removed and moved from release A to release B (both layers, map and
+    provisional), two releases of one region (of ``region``, when given)."""
     with session_factory(engine)() as session:
         region_id = _region_id(session, region)
         owners = set()
@@ -152,7 +161,7 @@ def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str
     with session_factory(engine)() as sa, session_factory(engine)() as sb:
         a = ((row.feature_id, row.element()) for row in q.iter_features_of_release(sa, release_a))
         b = ((row.feature_id, row.element()) for row in q.iter_features_of_release(sb, release_b))
-        return format_diff(diff_release_streams(a, b))
+        return diff_release_streams(a, b)
 
 
 def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: int = 1200) -> Path:
@@ -177,3 +186,71 @@ def diff_latest(engine: Engine, region: str | None = None) -> str:
         else:
             parts.append(f"region {name}: release {parent} -> {rid}\n{diff_release_ids(engine, parent, rid)}")
     return "\n\n".join(parts)
+
+
+def _export_feature(row: FeatureRow, release_id: int) -> ExportFeature:
+    return ExportFeature(row.feature_id, row.element(), release_id, row.n_tours, row.confidence, row.n_sensed)
+
+
+# ------------------------------------------------------------------ the review page (gnmap view)
+
+
+def release_summary(engine: Engine, release_id: int) -> dict[str, Any]:
+    """What the review page says about a release: id, region, kind, status, method, created_at
+    (ISO 8601, UTC), parent_id and its features per category of the map and of the provisional
+    layer (``counts``: ``{"map": {...}, "provisional": {...}}``). ``ValueError`` if none."""
+    with session_factory(engine)() as session:
+        release = q.get_release(session, release_id)
+        if release is None:
+            raise ValueError(f"no release {release_id}")
+        region = q.get_region_by_id(session, release.region_id)
+        return {
+            "id": release.id,
+            "region": region.name if region is not None else None,
+            "kind": release.kind.value,
+            "status": release.status.value,
+            "method": release.method,
+            "crs": release.crs,
+            "created_at": release.created_at.isoformat(),
+            "parent_id": release.parent_id,
+            "counts": {
+                "map": q.feature_counts(session, release.id),
+                "provisional": q.feature_counts(session, release.id, provisional=True),
+            },
+        }
+
+
+def release_layer_geojson(engine: Engine, release_id: int, *, provisional: bool) -> dict[str, Any]:
+    """A release's map (or, with ``provisional``, its provisional layer) as one GeoJSON
+    FeatureCollection in lon/lat degrees, properties as ``gnmap export`` writes them."""
+    with session_factory(engine)() as session:
+        release = q.get_release(session, release_id)
+        if release is None:
+            raise ValueError(f"no release {release_id}")
+        rows = q.iter_features_of_release(session, release_id, provisional=provisional)
+        return feature_collection((_export_feature(r, release_id) for r in rows), Projector(release.crs))
+
+
+def release_diff_geojson(engine: Engine, release_id: int) -> dict[str, Any]:
+    """The difference of a release to its parent as one GeoJSON FeatureCollection (lon/lat): the
+    added and moved features with their geometry in this release, the removed ones with theirs in
+    the parent; each with ``kind`` (added, removed, moved) and ``max_displacement_m`` (moved
+    ones). Empty when the release has no parent."""
+    with session_factory(engine)() as session:
+        release = q.get_release(session, release_id)
+        if release is None:
+            raise ValueError(f"no release {release_id}")
+        parent_id, crs = release.parent_id, release.crs
+    if parent_id is None:
+        return {"type": "FeatureCollection", "features": []}
+    diff = release_diff(engine, parent_id, release_id)
+    extra: dict[str, dict[str, Any]] = {fid: {"kind": "added"} for fid in diff.added}
+    extra.update({m.feature_id: {"kind": "moved", "max_displacement_m": m.max_displacement_m} for m in diff.moved})
+    removed = {fid: {"kind": "removed"} for fid in diff.removed}
+    projector = Projector(crs)
+    with session_factory(engine)() as session:
+        now = (_export_feature(r, release_id) for r in q.iter_features_of_release(session, release_id))
+        new = feature_collection((f for f in now if f.feature_id in extra), projector, extra)
+        before = (_export_feature(r, parent_id) for r in q.iter_features_of_release(session, parent_id))
+        old = feature_collection((f for f in before if f.feature_id in removed), projector, removed)
+    return {"type": "FeatureCollection", "features": new["features"] + old["features"]}

@@ -594,6 +594,31 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("view", help="review a release on an interactive web map, served on 127.0.0.1 only")
+    p.add_argument("--release", type=int, default=None, help="default: the latest published release")
+    _region_arg(p, "the latest release of this region")
+    p.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (default 8765; 0: any free port)")
+    p.add_argument("--screenshot", type=Path, default=None, metavar="PNG", help="render the page headless to PNG, exit")
+    _db_arg(p)
+    p.set_defaults(func=_cmd_view)
+
+
+def _cmd_view(args: argparse.Namespace) -> int:
+    from db.export import resolve_release
+    from flows.view import screenshot_view, serve_view, static_dir
+
+    static_dir()  # the page is built (else: the command that builds it)
+    engine = _read_engine(args)
+    release_id = resolve_release(engine, args.release, args.region, published_only=True)
+    if args.screenshot is None:
+        serve_view(engine, release_id, args.port)
+        return 0
+    counts = screenshot_view(engine, release_id, args.screenshot, 0)["counts"]
+    print(f"wrote {args.screenshot}: release {release_id}, " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    return 0
+
+
 def _cmd_db_upgrade(args: argparse.Namespace) -> int:
     engine = _engine(args)
     print(f"database {engine.url.render_as_string(hide_password=True)} is at the head revision")
@@ -829,7 +854,7 @@ def _cmd_diff(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
     sub = parser.add_subparsers(dest="command", required=True)
-    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train, _add_service, _add_serve):
+    for add in (_add_simulate, _add_evaluate, _add_bench, _add_demo, _add_train, _add_service, _add_serve, _add_view):
         add(sub)
     return parser
 
