@@ -17,3 +17,4 @@ await build({
   logLevel: "warning",
 });
 copyFileSync("src/index.html", "dist/index.html");
+copyFileSync("node_modules/leaflet/LICENSE", "dist/LICENSE-leaflet.txt"); // BSD-2-Clause: its notice goes along

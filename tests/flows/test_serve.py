@@ -20,6 +20,7 @@ import tzlocal
 
 from db.migrate import upgrade
 from db.session import make_engine
+from flows.browser import chromium_available, headless_chromium
 from flows.prefect_server import LocalPrefectServer
 from flows.serve import (
     REBUILD_DEPLOYMENT,
@@ -37,8 +38,6 @@ from pipeline.sim.simulate import simulate_tours
 
 CITY = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0)))
 BIN = Path(sys.executable).parent
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 
 
 def _wait(predicate: Any, timeout_s: float, what: str) -> Any:
@@ -187,7 +186,7 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
 
     _wait(published_logged, 30, "the run's log line 'release N published' on the server")
 
-    if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
+    if not chromium_available():
         if os.environ.get("CI"):
             pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
         pytest.skip("Debian's chromium / chromium-driver are not installed")
@@ -204,30 +203,10 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
 def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) -> Path:
     """Open ``url`` in headless Chromium (no network beyond loopback), wait for ``expect_text``
     on the run page, open the run's Artifacts tab and wait for ``artifact_text`` there."""
-    from selenium import webdriver
     from selenium.common.exceptions import TimeoutException
-    from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.support.ui import WebDriverWait
 
-    os.environ.setdefault("SE_AVOID_STATS", "true")  # Selenium Manager's usage statistics: off
-    options = webdriver.ChromeOptions()
-    options.binary_location = CHROMIUM
-    for flag in (
-        "--headless=new",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        "--disable-dev-shm-usage",
-        "--window-size=1400,1000",
-        f"--user-data-dir={tmp_path / 'chromium-profile'}",
-    ):
-        options.add_argument(flag)
-    driver = webdriver.Chrome(options=options, service=Service(executable_path=CHROMEDRIVER))
-    try:
+    with headless_chromium(tmp_path / "chromium-profile") as driver:
         driver.get(url)
         body = lambda d: d.find_element("tag name", "body").text  # noqa: E731
         try:
@@ -241,5 +220,3 @@ def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) 
         path = tmp_path / "prefect-flow-run.png"
         driver.save_screenshot(str(path))
         return path
-    finally:
-        driver.quit()
