@@ -117,7 +117,7 @@ async function main() {
   ).addTo(map);
   overlays[`diff vs parent (${collections.diff.features.length})`] = geojsonLayer(
     collections.diff,
-    (p) => ({ color: DIFF_COLOURS[p.kind] || "#777", fillColor: DIFF_COLOURS[p.kind] || "#777", weight: 8, opacity: 0.55, fillOpacity: 0.3 }),
+    (p) => ({ color: DIFF_COLOURS[p.kind] || "#777", fillColor: DIFF_COLOURS[p.kind] || "#777", weight: 7, opacity: 0.4, fillOpacity: 0.25 }),
     "diff",
   ).addTo(map);
   overlays[`changes (${collections.changes.features.length})`] = geojsonLayer(
