@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import shapely
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
@@ -17,10 +18,18 @@ from db import queries as q
 from db.models import ReleaseStatus
 from db.session import session_factory
 from pipeline.core.projection import Projector
+from pipeline.export.changes import change_features, export_changes_geojson
 from pipeline.export.features import ExportFeature
 from pipeline.export.geojson import export_geojson, feature_collection
 from pipeline.export.geopackage import export_geopackage
-from pipeline.release.diff import ReleaseDiff, diff_release_streams, format_diff
+from pipeline.release.changes import changed_area
+from pipeline.release.diff import (
+    AttributedDiff,
+    ReleaseDiff,
+    attribute_diff,
+    diff_release_streams,
+    format_attributed_diff,
+)
 from pipeline.release.publish import FeatureRow
 
 
@@ -82,12 +91,21 @@ def resolve_release(
 @dataclass(frozen=True, slots=True)
 class ExportedRelease:
     """What :func:`export_release` wrote: the map (``path``, ``count`` features) and, beside it,
-    the features below their publish threshold (``provisional_path``, ``provisional_count``)."""
+    the features below their publish threshold (``provisional_path``, ``provisional_count``) and
+    the changes of the world the release detected (``changes_path``, ``changes_count``)."""
 
     path: Path
     count: int
     provisional_path: Path
     provisional_count: int
+    changes_path: Path
+    changes_count: int
+
+
+def changes_path(out: Path) -> Path:
+    """Where the changes layer of a release exported to ``out`` goes: ``map.geojson`` or
+    ``map.gpkg`` -> ``map.changes.geojson`` (GeoJSON in either case: a handful of polygons)."""
+    return out.with_name(f"{out.stem}.changes.geojson")
 
 
 def provisional_path(out: Path) -> Path:
@@ -113,8 +131,9 @@ def export_releases(
 
 def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) -> ExportedRelease:
     """Write a release's map as GeoJSON (lon/lat) or GeoPackage (region CRS) to ``out``, and its
-    provisional layer, in the same format, to :func:`provisional_path` (always, empty or not, so
-    that a file left by an earlier export never passes for this release's)."""
+    provisional layer, in the same format, to :func:`provisional_path`, and its changes to
+    :func:`changes_path` (both always, empty or not, so that a file left by an earlier export
+    never passes for this release's)."""
     rid = resolve_release(engine, release_id)
     if fmt not in ("geojson", "gpkg"):
         raise ValueError(f"unknown format {fmt!r}; expected geojson or gpkg")
@@ -133,13 +152,42 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
                 counts.append(export_geojson(features, Projector(crs), path))
             else:
                 counts.append(export_geopackage(features, crs, path))
-    return ExportedRelease(out, counts[0], side, counts[1])
+        changes = changes_path(out)
+        n_changes = export_changes_geojson(q.changes_of_release(session, rid), Projector(crs), rid, changes)
+    return ExportedRelease(out, counts[0], side, counts[1], changes, n_changes)
+
+
+def release_changes_geojson(engine: Engine, release_id: int) -> dict[str, Any]:
+    """A release's changes of the world as one GeoJSON FeatureCollection (lon/lat), as exported."""
+    with session_factory(engine)() as session:
+        release = q.get_release(session, release_id)
+        if release is None:
+            raise ValueError(f"no release {release_id}")
+        return change_features(q.changes_of_release(session, release_id), Projector(release.crs), release_id)
 
 
 def diff_release_ids(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> str:
     """Human-readable list of features added, removed and moved from release A to release B, two
-    releases of one region (of ``region``, when given)."""
-    return format_diff(release_diff(engine, release_a, release_b, region))
+    releases of one region (of ``region``, when given): first those that changed with the world
+    (inside a change that release B detected), then the re-fusion noise."""
+    return format_attributed_diff(attributed_diff(engine, release_a, release_b, region))
+
+
+def attributed_diff(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> AttributedDiff:
+    """:func:`release_diff`, split into changes of the world and re-fusion noise
+    (:func:`pipeline.release.diff.attribute_diff`, against release B's changes)."""
+    diff = release_diff(engine, release_a, release_b, region)
+    with session_factory(engine)() as session:
+        rows = q.changes_of_release(session, release_b)
+        area = changed_area(rows)
+        geometry_of: dict[str, shapely.Geometry] = {}
+        if rows:  # the geometries of the changed features only, streamed
+            newer = set(diff.added) | {m.feature_id for m in diff.moved}
+            for rid, wanted in ((release_b, newer), (release_a, set(diff.removed))):
+                for row in q.iter_features_of_release(session, rid):
+                    if row.feature_id in wanted:
+                        geometry_of[row.feature_id] = shapely.from_wkb(row.geometry_wkb)
+    return attribute_diff(diff, geometry_of, area, len(rows))
 
 
 def release_diff(engine: Engine, release_a: int, release_b: int, region: str | None = None) -> ReleaseDiff:
@@ -171,6 +219,26 @@ def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: 
     with session_factory(engine)() as session:
         elements = [row.element() for row in q.features_of_release(session, release_id)]
     return render_preview(elements, path, max_px=max_px)
+
+
+def render_change_previews(engine: Engine, release_id: int, path: Path, max_places: int = 6) -> tuple[Path, int]:
+    """A PNG of the places where the release first listed a change: the parent release's map there
+    (left) and this release's (right). Returns (the path, the places drawn: at most ``max_places``)."""
+    from pipeline.export.preview import render_before_after
+
+    with session_factory(engine)() as session:
+        release = q.get_release(session, release_id)
+        assert release is not None
+        new = [r for r in q.changes_of_release(session, release_id) if r.first_release_id == release_id]
+        places = []
+        for row in new[:max_places]:
+            ring = row.outline_xy_m
+            (x0, y0), (x1, y1) = ring.min(axis=0) - 15.0, ring.max(axis=0) + 15.0
+            after = [f.element() for f in q.features_near(session, release_id, (x0, y0, x1, y1))]
+            parent = release.parent_id
+            before = [f.element() for f in q.features_near(session, parent, (x0, y0, x1, y1))] if parent else []
+            places.append((before, after, ring))
+    return render_before_after(places, path), len(places)
 
 
 def diff_latest(engine: Engine, region: str | None = None) -> str:

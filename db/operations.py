@@ -29,7 +29,7 @@ from pipeline.core.elements import Category, MapElement
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
-from pipeline.core.tours import WorldTour, utc_ns
+from pipeline.core.tours import WorldTour, utc_ns, utc_text
 from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.registry import UntrustedModelError, model_is_trusted
@@ -140,6 +140,23 @@ def auto_create_regions(sessions: sessionmaker[Session]) -> bool:
 def set_auto_create_regions(sessions: sessionmaker[Session], enabled: bool) -> None:
     with sessions.begin() as session:
         q.set_setting(session, AUTO_CREATE_REGIONS, enabled)
+
+
+def set_region_freshness(
+    sessions: sessionmaker[Session], name: str, overrides: Sequence[str], reset: bool = False
+) -> FreshnessConfig:
+    """Change a region's age rule by ``NAME=VALUE`` overrides (none: only show it; ``reset``: back
+    to the defaults first). Stores the fields that differ from the defaults; returns the rule."""
+    with sessions.begin() as session:
+        region = q.get_region(session, name, lock=True)
+        if region is None:
+            raise ValueError(f"no region {name!r}")
+        config = FreshnessConfig() if reset else freshness_of(region)
+        config = config.with_overrides(list(overrides))
+        if overrides or reset:
+            defaults = FreshnessConfig().to_json()
+            q.set_region_freshness(session, region, {k: v for k, v in config.to_json().items() if defaults[k] != v})
+        return config
 
 
 # ------------------------------------------------------------------------------- ingest
@@ -605,6 +622,32 @@ def publish_features(
 def _change_stats(session: Session, release_id: int) -> dict[str, Any]:
     """A release's changes per kind, and those it is the first to list."""
     return {"changes": q.change_counts(session, release_id), "new_changes": q.change_counts(session, release_id, True)}
+
+
+def new_changes(sessions: sessionmaker[Session], release_id: int) -> list[dict[str, Any]]:
+    """The changes a release is the first to list, as table rows for the run's dashboard (where:
+    the outline's centre in lon/lat degrees)."""
+    with sessions() as session:
+        release = q.get_release(session, release_id)
+        assert release is not None
+        rows = [r for r in q.changes_of_release(session, release_id) if r.first_release_id == release_id]
+        projector = Projector(release.crs)
+    out = []
+    for r in rows:
+        lon, lat = projector.lonlat_from_xy_m(r.outline_xy_m.mean(axis=0, keepdims=True))[0]
+        out.append(
+            {
+                "category": r.category,
+                "kind": r.kind,
+                "since": utc_text(r.since_ns),
+                "lon_deg": round(float(lon), 6),
+                "lat_deg": round(float(lat), 6),
+                "tours_before": r.n_before,
+                "tours_after": r.n_after,
+                "area_m2": round(r.area_m2, 1),
+            }
+        )
+    return out
 
 
 #: Tiles per side of a publication area (16 x 51.2 m: ~820 m squares).

@@ -462,6 +462,18 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     auto.add_argument("state", choices=["on", "off"])
     _db_arg(auto, sub=True)
     auto.set_defaults(func=_cmd_regions_auto)
+    fr = rsub.add_parser("freshness", help="show or set a region's age rule: window, change test (docs/freshness.md)")
+    fr.add_argument("name")
+    fr.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a FreshnessConfig field, value as JSON, e.g. window_days=90, detect=false, min_evidence=6",
+    )
+    fr.add_argument("--reset", action="store_true", help="back to the defaults")
+    _db_arg(fr, sub=True)
+    fr.set_defaults(func=_cmd_regions_freshness)
     for name, helptext in (
         ("rebuild", "nightly full rebuild -> a new full release per region"),
         ("refuse", "incremental re-fusion, a release per region with new tours"),
@@ -726,6 +738,16 @@ def _cmd_regions_auto(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_regions_freshness(args: argparse.Namespace) -> int:
+    from db import operations as ops
+    from db.session import session_factory
+
+    sessions = session_factory(_engine(args))
+    config = ops.set_region_freshness(sessions, args.name, args.set, reset=args.reset)
+    print(f"region {args.name!r}: {json.dumps(config.to_json())}")
+    return 0
+
+
 def _cmd_releases(args: argparse.Namespace) -> int:
     from db import queries as q
     from db.session import session_factory
@@ -836,6 +858,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     for region, e in export_releases(_read_engine(args), args.release, args.format, args.out, args.region):
         print(f"wrote {e.count} features of region {region} to {e.path}")
         print(f"wrote {e.provisional_count} provisional features (below the publish threshold) to {e.provisional_path}")
+        print(f"wrote {e.changes_count} changes of the world the release detected to {e.changes_path}")
     return 0
 
 

@@ -29,7 +29,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from db import alignment
 from db import operations as ops
-from db.export import render_release_preview
+from db.export import render_change_previews, render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
 from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresses
@@ -52,6 +52,10 @@ CELL_CACHE_MB_VARIABLE = "GNMAP_ALIGN_CACHE_MB"
 #: ``gnmap.region.<name>``, payload ``{"region", "tours", "dirty_tiles"}``); ``gnmap serve``'s
 #: ``refuse`` deployment is triggered by it and re-fuses that region only.
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
+#: The Prefect event a release emits when it lists changes of the world that no release before it
+#: listed (resource ``gnmap.region.<name>``, payload ``{"region", "release_id", "new_changes":
+#: {kind: n}, "changes": {kind: n}}``): a downstream deployment (re-routing, a map review) listens.
+MAP_CHANGED_EVENT = "gnmap.map.changed"
 
 
 def _transient(task: Any, task_run: Any, state: Any) -> bool:
@@ -331,6 +335,38 @@ def _publish_by_area(
     return finish_release_task(db_url, region, release_id, jobs, stats, time.perf_counter() - t0)
 
 
+@task(name="changes-report")
+def changes_report_task(db_url: str | None, region: str, release_id: int, preview_dir: str | None) -> dict[str, Any]:
+    """The changes the release is the first to list: a table and a before/after picture on the
+    run's dashboard, and :data:`MAP_CHANGED_EVENT`."""
+    rows = ops.new_changes(_sessions(db_url), release_id)
+    if not rows:
+        return {"new_changes": 0}
+    folder = Path(preview_dir) if preview_dir else data_dir() / "previews"
+    path, drawn = render_change_previews(make_engine(db_url), release_id, folder / f"release-{release_id}-changes.png")
+    create_table_artifact(
+        key=f"release-{release_id}-changes",
+        table=rows,
+        description=f"Changes of the world first listed by release {release_id}",
+    )
+    encoded = base64.b64encode(path.read_bytes()).decode()
+    create_markdown_artifact(
+        key=f"release-{release_id}-changes-picture",
+        markdown=f"Before (parent release) | after (release {release_id}), {drawn} of {len(rows)} places;"
+        f" the change in magenta.\n\n![changes](data:image/png;base64,{encoded})",
+        description=f"Where the world changed, release {release_id}",
+    )
+    by_kind: dict[str, int] = {}
+    for r in rows:
+        by_kind[r["kind"]] = by_kind.get(r["kind"], 0) + 1
+    emit_event(
+        MAP_CHANGED_EVENT,
+        resource={"prefect.resource.id": f"gnmap.region.{region}", "prefect.resource.name": region},
+        payload={"region": region, "release_id": release_id, "new_changes": by_kind},
+    )
+    return {"new_changes": len(rows), "picture": str(path)}
+
+
 @task(name="preview")
 def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -> str:
     """Render the release and attach it to the run as a markdown artifact (inline PNG)."""
@@ -396,6 +432,7 @@ def _build_release(
         stats = _publish_by_area(db_url, region, release_id, jobs, method, runner, stats)
     stats["release_id"] = release_id
     stats["preview"] = preview_task(db_url, release_id, preview_dir)
+    stats["changes_report"] = changes_report_task(db_url, region, release_id, preview_dir)
     stats["seconds_total"] = round(time.perf_counter() - t0, 3)
     create_table_artifact(
         key=f"release-{release_id}-summary",

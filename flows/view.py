@@ -27,7 +27,7 @@ from typing import Any
 
 from sqlalchemy.engine import Engine
 
-from db.export import release_diff_geojson, release_layer_geojson, release_summary
+from db.export import release_changes_geojson, release_diff_geojson, release_layer_geojson, release_summary
 
 #: The only address the page is served on: it shows the whole map to whoever reaches it.
 HOST = "127.0.0.1"
@@ -35,12 +35,6 @@ HOST = "127.0.0.1"
 STATIC_DIR = Path(__file__).resolve().parents[1] / "web" / "dist"
 BUILD_COMMAND = "scripts/build_web.sh"
 LAYERS = ("map", "provisional", "diff", "changes")
-
-
-def changes_layer(engine: Engine, release_id: int) -> dict[str, Any]:
-    """The changes detected in the release, as a GeoJSON FeatureCollection in lon/lat degrees."""
-    # TODO: replaced when the changes table lands (map_changes): read the release's rows there.
-    return {"type": "FeatureCollection", "features": []}
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,7 +52,7 @@ def load_payloads(engine: Engine, release_id: int) -> ViewPayloads:
         "map": release_layer_geojson(engine, release_id, provisional=False),
         "provisional": release_layer_geojson(engine, release_id, provisional=True),
         "diff": release_diff_geojson(engine, release_id),
-        "changes": changes_layer(engine, release_id),
+        "changes": release_changes_geojson(engine, release_id),
     }
     summary = release_summary(engine, release_id)
     summary["layers"] = {name: len(fc["features"]) for name, fc in layers.items()}

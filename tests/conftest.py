@@ -5,7 +5,9 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -61,3 +63,29 @@ def db_url(request: pytest.FixtureRequest) -> str:
     if request.param == "sqlite":
         return request.getfixturevalue("sqlite_url")
     return request.getfixturevalue("pg_url")
+
+
+@dataclass(frozen=True)
+class RemovedCrossing:
+    """A small city whose crossing nearest the centre is removed between tour ``n_before - 1`` and
+    tour ``n_before``: the tours (``gnmap-tour/1``, each simulated from its world), the change."""
+
+    road_map: Any
+    change: Any
+    tours: list[Any]
+    n_before: int
+
+
+@pytest.fixture(scope="session")
+def removed_crossing() -> RemovedCrossing:
+    from pipeline.sim.changes import ChangeKind, change_time_between, plan_changes, simulate_tours_over_time
+    from pipeline.sim.config import SimulatorConfig
+    from pipeline.sim.maps.procedural import CityConfig, generate_city
+
+    city = generate_city(CityConfig(seed=11, size_m=(300.0, 300.0)))
+    config = SimulatorConfig(route_length_m=(300.0, 800.0))
+    n_before, n_after = 40, 28
+    at_ns = change_time_between(config, 5, n_before)
+    (change,) = plan_changes(city, 5, at_ns, [ChangeKind.CROSSING_REMOVED])
+    tours = [s.tour for s in simulate_tours_over_time(city, [change], config, n_before + n_after, 5)]
+    return RemovedCrossing(city, change, tours, n_before)

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 import shapely
 
+from pipeline.align.correction import apply_corrections
+from pipeline.align.estimator import align_tours
 from pipeline.change.config import FreshnessConfig
 from pipeline.change.detect import TileChange, detect_tile_changes
 from pipeline.core.elements import VectorMap
@@ -160,18 +162,23 @@ def freshness_scenarios(quick: bool = False) -> list[FreshnessScenario]:
 
 
 def simulate_scenario(
-    scenario: FreshnessScenario, changed: bool = True
+    scenario: FreshnessScenario, changed: bool = True, aligned: bool = True, n_tours: int | None = None
 ) -> tuple[list[WorldChange], list[WorldTour], int, Projector]:
     """(the changes, the tours in time order through the public record format, projected; how
     many came before the change, the projector). ``changed=False``: the same tours on the
-    unchanged world (the changes are still returned, for reference)."""
+    unchanged world (the changes are still returned, for reference). ``aligned``: pose-corrected
+    against each other, as the service's nightly rebuild does. ``n_tours``: instead of as many
+    after the change as before."""
     config = replace(scenario.simulator, tour_interval_s=3600.0)
     n_before = routes_covering(scenario.road_map, scenario.tours_per_tile, config)
     at_ns = change_time_between(config, scenario.seed, n_before)
     changes = plan_changes(scenario.road_map, scenario.seed, at_ns, ALL_KINDS, scenario.per_kind, strict=False)
-    sims = simulate_tours_over_time(scenario.road_map, changes if changed else [], config, 2 * n_before, scenario.seed)
+    n = 2 * n_before if n_tours is None else n_tours
+    sims = simulate_tours_over_time(scenario.road_map, changes if changed else [], config, n, scenario.seed)
     projector = Projector(scenario.road_map.crs)
     world = [project_to_world(parse_tour(tour_to_json(s.tour), file=f"<{scenario.name}>"), projector) for s in sims]
+    if aligned:
+        world = apply_corrections(world, align_tours(world))
     return changes, world, n_before, projector
 
 
@@ -239,24 +246,24 @@ def false_changes(
     observed = {k: observe_tile(v, k, grid) for k, v in sorted(index.items())}
     n_nights = len(world) // TOURS_PER_NIGHT
     first = max(1, n_nights - nights)
+    upto = {t.tour_id for t in world[: first * TOURS_PER_NIGHT]}
+    listed = {k: detect_tile_changes(_subset(obs, upto), grid, config).changes for k, obs in observed.items()}
     found: list[TileChange] = []
     for night in range(first, n_nights):
-        upto = {t.tour_id for t in world[: (night + 1) * TOURS_PER_NIGHT]}
-        before = {t.tour_id for t in world[: night * TOURS_PER_NIGHT]}
-        new_tours = upto - before
-        for obs in observed.values():
+        new_tours = {t.tour_id for t in world[night * TOURS_PER_NIGHT : (night + 1) * TOURS_PER_NIGHT]}
+        upto |= new_tours
+        for key, obs in observed.items():
             if not new_tours.intersection(obs.tour_ids):
                 continue  # nothing new here tonight: last night's result stands
             tonight = detect_tile_changes(_subset(obs, upto), grid, config).changes
-            last_night = detect_tile_changes(_subset(obs, before), grid, config).changes
             for c in tonight:
                 outline = shapely.Polygon(c.outline_xy_m)
-                seen = any(
+                if not any(
                     p.category is c.category and shapely.intersects(shapely.Polygon(p.outline_xy_m), outline)
-                    for p in last_night
-                )
-                if not seen:
+                    for p in listed[key]
+                ):
                     found.append(c)
+            listed[key] = tonight
     return len(found), found
 
 
@@ -314,7 +321,9 @@ def run_freshness(
         seconds: dict[str, float] = {}
         t0 = time.perf_counter()
         changes, world, n_before, _ = simulate_scenario(scenario)
-        _, unchanged_world, _, _ = simulate_scenario(scenario, changed=False)
+        # the unchanged city gets enough tours for ``false_nights`` nights after a day of history
+        n_unchanged = max(2 * n_before, (false_nights + 2) * TOURS_PER_NIGHT)
+        _, unchanged_world, _, _ = simulate_scenario(scenario, changed=False, n_tours=n_unchanged)
         seconds["simulate"] = time.perf_counter() - t0
         grid = TileGrid(scenario.road_map.crs)
         log(f"[{scenario.name}] {len(changes)} changes, {n_before} tours before, {len(world) - n_before} after")
@@ -375,9 +384,8 @@ def markdown_report(results: Sequence[FreshnessResult], within: int = 3) -> str:
         )
     lines += ["", "| city | area km^2 | nights | false changes | per 10 km^2 and night |", "|---|---:|---:|---:|---:|"]
     for r in results:
-        lines.append(
-            f"| {r.scenario} | {r.area_km2:.2f} | {r.false_nights} | {r.false_changes} | {r.false_per_10km2_night:.1f} |"
-        )
+        rate = f"{r.false_per_10km2_night:.1f}"
+        lines.append(f"| {r.scenario} | {r.area_km2:.2f} | {r.false_nights} | {r.false_changes} | {rate} |")
     if any(r.maps_changed for r in results):
         lines += ["", "| city | tiles | map | F1 changed tiles | F1 unchanged tiles |", "|---|---:|---|---:|---:|"]
         for r in results:

@@ -37,11 +37,17 @@ class FreshnessConfig:
         min_tours_before, min_tours_after: tours at least on each side of a split.
         dilation_px: a tour's drawn pixels are widened by this many pixels before counting (a
             line 0.2 m off still supports its pixel).
+        sensed_margin_m: a tour's footprint is shrunk by this much before counting its misses:
+            at the edge of its sensing range a tour misses far more than its hit rate says, so
+            a run of tours passing a place at the edge would look like a change.
         min_area_m2: a changed area smaller than this is noise, not a change.
         stale_margin_m: around a detected change, the pre-change tours' evidence (drawings and
             footprint) is dropped this far out, so that the fusion sees only post-change tours.
         moved_within_m: a removed and an added area of one class closer than this are one
             change, ``moved``.
+        aside_within_m: a tour that drew an element of the class this close to a pixel did not
+            miss it there: it drew it aside (residual pose error). Moves smaller than this are
+            below what the tours can tell apart and are not claimed.
     """
 
     window_days: float | None = None
@@ -49,13 +55,15 @@ class FreshnessConfig:
     detect: bool = True
     hit_prob: float = 0.6
     ghost_prob: float = 0.05
-    min_evidence: float = 3.0
-    min_tours_before: int = 2
-    min_tours_after: int = 2
+    min_evidence: float = 7.0
+    min_tours_before: int = 4
+    min_tours_after: int = 3
     dilation_px: int = 1
-    min_area_m2: float = 2.0
+    sensed_margin_m: float = 5.0
+    min_area_m2: float = 6.0
     stale_margin_m: float = 2.0
     moved_within_m: float = 3.0
+    aside_within_m: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ghost_prob < self.hit_prob < 1.0:
@@ -66,8 +74,8 @@ class FreshnessConfig:
             raise ValueError("min_recent_tours, min_tours_before and min_tours_after must be >= 1")
         if self.min_evidence <= 0 or self.dilation_px < 0 or self.min_area_m2 < 0:
             raise ValueError("min_evidence must be > 0, dilation_px and min_area_m2 >= 0")
-        if self.stale_margin_m < 0 or self.moved_within_m < 0:
-            raise ValueError("stale_margin_m and moved_within_m must be >= 0")
+        if min(self.stale_margin_m, self.moved_within_m, self.aside_within_m, self.sensed_margin_m) < 0:
+            raise ValueError("the margins and distances must be >= 0")
 
     @property
     def hit_nats(self) -> float:

@@ -32,6 +32,11 @@ from pipeline.core.elements import CATEGORIES, Category, FloatArray
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
+#: Pixels an element must cover before the tile's own hit rate replaces the prior.
+_MIN_RATE_PX = 200
+#: Weight of the prior hit rate, in tours, against a pixel's own record.
+_PRIOR_TOURS = 4.0
+
 
 class ChangeKind(StrEnum):
     ADDED = "added"
@@ -129,34 +134,29 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     if not config.detect or n < config.min_tours_before + config.min_tours_after:
         return ChangeTest([], None)
     order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
-    sensed = obs.rasters[order, FOOTPRINT_CHANNEL].astype(bool)
-    drawn = _dilated(obs.rasters[order, :FOOTPRINT_CHANNEL], config.dilation_px) & sensed[:, None]
-    cum_sensed = np.concatenate([np.zeros((1, *sensed.shape[1:]), np.int16), np.cumsum(sensed, 0, dtype=np.int16)])
-    cum_drawn = np.concatenate([np.zeros((1, *drawn.shape[1:]), np.int16), np.cumsum(drawn, 0, dtype=np.int16)])
+    footprint = obs.rasters[order, FOOTPRINT_CHANNEL]
+    classes = obs.rasters[order, :FOOTPRINT_CHANNEL]
+    drawn = _dilated(classes, config.dilation_px) & (footprint > 0)[:, None]
+    # a miss: the tour passed well inside its range and drew nothing of the class near the pixel
+    near = _dilated(classes, round(config.aside_within_m / grid.resolution_m))
+    missed = _eroded(footprint, round(config.sensed_margin_m / grid.resolution_m))[:, None] & ~near
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
+    splits = np.arange(config.min_tours_before, n - config.min_tours_after + 1)
     changes: list[TileChange] = []
-    stale = np.zeros((obs.n_tours, *sensed.shape[1:]), dtype=bool)
+    stale = np.zeros((obs.n_tours, *footprint.shape[1:]), dtype=bool)
     margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
+    within_px = config.moved_within_m / grid.resolution_m
     for c, category in enumerate(CATEGORIES):
-        best: tuple[int, float, npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
-        for k in range(config.min_tours_before, n - config.min_tours_after + 1):
-            removed, added = _evidence(cum_drawn, cum_sensed, c, k, config)
-            over_r, over_a = removed >= config.min_evidence, added >= config.min_evidence
-            if int(over_r.sum() + over_a.sum()) < min_px:
-                continue
-            # the split the changed pixels support most: a change after tour 6 also shows, weaker,
-            # at every split between 4 and 6 (with misses counted as evidence for the change)
-            total = float(removed[over_r].sum() + added[over_a].sum())
-            if best is None or total > best[1]:
-                best = (k, total, removed, added)
+        best = _best_split(drawn[:, c], missed[:, c], splits, config, min_px)
         if best is None:
             continue
-        k, _, removed, added = best
-        areas = _areas(removed, ChangeKind.REMOVED, cum_sensed, k, config, min_px)
-        areas += _areas(added, ChangeKind.ADDED, cum_sensed, k, config, min_px)
-        if not areas:
-            continue
-        for area in _pair_moves(areas, config.moved_within_m / grid.resolution_m):
+        k, e_before, e_after = best
+        removed, added = np.minimum(e_before, -e_after), np.minimum(e_after, -e_before)
+        passed = drawn[:, c] | missed[:, c]
+        n_before, n_after = passed[:k].sum(axis=0), passed[k:].sum(axis=0)
+        areas = _areas(removed, ChangeKind.REMOVED, n_before, n_after, config, min_px)
+        areas += _areas(added, ChangeKind.ADDED, n_before, n_after, config, min_px)
+        for area in _pair_moves(areas, within_px):
             stale[order[:k]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
                 changes.append(
@@ -176,34 +176,91 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     return ChangeTest(changes, stale if stale.any() else None)
 
 
+def _best_split(
+    drawn: npt.NDArray[np.bool_],
+    missed: npt.NDArray[np.bool_],
+    splits: npt.NDArray[np.int64],
+    config: FreshnessConfig,
+    min_px: int,
+) -> tuple[int, npt.NDArray[np.float32], npt.NDArray[np.float32]] | None:
+    """The split whose changed pixels carry the most evidence (a change after tour 6 also shows,
+    weaker, at every split between 4 and 6), with each side's evidence per pixel (H, W); None
+    when no split changes ``min_px`` pixels. ``drawn``: (T, H, W) the tours that drew each pixel;
+    ``missed``: those that passed it and drew nothing of the class near it; tours in time order.
+
+    Only pixels some tour drew can change (elsewhere both sides say "absent"), so the search runs
+    on those, every split at once: (splits, pixels) arrays instead of a loop over full rasters.
+    """
+    flat = drawn.reshape(len(drawn), -1)
+    candidates = np.flatnonzero(flat.any(axis=0))
+    if len(candidates) < min_px:
+        return None
+    zero = np.zeros((1, len(candidates)), np.float32)
+    cum_drawn = np.concatenate([zero, np.cumsum(flat[:, candidates], axis=0, dtype=np.float32)])
+    cum_missed = np.concatenate([zero, np.cumsum(missed.reshape(len(missed), -1)[:, candidates], 0, np.float32)])
+    a_before, m_before = cum_drawn[splits], cum_missed[splits]  # (K, P)
+    a_after, m_after = cum_drawn[-1] - a_before, cum_missed[-1] - m_before
+    hit, miss = _nats(a_before, m_before, config)  # (K, 1)
+    e_before = a_before * hit - m_before * miss
+    e_after = a_after * hit - m_after * miss
+    changed = np.maximum(np.minimum(e_before, -e_after), np.minimum(e_after, -e_before))
+    over = changed >= config.min_evidence
+    counts = over.sum(axis=1)
+    if counts.max() < min_px:
+        return None
+    totals = np.where(over, changed, 0.0).sum(axis=1)
+    totals[counts < min_px] = -np.inf
+    i = int(np.argmax(totals))
+    # pixels no tour drew: evidence of absence on both sides, as many nats as tours missed them
+    misses_before = missed[: splits[i]].sum(axis=0).astype(np.float32)
+    full_before = -misses_before * float(miss[i, 0])
+    full_after = -(missed.sum(axis=0) - misses_before) * float(miss[i, 0])
+    full_before.flat[candidates] = e_before[i]
+    full_after.flat[candidates] = e_after[i]
+    return int(splits[i]), full_before, full_after
+
+
+def _nats(
+    a_before: npt.NDArray[np.float32], m_before: npt.NDArray[np.float32], config: FreshnessConfig
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """(hit, miss) nats per split, (K, 1) each. ``hit_prob`` is the prior; where the tours before
+    the split hold an element to be there, their share of passing tours that drew it (per pixel,
+    shrunk towards the prior by :data:`_PRIOR_TOURS` tours, then averaged) replaces it, clamped
+    to [4 x ``ghost_prob``, 0.95]. Before the split only: under "no change" that share is the
+    class's hit rate here, and a removal does not lower it. A class the tours draw less often
+    (a curb at the sensing range's edge) makes each miss weaker evidence."""
+    p0, g = config.hit_prob, config.ghost_prob
+    present = a_before * config.hit_nats - m_before * config.miss_nats >= config.min_evidence
+    shrunk = (a_before + _PRIOR_TOURS * p0) / (a_before + m_before + _PRIOR_TOURS)
+    n_present = present.sum(axis=1)
+    mean = np.where(present, shrunk, 0.0).sum(axis=1) / np.maximum(n_present, 1)
+    p = np.clip(np.where(n_present >= _MIN_RATE_PX, mean, p0), 4 * g, 0.95).astype(np.float32)[:, None]
+    return np.log(p / g), np.log((1 - g) / (1 - p))
+
+
 def _dilated(rasters: npt.NDArray[np.uint8], radius_px: int) -> npt.NDArray[np.bool_]:
     """(T, C, H, W) {0, 1} -> bool, each image dilated by a square of half-size ``radius_px``."""
     size = (1, 1, 2 * radius_px + 1, 2 * radius_px + 1)
     return ndimage.maximum_filter(rasters > 0, size=size, mode="constant", cval=False)
 
 
-def _evidence(
-    cum_drawn: npt.NDArray[np.int16], cum_sensed: npt.NDArray[np.int16], c: int, k: int, config: FreshnessConfig
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """Per pixel of class ``c``: the log likelihood ratios of a removal and of an addition at split ``k``."""
-    a_before, s_before = cum_drawn[k, c].astype(np.float32), cum_sensed[k].astype(np.float32)
-    a_after = (cum_drawn[-1, c] - cum_drawn[k, c]).astype(np.float32)
-    s_after = (cum_sensed[-1] - cum_sensed[k]).astype(np.float32)
-    hit, miss = np.float32(config.hit_nats), np.float32(config.miss_nats)
-    e_before = a_before * hit - (s_before - a_before) * miss
-    e_after = a_after * hit - (s_after - a_after) * miss
-    return np.minimum(e_before, -e_after), np.minimum(e_after, -e_before)
+def _eroded(masks: npt.NDArray[np.uint8], radius_px: int) -> npt.NDArray[np.bool_]:
+    """(T, H, W) {0, 1} -> bool, each mask eroded by a square of half-size ``radius_px`` (outside
+    the raster counts as sensed: a footprint does not end at the tile's edge)."""
+    size = (1, 2 * radius_px + 1, 2 * radius_px + 1)
+    return ndimage.minimum_filter(masks > 0, size=size, mode="nearest")
 
 
 def _areas(
     llr: npt.NDArray[np.float32],
     kind: ChangeKind,
-    cum_sensed: npt.NDArray[np.int16],
-    k: int,
+    n_before: npt.NDArray[np.int64],
+    n_after: npt.NDArray[np.int64],
     config: FreshnessConfig,
     min_px: int,
 ) -> list[_Area]:
-    """Connected areas (8-neighbourhood) of pixels at or above the evidence, at least ``min_px``."""
+    """Connected areas (8-neighbourhood) of pixels at or above the evidence, at least ``min_px``;
+    ``n_before``, ``n_after``: (H, W) tours before / after the split that passed each pixel."""
     changed = (llr >= config.min_evidence).astype(np.uint8)
     n, labels, stats, centroids = cv2.connectedComponentsWithStats(changed, connectivity=8)
     out: list[_Area] = []
@@ -217,8 +274,8 @@ def _areas(
                 mask,
                 (float(centroids[label, 0]), float(centroids[label, 1])),
                 float(llr[mask].max()),
-                int(np.median(cum_sensed[k][mask])),
-                int(np.median((cum_sensed[-1] - cum_sensed[k])[mask])),
+                int(np.median(n_before[mask])),
+                int(np.median(n_after[mask])),
             )
         )
     return out

@@ -10,7 +10,7 @@ footprint), ready for tiling and rasterisation.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
@@ -143,3 +143,9 @@ def utc_ns(text: str) -> int:
         dt = dt.replace(tzinfo=UTC)
     delta = dt - datetime(1970, 1, 1, tzinfo=UTC)
     return (delta.days * 86_400 + delta.seconds) * 1_000_000_000 + delta.microseconds * 1000
+
+
+def utc_text(ns: int) -> str:
+    """Integer ns since the epoch -> ``YYYY-MM-DDTHH:MM:SS.mmmZ`` (milliseconds, truncated)."""
+    dt = datetime(1970, 1, 1, tzinfo=UTC) + timedelta(microseconds=ns // 1000)
+    return dt.isoformat(timespec="milliseconds").replace("+00:00", "Z")

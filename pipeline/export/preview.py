@@ -45,3 +45,44 @@ def render_preview(
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img)
     return path
+
+
+#: BGR colour of a change's outline.
+CHANGE_COLOUR = (180, 0, 200)
+
+
+def render_before_after(
+    places: list[tuple[list[MapElement], list[MapElement], np.ndarray]],
+    path: Path,
+    margin_m: float = 15.0,
+    metres_per_px: float = 0.1,
+) -> Path:
+    """One row per changed place: the map before (left) and after (right), each element drawn in
+    its class colour and the change's outline (its ring, (N, 2) CRS metres) in magenta, north up.
+    ``places``: (elements before, elements after, outline) per place."""
+    rows = []
+    for before, after, outline in places:
+        lo, hi = outline.min(axis=0) - margin_m, outline.max(axis=0) + margin_m
+        w, h = (np.ceil((hi - lo) / metres_per_px).astype(int) + 1).tolist()
+
+        def px(xy: np.ndarray, lo: np.ndarray = lo, hi: np.ndarray = hi) -> np.ndarray:
+            return np.column_stack([(xy[:, 0] - lo[0]), (hi[1] - xy[:, 1])]) / metres_per_px
+
+        panels = []
+        for elements in (before, after):
+            img = np.full((h, w, 3), 255, np.uint8)
+            ring = px(np.concatenate([outline, outline[:1]])).round().astype(np.int32)
+            cv2.polylines(img, [ring.reshape(-1, 1, 2)], False, CHANGE_COLOUR, 2, cv2.LINE_AA)
+            for e in elements:
+                line = px(element_polyline(e)).round().astype(np.int32).reshape(-1, 1, 2)
+                cv2.polylines(img, [line], False, COLOURS[e.category], 2, cv2.LINE_AA)
+            panels.append(img)
+        gap = np.full((h, 8, 3), 128, np.uint8)
+        rows.append(np.hstack([panels[0], gap, panels[1]]))
+    if not rows:
+        rows = [np.full((64, 64, 3), 255, np.uint8)]
+    width = max(r.shape[1] for r in rows)
+    padded = [np.pad(r, ((0, 8), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.vstack(padded))
+    return path

@@ -8,7 +8,7 @@ region's metric CRS (metres).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -224,3 +224,50 @@ def format_diff(diff: ReleaseDiff, max_listed: int = 10) -> str:
         ],
     )
     return "\n".join(lines)
+
+
+@dataclass(frozen=True, slots=True)
+class AttributedDiff:
+    """A diff split by cause: the features that changed inside the areas where the newer release
+    detected a change of the world (``world``), and the rest (``refusion``: noise of re-fusing,
+    new tours that saw a little more or less, alignment moving a line by centimetres)."""
+
+    world: ReleaseDiff
+    refusion: ReleaseDiff
+    n_changes: int
+
+
+def attribute_diff(
+    diff: ReleaseDiff, geometry_of: Mapping[str, shapely.Geometry], changed_area: shapely.Geometry, n_changes: int
+) -> AttributedDiff:
+    """Split ``diff`` by whether each changed feature's geometry (``geometry_of``: the newer one for
+    added and moved features, the older one for removed ones, CRS metres) meets ``changed_area``
+    (:func:`pipeline.release.changes.changed_area` of the newer release's changes)."""
+    shapely.prepare(changed_area)
+
+    def inside(fid: str) -> bool:
+        geom = geometry_of.get(fid)
+        return geom is not None and not changed_area.is_empty and bool(changed_area.intersects(geom))
+
+    def part(keep: bool) -> ReleaseDiff:
+        return ReleaseDiff(
+            added=tuple(f for f in diff.added if inside(f) == keep),
+            removed=tuple(f for f in diff.removed if inside(f) == keep),
+            moved=tuple(m for m in diff.moved if inside(m.feature_id) == keep),
+            unchanged=diff.unchanged if not keep else (),
+        )
+
+    return AttributedDiff(part(True), part(False), n_changes)
+
+
+def format_attributed_diff(attributed: AttributedDiff, max_listed: int = 10) -> str:
+    """:func:`format_diff` of each part, under a heading that says which is which."""
+    world, noise = attributed.world, attributed.refusion
+    return "\n".join(
+        [
+            f"changes of the world ({attributed.n_changes} detected by the newer release):"
+            f" {len(world.added)} added, {len(world.removed)} removed, {len(world.moved)} moved",
+            *("  " + line for line in format_diff(world, max_listed).splitlines()[1:]),
+            f"re-fusion noise: {format_diff(noise, max_listed)}",
+        ]
+    )

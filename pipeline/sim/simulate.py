@@ -23,14 +23,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from dataclasses import dataclass
-from datetime import UTC, datetime, timedelta
 
 import numpy as np
 
 from pipeline.core.elements import FloatArray, MapElement
 from pipeline.core.geometry import wrap_360
 from pipeline.core.projection import Projector
-from pipeline.core.tours import Frame, Pose, Tour
+from pipeline.core.tours import Frame, Pose, Tour, utc_text
 from pipeline.sim.config import SimulatorConfig, parse_utc
 from pipeline.sim.error_processes import pose_error_along
 from pipeline.sim.maps.road_map import RoadMap
@@ -184,7 +183,7 @@ def _simulate_one(
     tour = Tour(
         tour_id=f"{vehicle_prefix}-{seed}-{index:05d}",
         vehicle_id=f"{vehicle_prefix}-veh{index % config.n_vehicles:03d}",
-        started_at=_format_utc(started_ns),
+        started_at=utc_text(started_ns),
         frames=frames,
     )
     return SimulatedTour(
@@ -238,9 +237,3 @@ def _sanitize_heading(poses: FloatArray) -> FloatArray:
     out = poses.copy()
     out[:, 2] = wrap_360(out[:, 2])
     return out
-
-
-def _format_utc(ns: int) -> str:
-    """Integer ns since the epoch -> ``YYYY-MM-DDTHH:MM:SS.mmmZ``."""
-    dt = datetime(1970, 1, 1, tzinfo=UTC) + timedelta(microseconds=ns // 1000)
-    return dt.isoformat(timespec="milliseconds").replace("+00:00", "Z")

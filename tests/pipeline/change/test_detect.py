@@ -50,8 +50,8 @@ def test_a_removed_line_is_one_removal_since_the_first_tour_without_it() -> None
 
 
 def test_an_added_line_is_one_addition() -> None:
-    change = _only(detect_tile_changes(_tours([[]] * 6 + [[100]] * 3), GRID, FreshnessConfig()).changes)
-    assert change.kind is ChangeKind.ADDED and change.since_ns == 7 * DAY_NS and change.n_after == 3
+    change = _only(detect_tile_changes(_tours([[]] * 10 + [[100]] * 3), GRID, FreshnessConfig()).changes)
+    assert change.kind is ChangeKind.ADDED and change.since_ns == 11 * DAY_NS and change.n_after == 3
 
 
 def test_a_line_moved_by_two_metres_is_one_move() -> None:
@@ -93,7 +93,8 @@ def test_without_times_or_switched_off_there_is_no_test() -> None:
 
 
 def test_a_change_centred_in_the_halo_is_reported_by_the_neighbour_but_its_evidence_is_dropped_here() -> None:
-    obs = _tours([[5]] * 8 + [[]] * 5, cols=(0, 12))  # top-left halo corner
+    # top-left halo corner; a short piece, so the class's hit rate stays the prior (9 misses needed)
+    obs = _tours([[5]] * 8 + [[]] * 9, cols=(0, 12))
     test = detect_tile_changes(obs, GRID, FreshnessConfig(min_area_m2=0.5))
     assert test.changes == [] and test.stale_px is not None and test.stale_px[:8, 5, 5].all()
 

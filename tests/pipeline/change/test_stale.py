@@ -36,12 +36,12 @@ def test_tours_of_unknown_time_stay() -> None:
 
 
 def test_stale_evidence_is_erased_for_the_old_tours_only() -> None:
-    obs = _obs([1, 2, 3, 4, 5, 6, 7])
+    obs = _obs([1, 2, 3, 4, 5, 6, 7, 8, 9, 10])
     obs.rasters[:, :3] = 0
-    obs.rasters[:3, 1, 100:103, 50:200] = 1  # a divider the first three tours drew, the last four not
+    obs.rasters[:5, 1, 100:103, 50:200] = 1  # a divider the first five tours drew, the last five not
     test = detect_tile_changes(obs, GRID, FreshnessConfig())
     fresh = without_stale(obs, test)
     assert len(test.changes) == 1
-    assert fresh.rasters[:3, :, 101, 120].sum() == 0  # drawing and footprint of the old tours: gone
-    assert (fresh.rasters[3:, 3, 101, 120] == 1).all() and (fresh.rasters[:, 3, 10, 10] == 1).all()
-    assert obs.rasters[:3, 1, 101, 120].all()  # the input is not changed
+    assert fresh.rasters[:5, :, 101, 120].sum() == 0  # drawing and footprint of the old tours: gone
+    assert (fresh.rasters[5:, 3, 101, 120] == 1).all() and (fresh.rasters[:, 3, 10, 10] == 1).all()
+    assert obs.rasters[:5, 1, 101, 120].all()  # the input is not changed
