@@ -97,6 +97,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fa.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'default' too)")
     fa.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     fa.set_defaults(func=_cmd_bench_families)
+    fr = bsub.add_parser("freshness", help="change detection recall and latency, false changes, the map after a change")
+    fr.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for freshness.json/.md")
+    fr.add_argument("--method", default="gnmap", help="the fusion method of the map rows (gnmap, vote, gmm)")
+    fr.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an age-rule field (JSON value)")
+    fr.add_argument("--nights", type=int, default=6, help="nights of new tours on the unchanged city")
+    fr.add_argument("--quick", action="store_true", help="one small city (a smoke run)")
+    fr.set_defaults(func=_cmd_bench_freshness)
     r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
     r.add_argument("--reference", type=Path, default=None, help="default: the shipped default model")
@@ -157,6 +164,20 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
     rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models), args.family)
     json_path, md_path = write_families(rows, args.out)
     print(families_markdown(rows))
+    print(f"wrote {json_path} and {md_path}")
+    return 0
+
+
+def _cmd_bench_freshness(args: argparse.Namespace) -> int:
+    from pipeline.bench.freshness import freshness_scenarios, markdown_report, run_freshness, write_freshness
+    from pipeline.change.config import FreshnessConfig
+    from pipeline.fusion.registry import cached_method
+
+    config = FreshnessConfig().with_overrides(args.set)
+    method = cached_method(args.method).method
+    results = run_freshness(freshness_scenarios(args.quick), method, config, false_nights=args.nights)
+    json_path, md_path = write_freshness(results, config, args.out)
+    print(markdown_report(results))
     print(f"wrote {json_path} and {md_path}")
     return 0
 

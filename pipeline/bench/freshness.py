@@ -8,7 +8,7 @@ from the world at its start. Three questions, each with its own numbers:
   place, the change test (:mod:`pipeline.change.detect`) runs on the tiles around it with the
   tours so far; a change is detected once a reported change of its class meets its place (2 m).
   The latency is the number of post-change tours over the place by then. Changes whose place fewer
-  than ``max_latency`` post-change tours passed are reported apart (not enough tours to tell).
+  than ``within`` post-change tours passed are counted apart (not enough tours to tell).
 * **False changes**, on the same city unchanged with the same tours: nights of 24 tours; at each
   of the last ``false_nights`` nights the test runs on the tiles that night's tours touched, and a
   change that the night before did not list is a false change (an operator would get an event).
@@ -62,6 +62,8 @@ from pipeline.sim.routes import routes_covering
 
 #: A reported change matches a true one when its outline is this close to the changed place, metres.
 MATCH_M = 2.0
+#: Post-change tours over a place the detection is followed for.
+MAX_LATENCY = 12
 #: Tours per night (one an hour).
 TOURS_PER_NIGHT = 24
 #: Seeds of the benchmark cities: seeds no training run and no other benchmark draws.
@@ -208,7 +210,7 @@ def detection_outcomes(
     n_before: int,
     grid: TileGrid,
     config: FreshnessConfig,
-    max_latency: int = 8,
+    max_latency: int = MAX_LATENCY,
 ) -> list[ChangeOutcome]:
     """Per true change: after each post-change tour over its place (up to ``max_latency``), the
     change test on the tiles around it with the tours so far (module docstring)."""
@@ -363,7 +365,7 @@ def markdown_report(results: Sequence[FreshnessResult], within: int = 3) -> str:
     """Per change kind: detected within ``within`` post-change tours, ever, median latency; the false
     changes; the maps."""
     lines = [
-        f"| change | changes | with >= {within} tours after | detected within {within} | detected (<= 8) |"
+        f"| change | changes | with >= {within} tours after | detected within {within} | detected (<= {MAX_LATENCY}) |"
         " median latency (tours) | reported as |",
         "|---|---:|---:|---:|---:|---:|---|",
     ]
