@@ -67,8 +67,8 @@ def db_url(request: pytest.FixtureRequest) -> str:
 
 @dataclass(frozen=True)
 class RemovedCrossing:
-    """A small city whose crossing nearest the centre is removed between tour ``n_before - 1`` and
-    tour ``n_before``: the tours (``gnmap-tour/1``, each simulated from its world), the change."""
+    """A small city with one crossing (planned for the seed) removed between tour ``n_before - 1``
+    and tour ``n_before``: the tours (``gnmap-tour/1``, each simulated from its world), the change."""
 
     road_map: Any
     change: Any

@@ -1,0 +1,71 @@
+"""Changes of the world through the service's units of work (SQLite and PostgreSQL): a removed
+crossing is listed as removed by the release whose tours show it, leaves the map, is exported as
+a layer, stays listed (not new) in the next release, and ``gnmap diff`` attributes it to the world."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import shapely
+
+from db import operations as ops
+from db import queries as q
+from db.export import attributed_diff, export_release
+from db.models import ReleaseKind
+from pipeline.fusion.vote import VoteFusion
+from pipeline.ingest.gnmap_tour import write_tours_jsonl
+from tests.conftest import RemovedCrossing
+
+
+def _full_release(sessions) -> int:  # type: ignore[no-untyped-def]
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=False)
+    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    for batch in ops.batched(jobs, 16):
+        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
+    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    return rid
+
+
+def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_world(  # type: ignore[no-untyped-def]
+    sessions, removed_crossing: RemovedCrossing, tmp_path: Path
+) -> None:
+    n = removed_crossing.n_before
+    write_tours_jsonl(removed_crossing.tours[:n], tmp_path / "before.jsonl")
+    write_tours_jsonl(removed_crossing.tours[n:], tmp_path / "after.jsonl")
+    ops.ingest_file(sessions, tmp_path / "before.jsonl")
+    before = _full_release(sessions)
+    ops.ingest_file(sessions, tmp_path / "after.jsonl")
+    after = _full_release(sessions)
+    again = _full_release(sessions)  # nothing new: the change stays listed, not new
+    place = removed_crossing.change.where_xy_m()
+
+    with sessions() as s:
+        assert not [r for r in q.changes_of_release(s, before) if r.category == "ped_crossing"]
+        listed = [r for r in q.changes_of_release(s, after) if r.outline.intersects(place)]
+        assert [(r.category, r.kind, r.first_release_id) for r in listed] == [("ped_crossing", "removed", after)]
+        stats = q.get_release(s, after).stats  # type: ignore[union-attr]
+        assert stats["new_changes"].get("removed", 0) >= 1 and stats["changes"] == q.change_counts(s, after)
+        kept = [r for r in q.changes_of_release(s, again) if r.outline.intersects(place)]
+        assert [(r.kind, r.first_release_id) for r in kept] == [("removed", after)]
+        assert q.change_counts(s, again, new=True) == {}
+        crossings = {
+            rid: [
+                f
+                for f in q.features_of_release(s, rid)
+                if f.category == "ped_crossing" and shapely.from_wkb(f.geometry_wkb).intersects(place)
+            ]
+            for rid in (before, after)
+        }
+    assert crossings[before] and not crossings[after]
+
+    engine = sessions.kw["bind"]
+    exported = export_release(engine, again, "geojson", tmp_path / "map.geojson")
+    layer = json.loads(exported.changes_path.read_text())
+    assert exported.changes_count == len(layer["features"]) >= 1
+    props = [f["properties"] for f in layer["features"] if f["properties"]["category"] == "ped_crossing"]
+    assert props and all(p["kind"] == "removed" and p["new"] is False and p["first_release"] == after for p in props)
+
+    attributed = attributed_diff(engine, before, after)
+    gone = {f.feature_id for f in crossings[before]}
+    assert gone <= set(attributed.world.removed) and not gone & set(attributed.refusion.removed)
