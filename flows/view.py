@@ -6,7 +6,8 @@ Orchestration only: the rows are read once, at start, through the read-only func
 
 - ``/api/release``: id, region, kind, status, method, created_at, parent_id, features per layer;
 - ``/api/layers/<name>.geojson`` for ``map``, ``provisional``, ``diff`` (vs the parent release,
-  each feature with ``kind`` added / removed / moved) and ``changes`` (:func:`changes_layer`).
+  each feature with ``kind`` added / removed / moved) and ``changes`` (the changes of the world
+  the release detected, :func:`db.export.release_changes_geojson`).
 
 Every feature is in lon/lat degrees (RFC 7946), properties as ``gnmap export`` writes them.
 """

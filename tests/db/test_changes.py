@@ -69,3 +69,28 @@ def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_wo
     attributed = attributed_diff(engine, before, after)
     gone = {f.feature_id for f in crossings[before]}
     assert gone <= set(attributed.world.removed) and not gone & set(attributed.refusion.removed)
+
+
+def test_an_incremental_release_lists_the_change_and_keeps_the_other_tiles_changes(  # type: ignore[no-untyped-def]
+    sessions, removed_crossing: RemovedCrossing, tmp_path: Path
+) -> None:
+    n = removed_crossing.n_before
+    write_tours_jsonl(removed_crossing.tours[:n], tmp_path / "before.jsonl")
+    write_tours_jsonl(removed_crossing.tours[n:], tmp_path / "after.jsonl")
+    ops.ingest_file(sessions, tmp_path / "before.jsonl")
+    full = _full_release(sessions)
+    ops.ingest_file(sessions, tmp_path / "after.jsonl")
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=True)
+    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.INCREMENTAL, "vote", None)
+    for batch in ops.batched(jobs, 16):
+        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
+    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    place = removed_crossing.change.where_xy_m()
+    refused = {(j.key.ix, j.key.iy) for j in changed}
+    with sessions() as s:
+        listed = [r for r in q.changes_of_release(s, rid) if r.outline.intersects(place)]
+        assert [(r.category, r.kind) for r in listed] == [("ped_crossing", "removed")]
+        # the parent's changes of the tiles this release did not re-fuse are carried as they were
+        kept = [r for r in q.changes_of_release(s, full) if r.tile not in refused]
+        carried = [r for r in q.changes_of_release(s, rid) if r.tile not in refused]
+        assert carried == kept
