@@ -229,7 +229,7 @@ def render_change_previews(engine: Engine, release_id: int, path: Path, max_plac
     with session_factory(engine)() as session:
         release = q.get_release(session, release_id)
         assert release is not None
-        new = [r for r in q.changes_of_release(session, release_id) if r.first_release_id == release_id]
+        new = q.changes_of_release(session, release_id, new=True)
         places = []
         for row in new[:max_places]:
             ring = row.outline_xy_m

@@ -615,8 +615,9 @@ def publish_features(
             tiles_fused_or_cached=len(jobs),
             seconds=time.perf_counter() - t0,
         )
-        q.publish_release(session, release, full_stats | _change_stats(session, release.id))
-    return full_stats | _change_stats(session, release.id)
+        full_stats |= _change_stats(session, release.id)
+        q.publish_release(session, release, full_stats)
+    return full_stats
 
 
 def _change_stats(session: Session, release_id: int) -> dict[str, Any]:
@@ -630,7 +631,7 @@ def new_changes(sessions: sessionmaker[Session], release_id: int) -> list[dict[s
     with sessions() as session:
         release = q.get_release(session, release_id)
         assert release is not None
-        rows = [r for r in q.changes_of_release(session, release_id) if r.first_release_id == release_id]
+        rows = q.changes_of_release(session, release_id, new=True)
         projector = Projector(release.crs)
     out = []
     for r in rows:

@@ -605,10 +605,13 @@ def add_changes(session: Session, release_id: int, rows: Iterable[ChangeRow]) ->
 
 
 def changes_of_release(
-    session: Session, release_id: int, tiles: Iterable[tuple[int, int]] | None = None
+    session: Session, release_id: int, tiles: Iterable[tuple[int, int]] | None = None, *, new: bool = False
 ) -> list[ChangeRow]:
-    """A release's changes (only those reported by ``tiles``, if given), by tile and time."""
+    """A release's changes (only those reported by ``tiles``, if given; ``new``: only those it is
+    the first to list), by tile and time."""
     stmt = select(*(getattr(MapChange, c) for c in _CHANGE_COLUMNS)).where(MapChange.release_id == release_id)
+    if new:
+        stmt = stmt.where(MapChange.first_release_id == release_id)
     stmt = stmt.order_by(MapChange.tile_ix, MapChange.tile_iy, MapChange.since_ns, MapChange.id)
     rows = [ChangeRow(*row) for row in session.execute(stmt)]
     if tiles is None:

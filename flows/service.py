@@ -11,6 +11,7 @@ import base64
 import os
 import socket
 import time
+from collections import Counter
 from functools import lru_cache
 from itertools import pairwise
 from pathlib import Path
@@ -54,7 +55,7 @@ CELL_CACHE_MB_VARIABLE = "GNMAP_ALIGN_CACHE_MB"
 TOURS_INGESTED_EVENT = "gnmap.tours.ingested"
 #: The Prefect event a release emits when it lists changes of the world that no release before it
 #: listed (resource ``gnmap.region.<name>``, payload ``{"region", "release_id", "new_changes":
-#: {kind: n}, "changes": {kind: n}}``): a downstream deployment (re-routing, a map review) listens.
+#: {kind: n}}``): a downstream deployment (re-routing, a map review) listens.
 MAP_CHANGED_EVENT = "gnmap.map.changed"
 
 
@@ -356,13 +357,10 @@ def changes_report_task(db_url: str | None, region: str, release_id: int, previe
         f" the change in magenta.\n\n![changes](data:image/png;base64,{encoded})",
         description=f"Where the world changed, release {release_id}",
     )
-    by_kind: dict[str, int] = {}
-    for r in rows:
-        by_kind[r["kind"]] = by_kind.get(r["kind"], 0) + 1
     emit_event(
         MAP_CHANGED_EVENT,
         resource={"prefect.resource.id": f"gnmap.region.{region}", "prefect.resource.name": region},
-        payload={"region": region, "release_id": release_id, "new_changes": by_kind},
+        payload={"region": region, "release_id": release_id, "new_changes": dict(Counter(r["kind"] for r in rows))},
     )
     return {"new_changes": len(rows), "picture": str(path)}
 

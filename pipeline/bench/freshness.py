@@ -189,8 +189,8 @@ def _passed(tour: WorldTour, place: shapely.Geometry) -> bool:
 
 
 def _subset(obs: TileObservations, keep: set[str]) -> TileObservations:
-    idx = np.array([i for i, t in enumerate(obs.tour_ids) if t in keep], dtype=np.int64)
-    return TileObservations(obs.key, obs.rasters[idx], [obs.tour_ids[i] for i in idx], [], obs.started_ns[idx])
+    """The observations of the tours in ``keep``."""
+    return obs.subset(np.array([i for i, t in enumerate(obs.tour_ids) if t in keep], dtype=np.intp))
 
 
 def _keys_meeting(grid: TileGrid, geom: shapely.Geometry, with_halo: bool) -> list[TileKey]:
@@ -279,8 +279,7 @@ def _map_results(
     config: FreshnessConfig,
 ) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int]:
     """The changed and the unchanged tiles: today's fusion, time-aware fusion, post-change tours only."""
-    gt = apply_changes(scenario.road_map, changes, max(c.at_ns for c in changes)).elements if changes else None
-    assert gt is not None
+    gt = apply_changes(scenario.road_map, changes, max((c.at_ns for c in changes), default=0)).elements
     places = shapely.union_all([shapely.buffer(c.where_xy_m(), MATCH_M) for c in changes])
     changed_keys = set(_keys_meeting(grid, places, with_halo=False))
     variants = {

@@ -3,7 +3,8 @@ consistently and not by noise? (``docs/freshness.md``)
 
 Per class and pixel, with the tours ordered by start time and split at ``k`` (older ``[:k]``,
 newer ``[k:]``), each side's evidence that an element is there is
-``e = drawn * hit_nats - (sensed - drawn) * miss_nats`` (:class:`~pipeline.change.config.FreshnessConfig`).
+``e = drawn * hit_nats - missed * miss_nats`` (:class:`~pipeline.change.config.FreshnessConfig`;
+a tour missed a pixel when it passed it well inside its range and drew nothing of the class near it).
 The log likelihood ratio of "the pixel switched state at ``k``" against "it kept its state" is
 ``min(e_before, -e_after)`` for a removal and ``min(e_after, -e_before)`` for an addition: both
 sides must hold their view strongly. Per class the split whose changed pixels carry the most
@@ -55,7 +56,7 @@ class TileChange:
         since_ns: start of the first tour after the change (UTC ns): the world changed between
             ``before_ns`` and ``since_ns``.
         before_ns: start of the last tour before it.
-        n_before, n_after: tours before / after the split that sensed the place.
+        n_before, n_after: tours before / after the split that passed the place (drew or missed it).
         evidence_nats: the strongest per-pixel log likelihood ratio of the change.
         area_m2: the changed pixels' area.
     """

@@ -28,7 +28,7 @@ def within_window(obs: TileObservations, config: FreshnessConfig) -> TileObserva
         keep[timed[np.argsort(times[timed], kind="stable")][-config.min_recent_tours :]] = True
     if keep.all():
         return obs
-    return _subset(obs, np.flatnonzero(keep))
+    return obs.subset(np.flatnonzero(keep))
 
 
 def without_stale(obs: TileObservations, test: ChangeTest) -> TileObservations:
@@ -39,13 +39,3 @@ def without_stale(obs: TileObservations, test: ChangeTest) -> TileObservations:
     rasters = obs.rasters.copy()
     rasters *= ~test.stale_px[:, None]
     return TileObservations(obs.key, rasters, obs.tour_ids, obs.elements, obs.started_ns)
-
-
-def _subset(obs: TileObservations, idx: np.ndarray) -> TileObservations:
-    return TileObservations(
-        obs.key,
-        obs.rasters[idx],
-        [obs.tour_ids[i] for i in idx],
-        [obs.elements[i] for i in idx] if obs.elements else [],
-        obs.started_ns[idx],
-    )

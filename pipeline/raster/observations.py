@@ -47,6 +47,16 @@ class TileObservations:
     def n_tours(self) -> int:
         return int(self.rasters.shape[0])
 
+    def subset(self, idx: npt.NDArray[np.intp]) -> TileObservations:
+        """The observations of the tours at positions ``idx`` (in that order)."""
+        return TileObservations(
+            self.key,
+            self.rasters[idx],
+            [self.tour_ids[i] for i in idx],
+            [self.elements[i] for i in idx] if self.elements else [],
+            self.started_ns[idx] if len(self.started_ns) else self.started_ns,
+        )
+
 
 @dataclass(frozen=True, slots=True)
 class RasterConfig:

@@ -18,24 +18,37 @@ from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from tests.conftest import RemovedCrossing
 
 
-def _full_release(sessions) -> int:  # type: ignore[no-untyped-def]
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=False)
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+def _release(sessions, incremental: bool = False) -> tuple[int, set[tuple[int, int]]]:  # type: ignore[no-untyped-def]
+    """A vote release of the default region: (its id, the tiles whose features it re-fused)."""
+    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=incremental)
+    kind = ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL
+    rid = ops.start_release(sessions, ops.DEFAULT_REGION, kind, "vote", None)
     for batch in ops.batched(jobs, 16):
         ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
     ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
-    return rid
+    return rid, {(j.key.ix, j.key.iy) for j in changed}
+
+
+def _full_release(sessions) -> int:  # type: ignore[no-untyped-def]
+    return _release(sessions)[0]
+
+
+def _tour_files(removed_crossing: RemovedCrossing, tmp_path: Path) -> tuple[Path, Path]:
+    """The tours before and after the change, as two files."""
+    n = removed_crossing.n_before
+    before, after = tmp_path / "before.jsonl", tmp_path / "after.jsonl"
+    write_tours_jsonl(removed_crossing.tours[:n], before)
+    write_tours_jsonl(removed_crossing.tours[n:], after)
+    return before, after
 
 
 def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_world(  # type: ignore[no-untyped-def]
     sessions, removed_crossing: RemovedCrossing, tmp_path: Path
 ) -> None:
-    n = removed_crossing.n_before
-    write_tours_jsonl(removed_crossing.tours[:n], tmp_path / "before.jsonl")
-    write_tours_jsonl(removed_crossing.tours[n:], tmp_path / "after.jsonl")
-    ops.ingest_file(sessions, tmp_path / "before.jsonl")
+    before_file, after_file = _tour_files(removed_crossing, tmp_path)
+    ops.ingest_file(sessions, before_file)
     before = _full_release(sessions)
-    ops.ingest_file(sessions, tmp_path / "after.jsonl")
+    ops.ingest_file(sessions, after_file)
     after = _full_release(sessions)
     again = _full_release(sessions)  # nothing new: the change stays listed, not new
     place = removed_crossing.change.where_xy_m()
@@ -74,19 +87,12 @@ def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_wo
 def test_an_incremental_release_lists_the_change_and_keeps_the_other_tiles_changes(  # type: ignore[no-untyped-def]
     sessions, removed_crossing: RemovedCrossing, tmp_path: Path
 ) -> None:
-    n = removed_crossing.n_before
-    write_tours_jsonl(removed_crossing.tours[:n], tmp_path / "before.jsonl")
-    write_tours_jsonl(removed_crossing.tours[n:], tmp_path / "after.jsonl")
-    ops.ingest_file(sessions, tmp_path / "before.jsonl")
+    before_file, after_file = _tour_files(removed_crossing, tmp_path)
+    ops.ingest_file(sessions, before_file)
     full = _full_release(sessions)
-    ops.ingest_file(sessions, tmp_path / "after.jsonl")
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=True)
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.INCREMENTAL, "vote", None)
-    for batch in ops.batched(jobs, 16):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
-    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    ops.ingest_file(sessions, after_file)
+    rid, refused = _release(sessions, incremental=True)
     place = removed_crossing.change.where_xy_m()
-    refused = {(j.key.ix, j.key.iy) for j in changed}
     with sessions() as s:
         listed = [r for r in q.changes_of_release(s, rid) if r.outline.intersects(place)]
         assert [(r.category, r.kind) for r in listed] == [("ped_crossing", "removed")]
