@@ -123,6 +123,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--batch-size", type=int, default=4)
     m.add_argument("--tours", type=int, default=5)
     m.add_argument("--ops", action="store_true", help="also profile kernel time per operator (batch 8 x 12 tours)")
+    m.add_argument(
+        "--baseline", type=Path, default=None, help="another ONNX file of the network to time in the same rounds"
+    )
+    m.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median is reported")
     m.set_defaults(func=_cmd_bench_model_speed)
     pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
     pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
@@ -206,7 +210,7 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
     path = args.model or default_model_path()
     if path is None:
         raise FileNotFoundError("no model given and none shipped in models/shipped/ (run `gnmap train` first)")
-    report = run_speed(path, batch_size=args.batch_size, n_tours=args.tours)
+    report = run_speed(path, batch_size=args.batch_size, n_tours=args.tours, rounds=args.rounds, baseline=args.baseline)
     write_speed(report, args.out)
     print(report.markdown())
     if args.ops:
@@ -530,6 +534,13 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     )
     ca.add_argument("--quick", action="store_true", help="smaller validation cities (a smoke test, not for shipping)")
     ca.set_defaults(func=_cmd_models_calibrate)
+    rx = msub.add_parser(
+        "reexport",
+        help="export a model again with the current, faster graph from its own weights (parity checked)",
+    )
+    rx.add_argument("paths", type=Path, nargs="*", help="ONNX models with their cards (default: every shipped one)")
+    rx.add_argument("--tolerance", type=float, default=1e-5, help="largest probability change allowed")
+    rx.set_defaults(func=_cmd_models_reexport)
     rj = sub.add_parser("rejections", help="list the most recent rejected inputs and why")
     rj.add_argument("--last", type=_positive_int, default=50, help="how many, newest last (default 50)")
     _db_arg(rj)
@@ -823,6 +834,17 @@ def _cmd_models_approve(args: argparse.Namespace) -> int:
     with session_factory(_engine(args)).begin() as session:
         q.approve_model_version(session, card.sha256, args.path.stem[:200], _json.loads(card.to_json()))
     print(f"approved {args.path} (sha256 {card.sha256}): `--model {args.path}` may run it")
+    return 0
+
+
+def _cmd_models_reexport(args: argparse.Namespace) -> int:
+    from models.reexport import replace_with_reexport
+    from pipeline.fusion.neural import shipped_models
+
+    for path in args.paths or list(shipped_models().values()):
+        report = replace_with_reexport(path, args.tolerance)
+        print(f"{path}: opset {report.opset}, max |dp| {report.parity_max_abs:.1e} against the old file")
+    print("pin the new sha256 in pipeline/fusion/registry.py (PINNED_MODEL_SHA256) for shipped models")
     return 0
 
 

@@ -5,9 +5,10 @@ and returns ``probs`` (B, 4, H, W), the softmax over (background, ped_crossing, 
 boundary). B and T are dynamic, H = W = ``config.image_size_px`` is fixed. The config JSON is
 stored in the model's ``metadata_props`` under :data:`CONFIG_METADATA_KEY`.
 
-Exporter: ``torch.onnx.export(..., dynamo=True, external_data=False)`` with ``torch.export``
-dynamic-shape hints (``Dim``) for B and T. The example inputs use B = 2, T = 3: ``torch.export``
-specialises dimensions whose example size is 1, so the example sizes must be >= 2.
+Exporter: ``torch.onnx.export(..., dynamo=True, external_data=False)`` at opset
+:data:`EXPORT_OPSET` with ``torch.export`` dynamic-shape hints (``Dim``) for B and T. The
+example inputs use B = 2, T = 3: ``torch.export`` specialises dimensions whose example size is
+1, so the example sizes must be >= 2.
 """
 
 from __future__ import annotations
@@ -30,8 +31,23 @@ from models.gnmap_net import GNMapNet
 from pipeline.core.files import atomic_write
 
 CONFIG_METADATA_KEY = "gnmap_config"
+#: ONNX opset of the exported graph. From opset 23 ``scaled_dot_product_attention`` is one
+#: ``Attention`` node (ONNX Runtime >= 1.23 has a CPU kernel) instead of about ten.
+EXPORT_OPSET = 23
 INPUT_NAMES: tuple[str, str] = ("tours", "tour_mask")
 OUTPUT_NAME = "probs"
+
+
+def class_softmax(logits: Tensor) -> Tensor:
+    """Softmax over the class axis of (B, C, H, W) logits, written out: ``exp(x - max) / sum``.
+
+    Equal to ``torch.softmax(logits, dim=1)`` to float rounding. ONNX's ``Softmax`` on axis 1 of
+    an NCHW tensor makes ONNX Runtime transpose the whole tensor to the last axis and back around
+    rows of C = 4 values; these element-wise ops stream it once and made the shipped model about
+    a fifth faster (docs/model.md, "Inference graph").
+    """
+    e = torch.exp(logits - logits.amax(dim=1, keepdim=True))
+    return e / e.sum(dim=1, keepdim=True)
 
 
 class ProbabilityModel(nn.Module):
@@ -43,7 +59,7 @@ class ProbabilityModel(nn.Module):
 
     def forward(self, tours: Tensor, tour_mask: Tensor) -> Tensor:
         """(B, T, 4, H, W), (B, T) -> (B, C, H, W) probabilities."""
-        return torch.softmax(self.model(tours, tour_mask), dim=1)
+        return class_softmax(self.model(tours, tour_mask))
 
 
 def example_inputs(config: GNMapConfig, batch: int, n_tours: int, seed: int = 0) -> tuple[Tensor, Tensor]:
@@ -85,11 +101,12 @@ def export_onnx(model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[st
                 wrapper,
                 example_inputs(config, batch=2, n_tours=3),
                 dynamo=True,
+                opset_version=EXPORT_OPSET,
                 external_data=False,
                 input_names=list(INPUT_NAMES),
                 output_names=[OUTPUT_NAME],
                 dynamic_shapes=dynamic_shapes,
-                optimize=True,
+                optimize=False,  # every parameter stays a named initializer (models/reexport.py)
                 verbose=False,
             )
     finally:

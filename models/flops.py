@@ -22,7 +22,9 @@ class FlopReport:
         n_tours: T used for the count.
         batch_size: tiles in the counted batch.
         total_flops: FLOPs for the whole batch.
-        by_module: FLOPs per top-level submodule of :class:`GNMapNet` (whole batch).
+        by_module: FLOPs per top-level submodule of :class:`GNMapNet` (whole batch), and under
+            ``"net"`` what the network's own methods compute outside them (the patch head's
+            product in :meth:`GNMapNet.coarse_logits`, the tours' masked sum).
     """
 
     n_tours: int
@@ -74,4 +76,6 @@ def count_flops(model: GNMapNet, n_tours: int, batch_size: int = 1) -> FlopRepor
     for key, depth, flops in entries:
         if depth == shallowest[key]:
             by_module[key] = by_module.get(key, 0) + flops
-    return FlopReport(n_tours, batch_size, int(counter.get_total_flops()), by_module)
+    total = int(counter.get_total_flops())
+    by_module["net"] = total - sum(by_module.values())
+    return FlopReport(n_tours, batch_size, total, by_module)

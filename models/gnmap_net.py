@@ -232,9 +232,11 @@ def summarize_tours(tours: Tensor, tour_mask: Tensor) -> Tensor:
         (B, 7, H, W): masked mean over tours of the 4 channels (fraction of tours that drew the
         pixel / sensed it), then per category the fraction of *sensing* tours that drew it, in [0, 1].
     """
-    m = tour_mask.to(tours.dtype)[:, :, None, None, None]  # (B, T, 1, 1, 1)
-    total = (tours * m).sum(dim=1)  # (B, 4, H, W)
-    count = m.sum(dim=1).clamp_min(1.0)  # (B, 1, 1, 1)
+    m = tour_mask.to(tours.dtype)  # (B, T)
+    # The masked sum over T as one contraction: ONNX Runtime runs it as one kernel, a few per cent
+    # faster than a Mul and a ReduceSum over a middle axis of the largest tensor (docs/model.md).
+    total = torch.einsum("bt,btchw->bchw", m, tours)  # (B, 4, H, W)
+    count = m.sum(dim=1).clamp_min(1.0)[:, None, None, None]  # (B, 1, 1, 1)
     mean = total / count
     support = (total[:, :3] / total[:, 3:4].clamp_min(1.0)).clamp(0.0, 1.0)  # (B, 3, H, W)
     return torch.cat([mean, support], dim=1)
@@ -422,11 +424,27 @@ class GNMapNet(nn.Module):
     def forward_segmentation(self, decoded: Tensor, tours: Tensor, tour_mask: Tensor) -> Tensor:
         """decoded (B, N, D) -> per-pixel logits (B, C, H, W): patch head, unpatchify, refine
         (the refinement only with ``config.consensus_refiner``)."""
-        g = self.config.grid_size
-        coarse = unpatchify(self.seg_head(decoded), self.config.patch_size_px, g, g)  # (B, C, H, W)
+        coarse = self.coarse_logits(decoded)  # (B, C, H, W)
         if not self.config.consensus_refiner:  # the paper's output path (an ablation)
             return coarse
         return self.refiner(coarse, summarize_tours(tours, tour_mask))
+
+    def coarse_logits(self, decoded: Tensor) -> Tensor:
+        """decoded (B, N, D) -> patch-wise logits (B, C, H, W): ``unpatchify(seg_head(decoded))``.
+
+        ``seg_head`` lays each token's outputs out as (p, p, C). Its rows are reordered to (C, p, p)
+        before the product, so that placing the pixels moves runs of p contiguous values instead
+        of gathering every C-th one: the same numbers, and ONNX Runtime's transpose of the largest
+        token tensor gets cheaper (docs/model.md, "Inference graph").
+        """
+        p, g, C = self.config.patch_size_px, self.config.grid_size, self.config.num_classes
+        D = decoded.shape[2]
+        weight = self.seg_head.weight.view(p, p, C, D).permute(2, 0, 1, 3).reshape(C * p * p, D)
+        bias = self.seg_head.bias.view(p, p, C).permute(2, 0, 1).reshape(C * p * p)
+        x = F.linear(decoded, weight, bias)  # (B, N, C*p*p), (C, p, p) inside
+        B = x.shape[0]
+        x = x.reshape(B, g, g, C, p, p).permute(0, 3, 1, 4, 2, 5)  # (B, C, h, p, w, p)
+        return x.reshape(B, C, g * p, g * p)
 
     def forward(self, tours: Tensor, tour_mask: Tensor) -> Tensor:
         """tours (B, T, 4, H, W) float {0, 1}, tour_mask (B, T) -> logits (B, C, H, W)."""

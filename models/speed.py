@@ -33,22 +33,39 @@ class SpeedReport:
     floor_tiles_per_s: float
     ort_tiles_per_s: float
     torch_tiles_per_s: float
+    #: Another ONNX file of the same network timed in the same rounds (e.g. the previous export).
+    baseline_model: str | None = None
+    baseline_tiles_per_s: float | None = None
 
     @property
     def ort_vs_floor(self) -> float:
         return self.floor_tiles_per_s / self.ort_tiles_per_s
 
-    def as_dict(self) -> dict[str, float | int | str]:
-        return {**asdict(self), "ort_vs_floor": self.ort_vs_floor}
+    @property
+    def speedup(self) -> float | None:
+        """ORT tiles/s of the model over the baseline's, both measured in the same rounds."""
+        return None if self.baseline_tiles_per_s is None else self.ort_tiles_per_s / self.baseline_tiles_per_s
+
+    def as_dict(self) -> dict[str, float | int | str | None]:
+        return {**asdict(self), "ort_vs_floor": self.ort_vs_floor, "speedup": self.speedup}
 
     def markdown(self) -> str:
-        return (
+        rows = [(self.model, self.ort_tiles_per_s)]
+        if self.baseline_model is not None and self.baseline_tiles_per_s is not None:
+            rows.insert(0, (f"{self.baseline_model} (baseline)", self.baseline_tiles_per_s))
+        text = (
             "| model | threads | batch x tours | GFLOP/tile | matmul GFLOP/s | floor tiles/s | ORT tiles/s |"
             " PyTorch eager tiles/s | floor / ORT |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
-            f"| {self.model} | {self.threads} | {self.batch_size} x {self.n_tours} | {self.gflops_per_tile:.2f} |"
-            f" {self.matmul_gflops_per_s:.0f} | {self.floor_tiles_per_s:.1f} | {self.ort_tiles_per_s:.2f} |"
-            f" {self.torch_tiles_per_s:.2f} | {self.ort_vs_floor:.1f}x |\n"
         )
+        for name, rate in rows:
+            text += (
+                f"| {name} | {self.threads} | {self.batch_size} x {self.n_tours} | {self.gflops_per_tile:.2f} |"
+                f" {self.matmul_gflops_per_s:.0f} | {self.floor_tiles_per_s:.1f} | {rate:.2f} |"
+                f" {self.torch_tiles_per_s:.2f} | {self.floor_tiles_per_s / rate:.1f}x |\n"
+            )
+        if self.speedup is not None:
+            text += f"\n{self.model} runs {self.speedup:.2f}x the baseline's tiles/s (same rounds, same inputs).\n"
+        return text
 
 
 def matmul_gflops_per_s(n: int = 1024, repeats: int = 10) -> float:
@@ -81,8 +98,17 @@ def _interleaved_median(fns: Sequence[Callable[[], object]], repeats: int, round
 
 
 def run_speed(
-    onnx_path: Path, batch_size: int = 4, n_tours: int = 5, repeats: int = 3, rounds: int = 5, seed: int = 0
+    onnx_path: Path,
+    batch_size: int = 4,
+    n_tours: int = 5,
+    repeats: int = 3,
+    rounds: int = 5,
+    seed: int = 0,
+    baseline: Path | None = None,
 ) -> SpeedReport:
+    """Tiles/s of ``onnx_path`` on ONNX Runtime and of the same architecture in PyTorch eager;
+    with ``baseline``, also of that ONNX file (an earlier export of the network, read without a
+    card: a benchmark input, never served), in the same interleaved rounds."""
     import onnxruntime as ort
 
     from pipeline.fusion.model_card import load_verified_model
@@ -102,11 +128,17 @@ def run_speed(
     session = ort.InferenceSession(model_bytes, opts, providers=["CPUExecutionProvider"])
     net = GNMapNet(config).eval()
     t_tours, t_mask = torch.from_numpy(tours), torch.from_numpy(mask)
+    feeds = {"tours": tours, "tour_mask": mask}
+    contenders: list[Callable[[], object]] = [
+        lambda: session.run(None, feeds),
+        lambda: net.predict_proba(t_tours, t_mask),
+    ]
+    if baseline is not None:
+        base_session = ort.InferenceSession(str(baseline), opts, providers=["CPUExecutionProvider"])
+        contenders.append(lambda: base_session.run(None, feeds))
     with torch.no_grad():
-        feeds = {"tours": tours, "tour_mask": mask}
-        ort_s, torch_s = _interleaved_median(
-            [lambda: session.run(None, feeds), lambda: net.predict_proba(t_tours, t_mask)], repeats, rounds
-        )
+        seconds = _interleaved_median(contenders, repeats, rounds)
+    ort_s, torch_s = seconds[0], seconds[1]
     flops = count_flops(net, n_tours, batch_size=1).flops_per_tile
     rate = matmul_gflops_per_s()
     return SpeedReport(
@@ -119,6 +151,8 @@ def run_speed(
         floor_tiles_per_s=rate * 1e9 / flops,
         ort_tiles_per_s=batch_size / ort_s,
         torch_tiles_per_s=batch_size / torch_s,
+        baseline_model=None if baseline is None else baseline.name,
+        baseline_tiles_per_s=None if baseline is None else batch_size / seconds[2],
     )
 
 

@@ -48,6 +48,9 @@ class ModelCard:
         quality: free-form quality table, e.g. ``{"val": {"f1": 0.74, "miou": 0.61}}``.
         created_at: ISO-8601 UTC time the card was written.
         format: card format tag.
+        export: how the file was re-exported from an earlier one, if it was (``models/reexport.py``:
+            the old file's sha256, the opset, the parity with the old file and when); empty for a
+            file as training exported it.
     """
 
     model_file: str
@@ -59,6 +62,7 @@ class ModelCard:
     quality: dict[str, Any] = field(default_factory=dict)
     created_at: str = ""
     format: str = CARD_FORMAT
+    export: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2, sort_keys=True)

@@ -89,8 +89,8 @@ def classic_method(name: str, calibrated: bool = True) -> VoteFusion | GMMFusion
 #: sha256 of each model shipped in ``models/shipped/`` (a test fails when a shipped file and
 #: its pin differ: a retrained model is pinned here in the same commit).
 PINNED_MODEL_SHA256 = {
-    "gnmap-default": "30de7e7a4c3d0e6d718a91e7f43a207a9019ecc603ffdd329e2ce03a9554fa2b",
-    "gnmap-default-nopretrain": "13b9ac8551305dc8ba71ddc0715d0a20224d2db75a47a98b2797688837912b00",
+    "gnmap-default": "145bf39a9a65522dd9e29f921007d02ae136520bc253272572509775dbc640df",
+    "gnmap-default-nopretrain": "a65b59a5de166570e1734c214d6d4e2cad38024792d233e3eca9401a298a4187",
 }
 
 

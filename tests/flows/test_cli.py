@@ -140,6 +140,10 @@ def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.Ca
                 "2",
                 "--tours",
                 "2",
+                "--baseline",
+                str(tmp_path / "gnmap-tiny.onnx"),  # the same file: a speed-up near 1
+                "--rounds",
+                "2",
             ]
         )
         == 0
@@ -147,6 +151,9 @@ def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.Ca
     report = json.loads((tmp_path / "b" / "model_speed.json").read_text())
     assert report["ort_tiles_per_s"] > 0 and report["torch_tiles_per_s"] > 0
     assert report["gflops_per_tile"] > 0 and report["floor_tiles_per_s"] > 0
+    assert report["baseline_tiles_per_s"] > 0
+    assert report["speedup"] == pytest.approx(report["ort_tiles_per_s"] / report["baseline_tiles_per_s"])
+    assert "(baseline)" in (tmp_path / "b" / "model_speed.md").read_text()
 
 
 def test_parse_overrides() -> None:

@@ -94,3 +94,25 @@ def test_read_config_of_a_foreign_onnx_file(tmp_path: Path) -> None:
     onnx.save(onnx.helper.make_model(graph), tmp_path / "foreign.onnx")
     with pytest.raises(ValueError, match="gnmap_config"):
         read_onnx_config(tmp_path / "foreign.onnx")
+
+
+def test_class_softmax_equals_torch_softmax_even_for_huge_logits() -> None:
+    from models.export import class_softmax
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 4, 5, 6, generator=g) * 30.0
+    logits[0, :, 0, 0] = torch.tensor([1e4, -1e4, 0.0, 1e4])  # exp would overflow without the max
+    got = class_softmax(logits)
+    assert torch.allclose(got, torch.softmax(logits, dim=1), atol=1e-6, rtol=0.0)
+    assert torch.allclose(got.sum(dim=1), torch.ones(2, 5, 6), atol=1e-6)
+
+
+def test_graph_has_one_attention_node_per_block_and_no_class_axis_softmax(exported: tuple[GNMapNet, Path]) -> None:
+    """The faster graph (docs/model.md, "Inference graph"): opset-23 attention, written-out softmax."""
+    from models.export import EXPORT_OPSET
+
+    proto = onnx.load(str(exported[1]))
+    ops = [n.op_type for n in proto.graph.node]
+    assert {o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")} == {EXPORT_OPSET}
+    assert ops.count("Attention") == CFG.encoder_depth + CFG.decoder_depth
+    assert "Softmax" not in ops

@@ -56,6 +56,16 @@ def test_without_the_consensus_refiner_the_output_is_the_patch_head_alone() -> N
     assert model.initialize_from_pretrained(_model(seed=3).state_dict())
 
 
+def test_coarse_logits_are_the_unpatchified_patch_head() -> None:
+    """The channel-major product (a faster graph) computes exactly ``unpatchify(seg_head(x))``."""
+    model = _model()
+    decoded = torch.randn(2, TINY.num_patches, TINY.embed_dim, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        expected = unpatchify(model.seg_head(decoded), TINY.patch_size_px, TINY.grid_size, TINY.grid_size)
+        got = model.coarse_logits(decoded)
+    torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)  # the same products, reordered
+
+
 def test_pretrain_path_shapes() -> None:
     model = _model().train()
     gt = (torch.rand(3, 3, H, H) < 0.1).float()
