@@ -57,11 +57,19 @@ class GNMapConfig:
     dropout: float = 0.0
 
     # --- convolutional parts ---
-    #: Output channels of the tour encoder's stride-2 3x3 convs; one stage per halving, so its
-    #: length is log2(patch_size_px). A 1x1 conv then projects to D.
+    #: Output channels of the tour encoder's stages: the stem, then one stride-2 3x3 conv per
+    #: further halving, so its length is 1 + log2(patch_size_px / stem_stride). A 1x1 conv then
+    #: projects to D.
     cnn_channels: tuple[int, ...] = (16, 32, 64, 96)
+    #: Stride of the tour encoder's first conv (the stem). 2: a 3x3 conv at stride 2, like every
+    #: later stage. 4: a 4x4 conv at stride 4 in place of the first two halvings; kernel = stride,
+    #: so every pixel lies in exactly one window and no line falls between samples, and the
+    #: largest activation of the network shrinks 4x (a leaner full-resolution path, for speed).
+    stem_stride: int = 2
     #: Width of the full-resolution 3x3 refinement convs after the patch-wise segmentation head.
     refine_channels: int = 16
+    #: Number of those 3x3 convs (1 or 2), each followed by GELU, before the 1x1 output conv.
+    refine_depth: int = 2
     #: The full-resolution output path: the consensus prior of the tours plus the refinement convs
     #: (:class:`models.gnmap_net.Refiner`). ``False`` is the paper's output, the patch-wise
     #: linear head alone: an ablation, to see what the transformer (and its pretraining) does
@@ -139,8 +147,15 @@ class GNMapConfig:
             raise ValueError(f"patch_size_px must be a power of two >= 2, got {p}")
         if self.image_size_px <= 0 or self.image_size_px % p:
             raise ValueError(f"image_size_px {self.image_size_px} must be a positive multiple of patch {p}")
-        if len(self.cnn_channels) != int(math.log2(p)):
-            raise ValueError(f"cnn_channels needs log2({p}) = {int(math.log2(p))} stages, got {len(self.cnn_channels)}")
+        if self.stem_stride not in (2, 4) or self.stem_stride > p:
+            raise ValueError(f"stem_stride must be 2 or 4 (and at most patch {p}), got {self.stem_stride}")
+        stages = 1 + int(math.log2(p // self.stem_stride))
+        if len(self.cnn_channels) != stages:
+            raise ValueError(
+                f"cnn_channels needs 1 + log2({p} / {self.stem_stride}) = {stages} stages, got {len(self.cnn_channels)}"
+            )
+        if self.refine_depth not in (1, 2):
+            raise ValueError(f"refine_depth must be 1 or 2, got {self.refine_depth}")
         if self.embed_dim % self.num_heads or self.embed_dim % 4:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by num_heads and by 4")
         if not 0.0 <= self.mask_ratio < 1.0 or int(self.num_patches * (1.0 - self.mask_ratio)) < 1:

@@ -175,17 +175,21 @@ class PostLNBlock(nn.Module):
 class TourEncoder(nn.Module):
     """Shared CNN applied to every tour: (B*T, C_in, H, W) -> (B*T, N, D) patch features.
 
-    ``log2(p)`` stride-2 3x3 convs (each followed by GELU) bring H down to h = H / p; a 1x1 conv
-    projects to D. A 3x3 kernel at stride 2 overlaps its neighbours, so no 1-px line falls
-    between samples.
+    A stem conv at ``stem_stride``, then stride-2 3x3 convs (each followed by GELU), bring H down
+    to h = H / p; a 1x1 conv projects to D. A 3x3 kernel at stride 2 overlaps its neighbours and
+    the 4x4 stem at stride 4 tiles the image, so no 1-px line falls between samples.
     """
 
-    def __init__(self, in_channels: int, channels: tuple[int, ...], embed_dim: int) -> None:
+    def __init__(self, in_channels: int, channels: tuple[int, ...], embed_dim: int, stem_stride: int = 2) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         c = in_channels
-        for c_out in channels:
-            layers += [nn.Conv2d(c, c_out, kernel_size=3, stride=2, padding=1), nn.GELU()]
+        for i, c_out in enumerate(channels):
+            if i == 0 and stem_stride == 4:
+                conv = nn.Conv2d(c, c_out, kernel_size=4, stride=4)
+            else:
+                conv = nn.Conv2d(c, c_out, kernel_size=3, stride=2, padding=1)
+            layers += [conv, nn.GELU()]
             c = c_out
         self.stages = nn.Sequential(*layers)
         self.proj = nn.Conv2d(c, embed_dim, kernel_size=1)
@@ -255,10 +259,10 @@ class Refiner(nn.Module):
     full-resolution tour rasters.
     """
 
-    def __init__(self, num_classes: int, channels: int, summary_channels: int = 7) -> None:
+    def __init__(self, num_classes: int, channels: int, summary_channels: int = 7, depth: int = 2) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(num_classes + summary_channels, channels, kernel_size=3, padding=1)
-        self.conv2 = nn.Conv2d(channels, channels, kernel_size=3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, kernel_size=3, padding=1) if depth == 2 else None
         self.out = nn.Conv2d(channels, num_classes, kernel_size=1)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
@@ -272,7 +276,8 @@ class Refiner(nn.Module):
         prior = self.prior_scale * (support - 0.5) + self.prior_bias
         prior = torch.cat([torch.zeros_like(prior[:, :1]), prior], dim=1)  # background logit 0
         x = F.gelu(self.conv1(torch.cat([coarse, summary], dim=1)))
-        x = F.gelu(self.conv2(x))
+        if self.conv2 is not None:
+            x = F.gelu(self.conv2(x))
         return coarse + prior + self.out(x)
 
 
@@ -303,11 +308,11 @@ class GNMapNet(nn.Module):
         self.mask_token = nn.Parameter(torch.zeros(1, 1, D))
         self.pretrain_head = nn.Linear(D, p * p)  # tokens -> p*p pixels
         # --- finetuning-only parts
-        self.tour_encoder = TourEncoder(config.in_channels, config.cnn_channels, D)
+        self.tour_encoder = TourEncoder(config.in_channels, config.cnn_channels, D, config.stem_stride)
         self.tour_fusion = TourFusion(D)
         self.seg_head = nn.Linear(D, p * p * config.num_classes)  # tokens -> p*p*C logits
         if config.consensus_refiner:
-            self.refiner = Refiner(config.num_classes, config.refine_channels)
+            self.refiner = Refiner(config.num_classes, config.refine_channels, depth=config.refine_depth)
         # --- the shared autoencoder
         pos = sincos_pos_embed_2d(D, config.grid_size)  # (1, N, D)
         self.register_buffer("pos_embed", pos, persistent=False)

@@ -65,6 +65,17 @@ def test_parity_without_the_consensus_refiner(tmp_path: Path) -> None:
     assert check_parity(model, path, n_tours_list=(1, 4), batch=2) < PARITY_ATOL
 
 
+def test_parity_of_the_lean_path(tmp_path: Path) -> None:
+    config = dataclasses.replace(CFG, stem_stride=4, cnn_channels=CFG.cnn_channels[1:], refine_depth=1)
+    torch.manual_seed(0)
+    model = GNMapNet(config)
+    with torch.no_grad():
+        model.refiner.out.weight.normal_(std=0.1)
+    path = export_onnx(model, config, tmp_path / "lean.onnx")
+    assert read_onnx_config(path) == config
+    assert check_parity(model, path, n_tours_list=(1, 4), batch=2) < PARITY_ATOL
+
+
 def test_export_leaves_the_callers_model_alone(exported: tuple[GNMapNet, Path]) -> None:
     model, _ = exported
     assert model.training  # exported from a copy in eval mode

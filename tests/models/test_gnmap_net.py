@@ -66,6 +66,29 @@ def test_coarse_logits_are_the_unpatchified_patch_head() -> None:
     torch.testing.assert_close(got, expected, atol=1e-6, rtol=0)  # the same products, reordered
 
 
+def test_lean_path_stem_stride_4_and_one_refine_conv() -> None:
+    """The leaner full-resolution path: a 4x4 stem at stride 4 and one 3x3 refinement conv."""
+    lean = dataclasses.replace(TINY, stem_stride=4, cnn_channels=TINY.cnn_channels[1:], refine_depth=1)
+    model = _model(config=lean)
+    stem = model.tour_encoder.stages[0]
+    assert stem.kernel_size == (4, 4) and stem.stride == (4, 4) and stem.padding == (0, 0)
+    assert model.refiner.conv2 is None
+    tours, mask = _tours(2, 3), torch.ones(2, 3)
+    with torch.no_grad():
+        probs = model.predict_proba(tours, mask)
+    assert probs.shape == (2, TINY.num_classes, H, H)
+    torch.testing.assert_close(probs.sum(dim=1), torch.ones(2, H, H), atol=1e-5, rtol=0)
+    # kernel = stride: every pixel lies in exactly one stem window, so a 1-px line at any offset
+    # reaches the features
+    with torch.no_grad():
+        stem.weight.fill_(1.0)
+        stem.bias.zero_()
+        for offset in range(4):
+            line = torch.zeros(1, 4, H, H)
+            line[0, 1, :, offset] = 1.0
+            assert stem(line)[0, :, :, 0].min() > 0
+
+
 def test_pretrain_path_shapes() -> None:
     model = _model().train()
     gt = (torch.rand(3, 3, H, H) < 0.1).float()
@@ -368,6 +391,9 @@ def test_config_json_roundtrip_and_presets() -> None:
         {"class_weights": (1.0, 1.0)},
         {"batch_size": 0},
         {"encoder_depth": 0},
+        {"stem_stride": 3},
+        {"stem_stride": 4},  # the stem replaces two halvings: cnn_channels must lose a stage
+        {"refine_depth": 3},
     ],
 )
 def test_invalid_configs_are_rejected(changes: dict[str, object]) -> None:
