@@ -36,6 +36,8 @@ class SpeedReport:
     #: Another ONNX file of the same network timed in the same rounds (e.g. the previous export).
     baseline_model: str | None = None
     baseline_tiles_per_s: float | None = None
+    #: The baseline's own FLOPs per tile (its architecture may differ from the model's).
+    baseline_gflops_per_tile: float | None = None
 
     @property
     def ort_vs_floor(self) -> float:
@@ -50,18 +52,20 @@ class SpeedReport:
         return {**asdict(self), "ort_vs_floor": self.ort_vs_floor, "speedup": self.speedup}
 
     def markdown(self) -> str:
-        rows = [(self.model, self.ort_tiles_per_s)]
+        rows = [(self.model, self.ort_tiles_per_s, self.gflops_per_tile)]
         if self.baseline_model is not None and self.baseline_tiles_per_s is not None:
-            rows.insert(0, (f"{self.baseline_model} (baseline)", self.baseline_tiles_per_s))
+            gflops = self.baseline_gflops_per_tile or self.gflops_per_tile
+            rows.insert(0, (f"{self.baseline_model} (baseline)", self.baseline_tiles_per_s, gflops))
         text = (
             "| model | threads | batch x tours | GFLOP/tile | matmul GFLOP/s | floor tiles/s | ORT tiles/s |"
             " PyTorch eager tiles/s | floor / ORT |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
         )
-        for name, rate in rows:
+        for name, rate, gflops in rows:
+            floor = self.matmul_gflops_per_s / gflops
+            eager = f"{self.torch_tiles_per_s:.2f}" if name == self.model else "-"  # eager runs the model's config
             text += (
-                f"| {name} | {self.threads} | {self.batch_size} x {self.n_tours} | {self.gflops_per_tile:.2f} |"
-                f" {self.matmul_gflops_per_s:.0f} | {self.floor_tiles_per_s:.1f} | {rate:.2f} |"
-                f" {self.torch_tiles_per_s:.2f} | {self.floor_tiles_per_s / rate:.1f}x |\n"
+                f"| {name} | {self.threads} | {self.batch_size} x {self.n_tours} | {gflops:.2f} |"
+                f" {self.matmul_gflops_per_s:.0f} | {floor:.1f} | {rate:.2f} | {eager} | {floor / rate:.1f}x |\n"
             )
         if self.speedup is not None:
             text += f"\n{self.model} runs {self.speedup:.2f}x the baseline's tiles/s (same rounds, same inputs).\n"
@@ -133,9 +137,14 @@ def run_speed(
         lambda: session.run(None, feeds),
         lambda: net.predict_proba(t_tours, t_mask),
     ]
+    base_flops: float | None = None
     if baseline is not None:
+        from models.export import read_onnx_config
+
         base_session = ort.InferenceSession(str(baseline), opts, providers=["CPUExecutionProvider"])
         contenders.append(lambda: base_session.run(None, feeds))
+        base_net = GNMapNet(read_onnx_config(baseline)).eval()
+        base_flops = count_flops(base_net, n_tours, batch_size=1).flops_per_tile
     with torch.no_grad():
         seconds = _interleaved_median(contenders, repeats, rounds)
     ort_s, torch_s = seconds[0], seconds[1]
@@ -153,6 +162,7 @@ def run_speed(
         torch_tiles_per_s=batch_size / torch_s,
         baseline_model=None if baseline is None else baseline.name,
         baseline_tiles_per_s=None if baseline is None else batch_size / seconds[2],
+        baseline_gflops_per_tile=None if base_flops is None else base_flops / 1e9,
     )
 
 

@@ -71,6 +71,8 @@ COMPARISONS: tuple[tuple[str, str], ...] = (
     ("gnmap w/ pretraining", "vote"),
     ("gnmap w/ pretraining", "gmm"),
     ("gnmap w/ pretraining + alignment", "gnmap w/ pretraining"),
+    ("gnmap lean", "gnmap w/ pretraining"),
+    ("gnmap lean + alignment", "gnmap w/ pretraining + alignment"),
 )
 
 

@@ -50,14 +50,14 @@ def classic_methods() -> list[MethodSpec]:
 
 
 def model_methods(with_alignment: bool = True) -> list[MethodSpec]:
-    from pipeline.fusion.neural import OnnxFusion
+    from pipeline.fusion.neural import ALIGNED_MODEL_ROWS, OnnxFusion
 
     specs: list[MethodSpec] = []
     for row, path in available_models().items():
         fusion = OnnxFusion(path)
         specs.append(MethodSpec(row, fusion))
-        if with_alignment and row == "gnmap w/ pretraining":
-            specs.append(MethodSpec("gnmap w/ pretraining + alignment", fusion, aligned=True))
+        if with_alignment and row in ALIGNED_MODEL_ROWS:
+            specs.append(MethodSpec(f"{row} + alignment", fusion, aligned=True))
     return specs
 
 

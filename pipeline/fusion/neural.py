@@ -30,7 +30,10 @@ CONFIG_METADATA_KEY = "gnmap_config"
 SHIPPED_MODEL_ROWS: dict[str, str] = {
     "gnmap w/o pretraining": "gnmap-default-nopretrain",
     "gnmap w/ pretraining": "gnmap-default",
+    "gnmap lean": "gnmap-lean",  # the leaner full-resolution path (docs/model.md), w/ pretraining
 }
+#: Rows that the quality table also runs on aligned tours (``<row> + alignment``).
+ALIGNED_MODEL_ROWS: tuple[str, ...] = ("gnmap w/ pretraining", "gnmap lean")
 #: The model the service uses by default.
 DEFAULT_MODEL_STEM = "gnmap-default"
 _INPUTS = ("tours", "tour_mask")

@@ -91,6 +91,7 @@ def classic_method(name: str, calibrated: bool = True) -> VoteFusion | GMMFusion
 PINNED_MODEL_SHA256 = {
     "gnmap-default": "145bf39a9a65522dd9e29f921007d02ae136520bc253272572509775dbc640df",
     "gnmap-default-nopretrain": "a65b59a5de166570e1734c214d6d4e2cad38024792d233e3eca9401a298a4187",
+    "gnmap-lean": "3864616932886bde38ffd493db16f8a206c9c1e1e26b6eef1795a0e26e8ce6f5",
 }
 
 

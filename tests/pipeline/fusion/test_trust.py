@@ -93,3 +93,13 @@ def test_a_model_copied_elsewhere_keeps_its_pin(shipped: Path, tmp_path: Path) -
     shutil.copy(shipped, copy)
     shutil.copy(shipped.with_name(shipped.stem + ".card.json"), tmp_path)
     assert parse_method_spec(resolve_method("gnmap", copy))[1] == copy.resolve()
+
+
+def test_the_lean_shipped_model_runs_without_approval_with_its_calibration() -> None:
+    """``--model models/shipped/gnmap-lean.onnx``: pinned, so no approval; calibrated for itself."""
+    lean = neural.shipped_models_dir() / "gnmap-lean.onnx"
+    spec = resolve_method("gnmap", lean)
+    assert parse_method_spec(spec)[2] == PINNED_MODEL_SHA256["gnmap-lean"]
+    fusion = neural.OnnxFusion(lean)
+    assert fusion.confidence is not None  # its own confidence model, keyed to its sha256
+    assert fusion.config["stem_stride"] == 4 and fusion.config["refine_depth"] == 1
