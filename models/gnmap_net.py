@@ -249,8 +249,8 @@ def summarize_tours(tours: Tensor, tour_mask: Tensor) -> Tensor:
 class Refiner(nn.Module):
     """Residual full-resolution refinement: [coarse logits (C), tour summary (7)] -> logits (C).
 
-    ``logits = coarse + prior + out(conv(conv([coarse, summary])))`` where ``prior`` is the
-    per-pixel consensus of the tours as a logit: for each element class c, ``scale_c *
+    ``logits = coarse + prior + out(conv(conv([coarse, summary])))`` (one conv with ``depth`` 1),
+    where ``prior`` is the per-pixel consensus of the tours as a logit: for each element class c, ``scale_c *
     (support_c - 0.5) + bias_c`` (support = fraction of sensing tours that drew c; background 0).
     The learnable scale starts at :data:`PRIOR_SCALE_INIT`, so an untrained network already votes
     like the classic per-pixel fusion, and training learns the *corrections* (completion of what
