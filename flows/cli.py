@@ -100,7 +100,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fr = bsub.add_parser("freshness", help="change detection recall and latency, false changes, the map after a change")
     fr.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for freshness.json/.md")
     fr.add_argument("--method", default="gnmap", help="the fusion method of the map rows (gnmap, vote, gmm)")
-    fr.add_argument("--set", action="append", default=[], metavar="NAME=VALUE", help="an age-rule field (JSON value)")
+    _set_arg(fr, "NAME=VALUE", "an age-rule field (JSON value)")
     fr.add_argument("--nights", type=int, default=6, help="nights of new tours on the unchanged city")
     fr.add_argument("--quick", action="store_true", help="one small city (a smoke run)")
     fr.set_defaults(func=_cmd_bench_freshness)
@@ -265,6 +265,11 @@ def _method_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _set_arg(p: argparse.ArgumentParser, metavar: str, helptext: str) -> None:
+    """A repeatable ``--set NAME=VALUE`` override (parsed by the command)."""
+    p.add_argument("--set", action="append", default=[], metavar=metavar, help=helptext)
+
+
 def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -355,12 +360,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--name", default=None, help="model file stem (default gnmap-<preset>[-nopretrain])")
     p.add_argument("--procedural-only", action="store_true", help="do not use the Karlsruhe training patches")
-    p.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a GNMapConfig field of the preset (VALUE as JSON, else a string), e.g. finetune_steps=300",
+    _set_arg(
+        p,
+        "FIELD=VALUE",
+        "override a GNMapConfig field of the preset (VALUE as JSON, else a string), e.g. finetune_steps=300",
     )
     p.add_argument("--no-prefect", action="store_true", help="run the recipe directly, without a Prefect flow")
     p.set_defaults(func=_cmd_train)
@@ -489,12 +492,8 @@ def _add_service(sub: argparse._SubParsersAction) -> None:
     auto.set_defaults(func=_cmd_regions_auto)
     fr = rsub.add_parser("freshness", help="show or set a region's age rule: window, change test (docs/freshness.md)")
     fr.add_argument("name")
-    fr.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="NAME=VALUE",
-        help="a FreshnessConfig field, value as JSON, e.g. window_days=90, detect=false, min_evidence=6",
+    _set_arg(
+        fr, "NAME=VALUE", "a FreshnessConfig field, value as JSON, e.g. window_days=90, detect=false, min_evidence=6"
     )
     fr.add_argument("--reset", action="store_true", help="back to the defaults")
     _db_arg(fr, sub=True)

@@ -75,14 +75,20 @@ def example_inputs(config: GNMapConfig, batch: int, n_tours: int, seed: int = 0)
     return tours, tour_mask
 
 
-def export_onnx(model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[str]) -> Path:
+def export_onnx(
+    model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[str], config_text: str | None = None
+) -> Path:
     """Write ``model`` as a self-contained ONNX file (weights inside) with the config in its metadata.
 
     A CPU copy of the model is exported in eval mode (the caller's model is left as it is). Runs
-    ``onnx.checker.check_model`` on the result and writes the file atomically.
+    ``onnx.checker.check_model`` on the result and writes the file atomically. ``config_text``: the
+    config JSON to store instead of ``config.to_json()`` (a re-export keeps its source's text, see
+    ``models/reexport.py``); it must read back as ``config``.
     """
     if model.config.to_json() != config.to_json():
         raise ValueError("config does not match model.config")
+    if config_text is not None and GNMapConfig.from_json(config_text) != config:
+        raise ValueError("config_text does not read back as config")
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     wrapper = ProbabilityModel(copy.deepcopy(model).cpu()).eval()
@@ -112,7 +118,7 @@ def export_onnx(model: GNMapNet, config: GNMapConfig, path: str | os.PathLike[st
     finally:
         registry_log.setLevel(previous_level)
     proto = program.model_proto
-    _set_metadata(proto, CONFIG_METADATA_KEY, config.to_json())
+    _set_metadata(proto, CONFIG_METADATA_KEY, config.to_json() if config_text is None else config_text)
     onnx.checker.check_model(proto, full_check=True)
     with atomic_write(out) as tmp:
         onnx.save_model(proto, tmp, save_as_external_data=False)
@@ -128,13 +134,19 @@ def _set_metadata(proto: onnx.ModelProto, key: str, value: str) -> None:
     entry.key, entry.value = key, value
 
 
+def config_text(proto: onnx.ModelProto, source: object = "model") -> str:
+    """The config JSON stored in an exported model's metadata, verbatim (``source`` names the
+    model in the error)."""
+    for prop in proto.metadata_props:
+        if prop.key == CONFIG_METADATA_KEY:
+            return prop.value
+    raise ValueError(f"{source}: no {CONFIG_METADATA_KEY!r} in the ONNX metadata")
+
+
 def read_onnx_config(path: str | os.PathLike[str]) -> GNMapConfig:
     """The :class:`GNMapConfig` stored in an exported model's metadata."""
     proto = onnx.load_model(os.fspath(path), load_external_data=False)
-    for prop in proto.metadata_props:
-        if prop.key == CONFIG_METADATA_KEY:
-            return GNMapConfig.from_json(prop.value)
-    raise ValueError(f"{path}: no {CONFIG_METADATA_KEY!r} in the ONNX metadata")
+    return GNMapConfig.from_json(config_text(proto, path))
 
 
 def check_parity(

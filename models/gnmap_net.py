@@ -23,8 +23,8 @@ Every transformer block is the paper's post-LN block: ``U' = MSA(U) + U; U = LN(
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import NamedTuple
+from collections.abc import Mapping, Sequence
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F  # noqa: N812 (the PyTorch idiom)
@@ -119,6 +119,18 @@ def sincos_pos_embed_2d(embed_dim: int, grid_size: int) -> Tensor:
 
     emb = torch.cat([encode(rows), encode(cols)], dim=1)  # (N, D)
     return emb.float().unsqueeze(0)
+
+
+def check_weights(found: Mapping[str, Any], expected: Mapping[str, Tensor], keys: Sequence[str], source: str) -> None:
+    """Raise ``ValueError`` when one of ``keys`` is missing from ``found`` or has another shape
+    than in ``expected`` (a different architecture), so a partial copy cannot leave random weights.
+    ``found`` holds tensors or arrays (anything with a ``shape``); ``source`` names it in the message."""
+    missing = [k for k in keys if k not in found]
+    if missing:
+        raise ValueError(f"{source} lacks {len(missing)} weights, e.g. {missing[:3]}")
+    wrong = [k for k in keys if tuple(found[k].shape) != tuple(expected[k].shape)]
+    if wrong:
+        raise ValueError(f"{source} has other shapes for {wrong[:3]} (a different config?)")
 
 
 # ----------------------------------------------------------------------------- building blocks
@@ -478,12 +490,7 @@ class GNMapNet(nn.Module):
         """
         own = self.state_dict()
         keys = [k for k in own if k.startswith(pretrained_prefixes(self.config))]
-        missing = [k for k in keys if k not in state]
-        if missing:
-            raise ValueError(f"pretrained state lacks {len(missing)} shared keys, e.g. {missing[:3]}")
-        wrong = [k for k in keys if tuple(state[k].shape) != tuple(own[k].shape)]
-        if wrong:
-            raise ValueError(f"pretrained state has other shapes for {wrong[:3]} (different config?)")
+        check_weights(state, own, keys, "pretrained state")
         with torch.no_grad():
             for k in keys:
                 own[k].copy_(state[k])

@@ -28,8 +28,8 @@ import torch
 from onnx import numpy_helper
 
 from models.config import GNMapConfig
-from models.export import CONFIG_METADATA_KEY, EXPORT_OPSET, INPUT_NAMES, OUTPUT_NAME, example_inputs, export_onnx
-from models.gnmap_net import GNMapNet
+from models.export import EXPORT_OPSET, INPUT_NAMES, OUTPUT_NAME, config_text, example_inputs, export_onnx
+from models.gnmap_net import GNMapNet, check_weights
 from pipeline.core.files import atomic_write
 
 _PREFIX = "model."  # ProbabilityModel's attribute: the exporter names parameters model.<key>
@@ -53,13 +53,6 @@ class ReexportReport:
         }
 
 
-def _config_of(proto: onnx.ModelProto) -> GNMapConfig:
-    for prop in proto.metadata_props:
-        if prop.key == CONFIG_METADATA_KEY:
-            return GNMapConfig.from_json(prop.value)
-    raise ValueError(f"no {CONFIG_METADATA_KEY!r} in the ONNX metadata")
-
-
 def state_dict_from_onnx(proto: onnx.ModelProto, config: GNMapConfig) -> dict[str, torch.Tensor]:
     """The inference weights of a :class:`GNMapNet` stored in an exported graph, by state-dict key.
 
@@ -81,35 +74,23 @@ def state_dict_from_onnx(proto: onnx.ModelProto, config: GNMapConfig) -> dict[st
         found.setdefault(key, arrays[matmul.input[1]].T)
     expected = GNMapNet(config).state_dict()
     needed = [k for k in expected if not k.startswith(PRETRAINING_ONLY)]
-    missing = [k for k in needed if k not in found]
-    if missing:
-        raise ValueError(f"the graph lacks {len(missing)} weights, e.g. {missing[:3]}")
-    wrong = [k for k in needed if tuple(found[k].shape) != tuple(expected[k].shape)]
-    if wrong:
-        raise ValueError(f"the graph has other shapes for {wrong[:3]} than its config")
+    check_weights(found, expected, needed, "the graph")
     return {k: torch.from_numpy(np.array(found[k], dtype=np.float32)) for k in needed}
 
 
 def model_from_onnx(path: str | os.PathLike[str]) -> GNMapNet:
     """The network in an exported file (eval mode); pretraining-only parts keep their init."""
-    proto = onnx.load_model(os.fspath(path))
-    config = _config_of(proto)
+    return _model_from_proto(onnx.load_model(os.fspath(path)), path)
+
+
+def _model_from_proto(proto: onnx.ModelProto, source: object) -> GNMapNet:
+    config = GNMapConfig.from_json(config_text(proto, source))
     net = GNMapNet(config).eval()
     state = state_dict_from_onnx(proto, config)
     result = net.load_state_dict(state, strict=False)
     if result.unexpected_keys or any(not k.startswith(PRETRAINING_ONLY) for k in result.missing_keys):
         raise ValueError(f"state dict does not fit: {result}")  # pragma: no cover - checked above
     return net
-
-
-def _keep_config_text(source: Path, target: Path) -> None:
-    """Give ``target`` the config JSON of ``source`` verbatim: the card compares it as text, and
-    an older config's missing fields keep their documented meaning (``LEGACY_PRETRAINING``)."""
-    text = next(p.value for p in onnx.load_model(os.fspath(source)).metadata_props if p.key == CONFIG_METADATA_KEY)
-    proto = onnx.load_model(os.fspath(target))
-    next(p for p in proto.metadata_props if p.key == CONFIG_METADATA_KEY).value = text
-    with atomic_write(target) as tmp:
-        onnx.save_model(proto, tmp, save_as_external_data=False)
 
 
 def onnx_parity(
@@ -137,9 +118,11 @@ def reexport(source: str | os.PathLike[str], target: str | os.PathLike[str], tol
     ``tolerance``: then the new graph is not the same function.
     """
     src, dst = Path(source), Path(target)
-    net = model_from_onnx(src)
-    export_onnx(net, net.config, dst)
-    _keep_config_text(src, dst)
+    proto = onnx.load_model(os.fspath(src))
+    net = _model_from_proto(proto, src)
+    # The source's config text verbatim: the card compares it as text, and an older config's
+    # missing fields keep their documented meaning (``LEGACY_PRETRAINING``).
+    export_onnx(net, net.config, dst, config_text=config_text(proto, src))
     parity = onnx_parity(src, dst, net.config)
     if not parity <= tolerance:
         dst.unlink(missing_ok=True)
