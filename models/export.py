@@ -118,11 +118,31 @@ def export_onnx(
     finally:
         registry_log.setLevel(previous_level)
     proto = program.model_proto
+    strip_stack_traces(proto)
     _set_metadata(proto, CONFIG_METADATA_KEY, config.to_json() if config_text is None else config_text)
     onnx.checker.check_model(proto, full_check=True)
     with atomic_write(out) as tmp:
         onnx.save_model(proto, tmp, save_as_external_data=False)
     return out
+
+
+#: Node metadata the torch exporter fills with the Python stack of each op: source paths and line
+#: numbers of the exporting checkout, so the file's bytes (and its pinned sha256) changed with any
+#: edit under ``models/`` or another checkout path although the graph did not.
+STACK_TRACE_KEY = "pkg.torch.onnx.stack_trace"
+
+
+def strip_stack_traces(proto: onnx.ModelProto) -> None:
+    """Drop :data:`STACK_TRACE_KEY` from every node, so an export depends on the graph only; the
+    op's module path (``namespace``, ``pkg.torch.onnx.name_scopes``) stays for profiling."""
+    graphs = [proto.graph, *(f for f in proto.functions)]
+    while graphs:
+        graph = graphs.pop()
+        for node in graph.node:
+            keep = [p for p in node.metadata_props if p.key != STACK_TRACE_KEY]
+            del node.metadata_props[:]
+            node.metadata_props.extend(keep)
+            graphs.extend(a.g for a in node.attribute if a.type == onnx.AttributeProto.GRAPH)
 
 
 def _set_metadata(proto: onnx.ModelProto, key: str, value: str) -> None:

@@ -127,3 +127,15 @@ def test_graph_has_one_attention_node_per_block_and_no_class_axis_softmax(export
     assert {o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")} == {EXPORT_OPSET}
     assert ops.count("Attention") == CFG.encoder_depth + CFG.decoder_depth
     assert "Softmax" not in ops
+
+
+def test_export_keeps_no_source_paths_so_its_bytes_follow_the_graph(exported: tuple[GNMapNet, Path]) -> None:
+    """The exporter's per-node stack traces (paths and line numbers of this checkout) are dropped;
+    the module path of each op stays."""
+    from models.export import STACK_TRACE_KEY
+
+    raw = exported[1].read_bytes()
+    assert str(Path(__file__).resolve().parents[2]).encode() not in raw
+    keys = {p.key for n in onnx.load(str(exported[1])).graph.node for p in n.metadata_props}
+    assert STACK_TRACE_KEY not in keys
+    assert "namespace" in keys
