@@ -94,6 +94,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="directory of gnmap-heldout-FAMILY.onnx models trained with the family left out (default: shipped model)",
     )
+    fa.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="ONNX model for the families without a held-out model (default: the shipped default)",
+    )
     fa.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'default' too)")
     fa.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     fa.set_defaults(func=_cmd_bench_families)
@@ -165,7 +171,7 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
     unknown = sorted(set(args.family or ()) - {DEFAULT, *FAMILIES})
     if unknown:
         raise ValueError(f"unknown family {unknown[0]!r}; expected one of {DEFAULT}, {', '.join(FAMILIES)}")
-    rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models), args.family)
+    rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models, args.model), args.family)
     json_path, md_path = write_families(rows, args.out)
     print(families_markdown(rows))
     print(f"wrote {json_path} and {md_path}")

@@ -6,7 +6,7 @@ every test scenario of :func:`pipeline.bench.suite.scenarios` is simulated with 
 its held-out setting and fused by ``vote`` and by the model for that family. The protocol's model
 for a family is one trained with the family left out (``gnmap train --set training_noise=families
 --set held_out_family=NAME``, found as ``gnmap-heldout-NAME.onnx`` in ``models_dir``); where there
-is none, the shipped model stands in, and the report says so: it was trained on
+is none, the shipped model (or ``--model``) stands in, and the report says so: it was trained on
 ``SimulatorConfig.randomized`` noise, which varies some families' knobs within a factor of 2 but
 never reaches their held-out settings, and never draws blind stretches or lateral offsets.
 Rows are scored as the quality table's (:func:`pipeline.bench.quality.run_scenario`).
@@ -100,18 +100,21 @@ def run_families(
     return rows
 
 
-def shipped_or_held_out(models_dir: Path | None) -> Callable[[str], tuple[FusionMethod, str]]:
-    """The protocol's model for a family if ``models_dir`` holds one, else the shipped default."""
+def shipped_or_held_out(
+    models_dir: Path | None, stand_in: Path | None = None
+) -> Callable[[str], tuple[FusionMethod, str]]:
+    """The protocol's model for a family if ``models_dir`` holds one, else ``stand_in`` (default:
+    the shipped default model)."""
     from pipeline.fusion.neural import OnnxFusion, default_model_path
 
     def model_for(family: str) -> tuple[FusionMethod, str]:
         held = models_dir / f"gnmap-heldout-{family}.onnx" if models_dir is not None else None
         if held is not None and held.is_file():
             return OnnxFusion(held), f"trained without {family} ({held.name})"
-        path = default_model_path()
+        path = stand_in or default_model_path()
         if path is None:
             raise FileNotFoundError("no shipped model in models/shipped/ and no held-out model for " + family)
-        return OnnxFusion(path), "shipped model (not trained with the family held out)"
+        return OnnxFusion(path), f"{path.name} (not trained with the family held out)"
 
     return model_for
 

@@ -39,3 +39,20 @@ def test_rows_markdown_and_json(tmp_path: Path) -> None:
     json_path, md_path = write_families(rows, tmp_path)
     data = json.loads(json_path.read_text())
     assert [d["family"] for d in data] == [DEFAULT, "lateral-offset"] and md_path.read_text() == text
+
+
+def test_the_held_out_model_is_used_where_the_directory_has_one_else_the_stand_in(tmp_path: Path) -> None:
+    import shutil
+
+    from pipeline.bench.families import shipped_or_held_out
+    from pipeline.fusion.model_card import shipped_models_dir
+
+    lean, default = shipped_models_dir() / "gnmap-lean.onnx", shipped_models_dir() / "gnmap-default.onnx"
+    shutil.copy(lean, tmp_path / "gnmap-heldout-ghosts.onnx")
+    shutil.copy(lean.with_suffix(".card.json"), tmp_path / "gnmap-heldout-ghosts.card.json")
+    model_for = shipped_or_held_out(tmp_path, stand_in=default)
+    held, source = model_for("ghosts")
+    assert source == "trained without ghosts (gnmap-heldout-ghosts.onnx)"
+    stand_in, source = model_for("pose")
+    assert source.startswith("gnmap-default.onnx (not trained")
+    assert (held.card.model_file, stand_in.card.model_file) == ("gnmap-lean.onnx", "gnmap-default.onnx")
