@@ -164,7 +164,14 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_families(args: argparse.Namespace) -> int:
-    from pipeline.bench.families import DEFAULT, families_markdown, run_families, shipped_or_held_out, write_families
+    from pipeline.bench.families import (
+        DEFAULT,
+        families_markdown,
+        families_summary_markdown,
+        run_families,
+        shipped_or_held_out,
+        write_families,
+    )
     from pipeline.bench.suite import scenarios
     from pipeline.sim.families import FAMILIES
 
@@ -173,6 +180,7 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
         raise ValueError(f"unknown family {unknown[0]!r}; expected one of {DEFAULT}, {', '.join(FAMILIES)}")
     rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models, args.model), args.family)
     json_path, md_path = write_families(rows, args.out)
+    print(families_summary_markdown(rows))
     print(families_markdown(rows))
     print(f"wrote {json_path} and {md_path}")
     return 0

@@ -136,10 +136,31 @@ def families_markdown(rows: Sequence[FamilyRow]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def families_summary_markdown(rows: Sequence[FamilyRow]) -> str:
+    """The README's table: one line per family, ``vote / model`` F1 per scenario, and in how many
+    scenarios the model beats vote (F1 and every class)."""
+    scenario_names = list(dict.fromkeys(r.scenario.split("/")[0] for r in rows))
+    lines = [
+        "| family | " + " | ".join(scenario_names) + " | beats vote (F1 and every class) |",
+        "|---|" + "---:|" * len(scenario_names) + "---|",
+    ]
+    for family in dict.fromkeys(r.family for r in rows):
+        mine = {r.scenario.split("/")[0]: r for r in rows if r.family == family}
+        cells = [
+            f"{percent_cell(mine[n].vote.pixel.F1)} / {percent_cell(mine[n].model.pixel.F1)}" if n in mine else "-"
+            for n in scenario_names
+        ]
+        wins = sum(r.beats_vote for r in mine.values())
+        lines.append(f"| {family} | " + " | ".join(cells) + f" | {wins} of {len(mine)} |")
+    return "\n".join(lines) + "\n"
+
+
 def write_families(rows: Sequence[FamilyRow], out_dir: Path) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out_dir / "families.json", out_dir / "families.md"
     data = [r.as_dict() for r in rows]
     json_path.write_text(json.dumps(data, indent=2, default=nan_to_none) + "\n")
-    md_path.write_text(families_markdown(rows))
+    md_path.write_text(
+        "F1 (%) as `vote / model`:\n\n" + families_summary_markdown(rows) + "\nPer class:\n\n" + families_markdown(rows)
+    )
     return json_path, md_path

@@ -5,7 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pipeline.bench.families import DEFAULT, families_markdown, family_scenarios, run_families, write_families
+from pipeline.bench.families import (
+    DEFAULT,
+    families_markdown,
+    families_summary_markdown,
+    family_scenarios,
+    run_families,
+    write_families,
+)
 from pipeline.bench.quality import Scenario
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.families import FAMILIES
@@ -38,7 +45,12 @@ def test_rows_markdown_and_json(tmp_path: Path) -> None:
     assert text.count("\n") == 4 and "| lateral-offset | city | vote stand-in |" in text
     json_path, md_path = write_families(rows, tmp_path)
     data = json.loads(json_path.read_text())
-    assert [d["family"] for d in data] == [DEFAULT, "lateral-offset"] and md_path.read_text() == text
+    assert [d["family"] for d in data] == [DEFAULT, "lateral-offset"] and md_path.read_text().endswith(text)
+    summary = families_summary_markdown(rows)
+    assert summary.splitlines()[0] == "| family | city | beats vote (F1 and every class) |"
+    f1 = f"{100 * rows[1].vote.pixel.F1:.1f}"
+    assert summary.splitlines()[3] == f"| lateral-offset | {f1} / {f1} | 0 of 1 |"
+    assert summary in md_path.read_text()
 
 
 def test_the_held_out_model_is_used_where_the_directory_has_one_else_the_stand_in(tmp_path: Path) -> None:
