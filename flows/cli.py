@@ -103,6 +103,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fa.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'default' too)")
     fa.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     fa.set_defaults(func=_cmd_bench_families)
+    cg = bsub.add_parser("crossing-groups", help="overlapping ground-truth crossings and the Chamfer ceiling they set")
+    cg.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for crossing_groups.json/.md")
+    cg.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
+    cg.set_defaults(func=_cmd_bench_crossing_groups)
     fr = bsub.add_parser("freshness", help="change detection recall and latency, false changes, the map after a change")
     fr.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for freshness.json/.md")
     fr.add_argument("--method", default="gnmap", help="the fusion method of the map rows (gnmap, vote, gmm)")
@@ -182,6 +186,17 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
     json_path, md_path = write_families(rows, args.out)
     print(families_summary_markdown(rows))
     print(families_markdown(rows))
+    print(f"wrote {json_path} and {md_path}")
+    return 0
+
+
+def _cmd_bench_crossing_groups(args: argparse.Namespace) -> int:
+    from pipeline.bench.crossing_groups import crossing_groups_markdown, measure, write_crossing_groups
+    from pipeline.bench.suite import scenarios
+
+    rows = [measure(s.name, s.road_map.elements) for s in scenarios(args.quick)]
+    json_path, md_path = write_crossing_groups(rows, args.out)
+    print(crossing_groups_markdown(rows))
     print(f"wrote {json_path} and {md_path}")
     return 0
 
