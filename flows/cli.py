@@ -105,6 +105,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fa.set_defaults(func=_cmd_bench_families)
     cg = bsub.add_parser("crossing-groups", help="overlapping ground-truth crossings and the Chamfer ceiling they set")
     cg.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for crossing_groups.json/.md")
+    cg.add_argument("--fuse", action="store_true", help="also fuse each map with the leg split off and on")
     cg.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     cg.set_defaults(func=_cmd_bench_crossing_groups)
     fr = bsub.add_parser("freshness", help="change detection recall and latency, false changes, the map after a change")
@@ -191,12 +192,31 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_crossing_groups(args: argparse.Namespace) -> int:
-    from pipeline.bench.crossing_groups import crossing_groups_markdown, measure, write_crossing_groups
+    from pipeline.bench.crossing_groups import (
+        crossing_groups_markdown,
+        leg_split_markdown,
+        leg_split_rows,
+        measure,
+        write_crossing_groups,
+    )
     from pipeline.bench.suite import scenarios
 
-    rows = [measure(s.name, s.road_map.elements) for s in scenarios(args.quick)]
-    json_path, md_path = write_crossing_groups(rows, args.out)
+    maps = scenarios(args.quick)
+    rows = [measure(s.name, s.road_map.elements) for s in maps]
+    fused = []
+    if args.fuse:
+        from pipeline.bench.quality import MethodSpec
+        from pipeline.fusion.neural import OnnxFusion, default_model_path
+        from pipeline.fusion.registry import classic_method
+
+        methods = [MethodSpec("vote", classic_method("vote"))]
+        if (model := default_model_path()) is not None:
+            methods.append(MethodSpec("gnmap w/ pretraining", OnnxFusion(model)))
+        fused = [row for s in maps for row in leg_split_rows(s, methods)]
+    json_path, md_path = write_crossing_groups(rows, args.out, fused)
     print(crossing_groups_markdown(rows))
+    if fused:
+        print(leg_split_markdown(fused))
     print(f"wrote {json_path} and {md_path}")
     return 0
 

@@ -10,6 +10,10 @@ that polygon to one leg at most, and only if it lies close enough to it.
 This diagnostic counts those groups per map. It also scores the best that such a vectorizer can
 do: the ground truth with each group unioned, against the ground truth, on every tile that the
 ground truth touches. Nothing is fused, so it runs in seconds.
+
+With ``--fuse`` it also fuses each map (the quality table's tours and scoring) with the leg split
+of :mod:`pipeline.vectorize.crossing_legs` off and on (``VectorizeConfig.crossing_leg_probe_m``),
+for ``vote`` and the shipped model.
 """
 
 from __future__ import annotations
@@ -24,10 +28,13 @@ import shapely
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
 from pipeline.core.elements import Category, MapElement, VectorMap
 from pipeline.core.geometry import ccw_exterior
 from pipeline.core.tiles import TileGrid
-from pipeline.eval.evaluate import evaluate_maps, percent_cell
+from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, percent_cell
+from pipeline.eval.metric import f1_score
+from pipeline.vectorize.config import VectorizeConfig
 
 #: Two crossings overlap when they share more than this area (square metres): more than touching
 #: or a rounding sliver.
@@ -114,9 +121,75 @@ def crossing_groups_markdown(rows: Sequence[CrossingGroups]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_crossing_groups(rows: Sequence[CrossingGroups], out_dir: Path) -> tuple[Path, Path]:
+def write_crossing_groups(
+    rows: Sequence[CrossingGroups], out_dir: Path, fused: Sequence[LegSplitRow] = ()
+) -> tuple[Path, Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out_dir / "crossing_groups.json", out_dir / "crossing_groups.md"
-    json_path.write_text(json.dumps([asdict(r) for r in rows], indent=2) + "\n")
-    md_path.write_text(crossing_groups_markdown(rows))
+    data = {"ground_truth": [asdict(r) for r in rows], "fused": [asdict(r) for r in fused]}
+    json_path.write_text(json.dumps(data, indent=2) + "\n")
+    text = crossing_groups_markdown(rows)
+    if fused:
+        text += f"\nFused, published maps, leg split off and on (probe {LEG_PROBE_M:g} m):\n\n"
+        text += leg_split_markdown(fused)
+    md_path.write_text(text)
     return json_path, md_path
+
+
+#: The leg split's probe in the ``--fuse`` comparison, metres (``VectorizeConfig.crossing_leg_probe_m``).
+LEG_PROBE_M = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class LegSplitRow:
+    """One (map, method, split) row of the ``--fuse`` comparison: the published map's crossings."""
+
+    scenario: str
+    method: str
+    split: bool
+    n_crossings: int
+    crossing_chamfer_ap: float
+    chamfer_map: float
+    crossing_f1: float
+    f1: float
+
+
+def leg_split_rows(
+    scenario: Scenario, methods: Sequence[MethodSpec], probe_m: float = LEG_PROBE_M
+) -> list[LegSplitRow]:
+    """Fuse ``scenario`` with every method, with the leg split off and on, and score each."""
+    rows = []
+    for split in (False, True):
+        config = VectorizeConfig(crossing_leg_probe_m=probe_m if split else 0.0)
+        result = run_scenario(scenario, methods, with_single=False, vectorize_config=config, log=lambda _: None)
+        for spec in methods:
+            rows.append(_leg_row(scenario.name, spec.row, split, result.results[spec.row]))
+    return rows
+
+
+def _leg_row(scenario: str, method: str, split: bool, r: EvaluationResult) -> LegSplitRow:
+    c = Category.PED_CROSSING
+    return LegSplitRow(
+        scenario,
+        method,
+        split,
+        r.chamfer.n_pred[c],
+        r.chamfer.AP_mean[c],
+        r.chamfer.mAP,
+        f1_score(r.pixel.AP[c], r.pixel.AR[c]),
+        r.pixel.F1,
+    )
+
+
+def leg_split_markdown(rows: Sequence[LegSplitRow]) -> str:
+    lines = [
+        "| map | method | leg split | crossings (tile parts) | crossing Chamfer AP | Chamfer mAP | crossing F1 | F1 |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.scenario} | {r.method} | {'on' if r.split else 'off'} | {r.n_crossings} | "
+            f"{percent_cell(r.crossing_chamfer_ap)} | {percent_cell(r.chamfer_map)} | "
+            f"{percent_cell(r.crossing_f1)} | {percent_cell(r.f1)} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -35,6 +35,7 @@ from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.routes import routes_covering
 from pipeline.sim.simulate import simulate_tours
+from pipeline.vectorize.config import VectorizeConfig
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +180,7 @@ def run_scenario(
     *,
     with_single: bool = True,
     n_tours: int | None = None,
+    vectorize_config: VectorizeConfig | None = None,
     log: Callable[[str], None] = print,
 ) -> ScenarioResult:
     """Simulate, (align,) fuse with every method, evaluate against the scenario's ground truth."""
@@ -206,7 +208,13 @@ def run_scenario(
             tours = apply_corrections(world, align_tours(world))
             seconds["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        fused = fuse_tiles(tours, grid, {s.row: s.method for s in specs}, with_single=with_single and not aligned)
+        fused = fuse_tiles(
+            tours,
+            grid,
+            {s.row: s.method for s in specs},
+            with_single=with_single and not aligned,
+            vectorize_config=vectorize_config,
+        )
         seconds["fuse" + ("_aligned" if aligned else "")] = time.perf_counter() - t0
         maps.update(fused.maps)
         t0 = time.perf_counter()

@@ -59,6 +59,10 @@ from pipeline.core.geometry import (
     polyline_length,
 )
 from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.vectorize.crossing_legs import split_legs
+
+#: Raster step (metres) of the leg split on stitched crossings: half the tiles' 0.2 m pixel.
+LEG_CELL_M = 0.1
 
 IntArray = npt.NDArray[np.int64]
 #: Ends of two pieces of one element closer than this are the same point (where it was cut).
@@ -99,6 +103,10 @@ class StitchConfig:
             collinear vertices left at the cut).
         min_crossing_area_m2: stitched crossings smaller than this are dropped (the vectorizer's
             minimum).
+        crossing_leg_probe_m: > 0: a union of crossing parts that is made of overlapping strips
+            is split into them again, as the vectorizer's option of the same name splits a tile's
+            region (:mod:`pipeline.vectorize.crossing_legs`, on a :data:`LEG_CELL_M` raster);
+            0 (the default) keeps the union.
     """
 
     snap_distance_m: float = 0.6
@@ -114,6 +122,7 @@ class StitchConfig:
     crossing_rect_fill: float = 0.85
     crossing_epsilon_m: float = 0.05
     min_crossing_area_m2: float = 2.0
+    crossing_leg_probe_m: float = 0.0
 
     def __post_init__(self) -> None:
         sizes = (
@@ -127,6 +136,7 @@ class StitchConfig:
             self.polygon_snap_m,
             self.crossing_epsilon_m,
             self.min_crossing_area_m2,
+            self.crossing_leg_probe_m,
         )
         if min(sizes) < 0 or not all(math.isfinite(s) for s in sizes):
             raise ValueError("stitch distances and areas must be finite and >= 0")
@@ -632,6 +642,17 @@ def _closed_union(geoms: np.ndarray, config: StitchConfig) -> shapely.Geometry:
         if not isinstance(part, shapely.Polygon) or part.is_empty:
             continue
         part = shapely.Polygon(part.exterior)  # crossings have no holes
+        legs = split_legs(
+            part,
+            config.crossing_leg_probe_m,
+            LEG_CELL_M,
+            config.crossing_rect_fill,
+            config.min_crossing_area_m2,
+            config.crossing_epsilon_m,
+        )
+        if len(legs) > 1:
+            out.extend(legs)
+            continue
         rect = shapely.oriented_envelope(part)
         if rect.area > 0 and part.area >= config.crossing_rect_fill * rect.area:
             f = math.sqrt(part.area / rect.area)

@@ -60,6 +60,13 @@ class VectorizeConfig:
             exclusive_classes=True)``), the widest slit that a line cuts through a crossing mask
             and that is bridged (:func:`pipeline.vectorize.masks.bridge_crossing_slits`); 3 = the training targets'
             ``line_width_px``; 0 disables it.
+        crossing_leg_probe_m: with a length > 0, a crossing region that is not rectangular is
+            split into the overlapping strips ("legs") it is made of, where it is made of them
+            (:mod:`pipeline.vectorize.crossing_legs`): Argoverse 2 draws each leg of a
+            crosswalk on its own, and an outline tracer merges each corner group into one L- or
+            U-shaped polygon. The length must exceed a leg's width and be shorter than its
+            length; 5 m does both for crosswalks of 2-4.5 m by 6 m or more. 0 (the default)
+            keeps the merged outline; ``gnmap bench crossing-groups`` measures both.
     """
 
     high_threshold: tuple[float, float, float] = (0.5, 0.5, 0.5)
@@ -78,6 +85,7 @@ class VectorizeConfig:
     crossing_rect_fill: float = 0.85
     crossing_inset_px: float = 1.0
     crossing_slit_px: int = 3
+    crossing_leg_probe_m: float = 0.0
 
     def __post_init__(self) -> None:
         n = len(CATEGORIES)
@@ -96,6 +104,7 @@ class VectorizeConfig:
             self.min_crossing_area_m2,
             self.crossing_epsilon_m,
             self.crossing_inset_px,
+            self.crossing_leg_probe_m,
         )
         if min(lengths) < 0 or min(self.refine_radius_px, self.end_fit_px, self.crossing_slit_px) < 0:
             raise ValueError("sizes and tolerances must be >= 0")

@@ -2,7 +2,8 @@
 
 Vertices are in the tile's *halo* pixel frame ``px`` of :mod:`pipeline.core.tiles` (row down).
 Crossings are outer contours of the filled regions, inset by the rasteriser's outline half-width
-and snapped to a rotated rectangle when they are rectangular enough.
+and snapped to a rotated rectangle when they are rectangular enough; with
+``crossing_leg_probe_m`` a region made of overlapping strips is split into them first.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import shapely.affinity
 from pipeline.core.elements import FloatArray
 from pipeline.core.geometry import oriented_ring
 from pipeline.vectorize.config import VectorizeConfig
+from pipeline.vectorize.crossing_legs import split_legs
 from pipeline.vectorize.masks import BoolArray, clean_mask
 
 
@@ -36,6 +38,7 @@ def crossing_polygons(
         return []
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     min_area_px = config.min_crossing_area_m2 / px2
+    raster_edge = shapely.box(0, 0, mask.shape[1], mask.shape[0]).boundary
     out: list[FloatArray] = []
     for contour in contours:
         pts = contour.reshape(-1, 2).astype(np.float64) + 0.5
@@ -50,6 +53,18 @@ def crossing_polygons(
             poly = _largest_polygon(poly.buffer(-config.crossing_inset_px, join_style="mitre"))
             if poly is None:
                 continue
+        legs = split_legs(
+            poly,
+            config.crossing_leg_probe_m / resolution_m,
+            1.0,
+            config.crossing_rect_fill,
+            min_area_px,
+            config.crossing_epsilon_m / resolution_m,
+            raster_edge,
+        )
+        if len(legs) > 1:  # already snapped or simplified as below
+            out.extend(oriented_ring(np.asarray(g.exterior.coords, dtype=np.float64)[:-1], ccw=False) for g in legs)
+            continue
         rect = shapely.oriented_envelope(poly)
         if rect.area > 0 and poly.area >= config.crossing_rect_fill * rect.area:
             # The envelope hugs the outermost pixel corners of slanted edges: shrink it about its

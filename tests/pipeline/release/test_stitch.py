@@ -307,6 +307,29 @@ def test_crossing_straddling_a_tile_corner_is_one_polygon() -> None:
     assert shapely.is_ccw(shapely.LinearRing(f.element.xy_m))
 
 
+def test_crossing_legs_across_a_tile_border_stay_legs_with_the_option() -> None:
+    """Two 3 x 18 m legs of one corner (Argoverse 2 draws each leg on its own), the north leg
+    crossing the border between tiles (0, 0) and (0, 1): the tiles' pieces are unioned, and the
+    union is split into the legs again."""
+    from pipeline.vectorize.config import VectorizeConfig
+
+    x0, y0 = 20.0, S - 10.0
+    legs = [
+        el(Category.PED_CROSSING, (x0, y0), (x0 + 18, y0), (x0 + 18, y0 + 3), (x0, y0 + 3)),
+        el(Category.PED_CROSSING, (x0, y0), (x0 + 3, y0), (x0 + 3, y0 + 18), (x0, y0 + 18)),
+    ]
+    keys = sorted(GRID.keys_near_elements(legs, GRID.halo_m))
+    option = VectorizeConfig(crossing_leg_probe_m=5.0)
+    per_tile = {k: vectorize_raster(rasterize_tile(legs, GRID, k), GRID, k, option, clip_to_tile=False) for k in keys}
+    assert len(stitch_tiles(vectorized(legs), GRID)) == 1  # without the option: one L-shaped polygon
+    out = stitch_tiles(per_tile, GRID, StitchConfig(crossing_leg_probe_m=5.0))
+    assert len(out) == 2
+    stitched = [shapely.Polygon(f.element.xy_m) for f in out]
+    for gt in legs:
+        b = shapely.Polygon(gt.xy_m)
+        assert max(shapely.intersection(a, b).area / shapely.union(a, b).area for a in stitched) > 0.85
+
+
 def test_separate_crossings_in_one_tile_stay_separate() -> None:
     a = el(Category.PED_CROSSING, (10.0, 10.0), (16.0, 10.0), (16.0, 14.0), (10.0, 14.0))
     b = el(Category.PED_CROSSING, (10.0, 14.1), (16.0, 14.1), (16.0, 18.0), (10.0, 18.0))
