@@ -101,6 +101,11 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="ONNX model for the families without a held-out model (default: the shipped default)",
     )
     fa.add_argument("--family", action="append", default=None, help="only this family (repeatable; 'default' too)")
+    fa.add_argument(
+        "--update",
+        action="store_true",
+        help="keep the other families' rows of OUT/families.json (score each held-out model as it is trained)",
+    )
     fa.add_argument("--quick", action="store_true", help="smaller maps (a smoke run)")
     fa.set_defaults(func=_cmd_bench_families)
     cg = bsub.add_parser("crossing-groups", help="overlapping ground-truth crossings and the Chamfer ceiling they set")
@@ -173,6 +178,8 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
         DEFAULT,
         families_markdown,
         families_summary_markdown,
+        merge_rows,
+        read_families,
         run_families,
         shipped_or_held_out,
         write_families,
@@ -184,6 +191,9 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
     if unknown:
         raise ValueError(f"unknown family {unknown[0]!r}; expected one of {DEFAULT}, {', '.join(FAMILIES)}")
     rows = run_families(scenarios(args.quick), shipped_or_held_out(args.models, args.model), args.family)
+    previous = args.out / "families.json"
+    if args.update and previous.is_file():
+        rows = merge_rows(read_families(previous), rows)
     json_path, md_path = write_families(rows, args.out)
     print(families_summary_markdown(rows))
     print(families_markdown(rows))

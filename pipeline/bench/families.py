@@ -17,15 +17,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
 from pipeline.core.elements import CATEGORIES, Category
 from pipeline.eval.evaluate import EvaluationResult, percent_cell
-from pipeline.eval.metric import f1_score, nan_to_none
+from pipeline.eval.metric import MetricReport, f1_score, nan_to_none
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.registry import classic_method
 from pipeline.sim.families import FAMILIES
@@ -36,21 +36,38 @@ DEFAULT = "default"
 
 @dataclass(frozen=True, slots=True)
 class FamilyRow:
-    """One (family, scenario) cell: vote's and the model's results and where the model came from."""
+    """One (family, scenario) cell: vote's and the model's pixel metrics and where the model came
+    from. ``chamfer`` keeps each side's Chamfer report as written (``{"vote": ..., "model": ...}``,
+    JSON), so that a row read back from ``families.json`` writes out unchanged."""
 
     family: str
     scenario: str
     model_source: str
-    vote: EvaluationResult
-    model: EvaluationResult
+    vote: MetricReport
+    model: MetricReport
+    chamfer: Mapping[str, Any] = field(default_factory=dict)
 
-    def class_f1(self, result: EvaluationResult) -> dict[Category, float]:
-        return {c: f1_score(result.pixel.AP[c], result.pixel.AR[c]) for c in CATEGORIES}
+    @classmethod
+    def scored(
+        cls, family: str, scenario: str, model_source: str, vote: EvaluationResult, model: EvaluationResult
+    ) -> FamilyRow:
+        chamfer = {"vote": vote.chamfer.as_dict(), "model": model.chamfer.as_dict()}
+        return cls(family, scenario, model_source, vote.pixel, model.pixel, chamfer)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FamilyRow:
+        """A row of ``families.json`` (:meth:`as_dict`)."""
+        sides = {side: MetricReport.from_dict(data[side]) for side in ("vote", "model")}
+        chamfer = {side: data[side].get("chamfer", {}) for side in ("vote", "model")}
+        return cls(data["family"], data["scenario"], data["model_source"], sides["vote"], sides["model"], chamfer)
+
+    def class_f1(self, report: MetricReport) -> dict[Category, float]:
+        return {c: f1_score(report.AP[c], report.AR[c]) for c in CATEGORIES}
 
     @property
     def beats_vote(self) -> bool:
         """F1 above vote's, and every class's F1 above vote's (a class undefined for both is skipped)."""
-        if not self.model.pixel.F1 > self.vote.pixel.F1:
+        if not self.model.F1 > self.vote.F1:
             return False
         mine, theirs = self.class_f1(self.model), self.class_f1(self.vote)
         return all(mine[c] > theirs[c] for c in CATEGORIES if not (math.isnan(mine[c]) and math.isnan(theirs[c])))
@@ -61,9 +78,23 @@ class FamilyRow:
             "scenario": self.scenario,
             "model_source": self.model_source,
             "beats_vote": self.beats_vote,
-            "vote": self.vote.as_dict(),
-            "model": self.model.as_dict(),
+            "vote": {**self.vote.as_dict(), "chamfer": self.chamfer.get("vote", {})},
+            "model": {**self.model.as_dict(), "chamfer": self.chamfer.get("model", {})},
         }
+
+
+def merge_rows(previous: Sequence[FamilyRow], new: Sequence[FamilyRow]) -> list[FamilyRow]:
+    """``previous`` with every family that ``new`` holds replaced by ``new``'s rows, families in
+    the benchmark's order (default first, then :data:`~pipeline.sim.families.FAMILIES`). The
+    protocol's models finish at different times; each is scored as it comes."""
+    rerun = {r.family for r in new}
+    rows = [r for r in previous if r.family not in rerun] + list(new)
+    order = {name: i for i, name in enumerate([DEFAULT, *FAMILIES])}
+    return sorted(rows, key=lambda r: order.get(r.family, len(order)))  # stable: scenario order kept
+
+
+def read_families(json_path: Path) -> list[FamilyRow]:
+    return [FamilyRow.from_dict(d) for d in json.loads(json_path.read_text())]
 
 
 def family_scenarios(scenarios: Sequence[Scenario], family: str) -> list[Scenario]:
@@ -94,9 +125,9 @@ def run_families(
         methods = [MethodSpec("vote", vote), MethodSpec("model", model)]
         for scenario in family_scenarios(scenarios, family):
             result = run_scenario(scenario, methods, with_single=False, log=log)
-            row = FamilyRow(family, scenario.name, source, result.results["vote"], result.results["model"])
+            row = FamilyRow.scored(family, scenario.name, source, result.results["vote"], result.results["model"])
             rows.append(row)
-            log(f"[{scenario.name}] F1 vote {100 * row.vote.pixel.F1:.1f}, model {100 * row.model.pixel.F1:.1f}")
+            log(f"[{scenario.name}] F1 vote {100 * row.vote.F1:.1f}, model {100 * row.model.F1:.1f}")
     return rows
 
 
@@ -130,8 +161,8 @@ def families_markdown(rows: Sequence[FamilyRow]) -> str:
         mine, theirs = r.class_f1(r.model), r.class_f1(r.vote)
         cells = " | ".join(f"{percent_cell(theirs[c])} / {percent_cell(mine[c])}" for c in CATEGORIES)
         lines.append(
-            f"| {r.family} | {r.scenario.split('/')[0]} | {r.model_source} | {percent_cell(r.vote.pixel.F1)} | "
-            f"{percent_cell(r.model.pixel.F1)} | {cells} | {'yes' if r.beats_vote else 'no'} |"
+            f"| {r.family} | {r.scenario.split('/')[0]} | {r.model_source} | {percent_cell(r.vote.F1)} | "
+            f"{percent_cell(r.model.F1)} | {cells} | {'yes' if r.beats_vote else 'no'} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -147,7 +178,7 @@ def families_summary_markdown(rows: Sequence[FamilyRow]) -> str:
     for family in dict.fromkeys(r.family for r in rows):
         mine = {r.scenario.split("/")[0]: r for r in rows if r.family == family}
         cells = [
-            f"{percent_cell(mine[n].vote.pixel.F1)} / {percent_cell(mine[n].model.pixel.F1)}" if n in mine else "-"
+            f"{percent_cell(mine[n].vote.F1)} / {percent_cell(mine[n].model.F1)}" if n in mine else "-"
             for n in scenario_names
         ]
         wins = sum(r.beats_vote for r in mine.values())

@@ -277,6 +277,22 @@ class MetricReport:
             "n_tiles": self.n_tiles,
         }
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MetricReport:
+        """The inverse of :meth:`as_dict` (other keys are ignored)."""
+
+        def value(v: float | None) -> float:
+            return math.nan if v is None else float(v)
+
+        return cls(
+            AP={Category(k): value(v) for k, v in data["AP"].items()},
+            AR={Category(k): value(v) for k, v in data["AR"].items()},
+            mAP=value(data["mAP"]),
+            mAR=value(data["mAR"]),
+            F1=value(data["F1"]),
+            n_tiles=int(data["n_tiles"]),
+        )
+
 
 class PixelMetric:
     """Accumulates per-tile scores and reports :class:`MetricReport`."""
