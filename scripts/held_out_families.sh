@@ -2,7 +2,8 @@
 # Issue 14's held-out-family protocol: for each noise family, train the lean network with that
 # family left out of the training noise, calibrate it, then score every family against vote.
 #   scripts/held_out_families.sh DIR [FAMILY ...]     (default: all seven families)
-# Each training takes 30-35 minutes on one core of the dev machine (GNMAP_THREADS=1); two runs of
+# Set GNMAP_SHARED_DATA as for the shipped models (their training uses the Karlsruhe patches B and
+# D). Each training takes 30-35 minutes on one core of the dev machine (GNMAP_THREADS=1); two runs of
 # this script with different families use both cores. The scoring, once every model is in DIR:
 #   gnmap bench families --models DIR --out docs/results/families
 # (add --family NAME --update to score one model as it finishes).
