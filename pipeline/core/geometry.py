@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 import numpy.typing as npt
 import shapely
+import shapely.affinity
 from scipy.spatial import cKDTree
 
 from pipeline.core.elements import FloatArray
@@ -348,6 +349,14 @@ def ccw_exterior(polygon: shapely.Polygon) -> FloatArray:
     """The exterior vertices of a polygon, counter-clockwise (:func:`shapely.orient_polygons`),
     without the repeated first vertex."""
     return np.asarray(shapely.orient_polygons(polygon).exterior.coords, dtype=np.float64)[:-1]
+
+
+def rectangle_of_area(rect: shapely.Polygon, area: float) -> shapely.Polygon:
+    """``rect`` (a minimum rotated rectangle, ``rect.area > 0``) scaled about its centre to
+    ``area``, with the same orientation and aspect ratio. Crossings are snapped to it: the
+    envelope of a traced outline hugs the outermost pixel corners of its slanted edges."""
+    f = math.sqrt(area / rect.area)
+    return shapely.affinity.scale(rect, f, f, origin=rect.centroid)
 
 
 def hole_free_pieces(polygon: shapely.Polygon) -> list[shapely.Polygon]:

@@ -57,6 +57,7 @@ from pipeline.core.geometry import (
     end_direction,
     is_closed_loop,
     polyline_length,
+    rectangle_of_area,
 )
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.vectorize.crossing_legs import split_legs
@@ -655,11 +656,7 @@ def _closed_union(geoms: np.ndarray, config: StitchConfig) -> shapely.Geometry:
             continue
         rect = shapely.oriented_envelope(part)
         if rect.area > 0 and part.area >= config.crossing_rect_fill * rect.area:
-            f = math.sqrt(part.area / rect.area)
-            c = rect.centroid
-            coords = np.asarray(rect.exterior.coords, dtype=np.float64)
-            centre = np.array([c.x, c.y])
-            part = shapely.Polygon(centre + (coords - centre) * f)
+            part = rectangle_of_area(rect, part.area)
         else:
             part = shapely.simplify(part, config.crossing_epsilon_m)
         out.append(part)

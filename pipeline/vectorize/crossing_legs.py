@@ -21,7 +21,8 @@ import math
 import cv2
 import numpy as np
 import shapely
-import shapely.affinity
+
+from pipeline.core.geometry import rectangle_of_area
 
 #: A split must cover at least this fraction of the region.
 MIN_COVER = 0.9
@@ -148,7 +149,6 @@ def _leg_polygon(
     if rect.area <= 0 or area < MIN_LEG_FILL * rect.area:
         return None
     if area >= rect_fill * rect.area:
-        f = math.sqrt(min(1.0, area / rect.area))
-        return shapely.affinity.scale(rect, f, f, origin=rect.centroid)
+        return rectangle_of_area(rect, min(area, rect.area))
     simple = shapely.simplify(traced, epsilon)
     return simple if isinstance(simple, shapely.Polygon) and simple.area > 0 else None

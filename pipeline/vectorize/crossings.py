@@ -8,15 +8,12 @@ and snapped to a rotated rectangle when they are rectangular enough; with
 
 from __future__ import annotations
 
-import math
-
 import cv2
 import numpy as np
 import shapely
-import shapely.affinity
 
 from pipeline.core.elements import FloatArray
-from pipeline.core.geometry import oriented_ring
+from pipeline.core.geometry import oriented_ring, rectangle_of_area
 from pipeline.vectorize.config import VectorizeConfig
 from pipeline.vectorize.crossing_legs import split_legs
 from pipeline.vectorize.masks import BoolArray, clean_mask
@@ -67,10 +64,7 @@ def crossing_polygons(
             continue
         rect = shapely.oriented_envelope(poly)
         if rect.area > 0 and poly.area >= config.crossing_rect_fill * rect.area:
-            # The envelope hugs the outermost pixel corners of slanted edges: shrink it about its
-            # centre to the outline's area (same orientation and aspect ratio).
-            f = math.sqrt(poly.area / rect.area)
-            poly = shapely.affinity.scale(rect, f, f, origin=rect.centroid)
+            poly = rectangle_of_area(rect, poly.area)
         else:
             poly = _largest_polygon(poly.simplify(config.crossing_epsilon_m / resolution_m))
         if poly is None or poly.area < min_area_px:

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 
 from pipeline.core.geometry import (
     Affine2D,
@@ -30,6 +31,7 @@ from pipeline.core.geometry import (
     points_at,
     polyline_length,
     project_onto_polyline,
+    rectangle_of_area,
     resample_by_step,
     resample_polyline,
     unit,
@@ -335,3 +337,12 @@ def test_wrap_360_maps_into_the_half_open_range() -> None:
     deg = np.array([-1e-15, -90.0, 0.0, 359.5, 360.0, 725.0])
     np.testing.assert_allclose(wrap_360(deg), [0.0, 270.0, 0.0, 359.5, 0.0, 5.0], atol=1e-12)
     assert (wrap_360(deg) < 360.0).all()  # np.mod(-1e-15, 360) alone gives 360.0
+
+
+def test_rectangle_of_area_keeps_centre_orientation_and_aspect() -> None:
+    rect = shapely.affinity.rotate(shapely.box(0.0, 0.0, 4.0, 2.0), 30.0, origin=(0.0, 0.0))
+    out = rectangle_of_area(rect, 2.0)  # a quarter of the area: half the side lengths
+    assert out.area == pytest.approx(2.0, rel=1e-12)
+    assert out.centroid.distance(rect.centroid) < 1e-12
+    halved = shapely.affinity.scale(rect, 0.5, 0.5, origin=rect.centroid)
+    assert out.normalize().equals_exact(halved.normalize(), 1e-12)

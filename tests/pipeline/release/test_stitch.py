@@ -13,6 +13,7 @@ from pipeline.core.elements import Category, FloatArray, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.draw import rasterize_tile
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
+from pipeline.vectorize.config import VectorizeConfig
 from pipeline.vectorize.tile import vectorize_raster
 
 CRS = "EPSG:32632"
@@ -40,10 +41,12 @@ def el(cat: Category, *pts: tuple[float, float]) -> MapElement:
     return MapElement(cat, np.array(pts, dtype=np.float64) + ORIGIN)
 
 
-def vectorized(gt: list[MapElement], clip_to_tile: bool = False) -> dict[TileKey, list[MapElement]]:
+def vectorized(
+    gt: list[MapElement], clip_to_tile: bool = False, config: VectorizeConfig | None = None
+) -> dict[TileKey, list[MapElement]]:
     """Every tile the GT touches: rasterized (3 px lines, halo) and vectorized, CRS metres."""
     keys = sorted(GRID.keys_near_elements(gt, GRID.halo_m))
-    return {k: vectorize_raster(rasterize_tile(gt, GRID, k), GRID, k, clip_to_tile=clip_to_tile) for k in keys}
+    return {k: vectorize_raster(rasterize_tile(gt, GRID, k), GRID, k, config, clip_to_tile=clip_to_tile) for k in keys}
 
 
 def line(f: StitchedFeature | MapElement) -> shapely.LineString:
@@ -311,17 +314,13 @@ def test_crossing_legs_across_a_tile_border_stay_legs_with_the_option() -> None:
     """Two 3 x 18 m legs of one corner (Argoverse 2 draws each leg on its own), the north leg
     crossing the border between tiles (0, 0) and (0, 1): the tiles' pieces are unioned, and the
     union is split into the legs again."""
-    from pipeline.vectorize.config import VectorizeConfig
-
     x0, y0 = 20.0, S - 10.0
     legs = [
         el(Category.PED_CROSSING, (x0, y0), (x0 + 18, y0), (x0 + 18, y0 + 3), (x0, y0 + 3)),
         el(Category.PED_CROSSING, (x0, y0), (x0 + 3, y0), (x0 + 3, y0 + 18), (x0, y0 + 18)),
     ]
-    keys = sorted(GRID.keys_near_elements(legs, GRID.halo_m))
-    option = VectorizeConfig(crossing_leg_probe_m=5.0)
-    per_tile = {k: vectorize_raster(rasterize_tile(legs, GRID, k), GRID, k, option, clip_to_tile=False) for k in keys}
     assert len(stitch_tiles(vectorized(legs), GRID)) == 1  # without the option: one L-shaped polygon
+    per_tile = vectorized(legs, config=VectorizeConfig(crossing_leg_probe_m=5.0))
     out = stitch_tiles(per_tile, GRID, StitchConfig(crossing_leg_probe_m=5.0))
     assert len(out) == 2
     stitched = [shapely.Polygon(f.element.xy_m) for f in out]
