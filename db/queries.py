@@ -522,8 +522,10 @@ def _feature_rows(session: Session, *where: ColumnElement[bool]) -> list[Feature
 
 
 def _near_box(bounds_m: tuple[float, float, float, float]) -> ColumnElement[bool]:
-    """Features whose bounding box meets ``bounds_m`` (x0, y0, x1, y1), or that have none stored."""
-    x0, y0, x1, y1 = bounds_m
+    """Features whose bounding box meets ``bounds_m`` (x0, y0, x1, y1), or that have none stored.
+    Plain floats: callers derive the box from numpy arrays, and a numpy scalar must not reach the
+    driver (psycopg2 writes ``np.float64(...)`` into the SQL)."""
+    x0, y0, x1, y1 = (float(v) for v in bounds_m)
     return or_(
         MapFeature.min_x_m.is_(None),
         and_(MapFeature.min_x_m <= x1, MapFeature.max_x_m >= x0, MapFeature.min_y_m <= y1, MapFeature.max_y_m >= y0),

@@ -93,6 +93,22 @@ def _sqlite_pragmas(dbapi_connection: Any, _record: Any) -> None:
     cur.close()
 
 
+def _register_numpy_adapters() -> None:
+    """Let psycopg2 send numpy scalars as the Python numbers they are. Values are converted where
+    they enter ``db/`` (and the tests fail any query that still gets one); this is the second
+    line: psycopg2 renders a float it does not know by its repr, so one ``np.float64`` that slips
+    through makes PostgreSQL look for a schema "np" and fails a nightly run after it published.
+    psycopg2 looks adapters up by exact type, so every scalar type the pipeline produces is named."""
+    import numpy as np
+    from psycopg2.extensions import adapt, register_adapter
+
+    for kind in (np.float16, np.float32, np.float64):
+        register_adapter(kind, lambda v: adapt(float(v)))
+    for kind in (np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64):
+        register_adapter(kind, lambda v: adapt(int(v)))
+    register_adapter(np.bool_, lambda v: adapt(bool(v)))
+
+
 def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
     """An engine for the URL; SQLite gets foreign keys, WAL and a busy timeout.
 
@@ -118,6 +134,8 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
         engine = create_engine(url, connect_args={"timeout": 30})
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
+    if make_url(url).get_driver_name() == "psycopg2":
+        _register_numpy_adapters()  # idempotent (a dict entry per type); psycopg 3 has its own numpy dumpers
     if read_only:
         return create_engine(url, pool_pre_ping=True, connect_args={"options": "-c default_transaction_read_only=on"})
     return create_engine(url, pool_pre_ping=True)

@@ -35,6 +35,39 @@ def _restore_environment() -> Iterator[None]:
         os.environ.update(saved)
 
 
+def _numpy_parameters(parameters: Any) -> list[str]:
+    """The numpy scalars among a statement's parameters (a dict, a sequence, or a list of either
+    for executemany), as ``"name: type"``."""
+    import numpy as np
+
+    batches = parameters if isinstance(parameters, list) else [parameters]
+    found = []
+    for batch in batches:
+        items = batch.items() if isinstance(batch, dict) else enumerate(batch or ())
+        found += [f"{k}: {type(v).__name__}" for k, v in items if isinstance(v, np.generic)]
+    return found
+
+
+def no_numpy_check(conn: Any, cursor: Any, statement: str, parameters: Any, context: Any, executemany: bool) -> None:
+    """A ``before_cursor_execute`` listener that fails a query given a numpy scalar."""
+    if found := _numpy_parameters(parameters):
+        raise TypeError(f"numpy scalars reach a query ({', '.join(found[:5])}): {statement[:200]}")
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _no_numpy_in_queries() -> Iterator[None]:
+    """No numpy scalar reaches a query, on either backend: psycopg2 renders ``np.float64(1.5)``
+    as its repr (PostgreSQL then looks for a schema "np"), sqlite3 rejects ``np.int64``. Values
+    are converted where they enter ``db/``; this makes any path that forgets it fail every test
+    that takes it, whichever backend the test runs on."""
+    from sqlalchemy import event
+    from sqlalchemy.engine import Engine
+
+    event.listen(Engine, "before_cursor_execute", no_numpy_check)
+    yield
+    event.remove(Engine, "before_cursor_execute", no_numpy_check)
+
+
 @pytest.fixture(scope="session")
 def pg_server() -> bool:
     return server_reachable(PG_ADMIN_URL)

@@ -54,3 +54,28 @@ def test_a_read_only_sqlite_path_may_hold_uri_characters(tmp_path) -> None:  # t
     with make_engine(f"sqlite:///{path}", read_only=True).connect() as conn:
         assert conn.execute(text("select x from t")).scalar() == 7
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a#b c%"]  # no stray file at 'a'
+
+
+def test_postgresql_takes_numpy_scalars_as_numbers(pg_url: str) -> None:
+    """The second line behind converting at the boundary: psycopg2 would write ``np.float64(1.5)``
+    into the SQL (``schema "np" does not exist``). The suite's guard still fails any query that
+    gets a numpy scalar, so it is switched off around this one."""
+    import numpy as np
+    from sqlalchemy import event, text
+    from sqlalchemy.engine import Engine
+
+    from tests.conftest import no_numpy_check
+
+    engine = make_engine(pg_url)
+    event.remove(Engine, "before_cursor_execute", no_numpy_check)
+    try:
+        with engine.connect() as conn:
+            row = conn.execute(
+                text("select cast(:f as double precision), cast(:g as real), cast(:i as bigint), cast(:b as boolean)"),
+                {"f": np.float64(1.5), "g": np.float32(0.25), "i": np.int64(2**40), "b": np.bool_(True)},
+            ).one()
+    finally:
+        event.listen(Engine, "before_cursor_execute", no_numpy_check)
+        engine.dispose()
+    assert tuple(row) == (1.5, 0.25, 2**40, True)
+    assert all(type(v) in (float, int, bool) for v in row)

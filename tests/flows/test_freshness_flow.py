@@ -1,6 +1,7 @@
 """Map freshness through the commands and flows: a rebuild whose tours show a removed crossing
 lists it, emits ``gnmap.map.changed`` and puts it in the diff and the export; a region whose
-change test is off lists nothing."""
+change test is off lists nothing. On both backends: PostgreSQL is the production one, and its
+driver renders a numpy scalar that reaches a query as ``np.float64(...)`` (a schema "np")."""
 
 from __future__ import annotations
 
@@ -20,12 +21,13 @@ pytestmark = pytest.mark.usefixtures("prefect_api")
 
 
 def test_a_rebuild_lists_the_change_emits_the_event_and_the_diff_names_it(
+    db_url: str,
     tmp_path: Path,
     removed_crossing: RemovedCrossing,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    url = f"sqlite:///{tmp_path / 'fresh.sqlite'}"
+    url = db_url
     n = removed_crossing.n_before
     write_tours_jsonl(removed_crossing.tours[:n], tmp_path / "before.jsonl")
     write_tours_jsonl(removed_crossing.tours[n:], tmp_path / "after.jsonl")
