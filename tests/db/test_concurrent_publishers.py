@@ -169,7 +169,8 @@ def test_ingest_refuse_and_rebuild_interleaved_lose_no_tour(sessions, tmp_path: 
     for t in threads:
         t.join()
     assert not errors, errors
-    _publish(sessions, *_fuse(sessions, incremental=True))
+    if ops.plan_tiles(sessions, ops.DEFAULT_REGION, True)[1]:  # the threads may have left nothing dirty
+        _publish(sessions, *_fuse(sessions, incremental=True))
     with sessions() as s:
         assert q.count_tours(s) == 6
         assert q.dirty_tiles(s, q.get_region(s, ops.DEFAULT_REGION).id) == []  # type: ignore[union-attr]
