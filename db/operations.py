@@ -24,13 +24,11 @@ from db import queries as q
 from db.models import Region, ReleaseKind
 from pipeline.align.correction import PoseCorrection
 from pipeline.change.config import FreshnessConfig
-from pipeline.change.detect import TileChange
-from pipeline.core.elements import Category, MapElement
+from pipeline.core.elements import Category
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
 from pipeline.core.tours import WorldTour, utc_ns, utc_text
-from pipeline.fusion import driver
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.registry import UntrustedModelError, model_is_trusted
 from pipeline.ingest.element_checks import MAX_ID_LENGTH
@@ -51,20 +49,19 @@ from pipeline.ingest.regions import (
 from pipeline.raster.observations import tiles_of_tour
 from pipeline.raster.payloads import (
     canonical_json,
-    elements_from_payload,
     input_fingerprint,
-    payload_json,
     tile_payloads,
     world_tour_from_payload,
 )
+from pipeline.release.builder import AREA_TILES, FusedOutput, fuse_payloads
 from pipeline.release.changes import change_rows
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import (
     PublishPlan,
+    area_update,
     incremental_read_box,
     plan_full_release,
     plan_incremental_release,
-    plan_release_area,
     release_stats,
 )
 from pipeline.release.publish import area_waves as plan_area_waves
@@ -502,12 +499,9 @@ def fuse_tile_batch(
         todo = [j for j in jobs if j.tile_id not in cached]
         obs = tile_inputs(session, [j.tile_id for j in todo], grid.crs)  # payloads of those only
     tiles = [(j.key, [wt for _, _, wt in obs[j.tile_id]]) for j in todo]
-    # halo elements, unclipped: publication stitches them across tile borders
-    methods = {method_key: method}
-    results = driver.fuse_tile_batch(tiles, grid, methods, clip_to_tile=False, freshness=freshness) if tiles else []
+    payloads = fuse_payloads(tiles, grid, method, freshness) if tiles else []
     with timed("database"), sessions.begin() as session:
-        for job, fused in zip(todo, results, strict=True):
-            payload = payload_json(fused.by_method[method_key], [c.to_json() for c in fused.changes])
+        for job, payload in zip(todo, payloads, strict=True):
             q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], key, payload)
         for job in jobs:
             q.set_fingerprint(session, job.tile_id, fingerprints[job.tile_id])
@@ -651,10 +645,6 @@ def new_changes(sessions: sessionmaker[Session], release_id: int) -> list[dict[s
     return out
 
 
-#: Tiles per side of a publication area (16 x 51.2 m: ~820 m squares).
-AREA_TILES = 16
-
-
 def release_areas(jobs: Sequence[TileJob], area_tiles: int = AREA_TILES) -> list[list[TileJob]]:
     """A full release's tiles as publication areas, in sweep order (:func:`pipeline.release.publish.release_areas`)."""
     by_key = {j.key: j for j in jobs}
@@ -730,24 +720,29 @@ def _publish_area(
         if release is None or release.region_id != region.id or release.kind is not ReleaseKind.FULL:
             raise ValueError(f"release {release_id} is not a full release of region {region_name!r}")
         fused = _fused_outputs(session, area, fusion_key(method_key, freshness_of(region)))
-        new_tiles = {k: f.elements for k, f in fused.items()}
-        box = incremental_read_box(grid, list(new_tiles))
-        building_near = q.features_near(session, release.id, box)
+        box = incremental_read_box(grid, list(fused))
         parent_near = q.features_near(session, release.parent_id, box) if release.parent_id is not None else []
-        taken = q.feature_ids_in_release(session, release.id, [r.feature_id for r in parent_near])
-        plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken)
-        elsewhere = q.feature_ids_in_release(session, release.id, [fid for fid, _ in plan.fresh]) - set(plan.replaced)
+        tiles = [(k.ix, k.iy) for k in fused]
+        update = area_update(
+            fused,
+            grid,
+            release.id,
+            building_near=q.features_near(session, release.id, box),
+            parent_near=parent_near,
+            taken_ids=q.feature_ids_in_release(session, release.id, [r.feature_id for r in parent_near]),
+            parent_changes=q.changes_of_release(session, release.parent_id, tiles) if release.parent_id else [],
+            thresholds=thresholds,
+        )
+        fresh_ids = [r.feature_id for r in update.rows]
+        elsewhere = q.feature_ids_in_release(session, release.id, fresh_ids) - set(update.replaced)
         if elsewhere:
             raise AreaConflictError(f"feature id {sorted(elsewhere)[0]} is already used in release {release_id}")
-        if q.delete_features(session, release.id, plan.replaced) != len(set(plan.replaced)):
+        if q.delete_features(session, release.id, update.replaced) != len(set(update.replaced)):
             raise AreaConflictError(f"release {release_id}: rows near the area were rebuilt by a concurrent area")
-        q.add_features(session, release.id, plan.rows(thresholds))
-        tiles = [(k.ix, k.iy) for k in new_tiles]
+        q.add_features(session, release.id, update.rows)
         q.delete_changes(session, release.id, tiles)  # an area run again lists its changes once
-        parent_changes = q.changes_of_release(session, release.parent_id, tiles) if release.parent_id else []
-        tile_changes = [c for f in fused.values() for c in f.changes]
-        q.add_changes(session, release.id, change_rows(tile_changes, release.id, parent_changes))
-        return {"tiles": len(area), "replaced": len(plan.replaced), "fresh": len(plan.fresh)}
+        q.add_changes(session, release.id, update.changes)
+        return {"tiles": len(area), "replaced": len(update.replaced), "fresh": update.n_fresh}
 
 
 def finish_full_release(
@@ -787,14 +782,6 @@ def finish_full_release(
     return full_stats
 
 
-@dataclass(frozen=True, slots=True)
-class FusedOutput:
-    """A tile's cached fusion: its (halo) elements and the changes of the world its tours show."""
-
-    elements: list[MapElement]
-    changes: list[TileChange]
-
-
 def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, FusedOutput]:
     """The cached fusion output of each tile: for its current inputs, or, where a tour changed
     them after the fusion task ran, the fusion of the inputs that task fused (its fingerprint is
@@ -811,13 +798,7 @@ def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -
     missing = [j.key for j in jobs if j.tile_id not in cached]
     if missing:
         raise RuntimeError(f"{len(missing)} tiles were not fused for their current inputs, e.g. {missing[0]}")
-    return {
-        j.key: FusedOutput(
-            elements_from_payload(cached[j.tile_id]),
-            [TileChange.from_json(c, j.key.crs) for c in cached[j.tile_id].get("changes", [])],
-        )
-        for j in jobs
-    }
+    return {j.key: FusedOutput.from_payload(cached[j.tile_id], j.key.crs) for j in jobs}
 
 
 def _effective_sha(sha: str, correction: dict[str, Any] | None) -> str:

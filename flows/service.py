@@ -39,9 +39,8 @@ from pipeline.core.timing import StageTimes, collect_stage_times
 from pipeline.fusion.registry import cached_method
 from pipeline.fusion.registry import method_name as method_of
 from pipeline.ingest.limits import DEFAULT_LIMITS
+from pipeline.release.builder import TILE_BATCH  # tiles per fusion task (one ONNX Runtime batch each)
 
-#: Tiles per fusion task (one ONNX Runtime batch each).
-TILE_BATCH = 16
 #: Tours per alignment-preparation task; blocks per alignment-pass task at most, and the tasks a
 #: pass is split into at least (so that a small city's few blocks still spread over the workers).
 PREPARE_BATCH = 16

@@ -34,6 +34,7 @@ from pipeline.core.geometry import ccw_exterior
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, percent_cell
 from pipeline.eval.metric import f1_score
+from pipeline.release.stitch import StitchConfig
 from pipeline.vectorize.config import VectorizeConfig
 
 #: Two crossings overlap when they share more than this area (square metres): more than touching
@@ -160,8 +161,15 @@ def leg_split_rows(
     """Fuse ``scenario`` with every method, with the leg split off and on, and score each."""
     rows = []
     for split in (False, True):
-        config = VectorizeConfig(crossing_leg_probe_m=probe_m if split else 0.0)
-        result = run_scenario(scenario, methods, with_single=False, vectorize_config=config, log=lambda _: None)
+        probe = probe_m if split else 0.0
+        result = run_scenario(
+            scenario,
+            methods,
+            with_single=False,
+            vectorize_config=VectorizeConfig(crossing_leg_probe_m=probe),
+            stitch_config=StitchConfig(crossing_leg_probe_m=probe),  # stitching splits merged legs again
+            log=lambda _: None,
+        )
         for spec in methods:
             rows.append(_leg_row(scenario.name, spec.row, split, result.results[spec.row]))
     return rows

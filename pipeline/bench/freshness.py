@@ -43,9 +43,9 @@ from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, percent_cell
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.driver import fuse_tiles
 from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import TileObservations, observe_tile, tours_by_tile
+from pipeline.release.builder import build_full_release, tile_inputs
 from pipeline.sim.changes import (
     ALL_KINDS,
     ChangeKind,
@@ -278,7 +278,9 @@ def _map_results(
     method: FusionMethod,
     config: FreshnessConfig,
 ) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int]:
-    """The changed and the unchanged tiles: today's fusion, time-aware fusion, post-change tours only."""
+    """The changed and the unchanged tiles: the published map (:func:`pipeline.release.builder.build_full_release`)
+    of every tour without the change test (today's fusion), with it (time-aware), and of the post-change
+    tours only."""
     gt = apply_changes(scenario.road_map, changes, max((c.at_ns for c in changes), default=0)).elements
     places = shapely.union_all([shapely.buffer(c.where_xy_m(), MATCH_M) for c in changes])
     changed_keys = set(_keys_meeting(grid, places, with_halo=False))
@@ -289,7 +291,7 @@ def _map_results(
     }
     maps: dict[str, VectorMap] = {}
     for label, (tours, cfg) in variants.items():
-        maps[label] = fuse_tiles(tours, grid, {label: method}, freshness=cfg).maps[label]
+        maps[label] = build_full_release(tile_inputs(tours, grid), grid, method, freshness=cfg).map(label)
     all_keys = set(tours_by_tile(world[n_before:], grid))
     unchanged_keys = all_keys - changed_keys
     on_changed = {k: evaluate_maps(m, gt, grid, tiles=sorted(changed_keys & all_keys)) for k, m in maps.items()}

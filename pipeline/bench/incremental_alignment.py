@@ -33,11 +33,12 @@ from pipeline.align.estimator import align_tours
 from pipeline.bench.bootstrap import paired_f1_difference
 from pipeline.bench.quality import Scenario, footprint_union, simulate_world_tours
 from pipeline.bench.suite import available_models, scenarios
+from pipeline.change.config import FreshnessConfig
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps
 from pipeline.fusion.base import FusionMethod
-from pipeline.fusion.driver import fuse_tiles
 from pipeline.raster.observations import tours_by_tile
+from pipeline.release.builder import build_full_release, tile_inputs
 
 #: Share of a scenario's tours that arrive after the nightly rebuild.
 NEW_SHARE = 0.3
@@ -83,7 +84,8 @@ def run(scenario: Scenario, log: Callable[[str], None] = print) -> dict[str, Any
             tours = apply_corrections(old, cs) + list(new)
         else:
             tours = apply_corrections(world, cs)
-        maps[row] = fuse_tiles(tours, grid, {row: method}).maps[row]
+        release = build_full_release(tile_inputs(tours, grid), grid, method, freshness=FreshnessConfig())
+        maps[row] = release.map(row)  # as the service publishes it
         log(f"[{scenario.name}] fused: {row}")
     gt = scenario.road_map.elements
     scope = footprint_union(world)

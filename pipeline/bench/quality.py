@@ -21,6 +21,7 @@ from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.bench.bootstrap import F1Difference, paired_f1_difference
 from pipeline.bench.coverage import CoverageRow, by_coverage, coverage_markdown
+from pipeline.change.config import FreshnessConfig
 from pipeline.core.elements import VectorMap
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
@@ -31,6 +32,8 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.driver import fuse_tiles
 from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import tours_by_tile
+from pipeline.release.builder import build_full_release, tile_inputs
+from pipeline.release.stitch import StitchConfig
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.routes import routes_covering
@@ -181,9 +184,13 @@ def run_scenario(
     with_single: bool = True,
     n_tours: int | None = None,
     vectorize_config: VectorizeConfig | None = None,
+    stitch_config: StitchConfig | None = None,
+    freshness: FreshnessConfig | None = None,
     log: Callable[[str], None] = print,
 ) -> ScenarioResult:
-    """Simulate, (align,) fuse with every method, evaluate against the scenario's ground truth."""
+    """Simulate, (align,) build each method's release as the service publishes it
+    (:func:`pipeline.release.builder.build_full_release`: the region's default age rule unless
+    ``freshness``), and score its map (not its provisional layer) against the scenario's ground truth."""
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     world, _ = simulate_world_tours(scenario, n_tours)
@@ -208,45 +215,38 @@ def run_scenario(
             tours = apply_corrections(world, align_tours(world))
             seconds["align"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        fused = fuse_tiles(
-            tours,
-            grid,
-            {s.row: s.method for s in specs},
-            with_single=with_single and not aligned,
-            vectorize_config=vectorize_config,
-        )
+        inputs = tile_inputs(tours, grid)
+        for spec in specs:
+            release = build_full_release(
+                inputs,
+                grid,
+                spec.method,
+                freshness=freshness or FreshnessConfig(),
+                vectorize_config=vectorize_config,
+                stitch_config=stitch_config,
+            )
+            maps[spec.row] = release.map(spec.row)
         seconds["fuse" + ("_aligned" if aligned else "")] = time.perf_counter() - t0
-        maps.update(fused.maps)
         t0 = time.perf_counter()
         if with_single and not aligned:
+            single = fuse_tiles(tours, grid, {}, with_single=True, vectorize_config=vectorize_config).single
             by_id = {t.tour_id: t for t in tours}
-            pairs = [(m, footprint_union([by_id[tid]])) for tid, m in fused.single.items()]
+            pairs = [(m, footprint_union([by_id[tid]])) for tid, m in single.items()]
             results["single"] = evaluate_pooled(pairs, gt, grid)
         seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
-    # Every fused map is scored on the same tiles (those any of them or the ground truth touches),
-    # so that rows compare recall over the same ground truth and pair up tile by tile.
+    # Every map is scored on the same tiles (those any of them or the ground truth touches), so
+    # that rows compare recall over the same ground truth and pair up tile by tile.
     t0 = time.perf_counter()
     elements = [e for m in [gt, *maps.values()] for e in m.elements]
     common = grid.keys_covering(elements, margin_m=grid.resolution_m)
     for spec in methods:
-        results[spec.row] = evaluate_maps(
-            published_map(maps[spec.row], spec.method), gt, grid, scope=scope, tiles=common
-        )
+        results[spec.row] = evaluate_maps(maps[spec.row], gt, grid, scope=scope, tiles=common)
     seconds["evaluate"] = seconds.get("evaluate", 0.0) + time.perf_counter() - t0
     order = (["single"] if "single" in results else []) + [s.row for s in methods]
     coverage = {key: len(tours) for key, tours in index.items()}
     return ScenarioResult(
         scenario.name, {r: results[r] for r in order}, len(world), len(index), mean_tpt, seconds, coverage
     )
-
-
-def published_map(fused: VectorMap, method: FusionMethod) -> VectorMap:
-    """What a release of ``fused`` puts in the map: every element whose (calibrated) confidence is
-    at least its category's publish threshold (all of them for a method without a confidence
-    model); the others would go to the provisional layer (:mod:`pipeline.fusion.confidence`)."""
-    if method.confidence is None:
-        return fused
-    return VectorMap(fused.crs, [e for e in fused.elements if method.confidence.published(e)], fused.name)
 
 
 def write_results(results: Sequence[ScenarioResult], out_dir: Path) -> tuple[Path, Path]:

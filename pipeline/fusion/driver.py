@@ -1,9 +1,10 @@
 """The one fusion driver: rasterise a batch of tiles, fuse them with each method, vectorise.
 
-Every path runs tiles through :func:`fuse_tile_batch`: the in-memory path of the benchmarks
-(:func:`fuse_tiles`, elements clipped to their tiles) and the service's tile tasks
-(:func:`db.operations.fuse_tile_batch`, halo elements kept unclipped for
-:func:`pipeline.release.stitch.stitch_tiles`). Stages are timed with :mod:`pipeline.core.timing`.
+Every path runs tiles through :func:`fuse_tile_batch`: the release builder
+(:func:`pipeline.release.builder.fuse_payloads`, halo elements kept unclipped for stitching), which
+the service's tile tasks and the benchmarks share, and :func:`fuse_tiles` (elements clipped to
+their tiles, no release): the single-tour baseline and the tile elements a confidence model is
+fitted on. Stages are timed with :mod:`pipeline.core.timing`.
 
 Frames: everything is in the region's metric CRS (``xy_m``), metres.
 """

@@ -23,9 +23,9 @@ goes to the release's provisional layer instead of the map.
 
 from __future__ import annotations
 
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import shapely
 
@@ -33,8 +33,12 @@ from pipeline.core.elements import Category, MapElement, element_geometry
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
 from pipeline.fusion.confidence import is_published
+from pipeline.release.changes import ChangeRow, change_rows
 from pipeline.release.feature_ids import IdMatchConfig, assign_feature_ids
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
+
+if TYPE_CHECKING:
+    from pipeline.release.builder import FusedOutput
 
 
 @dataclass(frozen=True, slots=True)
@@ -253,6 +257,61 @@ def plan_release_area(
     if clash:
         raise ValueError(f"feature id {sorted(clash)[0]} would be used twice in the release")
     return AreaPlan(replaced, tuple(zip(ids, fresh, strict=True)))
+
+
+@dataclass(frozen=True, slots=True)
+class AreaUpdate:
+    """What publishing one area does to a release being built: rows to delete (``replaced``, by
+    feature id), rows to write, and the area's tiles' changes of the world (replacing any the
+    release lists for those tiles)."""
+
+    replaced: tuple[str, ...]
+    rows: list[FeatureRow]
+    changes: list[ChangeRow]
+    n_fresh: int
+
+
+def area_update(
+    fused: Mapping[TileKey, FusedOutput],
+    grid: TileGrid,
+    release_id: int,
+    *,
+    building_near: Sequence[FeatureRow],
+    parent_near: Sequence[FeatureRow],
+    taken_ids: Collection[str],
+    parent_changes: Sequence[ChangeRow],
+    thresholds: Mapping[Category, float],
+    stitch_config: StitchConfig | None = None,
+    id_config: IdMatchConfig | None = None,
+) -> AreaUpdate:
+    """One publication area of a full release: :func:`plan_release_area` of the area's fused
+    tiles, its rows with ``thresholds`` (:meth:`AreaPlan.rows`) and its change rows
+    (:func:`pipeline.release.changes.change_rows`; ``parent_changes``: the parent's rows of the
+    area's tiles). ``building_near``, ``parent_near``: the release's and its parent's rows within
+    :func:`incremental_read_box` of the area (:func:`features_near`). The service
+    (:func:`db.operations.publish_area`) and the in-memory builder
+    (:func:`pipeline.release.builder.build_full_release`) both publish through this."""
+    new_tiles = {k: f.elements for k, f in fused.items()}
+    plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken_ids, stitch_config, id_config)
+    tile_changes = [c for f in fused.values() for c in f.changes]
+    return AreaUpdate(
+        plan.replaced,
+        plan.rows(thresholds),
+        change_rows(tile_changes, release_id, parent_changes),
+        len(plan.fresh),
+    )
+
+
+def features_near(rows: Iterable[FeatureRow], bounds_m: tuple[float, float, float, float]) -> list[FeatureRow]:
+    """The rows whose bounding box meets ``bounds_m`` (x0, y0, x1, y1; CRS metres), or that have
+    none, by feature id: what :func:`db.queries.features_near` reads from a release's rows."""
+    x0, y0, x1, y1 = bounds_m
+    near = [
+        r
+        for r in rows
+        if r.min_x_m is None or (r.min_x_m <= x1 and r.max_x_m >= x0 and r.min_y_m <= y1 and r.max_y_m >= y0)  # type: ignore[operator]
+    ]
+    return sorted(near, key=lambda r: r.feature_id)
 
 
 def incremental_read_box(

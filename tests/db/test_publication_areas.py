@@ -178,7 +178,7 @@ def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
     for area in areas[:4]:
         ops.publish_area(sessions, REGION, rid, area, "vote")
     target = areas[4]
-    plan = ops.plan_release_area
+    plan = ops.area_update
     interleaved = threading.Event()
 
     def plan_then_let_the_other_commit(*args, **kwargs):  # type: ignore[no-untyped-def]
@@ -189,7 +189,7 @@ def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
                 other.submit(ops.publish_area, sessions, REGION, rid, target, "vote").result()
         return result
 
-    monkeypatch.setattr(ops, "plan_release_area", plan_then_let_the_other_commit)
+    monkeypatch.setattr(ops, "area_update", plan_then_let_the_other_commit)
     with pytest.raises(ops.AreaConflictError):
         ops.publish_area(sessions, REGION, rid, target, "vote")
     assert interleaved.is_set()

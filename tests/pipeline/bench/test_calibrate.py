@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
 from pipeline.bench.calibrate import (
@@ -13,9 +11,9 @@ from pipeline.bench.calibrate import (
     calibration_scenarios,
     fit_confidence,
 )
-from pipeline.bench.quality import Scenario, published_map
-from pipeline.core.elements import CATEGORIES, VectorMap
-from pipeline.fusion.confidence import FEATURES, ClassCalibration, ConfidenceModel
+from pipeline.bench.quality import Scenario
+from pipeline.core.elements import CATEGORIES
+from pipeline.fusion.confidence import FEATURES, ConfidenceModel
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 
@@ -48,15 +46,3 @@ def test_fit_refuses_a_method_that_is_already_calibrated() -> None:
     city = Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))))
     with pytest.raises(ValueError, match="raw scores"):
         fit_confidence(calibrated, "vote|test", [city])
-
-
-def test_the_published_map_leaves_out_what_is_below_its_threshold() -> None:
-    city = generate_city(CityConfig(seed=5, size_m=(150.0, 150.0)))
-    elements = [dataclasses.replace(e, score=0.1 if i % 2 else 0.9) for i, e in enumerate(city.elements.elements)]
-    fused = VectorMap(city.crs, elements, "fused")
-    identity = tuple(1.0 if f == "logit_score" else 0.0 for f in FEATURES)  # confidence = the raw score
-    classes = {c: ClassCalibration(identity, publish_threshold=0.5) for c in CATEGORIES}
-    method = VoteFusion(confidence=ConfidenceModel("vote|test", classes))
-    kept = published_map(fused, method).elements
-    assert len(kept) == (len(elements) + 1) // 2 and all(e.score == 0.9 for e in kept)
-    assert published_map(fused, VoteFusion()) is fused
