@@ -23,7 +23,11 @@ COPY docker/requirements-worker.lock ./docker/
 COPY pipeline ./pipeline
 COPY models ./models
 COPY flows ./flows
+COPY service ./service
 COPY db ./db
+COPY review ./review
+COPY runtime ./runtime
+COPY bench ./bench
 # Base dependencies + postgres only (the production path runs the shipped model on ONNX Runtime), at
 # the exact, hash-checked versions of the lock; then the project, built by the locked setuptools.
 RUN pip install --no-cache-dir --require-hashes --no-deps -r docker/requirements-worker.lock \

@@ -167,14 +167,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_bench_quality(args: argparse.Namespace) -> int:
-    from pipeline.bench.suite import run_quality_suite
+    from bench.suite import run_quality_suite
 
     run_quality_suite(args.out, quick=args.quick, sweep=not args.no_sweep)
     return 0
 
 
 def _cmd_bench_families(args: argparse.Namespace) -> int:
-    from pipeline.bench.families import (
+    from bench.families import (
         DEFAULT,
         families_markdown,
         families_summary_markdown,
@@ -184,7 +184,7 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
         shipped_or_held_out,
         write_families,
     )
-    from pipeline.bench.suite import scenarios
+    from bench.suite import scenarios
     from pipeline.sim.families import FAMILIES
 
     unknown = sorted(set(args.family or ()) - {DEFAULT, *FAMILIES})
@@ -202,20 +202,20 @@ def _cmd_bench_families(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_crossing_groups(args: argparse.Namespace) -> int:
-    from pipeline.bench.crossing_groups import (
+    from bench.crossing_groups import (
         crossing_groups_markdown,
         leg_split_markdown,
         leg_split_rows,
         measure,
         write_crossing_groups,
     )
-    from pipeline.bench.suite import scenarios
+    from bench.suite import scenarios
 
     maps = scenarios(args.quick)
     rows = [measure(s.name, s.road_map.elements) for s in maps]
     fused = []
     if args.fuse:
-        from pipeline.bench.quality import MethodSpec
+        from bench.quality import MethodSpec
         from pipeline.fusion.neural import OnnxFusion, default_model_path
         from pipeline.fusion.registry import classic_method
 
@@ -232,7 +232,7 @@ def _cmd_bench_crossing_groups(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_freshness(args: argparse.Namespace) -> int:
-    from pipeline.bench.freshness import freshness_scenarios, markdown_report, run_freshness, write_freshness
+    from bench.freshness import freshness_scenarios, markdown_report, run_freshness, write_freshness
     from pipeline.change.config import FreshnessConfig
     from pipeline.fusion.registry import cached_method
 
@@ -246,8 +246,8 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
-    from pipeline.bench.reproduce import compare_models, write_reproduction
-    from pipeline.bench.suite import scenarios, validation_scenarios
+    from bench.reproduce import compare_models, write_reproduction
+    from bench.suite import scenarios, validation_scenarios
     from pipeline.fusion.neural import default_model_path
 
     reference = args.reference or default_model_path()
@@ -263,7 +263,7 @@ def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
-    from models.speed import run_speed, write_speed
+    from bench.model_speed import run_speed, write_speed
     from pipeline.fusion.neural import default_model_path
 
     path = args.model or default_model_path()
@@ -273,7 +273,7 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
     write_speed(report, args.out)
     print(report.markdown())
     if args.ops:
-        from models.speed import op_profile, op_profile_markdown
+        from bench.model_speed import op_profile, op_profile_markdown
 
         text = op_profile_markdown(op_profile(path, 8, 12), 8, 12)
         (args.out / "model_ops.md").write_text(text)
@@ -282,7 +282,7 @@ def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_perf(args: argparse.Namespace) -> int:
-    from flows.perf import markdown, run_perf, write_perf
+    from bench.perf import markdown, run_perf, write_perf
 
     if args.cluster:
         from flows import perf_cluster
@@ -392,7 +392,7 @@ def _flow_server() -> Any:
     import tempfile
     from contextlib import contextmanager
 
-    from flows.prefect_server import configured_or_local_server
+    from runtime.prefect_server import configured_or_local_server
 
     @contextmanager
     def server() -> Any:
@@ -674,8 +674,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     from db.session import data_dir
-    from flows.prefect_server import configured_or_local_server
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
+    from runtime.prefect_server import configured_or_local_server
 
     engine = _engine(args)
     address, workers = _tile_workers(args)
@@ -707,8 +707,8 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_view(args: argparse.Namespace) -> int:
-    from db.export import resolve_release
-    from flows.view import screenshot_view, serve_view, static_dir
+    from review.server import screenshot_view, serve_view, static_dir
+    from service.reading import resolve_release
 
     static_dir()  # the page is built (else: the command that builds it)
     engine = _read_engine(args)
@@ -748,15 +748,17 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def _cmd_release(args: argparse.Namespace) -> int:
-    from db import operations as ops
     from db.session import session_factory
     from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
+    from service.regions import (
+        region_names,
+    )
 
     engine = _engine(args)
     method = _resolved_method(args, engine)
     url = _flow_db_url(engine)
     address, workers = _tile_workers(args)
-    ops.region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
+    region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
     with _flow_server():
         try:
             if args.incremental:
@@ -789,12 +791,14 @@ def _cmd_release(args: argparse.Namespace) -> int:
 
 
 def _cmd_regions(args: argparse.Namespace) -> int:
-    from db import operations as ops
     from db import queries as q
     from db.session import session_factory
+    from service.regions import (
+        auto_create_regions,
+    )
 
     sessions = session_factory(_read_engine(args))
-    auto = ops.auto_create_regions(sessions)
+    auto = auto_create_regions(sessions)
     with sessions() as session:
         print("| name | kind | CRS | lon min | lat min | lon max | lat max | tours | releases |")
         print("|---|---|---|---:|---:|---:|---:|---:|---:|")
@@ -810,30 +814,36 @@ def _cmd_regions(args: argparse.Namespace) -> int:
 
 
 def _cmd_regions_add(args: argparse.Namespace) -> int:
-    from db import operations as ops
     from db.session import session_factory
+    from service.regions import (
+        add_region,
+    )
 
-    region = ops.add_region(session_factory(_engine(args)), args.name, tuple(args.bbox), args.crs)
+    region = add_region(session_factory(_engine(args)), args.name, tuple(args.bbox), args.crs)
     lo_lon, lo_lat, hi_lon, hi_lat = args.bbox
     print(f"region {region.name!r} configured: {region.crs}, lon {lo_lon}..{hi_lon}, lat {lo_lat}..{hi_lat}")
     return 0
 
 
 def _cmd_regions_auto(args: argparse.Namespace) -> int:
-    from db import operations as ops
     from db.session import session_factory
+    from service.regions import (
+        set_auto_create_regions,
+    )
 
-    ops.set_auto_create_regions(session_factory(_engine(args)), args.state == "on")
+    set_auto_create_regions(session_factory(_engine(args)), args.state == "on")
     print(f"auto-created regions: {args.state}")
     return 0
 
 
 def _cmd_regions_freshness(args: argparse.Namespace) -> int:
-    from db import operations as ops
     from db.session import session_factory
+    from service.regions import (
+        set_region_freshness,
+    )
 
     sessions = session_factory(_engine(args))
-    config = ops.set_region_freshness(sessions, args.name, args.set, reset=args.reset)
+    config = set_region_freshness(sessions, args.name, args.set, reset=args.reset)
     print(f"region {args.name!r}: {json.dumps(config.to_json())}")
     return 0
 
@@ -907,8 +917,8 @@ def _cmd_models_reexport(args: argparse.Namespace) -> int:
 
 
 def _cmd_models_calibrate(args: argparse.Namespace) -> int:
-    from pipeline.bench.calibrate import calibration_scenarios, fit_confidence
-    from pipeline.bench.suite import real_calibration_scenarios, validation_scenarios
+    from bench.calibrate import calibration_scenarios, fit_confidence
+    from bench.suite import real_calibration_scenarios, validation_scenarios
     from pipeline.fusion.confidence import classic_confidence_path, confidence_path
     from pipeline.fusion.neural import OnnxFusion, default_model_path
     from pipeline.fusion.registry import classic_calibration_key, classic_method
@@ -954,7 +964,7 @@ def _cmd_rejections(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from db.export import export_releases
+    from service.reading import export_releases
 
     for region, e in export_releases(_read_engine(args), args.release, args.format, args.out, args.region):
         print(f"wrote {e.count} features of region {region} to {e.path}")
@@ -964,7 +974,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_diff(args: argparse.Namespace) -> int:
-    from db.export import diff_latest, diff_release_ids
+    from service.reading import diff_latest, diff_release_ids
 
     if (args.release_a is None) != (args.release_b is None):
         raise ValueError("diff takes two release ids, or none (each region's latest release against its parent)")

@@ -15,13 +15,11 @@ from typing import Any
 from prefect import flow
 from prefect.artifacts import create_markdown_artifact
 
+from bench.quality import Scenario
 from db import queries as q
-from db.export import export_release
 from db.migrate import upgrade
-from db.operations import DEFAULT_REGION
 from db.session import make_engine, session_factory
 from flows.service import ingest_flow, rebuild_flow, refuse_flow
-from pipeline.bench.quality import Scenario
 from pipeline.core.elements import VectorMap
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import evaluate_maps, format_report_table
@@ -32,6 +30,8 @@ from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.loading import default_city
 from pipeline.sim.routes import routes_covering
 from pipeline.sim.simulate import simulate_tours
+from service.reading import export_release
+from service.regions import DEFAULT_REGION
 
 
 @flow(name="gnmap-demo", log_prints=True)

@@ -3,7 +3,7 @@ process, or on a Dask cluster through prefect-dask.
 
 Design: the database stays the single source of truth. A task receives only ids (tours, blocks,
 tiles, a run); it reads its inputs from the database and writes its result there
-(:mod:`db.alignment`, :func:`db.operations.fuse_tile_batch`), so the scheduler moves ids, not
+(:mod:`service.alignment`, :func:`service.fusion.fuse_tile_batch`), so the scheduler moves ids, not
 data. Workers therefore need the database URL and the model (the worker image ships it),
 nothing else; a worker lost mid-task loses nothing but that task, which Dask reschedules, and
 the fusion cache lets a rerun skip everything already fused.
@@ -19,8 +19,8 @@ from typing import Any
 import dask
 from prefect.task_runners import ThreadPoolTaskRunner
 
-from flows.prefect_server import LOOPBACK
 from pipeline.core.environment import THREADS_VARIABLE, cpu_threads
+from runtime.prefect_server import LOOPBACK
 
 #: The only HTTP route a Dask scheduler without a dashboard serves. ``distributed`` starts the
 #: scheduler's HTTP server whatever the dashboard setting (on port 8787 unless told otherwise),

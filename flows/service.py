@@ -1,6 +1,6 @@
 """The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and ``refuse`` (incremental).
 
-Orchestration only: every task body calls one function of :mod:`db.operations`; retries on
+Orchestration only: every task body calls one function of :mod:`service`; retries on
 transient database errors, batching and progress live here. ``rebuild`` and ``refuse`` work on
 one region or, by default, on every region in turn, one release per region.
 """
@@ -28,9 +28,6 @@ from prefect.events import emit_event
 from prefect.futures import as_completed
 from sqlalchemy.exc import DBAPIError, OperationalError
 
-from db import alignment
-from db import operations as ops
-from db.export import render_change_previews, render_release_preview
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
 from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresses
@@ -40,6 +37,21 @@ from pipeline.fusion.registry import cached_method
 from pipeline.fusion.registry import method_name as method_of
 from pipeline.ingest.limits import DEFAULT_LIMITS
 from pipeline.release.builder import TILE_BATCH  # tiles per fusion task (one ONNX Runtime batch each)
+from service import alignment
+from service.batching import batched
+from service.fusion import TileJob, fuse_tile_batch, plan_tiles
+from service.ingest import ingest_file
+from service.reading import render_change_previews, render_release_preview
+from service.regions import region_names
+from service.releases import (
+    AreaConflictError,
+    finish_full_release,
+    new_changes,
+    publish_area,
+    publish_features,
+    release_waves,
+    start_release,
+)
 
 #: Tours per alignment-preparation task; blocks per alignment-pass task at most, and the tasks a
 #: pass is split into at least (so that a small city's few blocks still spread over the workers).
@@ -63,7 +75,7 @@ def _transient(task: Any, task_run: Any, state: Any) -> bool:
     a publication area that a concurrent one changed the rows of."""
     try:
         state.result()
-    except ops.AreaConflictError:
+    except AreaConflictError:
         return True
     except (OperationalError, DBAPIError) as exc:
         return bool(getattr(exc, "connection_invalidated", False) or isinstance(exc, OperationalError))
@@ -92,7 +104,7 @@ def ingest_file_task(
     db_url: str | None, path: str, replace: bool, crs: str | None, limits: list[str] | None = None
 ) -> dict[str, Any]:
     limited = DEFAULT_LIMITS.with_overrides(limits or [])
-    report = ops.ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs, limits=limited)
+    report = ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs, limits=limited)
     return {
         "file": path,
         "ingested": len(report.ingested),
@@ -146,7 +158,7 @@ def ingest_flow(
 
 @task(name="regions", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def regions_task(db_url: str | None, region: str | None) -> list[str]:
-    return ops.region_names(_sessions(db_url), region)
+    return region_names(_sessions(db_url), region)
 
 
 @task(name="plan-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -210,9 +222,7 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
     if plan is None:
         return {"tours": 0}
     workers: set[str] = set()
-    calls = [
-        {"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in ops.batched(plan.to_prepare, PREPARE_BATCH)
-    ]
+    calls = [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batched(plan.to_prepare, PREPARE_BATCH)]
     workers.update(r["worker"] for r in _run_all(runner, prepare_tours_task, calls))
     keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
@@ -253,22 +263,22 @@ def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incre
 
 
 @task(name="plan-tiles")
-def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[ops.TileJob], list[ops.TileJob]]:
-    return ops.plan_tiles(_sessions(db_url), region, incremental)
+def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[TileJob], list[TileJob]]:
+    return plan_tiles(_sessions(db_url), region, incremental)
 
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def start_release_task(db_url: str | None, region: str, kind: str, method_name: str) -> int:
     choice = cached_method(method_name)  # the release records the method's name and its model
-    return ops.start_release(_sessions(db_url), region, ReleaseKind(kind), method_of(method_name), choice.model)
+    return start_release(_sessions(db_url), region, ReleaseKind(kind), method_of(method_name), choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, region: str, jobs: list[ops.TileJob], method_name: str) -> dict[str, Any]:
+def fuse_batch_task(db_url: str | None, region: str, jobs: list[TileJob], method_name: str) -> dict[str, Any]:
     _cell_cache().clear()  # the alignment is over: its memory is the fusion's now
     choice = cached_method(method_name)
     with collect_stage_times() as stages:
-        counts = ops.fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
+        counts = fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
     return {**counts, "worker": _worker(), "stages": stages.as_dict()}
 
 
@@ -277,38 +287,38 @@ def publish_task(
     db_url: str | None,
     region: str,
     release_id: int,
-    jobs: list[ops.TileJob],
-    changed: list[ops.TileJob],
+    jobs: list[TileJob],
+    changed: list[TileJob],
     method_name: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
-    return ops.publish_features(
+    return publish_features(
         _sessions(db_url), region, release_id, jobs, changed, choice.key, stats, choice.publish_thresholds()
     )
 
 
 @task(name="publish-area", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def publish_area_task(
-    db_url: str | None, region: str, release_id: int, area: list[ops.TileJob], method_name: str
+    db_url: str | None, region: str, release_id: int, area: list[TileJob], method_name: str
 ) -> dict[str, Any]:
     choice = cached_method(method_name)
     thresholds = choice.publish_thresholds()
-    return ops.publish_area(_sessions(db_url), region, release_id, area, choice.key, thresholds) | {"worker": _worker()}
+    return publish_area(_sessions(db_url), region, release_id, area, choice.key, thresholds) | {"worker": _worker()}
 
 
 @task(name="finish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def finish_release_task(
-    db_url: str | None, region: str, release_id: int, jobs: list[ops.TileJob], stats: dict[str, Any], seconds: float
+    db_url: str | None, region: str, release_id: int, jobs: list[TileJob], stats: dict[str, Any], seconds: float
 ) -> dict[str, Any]:
-    return ops.finish_full_release(_sessions(db_url), region, release_id, jobs, stats, seconds)
+    return finish_full_release(_sessions(db_url), region, release_id, jobs, stats, seconds)
 
 
 def _publish_by_area(
     db_url: str | None,
     region: str,
     release_id: int,
-    jobs: list[ops.TileJob],
+    jobs: list[TileJob],
     method: str,
     runner: Any,
     stats: dict[str, Any],
@@ -316,7 +326,7 @@ def _publish_by_area(
     """A full release by area on the runner, wave after wave (the areas of a wave concurrently,
     each seeing the waves before it), then published in one transaction."""
     t0 = time.perf_counter()
-    waves = ops.release_waves(_sessions(db_url), jobs)
+    waves = release_waves(_sessions(db_url), jobs)
     n_areas, done = sum(map(len, waves)), 0
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): areas published")
     for wave in waves:
@@ -339,7 +349,7 @@ def _publish_by_area(
 def changes_report_task(db_url: str | None, region: str, release_id: int, preview_dir: str | None) -> dict[str, Any]:
     """The changes the release is the first to list: a table and a before/after picture on the
     run's dashboard, and :data:`MAP_CHANGED_EVENT`."""
-    rows = ops.new_changes(_sessions(db_url), release_id)
+    rows = new_changes(_sessions(db_url), release_id)
     if not rows:
         return {"new_changes": 0}
     folder = Path(preview_dir) if preview_dir else data_dir() / "previews"
@@ -397,7 +407,7 @@ def _build_release(
     fused = cached = 0
     worker_processes: set[str] = set()
     stages = StageTimes()
-    batches = list(ops.batched(jobs, TILE_BATCH))
+    batches = list(batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
     futures = [
         runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_name": method})

@@ -23,6 +23,17 @@ def test_dockerfiles_copy_existing_paths_and_run_real_commands() -> None:
     assert "torch" not in (DOCKER / "Dockerfile").read_text().replace("no torch", "")
 
 
+def test_dockerfiles_copy_every_package_the_project_installs() -> None:
+    """A package missing from an image fails only when a command imports it there."""
+    import tomllib
+
+    include = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = [p.rstrip("*") for p in include["include"]]
+    for name in ("Dockerfile", "Dockerfile.train"):
+        copied = set(re.findall(r"^COPY (\w+) \./\1$", (DOCKER / name).read_text(), flags=re.M))
+        assert set(packages) <= copied, f"{name} does not copy {sorted(set(packages) - copied)}"
+
+
 def test_dockerfiles_install_their_lock_hash_checked() -> None:
     """Each image installs the exact versions of its own lock (scripts/lock.sh); the only other pip
     installs are torch by its pinned version and the project itself, with no dependencies."""

@@ -10,7 +10,7 @@ probability that it is real, per category, by logistic regression on:
 * ``log_tours`` and ``log_sensed``: ``log(1 + n)`` of both counts;
 * ``log_size``: the log of its length (lines) or of the square root of its area (crossings), m.
 
-It is fitted on validation tiles (:mod:`pipeline.bench.calibrate`), where an element is real
+It is fitted on validation tiles (:mod:`bench.calibrate`), where an element is real
 when MapTR's Chamfer rule matches it within 1.0 m, as the calibration error is measured
 (:mod:`pipeline.eval.calibration`). Logistic regression rather than isotonic binning: five
 smooth features per class need no bins, and its fitted intercept makes the mean confidence

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import parse_qs, urlencode
 
+from pipeline.change.config import FreshnessConfig
 from pipeline.core.elements import Category
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.confidence import ConfidenceModel, classic_confidence_path, load_confidence
@@ -68,6 +69,13 @@ def _cache_key(calibration_key: str, confidence: ConfidenceModel | None) -> str:
     """A tile fusion's cache key: the method's calibration key and, with a confidence model, its
     digest (new weights or thresholds change every tile's output)."""
     return calibration_key if confidence is None else f"{calibration_key}|confidence:{confidence.digest}"
+
+
+def fusion_key(method_key: str, freshness: FreshnessConfig) -> str:
+    """A tile fusion's cache key in a region, the one home of it: the method's key
+    (:attr:`MethodChoice.key`: its calibration key with the vectorizer version, its confidence
+    model's digest) and the region's age rule. A cached fusion is reused only under the same key."""
+    return f"{method_key}|age:{freshness.digest()}"
 
 
 def classic_calibration_key(name: str) -> str:
@@ -129,7 +137,7 @@ def cached_method(spec: str) -> MethodChoice:
     of tiles). ``gnmap`` without a model is the shipped default, which must be pinned; with a
     sha256, the model (the given file, or the default) must still have that sha256. Which
     hashes an operator approved is checked where the release starts
-    (:func:`db.operations.start_release`), not here.
+    (:func:`service.releases.start_release`), not here.
 
     Raises:
         UntrustedModelError: as above.

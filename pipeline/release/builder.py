@@ -1,7 +1,7 @@
 """The release builder: tours -> tiles -> change test -> fuse -> vectorize -> stitch -> ids -> changes.
 
 One path from tours to a release, in memory. The service runs the same steps as tasks over its
-database (``db/operations``): what a tour gives each tile (:func:`tile_inputs`, the payloads
+database (:mod:`service`): what a tour gives each tile (:func:`tile_inputs`, the payloads
 ingest stores), a batch of tiles fused to what the fusion cache holds (:func:`fuse_payloads`,
 read back by :meth:`FusedOutput.from_payload`), then publication area by area in the order a
 SQLite database publishes them (:func:`pipeline.release.publish.area_update`). The benchmarks

@@ -1,5 +1,5 @@
 """What a new map release contains: the fused tiles' outputs and the parent release -> the rows to
-write (region CRS metres). Plain code; :func:`db.operations.publish_features` reads the inputs and
+write (region CRS metres). Plain code; :func:`service.releases.publish_features` reads the inputs and
 writes the rows and the stats in one transaction.
 
 * Full release (:func:`plan_full_release`): every tile's fused (halo) output is stitched into one
@@ -217,7 +217,7 @@ def area_waves(keys: Collection[TileKey], area_tiles: int) -> list[list[list[Til
     the release's rows only within the stitching snap distance (+1 m) of its tiles
     (:func:`incremental_read_box`), so the areas of a wave can be stitched concurrently. Only a
     feature longer than an area can lie near two of them; a writer then detects that the rows it
-    read have changed (:func:`db.operations.publish_area`) and that area is stitched again.
+    read have changed (:func:`service.releases.publish_area`) and that area is stitched again.
     """
     by_parity: dict[tuple[int, int], list[list[TileKey]]] = {}
     for area in release_areas(keys, area_tiles):
@@ -289,7 +289,7 @@ def area_update(
     (:func:`pipeline.release.changes.change_rows`; ``parent_changes``: the parent's rows of the
     area's tiles). ``building_near``, ``parent_near``: the release's and its parent's rows within
     :func:`incremental_read_box` of the area (:func:`features_near`). The service
-    (:func:`db.operations.publish_area`) and the in-memory builder
+    (:func:`service.releases.publish_area`) and the in-memory builder
     (:func:`pipeline.release.builder.build_full_release`) both publish through this."""
     new_tiles = {k: f.elements for k, f in fused.items()}
     plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken_ids, stitch_config, id_config)

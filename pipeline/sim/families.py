@@ -8,7 +8,7 @@ confusion. Each :class:`NoiseFamily` names the knobs of one such way and two set
 * :meth:`NoiseFamily.training`: a wide random draw, for training episodes
   (:func:`training_config` draws every family but one held out);
 * :attr:`NoiseFamily.held_out`: one strong setting beyond the training draws, for the
-  held-out-family benchmark (:mod:`pipeline.bench.families`).
+  held-out-family benchmark (:mod:`bench.families`).
 
 Every family keeps the other knobs at the base config's values, so a family's effect is its own.
 """

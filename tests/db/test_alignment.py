@@ -1,4 +1,4 @@
-"""The distributed alignment's units of work (db/alignment.py) on SQLite and PostgreSQL.
+"""The distributed alignment's units of work (service/alignment.py) on SQLite and PostgreSQL.
 
 A 300 m procedural city with ~10 simulated tours (one ~1.5 km, so tours span many 64 m
 blocks). Stored through rows and bytes, the run reproduces ``align_tours`` with the same
@@ -14,8 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from db import alignment
-from db import operations as ops
 from db import queries as q
 from db.migrate import upgrade
 from db.session import make_engine, session_factory
@@ -29,6 +27,9 @@ from pipeline.ingest.records import parse_tour_record
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service import alignment
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
 
 CITY = generate_city(CityConfig(seed=4, size_m=(300.0, 300.0)))
 JOINT = AlignmentConfig(max_query_points_per_tour=400, drift_knot_spacing_m=150.0)
@@ -44,14 +45,14 @@ def sessions(db_url: str, tmp_path: Path):  # type: ignore[no-untyped-def]
     tours = simulate_tours(CITY, sim, 9, seed=4)
     tours += simulate_tours(CITY, replace(sim, route_length_m=(1500.0, 1500.0)), 1, seed=4, vehicle_prefix="loop")
     write_tours_jsonl(tours, tmp_path / "tours.jsonl")
-    ops.ingest_file(sessions, tmp_path / "tours.jsonl")
+    ingest_file(sessions, tmp_path / "tours.jsonl")
     yield sessions
     engine.dispose()
 
 
 def _stored(sessions) -> tuple[list[WorldTour], list[PoseCorrection | None]]:  # type: ignore[no-untyped-def]
     with sessions() as s:
-        region = q.get_region(s, ops.DEFAULT_REGION)
+        region = q.get_region(s, DEFAULT_REGION)
         rows = q.all_tours(s, region.id)
         projector = Projector(region.crs)
         tours = [project_to_world(parse_tour_record(t.raw_record), projector) for t in rows]
@@ -73,7 +74,7 @@ def _rms_m(tours: list[WorldTour], a: list[PoseCorrection | None], b: list[PoseC
 
 
 def test_run_equals_align_tours_and_the_joint_estimate(sessions) -> None:  # type: ignore[no-untyped-def]
-    stats = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, warm_start=False, batch=5)
+    stats = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False, batch=5)
     tours, stored = _stored(sessions)
     assert stats["tours"] == 10 and stats["prepared"] == 10 and stats["blocks"] >= 16 and stats["converged"]
     assert stored == [_as_stored(c) for c in align_tours(tours, BLOCKS)]  # exactly
@@ -85,9 +86,9 @@ def test_run_equals_align_tours_and_the_joint_estimate(sessions) -> None:  # typ
 def test_warm_start_reuses_the_prepared_tours_and_agrees(sessions) -> None:  # type: ignore[no-untyped-def]
     """The nightly run starts from the stored corrections: nothing is prepared again, fewer
     passes, and the corrections agree with the cold start within 1 cm RMS per tour."""
-    cold = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, warm_start=False)
+    cold = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
     tours, first = _stored(sessions)
-    warm = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, warm_start=True)
+    warm = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=True)
     _, second = _stored(sessions)
     assert warm["prepared"] == 0 and warm["warm_start"]
     assert warm["passes"] < cold["passes"], (warm["passes"], cold["passes"])
@@ -95,7 +96,7 @@ def test_warm_start_reuses_the_prepared_tours_and_agrees(sessions) -> None:  # t
 
 
 def test_a_retried_block_task_replaces_its_sums_and_a_stale_one_is_refused(sessions) -> None:  # type: ignore[no-untyped-def]
-    plan = alignment.plan_alignment(sessions, ops.DEFAULT_REGION, BLOCKS)
+    plan = alignment.plan_alignment(sessions, DEFAULT_REGION, BLOCKS)
     assert plan is not None and len(plan.to_prepare) == 10
     alignment.prepare_tours(sessions, plan.run_id, plan.to_prepare)
     alignment.prepare_tours(sessions, plan.run_id, plan.to_prepare[:3])  # a retried batch
@@ -112,19 +113,19 @@ def test_a_retried_block_task_replaces_its_sums_and_a_stale_one_is_refused(sessi
 
 def test_config_without_blocks_is_refused(sessions) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(ValueError, match="block_size_m"):
-        alignment.plan_alignment(sessions, ops.DEFAULT_REGION, JOINT)
+        alignment.plan_alignment(sessions, DEFAULT_REGION, JOINT)
 
 
 def test_incremental_run_aligns_only_the_new_tours_against_the_others(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """A refuse's alignment: the three new tours are estimated against the ten aligned ones
     held fixed, over only the blocks of the new tours: exactly ``align_tours(..., fixed=)``."""
-    first = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, warm_start=False)
+    first = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
     _, before = _stored(sessions)
     write_tours_jsonl(
         simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 500.0)), 3, seed=9), tmp_path / "new.jsonl"
     )
-    ops.ingest_file(sessions, tmp_path / "new.jsonl")
-    stats = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, incremental=True)
+    ingest_file(sessions, tmp_path / "new.jsonl")
+    stats = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
     tours, after = _stored(sessions)
     old = {c.tour_id for c in before if c is not None}  # every one of the ten was aligned
     assert len(old) == 10
@@ -136,5 +137,5 @@ def test_incremental_run_aligns_only_the_new_tours_against_the_others(sessions, 
     new = [i for i, t in enumerate(tours) if t.tour_id not in old]
     assert len(new) == 3 and [after[i] for i in new] == [_as_stored(expected[i]) for i in new]
     assert all(after[i] is not None for i in new)
-    again = alignment.align_region(sessions, ops.DEFAULT_REGION, BLOCKS, incremental=True)
+    again = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
     assert again["new_tours"] == 0 and again["passes"] == 0  # nothing new: nothing to do

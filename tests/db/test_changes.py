@@ -9,23 +9,27 @@ from pathlib import Path
 
 import shapely
 
-from db import operations as ops
 from db import queries as q
-from db.export import attributed_diff, export_release
 from db.models import ReleaseKind
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
+from service.batching import batched
+from service.fusion import fuse_tile_batch, plan_tiles
+from service.ingest import ingest_file
+from service.reading import attributed_diff, export_release
+from service.regions import DEFAULT_REGION
+from service.releases import publish_features, start_release
 from tests.conftest import RemovedCrossing
 
 
 def _release(sessions, incremental: bool = False) -> tuple[int, set[tuple[int, int]]]:  # type: ignore[no-untyped-def]
     """A vote release of the default region: (its id, the tiles whose features it re-fused)."""
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental=incremental)
+    jobs, changed = plan_tiles(sessions, DEFAULT_REGION, incremental=incremental)
     kind = ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, kind, "vote", None)
-    for batch in ops.batched(jobs, 16):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
-    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    rid = start_release(sessions, DEFAULT_REGION, kind, "vote", None)
+    for batch in batched(jobs, 16):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
+    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
     return rid, {(j.key.ix, j.key.iy) for j in changed}
 
 
@@ -46,9 +50,9 @@ def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_wo
     sessions, removed_crossing: RemovedCrossing, tmp_path: Path
 ) -> None:
     before_file, after_file = _tour_files(removed_crossing, tmp_path)
-    ops.ingest_file(sessions, before_file)
+    ingest_file(sessions, before_file)
     before = _full_release(sessions)
-    ops.ingest_file(sessions, after_file)
+    ingest_file(sessions, after_file)
     after = _full_release(sessions)
     again = _full_release(sessions)  # nothing new: the change stays listed, not new
     place = removed_crossing.change.where_xy_m()
@@ -88,9 +92,9 @@ def test_an_incremental_release_lists_the_change_and_keeps_the_other_tiles_chang
     sessions, removed_crossing: RemovedCrossing, tmp_path: Path
 ) -> None:
     before_file, after_file = _tour_files(removed_crossing, tmp_path)
-    ops.ingest_file(sessions, before_file)
+    ingest_file(sessions, before_file)
     full = _full_release(sessions)
-    ops.ingest_file(sessions, after_file)
+    ingest_file(sessions, after_file)
     rid, refused = _release(sessions, incremental=True)
     place = removed_crossing.change.where_xy_m()
     with sessions() as s:

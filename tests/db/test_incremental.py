@@ -8,12 +8,12 @@ from pathlib import Path
 import shapely
 from sqlalchemy import text
 
-from db import operations as ops
 from db import queries as q
 from db.migrate import downgrade, upgrade
 from db.models import ReleaseKind
 from db.session import make_engine, session_factory
 from pipeline.core.elements import element_geometry
+from pipeline.fusion.registry import fusion_key
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.raster.payloads import elements_from_payload, input_fingerprint
@@ -21,17 +21,22 @@ from pipeline.release.publish import plan_incremental_release
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service.batching import batched
+from service.fusion import fuse_tile_batch, plan_tiles, tile_inputs
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION, freshness_of, grid_of
+from service.releases import publish_features, start_release
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
 
 
 def _build(sessions, incremental: bool) -> dict:  # type: ignore[no-untyped-def]
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental)
+    jobs, changed = plan_tiles(sessions, DEFAULT_REGION, incremental)
     kind = ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, kind, "vote", None)
-    for batch in ops.batched(jobs, 16):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
-    stats = ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    rid = start_release(sessions, DEFAULT_REGION, kind, "vote", None)
+    for batch in batched(jobs, 16):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
     return {"release_id": rid, "changed": changed, **stats}
 
 
@@ -41,23 +46,23 @@ def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tm
     sessions = session_factory(engine)
     night = tmp_path / "night.jsonl"
     write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 600.0)), 14, seed=1), night)
-    ops.ingest_file(sessions, night)
+    ingest_file(sessions, night)
     full = _build(sessions, incremental=False)
     extra = tmp_path / "extra.jsonl"
     write_tours_jsonl(
         simulate_tours(CITY, SimulatorConfig(route_length_m=(120.0, 120.0)), 1, seed=5, vehicle_prefix="x"), extra
     )
-    ops.ingest_file(sessions, extra)
+    ingest_file(sessions, extra)
     inc = _build(sessions, incremental=True)
 
     with sessions() as s:
-        region = q.get_region(s, ops.DEFAULT_REGION)
+        region = q.get_region(s, DEFAULT_REGION)
         assert region is not None
-        grid = ops.grid_of(region)
+        grid = grid_of(region)
         parent = q.features_of_release(s, full["release_id"])
-        obs = ops.tile_inputs(s, [j.tile_id for j in inc["changed"]], grid.crs)
+        obs = tile_inputs(s, [j.tile_id for j in inc["changed"]], grid.crs)
         fps = {tid: input_fingerprint((t, sha) for t, sha, _ in rows) for tid, rows in obs.items()}
-        cached = q.cached_fusions(s, list(fps.items()), ops.fusion_key("vote", ops.freshness_of(region)))
+        cached = q.cached_fusions(s, list(fps.items()), fusion_key("vote", freshness_of(region)))
         new_tiles = {j.key: elements_from_payload(cached[j.tile_id]) for j in inc["changed"]}
         got = {(f.feature_id, f.category, f.geometry_wkb) for f in q.features_of_release(s, inc["release_id"])}
     # reference: the same plan against the whole parent, nothing copied inside the database

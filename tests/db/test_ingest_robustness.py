@@ -10,11 +10,12 @@ from typing import Any
 import pytest
 from sqlalchemy import select
 
-from db import operations as ops
 from db import queries as q
 from db.models import RejectedInput, Tour
 from pipeline.ingest.element_checks import MAX_ID_LENGTH, MAX_TIMESTAMP_LENGTH
 from pipeline.ingest.errors import MAX_REASON_LENGTH
+from service.ingest import ingest_file, project_to_world
+from service.regions import DEFAULT_REGION
 from tests.pipeline.ingest.tour_samples import make_tour
 
 
@@ -33,22 +34,22 @@ def _rejections(sessions) -> list[RejectedInput]:  # type: ignore[no-untyped-def
 def test_a_deeply_nested_file_is_one_rejection_and_the_next_file_still_goes_in(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     deep = tmp_path / "b.json"
     deep.write_text("[" * 100_000 + "]" * 100_000)
-    assert ops.ingest_file(sessions, deep).rejected == [str(deep)]
+    assert ingest_file(sessions, deep).rejected == [str(deep)]
     good = _jsonl(tmp_path / "good.jsonl", make_tour("t-good"))
-    assert ops.ingest_file(sessions, good).ingested == ["t-good"]
+    assert ingest_file(sessions, good).ingested == ["t-good"]
     [row] = _rejections(sessions)
     assert "nested too deeply" in row.reason
 
 
 def test_a_deeply_nested_line_costs_only_its_own_line(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"), '{"a": ' + "[" * 50_000 + "]" * 50_000 + "}", make_tour("t3"))
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == ["t1", "t3"] and len(report.rejected) == 1
 
 
 def test_a_nul_in_a_tour_id_is_recorded_escaped(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     path = _jsonl(tmp_path / "t.jsonl", make_tour("bad\x00id"), make_tour("t2"))
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == ["t2"] and len(report.rejected) == 1
     [row] = _rejections(sessions)
     assert row.tour_id == "bad\\x00id" and "\x00" not in row.reason
@@ -59,7 +60,7 @@ def test_a_first_tour_beyond_the_utm_zones_is_rejected_and_the_rest_goes_in(sess
     for frame in arctic["frames"]:
         frame["pose"]["lat"] = 85.0
     path = _jsonl(tmp_path / "t.jsonl", arctic, make_tour("t2"))
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == ["t2"] and report.rejected == ["t-arctic"]
     [row] = _rejections(sessions)
     assert row.tour_id == "t-arctic" and "CRS" in row.reason
@@ -67,7 +68,7 @@ def test_a_first_tour_beyond_the_utm_zones_is_rejected_and_the_rest_goes_in(sess
 
 def test_a_huge_tour_id_is_stored_cut_in_its_rejection(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     path = _jsonl(tmp_path / "t.jsonl", make_tour("x" * 5_000_000), make_tour("t2"))
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == ["t2"]
     [row] = _rejections(sessions)
     assert len(row.tour_id or "") <= MAX_ID_LENGTH and len(row.reason) <= MAX_REASON_LENGTH
@@ -83,7 +84,7 @@ def test_the_longest_valid_fields_fit_on_both_backends(sessions, tmp_path: Path)
     deep_dir = tmp_path.joinpath(*["d" * 200] * 6)  # a 1,200-character path (VARCHAR(1000) before)
     deep_dir.mkdir(parents=True)
     path = _jsonl(deep_dir / "t.jsonl", record)
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == [record["tour_id"]], _rejections(sessions)
     with sessions() as s:
         row = s.scalars(select(Tour)).one()
@@ -101,7 +102,7 @@ def test_one_character_too_many_is_a_rejection_on_both_backends(sessions, tmp_pa
     long_time = make_tour("t3")
     long_time["started_at"] = "2026-12-01T08:15:00." + "1" * 40 + "+00:00"
     path = _jsonl(tmp_path / "t.jsonl", long_id, long_vehicle, long_time, make_tour("t4"))
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.ingested == ["t4"] and len(report.rejected) == 3
     reasons = [r.reason for r in _rejections(sessions)]
     assert "tour_id" in reasons[0] and "vehicle_id" in reasons[1] and "started_at" in reasons[2]
@@ -111,7 +112,7 @@ def test_a_tour_committed_meanwhile_by_another_ingest_is_unchanged_not_a_crash(
     sessions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:  # type: ignore[no-untyped-def]
     path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"), make_tour("t2"))
-    assert ops.ingest_file(sessions, _jsonl(tmp_path / "other.jsonl", make_tour("t1"))).ingested == ["t1"]
+    assert ingest_file(sessions, _jsonl(tmp_path / "other.jsonl", make_tour("t1"))).ingested == ["t1"]
     real_find = q.find_tour
     calls = {"n": 0}
 
@@ -120,7 +121,7 @@ def test_a_tour_committed_meanwhile_by_another_ingest_is_unchanged_not_a_crash(
         return None if calls["n"] == 1 else real_find(session, tour_id)  # the first read misses t1
 
     monkeypatch.setattr(q, "find_tour", find_before_the_other_commit)
-    report = ops.ingest_file(sessions, path)
+    report = ingest_file(sessions, path)
     assert report.unchanged == ["t1"] and report.ingested == ["t2"] and report.rejected == []
     with sessions() as s:
         assert q.count_tours(s) == 2
@@ -140,7 +141,7 @@ def test_fuzzed_files_cost_no_good_tour_on_either_backend(sessions, tmp_path: Pa
         bad = MUTATIONS[case % len(MUTATIONS)](rng, victim)
         path = tmp_path / f"case{case}.jsonl"
         path.write_bytes(json.dumps(make_tour(f"good-{case}", n_frames=2)).encode() + b"\n" + bad + b"\n")
-        report = ops.ingest_file(sessions, path)
+        report = ingest_file(sessions, path)
         assert report.ingested[:1] == [f"good-{case}"], (case, report)
     with sessions() as s:
         assert q.count_tours(s) >= n_cases  # every good tour (and the rare mutation that is still valid)
@@ -150,10 +151,10 @@ def test_a_tour_over_the_tile_limit_is_rejected_and_a_replaced_tour_survives(ses
     from pipeline.ingest.limits import InputLimits
 
     path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"))
-    assert ops.ingest_file(sessions, path).ingested == ["t1"]
+    assert ingest_file(sessions, path).ingested == ["t1"]
     changed = make_tour("t1", n_frames=6)
     tight = InputLimits(max_tiles_per_tour=1)
-    report = ops.ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", changed), replace=True, limits=tight)
+    report = ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", changed), replace=True, limits=tight)
     assert report.rejected == ["t1"] and report.replaced == []
     [row] = _rejections(sessions)
     assert "max_tiles_per_tour = 1" in row.reason
@@ -165,7 +166,7 @@ def test_a_bad_crs_is_refused_before_any_tour(sessions, tmp_path: Path) -> None:
     path = _jsonl(tmp_path / "t.jsonl", make_tour("t1"))
     for crs in ("EPSG:999999", "+proj=utm +zone=32 +ellps=WGS84 +datum=WGS84 +units=m +no_defs"):  # unknown; too long
         with pytest.raises(ValueError, match="CRS"):
-            ops.ingest_file(sessions, path, crs=crs)
+            ingest_file(sessions, path, crs=crs)
     with sessions() as s:
         assert q.count_tours(s) == 0 and q.list_regions(s) == []
 
@@ -173,15 +174,15 @@ def test_a_bad_crs_is_refused_before_any_tour(sessions, tmp_path: Path) -> None:
 def test_an_unexpected_error_in_one_tour_costs_that_tour_only(
     sessions, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:  # type: ignore[no-untyped-def]
-    real = ops.project_to_world
+    real = project_to_world
 
     def project(tour, projector):  # type: ignore[no-untyped-def]
         if tour.tour_id == "t1":
             raise RuntimeError("cannot project")  # e.g. pyproj's CRSError is a RuntimeError
         return real(tour, projector)
 
-    monkeypatch.setattr(ops, "project_to_world", project)
-    report = ops.ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1"), make_tour("t2")))
+    monkeypatch.setattr("service.ingest.project_to_world", project)
+    report = ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1"), make_tour("t2")))
     assert report.ingested == ["t2"] and report.rejected == ["t1"]
     [row] = _rejections(sessions)
     assert "RuntimeError: cannot project" in row.reason
@@ -191,9 +192,9 @@ def test_a_region_made_for_a_refused_first_tour_is_dropped_again(sessions, tmp_p
     from pipeline.ingest.limits import InputLimits
 
     tight = InputLimits(max_tiles_per_tour=1)
-    report = ops.ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1")), limits=tight)
+    report = ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", make_tour("t1")), limits=tight)
     assert report.rejected == ["t1"] and report.regions_created == []
     with sessions() as s:
         assert q.list_regions(s) == []
-    report = ops.ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", make_tour("t1"), make_tour("t2")))
-    assert report.ingested == ["t1", "t2"] and report.regions_created == [ops.DEFAULT_REGION]
+    report = ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", make_tour("t1"), make_tour("t2")))
+    assert report.ingested == ["t1", "t2"] and report.regions_created == [DEFAULT_REGION]

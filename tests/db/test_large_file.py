@@ -53,7 +53,7 @@ def test_200_mb_file_streams_with_bounded_memory(tmp_path: Path) -> None:
     script = (
         "import json, resource, sys; from pathlib import Path; from db import operations as ops;"
         "from db.session import make_engine, session_factory;"
-        f"r = ops.ingest_file(session_factory(make_engine({url!r})), Path({str(path)!r}));"
+        f"r = ingest_file(session_factory(make_engine({url!r})), Path({str(path)!r}));"
         "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')];"
         "print(json.dumps({'ingested': r.ingested, 'rejected': len(r.rejected),"
         " 'rss_kb': int(hwm[0].split()[1]) if hwm else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))"

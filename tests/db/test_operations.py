@@ -1,4 +1,4 @@
-"""Service units of work on SQLite and PostgreSQL (db/operations.py), without Prefect."""
+"""Service units of work on SQLite and PostgreSQL (service/), without Prefect."""
 
 from __future__ import annotations
 
@@ -12,8 +12,6 @@ import pytest
 import shapely
 from sqlalchemy import func, select
 
-from db import alignment
-from db import operations as ops
 from db import queries as q
 from db.migrate import upgrade
 from db.models import MapFeature, RejectedInput, ReleaseKind, ReleaseStatus, Tour
@@ -23,6 +21,12 @@ from pipeline.ingest.gnmap_tour import tour_to_json, write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service import alignment
+from service.batching import batched
+from service.fusion import fuse_tile_batch, plan_tiles
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
+from service.releases import publish_features, start_release
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 
@@ -40,30 +44,30 @@ def _length_by_category(rows: list[MapFeature]) -> dict[str, float]:
 
 
 def _build(sessions, incremental: bool) -> dict:  # type: ignore[no-untyped-def]
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, incremental)
-    rid = ops.start_release(
-        sessions, ops.DEFAULT_REGION, ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL, "vote", None
+    jobs, changed = plan_tiles(sessions, DEFAULT_REGION, incremental)
+    rid = start_release(
+        sessions, DEFAULT_REGION, ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL, "vote", None
     )
-    for batch in ops.batched(jobs, 8):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
-    stats = ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    for batch in batched(jobs, 8):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
     return {"release_id": rid, **stats}
 
 
 def test_ingest_is_idempotent_and_rejects_changed_content(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     f = _tours_file(tmp_path / "a.jsonl", 3)
-    first = ops.ingest_file(sessions, f)
+    first = ingest_file(sessions, f)
     assert len(first.ingested) == 3 and first.dirty_tiles
-    again = ops.ingest_file(sessions, f)
+    again = ingest_file(sessions, f)
     assert again.ingested == [] and len(again.unchanged) == 3
     # same tour ids, different content
     lines = [json.loads(line) for line in f.read_text().splitlines()]
     lines[0]["vehicle_id"] = "someone-else"
     g = tmp_path / "b.jsonl"
     g.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
-    changed = ops.ingest_file(sessions, g)
+    changed = ingest_file(sessions, g)
     assert changed.rejected == [lines[0]["tour_id"]] and len(changed.unchanged) == 2
-    replaced = ops.ingest_file(sessions, g, replace=True)
+    replaced = ingest_file(sessions, g, replace=True)
     assert replaced.replaced == [lines[0]["tour_id"]]
     with sessions() as s:
         assert q.count_tours(s) == 3
@@ -84,14 +88,14 @@ def test_bad_files_are_recorded_and_good_tours_still_go_in(sessions, tmp_path: P
     for fr in far["frames"]:
         fr["pose"]["lon"] = -122.4  # San Francisco: outside the first region's UTM zone
     (tmp_path / "far.json").write_text(json.dumps(far))
-    report = ops.ingest_file(sessions, mixed)
+    report = ingest_file(sessions, mixed)
     assert report.ingested == [good["tour_id"]] and report.rejected == ["broken"]
-    assert report.regions_created == [ops.DEFAULT_REGION]  # the database's first region
+    assert report.regions_created == [DEFAULT_REGION]  # the database's first region
     for name in ("empty.json", "junk.json"):
-        r = ops.ingest_file(sessions, tmp_path / name)
+        r = ingest_file(sessions, tmp_path / name)
         assert r.ingested == [] and len(r.rejected) == 1
     # a tour in no region gets a region of its own (auto-created regions are on by default)
-    r = ops.ingest_file(sessions, tmp_path / "far.json")
+    r = ingest_file(sessions, tmp_path / "far.json")
     assert r.ingested == ["far-away"] and r.regions_created == ["utm10n"]
     with sessions() as s:
         reasons = [row.reason for row in s.scalars(select(RejectedInput).order_by(RejectedInput.id))]
@@ -102,7 +106,7 @@ def test_bad_files_are_recorded_and_good_tours_still_go_in(sessions, tmp_path: P
 
 
 def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
     full = _build(sessions, incremental=False)
     with sessions() as s:
         release = q.get_release(s, full["release_id"])
@@ -110,10 +114,10 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
         before = {f.feature_id: (f.geometry_wkb, f.tile_ix, f.tile_iy) for f in q.features_of_release(s, release.id)}
         assert before and q.dirty_tiles(s, release.region_id) == []
     # a rerun with nothing new fuses nothing and reuses the cache
-    jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
-    assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] == 0
+    jobs, _ = plan_tiles(sessions, DEFAULT_REGION, False)
+    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] == 0
     # one new tour -> incremental release: untouched tiles keep ids and geometry exactly
-    report = ops.ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 1, seed=99))
+    report = ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 1, seed=99))
     inc = _build(sessions, incremental=True)
     with sessions() as s:
         after = {
@@ -121,21 +125,21 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
         }
         parent = q.get_release(s, inc["release_id"])
         assert parent is not None and parent.parent_id == full["release_id"] and parent.kind is ReleaseKind.INCREMENTAL
-    dirty = report.dirty_tiles[ops.DEFAULT_REGION]
+    dirty = report.dirty_tiles[DEFAULT_REGION]
     untouched = {fid: v for fid, v in before.items() if (v[1], v[2]) not in dirty}
     assert untouched and all(after.get(fid) == v for fid, v in untouched.items())
     assert inc["tiles_changed"] == len(dirty)
 
 
 def test_a_release_left_building_never_shows_and_is_marked_failed(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 2))
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 2))
     full = _build(sessions, incremental=False)
-    stale = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    stale = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
     gone = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
     with sessions.begin() as s:  # its builder died: a process that has exited
         release = q.get_release(s, stale)
         release.stats = {"builder": {"host": socket.gethostname(), "pid": int(gone.stdout)}}  # type: ignore[union-attr]
-    live = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)  # a live builder (us)
+    live = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "vote", None)  # a live builder (us)
     with sessions() as s:
         assert q.latest_published_release(s).id == full["release_id"]  # type: ignore[union-attr]
         assert s.scalar(select(func.count()).select_from(MapFeature).where(MapFeature.release_id == stale)) == 0
@@ -153,9 +157,9 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
     engine = make_engine(pg_url)
     upgrade(engine)
     sessions = session_factory(engine)
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 3))
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 3))
     _build(sessions, incremental=False)
-    report = ops.ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 2, seed=7))
+    report = ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 2, seed=7))
     barrier = threading.Barrier(2)
     results: list[dict] = []
     errors: list[BaseException] = []
@@ -191,22 +195,22 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
     assert got.keys() == want.keys()
     for cat in want:
         assert abs(got[cat] - want[cat]) <= 0.03 * want[cat], (cat, got[cat], want[cat])
-    assert report.dirty_tiles[ops.DEFAULT_REGION] & tiles_with_features
+    assert report.dirty_tiles[DEFAULT_REGION] & tiles_with_features
     assert statuses.count("published") == 3  # the full one and both incremental runs
     engine.dispose()
 
 
 def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 5, seed=12))
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 5, seed=12))
     _build(sessions, incremental=False)
-    stats = alignment.align_region(sessions, ops.DEFAULT_REGION)
+    stats = alignment.align_region(sessions, DEFAULT_REGION)
     assert stats["tours"] == 5 and stats["aligned"] >= 1
     with sessions() as s:
-        stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, ops.DEFAULT_REGION).id)]  # type: ignore[union-attr]
+        stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, DEFAULT_REGION).id)]  # type: ignore[union-attr]
     assert any(c is not None and c["format"] == "gnmap-pose-correction/1" for c in stored)
     # corrected tours have new fingerprints: the next rebuild re-fuses their tiles
-    jobs, _ = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
-    assert ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] > 0
+    jobs, _ = plan_tiles(sessions, DEFAULT_REGION, False)
+    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] > 0
 
 
 def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -214,31 +218,31 @@ def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessi
     spec; the release refuses to start unless the database approved that hash."""
     from pipeline.fusion.registry import UntrustedModelError
 
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 1))
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 1))
     forged = {"sha256": "f" * 64, "name": "forged", "card": {}}
     with pytest.raises(UntrustedModelError, match="neither pinned"):
-        ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged)
+        start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged)
     with sessions() as s:
         assert q.list_releases(s) == []
     with sessions.begin() as s:
         q.approve_model_version(s, forged["sha256"], "forged", {})
-    assert ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged) > 0
+    assert start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged) > 0
 
 
 def test_features_below_the_publish_threshold_go_to_the_provisional_layer_and_its_own_file(
     sessions, tmp_path: Path
 ) -> None:  # type: ignore[no-untyped-def]
-    from db.export import export_release, provisional_path
     from pipeline.core.elements import Category
     from pipeline.export.geopackage import read_geopackage
+    from service.reading import export_release, provisional_path
 
-    ops.ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
-    for batch in ops.batched(jobs, 8):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, VoteFusion(), "vote")
+    ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 4))
+    jobs, changed = plan_tiles(sessions, DEFAULT_REGION, False)
+    rid = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    for batch in batched(jobs, 8):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
     # vote's raw scores: every divider below 1.01 is provisional, the other classes all go in the map
-    stats = ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "vote", {}, {Category.DIVIDER: 1.01})
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {}, {Category.DIVIDER: 1.01})
     with sessions() as s:
         rows = q.features_of_release(s, rid)
     provisional = [r for r in rows if r.provisional]

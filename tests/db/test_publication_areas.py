@@ -1,7 +1,7 @@
-"""A full release published area by area (db.operations.publish_area) against the same release
+"""A full release published area by area (service.releases.publish_area) against the same release
 stitched in one piece (publish_features), from the same fusion cache.
 
-On PostgreSQL the areas of a wave are published concurrently (db.operations.release_waves), and
+On PostgreSQL the areas of a wave are published concurrently (service.releases.release_waves), and
 an area whose rows a concurrent one rebuilt must notice it (AreaConflictError) instead of writing a
 feature twice.
 
@@ -27,7 +27,6 @@ import numpy as np
 import pytest
 import shapely
 
-from db import operations as ops
 from db import queries as q
 from db.migrate import upgrade
 from db.models import ReleaseKind, ReleaseStatus
@@ -39,34 +38,48 @@ from pipeline.release.diff import diff_releases
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service.batching import batched
+from service.fusion import TileJob, fuse_tile_batch, plan_tiles
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
+from service.releases import (
+    AreaConflictError,
+    area_update,
+    finish_full_release,
+    publish_area,
+    publish_features,
+    release_areas,
+    release_waves,
+    start_release,
+)
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
-REGION = ops.DEFAULT_REGION
+REGION = DEFAULT_REGION
 
 
-def _fused(url: str, tours: Path) -> list[ops.TileJob]:
+def _fused(url: str, tours: Path) -> list[TileJob]:
     engine = make_engine(url)
     upgrade(engine)
     sessions = session_factory(engine)
-    ops.ingest_file(sessions, tours)
-    jobs, _ = ops.plan_tiles(sessions, REGION, False)
-    for batch in ops.batched(jobs, 16):
-        ops.fuse_tile_batch(sessions, REGION, batch, VoteFusion(), "vote")
+    ingest_file(sessions, tours)
+    jobs, _ = plan_tiles(sessions, REGION, False)
+    for batch in batched(jobs, 16):
+        fuse_tile_batch(sessions, REGION, batch, VoteFusion(), "vote")
     engine.dispose()
     return jobs
 
 
-def _by_area(url: str, jobs: list[ops.TileJob], area_tiles: int) -> tuple[int, dict]:  # type: ignore[type-arg]
+def _by_area(url: str, jobs: list[TileJob], area_tiles: int) -> tuple[int, dict]:  # type: ignore[type-arg]
     sessions = session_factory(make_engine(url))
-    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    areas = ops.release_areas(jobs, area_tiles)
+    rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = release_areas(jobs, area_tiles)
     for area in areas:
-        ops.publish_area(sessions, REGION, rid, area, "vote")
+        publish_area(sessions, REGION, rid, area, "vote")
     with sessions() as s:
         assert q.get_release(s, rid).status is ReleaseStatus.BUILDING  # type: ignore[union-attr]
         latest = q.latest_published_release(s, q.get_region(s, REGION).id)  # type: ignore[union-attr]
         assert latest is None or latest.id != rid  # readers do not see it yet
-    stats = ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    stats = finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
     return rid, {**stats, "areas": len(areas)}
 
 
@@ -96,49 +109,49 @@ def _assert_within(a: list, b: list, tolerance_m: float = 0.05, identical: float
 
 
 @pytest.fixture(scope="module")
-def databases(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str, list[ops.TileJob]]:
+def databases(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str, list[TileJob]]:
     folder = tmp_path_factory.mktemp("areas")
     jobs = _fused(f"sqlite:///{folder / 'whole.sqlite'}", _tours(folder))
     shutil.copy(folder / "whole.sqlite", folder / "areas.sqlite")
     return f"sqlite:///{folder / 'whole.sqlite'}", f"sqlite:///{folder / 'areas.sqlite'}", jobs
 
 
-def test_release_by_area_equals_the_release_in_one_piece(databases: tuple[str, str, list[ops.TileJob]]) -> None:
+def test_release_by_area_equals_the_release_in_one_piece(databases: tuple[str, str, list[TileJob]]) -> None:
     whole_url, areas_url, jobs = databases
     sessions = session_factory(make_engine(whole_url))
-    rid_whole = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    whole = ops.publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+    rid_whole = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    whole = publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
     rid_areas, by_area = _by_area(areas_url, jobs, 4)
     assert by_area["areas"] >= 9 and by_area["n_features"] == whole["n_features"] > 20
     assert by_area["features"] == whole["features"]
     _assert_within(_elements(whole_url, rid_whole), _elements(areas_url, rid_areas))
 
 
-def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[ops.TileJob]], tmp_path: Path) -> None:
+def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[TileJob]], tmp_path: Path) -> None:
     """An area published twice (a task that Dask ran again) leaves the same release."""
     _, areas_url, jobs = databases
     shutil.copy(areas_url.removeprefix("sqlite:///"), tmp_path / "again.sqlite")
     url = f"sqlite:///{tmp_path / 'again.sqlite'}"
     sessions = session_factory(make_engine(url))
-    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    areas = ops.release_areas(jobs, 4)
+    rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = release_areas(jobs, 4)
     for i, area in enumerate(areas):
-        ops.publish_area(sessions, REGION, rid, area, "vote")
+        publish_area(sessions, REGION, rid, area, "vote")
         if i == 4:
-            ops.publish_area(sessions, REGION, rid, area, "vote")
-    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+            publish_area(sessions, REGION, rid, area, "vote")
+    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
     reference, _ = _by_area(url, jobs, 4)
     d = diff_releases(_elements(url, reference), _elements(url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved
 
 
-def _publish_retrying(sessions, rid: int, area: list[ops.TileJob]) -> int:  # type: ignore[no-untyped-def]
+def _publish_retrying(sessions, rid: int, area: list[TileJob]) -> int:  # type: ignore[no-untyped-def]
     """publish_area as the flow's task runs it: again after an AreaConflictError. Returns the conflicts."""
     for attempt in range(4):
         try:
-            ops.publish_area(sessions, REGION, rid, area, "vote")
+            publish_area(sessions, REGION, rid, area, "vote")
             return attempt
-        except ops.AreaConflictError:
+        except AreaConflictError:
             continue
     raise AssertionError("an area conflicted four times")
 
@@ -146,16 +159,16 @@ def _publish_retrying(sessions, rid: int, area: list[ops.TileJob]) -> int:  # ty
 def test_concurrent_waves_on_postgresql_equal_the_release_in_one_piece(pg_url: str, tmp_path: Path) -> None:
     jobs = _fused(pg_url, _tours(tmp_path))
     sessions = session_factory(make_engine(pg_url))
-    rid_whole = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    ops.publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+    rid_whole = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
 
-    waves = ops.release_waves(sessions, jobs, 4)
+    waves = release_waves(sessions, jobs, 4)
     assert len(waves) == 4 and max(map(len, waves)) >= 2  # really concurrent
-    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
     with ThreadPoolExecutor(2) as pool:
         for wave in waves:
             list(pool.map(lambda area: _publish_retrying(sessions, rid, area), wave))
-    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
     # the checkerboard order joins an area to up to four stitched neighbours at once, another
     # greedy order than the sweep's: measured 9.2 cm on one feature and 89.3 % identical with
     # 4 x 4 tiles (the same with the waves run one by one), equal to the sweep with 8 x 8 and
@@ -173,12 +186,12 @@ def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
     read the rows before the first one replaced them; it must roll back, not add its copies."""
     jobs = _fused(pg_url, _tours(tmp_path))
     sessions = session_factory(make_engine(pg_url))
-    rid = ops.start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    areas = ops.release_areas(jobs, 4)
+    rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+    areas = release_areas(jobs, 4)
     for area in areas[:4]:
-        ops.publish_area(sessions, REGION, rid, area, "vote")
+        publish_area(sessions, REGION, rid, area, "vote")
     target = areas[4]
-    plan = ops.area_update
+    plan = area_update
     interleaved = threading.Event()
 
     def plan_then_let_the_other_commit(*args, **kwargs):  # type: ignore[no-untyped-def]
@@ -186,17 +199,17 @@ def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
         if not interleaved.is_set() and result.replaced:
             interleaved.set()  # the other copy of the task runs and commits in between
             with ThreadPoolExecutor(1) as other:
-                other.submit(ops.publish_area, sessions, REGION, rid, target, "vote").result()
+                other.submit(publish_area, sessions, REGION, rid, target, "vote").result()
         return result
 
-    monkeypatch.setattr(ops, "area_update", plan_then_let_the_other_commit)
-    with pytest.raises(ops.AreaConflictError):
-        ops.publish_area(sessions, REGION, rid, target, "vote")
+    monkeypatch.setattr("service.releases.area_update", plan_then_let_the_other_commit)
+    with pytest.raises(AreaConflictError):
+        publish_area(sessions, REGION, rid, target, "vote")
     assert interleaved.is_set()
     assert _publish_retrying(sessions, rid, target) == 0  # the retry sees what the other wrote
     for area in areas[5:]:
-        ops.publish_area(sessions, REGION, rid, area, "vote")
-    ops.finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+        publish_area(sessions, REGION, rid, area, "vote")
+    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
     reference, _ = _by_area(pg_url, jobs, 4)
     d = diff_releases(_elements(pg_url, reference), _elements(pg_url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved

@@ -11,8 +11,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from flows.local_cluster import LocalDaskCluster
-from flows.prefect_server import LocalPrefectServer, free_port
+from runtime.local_cluster import LocalDaskCluster
+from runtime.prefect_server import LocalPrefectServer, free_port
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,7 @@ from flows.cli import EXIT_REJECTED, main
 from tests.conftest import SHARED_DATA
 
 # The commands' flows report to the session's Prefect server (a command starts its own only when
-# none is configured: tests/flows/test_prefect_server.py).
+# none is configured: tests/runtime/test_prefect_server.py).
 pytestmark = pytest.mark.usefixtures("prefect_api")
 
 KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
@@ -465,12 +465,11 @@ def test_a_value_error_inside_a_flow_is_a_failed_command_not_a_usage_error(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """Exit 2 means nothing was done; an error raised once a flow runs is exit 1."""
-    from db import operations as ops
 
     def broken(*args, **kwargs):  # type: ignore[no-untyped-def]
         raise ValueError("something inside the flow")
 
-    monkeypatch.setattr(ops, "ingest_file", broken)
+    monkeypatch.setattr("flows.service.ingest_file", broken)
     (tmp_path / "t.jsonl").write_text("{}\n")
     assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"]) == 1
     assert "ValueError: something inside the flow" in capsys.readouterr().err

@@ -9,7 +9,6 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 
-from db import operations as ops
 from db.migrate import upgrade
 from db.models import MapFeature, Tour
 from db.session import make_engine, session_factory
@@ -19,6 +18,8 @@ from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
 
 CITY = generate_city(CityConfig(seed=5, size_m=(260.0, 260.0)))
 
@@ -27,7 +28,7 @@ def _database(tmp_path: Path, name: str, tours: Path) -> str:
     url = f"sqlite:///{tmp_path / name}"
     engine = make_engine(url)
     upgrade(engine)
-    ops.ingest_file(session_factory(engine), tours)
+    ingest_file(session_factory(engine), tours)
     engine.dispose()
     return url
 
@@ -56,9 +57,9 @@ def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Pat
     local_url = _database(tmp_path, "local.sqlite", tours)
     dask_url = _database(tmp_path, "dask.sqlite", tours)
 
-    local = rebuild_flow(local_url, "gnmap", str(tmp_path / "previews"))[ops.DEFAULT_REGION]
+    local = rebuild_flow(local_url, "gnmap", str(tmp_path / "previews"))[DEFAULT_REGION]
     dist = rebuild_flow(dask_url, "gnmap", str(tmp_path / "previews-dask"), dask_address=dask_cluster.address)[
-        ops.DEFAULT_REGION
+        DEFAULT_REGION
     ]
 
     assert local["tile_workers"] == "in process"
@@ -96,6 +97,6 @@ def test_rebuild_cli_on_a_local_dask_cluster(tmp_path: Path, prefect_api, capsys
     url = _database(tmp_path, "cli.sqlite", tours)
     assert main(["rebuild", "--workers", "2", "--method", "vote", "--no-align", "--db", url]) == 0
     out = capsys.readouterr().out
-    stats = json.loads(out[("\n" + out).rindex("\n{") :])[ops.DEFAULT_REGION]  # per region: the one region
+    stats = json.loads(out[("\n" + out).rindex("\n{") :])[DEFAULT_REGION]  # per region: the one region
     assert stats["tile_workers"] == "2 local Dask workers"
     assert stats["n_features"] > 0 and len(stats["tile_worker_processes"]) >= 1

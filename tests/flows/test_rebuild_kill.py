@@ -13,7 +13,6 @@ from pathlib import Path
 
 from sqlalchemy import func, select
 
-from db import operations as ops
 from db import queries as q
 from db.migrate import upgrade
 from db.models import ReleaseKind, TileFusion
@@ -23,6 +22,11 @@ from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from service.batching import batched
+from service.fusion import fuse_tile_batch, plan_tiles
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
+from service.releases import publish_features, start_release
 from tests.conftest import REPO_ROOT
 
 CITY = generate_city(CityConfig(seed=21, size_m=(260.0, 260.0)))
@@ -30,11 +34,11 @@ CITY = generate_city(CityConfig(seed=21, size_m=(260.0, 260.0)))
 
 def _rebuild_in_process(url: str) -> int:
     sessions = session_factory(make_engine(url))
-    jobs, changed = ops.plan_tiles(sessions, ops.DEFAULT_REGION, False)
-    rid = ops.start_release(sessions, ops.DEFAULT_REGION, ReleaseKind.FULL, "gmm", None)
-    for batch in ops.batched(jobs, 16):
-        ops.fuse_tile_batch(sessions, ops.DEFAULT_REGION, batch, GMMFusion(), "gmm")
-    ops.publish_features(sessions, ops.DEFAULT_REGION, rid, jobs, changed, "gmm", {})
+    jobs, changed = plan_tiles(sessions, DEFAULT_REGION, False)
+    rid = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gmm", None)
+    for batch in batched(jobs, 16):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, GMMFusion(), "gmm")
+    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "gmm", {})
     return rid
 
 
@@ -53,12 +57,12 @@ def test_killed_rebuild_leaves_the_published_release_and_resumes(tmp_path: Path)
     tours = simulate_tours(CITY, sim, 8, seed=3)
     write_tours_jsonl(tours[:3], tmp_path / "night1.jsonl")
     write_tours_jsonl(tours[3:], tmp_path / "night2.jsonl")
-    ops.ingest_file(sessions, tmp_path / "night1.jsonl")
+    ingest_file(sessions, tmp_path / "night1.jsonl")
     first = _rebuild_in_process(url)
     published_before = _features(url, first)
-    ops.ingest_file(sessions, tmp_path / "night2.jsonl")
+    ingest_file(sessions, tmp_path / "night2.jsonl")
     with sessions() as s:
-        n_tiles = len(q.tiles_with_observations(s, q.get_region(s, ops.DEFAULT_REGION).id))  # type: ignore[union-attr]
+        n_tiles = len(q.tiles_with_observations(s, q.get_region(s, DEFAULT_REGION).id))  # type: ignore[union-attr]
         cached_before = s.scalar(select(func.count()).select_from(TileFusion))
     with sqlite3.connect(db_file) as src, sqlite3.connect(tmp_path / "reference.sqlite") as dst:
         src.backup(dst)  # a consistent copy (WAL included) for the uninterrupted run

@@ -3,7 +3,7 @@
 ``distributed`` starts a scheduler HTTP server whatever the dashboard setting, on port 8787 by
 default (on all interfaces for ``dask scheduler``), with info pages that list workers, tasks and
 logs. Both local clusters (prefect-dask's in-process one for ``--workers N`` and
-:class:`flows.local_cluster.LocalDaskCluster`) move it to a free loopback port serving
+:class:`runtime.local_cluster.LocalDaskCluster`) move it to a free loopback port serving
 ``/health`` only.
 """
 
@@ -17,8 +17,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from flows.local_cluster import LocalDaskCluster
 from flows.runners import cluster_task_runner
+from runtime.local_cluster import LocalDaskCluster
 
 DASK_DASHBOARD_PORT = 8787
 

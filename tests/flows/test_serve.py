@@ -20,8 +20,6 @@ import tzlocal
 
 from db.migrate import upgrade
 from db.session import make_engine
-from flows.browser import chromium_available, headless_chromium
-from flows.prefect_server import LocalPrefectServer
 from flows.serve import (
     REBUILD_DEPLOYMENT,
     REFUSE_DEPLOYMENT,
@@ -35,6 +33,8 @@ from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from review.browser import chromium_available, headless_chromium
+from runtime.prefect_server import LocalPrefectServer
 
 CITY = generate_city(CityConfig(seed=13, size_m=(160.0, 160.0)))
 BIN = Path(sys.executable).parent

@@ -37,7 +37,6 @@ def test_pinning_prefers_one_worker_and_lets_others_take_over() -> None:
 def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import pytest
 
-    from db import operations as ops
     from db import queries as q
     from db.migrate import upgrade
     from db.session import make_engine, session_factory
@@ -46,6 +45,9 @@ def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, m
     from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.procedural import CityConfig, generate_city
     from pipeline.sim.simulate import simulate_tours
+    from service.fusion import plan_tiles
+    from service.ingest import ingest_file
+    from service.regions import DEFAULT_REGION, region_names
 
     url = f"sqlite:///{tmp_path / 'two.sqlite'}"
     engine = make_engine(url)
@@ -55,22 +57,22 @@ def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, m
     for i, lonlat in enumerate(((8.40, 49.01), (13.40, 52.52))):  # UTM zones 32 and 33: two regions
         city = generate_city(CityConfig(seed=11 + i, size_m=(160.0, 160.0), origin_lonlat_deg=lonlat))
         write_tours_jsonl(simulate_tours(city, sim, 3, seed=i, vehicle_prefix=f"c{i}"), tmp_path / f"c{i}.jsonl")
-        ops.ingest_file(sessions, tmp_path / f"c{i}.jsonl")
-    assert ops.region_names(sessions) == [ops.DEFAULT_REGION, "utm33n"]
+        ingest_file(sessions, tmp_path / f"c{i}.jsonl")
+    assert region_names(sessions) == [DEFAULT_REGION, "utm33n"]
 
-    plan = ops.plan_tiles
+    plan = plan_tiles
 
     def broken_default(sessions, region, incremental):  # type: ignore[no-untyped-def]
-        if region == ops.DEFAULT_REGION:
+        if region == DEFAULT_REGION:
             raise RuntimeError("disk on fire")
         return plan(sessions, region, incremental)
 
-    monkeypatch.setattr(service.ops, "plan_tiles", broken_default)
+    monkeypatch.setattr(service, "plan_tiles", broken_default)
     with pytest.raises(
         service.RegionsFailedError, match=r"1 of 2 regions failed \(default: RuntimeError: disk on fire"
     ):
         service.rebuild_flow(url, "vote", str(tmp_path / "previews"), align=False)
     with sessions() as s:  # the region after the failed one was still rebuilt and published
         assert q.latest_published_release(s, q.get_region(s, "utm33n").id) is not None  # type: ignore[union-attr]
-        assert q.latest_published_release(s, q.get_region(s, ops.DEFAULT_REGION).id) is None  # type: ignore[union-attr]
+        assert q.latest_published_release(s, q.get_region(s, DEFAULT_REGION).id) is None  # type: ignore[union-attr]
     engine.dispose()

@@ -15,16 +15,17 @@ from pathlib import Path
 import pytest
 from sqlalchemy import func, select
 
-from db import operations as ops
 from db.migrate import upgrade
 from db.models import AlignmentRun, MapFeature, Tour
 from db.session import make_engine, session_factory
-from flows.local_cluster import LocalDaskCluster
 from flows.service import rebuild_flow
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from runtime.local_cluster import LocalDaskCluster
+from service.ingest import ingest_file
+from service.regions import DEFAULT_REGION
 
 CITY = generate_city(CityConfig(seed=8, size_m=(600.0, 600.0)))
 
@@ -49,11 +50,11 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     url = f"sqlite:///{tmp_path / 'killed.sqlite'}"
     engine = make_engine(url)
     upgrade(engine)
-    ops.ingest_file(session_factory(engine), tours)
+    ingest_file(session_factory(engine), tours)
     engine.dispose()
     shutil.copy(tmp_path / "killed.sqlite", tmp_path / "reference.sqlite")
     reference_url = f"sqlite:///{tmp_path / 'reference.sqlite'}"
-    reference = rebuild_flow(reference_url, "vote", str(tmp_path / "previews-reference"))[ops.DEFAULT_REGION]
+    reference = rebuild_flow(reference_url, "vote", str(tmp_path / "previews-reference"))[DEFAULT_REGION]
 
     # scheduler + two single-threaded workers without nannies: a killed worker stays dead
     cluster = LocalDaskCluster(tmp_path / "dask", n_workers=2, env={"PREFECT_HOME": str(tmp_path / "worker-home")})
@@ -84,7 +85,7 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     try:
         killer = threading.Thread(target=kill_a_worker_running_a_block_task, daemon=True)
         killer.start()
-        stats = rebuild_flow(url, "vote", str(tmp_path / "previews"), dask_address=address)[ops.DEFAULT_REGION]
+        stats = rebuild_flow(url, "vote", str(tmp_path / "previews"), dask_address=address)[DEFAULT_REGION]
         killer.join(timeout=5)
         dead = [p for p in procs[1:] if p.poll() is not None]
         assert [p.pid for p in dead] == [killed["pid"]] and dead[0].returncode == -signal.SIGKILL

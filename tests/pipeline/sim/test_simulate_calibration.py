@@ -6,7 +6,7 @@ scenario); the fused 'vote' baseline must beat it.
 
 from __future__ import annotations
 
-from pipeline.bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodSpec, Scenario, run_scenario
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 

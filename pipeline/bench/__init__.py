@@ -1,1 +1,0 @@
-"""Benchmarks: quality (the paper's table) and, later, performance."""

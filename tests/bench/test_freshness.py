@@ -1,0 +1,29 @@
+"""The freshness benchmark on a tiny city: it runs end to end and its report adds up."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from bench.freshness import FreshnessScenario, markdown_report, run_freshness, write_freshness
+from pipeline.change.config import FreshnessConfig
+from pipeline.fusion.vote import VoteFusion
+from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.maps.procedural import CityConfig, generate_city
+
+
+def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) -> None:
+    city = generate_city(CityConfig(seed=7, size_m=(300.0, 300.0)))
+    scenario = FreshnessScenario(
+        "tiny", city, seed=3, tours_per_tile=4.0, per_kind=1, simulator=SimulatorConfig(route_length_m=(300.0, 800.0))
+    )
+    (result,) = run_freshness([scenario], VoteFusion(), FreshnessConfig(), false_nights=1, log=lambda _: None)
+    assert len(result.outcomes) >= 5 and result.n_tours_before == result.n_tours_after > 0
+    assert all(o.latency is None or 1 <= o.latency <= o.passes_after for o in result.outcomes)
+    assert set(result.maps_changed) == {"today (every tour)", "time-aware", "post-change tours only"}
+    assert set(result.maps_unchanged) == {"today (every tour)", "time-aware"} and result.n_changed_tiles > 0
+    assert result.false_nights == 1 and result.false_per_10km2_night >= 0
+    report = markdown_report([result])
+    assert "| all |" in report and "| tiny |" in report
+    js, md = write_freshness([result], FreshnessConfig(), tmp_path)
+    assert json.loads(js.read_text())["results"][0]["scenario"] == "tiny" and md.read_text().startswith("# Freshness")
