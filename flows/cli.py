@@ -285,7 +285,7 @@ def _cmd_bench_perf(args: argparse.Namespace) -> int:
     from bench.perf import markdown, run_perf, write_perf
 
     if args.cluster:
-        from flows import perf_cluster
+        from bench import perf_cluster
 
         if args.render_only:
             cluster_report = json.loads((args.out / "perf_cluster.json").read_text())

@@ -51,7 +51,7 @@ def test_200_mb_file_streams_with_bounded_memory(tmp_path: Path) -> None:
     # ru_maxrss over from the forking parent, so after the heavier tests (a loaded model, Dask)
     # the child reported the pytest process's own size (1.6 GB) instead of its own.
     script = (
-        "import json, resource, sys; from pathlib import Path; from db import operations as ops;"
+        "import json, resource, sys; from pathlib import Path; from service.ingest import ingest_file;"
         "from db.session import make_engine, session_factory;"
         f"r = ingest_file(session_factory(make_engine({url!r})), Path({str(path)!r}));"
         "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')];"

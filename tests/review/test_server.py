@@ -18,13 +18,13 @@ from sqlalchemy.engine import Engine
 from db.migrate import upgrade
 from db.models import MapFeature, ReleaseKind
 from db.session import make_engine, session_factory
-from flows import view
 from flows.cli import main
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
+from review import server as view
 from review.browser import chromium_available
 from service.batching import batched
 from service.fusion import fuse_tile_batch, plan_tiles
