@@ -1,6 +1,6 @@
 """Joint vs partitioned tour alignment on procedural cities (wall time, peak memory, agreement).
 
-    python -m bench.alignment_blocks --sizes 1 4 --block-size 256
+    gnmap bench alignment-blocks --sizes-km2 1 4 --block-size-m 256
 
 Per city size (km^2): a procedural city and ~5 tours per tile as in ``gnmap bench perf``
 (``routes_covering(city, 5.0)``), simulated and projected once in this process; then each
@@ -12,7 +12,6 @@ over all tours' element vertices of the distance between the two corrections app
 
 from __future__ import annotations
 
-import argparse
 import math
 import multiprocessing as mp
 import pickle
@@ -100,34 +99,26 @@ def correction_difference_rms_m(world: list[Any], a: list[PoseCorrection], b: li
     return math.sqrt(ss / max(n, 1))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sizes", type=float, nargs="+", default=[1.0, 4.0], help="city sizes, km^2")
-    parser.add_argument("--block-size", type=float, default=256.0, help="block edge of the partitioned run, m")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args()
+def run_comparison(sizes_km2: list[float], block_size_m: float, seed: int) -> None:
+    """Print the table (module docstring): the joint and the partitioned run per city size."""
     print(
         "| km^2 | tours | samples | run | blocks | largest block | wall s | CPU s | VmHWM MB | same status | diff m |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for size in args.sizes:
+        for size in sizes_km2:
             path = Path(tmp) / f"tours-{size}.pkl"
-            n_tours = _simulate(size, args.seed, path)
+            n_tours = _simulate(size, seed, path)
             world = pickle.loads(path.read_bytes())
             joint = _in_child(path, None)
-            part = _in_child(path, args.block_size)
+            part = _in_child(path, block_size_m)
             cj = [PoseCorrection.from_dict(c) for c in joint["corrections"]]
             cp = [PoseCorrection.from_dict(c) for c in part["corrections"]]
             same = [c.status for c in cj] == [c.status for c in cp]
             diff = correction_difference_rms_m(world, cj, cp)
-            for name, r in (("joint", joint), (f"{args.block_size:g} m blocks", part)):
+            for name, r in (("joint", joint), (f"{block_size_m:g} m blocks", part)):
                 print(
                     f"| {size:g} | {n_tours} | {r['samples']} | {name} | {r['blocks']} | {r['largest_working_set']} "
                     f"| {r['wall_s']:.1f} | {r['cpu_s']:.1f} | {r['vm_hwm_mb']:.0f} | {same} | {diff:.1e} |",
                     flush=True,
                 )
-
-
-if __name__ == "__main__":
-    main()

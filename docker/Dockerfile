@@ -28,6 +28,7 @@ COPY db ./db
 COPY review ./review
 COPY runtime ./runtime
 COPY bench ./bench
+COPY cli ./cli
 # Base dependencies + postgres only (the production path runs the shipped model on ONNX Runtime), at
 # the exact, hash-checked versions of the lock; then the project, built by the locked setuptools.
 RUN pip install --no-cache-dir --require-hashes --no-deps -r docker/requirements-worker.lock \

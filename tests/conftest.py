@@ -1,4 +1,5 @@
-"""Shared fixtures: temporary PREFECT_HOME, database engines for SQLite and PostgreSQL."""
+"""Shared fixtures: temporary PREFECT_HOME, database engines for SQLite and PostgreSQL, and real
+servers on loopback (a Prefect server, a Dask cluster)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
@@ -17,6 +18,10 @@ os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 import pipeline  # noqa: F401  (privacy defaults for everything the tests import)
 from db.session import create_scratch_database, drop_scratch_database, server_reachable
+
+if TYPE_CHECKING:
+    from runtime.local_cluster import LocalDaskCluster
+    from runtime.prefect_server import LocalPrefectServer
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
@@ -122,3 +127,45 @@ def removed_crossing() -> RemovedCrossing:
     (change,) = plan_changes(city, 5, at_ns, [ChangeKind.CROSSING_REMOVED])
     tours = [s.tour for s in simulate_tours_over_time(city, [change], config, n_before + n_after, 5)]
     return RemovedCrossing(city, change, tours, n_before)
+
+
+# ----------------------------------------------------------------- real servers on loopback
+# A Prefect server and a Dask cluster for the operations tests (flows, CLI, benchmarks), each
+# started once per test session by the first test that asks, and stopped by its own PID. A test
+# that needs the Prefect API asks for ``prefect_api``: only then do this process and its children
+# point at the server (other tests keep their temporary in-process server).
+
+
+@pytest.fixture(scope="session")
+def prefect_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LocalPrefectServer]:
+    from runtime.prefect_server import LocalPrefectServer, free_port
+
+    server = LocalPrefectServer(tmp_path_factory.mktemp("prefect-server"), free_port())
+    server.start()
+    yield server
+    server.stop()
+
+
+@pytest.fixture()
+def prefect_api(prefect_server: LocalPrefectServer, monkeypatch: pytest.MonkeyPatch) -> Iterator[LocalPrefectServer]:
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+
+    monkeypatch.setenv("PREFECT_API_URL", prefect_server.api_url)
+    with temporary_settings(updates={PREFECT_API_URL: prefect_server.api_url}):
+        yield prefect_server
+
+
+@pytest.fixture(scope="session")
+def dask_cluster(
+    prefect_server: LocalPrefectServer, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[LocalDaskCluster]:
+    """``dask scheduler`` + two single-threaded ``dask worker`` processes, reporting to the server."""
+    logs = tmp_path_factory.mktemp("dask")
+    env = {"PREFECT_API_URL": prefect_server.api_url, "PREFECT_HOME": str(logs / "prefect-home")}
+    from runtime.local_cluster import LocalDaskCluster
+
+    cluster = LocalDaskCluster(logs, n_workers=2, nanny=True, env=env).start()
+    try:
+        yield cluster
+    finally:
+        cluster.stop()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import re
 
-from flows.cli import build_parser
+from cli import build_parser
 from tests.conftest import REPO_ROOT
 
 DOCKER = REPO_ROOT / "docker"

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from flows.cli import build_parser
+from cli import build_parser
 from tests.conftest import REPO_ROOT
 
 README = (REPO_ROOT / "README.md").read_text()

@@ -1,4 +1,4 @@
-"""``python -m bench.incremental_alignment`` on a small city (vote fusion, for speed):
+"""``gnmap bench incremental-alignment`` on a small city (vote fusion, for speed):
 the split, the four maps, both scopes and the paired difference. Three tours are too few for
 the quality gain to show (F1 within 0.2 points of each other here); the gain is measured by the
 benchmark itself (docs/results/incremental_alignment.md)."""

@@ -90,7 +90,7 @@ def test_the_tile_runner_needs_a_real_prefect_server_for_dask(monkeypatch: pytes
 def test_rebuild_cli_on_a_local_dask_cluster(tmp_path: Path, prefect_api, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
     import json
 
-    from flows.cli import main
+    from cli import main
 
     tours = tmp_path / "tours.jsonl"
     write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(200.0, 400.0)), 6, seed=3), tours)

@@ -25,7 +25,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path, prefect_api) -> None:  # t
     assert Path(full["preview"]).is_file() and Path(inc["preview"]).parent == out / "previews"
     assert summary["quality"]["F1"] > 0.6  # vote on ~5 tours per tile (the bench measures ~0.9)
     # the read-only commands on the demo's database (no Prefect involved)
-    from flows.cli import main
+    from cli import main
 
     url = f"sqlite:///{out / 'gnmap.sqlite'}"
     assert main(["releases", "--db", url]) == 0

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 import flows.service
+from cli import main
 from db import queries as q
 from db.session import make_engine, session_factory
-from flows.cli import main
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from tests.conftest import RemovedCrossing
 

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from cli import main
 from db import queries as q
 from db.session import make_engine, session_factory
-from flows.cli import main
 from pipeline.change.config import FreshnessConfig
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid

@@ -69,7 +69,7 @@ def test_killed_rebuild_leaves_the_published_release_and_resumes(tmp_path: Path)
 
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "flows.cli", "rebuild", "--method", "gmm", "--no-align", "--db", url],
+        [sys.executable, "-m", "cli", "rebuild", "--method", "gmm", "--no-align", "--db", url],
         cwd=REPO_ROOT,
         env=env,
         stdout=subprocess.DEVNULL,

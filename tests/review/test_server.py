@@ -15,10 +15,10 @@ import pytest
 from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 
+from cli import main
 from db.migrate import upgrade
 from db.models import MapFeature, ReleaseKind
 from db.session import make_engine, session_factory
-from flows.cli import main
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig

@@ -1,4 +1,4 @@
-"""The gnmap command line, run in-process (flows/cli.py)."""
+"""The gnmap command line, run in-process (cli/)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from flows.cli import EXIT_REJECTED, main
+from cli import EXIT_REJECTED, main
 from tests.conftest import SHARED_DATA
 
 # The commands' flows report to the session's Prefect server (a command starts its own only when
@@ -157,7 +157,7 @@ def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.Ca
 
 
 def test_parse_overrides() -> None:
-    from flows.cli import parse_overrides
+    from cli.models import parse_overrides
     from models.recipe import training_config
 
     got = parse_overrides(["finetune_steps=300", "pretrain_input=patch_embed", "cnn_channels=[8,16]", "lr=1e-4"])
@@ -437,12 +437,12 @@ def test_read_only_commands_open_the_database_read_only_and_never_migrate(
 def test_errors_are_one_line_not_a_traceback(
     error: Exception, status: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import flows.cli
+    import cli.releases
 
     def fail(args):  # type: ignore[no-untyped-def]
         raise error
 
-    monkeypatch.setattr(flows.cli, "_cmd_releases", fail)
+    monkeypatch.setattr(cli.releases, "_cmd_releases", fail)
     assert main(["releases"]) == status
     err = capsys.readouterr().err
     assert err.startswith("gnmap: error: ") and "Traceback" not in err and len(err.splitlines()) == 1
