@@ -45,14 +45,11 @@ def model_arg(p: argparse.ArgumentParser) -> None:
 def resolved_method(args: argparse.Namespace, engine: Any) -> str:
     """The method spec to run: the model, if any, checked against the package's pins and the
     database's approved models (pipeline.fusion.registry)."""
-    from db import queries as q
     from db.session import session_factory
     from pipeline.fusion.registry import resolve_method
+    from service.models import approved_hashes
 
-    model = getattr(args, "model", None)
-    with session_factory(engine)() as session:
-        approved = q.approved_model_hashes(session)
-    return resolve_method(args.method, model, approved)
+    return resolve_method(args.method, getattr(args, "model", None), approved_hashes(session_factory(engine)))
 
 
 class FlowFailedError(RuntimeError):

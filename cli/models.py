@@ -73,32 +73,24 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_models(args: argparse.Namespace) -> int:
-    from db import queries as q
     from db.session import session_factory
-    from pipeline.fusion.registry import PINNED_MODEL_SHA256
+    from service.models import model_listing
 
     print("| sha256 | name | trusted |\n|---|---|---|")
-    for name, sha in PINNED_MODEL_SHA256.items():
-        print(f"| {sha} | {name} | pinned in the package |")
-    with session_factory(read_engine(args))() as session:
-        for row in q.list_model_versions(session):
-            if row.sha256 in PINNED_MODEL_SHA256.values():
-                continue
-            trusted = f"approved {row.approved_at:%Y-%m-%d %H:%M:%S}" if row.approved_at else "not approved"
-            print(f"| {row.sha256} | {row.name} | {trusted} |")
+    for m in model_listing(session_factory(read_engine(args))):
+        if m.pinned:
+            trusted = "pinned in the package"
+        else:
+            trusted = f"approved {m.approved_at:%Y-%m-%d %H:%M:%S}" if m.approved_at else "not approved"
+        print(f"| {m.sha256} | {m.name} | {trusted} |")
     return 0
 
 
 def _cmd_models_approve(args: argparse.Namespace) -> int:
-    import json as _json
-
-    from db import queries as q
     from db.session import session_factory
-    from pipeline.fusion.model_card import load_verified_model
+    from service.models import approve_model
 
-    _, card = load_verified_model(args.path)  # the card must match the file being approved
-    with session_factory(write_engine(args)).begin() as session:
-        q.approve_model_version(session, card.sha256, args.path.stem[:200], _json.loads(card.to_json()))
+    card = approve_model(session_factory(write_engine(args)), args.path)  # the card must match the file
     print(f"approved {args.path} (sha256 {card.sha256}): `--model {args.path}` may run it")
     return 0
 

@@ -51,23 +51,17 @@ def _add_regions(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_regions(args: argparse.Namespace) -> int:
-    from db import queries as q
     from db.session import session_factory
-    from service.regions import (
-        auto_create_regions,
-    )
+    from service.regions import auto_create_regions, region_summaries
 
     sessions = session_factory(read_engine(args))
     auto = auto_create_regions(sessions)
-    with sessions() as session:
-        print("| name | kind | CRS | lon min | lat min | lon max | lat max | tours | releases |")
-        print("|---|---|---|---:|---:|---:|---:|---:|---:|")
-        for r in q.list_regions(session):
-            kind = "auto (UTM zone)" if r.auto_created else "configured"
-            print(
-                f"| {r.name} | {kind} | {r.crs} | {r.lon_min_deg:.4f} | {r.lat_min_deg:.4f} | {r.lon_max_deg:.4f} |"
-                f" {r.lat_max_deg:.4f} | {q.count_tours(session, r.id)} | {len(q.list_releases(session, r.id))} |"
-            )
+    print("| name | kind | CRS | lon min | lat min | lon max | lat max | tours | releases |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|")
+    for r in region_summaries(sessions):
+        kind = "auto (UTM zone)" if r.auto_created else "configured"
+        box = " | ".join(f"{v:.4f}" for v in r.lonlat_bounds_deg)
+        print(f"| {r.name} | {kind} | {r.crs} | {box} | {r.n_tours} | {r.n_releases} |")
     fate = "gets a region for its UTM zone" if auto else "is rejected"
     print(f"auto-created regions: {'on' if auto else 'off'} (a tour in no region {fate})")
     return 0

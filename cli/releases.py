@@ -59,28 +59,18 @@ def _add_view(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_releases(args: argparse.Namespace) -> int:
-    from db import queries as q
-    from db.session import session_factory
+    from service.reading import release_listing
 
-    with session_factory(read_engine(args))() as session:
-        names = {r.id: r.name for r in q.list_regions(session)}
-        region_id = next((i for i, n in names.items() if n == args.region), None)
-        if args.region is not None and region_id is None:
-            raise ValueError(f"no region {args.region!r} (regions: {', '.join(names.values()) or 'none yet'})")
-        models = {m.id: m for m in q.list_model_versions(session)}
+    print(
+        "| id | region | kind | status | method | model sha256 | parent | features | provisional | created |"
+        "\n|---:|---|---|---|---|---|---:|---:|---:|---|"
+    )
+    for r in release_listing(read_engine(args), args.region):
+        sha = f"{r.model[0][:12]} ({r.model[1]})" if r.model is not None else ""
         print(
-            "| id | region | kind | status | method | model sha256 | parent | features | provisional | created |"
-            "\n|---:|---|---|---|---|---|---:|---:|---:|---|"
+            f"| {r.id} | {r.region} | {r.kind} | {r.status} | {r.method} | {sha} |"
+            f" {r.parent_id or ''} | {r.n_features} | {r.n_provisional} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
         )
-        for r in q.list_releases(session, region_id):
-            n = sum(q.feature_counts(session, r.id).values())
-            n_provisional = sum(q.feature_counts(session, r.id, provisional=True).values())
-            model = models.get(r.model_version_id) if r.model_version_id is not None else None
-            sha = f"{model.sha256[:12]} ({model.name})" if model is not None else ""
-            print(
-                f"| {r.id} | {names.get(r.region_id, '')} | {r.kind.value} | {r.status.value} | {r.method} | {sha} |"
-                f" {r.parent_id or ''} | {n} | {n_provisional} | {r.created_at:%Y-%m-%d %H:%M:%S} |"
-            )
     return 0
 
 

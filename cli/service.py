@@ -206,11 +206,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_rejections(args: argparse.Namespace) -> int:
-    from db import queries as q
     from db.session import session_factory
+    from service.ingest import recent_rejections
 
-    with session_factory(read_engine(args))() as session:
-        rows = q.rejections(session, last=args.last)
+    rows = recent_rejections(session_factory(read_engine(args)), args.last)
     print("| id | when | file | tour | frame | element | reason |\n|---:|---|---|---|---:|---:|---|")
     for r in rows:
         cells = [r.source_file, r.tour_id or "", r.reason]

@@ -14,7 +14,7 @@ from sqlalchemy.exc import IntegrityError, InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from db.models import Region
+from db.models import Region, RejectedInput
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid
 from pipeline.core.timing import timed
@@ -305,3 +305,9 @@ def _ingest_tour(
         if existing is None:
             report.ingested.append(tour.tour_id)
     return report
+
+
+def recent_rejections(sessions: sessionmaker[Session], last: int) -> list[RejectedInput]:
+    """The newest ``last`` rejected inputs, newest last."""
+    with sessions() as session:
+        return q.rejections(session, last=last)

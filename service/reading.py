@@ -7,6 +7,7 @@ the latest published release of the given region or, by default, of every region
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -322,3 +323,44 @@ def release_diff_geojson(engine: Engine, release_id: int) -> dict[str, Any]:
         before = (_export_feature(r, parent_id) for r in q.iter_features_of_release(session, parent_id))
         old = feature_collection((f for f in before if f.feature_id in removed), projector, removed)
     return {"type": "FeatureCollection", "features": new["features"] + old["features"]}
+
+
+@dataclass(frozen=True, slots=True)
+class ReleaseListing:
+    """One release as ``gnmap releases`` lists it (``model``: its model's sha256 and name)."""
+
+    id: int
+    region: str
+    kind: str
+    status: str
+    method: str
+    model: tuple[str, str] | None
+    parent_id: int | None
+    n_features: int
+    n_provisional: int
+    created_at: datetime
+
+
+def release_listing(engine: Engine, region: str | None = None) -> list[ReleaseListing]:
+    """Every release (of ``region`` only, if given; ``ValueError`` if there is no such region)."""
+    with session_factory(engine)() as session:
+        names = {r.id: r.name for r in q.list_regions(session)}
+        region_id = next((i for i, n in names.items() if n == region), None)
+        if region is not None and region_id is None:
+            raise ValueError(f"no region {region!r} (regions: {', '.join(names.values()) or 'none yet'})")
+        models = {m.id: (m.sha256, m.name) for m in q.list_model_versions(session)}
+        return [
+            ReleaseListing(
+                r.id,
+                names.get(r.region_id, ""),
+                r.kind.value,
+                r.status.value,
+                r.method,
+                models.get(r.model_version_id) if r.model_version_id is not None else None,
+                r.parent_id,
+                sum(q.feature_counts(session, r.id).values()),
+                sum(q.feature_counts(session, r.id, provisional=True).values()),
+                r.created_at,
+            )
+            for r in q.list_releases(session, region_id)
+        ]

@@ -6,6 +6,7 @@ Each function is one transaction over :mod:`db.queries`.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -104,3 +105,31 @@ def set_region_freshness(
 def freshness_of(region: Region) -> FreshnessConfig:
     """The region's age rule (its stored settings over the defaults)."""
     return FreshnessConfig.from_json(region.freshness)
+
+
+@dataclass(frozen=True, slots=True)
+class RegionSummary:
+    """One region as ``gnmap regions`` lists it: its box (WGS84 degrees), tours and releases."""
+
+    name: str
+    crs: str
+    auto_created: bool
+    lonlat_bounds_deg: tuple[float, float, float, float]
+    n_tours: int
+    n_releases: int
+
+
+def region_summaries(sessions: sessionmaker[Session]) -> list[RegionSummary]:
+    """Every region, in creation order."""
+    with sessions() as session:
+        return [
+            RegionSummary(
+                r.name,
+                r.crs,
+                r.auto_created,
+                (r.lon_min_deg, r.lat_min_deg, r.lon_max_deg, r.lat_max_deg),
+                q.count_tours(session, r.id),
+                len(q.list_releases(session, r.id)),
+            )
+            for r in q.list_regions(session)
+        ]
