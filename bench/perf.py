@@ -1,9 +1,10 @@
 """``gnmap bench perf``: the service's performance on procedural cities of growing size.
 
 Per city size (km^2) and database backend (SQLite, PostgreSQL), in a fresh process each (so its
-peak RSS is the pipeline's own): ingest of ~5 tours per tile (tours/s, elements/s), the nightly
-rebuild (alignment, fusion with the shipped model, stitching, publication) with the wall time
-per stage, then one new tour of fixed length and the incremental re-fusion it triggers. Then the
+peak RSS is the pipeline's own): the service's flows as ``gnmap`` runs them, with their tasks in
+that process: ingest of ~5 tours per tile (tours/s, elements/s), the nightly rebuild (alignment,
+fusion with the shipped model, stitching, publication by area) with the wall time per stage,
+then one new tour of fixed length and the incremental re-fusion it triggers. Then the
 rebuild's fusion on 1 vs 2 local Dask workers through Prefect (a real local server), and the model
 stage against its FLOP floor (FLOPs of the tiles actually fused / this machine's matmul rate).
 
@@ -75,68 +76,50 @@ def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
     return {"tours": len(tours), "elements": n_elements}
 
 
-def _measure(db_url: str, folder: str) -> dict[str, Any]:
-    """Ingest, rebuild, one more tour, refuse: through :mod:`service`, in this process."""
+def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
+    """Ingest, the nightly rebuild, one more tour and its refuse, through the service's own flows
+    (``ingest_flow``, ``rebuild_flow``, ``refuse_flow``: a local Prefect server, tasks in this
+    process), so what is timed is what ships. Stages come from the release's stats: the
+    alignment, the fusion tasks' stages summed, publication (stitching and writes)."""
     from db.migrate import upgrade
-    from db.models import ReleaseKind
-    from db.session import make_engine, session_factory
-    from pipeline.core.timing import collect_stage_times, timed
-    from pipeline.fusion.registry import cached_method
-    from service import alignment
-    from service.batching import batched
-    from service.fusion import fuse_tile_batch, plan_tiles
-    from service.ingest import ingest_file
+    from db.session import make_engine
+    from flows.service import ingest_flow, rebuild_flow, refuse_flow
+    from runtime.prefect_server import local_prefect_server
     from service.regions import DEFAULT_REGION
-    from service.releases import publish_features, start_release
 
     engine = make_engine(db_url)
     upgrade(engine)
-    sessions = session_factory(engine)
-    choice = cached_method("gnmap")
-    region = DEFAULT_REGION
-
-    def build(incremental: bool) -> int:
-        jobs, changed = plan_tiles(sessions, region, incremental)
-        kind = ReleaseKind.INCREMENTAL if incremental else ReleaseKind.FULL
-        rid = start_release(sessions, region, kind, "gnmap", choice.model)
-        for batch in batched(jobs, 16):
-            fuse_tile_batch(sessions, region, batch, choice.method, choice.key)
-        publish_features(sessions, region, rid, jobs, changed, choice.key, {})
-        return len(jobs)
-
-    t0 = time.perf_counter()
-    with collect_stage_times() as ingest_stages:
-        ingest_file(sessions, Path(folder) / "tours.jsonl")
-    ingest_s = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    with collect_stage_times() as stages:
-        with timed("alignment"):
-            alignment.align_region(sessions, region)
-        n_tiles = build(incremental=False)
-    rebuild_s = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    ingest_file(sessions, Path(folder) / "extra.jsonl")
-    inc_ingest_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    n_inc = build(incremental=True)
-    inc_s = time.perf_counter() - t0
     engine.dispose()
-    seconds = stages.as_dict()["seconds"]
+    previews = str(Path(folder) / "previews")
+    with local_prefect_server(Path(prefect_home)):
+        t0 = time.perf_counter()
+        ingest_flow([str(Path(folder) / "tours.jsonl")], db_url)
+        ingest_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        full = rebuild_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
+        rebuild_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ingest_flow([str(Path(folder) / "extra.jsonl")], db_url)
+        inc_ingest_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        inc = refuse_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
+        inc_s = time.perf_counter() - t0
+    seconds = dict(full["seconds_fuse_by_stage"])
+    seconds["alignment"] = full["alignment"].get("seconds_align", 0.0)
+    seconds["stitching"] = full["seconds_stitch_publish"]
     known = sum(v for k, v in seconds.items() if k in STAGES)
     seconds["other"] = max(0.0, rebuild_s - known)
+    counts = full.get("fuse_counts", {})
     return {
-        "tiles": n_tiles,
+        "tiles": full["tiles_fused"] + full["tiles_cached"],
         "ingest_s": ingest_s,
-        "ingest_stages_s": ingest_stages.as_dict()["seconds"],
         "rebuild_s": rebuild_s,
         "stages_s": seconds,
-        "model_tiles": stages.counts.get("model.tiles", 0),
-        "model_tour_rasters": stages.counts.get("model.tour_rasters", 0),
+        "model_tiles": counts.get("model.tiles", 0),
+        "model_tour_rasters": counts.get("model.tour_rasters", 0),
         "incremental_ingest_s": inc_ingest_s,
         "incremental_s": inc_s,
-        "incremental_tiles": n_inc,
+        "incremental_tiles": inc["tiles_fused"] + inc["tiles_cached"],
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
 
@@ -243,7 +226,7 @@ def run_perf(
                 else:
                     url, drop = _fresh_pg_database()
                 try:
-                    m = _in_child(_measure, url, str(folder))
+                    m = _in_child(_measure, url, str(folder), str(Path(tmp) / f"prefect-{size:g}-{backend}"))
                 finally:
                     drop()
                     if backend == "sqlite":
@@ -254,7 +237,7 @@ def run_perf(
                         "incremental_s", "incremental_ingest_s", "incremental_tiles", "peak_rss_mb",
                     )
                 })  # fmt: skip
-                runs.append({**_run_dict(run, floor), "ingest_stages_s": m["ingest_stages_s"]})
+                runs.append(_run_dict(run, floor))
                 log(
                     f"  {backend}: ingest {run.tours / run.ingest_s:.1f} tours/s, rebuild {run.tiles} tiles in"
                     f" {run.rebuild_s:.0f} s ({run.tiles_per_s:.1f} tiles/s), incremental {run.incremental_s:.1f} s,"

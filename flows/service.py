@@ -432,6 +432,7 @@ def _build_release(
         "tile_worker_processes": sorted(worker_processes),
         # summed over tile tasks (with several workers, more than the wall time)
         "seconds_fuse_by_stage": stages.as_dict()["seconds"],
+        "fuse_counts": stages.as_dict()["counts"],  # tiles and tour rasters through the model
     }
     if incremental:
         stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)

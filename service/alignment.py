@@ -33,7 +33,7 @@ from pipeline.align.blocks import (
     split_into_cells,
     sum_block_sums,
 )
-from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
+from pipeline.align.cell_cache import CellCache
 from pipeline.align.codec import (
     decode_chunk,
     decode_state,
@@ -59,7 +59,6 @@ from pipeline.align.model import TourModel
 from pipeline.align.samples import TourGauge
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.ingest.records import parse_tour_record
-from service.batching import batched
 
 #: The service's alignment: blocks of 256 m (docs/alignment.md: on a 4 km^2 city the largest
 #: block holds 3 % of the samples and the result equals the joint estimate).
@@ -288,39 +287,3 @@ def _totals(blobs: Any, params: Any) -> BlockSums:
 
 def _stored(c: PoseCorrection) -> dict[str, Any] | None:
     return None if c.is_identity else c.as_dict()
-
-
-def align_region(
-    sessions: sessionmaker[Session],
-    region_name: str,
-    config: AlignmentConfig = SERVICE_ALIGNMENT,
-    *,
-    warm_start: bool = True,
-    incremental: bool = False,
-    batch: int = 16,
-    cache_bytes: int = DEFAULT_MAX_BYTES,
-) -> dict[str, Any]:
-    """Every step of a run in this process, in order (the flows run the same steps as tasks),
-    with up to ``cache_bytes`` of decoded chunks kept between passes."""
-    t0 = time.perf_counter()
-    plan = plan_alignment(sessions, region_name, config)
-    if plan is None:
-        return {"tours": 0}
-    for pks in batched(plan.to_prepare, batch):
-        prepare_tours(sessions, plan.run_id, pks)
-    keys = start_run(sessions, plan.run_id, warm_start=warm_start, incremental=incremental)
-    cache = CellCache(cache_bytes)
-    step: dict[str, Any] = {"done": not keys, "reduction": 0}
-    while not step["done"]:
-        for part in batched(keys, batch):
-            align_blocks(sessions, plan.run_id, step["reduction"], part, cache)
-        step = advance_run(sessions, plan.run_id)
-    with sessions() as session:
-        run, _ = _run(session, plan.run_id)
-        stats = dict(run.stats)
-    return {
-        **stats,
-        "run_id": plan.run_id,
-        "prepared": len(plan.to_prepare),
-        "seconds_align": round(time.perf_counter() - t0, 3),
-    }

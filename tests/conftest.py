@@ -20,6 +20,8 @@ import pipeline  # noqa: F401  (privacy defaults for everything the tests import
 from db.session import create_scratch_database, drop_scratch_database, server_reachable
 
 if TYPE_CHECKING:
+    from sqlalchemy.orm import Session, sessionmaker
+
     from runtime.local_cluster import LocalDaskCluster
     from runtime.prefect_server import LocalPrefectServer
 
@@ -101,6 +103,18 @@ def db_url(request: pytest.FixtureRequest) -> str:
     if request.param == "sqlite":
         return request.getfixturevalue("sqlite_url")
     return request.getfixturevalue("pg_url")
+
+
+@pytest.fixture()
+def sessions(db_url: str) -> Iterator[sessionmaker[Session]]:
+    """Sessions on an empty database migrated to the head, on SQLite and on PostgreSQL."""
+    from db.migrate import upgrade
+    from db.session import make_engine, session_factory
+
+    engine = make_engine(db_url)
+    upgrade(engine)
+    yield session_factory(engine)
+    engine.dispose()
 
 
 @dataclass(frozen=True)

@@ -21,12 +21,12 @@ from pipeline.ingest.gnmap_tour import tour_to_json, write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
-from service import alignment
 from service.batching import batched
 from service.fusion import fuse_tile_batch, plan_tiles
 from service.ingest import ingest_file
 from service.regions import DEFAULT_REGION
 from service.releases import publish_features, start_release
+from tests.service.alignment_steps import align_region
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 
@@ -203,7 +203,7 @@ def test_two_concurrent_refuse_runs_lose_nothing_and_duplicate_nothing(pg_url: s
 def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     ingest_file(sessions, _tours_file(tmp_path / "a.jsonl", 5, seed=12))
     _build(sessions, incremental=False)
-    stats = alignment.align_region(sessions, DEFAULT_REGION)
+    stats = align_region(sessions, DEFAULT_REGION)
     assert stats["tours"] == 5 and stats["aligned"] >= 1
     with sessions() as s:
         stored = [t.pose_correction for t in q.all_tours(s, q.get_region(s, DEFAULT_REGION).id)]  # type: ignore[union-attr]

@@ -30,6 +30,7 @@ from pipeline.sim.simulate import simulate_tours
 from service import alignment
 from service.ingest import ingest_file
 from service.regions import DEFAULT_REGION
+from tests.service.alignment_steps import align_region
 
 CITY = generate_city(CityConfig(seed=4, size_m=(300.0, 300.0)))
 JOINT = AlignmentConfig(max_query_points_per_tour=400, drift_knot_spacing_m=150.0)
@@ -74,7 +75,7 @@ def _rms_m(tours: list[WorldTour], a: list[PoseCorrection | None], b: list[PoseC
 
 
 def test_run_equals_align_tours_and_the_joint_estimate(sessions) -> None:  # type: ignore[no-untyped-def]
-    stats = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False, batch=5)
+    stats = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False, batch=5)
     tours, stored = _stored(sessions)
     assert stats["tours"] == 10 and stats["prepared"] == 10 and stats["blocks"] >= 16 and stats["converged"]
     assert stored == [_as_stored(c) for c in align_tours(tours, BLOCKS)]  # exactly
@@ -86,9 +87,9 @@ def test_run_equals_align_tours_and_the_joint_estimate(sessions) -> None:  # typ
 def test_warm_start_reuses_the_prepared_tours_and_agrees(sessions) -> None:  # type: ignore[no-untyped-def]
     """The nightly run starts from the stored corrections: nothing is prepared again, fewer
     passes, and the corrections agree with the cold start within 1 cm RMS per tour."""
-    cold = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
+    cold = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
     tours, first = _stored(sessions)
-    warm = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=True)
+    warm = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=True)
     _, second = _stored(sessions)
     assert warm["prepared"] == 0 and warm["warm_start"]
     assert warm["passes"] < cold["passes"], (warm["passes"], cold["passes"])
@@ -119,13 +120,13 @@ def test_config_without_blocks_is_refused(sessions) -> None:  # type: ignore[no-
 def test_incremental_run_aligns_only_the_new_tours_against_the_others(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     """A refuse's alignment: the three new tours are estimated against the ten aligned ones
     held fixed, over only the blocks of the new tours: exactly ``align_tours(..., fixed=)``."""
-    first = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
+    first = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
     _, before = _stored(sessions)
     write_tours_jsonl(
         simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 500.0)), 3, seed=9), tmp_path / "new.jsonl"
     )
     ingest_file(sessions, tmp_path / "new.jsonl")
-    stats = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
+    stats = align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
     tours, after = _stored(sessions)
     old = {c.tour_id for c in before if c is not None}  # every one of the ten was aligned
     assert len(old) == 10
@@ -137,5 +138,5 @@ def test_incremental_run_aligns_only_the_new_tours_against_the_others(sessions, 
     new = [i for i, t in enumerate(tours) if t.tour_id not in old]
     assert len(new) == 3 and [after[i] for i in new] == [_as_stored(expected[i]) for i in new]
     assert all(after[i] is not None for i in new)
-    again = alignment.align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
+    again = align_region(sessions, DEFAULT_REGION, BLOCKS, incremental=True)
     assert again["new_tours"] == 0 and again["passes"] == 0  # nothing new: nothing to do
