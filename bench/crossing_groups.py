@@ -28,7 +28,7 @@ import shapely
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodRow, Scenario, run_scenario
 from pipeline.core.elements import Category, MapElement, VectorMap
 from pipeline.core.geometry import ccw_exterior
 from pipeline.core.tiles import TileGrid
@@ -155,9 +155,7 @@ class LegSplitRow:
     f1: float
 
 
-def leg_split_rows(
-    scenario: Scenario, methods: Sequence[MethodSpec], probe_m: float = LEG_PROBE_M
-) -> list[LegSplitRow]:
+def leg_split_rows(scenario: Scenario, methods: Sequence[MethodRow], probe_m: float = LEG_PROBE_M) -> list[LegSplitRow]:
     """Fuse ``scenario`` with every method, with the leg split off and on, and score each."""
     rows = []
     for split in (False, True):

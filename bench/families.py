@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodRow, Scenario, run_scenario
 from pipeline.core.elements import CATEGORIES, Category
 from pipeline.eval.evaluate import EvaluationResult, percent_cell
 from pipeline.eval.metric import MetricReport, f1_score, nan_to_none
@@ -122,7 +122,7 @@ def run_families(
     rows = []
     for family in names:
         model, source = model_for(family)
-        methods = [MethodSpec("vote", vote), MethodSpec("model", model)]
+        methods = [MethodRow("vote", vote), MethodRow("model", model)]
         for scenario in family_scenarios(scenarios, family):
             result = run_scenario(scenario, methods, with_single=False, log=log)
             row = FamilyRow.scored(family, scenario.name, source, result.results["vote"], result.results["model"])

@@ -78,12 +78,12 @@ def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
 
 def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
     """Ingest, the nightly rebuild, one more tour and its refuse, through the service's own flows
-    (``ingest_flow``, ``rebuild_flow``, ``refuse_flow``: a local Prefect server, tasks in this
+    (``ingest_flow``, ``rebuild_flow``, ``update_flow``: a local Prefect server, tasks in this
     process), so what is timed is what ships. Stages come from the release's stats: the
     alignment, the fusion tasks' stages summed, publication (stitching and writes)."""
     from db.migrate import upgrade
     from db.session import make_engine
-    from flows.service import ingest_flow, rebuild_flow, refuse_flow
+    from flows.service import ingest_flow, rebuild_flow, update_flow
     from runtime.prefect_server import local_prefect_server
     from service.regions import DEFAULT_REGION
 
@@ -102,7 +102,7 @@ def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
         ingest_flow([str(Path(folder) / "extra.jsonl")], db_url)
         inc_ingest_s = time.perf_counter() - t0
         t0 = time.perf_counter()
-        inc = refuse_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
+        inc = update_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
         inc_s = time.perf_counter() - t0
     seconds = dict(full["seconds_fuse_by_stage"])
     seconds["alignment"] = full["alignment"].get("seconds_align", 0.0)

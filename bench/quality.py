@@ -42,7 +42,7 @@ from pipeline.vectorize.config import VectorizeConfig
 
 
 @dataclass(frozen=True, slots=True)
-class MethodSpec:
+class MethodRow:
     """One row of the table: a fusion method, applied to aligned or raw tours."""
 
     row: str
@@ -179,7 +179,7 @@ def simulate_world_tours(scenario: Scenario, n_tours: int | None = None) -> tupl
 
 def run_scenario(
     scenario: Scenario,
-    methods: Sequence[MethodSpec],
+    methods: Sequence[MethodRow],
     *,
     with_single: bool = True,
     n_tours: int | None = None,
@@ -202,7 +202,7 @@ def run_scenario(
     results: dict[str, EvaluationResult] = {}
     gt = scenario.road_map.elements
     scope = footprint_union(world)
-    groups: dict[bool, list[MethodSpec]] = {False: [], True: []}
+    groups: dict[bool, list[MethodRow]] = {False: [], True: []}
     for spec in methods:
         groups[spec.aligned].append(spec)
     maps: dict[str, VectorMap] = {}

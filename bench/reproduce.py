@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.bootstrap import F1Difference
-from bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodRow, Scenario, run_scenario
 from pipeline.eval.metric import nan_to_none
 from pipeline.fusion.model_card import ModelCard, read_card
 
@@ -128,7 +128,7 @@ def compare_models(
     """Fuse every scenario with both models and compare their F1 (see the module docstring)."""
     from pipeline.fusion.neural import OnnxFusion
 
-    methods = [MethodSpec(REFERENCE_ROW, OnnxFusion(reference)), MethodSpec(CANDIDATE_ROW, OnnxFusion(candidate))]
+    methods = [MethodRow(REFERENCE_ROW, OnnxFusion(reference)), MethodRow(CANDIDATE_ROW, OnnxFusion(candidate))]
     rows = []
     for scenario in scenarios:
         result = run_scenario(scenario, methods, with_single=False, log=log)

@@ -17,7 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from bench.quality import (
-    MethodSpec,
+    MethodRow,
     Scenario,
     ScenarioResult,
     markdown_report,
@@ -44,20 +44,20 @@ def available_models() -> dict[str, Path]:
     return shipped_models()
 
 
-def classic_methods() -> list[MethodSpec]:
+def classic_methods() -> list[MethodRow]:
     """``vote`` and ``gmm``, each with its shipped confidence model where there is one."""
-    return [MethodSpec("vote", classic_method("vote")), MethodSpec("gmm", classic_method("gmm"))]
+    return [MethodRow("vote", classic_method("vote")), MethodRow("gmm", classic_method("gmm"))]
 
 
-def model_methods(with_alignment: bool = True) -> list[MethodSpec]:
+def model_methods(with_alignment: bool = True) -> list[MethodRow]:
     from pipeline.fusion.neural import ALIGNED_MODEL_ROWS, OnnxFusion
 
-    specs: list[MethodSpec] = []
+    specs: list[MethodRow] = []
     for row, path in available_models().items():
         fusion = OnnxFusion(path)
-        specs.append(MethodSpec(row, fusion))
+        specs.append(MethodRow(row, fusion))
         if with_alignment and row in ALIGNED_MODEL_ROWS:
-            specs.append(MethodSpec(f"{row} + alignment", fusion, aligned=True))
+            specs.append(MethodRow(f"{row} + alignment", fusion, aligned=True))
     return specs
 
 

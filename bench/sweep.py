@@ -13,7 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodRow, Scenario, run_scenario
 from pipeline.eval.metric import nan_to_none
 
 TOURS_PER_TILE = (1.0, 2.0, 3.0, 5.0)
@@ -26,7 +26,7 @@ def run_sweep(
     """Writes ``sweep.json``, ``sweep.md`` and ``sweep.png`` to ``out_dir``."""
     from bench.suite import classic_methods, model_methods, scenarios
 
-    methods: list[MethodSpec] = classic_methods() + [
+    methods: list[MethodRow] = classic_methods() + [
         m for m in model_methods() if m.row in ("gnmap w/ pretraining", "gnmap w/ pretraining + alignment")
     ]
     rows: dict[str, list[dict[str, float]]] = {}

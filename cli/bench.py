@@ -164,13 +164,13 @@ def _cmd_bench_crossing_groups(args: argparse.Namespace) -> int:
     rows = [measure(s.name, s.road_map.elements) for s in maps]
     fused = []
     if args.fuse:
-        from bench.quality import MethodSpec
+        from bench.quality import MethodRow
         from pipeline.fusion.neural import OnnxFusion, default_model_path
         from pipeline.fusion.registry import classic_method
 
-        methods = [MethodSpec("vote", classic_method("vote"))]
+        methods = [MethodRow("vote", classic_method("vote"))]
         if (model := default_model_path()) is not None:
-            methods.append(MethodSpec("gnmap w/ pretraining", OnnxFusion(model)))
+            methods.append(MethodRow("gnmap w/ pretraining", OnnxFusion(model)))
         fused = [row for s in maps for row in leg_split_rows(s, methods)]
     json_path, md_path = write_crossing_groups(rows, args.out, fused)
     print(crossing_groups_markdown(rows))

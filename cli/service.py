@@ -56,7 +56,8 @@ def _add_rebuild_refuse(sub: argparse._SubParsersAction) -> None:
         ("rebuild", "nightly full rebuild -> a new full release per region"),
         ("refuse", "incremental re-fusion, a release per region with new tours"),
     ):
-        r = sub.add_parser(name, help=helptext)
+        # ``refuse`` is the operators' verb (re-fuse); ``update`` says the same
+        r = sub.add_parser(name, help=helptext, aliases=["update"] if name == "refuse" else [])
         method_arg(r)
         model_arg(r)
         r.add_argument("--no-align", action="store_true", help="skip the tour alignment stage")
@@ -132,7 +133,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
 def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import session_factory
-    from flows.service import RegionsFailedError, rebuild_flow, refuse_flow
+    from flows.service import RegionsFailedError, rebuild_flow, update_flow
     from service.regions import (
         region_names,
     )
@@ -146,7 +147,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
         try:
             if args.incremental:
                 stats = run_flow(
-                    refuse_flow,
+                    update_flow,
                     url,
                     method,
                     dask_address=address,

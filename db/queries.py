@@ -1,4 +1,7 @@
-"""Queries as functions that take a session. No business logic beyond what a query means."""
+"""Queries as functions that take a session. No business logic beyond what a query means.
+
+One module of about 850 lines on purpose: every query of every table, in sections by table, each
+function a few lines; callers import one name (``q``) and a schema change is looked up in one place."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from bench.quality import Scenario
 from db import queries as q
 from db.migrate import upgrade
 from db.session import make_engine, session_factory
-from flows.service import ingest_flow, rebuild_flow, refuse_flow
+from flows.service import ingest_flow, rebuild_flow, update_flow
 from pipeline.core.elements import VectorMap
 from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import evaluate_maps, format_report_table
@@ -56,7 +56,7 @@ def demo_flow(
     # one city: the database's one region (the demo's fresh database names it DEFAULT_REGION)
     full = rebuild_flow(db_url, method, str(out_dir / "previews"))[DEFAULT_REGION]
     ingest_flow([str(night2)], db_url)
-    inc = refuse_flow(db_url, method, str(out_dir / "previews"))[DEFAULT_REGION]
+    inc = update_flow(db_url, method, str(out_dir / "previews"))[DEFAULT_REGION]
     engine = make_engine(db_url)
     export_release(engine, None, "geojson", out_dir / "map.geojson")
     export_release(engine, None, "gpkg", out_dir / "map.gpkg")

@@ -20,12 +20,12 @@ from typing import Any
 
 import tzlocal
 
-from flows.service import TOURS_INGESTED_EVENT, rebuild_flow, refuse_flow
+from flows.service import TOURS_INGESTED_EVENT, rebuild_flow, update_flow
 from flows.train import train_flow
 
 DEFAULT_CRON = "0 2 * * *"
 REBUILD_DEPLOYMENT = "gnmap-rebuild/nightly"
-REFUSE_DEPLOYMENT = "gnmap-refuse/on-ingest"
+UPDATE_DEPLOYMENT = "gnmap-refuse/on-ingest"
 TRAIN_DEPLOYMENT = "gnmap-train/on-demand"
 
 
@@ -78,7 +78,7 @@ def build_deployments(config: ServeConfig) -> list[Any]:
         description=f"Full rebuild of {scope} (a release each), cron '{config.cron}' ({config.timezone}).",
         tags=["gnmap", "nightly"],
     )
-    refuse = refuse_flow.to_deployment(
+    refuse = update_flow.to_deployment(
         name="on-ingest",
         parameters=release,
         triggers=[

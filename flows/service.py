@@ -1,8 +1,12 @@
-"""The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and ``refuse`` (incremental).
+"""The map-production flows: ``ingest``, ``rebuild`` (nightly, full) and the incremental update
+(:func:`update_flow`; Prefect flow ``gnmap-refuse`` and the ``gnmap refuse`` command, for re-fuse).
 
 Orchestration only: every task body calls one function of :mod:`service`; retries on
 transient database errors, batching and progress live here. ``rebuild`` and ``refuse`` work on
 one region or, by default, on every region in turn, one release per region.
+
+About 550 lines because the three flows share their tasks (``rebuild`` and ``refuse`` fuse and
+publish through the same ones); every task body stays a few lines.
 """
 
 from __future__ import annotations
@@ -33,8 +37,7 @@ from db.session import data_dir, make_engine, session_factory
 from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresses
 from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.core.timing import StageTimes, collect_stage_times
-from pipeline.fusion.registry import cached_method
-from pipeline.fusion.registry import method_name as method_of
+from pipeline.fusion.registry import cached_method, method_name
 from pipeline.ingest.limits import DEFAULT_LIMITS
 from pipeline.release.builder import TILE_BATCH  # tiles per fusion task (one ONNX Runtime batch each)
 from service import alignment
@@ -268,15 +271,15 @@ def plan_task(db_url: str | None, region: str, incremental: bool) -> tuple[list[
 
 
 @task(name="start-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def start_release_task(db_url: str | None, region: str, kind: str, method_name: str) -> int:
-    choice = cached_method(method_name)  # the release records the method's name and its model
-    return start_release(_sessions(db_url), region, ReleaseKind(kind), method_of(method_name), choice.model)
+def start_release_task(db_url: str | None, region: str, kind: str, method_spec: str) -> int:
+    choice = cached_method(method_spec)  # the release records the method's name and its model
+    return start_release(_sessions(db_url), region, ReleaseKind(kind), method_name(method_spec), choice.model)
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, region: str, jobs: list[TileJob], method_name: str) -> dict[str, Any]:
+def fuse_batch_task(db_url: str | None, region: str, jobs: list[TileJob], method_spec: str) -> dict[str, Any]:
     _cell_cache().clear()  # the alignment is over: its memory is the fusion's now
-    choice = cached_method(method_name)
+    choice = cached_method(method_spec)
     with collect_stage_times() as stages:
         counts = fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
     return {**counts, "worker": _worker(), "stages": stages.as_dict()}
@@ -289,10 +292,10 @@ def publish_task(
     release_id: int,
     jobs: list[TileJob],
     changed: list[TileJob],
-    method_name: str,
+    method_spec: str,
     stats: dict[str, Any],
 ) -> dict[str, Any]:
-    choice = cached_method(method_name)
+    choice = cached_method(method_spec)
     return publish_features(
         _sessions(db_url), region, release_id, jobs, changed, choice.key, stats, choice.publish_thresholds()
     )
@@ -300,9 +303,9 @@ def publish_task(
 
 @task(name="publish-area", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def publish_area_task(
-    db_url: str | None, region: str, release_id: int, area: list[TileJob], method_name: str
+    db_url: str | None, region: str, release_id: int, area: list[TileJob], method_spec: str
 ) -> dict[str, Any]:
-    choice = cached_method(method_name)
+    choice = cached_method(method_spec)
     thresholds = choice.publish_thresholds()
     return publish_area(_sessions(db_url), region, release_id, area, choice.key, thresholds) | {"worker": _worker()}
 
@@ -333,7 +336,7 @@ def _publish_by_area(
         futures = [
             runner.submit(
                 publish_area_task,
-                {"db_url": db_url, "region": region, "release_id": release_id, "area": area, "method_name": method},
+                {"db_url": db_url, "region": region, "release_id": release_id, "area": area, "method_spec": method},
             )
             for area in wave
         ]
@@ -410,7 +413,7 @@ def _build_release(
     batches = list(batched(jobs, TILE_BATCH))
     t_fuse = time.perf_counter()
     futures = [
-        runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_name": method})
+        runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_spec": method})
         for b in batches
     ]
     for i, future in enumerate(as_completed(futures), start=1):
@@ -422,7 +425,7 @@ def _build_release(
         update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
     stats = {
         "region": region,
-        "method": method_of(method),
+        "method": method_name(method),
         "kind": "incremental" if incremental else "full",
         "tiles_fused": fused,
         "tiles_cached": cached,
@@ -526,7 +529,7 @@ def _label(dask_address: str | None, workers: int | None) -> str:
 
 
 @flow(name="gnmap-refuse", log_prints=True)
-def refuse_flow(
+def update_flow(
     db_url: str | None = None,
     method: str = "gnmap",
     preview_dir: str | None = None,
@@ -542,10 +545,10 @@ def refuse_flow(
     aligned ones (held fixed, so no published geometry elsewhere moves); stored corrections are
     applied to every tour. The next nightly rebuild re-aligns everything jointly."""
 
-    def refuse_one(name: str, runner: Any) -> dict[str, Any]:
+    def update_one(name: str, runner: Any) -> dict[str, Any]:
         aligned = _align(db_url, name, runner, True, incremental=True) if align else {"aligned": 0}
         stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
         return stats | {"alignment": aligned}
 
     with cluster_task_runner(dask_address, workers) as runner:
-        return _each_region(regions_task(db_url, region), lambda name: refuse_one(name, runner))
+        return _each_region(regions_task(db_url, region), lambda name: update_one(name, runner))

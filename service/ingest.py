@@ -125,7 +125,7 @@ def ingest_file(
                     continue
                 report.merge(_ingest_tour_once_more_on_conflict(sessions, item, region, state, source, replace))
                 continue
-            except _TourRefusedError as exc:
+            except _TourDeclinedError as exc:
                 _reject(sessions, source, str(exc), item.tour_id, None, None, report)
             except (OperationalError, InterfaceError):
                 raise  # the database is unreachable: no tour can go in; the task retries the file
@@ -176,7 +176,7 @@ def _region_for(
     try:
         state.limits.check_tour_extent(positions)
     except ValueError as exc:
-        raise _TourRefusedError(str(exc)) from None
+        raise _TourDeclinedError(str(exc)) from None
     specs = [region_spec(r) for r in state.regions]
     found = assign_region(positions, specs)
     if found is not None:
@@ -205,7 +205,7 @@ def _ingest_tour_once_more_on_conflict(
         return _ingest_tour(sessions, tour, region, state.projector(region), source, replace, state.limits)
 
 
-class _TourRefusedError(ValueError):
+class _TourDeclinedError(ValueError):
     """A valid tour that ingest refuses after projecting it; raised inside the tour's
     transaction, so that nothing of it (a replaced tour's deletion included) is committed."""
 
@@ -279,10 +279,10 @@ def _ingest_tour(
             try:
                 limits.check_tiles(len(keys))
             except ValueError as exc:
-                raise _TourRefusedError(str(exc)) from None
+                raise _TourDeclinedError(str(exc)) from None
             payloads = tile_payloads(wt, grid, keys)
         if not payloads:
-            raise _TourRefusedError("the tour falls in no tile of the region")
+            raise _TourDeclinedError("the tour falls in no tile of the region")
         row = q.add_tour(
             session,
             tour_id=tour.tour_id,

@@ -118,8 +118,8 @@ def publish_features(
             near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
             plan = plan_incremental_release(new_tiles, grid, near)
-            refused = {(k.ix, k.iy) for k in new_tiles}  # the other tiles' changes stay as they were
-            q.add_changes(session, release.id, [r for r in parent_changes if r.tile not in refused])
+            updated = {(k.ix, k.iy) for k in new_tiles}  # the other tiles' changes stay as they were
+            q.add_changes(session, release.id, [r for r in parent_changes if r.tile not in updated])
         else:
             previous = q.features_of_release(session, parent.id) if parent is not None else []
             plan = plan_full_release(new_tiles, grid, previous)

@@ -4,6 +4,9 @@
 
 See docs/alignment.md, "Partitioned formulation". ``AlignmentConfig.block_size_m = None`` is one
 block holding everything: the joint estimate.
+
+About 630 lines: planning blocks, one block's round and summing the blocks are the three parts of
+one partitioned round over one sample layout (chunks by cell).
 """
 
 from __future__ import annotations

@@ -315,12 +315,12 @@ def features_near(rows: Iterable[FeatureRow], bounds_m: tuple[float, float, floa
 
 
 def incremental_read_box(
-    grid: TileGrid, refused: Collection[TileKey], stitch_config: StitchConfig | None = None
+    grid: TileGrid, updated: Collection[TileKey], stitch_config: StitchConfig | None = None
 ) -> tuple[float, float, float, float]:
     """Box (x0, y0, x1, y1, CRS metres) around the re-fused tiles, widened by more than the
     stitching snap distance, that contains every parent feature
-    :func:`pipeline.release.stitch.stitch_incremental` may touch. ``refused`` must not be empty."""
-    return grid.owned_bounds_of(refused, (stitch_config or StitchConfig()).snap_distance_m + 1.0)
+    :func:`pipeline.release.stitch.stitch_incremental` may touch. ``updated`` (the re-fused tiles) must not be empty."""
+    return grid.owned_bounds_of(updated, (stitch_config or StitchConfig()).snap_distance_m + 1.0)
 
 
 def release_stats(

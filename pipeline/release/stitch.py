@@ -34,6 +34,9 @@ crossing one continuous element again:
 The result is deterministic and independent of the order of the mapping and of each tile's list:
 pieces are sorted canonically before anything else. :func:`stitch_incremental` re-stitches only
 around re-fused tiles (rule in its docstring). Tolerances are explained in ``docs/stitching.md``.
+
+About 660 lines: the four steps of one algorithm over one piece representation (``_Piece``);
+each step is a function, and none is used on its own.
 """
 
 from __future__ import annotations
@@ -225,10 +228,10 @@ def stitch_incremental(
     :func:`stitch_tiles`.
     """
     config = config or StitchConfig()
-    refused = set(new_tiles)
-    if not refused:
+    updated = set(new_tiles)
+    if not updated:
         return list(previous)
-    boxes = shapely.union_all([shapely.box(*grid.owned_bounds_xy_m(k)) for k in sorted(refused)])
+    boxes = shapely.union_all([shapely.box(*grid.owned_bounds_xy_m(k)) for k in sorted(updated)])
     kept: list[StitchedFeature] = []
     affected: list[StitchedFeature] = []
     geoms = [element_geometry(f.element) for f in previous]
@@ -238,19 +241,19 @@ def stitch_incremental(
         else np.zeros(0, dtype=bool)
     )
     for feature, is_near in zip(previous, near.tolist(), strict=True):
-        (affected if is_near or feature.tiles & refused else kept).append(feature)
+        (affected if is_near or feature.tiles & updated else kept).append(feature)
 
     lines: list[_Piece] = []
     polys: list[_Piece] = []
     old_parts: dict[TileKey, list[tuple[MapElement, int]]] = {}
     for n, feature in enumerate(affected):
-        for key in grid.keys_near_elements([feature.element], grid.tile_size_m / 8) - refused:
+        for key in grid.keys_near_elements([feature.element], grid.tile_size_m / 8) - updated:
             old_parts.setdefault(key, []).append((feature.element, n))
     for key in sorted(old_parts):
         elements, origins = zip(*old_parts[key], strict=True)
         _cut_to_tile(elements, key, grid, lines, polys, origins)
     n = len(affected)
-    for key in sorted(refused):
+    for key in sorted(updated):
         elements = new_tiles[key]
         _cut_to_tile(elements, key, grid, lines, polys, range(n, n + len(elements)))
         n += len(elements)

@@ -11,6 +11,9 @@ metres. See ``docs/simulator.md#world-changes`` for what each kind does to the g
 Not modelled: a dashed divider made solid. The ground truth has no line-style attribute (a
 divider is a category and a polyline), so such a change would leave the ground truth unchanged;
 there is no ``ChangeKind`` for it.
+
+About 610 lines: one function per change kind (six), their placement on a map and the tours over
+time, all over the same world-at-a-time model.
 """
 
 from __future__ import annotations

@@ -60,12 +60,12 @@ def test_the_ceiling_is_one_without_overlaps_and_below_it_with_them() -> None:
 
 def test_the_leg_split_changes_nothing_on_a_map_without_overlapping_crossings() -> None:
     from bench.crossing_groups import leg_split_markdown, leg_split_rows
-    from bench.quality import MethodSpec, Scenario
+    from bench.quality import MethodRow, Scenario
     from pipeline.fusion.vote import VoteFusion
     from pipeline.sim.maps.procedural import CityConfig, generate_city
 
     city = Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))), tours_per_tile=3.0)
-    off, on = leg_split_rows(city, [MethodSpec("vote", VoteFusion())])
+    off, on = leg_split_rows(city, [MethodRow("vote", VoteFusion())])
     assert (off.split, on.split) == (False, True) and off.n_crossings > 0
     assert (off.crossing_chamfer_ap, off.crossing_f1, off.f1) == (on.crossing_chamfer_ap, on.crossing_f1, on.f1)
     assert leg_split_markdown([off, on]).count("| city | vote |") == 2

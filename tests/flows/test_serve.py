@@ -22,8 +22,8 @@ from db.migrate import upgrade
 from db.session import make_engine
 from flows.serve import (
     REBUILD_DEPLOYMENT,
-    REFUSE_DEPLOYMENT,
     TRAIN_DEPLOYMENT,
+    UPDATE_DEPLOYMENT,
     ServeConfig,
     build_deployments,
     local_timezone_name,
@@ -103,7 +103,7 @@ def served(prefect_api: LocalPrefectServer, tmp_path: Path) -> Iterator[tuple[st
     def registered() -> bool:
         assert proc.poll() is None, (tmp_path / "serve.log").read_text()[-3000:]
         try:
-            return len(_runs_of(TRAIN_DEPLOYMENT)) == 0 and len(_runs_of(REFUSE_DEPLOYMENT)) == 0
+            return len(_runs_of(TRAIN_DEPLOYMENT)) == 0 and len(_runs_of(UPDATE_DEPLOYMENT)) == 0
         except Exception:
             return False
 
@@ -165,7 +165,7 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
     write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(150.0, 300.0)), 5, seed=4), tours)
     ingest_flow([str(tours)], db_url)  # emits gnmap.tours.ingested through the server
 
-    refuse = _completed_run(REFUSE_DEPLOYMENT, 240)
+    refuse = _completed_run(UPDATE_DEPLOYMENT, 240)
     assert any(k.endswith("-summary") and k.startswith("release-") for k in _artifacts_of(refuse.id))
     # the server rendered the trigger's template from the event: the run re-fused that region only
     assert refuse.parameters["region"] == "default" and refuse.parameters["db_url"] == db_url

@@ -95,12 +95,12 @@ def test_an_incremental_release_lists_the_change_and_keeps_the_other_tiles_chang
     ingest_file(sessions, before_file)
     full = _full_release(sessions)
     ingest_file(sessions, after_file)
-    rid, refused = _release(sessions, incremental=True)
+    rid, updated = _release(sessions, incremental=True)
     place = removed_crossing.change.where_xy_m()
     with sessions() as s:
         listed = [r for r in q.changes_of_release(s, rid) if r.outline.intersects(place)]
         assert [(r.category, r.kind) for r in listed] == [("ped_crossing", "removed")]
         # the parent's changes of the tiles this release did not re-fuse are carried as they were
-        kept = [r for r in q.changes_of_release(s, full) if r.tile not in refused]
-        carried = [r for r in q.changes_of_release(s, rid) if r.tile not in refused]
+        kept = [r for r in q.changes_of_release(s, full) if r.tile not in updated]
+        carried = [r for r in q.changes_of_release(s, rid) if r.tile not in updated]
         assert carried == kept

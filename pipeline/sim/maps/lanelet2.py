@@ -17,6 +17,9 @@ Lanelet2 conventions honoured here (``lanelet2_core/doc``):
 Lane ids encode their source: ``lane_id = 2 * lanelet_id`` for the lanelet's own direction and
 ``2 * lanelet_id + 1`` for the reverse lane of a ``one_way=no`` lanelet, so
 ``lanelet_id = lane_id // 2`` (unique for any OSM id, negative JOSM ids included).
+
+About 730 lines: the reader, the class rule and each of Lanelet2's conventions above (one function
+each) belong together; a reader of one convention needs the others' outputs.
 """
 
 from __future__ import annotations

@@ -22,6 +22,9 @@ through intersections (straight, left and right turns; no U-turns) are quadratic
 Bezier curves tangent to the lanes they join.
 
 Cost: O(area) time and memory: ~0.1 s for 1 km^2, ~20 s and ~300 MB for 100 km^2 (one core).
+
+About 750 lines: one generator in stages (grid, arterials, lanes, medians, crossings, curbs) that
+share the local frame and the road graph; split by stage, each module would take both apart again.
 """
 
 from __future__ import annotations

@@ -350,9 +350,9 @@ def test_incremental_keeps_untouched_features_and_rebuilds_the_rest() -> None:
     gt = [*road(), far_line()]
     per_tile = vectorized(gt)
     full = stitch_tiles(per_tile, GRID)
-    refused = key(2, 1)
-    assert refused in per_tile
-    out = stitch_incremental(full, {refused: per_tile[refused]}, GRID)
+    updated = key(2, 1)
+    assert updated in per_tile
+    out = stitch_incremental(full, {updated: per_tile[updated]}, GRID)
     assert len(out) == len(full)
     far = [f for f in full if key(5, 0) in f.tiles]
     assert len(far) == 1 and any(f is far[0] for f in out)  # the very same object

@@ -6,7 +6,7 @@ scenario); the fused 'vote' baseline must beat it.
 
 from __future__ import annotations
 
-from bench.quality import MethodSpec, Scenario, run_scenario
+from bench.quality import MethodRow, Scenario, run_scenario
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 
@@ -15,7 +15,7 @@ def test_single_tour_f1_is_in_the_calibrated_band_and_vote_beats_it() -> None:
     city = generate_city(CityConfig(seed=4242, size_m=(250.0, 250.0)))
     result = run_scenario(
         Scenario("calibration", city, tours_per_tile=4.0, seed=5),
-        [MethodSpec("vote", VoteFusion())],
+        [MethodRow("vote", VoteFusion())],
         log=lambda _: None,
     )
     single = result.results["single"].pixel
