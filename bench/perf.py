@@ -76,6 +76,12 @@ def _simulate(size_km2: float, seed: int, out_dir: str) -> dict[str, Any]:
     return {"tours": len(tours), "elements": n_elements}
 
 
+def _timed(fn: Any, *args: Any) -> tuple[Any, float]:
+    """``fn(*args)`` and its wall time, seconds."""
+    t0 = time.perf_counter()
+    return fn(*args), time.perf_counter() - t0
+
+
 def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
     """Ingest, the nightly rebuild, one more tour and its refuse, through the service's own flows
     (``ingest_flow``, ``rebuild_flow``, ``update_flow``: a local Prefect server, tasks in this
@@ -92,24 +98,17 @@ def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
     engine.dispose()
     previews = str(Path(folder) / "previews")
     with local_prefect_server(Path(prefect_home)):
-        t0 = time.perf_counter()
-        ingest_flow([str(Path(folder) / "tours.jsonl")], db_url)
-        ingest_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        full = rebuild_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
-        rebuild_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        ingest_flow([str(Path(folder) / "extra.jsonl")], db_url)
-        inc_ingest_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        inc = update_flow(db_url, "gnmap", previews)[DEFAULT_REGION]
-        inc_s = time.perf_counter() - t0
+        _, ingest_s = _timed(ingest_flow, [str(Path(folder) / "tours.jsonl")], db_url)
+        full, rebuild_s = _timed(rebuild_flow, db_url, "gnmap", previews)
+        _, inc_ingest_s = _timed(ingest_flow, [str(Path(folder) / "extra.jsonl")], db_url)
+        inc, inc_s = _timed(update_flow, db_url, "gnmap", previews)
+    full, inc = full[DEFAULT_REGION], inc[DEFAULT_REGION]
     seconds = dict(full["seconds_fuse_by_stage"])
-    seconds["alignment"] = full["alignment"].get("seconds_align", 0.0)
+    seconds["alignment"] = full["alignment"]["seconds_align"]
     seconds["stitching"] = full["seconds_stitch_publish"]
     known = sum(v for k, v in seconds.items() if k in STAGES)
     seconds["other"] = max(0.0, rebuild_s - known)
-    counts = full.get("fuse_counts", {})
+    counts = full["fuse_counts"]  # a counter no tile reached is absent
     return {
         "tiles": full["tiles_fused"] + full["tiles_cached"],
         "ingest_s": ingest_s,
