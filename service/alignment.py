@@ -113,7 +113,8 @@ def start_run(
     sessions: sessionmaker[Session], run_id: int, *, warm_start: bool = True, incremental: bool = False
 ) -> list[tuple[int, int]]:
     """The first state and the blocks every pass runs (empty when the run is already done:
-    fewer than two tours, or nothing new). ``warm_start`` starts from the stored corrections.
+    fewer than two tours, nothing new, or, warm-started, the same tours as the last full run,
+    whose corrections stand). ``warm_start`` starts from the stored corrections.
 
     ``incremental`` (a refuse): only the tours that the region's last completed run did not
     align are estimated, against the others held at their stored corrections; only the blocks
@@ -121,6 +122,14 @@ def start_run(
     with sessions.begin() as session:
         run, config = _run(session, run_id)
         pks = _tour_pks(run)
+        if warm_start and not incremental and _same_as_last_full_run(session, run, pks):
+            # The region's last full estimate saw exactly these tours (same rows, so the same
+            # contents) with this configuration: its stored corrections are the estimate. Running
+            # again from them moves every tour by solver noise, and the map with them.
+            run.status = "done"
+            run.stats = {"tours": len(pks), "new_tours": 0, "aligned": 0, "passes": 0, "warm_start": True}
+            run.stats = {**run.stats, "incremental": False, "unchanged": True}
+            return []
         models, _ = _models_and_gauges(session, run, pks)
         free = None
         if incremental:
@@ -148,8 +157,18 @@ def start_run(
         run.state = encode_state(state)
         run.blocks = {"block_keys": [list(k) for k in keys]}
         run.status = "running"
-        run.stats = {"tours": len(pks), "new_tours": len(estimated), "blocks": len(keys), "warm_start": warm_start}
+        stats = {"tours": len(pks), "new_tours": len(estimated), "blocks": len(keys), "warm_start": warm_start}
+        run.stats = {**stats, "incremental": free is not None}
         return keys
+
+
+def _same_as_last_full_run(session: Session, run: AlignmentRun, pks: Sequence[int]) -> bool:
+    """Whether the region's latest completed run estimated every tour (not a refuse's run of the
+    new ones only) over exactly ``pks`` with the same configuration."""
+    last = q.latest_done_alignment_run(session, run.region_id, run.id)
+    if last is None or last.config_key != run.config_key or last.stats.get("incremental", True):
+        return False
+    return sorted(int(pk) for pk in last.tours["tour_pks"]) == sorted(pks)
 
 
 def align_blocks(

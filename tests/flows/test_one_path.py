@@ -63,3 +63,20 @@ def test_the_service_publishes_what_the_release_builder_builds(
     assert any(c.kind == "removed" and c.category == "ped_crossing" for c in built[1].new_changes())
     # ids follow the parent (how many survive the night is the freshness issue's measure)
     assert {r.feature_id for r in built[0].features} & {r.feature_id for r in built[1].features}
+
+
+def test_a_nightly_rebuild_of_the_same_data_publishes_the_same_map(
+    db_url: str, tmp_path: Path, removed_crossing: RemovedCrossing, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """No new tour since the last night: the alignment keeps its corrections, every tile's
+    fusion is cached, and the release is its parent's features with their ids, bit for bit."""
+    monkeypatch.setenv("GNMAP_DATA_DIR", str(tmp_path))
+    write_tours_jsonl(removed_crossing.tours[: removed_crossing.n_before], tmp_path / "tours.jsonl")
+    assert main(["ingest", str(tmp_path / "tours.jsonl"), "--db", db_url]) == 0
+    releases = []
+    for _ in range(2):
+        assert main(["rebuild", "--method", "vote", "--db", db_url]) == 0  # aligned, as every night
+        releases.append(_service_release(db_url))
+    first, second = releases
+    assert second.release_id == first.release_id + 1 and len(first.features) > 50
+    assert second.features == first.features

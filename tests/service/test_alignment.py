@@ -84,16 +84,24 @@ def test_run_equals_align_tours_and_the_joint_estimate(sessions) -> None:  # typ
     assert sum(c is not None for c in stored) == stats["aligned"] >= 8
 
 
-def test_warm_start_reuses_the_prepared_tours_and_agrees(sessions) -> None:  # type: ignore[no-untyped-def]
-    """The nightly run starts from the stored corrections: nothing is prepared again, fewer
-    passes, and the corrections agree with the cold start within 1 cm RMS per tour."""
+def test_a_warm_start_over_the_same_tours_keeps_their_corrections(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """A nightly run over exactly the tours of the last full run estimates nothing: the stored
+    corrections stand, bit for bit (running again from them moved every tour by solver noise).
+    A new tour, or a cold start, runs the passes again, nothing prepared twice."""
     cold = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)
-    tours, first = _stored(sessions)
+    _, first = _stored(sessions)
     warm = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=True)
     _, second = _stored(sessions)
-    assert warm["prepared"] == 0 and warm["warm_start"]
-    assert warm["passes"] < cold["passes"], (warm["passes"], cold["passes"])
-    assert _rms_m(tours, first, second).max() < 0.01
+    assert warm["prepared"] == 0 and warm["passes"] == 0 and warm["unchanged"] and cold["passes"] > 0
+    assert second == first
+    again = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=False)  # the operator's --cold-start
+    assert again["passes"] > 0 and again["prepared"] == 0
+    write_tours_jsonl(
+        simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 500.0)), 1, seed=9), tmp_path / "n.jsonl"
+    )
+    ingest_file(sessions, tmp_path / "n.jsonl")
+    grown = align_region(sessions, DEFAULT_REGION, BLOCKS, warm_start=True)
+    assert grown["passes"] > 0 and grown["prepared"] == 1 and grown["warm_start"] and not grown.get("unchanged")
 
 
 def test_a_retried_block_task_replaces_its_sums_and_a_stale_one_is_refused(sessions) -> None:  # type: ignore[no-untyped-def]
