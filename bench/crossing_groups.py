@@ -35,7 +35,7 @@ from pipeline.core.tiles import TileGrid
 from pipeline.eval.evaluate import EvaluationResult, evaluate_maps, percent_cell
 from pipeline.eval.metric import f1_score
 from pipeline.release.stitch import StitchConfig
-from pipeline.vectorize.config import VectorizeConfig
+from pipeline.vectorize.config import CROSSING_LEG_PROBE_M, VectorizeConfig
 
 #: Two crossings overlap when they share more than this area (square metres): more than touching
 #: or a rounding sliver.
@@ -138,7 +138,7 @@ def write_crossing_groups(
 
 
 #: The leg split's probe in the ``--fuse`` comparison, metres (``VectorizeConfig.crossing_leg_probe_m``).
-LEG_PROBE_M = 5.0
+LEG_PROBE_M = CROSSING_LEG_PROBE_M
 
 
 @dataclass(frozen=True, slots=True)

@@ -63,6 +63,7 @@ from pipeline.core.geometry import (
     rectangle_of_area,
 )
 from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.vectorize.config import CROSSING_LEG_PROBE_M
 from pipeline.vectorize.crossing_legs import split_legs
 
 #: Raster step (metres) of the leg split on stitched crossings: half the tiles' 0.2 m pixel.
@@ -110,7 +111,7 @@ class StitchConfig:
         crossing_leg_probe_m: > 0: a union of crossing parts that is made of overlapping strips
             is split into them again, as the vectorizer's option of the same name splits a tile's
             region (:mod:`pipeline.vectorize.crossing_legs`, on a :data:`LEG_CELL_M` raster);
-            0 (the default) keeps the union.
+            the vectorizer's default probe (5 m); 0 keeps the union.
     """
 
     snap_distance_m: float = 0.6
@@ -126,7 +127,7 @@ class StitchConfig:
     crossing_rect_fill: float = 0.85
     crossing_epsilon_m: float = 0.05
     min_crossing_area_m2: float = 2.0
-    crossing_leg_probe_m: float = 0.0
+    crossing_leg_probe_m: float = CROSSING_LEG_PROBE_M
 
     def __post_init__(self) -> None:
         sizes = (

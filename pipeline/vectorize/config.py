@@ -11,7 +11,13 @@ from pipeline.core.elements import CATEGORIES
 #: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
 #: that alters the output. 2: crossing slits bridged for exclusive classes. 3: fused elements carry
 #: their tour support (:mod:`pipeline.fusion.evidence`) and, where fitted, a calibrated confidence.
-VECTORIZER_VERSION = "vectorize/3"
+#: 4: crossings made of overlapping strips split into them (:data:`CROSSING_LEG_PROBE_M`).
+VECTORIZER_VERSION = "vectorize/4"
+#: The leg split's probe, metres (:attr:`VectorizeConfig.crossing_leg_probe_m`, and stitching's).
+#: Measured through the release builder (``gnmap bench crossing-groups --fuse``, 2026-12-23): on
+#: Pittsburgh's per-leg crosswalks the shipped model's F1 76.5 -> 80.4 and ``vote``'s 71.7 ->
+#: 77.8; Karlsruhe-A and the procedural city unchanged to the last digit (no false split).
+CROSSING_LEG_PROBE_M = 5.0
 
 
 @dataclass(frozen=True)
@@ -65,7 +71,7 @@ class VectorizeConfig:
             (:mod:`pipeline.vectorize.crossing_legs`): Argoverse 2 draws each leg of a
             crosswalk on its own, and an outline tracer merges each corner group into one L- or
             U-shaped polygon. The length must exceed a leg's width and be shorter than its
-            length; 5 m does both for crosswalks of 2-4.5 m by 6 m or more. 0 (the default)
+            length; 5 m (the default) does both for crosswalks of 2-4.5 m by 6 m or more. 0
             keeps the merged outline; ``gnmap bench crossing-groups`` measures both.
     """
 
@@ -85,7 +91,7 @@ class VectorizeConfig:
     crossing_rect_fill: float = 0.85
     crossing_inset_px: float = 1.0
     crossing_slit_px: int = 3
-    crossing_leg_probe_m: float = 0.0
+    crossing_leg_probe_m: float = CROSSING_LEG_PROBE_M
 
     def __post_init__(self) -> None:
         n = len(CATEGORIES)

@@ -310,18 +310,20 @@ def test_crossing_straddling_a_tile_corner_is_one_polygon() -> None:
     assert shapely.is_ccw(shapely.LinearRing(f.element.xy_m))
 
 
-def test_crossing_legs_across_a_tile_border_stay_legs_with_the_option() -> None:
+def test_crossing_legs_across_a_tile_border_stay_legs() -> None:
     """Two 3 x 18 m legs of one corner (Argoverse 2 draws each leg on its own), the north leg
     crossing the border between tiles (0, 0) and (0, 1): the tiles' pieces are unioned, and the
-    union is split into the legs again."""
+    union is split into the legs again (the default); with the split off, one L."""
     x0, y0 = 20.0, S - 10.0
     legs = [
         el(Category.PED_CROSSING, (x0, y0), (x0 + 18, y0), (x0 + 18, y0 + 3), (x0, y0 + 3)),
         el(Category.PED_CROSSING, (x0, y0), (x0 + 3, y0), (x0 + 3, y0 + 18), (x0, y0 + 18)),
     ]
-    assert len(stitch_tiles(vectorized(legs), GRID)) == 1  # without the option: one L-shaped polygon
-    per_tile = vectorized(legs, config=VectorizeConfig(crossing_leg_probe_m=5.0))
-    out = stitch_tiles(per_tile, GRID, StitchConfig(crossing_leg_probe_m=5.0))
+    off = stitch_tiles(
+        vectorized(legs, config=VectorizeConfig(crossing_leg_probe_m=0.0)), GRID, StitchConfig(crossing_leg_probe_m=0.0)
+    )
+    assert len(off) == 1  # one L-shaped polygon
+    out = stitch_tiles(vectorized(legs), GRID)
     assert len(out) == 2
     stitched = [shapely.Polygon(f.element.xy_m) for f in out]
     for gt in legs:

@@ -78,13 +78,15 @@ def test_probe_zero_keeps_the_region() -> None:
     assert split_legs(region, 0.0, CELL_M, 0.85, 2.0, 0.05) == [region]
 
 
-def test_the_tile_vectorizer_splits_a_mask_only_with_the_option() -> None:
-    """An L of two 3 x 18 m legs on the 0.2 m tile raster (px frame, as the vectorizer sees it)."""
+def test_the_tile_vectorizer_splits_a_mask_unless_the_option_is_zero() -> None:
+    """An L of two 3 x 18 m legs on the 0.2 m tile raster (px frame, as the vectorizer sees it);
+    the split is on by default (a 5 m probe)."""
     mask = np.zeros((140, 140), dtype=bool)
     mask[20:35, 20:110] = True
     mask[20:110, 20:35] = True
-    (merged,) = crossing_polygons(mask)
-    legs = [shapely.Polygon(p) for p in crossing_polygons(mask, VectorizeConfig(crossing_leg_probe_m=PROBE_M))]
+    (merged,) = crossing_polygons(mask, VectorizeConfig(crossing_leg_probe_m=0.0))
+    assert VectorizeConfig().crossing_leg_probe_m == PROBE_M
+    legs = [shapely.Polygon(p) for p in crossing_polygons(mask)]
     assert len(legs) == 2
     # as an unsplit crossing: the contour through the boundary pixel centres (14 x 89 px), inset
     # by 1 px (the rasteriser's outline width): 12 x 87 px, to within a 1 px raster cell of area
