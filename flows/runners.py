@@ -28,19 +28,18 @@ from runtime.prefect_server import LOOPBACK
 NO_DASHBOARD_ROUTES = ["distributed.http.health"]
 
 
-def local_dask_cluster(*, dashboard: bool = False, **cluster_kwargs: Any) -> Any:
-    """A ``distributed.LocalCluster`` whose scheduler serves no dashboard unless ``dashboard``.
+def local_dask_cluster(**cluster_kwargs: Any) -> Any:
+    """A ``distributed.LocalCluster`` whose scheduler serves no dashboard.
 
     ``LocalCluster(dashboard_address=None)`` turns off only the Bokeh dashboard: the scheduler
     still listens on 8787 (the HTTP server's default port) with the info pages. Here that server
-    listens on a free loopback port, and serves ``/health`` only unless ``dashboard`` (then the
-    Bokeh dashboard, if bokeh is installed, and the info pages: the link is logged by
-    prefect-dask). Workers' HTTP servers (``/health``, ``/metrics``) stay on loopback ports of
-    their own, as ``host`` is loopback."""
+    listens on a free loopback port and serves ``/health`` only. Workers' HTTP servers
+    (``/health``, ``/metrics``) stay on loopback ports of their own, as ``host`` is loopback; the
+    operators' view of a run is the Prefect dashboard."""
     import distributed
 
-    routes = {} if dashboard else {"distributed.scheduler.http.routes": NO_DASHBOARD_ROUTES}
-    scheduler_kwargs = {"dashboard": dashboard, "dashboard_address": f"{LOOPBACK}:0"}
+    routes = {"distributed.scheduler.http.routes": NO_DASHBOARD_ROUTES}
+    scheduler_kwargs = {"dashboard": False, "dashboard_address": f"{LOOPBACK}:0"}
     with dask.config.set(routes):  # read when the scheduler starts, i.e. in LocalCluster()
         return distributed.LocalCluster(
             dashboard_address=None,
@@ -49,7 +48,7 @@ def local_dask_cluster(*, dashboard: bool = False, **cluster_kwargs: Any) -> Any
         )
 
 
-def cluster_task_runner(dask_address: str | None = None, workers: int | None = None, *, dashboard: bool = False) -> Any:
+def cluster_task_runner(dask_address: str | None = None, workers: int | None = None) -> Any:
     """The task runner for the heavy tasks.
 
     Args:
@@ -57,8 +56,6 @@ def cluster_task_runner(dask_address: str | None = None, workers: int | None = N
             ``PREFECT_API_URL`` set to the same Prefect server as this process.
         workers: start a local Dask cluster of this many single-threaded worker processes; each
             gets ``GNMAP_THREADS`` = cores / workers for ONNX Runtime. It listens on 127.0.0.1 only.
-        dashboard: serve the local cluster's Dask dashboard, on a free 127.0.0.1 port (see
-            :func:`local_dask_cluster`); off by default.
 
     Neither: one task at a time in this process (ONNX Runtime uses all cores).
     """
@@ -86,7 +83,6 @@ def cluster_task_runner(dask_address: str | None = None, workers: int | None = N
             "threads_per_worker": 1,
             "processes": True,
             "host": LOOPBACK,
-            "dashboard": dashboard,
             "env": {THREADS_VARIABLE: threads},  # passed to each worker's nanny
         },
     )

@@ -6,12 +6,11 @@ Protocol (MapTR, ``projects/mmdet3d_plugin/datasets/map_utils``):
     * the Chamfer distance of a prediction ``A`` and a ground truth ``B`` is
       ``(mean_a min_b |a-b| + mean_b min_a |a-b|) / 2``, metres;
     * per category and sample (a tile or a frame), predictions are taken in descending score
-      order. MapTR's rule (:data:`MAPTR`, the default, ``custom_tpfp_gen``): a prediction looks
-      at the ground truth at the smallest Chamfer distance among *all* of its category in the
-      sample; it is a TP if that distance is ``<= threshold`` and that ground truth is not
-      matched yet, else a FP (it does not fall back to the next-nearest free one). The other
-      rule, :data:`NEAREST_FREE`, takes the nearest *still unmatched* ground truth within the
-      threshold; the two agree unless same-category instances crowd (up to 0.5 AP apart there);
+      order. MapTR's rule (``custom_tpfp_gen``): a prediction looks at the ground truth at the
+      smallest Chamfer distance among *all* of its category in the sample; it is a TP if that
+      distance is ``<= threshold`` and that ground truth is not matched yet, else a FP (it does
+      not fall back to the next-nearest free one; where same-category instances crowd, that
+      costs up to 0.5 AP against a rule that would);
     * over all samples, predictions are ranked by score and AP is the area under the
       precision-recall curve with precision made monotone non-increasing (VOC "area" mode,
       every point integrated);
@@ -25,10 +24,9 @@ avoid ties that change the result, and ``tests/pipeline/eval/test_chamfer.py`` e
 1e-6 per cell and in mAP.
 
 Categories without ground truth. MapTR's reported mAP is the mean over every category, one
-without ground truth in any sample counting as AP 0 (its predictions are all false positives):
-so is :data:`MAPTR`'s. :data:`NEAREST_FREE` gives it ``NaN`` (``null`` in JSON) and leaves it
-out of the mAP. A category with ground truth but no predictions has AP 0 under both; with no
-sample at all, everything is ``NaN``.
+without ground truth in any sample counting as AP 0 (its predictions are all false positives),
+and so is this one's. A category with ground truth but no predictions has AP 0; with no sample at
+all, everything is ``NaN``.
 
 Frame: whatever metric frame the elements share (ego or CRS metres); distances in metres.
 """
@@ -52,11 +50,6 @@ from pipeline.eval.metric import nan_to_none
 CHAMFER_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 1.5)
 #: Points per resampled instance (MapTR: ``num_fixed_sample_pts = 100``).
 N_SAMPLE_POINTS = 100
-#: MapTR's matching rule and mAP (the default): the nearest ground truth overall, FP if taken.
-MAPTR = "maptr"
-#: The nearest still-unmatched ground truth within the threshold; undefined categories left out.
-NEAREST_FREE = "nearest-free"
-RULES = (MAPTR, NEAREST_FREE)
 #: Candidate pairs evaluated per broadcast chunk (bounds memory at ~chunk * n^2 * 8 bytes).
 _PAIR_CHUNK = 64
 
@@ -124,29 +117,6 @@ def match_nearest(distance_m: FloatArray, order: npt.NDArray[np.intp], threshold
     return tp
 
 
-def match_greedy(distance_m: FloatArray, order: npt.NDArray[np.intp], threshold_m: float) -> npt.NDArray[np.bool_]:
-    """(P,) TP flags: predictions in ``order`` each take the nearest unmatched GT within threshold.
-
-    Args:
-        distance_m: (P, G) Chamfer distances, metres.
-        order: the prediction indices by descending score.
-        threshold_m: inclusive matching threshold, metres.
-    """
-    n_pred, n_gt = distance_m.shape
-    tp = np.zeros(n_pred, dtype=bool)
-    if n_gt == 0:
-        return tp
-    free = np.ones(n_gt, dtype=bool)
-    within = distance_m <= threshold_m
-    for i in order:  # sequential by nature: each match removes a GT for the next prediction
-        ok = within[i] & free
-        if ok.any():
-            j = int(np.argmin(np.where(ok, distance_m[i], np.inf)))
-            free[j] = False
-            tp[i] = True
-    return tp
-
-
 def average_precision(tp_ranked: npt.ArrayLike, n_gt: int) -> float:
     """VOC "area" AP of TP flags ranked by descending score against ``n_gt`` ground truths.
 
@@ -180,7 +150,6 @@ class ChamferReport:
         n_gt: per category, ground-truth instances over all samples.
         n_pred: per category, predicted instances over all samples.
         n_samples: samples added.
-        rule: the matching rule (:data:`MAPTR` or :data:`NEAREST_FREE`).
         ece: expected calibration error of the prediction scores against their matches at the
             middle threshold (1.0 m by default; :mod:`pipeline.eval.calibration`).
         reliability: the reliability diagram behind ``ece``.
@@ -195,7 +164,6 @@ class ChamferReport:
     n_gt: dict[Category, int]
     n_pred: dict[Category, int]
     n_samples: int
-    rule: str = MAPTR
     ece: float = math.nan
     reliability: tuple[ReliabilityBin, ...] = ()
     ece_floor: float = math.nan
@@ -210,7 +178,6 @@ class ChamferReport:
             "n_gt": {c.value: n for c, n in self.n_gt.items()},
             "n_pred": {c.value: n for c, n in self.n_pred.items()},
             "n_samples": self.n_samples,
-            "rule": self.rule,
             "ece": nan_to_none(self.ece),
             "ece_floor": nan_to_none(self.ece_floor),
             "reliability": [
@@ -232,7 +199,6 @@ class ChamferAP:
     Args:
         thresholds_m: Chamfer thresholds, metres (positive).
         n_points: points per resampled instance.
-        rule: :data:`MAPTR` (default) or :data:`NEAREST_FREE` (module docstring).
         keep_predictions: keep every prediction, for :meth:`labelled_predictions`.
     """
 
@@ -240,13 +206,8 @@ class ChamferAP:
         self,
         thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M,
         n_points: int = N_SAMPLE_POINTS,
-        rule: str = MAPTR,
         keep_predictions: bool = False,
     ) -> None:
-        if rule not in RULES:
-            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
-        self.rule = rule
-        self._match = match_nearest if rule == MAPTR else match_greedy
         self.thresholds_m = tuple(float(t) for t in thresholds_m)
         if not self.thresholds_m or min(self.thresholds_m) <= 0.0:
             raise ValueError(f"thresholds_m must be non-empty and positive, got {thresholds_m}")
@@ -284,7 +245,7 @@ class ChamferAP:
             if self._keep:
                 self._preds[cat].extend(preds)
             for k, thr in enumerate(self.thresholds_m):
-                self._tp[cat][k].append(self._match(distance_m, order, thr))
+                self._tp[cat][k].append(match_nearest(distance_m, order, thr))
 
     def matches(self, threshold_m: float) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
         """Every prediction's score and whether it matched a ground truth within ``threshold_m``
@@ -317,7 +278,7 @@ class ChamferAP:
             for k, thr in enumerate(self.thresholds_m):
                 tp = np.concatenate(self._tp[cat][k]) if self._tp[cat][k] else np.zeros(0, dtype=bool)
                 ap[cat][thr] = average_precision(tp[rank], self._n_gt[cat])
-                if self.rule == MAPTR and self.n_samples and self._n_gt[cat] == 0:
+                if self.n_samples and self._n_gt[cat] == 0:
                     ap[cat][thr] = 0.0  # MapTR: recall over max(n_gt, eps) is 0, and so is the AP
         ap_mean = {c: float(np.mean(list(ap[c].values()))) for c in CATEGORIES}
         matched_scores, real = self.matches(self._middle)  # calibration: at the middle threshold
@@ -330,7 +291,6 @@ class ChamferAP:
             n_gt=dict(self._n_gt),
             n_pred=n_pred,
             n_samples=self.n_samples,
-            rule=self.rule,
             ece=expected_calibration_error(matched_scores, real),
             reliability=tuple(reliability_bins(matched_scores, real)),
             ece_floor=ece_noise_floor(matched_scores),

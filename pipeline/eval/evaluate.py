@@ -31,7 +31,7 @@ from shapely.geometry.base import BaseGeometry
 
 from pipeline.core.elements import CATEGORIES, Category, MapElement, VectorMap, element_geometry
 from pipeline.core.tiles import TileGrid, TileKey
-from pipeline.eval.chamfer import CHAMFER_THRESHOLDS_M, MAPTR, ChamferAP, ChamferReport
+from pipeline.eval.chamfer import CHAMFER_THRESHOLDS_M, ChamferAP, ChamferReport
 from pipeline.eval.metric import DEFAULT_TOLERANCE_M, MetricReport, PixelMetric, TileScore, tile_scores
 from pipeline.raster.draw import rasterize_tile
 
@@ -192,7 +192,6 @@ def evaluate_maps(
     *,
     tolerance_m: float = DEFAULT_TOLERANCE_M,
     chamfer_thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M,
-    chamfer_rule: str = MAPTR,
     min_part_length_m: float = MIN_PART_LENGTH_M,
     min_part_area_m2: float = MIN_PART_AREA_M2,
 ) -> EvaluationResult:
@@ -206,7 +205,6 @@ def evaluate_maps(
         tiles: tiles to evaluate instead of those touched by elements.
         tolerance_m: pixel-metric matching distance, metres.
         chamfer_thresholds_m: Chamfer AP thresholds, metres.
-        chamfer_rule: the Chamfer AP's matching rule (:data:`pipeline.eval.chamfer.MAPTR`, MapTR's).
         min_part_length_m: shortest clipped line part kept for the Chamfer AP, metres.
         min_part_area_m2: smallest clipped crossing part kept for the Chamfer AP, square metres.
 
@@ -221,7 +219,7 @@ def evaluate_maps(
             raise ValueError("scope must be a polygonal geometry with positive area")
         shapely.prepare(scope)
     pixel = PixelMetric()
-    chamfer = ChamferAP(chamfer_thresholds_m, rule=chamfer_rule)
+    chamfer = ChamferAP(chamfer_thresholds_m)
     keys = _accumulate(pred, gt, grid, scope, tiles, pixel, chamfer, tolerance_m, min_part_length_m, min_part_area_m2)
     return EvaluationResult(pixel.report(), chamfer.report(), tuple(keys), tuple(pixel.tile_scores), tuple(keys))
 
@@ -251,7 +249,6 @@ def evaluate_pooled(
     *,
     tolerance_m: float = DEFAULT_TOLERANCE_M,
     chamfer_thresholds_m: Sequence[float] = CHAMFER_THRESHOLDS_M,
-    chamfer_rule: str = MAPTR,
     min_part_length_m: float = MIN_PART_LENGTH_M,
     min_part_area_m2: float = MIN_PART_AREA_M2,
 ) -> EvaluationResult:
@@ -261,7 +258,7 @@ def evaluate_pooled(
     tile means run over all (tour, tile) pairs, as the paper averages over vehicle tiles.
     """
     pixel = PixelMetric()
-    chamfer = ChamferAP(chamfer_thresholds_m, rule=chamfer_rule)
+    chamfer = ChamferAP(chamfer_thresholds_m)
     keys: list[TileKey] = []
     for pred, scope in predictions:
         if not (pred.crs == gt.crs == grid.crs):

@@ -67,13 +67,6 @@ def test_workers_runner_listens_on_loopback_without_dashboard(fake_prefect_api: 
         _assert_loopback_without_dashboard([os.getpid(), *workers], info["services"]["dashboard"])
 
 
-def test_workers_runner_serves_its_dashboard_on_loopback_when_asked(fake_prefect_api: None) -> None:
-    with cluster_task_runner(workers=1, dashboard=True) as runner:
-        port = runner.client.scheduler_info()["services"]["dashboard"]
-        assert ("127.0.0.1", port) in _listening([os.getpid()])
-        assert _status(f"http://127.0.0.1:{port}/info/main/workers.html") == 200
-
-
 def test_local_dask_cluster_listens_on_loopback_without_dashboard(tmp_path: Path) -> None:
     from distributed import Client
 

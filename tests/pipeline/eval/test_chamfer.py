@@ -14,15 +14,11 @@ from pipeline.core.elements import CATEGORIES, Category, MapElement
 from pipeline.core.geometry import resample_polyline
 from pipeline.eval.chamfer import (
     CHAMFER_THRESHOLDS_M,
-    MAPTR,
     N_SAMPLE_POINTS,
-    NEAREST_FREE,
-    RULES,
     ChamferAP,
     average_precision,
     chamfer_matrix,
     element_samples,
-    match_greedy,
     match_nearest,
 )
 from tests.conftest import SHARED_DATA
@@ -71,7 +67,6 @@ def test_match_nearest_counts_a_taken_nearest_gt_as_a_false_positive() -> None:
     # P1 (second) is nearest to G0, which P0 took: MapTR counts a FP although G1 is within 0.6 m.
     d = np.array([[0.3, 0.5], [0.1, 0.55]])
     assert match_nearest(d, np.array([0, 1]), 0.6).tolist() == [True, False]
-    assert match_greedy(d, np.array([0, 1]), 0.6).tolist() == [True, True]
     assert match_nearest(d, np.array([1, 0]), 0.6).tolist() == [False, True]  # P0's nearest is G0 too
     assert match_nearest(np.array([[0.2, 0.2]]), np.array([0]), 0.6).tolist() == [True]  # a tie: the first
     assert match_nearest(np.zeros((2, 0)), np.array([0, 1]), 1.0).tolist() == [False, False]
@@ -104,20 +99,6 @@ def test_equals_maptr_s_own_evaluator_on_the_reference_cases(case: str) -> None:
         for t, value in per_t.items():
             assert got.AP[Category(cat)][float(t)] == pytest.approx(value, abs=1e-6), (cat, t)
     assert got.mAP == pytest.approx(want["mAP"], abs=1e-6)
-    if case != "offsets":  # the other rule differs there: the reference tells them apart
-        free = ChamferAP(rule=NEAREST_FREE)
-        for sample in samples:
-            free.add([_reference_element(p) for p in sample["pred"]], [_reference_element(g) for g in sample["gt"]])
-        assert abs(free.report().mAP - want["mAP"]) > 0.1
-
-
-def test_match_greedy_takes_nearest_unmatched_gt() -> None:
-    # P0 (first) is nearest to G0; P1 is nearest to G0 too but G1 is within the threshold.
-    d = np.array([[0.3, 0.5], [0.1, 0.7]])
-    assert match_greedy(d, np.array([0, 1]), 1.0).tolist() == [True, True]
-    assert match_greedy(d, np.array([0, 1]), 0.6).tolist() == [True, False]
-    assert match_greedy(d, np.array([1, 0]), 0.6).tolist() == [True, True]
-    assert match_greedy(np.zeros((2, 0)), np.array([0, 1]), 1.0).tolist() == [False, False]
 
 
 def test_average_precision_voc_area() -> None:
@@ -150,15 +131,11 @@ def test_perfect_prediction_scores_one() -> None:
 
 
 def test_shift_counts_at_one_metre_not_half() -> None:
-    free = ChamferAP(rule=NEAREST_FREE)
     maptr = ChamferAP()
-    for ap in (free, maptr):
-        ap.add([_line(0.7)], [_line(0.0)])
-        assert ap.report().AP[Category.DIVIDER] == {0.5: 0.0, 1.0: 1.0, 1.5: 1.0}
-        assert ap.report().AP_mean[Category.DIVIDER] == pytest.approx(2 / 3, abs=TOL)
-    assert free.report().mAP == pytest.approx(2 / 3, abs=TOL)  # the other categories are undefined
-    assert math.isnan(free.report().AP_mean[Category.BOUNDARY])
-    assert maptr.report().mAP == pytest.approx(2 / 9, abs=TOL)  # MapTR: they count as AP 0
+    maptr.add([_line(0.7)], [_line(0.0)])
+    assert maptr.report().AP[Category.DIVIDER] == {0.5: 0.0, 1.0: 1.0, 1.5: 1.0}
+    assert maptr.report().AP_mean[Category.DIVIDER] == pytest.approx(2 / 3, abs=TOL)
+    assert maptr.report().mAP == pytest.approx(2 / 9, abs=TOL)  # MapTR: the other categories count as AP 0
     assert maptr.report().AP_mean[Category.BOUNDARY] == 0.0
 
 
@@ -179,37 +156,32 @@ def test_duplicate_prediction_is_a_false_positive() -> None:
     assert ap.report().AP[Category.DIVIDER][1.0] == pytest.approx(0.5, abs=TOL)
 
 
-@pytest.mark.parametrize("rule", RULES)
-def test_categories_never_match_each_other(rule: str) -> None:
-    ap = ChamferAP(rule=rule)
+def test_categories_never_match_each_other() -> None:
+    ap = ChamferAP()
     ap.add([_line(0.0, cat=Category.BOUNDARY)], [_line(0.0, cat=Category.DIVIDER)])
     report = ap.report()
     assert report.AP_mean[Category.DIVIDER] == 0.0
     boundary = report.AP_mean[Category.BOUNDARY]  # predictions but no ground truth
-    assert (boundary == 0.0) if rule == MAPTR else math.isnan(boundary)
+    assert boundary == 0.0
     assert report.mAP == 0.0
 
 
-@pytest.mark.parametrize("rule", RULES)
-def test_empty_cases(rule: str) -> None:
-    nothing = ChamferAP(rule=rule)
+def test_empty_cases() -> None:
+    nothing = ChamferAP()
     nothing.add([], [])
     r = nothing.report()
-    if rule == MAPTR:  # MapTR: a category without ground truth is AP 0
-        assert r.mAP == 0.0 and all(v == 0.0 for v in r.AP_mean.values())
-    else:
-        assert math.isnan(r.mAP) and all(math.isnan(v) for v in r.AP_mean.values())
-    assert ChamferAP(rule=rule).report().n_samples == 0
-    assert math.isnan(ChamferAP(rule=rule).report().mAP)  # nothing evaluated at all
+    assert r.mAP == 0.0 and all(v == 0.0 for v in r.AP_mean.values())  # MapTR: no ground truth is AP 0
+    assert ChamferAP().report().n_samples == 0
+    assert math.isnan(ChamferAP().report().mAP)  # nothing evaluated at all
 
-    missed = ChamferAP(rule=rule)
+    missed = ChamferAP()
     missed.add([], _all_categories())
     r = missed.report()
     assert r.mAP == 0.0 and all(v == 0.0 for v in r.AP_mean.values())
 
-    ghosts = ChamferAP(rule=rule)
+    ghosts = ChamferAP()
     ghosts.add(_all_categories(), [])
-    assert ghosts.report().mAP == 0.0 if rule == MAPTR else math.isnan(ghosts.report().mAP)
+    assert ghosts.report().mAP == 0.0
 
 
 def test_polygon_outline() -> None:
@@ -233,10 +205,7 @@ def test_report_as_dict_is_json_ready() -> None:
     d = ap.report().as_dict()
     assert d["thresholds_m"] == list(CHAMFER_THRESHOLDS_M)
     assert d["AP"]["divider"] == {"0.5": 0.0, "1.0": 1.0, "1.5": 1.0}
-    assert d["AP_mean"]["boundary"] == 0.0 and d["rule"] == MAPTR
-    free = ChamferAP(rule=NEAREST_FREE)
-    free.add([_line(0.7)], [_line(0.0)])
-    assert free.report().as_dict()["AP_mean"]["boundary"] is None
+    assert d["AP_mean"]["boundary"] == 0.0
     json.dumps(d, allow_nan=False)
 
 
@@ -247,8 +216,6 @@ def test_invalid_configuration() -> None:
         ChamferAP(thresholds_m=(0.0, 1.0))
     with pytest.raises(ValueError):
         ChamferAP(n_points=1)
-    with pytest.raises(ValueError, match="rule"):
-        ChamferAP(rule="hungarian")
 
 
 def test_element_samples_resample_crossings_along_their_closed_outline() -> None:
