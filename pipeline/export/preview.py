@@ -24,11 +24,11 @@ def render_preview(
     metres_per_px: float = 0.25,
     max_px: int = 2400,
 ) -> Path:
-    """Draw elements (CRS metres, north up) to a PNG; returns the path."""
+    """Draw elements (CRS metres, north up) to a PNG; returns the path. An empty release gets a
+    blank picture (its dashboard still shows one); ``OSError`` if the file cannot be written."""
     everything = elements + (ground_truth or [])
     if not everything:
-        cv2.imwrite(str(path), np.full((64, 64, 3), 255, np.uint8))
-        return path
+        return _write_png(path, np.full((64, 64, 3), 255, np.uint8))
     pts = np.concatenate([e.xy_m for e in everything])
     lo, hi = pts.min(axis=0) - 5.0, pts.max(axis=0) + 5.0
     scale = max(metres_per_px, float((hi - lo).max()) / max_px)
@@ -42,8 +42,16 @@ def render_preview(
         cv2.polylines(img, [px(element_polyline(e)).reshape(-1, 1, 2)], False, (205, 205, 205), 3, cv2.LINE_AA)
     for e in elements:
         cv2.polylines(img, [px(element_polyline(e)).reshape(-1, 1, 2)], False, COLOURS[e.category], 1, cv2.LINE_AA)
+    return _write_png(path, img)
+
+
+def _write_png(path: Path, img: np.ndarray) -> Path:
+    """Write ``img`` to ``path`` (its folder made first). OpenCV reports a failed write only by
+    returning False: without the check, a release's preview of 0 features went unwritten and the
+    dashboard task failed after the release had published (issue 28, item 8)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), img)
+    if not cv2.imwrite(str(path), img):
+        raise OSError(f"cannot write {path}")
     return path
 
 
@@ -83,6 +91,4 @@ def render_before_after(
         rows = [np.full((64, 64, 3), 255, np.uint8)]
     width = max(r.shape[1] for r in rows)
     padded = [np.pad(r, ((0, 8), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), np.vstack(padded))
-    return path
+    return _write_png(path, np.vstack(padded))
