@@ -423,6 +423,7 @@ def _build_release(
         worker_processes.add(r["worker"])
         stages.merge(r["stages"])
         update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
+    stage_totals = stages.as_dict()
     stats = {
         "region": region,
         "method": method_name(method),
@@ -434,8 +435,8 @@ def _build_release(
         "tile_workers": runner_label,
         "tile_worker_processes": sorted(worker_processes),
         # summed over tile tasks (with several workers, more than the wall time)
-        "seconds_fuse_by_stage": stages.as_dict()["seconds"],
-        "fuse_counts": stages.as_dict()["counts"],  # tiles and tour rasters through the model
+        "seconds_fuse_by_stage": stage_totals["seconds"],
+        "fuse_counts": stage_totals["counts"],  # tiles and tour rasters through the model
     }
     if incremental:
         stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)

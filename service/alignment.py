@@ -127,8 +127,15 @@ def start_run(
             # contents) with this configuration: its stored corrections are the estimate. Running
             # again from them moves every tour by solver noise, and the map with them.
             run.status = "done"
-            run.stats = {"tours": len(pks), "new_tours": 0, "aligned": 0, "passes": 0, "warm_start": True}
-            run.stats = {**run.stats, "incremental": False, "unchanged": True}
+            run.stats = {
+                "tours": len(pks),
+                "new_tours": 0,
+                "aligned": 0,
+                "passes": 0,
+                "warm_start": True,
+                "incremental": False,
+                "unchanged": True,
+            }
             return []
         models, _ = _models_and_gauges(session, run, pks)
         free = None

@@ -13,7 +13,7 @@ Frames: everything is in the region's metric CRS (``xy_m``), metres.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,10 +46,10 @@ class FusedOutput:
     changes: list[TileChange]
 
     @classmethod
-    def from_payload(cls, payload: Mapping[str, Any], crs: str) -> FusedOutput:
+    def from_payload(cls, payload: dict[str, Any], crs: str) -> FusedOutput:
         """The output a cached payload (:func:`fuse_payloads`) stands for."""
         return cls(
-            elements_from_payload(dict(payload)),
+            elements_from_payload(payload),
             [TileChange.from_json(c, crs) for c in payload.get("changes", [])],
         )
 
@@ -125,7 +125,6 @@ def build_full_release(
     vectorize_config: VectorizeConfig | None = None,
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
-    progress: Callable[[int, int], None] | None = None,
 ) -> Release:
     """A full release of ``tiles`` (:func:`tile_inputs`), as the nightly rebuild publishes it.
 
@@ -136,7 +135,7 @@ def build_full_release(
     a parent). ``thresholds``: the publish threshold per category (default: the method's
     confidence model's; none publishes every feature in the map). ``vectorize_config``,
     ``stitch_config``, ``id_config``: the service's defaults unless given (for the benchmarks
-    that vary them). ``progress(done, total)`` after each batch.
+    that vary them).
     """
     keys = sorted(tiles)
     rid = release_id if release_id is not None else (parent.release_id + 1 if parent is not None else 1)
@@ -148,12 +147,10 @@ def build_full_release(
         payloads = fuse_payloads(batch, grid, method, freshness, vectorize_config)
         for (key, _), payload in zip(batch, payloads, strict=True):
             fused[key] = FusedOutput.from_payload(payload, grid.crs)
-        if progress is not None:
-            progress(min(start + batch_size, len(keys)), len(keys))
     parent_rows = parent.features if parent is not None else []
     parent_changes = parent.changes if parent is not None else []
     building: dict[str, FeatureRow] = {}
-    changes: dict[tuple[int, int], list[ChangeRow]] = {}
+    changes: list[ChangeRow] = []  # each area's tiles are published once: no area replaces another's
     for wave in area_waves(keys, area_tiles):
         for area in wave:
             box = incremental_read_box(grid, area, stitch_config)
@@ -173,11 +170,6 @@ def build_full_release(
             for fid in update.replaced:
                 del building[fid]
             building.update((r.feature_id, r) for r in update.rows)
-            for xy in area_tiles_xy:
-                changes.pop(xy, None)
-            for row in update.changes:
-                changes.setdefault(row.tile, []).append(row)
-    ordered_changes = sorted(
-        (c for rows in changes.values() for c in rows), key=lambda c: (c.tile_ix, c.tile_iy, c.since_ns)
-    )
-    return Release(rid, grid.crs, [building[f] for f in sorted(building)], ordered_changes, keys)
+            changes.extend(update.changes)
+    changes.sort(key=lambda c: (c.tile_ix, c.tile_iy, c.since_ns))  # as the database lists them
+    return Release(rid, grid.crs, [building[f] for f in sorted(building)], changes, keys)
