@@ -7,8 +7,11 @@ from the world at its start. Three questions, each with its own numbers:
 * **Detection and latency**, per change kind: after each post-change tour that passed the changed
   place, the change test (:mod:`pipeline.change.detect`) runs on the tiles around it with the
   tours so far; a change is detected once a reported change of its class meets its place (2 m).
-  The latency is the number of post-change tours over the place by then. Changes whose place fewer
-  than ``within`` post-change tours passed are counted apart (not enough tours to tell).
+  The latency is the number of post-change tours over the place by then. Against it stands the
+  bound ``ln(N) / I`` (Lorden 1971): ``ln(N)`` the threshold the tile's test used (its false-change
+  budget), ``I`` the Kullback-Leibler divergence of the post- from the pre-change law per tour, from
+  the rates the test estimated there (a move: both places; a closure: all its elements). A change
+  is correctly dated when its true time lies between the reported ``before`` and ``since``.
 * **False changes**, on the same city unchanged with the same tours: nights of 24 tours; at each
   of the last ``false_nights`` nights the test runs on the tiles that night's tours touched, and a
   change that the night before did not list is a false change (an operator would get an event).
@@ -24,6 +27,7 @@ Frames: CRS metres of the city. Everything is seeded.
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -36,7 +40,7 @@ import shapely
 from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.change.config import FreshnessConfig
-from pipeline.change.detect import TileChange, detect_tile_changes
+from pipeline.change.detect import Rates, TileChange, detect_tile_changes, tile_statistics
 from pipeline.core.elements import VectorMap
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
@@ -63,7 +67,7 @@ from pipeline.sim.routes import routes_covering
 #: A reported change matches a true one when its outline is this close to the changed place, metres.
 MATCH_M = 2.0
 #: Post-change tours over a place the detection is followed for.
-MAX_LATENCY = 12
+MAX_LATENCY = 40
 #: Tours per night (one an hour).
 TOURS_PER_NIGHT = 24
 #: Seeds of the benchmark cities: seeds no training run and no other benchmark draws.
@@ -78,7 +82,9 @@ class FreshnessScenario:
         name: label for reports.
         road_map: the world before the changes.
         seed: seeds the changes' placement and the tours.
-        tours_per_tile: tours per tile before the change, and as many after (a mean).
+        tours_per_tile: tours per tile before the change (a mean): enough for the test to know the
+            state before (its threshold ``h`` needs about ``h`` misses or ``h / 2.6`` hits).
+        after_factor: tours after the change, as a multiple of the tours before.
         per_kind: changes of each kind.
         simulator: the tours' noise (the default).
     """
@@ -86,7 +92,8 @@ class FreshnessScenario:
     name: str
     road_map: RoadMap
     seed: int
-    tours_per_tile: float = 6.0
+    tours_per_tile: float = 15.0
+    after_factor: float = 2.0
     per_kind: int = 2
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
 
@@ -100,12 +107,17 @@ class ChangeOutcome:
         passes_after: post-change tours that passed the place (up to the benchmark's maximum).
         latency: post-change tours over the place when first detected (None: not detected).
         reported_kinds: the kinds of the reported changes that matched it then.
+        bound: the least mean latency a test at the tile's threshold can have, ``ln(N) / I``, in
+            post-change tours (None: not detected, or no rates to compute it from).
+        dated: the true change time lies within a matching report's [before, since].
     """
 
     kind: ChangeKind
     passes_after: int
     latency: int | None
     reported_kinds: tuple[str, ...] = ()
+    bound: float | None = None
+    dated: bool | None = None
 
 
 @dataclass(slots=True)
@@ -140,6 +152,8 @@ class FreshnessResult:
                     "passes_after": o.passes_after,
                     "latency": o.latency,
                     "reported": o.reported_kinds,
+                    "bound": None if o.bound is None else round(o.bound, 2),
+                    "dated": o.dated,
                 }
                 for o in self.outcomes
             ],
@@ -169,13 +183,13 @@ def simulate_scenario(
     """(the changes, the tours in time order through the public record format, projected; how
     many came before the change, the projector). ``changed=False``: the same tours on the
     unchanged world (the changes are still returned, for reference). ``aligned``: pose-corrected
-    against each other, as the service's nightly rebuild does. ``n_tours``: instead of as many
-    after the change as before."""
+    against each other, as the service's nightly rebuild does. ``n_tours``: instead of
+    ``after_factor`` times as many after the change as before."""
     config = replace(scenario.simulator, tour_interval_s=3600.0)
     n_before = routes_covering(scenario.road_map, scenario.tours_per_tile, config)
     at_ns = change_time_between(config, scenario.seed, n_before)
     changes = plan_changes(scenario.road_map, scenario.seed, at_ns, ALL_KINDS, scenario.per_kind, strict=False)
-    n = 2 * n_before if n_tours is None else n_tours
+    n = n_before + round(scenario.after_factor * n_before) if n_tours is None else n_tours
     sims = simulate_tours_over_time(scenario.road_map, changes if changed else [], config, n, scenario.seed)
     projector = Projector(scenario.road_map.crs)
     world = [project_to_world(parse_tour(tour_to_json(s.tour), file=f"<{scenario.name}>"), projector) for s in sims]
@@ -222,22 +236,37 @@ def detection_outcomes(
         observed = {k: observe_tile(index[k], k, grid) for k in keys}
         before = {t.tour_id for t in world[:n_before]}
         passing = [t.tour_id for t in world[n_before:] if _passed(t, place)][:max_latency]
-        latency, reported = None, ()
+        latency, reported, bound, dated = None, (), None, None
         for m in range(1, len(passing) + 1):
             # every post-change tour up to the m-th that passed the place
             last = next(i for i, t in enumerate(world) if t.tour_id == passing[m - 1])
             keep = before | {t.tour_id for t in world[n_before : last + 1]}
             found = [
-                c
+                (k, c)
                 for k, obs in observed.items()
                 for c in detect_tile_changes(_subset(obs, keep), grid, config).changes
                 if c.category is change.category and shapely.intersects(shapely.Polygon(c.outline_xy_m), place)
             ]
             if found:
-                latency, reported = m, tuple(sorted({c.kind.value for c in found}))
+                latency, reported = m, tuple(sorted({c.kind.value for _, c in found}))
+                dated = any(c.before_ns < change.at_ns <= c.since_ns for _, c in found)
+                h, rates = tile_statistics(_subset(observed[found[0][0]], keep), grid, config)
+                bound = h / _information_nats(change, rates[change.category])
                 break
-        out.append(ChangeOutcome(change.kind, len(passing), latency, reported))
+        out.append(ChangeOutcome(change.kind, len(passing), latency, reported, bound, dated))
     return out
+
+
+def _kl_nats(a: float, b: float) -> float:
+    """Kullback-Leibler divergence of Bernoulli(a) from Bernoulli(b), nats."""
+    return a * math.log(a / b) + (1 - a) * math.log((1 - a) / (1 - b))
+
+
+def _information_nats(change: WorldChange, rates: Rates) -> float:
+    """``I`` per post-change tour over the place: the divergence of the post- from the pre-change law
+    of every element that goes (``q`` after, ``p`` before) or comes (``p`` after, ``q`` before)."""
+    removal, addition = _kl_nats(rates.q, rates.p), _kl_nats(rates.p, rates.q)
+    return len(change.removed) * removal + len(change.added) * addition
 
 
 def false_changes(
@@ -362,28 +391,30 @@ def run_freshness(
     return out
 
 
-def markdown_report(results: Sequence[FreshnessResult], within: int = 3) -> str:
-    """Per change kind: detected within ``within`` post-change tours, ever, median latency; the false
-    changes; the maps."""
+def markdown_report(results: Sequence[FreshnessResult]) -> str:
+    """Per change kind: detected, median latency against the median bound ``ln(N) / I`` and their
+    ratio, correctly dated; the false changes; the maps."""
     lines = [
-        f"| change | changes | with >= {within} tours after | detected within {within} | detected (<= {MAX_LATENCY}) |"
-        " median latency (tours) | reported as |",
-        "|---|---:|---:|---:|---:|---:|---|",
+        f"| change | changes | detected (<= {MAX_LATENCY} tours) | median latency (tours) | median bound ln(N)/I |"
+        " latency / bound | correctly dated | reported as |",
+        "|---|---:|---:|---:|---:|---:|---:|---|",
     ]
     outcomes = [o for r in results for o in r.outcomes]
     for kind in [*ALL_KINDS, None]:
         mine = [o for o in outcomes if kind is None or o.kind is kind]
         if not mine:
             continue
-        enough = [o for o in mine if o.passes_after >= within]
-        soon = [o for o in enough if o.latency is not None and o.latency <= within]
         ever = [o for o in mine if o.latency is not None]
-        lat = [o.latency for o in ever if o.latency is not None]
+        lat = [float(o.latency) for o in ever if o.latency is not None]
+        bounds = [o.bound for o in ever if o.bound is not None]
         as_kinds = sorted({k for o in ever for k in o.reported_kinds})
-        share = f"{100 * len(soon) / len(enough):.0f} %" if enough else "-"
+        median_lat = float(np.median(lat)) if lat else float("nan")
+        median_bound = float(np.median(bounds)) if bounds else float("nan")
+        ratio = f"{median_lat / median_bound:.2f}" if lat and bounds else "-"
+        dated = sum(1 for o in ever if o.dated)
         lines.append(
-            f"| {'all' if kind is None else kind.value} | {len(mine)} | {len(enough)} | {len(soon)} ({share}) |"
-            f" {len(ever)} | {np.median(lat) if lat else float('nan'):.1f} | {', '.join(as_kinds) or '-'} |"
+            f"| {'all' if kind is None else kind.value} | {len(mine)} | {len(ever)} | {median_lat:.1f} |"
+            f" {median_bound:.1f} | {ratio} | {dated} of {len(ever)} | {', '.join(as_kinds) or '-'} |"
         )
     lines += ["", "| city | area km^2 | nights | false changes | per 10 km^2 and night |", "|---|---:|---:|---:|---:|"]
     for r in results:

@@ -43,7 +43,9 @@ def _add_regions(sub: argparse._SubParsersAction) -> None:
     fr = rsub.add_parser("freshness", help="show or set a region's age rule: window, change test (docs/freshness.md)")
     fr.add_argument("name")
     set_arg(
-        fr, "NAME=VALUE", "a FreshnessConfig field, value as JSON, e.g. window_days=90, detect=false, min_evidence=6"
+        fr,
+        "NAME=VALUE",
+        "a FreshnessConfig field, value as JSON, e.g. window_days=90, detect=false, false_changes_per_10km2_night=0.5",
     )
     fr.add_argument("--reset", action="store_true", help="back to the defaults")
     db_arg(fr, sub=True)

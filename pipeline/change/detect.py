@@ -1,15 +1,29 @@
-"""The per-tile change test: do the recent tours of a tile disagree with the older ones, per class,
-consistently and not by noise? (``docs/freshness.md``)
+"""The per-element change test: has a piece of the map changed since the tours before? (``docs/freshness.md``)
 
-Per class and pixel, with the tours ordered by start time and split at ``k`` (older ``[:k]``,
-newer ``[k:]``), each side's evidence that an element is there is
-``e = drawn * hit_nats - missed * miss_nats`` (:class:`~pipeline.change.config.FreshnessConfig`;
-a tour missed a pixel when it passed it well inside its range and drew nothing of the class near it).
-The log likelihood ratio of "the pixel switched state at ``k``" against "it kept its state" is
-``min(e_before, -e_after)`` for a removal and ``min(e_after, -e_before)`` for an addition: both
-sides must hold their view strongly. Per class the split whose changed pixels carry the most
-evidence wins; its changed pixels, in connected areas of at least ``min_area_m2``, are the
-changes, and a removed and an added area of the class close together are one ``moved`` change.
+Per class, what the tours drew (each tour's lines, dilated by ``dilation_px``) where at least two
+tours drew it is cut into **pieces**: its connected parts cut by a grid of ``piece_m`` squares
+aligned to the tile. Each tour that sensed a piece (well inside its footprint) gives it one
+observation: **drawn** (its lines, within ``aside_within_m``, cover at least half the piece) or
+**missed**. Pixels of one element are not independent evidence (a tour that misses a line misses
+all of it), so a piece counts once per tour, however many pixels it has.
+
+Each piece's observations, in time order, feed Page's CUSUM (Page 1954), one per direction:
+
+* **removal** (before: present, drawn with ``p``; after: absent, drawn with ``q``), each tour adding
+  ``log(q / p)`` when it drew the piece and ``log((1 - q) / (1 - p))`` when it missed it;
+* **addition** (before: absent; after: present), the same with the roles swapped.
+
+``S_t = max(0, S_{t-1} + l_t)``. The current excursion (since the last ``S = 0``, the CUSUM's
+maximum-likelihood change point) is a change once it reaches ``h`` and the observations up to
+that reset establish the state before by ``h`` too (against the opposite state), so "since" falls
+between the last pre-change and the first post-change observation. Lorden (1971): a CUSUM at
+``h`` alarms falsely at most once per ``e^h`` observations; ``h`` is derived per tile from the
+region's budget of false changes per 10 km^2 and night and the tile's observations per night
+(:func:`alarm_threshold_nats`). ``p`` and ``q`` are estimated from the tile's pieces per class (a
+two-component binomial mixture, :func:`estimate_rates`), ``p`` per piece from its own record
+before the change, shrunk to the class rate: a place the tours miss on every pass (an occlusion)
+makes each miss weaker evidence. Changed pieces next to each other form one change; a removed and
+an added change of one class within ``moved_within_m`` are one ``moved`` change.
 
 Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
 CRS metres. A change is reported by the tile whose proper area holds its centre (neighbours see
@@ -18,6 +32,8 @@ it in their halo too), but its stale evidence is dropped over the whole halo ras
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -27,15 +43,23 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 
-from pipeline.change.config import FreshnessConfig
+from pipeline.change.config import NS_PER_DAY, FreshnessConfig
 from pipeline.core.elements import CATEGORIES, Category, FloatArray
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.observations import FOOTPRINT_CHANNEL, TileObservations
 
-#: Pixels an element must cover before the tile's own hit rate replaces the prior.
-_MIN_RATE_PX = 200
-#: Weight of the prior hit rate, in tours, against a pixel's own record.
+#: Share of a piece a tour's lines must cover to have drawn it, and of its footprint to have sensed it.
+_HIT_SHARE = 0.5
+_SENSED_SHARE = 0.5
+#: Pieces smaller than this are slivers at the squares' corners: too few pixels to observe, m^2.
+_MIN_PIECE_M2 = 0.5
+#: Weight of the class rate, in tours, against a piece's own record (a Beta prior).
 _PRIOR_TOURS = 4.0
+#: The dating interval misses the true change point with at most this probability: it holds every
+#: change point whose likelihood is within ln(1 / this) of the best (a likelihood-ratio bound).
+_DATING_MISS = 0.01
+#: Bounds of the estimated rates: no tour source draws every piece, or never draws a ghost.
+_RATE_BOUNDS = (0.005, 0.98)
 
 
 class ChangeKind(StrEnum):
@@ -56,8 +80,8 @@ class TileChange:
         since_ns: start of the first tour after the change (UTC ns): the world changed between
             ``before_ns`` and ``since_ns``.
         before_ns: start of the last tour before it.
-        n_before, n_after: tours before / after the split that passed the place (drew or missed it).
-        evidence_nats: the strongest per-pixel log likelihood ratio of the change.
+        n_before, n_after: tours that sensed the place before / after the change (drew or missed it).
+        evidence_nats: the CUSUM's peak over the change, nats (at least the tile's threshold).
         area_m2: the changed pixels' area.
     """
 
@@ -125,6 +149,54 @@ class _Area:
     evidence: float
     n_before: int
     n_after: int
+    reset: int
+    last_before: int
+    first_after: int
+
+
+@dataclass(frozen=True, slots=True)
+class PieceRecord:
+    """The observations of a tile's pieces of one class, tours in time order.
+
+    Attributes:
+        labels: (H, W) int, piece index + 1 per pixel of the halo raster, 0 outside every piece.
+        seen: (T, P) int8, per tour and piece: 1 drawn, 0 missed, -1 not sensed.
+        part_seen: (T, E) int8, the same per element (connected part): sensed if any piece was.
+    """
+
+    labels: npt.NDArray[np.int32]
+    seen: npt.NDArray[np.int8]
+    part_seen: npt.NDArray[np.int8]
+
+    @property
+    def n_pieces(self) -> int:
+        return int(self.seen.shape[1])
+
+
+@dataclass(frozen=True, slots=True)
+class Rates:
+    """A class's estimated rates in a tile: ``p`` (a tour draws a present piece) and ``q`` (draws
+    an absent one), from the pieces' records."""
+
+    p: float
+    q: float
+
+
+@dataclass(frozen=True, slots=True)
+class PieceChange:
+    """A piece whose CUSUM alarmed (tour indices in time order): ``reset``, the CUSUM's last reset
+    (the maximum-likelihood change point: tours up to it are pre-change); the change happened
+    between ``last_before`` and ``first_after`` (the dating interval, :data:`_DATING_MISS`);
+    ``score``, the excursion's peak, nats."""
+
+    piece: int
+    kind: ChangeKind
+    reset: int
+    last_before: int
+    first_after: int
+    score: float
+    n_before: int
+    n_after: int
 
 
 def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: FreshnessConfig) -> ChangeTest:
@@ -134,30 +206,22 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     if not config.detect or n < config.min_tours_before + config.min_tours_after:
         return ChangeTest([], None)
     order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
-    footprint = obs.rasters[order, FOOTPRINT_CHANNEL]
-    classes = obs.rasters[order, :FOOTPRINT_CHANNEL]
-    drawn = _dilated(classes, config.dilation_px) & (footprint > 0)[:, None]
-    # a miss: the tour passed well inside its range and drew nothing of the class near the pixel
-    near = _dilated(classes, round(config.aside_within_m / grid.resolution_m))
-    missed = _eroded(footprint, round(config.sensed_margin_m / grid.resolution_m))[:, None] & ~near
-    min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
-    splits = np.arange(config.min_tours_before, n - config.min_tours_after + 1)
+    times = obs.started_ns[order]
+    records = piece_records(obs.rasters[order], grid, config)
+    h = alarm_threshold_nats(records, times, grid, config)
     changes: list[TileChange] = []
-    stale = np.zeros((obs.n_tours, *footprint.shape[1:]), dtype=bool)
+    stale = np.zeros((obs.n_tours, *obs.rasters.shape[2:]), dtype=bool)
     margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
     within_px = config.moved_within_m / grid.resolution_m
+    min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
     for c, category in enumerate(CATEGORIES):
-        best = _best_split(drawn[:, c], missed[:, c], splits, config, min_px)
-        if best is None:
+        record = records[c]
+        if record.n_pieces == 0:
             continue
-        k, e_before, e_after = best
-        removed, added = np.minimum(e_before, -e_after), np.minimum(e_after, -e_before)
-        passed = drawn[:, c] | missed[:, c]
-        n_before, n_after = passed[:k].sum(axis=0), passed[k:].sum(axis=0)
-        areas = _areas(removed, ChangeKind.REMOVED, n_before, n_after, config, min_px)
-        areas += _areas(added, ChangeKind.ADDED, n_before, n_after, config, min_px)
-        for area in _pair_moves(areas, within_px):
-            stale[order[:k]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
+        rates = estimate_rates(record.seen, config)
+        found = piece_changes(record.seen, rates, h, config)
+        for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
+            stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
                 changes.append(
                     TileChange(
@@ -165,8 +229,8 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
                         area.kind,
                         obs.key,
                         _outline_xy_m(area.mask, grid, obs.key),
-                        int(obs.started_ns[order[k]]),
-                        int(obs.started_ns[order[k - 1]]),
+                        int(times[area.first_after]),
+                        int(times[area.last_before]),
                         area.n_before,
                         area.n_after,
                         area.evidence,
@@ -176,66 +240,223 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     return ChangeTest(changes, stale if stale.any() else None)
 
 
-def _best_split(
-    drawn: npt.NDArray[np.bool_],
-    missed: npt.NDArray[np.bool_],
-    splits: npt.NDArray[np.int64],
-    config: FreshnessConfig,
-    min_px: int,
-) -> tuple[int, npt.NDArray[np.float32], npt.NDArray[np.float32]] | None:
-    """The split whose changed pixels carry the most evidence (a change after tour 6 also shows,
-    weaker, at every split between 4 and 6), with each side's evidence per pixel (H, W); None
-    when no split changes ``min_px`` pixels. ``drawn``: (T, H, W) the tours that drew each pixel;
-    ``missed``: those that passed it and drew nothing of the class near it; tours in time order.
+def tile_statistics(
+    obs: TileObservations, grid: TileGrid, config: FreshnessConfig
+) -> tuple[float, dict[Category, Rates]]:
+    """The tile's alarm threshold (nats) and each class's estimated rates, as the test uses them
+    (for the benchmark's bound ``ln(N) / I``)."""
+    timed = np.flatnonzero(obs.started_ns > 0) if len(obs.started_ns) == obs.n_tours else np.zeros(0, np.int64)
+    order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
+    records = piece_records(obs.rasters[order], grid, config)
+    h = alarm_threshold_nats(records, obs.started_ns[order], grid, config)
+    return h, {cat: estimate_rates(r.seen, config) for cat, r in zip(CATEGORIES, records, strict=True)}
 
-    Only pixels some tour drew can change (elsewhere both sides say "absent"), so the search runs
-    on those, every split at once: (splits, pixels) arrays instead of a loop over full rasters.
-    """
-    flat = drawn.reshape(len(drawn), -1)
-    candidates = np.flatnonzero(flat.any(axis=0))
-    if len(candidates) < min_px:
+
+def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: FreshnessConfig) -> list[PieceRecord]:
+    """Per class, the pieces and their observations (module docstring); ``rasters``: (T, 4, H, W),
+    tours in time order."""
+    footprint = rasters[:, FOOTPRINT_CHANNEL]
+    classes = rasters[:, :FOOTPRINT_CHANNEL]
+    drawn = _dilated(classes, config.dilation_px) & (footprint > 0)[:, None]
+    near = _dilated(classes, round(config.aside_within_m / grid.resolution_m))
+    sensed = _eroded(footprint, round(config.sensed_margin_m / grid.resolution_m))
+    size = rasters.shape[-1]
+    piece_px = max(1, round(config.piece_m / grid.resolution_m))
+    cells = (np.arange(size) - grid.halo_px) // piece_px  # squares aligned to the tile proper
+    cell_id = (cells[:, None] - cells.min()) * (cells.max() - cells.min() + 1) + (cells[None, :] - cells.min())
+    min_px = max(1, round(_MIN_PIECE_M2 / grid.resolution_m**2))
+    out = []
+    for c in range(FOOTPRINT_CHANNEL):
+        support = (drawn[:, c].sum(axis=0) >= 2).astype(np.uint8)
+        n_parts, parts = cv2.connectedComponents(support, connectivity=8)
+        labels = np.zeros((size, size), np.int32)
+        if n_parts > 1:
+            key = np.where(parts > 0, parts.astype(np.int64) * (cell_id.max() + 1) + cell_id, -1)
+            _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+            inverse = inverse.reshape(size, size)
+            # index 0 is the background (key -1); slivers go to the background too
+            keep = counts >= min_px
+            keep[0] = False
+            remap = np.zeros(len(counts), np.int32)
+            remap[keep] = np.arange(1, int(keep.sum()) + 1)
+            labels = remap[inverse]
+        n_pieces = int(labels.max())
+        flat = labels.ravel()
+        area = np.bincount(flat, minlength=n_pieces + 1)[1:].astype(np.float64)
+        seen = np.full((len(rasters), n_pieces), -1, np.int8)
+        for t in range(len(rasters)):
+            if n_pieces == 0:
+                break
+            covered = np.bincount(flat, weights=near[t, c].ravel(), minlength=n_pieces + 1)[1:] / area
+            inside = np.bincount(flat, weights=sensed[t].ravel(), minlength=n_pieces + 1)[1:] / area
+            seen[t] = np.where(covered >= _HIT_SHARE, 1, np.where(inside >= _SENSED_SHARE, 0, -1))
+        part_of = np.zeros(n_pieces, np.int64)
+        if n_pieces:
+            part_of[labels[labels > 0] - 1] = parts[labels > 0]
+        _, part_index = np.unique(part_of, return_inverse=True)
+        part_seen = np.full((len(rasters), int(part_index.max(initial=-1)) + 1), -1, np.int8)
+        if n_pieces:
+            np.maximum.at(part_seen, (slice(None), part_index), seen)
+        out.append(PieceRecord(labels, seen, part_seen))
+    return out
+
+
+def alarm_threshold_nats(
+    records: Sequence[PieceRecord], times_ns: npt.NDArray[np.int64], grid: TileGrid, config: FreshnessConfig
+) -> float:
+    """``h = ln(n / f)``: ``n``, the tile's tests per night (element observations over the span of its
+    tours' times, at least one night); ``f``, the false changes the budget allows the tile per night.
+    A CUSUM alarms falsely at most once per ``e^h`` observations (Lorden 1971), so the expected
+    false changes per night stay within ``n e^{-h} = f``. An element (a connected part of the
+    drawn pixels) counts once per tour that sensed it, not once per piece: a tour misses a whole
+    line at once, so its pieces' false alarms come together and are reported as one change.
+    Never below 1 nat (a tile of almost no observations)."""
+    n_obs = sum(int((r.part_seen >= 0).sum()) for r in records)
+    nights = max(1.0, float(times_ns.max() - times_ns.min()) / NS_PER_DAY) if len(times_ns) else 1.0
+    tile_km2 = grid.tile_size_m**2 / 1e6
+    allowed = config.false_changes_per_10km2_night * tile_km2 / 10.0
+    return max(1.0, math.log(max(n_obs / nights, 1.0) / allowed))
+
+
+def estimate_rates(seen: npt.NDArray[np.int8], config: FreshnessConfig, iterations: int = 30) -> Rates:
+    """``p`` and ``q`` of one class from its pieces' records ``seen`` (T, P).
+
+    Each piece's record is split at its maximum-likelihood change point (two Bernoulli segments,
+    :func:`_segments`), so a piece that changed gives a present and an absent segment instead of
+    one record between the two rates. The segments (drawn k of n sensing tours) are fitted by a
+    two-component binomial mixture, by EM, with Beta priors worth :data:`_PRIOR_TOURS` tours at
+    ``hit_prob`` and ``ghost_prob`` (a tile of few pieces keeps the priors)."""
+    k, n = _segments(seen)
+    p0, q0 = config.hit_prob, config.ghost_prob
+    p, q, share = p0, q0, 0.5
+    lo, hi = _RATE_BOUNDS
+    for _ in range(iterations):
+        log_p = k * math.log(p) + (n - k) * math.log(1 - p) + math.log(share)
+        log_q = k * math.log(q) + (n - k) * math.log(1 - q) + math.log(1 - share)
+        w = 1.0 / (1.0 + np.exp(np.clip(log_q - log_p, -50, 50)))  # P(present | segment)
+        p = float((np.dot(w, k) + _PRIOR_TOURS * p0) / (np.dot(w, n) + _PRIOR_TOURS))
+        q = float((np.dot(1 - w, k) + _PRIOR_TOURS * q0) / (np.dot(1 - w, n) + _PRIOR_TOURS))
+        share = float(np.clip(w.mean() if len(w) else 0.5, 0.01, 0.99))
+        q = min(max(q, lo), hi)
+        p = min(max(p, 2 * q), hi)
+    return Rates(p, q)
+
+
+def _segments(seen: npt.NDArray[np.int8]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """(hits, observations) of each piece's two segments, split where two Bernoulli rates fit the
+    record best (a record of one observation is one segment); flat arrays."""
+    hits: list[float] = []
+    counts: list[float] = []
+    for piece in range(seen.shape[1]):
+        x = seen[:, piece]
+        drawn = (x[x >= 0] == 1).astype(np.float64)
+        m = len(drawn)
+        if m < 2:
+            hits.append(float(drawn.sum()))
+            counts.append(float(m))
+            continue
+        cum = np.cumsum(drawn)
+        j = np.arange(1, m)  # observations before the split
+        k1, k2 = cum[:-1], cum[-1] - cum[:-1]
+        ll = _bernoulli_ll(k1, j) + _bernoulli_ll(k2, m - j)
+        best = int(np.argmax(ll))
+        # split only where two rates fit better than one by more than the extra parameters cost
+        # (BIC: a rate and a change point, 1.5 ln m): an unchanged piece stays one segment
+        if ll[best] - _bernoulli_ll(cum[-1:], np.array([m]))[0] < 1.5 * math.log(m):
+            hits.append(float(cum[-1]))
+            counts.append(float(m))
+            continue
+        hits += [float(k1[best]), float(k2[best])]
+        counts += [float(j[best]), float(m - j[best])]
+    return np.array(hits), np.array(counts)
+
+
+def _bernoulli_ll(k: npt.NDArray[np.float64], n: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+    """Maximised log likelihood of k hits in n Bernoulli trials (0 log 0 = 0)."""
+    r = k / n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.nan_to_num(k * np.log(r)) + np.nan_to_num((n - k) * np.log1p(-r))
+
+
+def piece_changes(seen: npt.NDArray[np.int8], rates: Rates, h: float, config: FreshnessConfig) -> list[PieceChange]:
+    """The pieces whose current CUSUM excursion is a change (module docstring); ``seen`` (T, P)."""
+    out = []
+    for piece in range(seen.shape[1]):
+        x = seen[:, piece]
+        steps = np.flatnonzero(x >= 0)
+        if len(steps) < config.min_tours_before + config.min_tours_after:
+            continue
+        drawn = x[steps] == 1
+        for kind in (ChangeKind.REMOVED, ChangeKind.ADDED):
+            found = _cusum_change(drawn, rates, h, kind, config)
+            if found is not None:
+                reset, lo, hi, score, n_before, n_after = found
+                out.append(
+                    PieceChange(
+                        piece, kind, int(steps[reset]), int(steps[lo]), int(steps[hi + 1]), score, n_before, n_after
+                    )
+                )
+    return out
+
+
+def _cusum_change(
+    drawn: npt.NDArray[np.bool_], rates: Rates, h: float, kind: ChangeKind, config: FreshnessConfig
+) -> tuple[int, int, int, float, int, int] | None:
+    """(reset, dating interval's first and last change point, peak, observations before, after) of
+    the current excursion of one piece's CUSUM when it is a change, else None (observation
+    indices; a change point ``k`` is "between observations ``k`` and ``k + 1``"). Two passes: the
+    first with the class rate finds the change point; the second with the piece's own rate before
+    it (shrunk to the class rate) decides."""
+    p_class, q = rates.p, rates.q
+    p = p_class
+    for _ in range(2):
+        present_after = kind is ChangeKind.ADDED
+        # l: log likelihood ratio of one observation, after-law against before-law
+        hit_llr = math.log(p / q) if present_after else math.log(q / p)
+        miss_llr = math.log((1 - p) / (1 - q)) if present_after else math.log((1 - q) / (1 - p))
+        llr = np.where(drawn, hit_llr, miss_llr)
+        s, reset, peak = 0.0, -1, 0.0
+        for t, step in enumerate(llr):
+            s = max(0.0, s + float(step))
+            if s == 0.0:
+                reset, peak = t, 0.0
+            peak = max(peak, s)
+        if reset < 0:
+            return None  # the excursion runs from the first observation: no state before it
+        before = drawn[: reset + 1]
+        hits = float(before.sum())
+        p_own = (hits + _PRIOR_TOURS * p_class) / (len(before) + _PRIOR_TOURS)
+        p = min(max(p_own, 2 * q), _RATE_BOUNDS[1]) if kind is ChangeKind.REMOVED else p_class
+    if peak < h:
         return None
-    zero = np.zeros((1, len(candidates)), np.float32)
-    cum_drawn = np.concatenate([zero, np.cumsum(flat[:, candidates], axis=0, dtype=np.float32)])
-    cum_missed = np.concatenate([zero, np.cumsum(missed.reshape(len(missed), -1)[:, candidates], 0, np.float32)])
-    a_before, m_before = cum_drawn[splits], cum_missed[splits]  # (K, P)
-    a_after, m_after = cum_drawn[-1] - a_before, cum_missed[-1] - m_before
-    hit, miss = _nats(a_before, m_before, config)  # (K, 1)
-    e_before = a_before * hit - m_before * miss
-    e_after = a_after * hit - m_after * miss
-    changed = np.maximum(np.minimum(e_before, -e_after), np.minimum(e_after, -e_before))
-    over = changed >= config.min_evidence
-    counts = over.sum(axis=1)
-    if counts.max() < min_px:
+    n_before, n_after = reset + 1, len(drawn) - reset - 1
+    if n_before < config.min_tours_before or n_after < config.min_tours_after:
         return None
-    totals = np.where(over, changed, 0.0).sum(axis=1)
-    totals[counts < min_px] = -np.inf
-    i = int(np.argmax(totals))
-    # pixels no tour drew: evidence of absence on both sides, as many nats as tours missed them
-    misses_before = missed[: splits[i]].sum(axis=0).astype(np.float32)
-    full_before = -misses_before * float(miss[i, 0])
-    full_after = -(missed.sum(axis=0) - misses_before) * float(miss[i, 0])
-    full_before.flat[candidates] = e_before[i]
-    full_after.flat[candidates] = e_after[i]
-    return int(splits[i]), full_before, full_after
+    # the state before must itself be established by h against the opposite state
+    hits = float(drawn[: reset + 1].sum())
+    present_llr = hits * math.log(p / q) + (n_before - hits) * math.log((1 - p) / (1 - q))
+    if (present_llr if kind is ChangeKind.REMOVED else -present_llr) < h:
+        return None
+    lo, hi = _dating_interval(llr, reset)
+    return reset, lo, hi, peak, n_before, n_after
 
 
-def _nats(
-    a_before: npt.NDArray[np.float32], m_before: npt.NDArray[np.float32], config: FreshnessConfig
-) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
-    """(hit, miss) nats per split, (K, 1) each. ``hit_prob`` is the prior; where the tours before
-    the split hold an element to be there, their share of passing tours that drew it (per pixel,
-    shrunk towards the prior by :data:`_PRIOR_TOURS` tours, then averaged) replaces it, clamped
-    to [4 x ``ghost_prob``, 0.95]. Before the split only: under "no change" that share is the
-    class's hit rate here, and a removal does not lower it. A class the tours draw less often
-    (a curb at the sensing range's edge) makes each miss weaker evidence."""
-    p0, g = config.hit_prob, config.ghost_prob
-    present = a_before * config.hit_nats - m_before * config.miss_nats >= config.min_evidence
-    shrunk = (a_before + _PRIOR_TOURS * p0) / (a_before + m_before + _PRIOR_TOURS)
-    n_present = present.sum(axis=1)
-    mean = np.where(present, shrunk, 0.0).sum(axis=1) / np.maximum(n_present, 1)
-    p = np.clip(np.where(n_present >= _MIN_RATE_PX, mean, p0), 4 * g, 0.95).astype(np.float32)[:, None]
-    return np.log(p / g), np.log((1 - g) / (1 - p))
+def _dating_interval(llr: npt.NDArray[np.float64], reset: int) -> tuple[int, int]:
+    """The change points ``k`` around ``reset`` whose log likelihood (of "the law switched after
+    observation ``k``", ``sum(llr[k + 1:])``) is within ``ln(1 / _DATING_MISS)`` of the reset's: the
+    true change point lies outside with probability at most :data:`_DATING_MISS`. A few tours that
+    missed an element by chance just before it went look like post-change ones; the interval
+    holds them. The last change point keeps one observation after it."""
+    after = np.concatenate([np.cumsum(llr[::-1])[::-1], [0.0]])  # after[k + 1] = sum(llr[k + 1:])
+    best = after[reset + 1]
+    slack = math.log(1.0 / _DATING_MISS)
+    lo = reset
+    while lo > 0 and best - after[lo] <= slack:
+        lo -= 1
+    hi = reset
+    while hi + 2 < len(after) - 1 and best - after[hi + 2] <= slack:
+        hi += 1
+    return lo, hi
 
 
 def _dilated(rasters: npt.NDArray[np.uint8], radius_px: int) -> npt.NDArray[np.bool_]:
@@ -257,33 +478,38 @@ def _eroded(masks: npt.NDArray[np.uint8], radius_px: int) -> npt.NDArray[np.bool
     return np.stack([cv2.erode(m, kernel, borderType=cv2.BORDER_REPLICATE) for m in masks]) > 0
 
 
-def _areas(
-    llr: npt.NDArray[np.float32],
-    kind: ChangeKind,
-    n_before: npt.NDArray[np.int64],
-    n_after: npt.NDArray[np.int64],
-    config: FreshnessConfig,
-    min_px: int,
-) -> list[_Area]:
-    """Connected areas (8-neighbourhood) of pixels at or above the evidence, at least ``min_px``;
-    ``n_before``, ``n_after``: (H, W) tours before / after the split that passed each pixel."""
-    changed = (llr >= config.min_evidence).astype(np.uint8)
-    n, labels, stats, centroids = cv2.connectedComponentsWithStats(changed, connectivity=8)
+def _areas(found: Sequence[PieceChange], labels: npt.NDArray[np.int32], min_px: int) -> list[_Area]:
+    """Changed pieces of one kind that touch (8-neighbourhood), as one area each, dated by its
+    strongest piece; areas under ``min_px`` pixels are dropped."""
     out: list[_Area] = []
-    for label in range(1, n):
-        if stats[label, cv2.CC_STAT_AREA] < min_px:
+    for kind in (ChangeKind.REMOVED, ChangeKind.ADDED):
+        mine = [f for f in found if f.kind is kind]
+        if not mine:
             continue
-        mask = labels == label
-        out.append(
-            _Area(
-                kind,
-                mask,
-                (float(centroids[label, 0]), float(centroids[label, 1])),
-                float(llr[mask].max()),
-                int(np.median(n_before[mask])),
-                int(np.median(n_after[mask])),
+        by_piece = {f.piece + 1: f for f in mine}
+        mask = np.isin(labels, list(by_piece)).astype(np.uint8)
+        n, groups = cv2.connectedComponents(mask, connectivity=8)
+        for g in range(1, n):
+            area = groups == g
+            if int(area.sum()) < min_px:
+                continue
+            members = [by_piece[int(i)] for i in np.unique(labels[area])]
+            # the group's change point: its strongest piece's (pieces of one element agree)
+            lead = max(members, key=lambda f: f.score)
+            rows, cols = np.nonzero(area)
+            out.append(
+                _Area(
+                    kind,
+                    area,
+                    (float(cols.mean()), float(rows.mean())),
+                    lead.score,
+                    lead.n_before,
+                    lead.n_after,
+                    lead.reset,
+                    lead.last_before,
+                    lead.first_after,
+                )
             )
-        )
     return out
 
 
@@ -312,14 +538,18 @@ def _pair_moves(areas: list[_Area], within_px: float) -> list[_Area]:
         r, a = removed[i], added[j]
         mask = r.mask | a.mask
         rows, cols = np.nonzero(mask)
+        lead = r if r.evidence >= a.evidence else a
         out.append(
             _Area(
                 ChangeKind.MOVED,
                 mask,
                 (float(cols.mean()), float(rows.mean())),
                 max(r.evidence, a.evidence),
-                max(r.n_before, a.n_before),
-                max(r.n_after, a.n_after),
+                lead.n_before,
+                lead.n_after,
+                lead.reset,
+                min(r.last_before, a.last_before),
+                max(r.first_after, a.first_after),
             )
         )
     out += [a for i, a in enumerate(removed) if i not in used_r]

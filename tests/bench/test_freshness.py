@@ -15,7 +15,13 @@ from pipeline.sim.maps.procedural import CityConfig, generate_city
 def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) -> None:
     city = generate_city(CityConfig(seed=7, size_m=(300.0, 300.0)))
     scenario = FreshnessScenario(
-        "tiny", city, seed=3, tours_per_tile=4.0, per_kind=1, simulator=SimulatorConfig(route_length_m=(300.0, 800.0))
+        "tiny",
+        city,
+        seed=3,
+        tours_per_tile=4.0,
+        after_factor=1.0,
+        per_kind=1,
+        simulator=SimulatorConfig(route_length_m=(300.0, 800.0)),
     )
     (result,) = run_freshness([scenario], VoteFusion(), FreshnessConfig(), false_nights=1, log=lambda _: None)
     assert len(result.outcomes) >= 5 and result.n_tours_before == result.n_tours_after > 0

@@ -7,7 +7,7 @@ import pytest
 import shapely
 
 from pipeline.change.config import FreshnessConfig
-from pipeline.change.detect import ChangeKind, TileChange, detect_tile_changes
+from pipeline.change.detect import ChangeKind, TileChange, detect_tile_changes, estimate_rates
 from pipeline.core.elements import Category
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.observations import TileObservations
@@ -40,7 +40,8 @@ def test_a_removed_line_is_one_removal_since_the_first_tour_without_it() -> None
     test = detect_tile_changes(obs, GRID, FreshnessConfig())
     change = _only(test.changes)
     assert change.kind is ChangeKind.REMOVED and change.category is Category.DIVIDER
-    assert change.since_ns == 9 * DAY_NS and change.before_ns == 8 * DAY_NS
+    # dated between the last tour that drew it and, within the interval's 1 % slack, the next ones
+    assert change.before_ns == 8 * DAY_NS and 9 * DAY_NS <= change.since_ns <= 10 * DAY_NS
     assert (change.n_before, change.n_after) == (8, 5)
     line = shapely.LineString(GRID.xy_m_from_px(KEY, np.array([[60.0, 140.5], [229.0, 140.5]])))
     assert shapely.Polygon(change.outline_xy_m).buffer(1e-6).contains(line)
@@ -71,6 +72,50 @@ def test_an_unchanged_line_missed_now_and_then_is_no_change() -> None:
     # drawn by two of every three tours, never three misses in a row: what an unchanged world looks like
     pattern = [[140] if i % 3 else [] for i in range(30)]
     assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
+
+
+def test_a_removal_is_dated_by_an_interval_that_holds_the_true_time() -> None:
+    # seeded Bernoulli tours: the line is drawn by 65 % of the tours before it goes (after tour 20,
+    # day 20), by none after. Tours that missed it by chance just before look like post-change
+    # ones; the interval (1 % slack) reaches over them: a few tours wide at p = 0.65
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        before = [[140] if rng.random() < 0.65 else [] for _ in range(20)]
+        change = _only(detect_tile_changes(_tours(before + [[]] * 20), GRID, FreshnessConfig()).changes)
+        last_drawn = max(i for i, rows in enumerate(before) if rows)
+        assert change.kind is ChangeKind.REMOVED
+        assert change.before_ns <= (last_drawn + 1) * DAY_NS  # never after a tour that drew it
+        assert change.before_ns <= 20 * DAY_NS < 21 * DAY_NS <= change.since_ns <= change.before_ns + 10 * DAY_NS
+
+
+def test_a_place_missed_on_most_passes_is_no_removal() -> None:
+    # an occlusion: the line is drawn by one tour in four all along; the place's own rate, not the
+    # class's, says how much a miss weighs (other lines of the tile are drawn by every tour)
+    pattern = [[140, 60] if i % 4 == 0 else [60] for i in range(40)]
+    assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
+
+
+def test_a_smaller_false_change_budget_needs_more_tours() -> None:
+    rng = np.random.default_rng(5)
+    before = [[140] if rng.random() < 0.65 else [] for _ in range(30)]
+
+    def delay(budget: float) -> int:
+        config = FreshnessConfig(false_changes_per_10km2_night=budget)
+        return next(n for n in range(3, 60) if detect_tile_changes(_tours(before + [[]] * n), GRID, config).changes)
+
+    assert delay(100.0) < delay(1.0) < delay(1e-4)
+
+
+def test_the_rates_are_estimated_from_the_records() -> None:
+    # 200 pieces present (drawn by 70 %) and 100 absent (ghosts, 10 %), 30 tours, 50 pieces removed
+    # half way: the estimates within 0.05 of the truth (about 5 standard errors of 6,000 draws)
+    rng = np.random.default_rng(0)
+    present = rng.random((30, 200)) < 0.7
+    present[15:, :50] = rng.random((15, 50)) < 0.1
+    ghosts = rng.random((30, 100)) < 0.1
+    seen = np.concatenate([present, ghosts], axis=1).astype(np.int8)
+    rates = estimate_rates(seen, FreshnessConfig())
+    assert abs(rates.p - 0.7) < 0.05 and abs(rates.q - 0.1) < 0.05
 
 
 def test_one_tour_is_never_a_change_however_sure() -> None:
@@ -111,8 +156,22 @@ def test_json_round_trip() -> None:
     np.testing.assert_allclose(back.outline_xy_m, change.outline_xy_m, atol=1e-3)  # rounded to 1 mm
 
 
-@pytest.mark.parametrize("bad", [{"hit_prob": 0.01}, {"window_days": 0}, {"min_tours_after": 0}, {"min_evidence": 0}])
-def test_config_refuses_nonsense(bad: dict[str, float]) -> None:
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"hit_prob": 0.01},
+        {"window_days": 0},
+        {"min_tours_after": 0},
+        {"false_changes_per_10km2_night": 0},
+        {"detect": "no"},
+        {"min_tours_before": True},
+        {"dilation_px": 2.5},
+        {"min_recent_tours": 1.5},
+        {"piece_m": float("nan")},
+        {"sensed_margin_m": float("inf")},
+    ],
+)
+def test_config_refuses_nonsense(bad: dict[str, object]) -> None:
     with pytest.raises(ValueError):
         FreshnessConfig(**bad)  # type: ignore[arg-type]
 
