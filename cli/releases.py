@@ -104,7 +104,10 @@ def _cmd_view(args: argparse.Namespace) -> int:
     engine = read_engine(args)
     release_id = resolve_release(engine, args.release, args.region, published_only=True)
     if args.screenshot is None:
-        serve_view(engine, release_id, args.port)
+        from db.session import database_url, make_engine
+
+        # decisions on changes are written; the layers are read through the read-only engine
+        serve_view(engine, release_id, args.port, make_engine(database_url(args.db)))
         return 0
     counts = screenshot_view(engine, release_id, args.screenshot, 0)["counts"]
     print(f"wrote {args.screenshot}: release {release_id}, " + ", ".join(f"{k} {v}" for k, v in counts.items()))

@@ -34,6 +34,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 # backends accept exactly what the validator accepts (SQLite does not enforce widths at all).
 from pipeline.ingest.element_checks import MAX_ID_LENGTH, MAX_TIMESTAMP_LENGTH
 from pipeline.ingest.regions import MAX_CRS_LENGTH, MAX_REGION_NAME_LENGTH
+from pipeline.release.reviews import MAX_REVIEWER_LENGTH
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -280,6 +281,37 @@ class MapChange(Base):
     n_after: Mapped[int] = mapped_column(Integer)
     evidence_nats: Mapped[float] = mapped_column(Float)
     area_m2: Mapped[float] = mapped_column(Float)
+
+
+class ChangeReview(Base):
+    """A mapper's decision on a detected change: confirmed (the world changed) or rejected (it
+    did not), with who, when, on which release and why. A change is known across releases by its
+    ``first_release_id``, tile, class and kind (``map_changes`` carries them over), so the decision
+    follows it into every later release. The latest decision counts (earlier ones stay: history)."""
+
+    __tablename__ = "change_reviews"
+    __table_args__ = (Index("ix_change_reviews_change", "region_id", "first_release_id", "tile_ix", "tile_iy"),)
+
+    id: Mapped[int] = mapped_column(primary_key=True)
+    region_id: Mapped[int] = mapped_column(ForeignKey("regions.id", ondelete="CASCADE"), index=True)
+    #: the release the mapper reviewed the change on
+    release_id: Mapped[int] = mapped_column(ForeignKey("map_releases.id", ondelete="CASCADE"))
+    first_release_id: Mapped[int] = mapped_column(Integer)
+    tile_ix: Mapped[int] = mapped_column(Integer)
+    tile_iy: Mapped[int] = mapped_column(Integer)
+    category: Mapped[str] = mapped_column(String(20))
+    kind: Mapped[str] = mapped_column(String(16))
+    #: the outline of the change decided on (WKB polygon, release CRS metres): which of a tile's
+    #: changes of one class and kind it was
+    outline_wkb: Mapped[bytes] = mapped_column(LargeBinary)
+    #: confirmed or rejected
+    decision: Mapped[str] = mapped_column(String(16))
+    reviewer: Mapped[str] = mapped_column(String(MAX_REVIEWER_LENGTH))
+    comment: Mapped[str] = mapped_column(Text, default="", server_default="")
+    #: post-change tours the change had when decided: a rejected change is listed again only once
+    #: as many new ones support it (evidence that arrived after the decision)
+    n_after: Mapped[int] = mapped_column(Integer)
+    decided_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
 class RejectedInput(Base):

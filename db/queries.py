@@ -20,6 +20,7 @@ from db.models import (
     AlignmentChunk,
     AlignmentRun,
     AlignmentTour,
+    ChangeReview,
     MapChange,
     MapFeature,
     MapRelease,
@@ -37,6 +38,7 @@ from db.models import (
 )
 from pipeline.release.changes import ChangeRow
 from pipeline.release.publish import FeatureRow
+from pipeline.release.reviews import ChangeIdentity, Decision, Review
 
 #: Ids per ``IN (...)`` list: below SQLite's bound on bound parameters, any version.
 _IN_BATCH = 900
@@ -641,6 +643,59 @@ def change_counts(session: Session, release_id: int, new: bool = False) -> dict[
         where.append(MapChange.first_release_id == release_id)
     stmt = select(MapChange.kind, func.count()).where(*where).group_by(MapChange.kind)
     return {kind: int(n) for kind, n in session.execute(stmt)}
+
+
+def changes_with_ids(session: Session, release_id: int) -> list[tuple[int, ChangeRow]]:
+    """A release's changes with their row ids (``map_changes.id``), by tile and time."""
+    cols = (MapChange.id, *(getattr(MapChange, c) for c in _CHANGE_COLUMNS))
+    stmt = select(*cols).where(MapChange.release_id == release_id)
+    stmt = stmt.order_by(MapChange.tile_ix, MapChange.tile_iy, MapChange.since_ns, MapChange.id)
+    return [(int(row[0]), ChangeRow(*row[1:])) for row in session.execute(stmt)]
+
+
+def get_change(session: Session, change_id: int) -> MapChange | None:
+    return session.get(MapChange, change_id)
+
+
+def add_review(session: Session, region_id: int, review: Review) -> ChangeReview:
+    """Store one decision on a change."""
+    i = review.identity
+    row = ChangeReview(
+        region_id=region_id,
+        release_id=review.release_id,
+        first_release_id=i.first_release_id,
+        tile_ix=i.tile_ix,
+        tile_iy=i.tile_iy,
+        category=i.category,
+        kind=i.kind,
+        outline_wkb=review.outline_wkb,
+        decision=review.decision.value,
+        reviewer=review.reviewer,
+        comment=review.comment,
+        n_after=review.n_after,
+        decided_at=review.decided_at,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def reviews_of_region(session: Session, region_id: int) -> list[Review]:
+    """Every decision on a change of the region, oldest first."""
+    stmt = select(ChangeReview).where(ChangeReview.region_id == region_id).order_by(ChangeReview.id)
+    return [
+        Review(
+            ChangeIdentity(r.first_release_id, r.tile_ix, r.tile_iy, r.category, r.kind),
+            Decision(r.decision),
+            r.reviewer,
+            r.comment,
+            r.release_id,
+            r.n_after,
+            r.decided_at,
+            r.outline_wkb,
+        )
+        for r in session.scalars(stmt)
+    ]
 
 
 def set_region_freshness(session: Session, region: Region, settings: dict[str, Any] | None) -> None:

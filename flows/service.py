@@ -42,6 +42,7 @@ from pipeline.ingest.limits import DEFAULT_LIMITS
 from pipeline.release.builder import TILE_BATCH  # tiles per fusion task (one ONNX Runtime batch each)
 from service import alignment
 from service.batching import batched
+from service.changes import open_changes
 from service.fusion import TileJob, fuse_tile_batch, plan_tiles
 from service.ingest import ingest_file
 from service.reading import render_change_previews, render_release_preview
@@ -351,10 +352,18 @@ def _publish_by_area(
 @task(name="changes-report")
 def changes_report_task(db_url: str | None, region: str, release_id: int, preview_dir: str | None) -> dict[str, Any]:
     """The changes the release is the first to list: a table and a before/after picture on the
-    run's dashboard, and :data:`MAP_CHANGED_EVENT`."""
+    run's dashboard, and :data:`MAP_CHANGED_EVENT`; and a table of its changes still open (no
+    mapper's decision yet, :mod:`service.changes`)."""
+    open_rows = [c.as_dict() for c in open_changes(_sessions(db_url), release_id)]
+    if open_rows:
+        create_table_artifact(
+            key=f"release-{release_id}-open-changes",
+            table=open_rows,
+            description=f"Changes listed by release {release_id} that no mapper has confirmed or rejected yet",
+        )
     rows = new_changes(_sessions(db_url), release_id)
     if not rows:
-        return {"new_changes": 0}
+        return {"new_changes": 0, "open_changes": len(open_rows)}
     folder = Path(preview_dir) if preview_dir else data_dir() / "previews"
     path, drawn = render_change_previews(make_engine(db_url), release_id, folder / f"release-{release_id}-changes.png")
     create_table_artifact(
@@ -374,7 +383,7 @@ def changes_report_task(db_url: str | None, region: str, release_id: int, previe
         resource={"prefect.resource.id": f"gnmap.region.{region}", "prefect.resource.name": region},
         payload={"region": region, "release_id": release_id, "new_changes": dict(Counter(r["kind"] for r in rows))},
     )
-    return {"new_changes": len(rows), "picture": str(path)}
+    return {"new_changes": len(rows), "open_changes": len(open_rows), "picture": str(path)}
 
 
 @task(name="preview")

@@ -7,9 +7,18 @@ Orchestration only: the rows are read once, at start, through the read-only func
 - ``/api/release``: id, region, kind, status, method, created_at, parent_id, features per layer;
 - ``/api/layers/<name>.geojson`` for ``map``, ``provisional``, ``diff`` (vs the parent release,
   each feature with ``kind`` added / removed / moved) and ``changes`` (the changes of the world
-  the release detected, :func:`service.reading.release_changes_geojson`).
+  the release detected, each with its id and mapper's decision, read at every request:
+  :func:`service.changes.changes_geojson`);
+- ``POST /api/changes/<id>/confirm`` and ``.../reject`` with ``{"reviewer", "comment"}``: a
+  mapper's decision (:func:`service.changes.review_change`), when the page was started with a
+  writable database.
 
 Every feature is in lon/lat degrees (RFC 7946), properties as ``gnmap export`` writes them.
+
+What it accepts (``docs/security.md``): requests whose ``Host`` is this server's own loopback
+address (a page elsewhere that rebinds its DNS name to 127.0.0.1 gets 421, not the map); a
+decision only from a page of this origin (``Origin`` must match) as a JSON body of at most
+:data:`MAX_BODY_BYTES`; no directory listings, no source maps; a path with a NUL byte is 400.
 """
 
 from __future__ import annotations
@@ -27,8 +36,13 @@ from pathlib import Path
 from typing import Any
 
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session, sessionmaker
 
-from service.reading import release_changes_geojson, release_diff_geojson, release_layer_geojson, release_summary
+from db.session import session_factory
+from pipeline.release.reviews import Decision
+from service.changes import changes_geojson, review_change
+from service.reading import release_diff_geojson, release_layer_geojson, release_summary
 
 #: The only address the page is served on: it shows the whole map to whoever reaches it.
 HOST = "127.0.0.1"
@@ -36,28 +50,41 @@ HOST = "127.0.0.1"
 STATIC_DIR = Path(__file__).resolve().parents[1] / "web" / "dist"
 BUILD_COMMAND = "scripts/build_web.sh"
 LAYERS = ("map", "provisional", "diff", "changes")
+#: Largest request body accepted (a decision: a name and a comment).
+MAX_BODY_BYTES = 8192
 
 
 @dataclass(frozen=True, slots=True)
 class ViewPayloads:
     """The JSON documents of one release's page, encoded once (UTF-8): ``release`` and one per
-    layer of :data:`LAYERS`."""
+    layer of :data:`LAYERS` (the changes' decisions are read again at every request, from
+    ``sessions``; ``reviews``: a session factory that may write decisions, None: read-only)."""
 
+    release_id: int
     release: bytes
     layers: dict[str, bytes]
+    sessions: sessionmaker[Session]
+    reviews: sessionmaker[Session] | None = None
+
+    def changes(self) -> bytes:
+        return _json(changes_geojson(self.sessions, self.release_id))
 
 
-def load_payloads(engine: Engine, release_id: int) -> ViewPayloads:
-    """Read everything the page shows of ``release_id`` (map, provisional, diff vs parent, changes)."""
+def load_payloads(engine: Engine, release_id: int, review_engine: Engine | None = None) -> ViewPayloads:
+    """Read everything the page shows of ``release_id`` (map, provisional, diff vs parent, changes);
+    ``review_engine``: a writable engine for mappers' decisions (None: the page only shows them)."""
+    sessions = session_factory(engine)
     layers = {
         "map": release_layer_geojson(engine, release_id, provisional=False),
         "provisional": release_layer_geojson(engine, release_id, provisional=True),
         "diff": release_diff_geojson(engine, release_id),
-        "changes": release_changes_geojson(engine, release_id),
+        "changes": changes_geojson(sessions, release_id),
     }
     summary = release_summary(engine, release_id)
     summary["layers"] = {name: len(fc["features"]) for name, fc in layers.items()}
-    return ViewPayloads(_json(summary), {name: _json(fc) for name, fc in layers.items()})
+    summary["reviews"] = review_engine is not None
+    reviews = session_factory(review_engine) if review_engine is not None else None
+    return ViewPayloads(release_id, _json(summary), {name: _json(fc) for name, fc in layers.items()}, sessions, reviews)
 
 
 def _json(obj: Any) -> bytes:
@@ -82,10 +109,24 @@ class _Handler(SimpleHTTPRequestHandler):
         self.quiet = quiet
         super().__init__(*args, **kwargs)
 
+    def _own_host(self) -> bool:
+        """The request names this server (DNS rebinding: a foreign name resolved to 127.0.0.1)."""
+        port = self.server.server_address[1]
+        return self.headers.get("Host", "") in {f"{HOST}:{port}", f"localhost:{port}"}
+
     def do_GET(self) -> None:
+        if not self._own_host():
+            self.send_error(HTTPStatus.MISDIRECTED_REQUEST, "unknown Host")
+            return
         path = self.path.split("?", 1)[0]
-        if path == "/api/release":
+        if "%00" in path or "\x00" in path:
+            self.send_error(HTTPStatus.BAD_REQUEST, "NUL in path")
+        elif path.endswith(".map") or "/." in path:  # source maps, the build stamp, dotfiles
+            self.send_error(HTTPStatus.NOT_FOUND)
+        elif path == "/api/release":
             self._send_json(self.payloads.release, "application/json")
+        elif path == "/api/layers/changes.geojson":
+            self._send_json(self.payloads.changes(), "application/geo+json")
         elif path.startswith("/api/layers/") and path.endswith(".geojson"):
             body = self.payloads.layers.get(path.removeprefix("/api/layers/").removesuffix(".geojson"))
             if body is None:
@@ -96,6 +137,47 @@ class _Handler(SimpleHTTPRequestHandler):
             self.send_error(HTTPStatus.NOT_FOUND)
         else:
             super().do_GET()
+
+    def do_POST(self) -> None:
+        """A mapper's decision: ``/api/changes/<id>/confirm|reject``, JSON ``{reviewer, comment}``."""
+        port = self.server.server_address[1]
+        if not self._own_host():
+            self.send_error(HTTPStatus.MISDIRECTED_REQUEST, "unknown Host")
+            return
+        if self.headers.get("Origin") not in {f"http://{HOST}:{port}", f"http://localhost:{port}"}:
+            self.send_error(HTTPStatus.FORBIDDEN, "decisions only from this page")
+            return
+        parts = self.path.split("?", 1)[0].strip("/").split("/")
+        if len(parts) != 4 or parts[:2] != ["api", "changes"] or parts[3] not in ("confirm", "reject"):
+            self.send_error(HTTPStatus.NOT_FOUND)
+            return
+        if self.payloads.reviews is None:
+            self.send_error(HTTPStatus.SERVICE_UNAVAILABLE, "this page was started read-only")
+            return
+        try:
+            length = int(self.headers.get("Content-Length", "0"))
+            if not 0 < length <= MAX_BODY_BYTES:
+                raise ValueError(f"a JSON body of 1 to {MAX_BODY_BYTES} bytes")
+            body = json.loads(self.rfile.read(length))
+            if not isinstance(body, dict) or not isinstance(body.get("reviewer"), str):
+                raise ValueError("expected {reviewer, comment}")
+            comment = body.get("comment", "")
+            if not isinstance(comment, str):
+                raise ValueError("comment must be text")
+            decision = Decision.CONFIRMED if parts[3] == "confirm" else Decision.REJECTED
+            listed = review_change(self.payloads.reviews, int(parts[2]), decision, body["reviewer"], comment)
+        except ValueError as exc:  # json.JSONDecodeError and int() are ValueErrors too
+            self.send_error(HTTPStatus.BAD_REQUEST, str(exc)[:200])
+            return
+        except SQLAlchemyError as exc:  # e.g. a read-only database file
+            self.send_error(HTTPStatus.SERVICE_UNAVAILABLE, f"the decision was not stored: {type(exc).__name__}")
+            return
+        self._send_json(_json(listed.as_dict()), "application/json")
+
+    def list_directory(self, path: Any) -> None:
+        """No listings: the page's files are known to it."""
+        self.send_error(HTTPStatus.NOT_FOUND)
+        return None
 
     def _send_json(self, body: bytes, content_type: str) -> None:
         self.send_response(HTTPStatus.OK)
@@ -159,9 +241,10 @@ def render_png(url: str, out: Path, timeout_s: float = 60.0) -> dict[str, Any]:
         return dict(view)
 
 
-def serve_view(engine: Engine, release_id: int, port: int) -> None:
-    """Serve the release's page on 127.0.0.1:``port`` until interrupted (Ctrl-C)."""
-    server = make_view_server(load_payloads(engine, release_id), port)
+def serve_view(engine: Engine, release_id: int, port: int, review_engine: Engine | None = None) -> None:
+    """Serve the release's page on 127.0.0.1:``port`` until interrupted (Ctrl-C); mappers'
+    decisions are written through ``review_engine`` (None: the page is read-only)."""
+    server = make_view_server(load_payloads(engine, release_id, review_engine), port)
     print(f"release {release_id}: http://{HOST}:{server.server_address[1]}/ (Ctrl-C stops)", flush=True)
     try:
         server.serve_forever()

@@ -9,7 +9,7 @@ await build({
   entryPoints: ["src/app.js"],
   bundle: true,
   minify: true,
-  sourcemap: true,
+  sourcemap: false, // no source maps served (docs/security.md)
   target: ["es2020"],
   outdir: "dist",
   loader: { ".png": "file", ".svg": "file" },

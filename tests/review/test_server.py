@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import shapely
 from sqlalchemy import func, select
 from sqlalchemy.engine import Engine
 
@@ -152,3 +153,112 @@ def test_the_page_draws_every_layer_in_headless_chromium(
     assert f"map {counts['map']}" in out
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
     engine.dispose()
+
+
+@pytest.fixture(scope="module")
+def with_changes(releases: tuple[str, int, int]) -> tuple[str, int, list[int]]:
+    """The full release with two changes of the world added around two of its features: (URL,
+    release, the changes' ids). The page does not judge changes, it shows and records decisions."""
+    from db import queries as q
+    from pipeline.release.changes import ChangeRow
+
+    url, full, _ = releases
+    engine = make_engine(url)
+    sessions = session_factory(engine)
+    with sessions.begin() as s:
+        boxes = [
+            shapely.box(*shapely.from_wkb(f.geometry_wkb).buffer(1.0).bounds) for f in q.features_of_release(s, full)
+        ]
+        apart = next(b for b in boxes[1:] if not b.intersects(boxes[0]))  # two places, one tile, class and kind
+        rows = [
+            ChangeRow(full, "divider", "removed", 0, 0, shapely.to_wkb(b), 2 * 10**18, 10**18, 12, 10, 14.0, 8.0)
+            for b in (boxes[0], apart)
+        ]
+        q.add_changes(s, full, rows)
+        ids = [i for i, _ in q.changes_with_ids(s, full)]
+    engine.dispose()
+    return url, full, ids
+
+
+def _request(url: str, *, host: str | None = None, origin: str | None = None, body: bytes | None = None) -> int:
+    req = urllib.request.Request(url, data=body, method="POST" if body is not None else "GET")
+    if host is not None:
+        req.add_header("Host", host)
+    if origin is not None:
+        req.add_header("Origin", origin)
+    if body is not None:
+        req.add_header("Content-Type", "application/json")
+    try:
+        with urllib.request.urlopen(req, timeout=10) as r:
+            return int(r.status)
+    except urllib.error.HTTPError as e:
+        return int(e.code)
+
+
+def test_the_page_answers_its_own_host_only_and_takes_decisions_from_its_own_origin(
+    with_changes: tuple[str, int, list[int]], built_page: None
+) -> None:
+    url, full, ids = with_changes
+    engine, writer = make_engine(url, read_only=True), make_engine(url)
+    decision = json.dumps({"reviewer": "mapper", "comment": "checked"}).encode()
+    with view.serving(view.load_payloads(engine, full, writer)) as base:
+        origin = base.rstrip("/")
+        port = origin.rsplit(":", 1)[1]
+        # DNS rebinding: a foreign name that resolves here gets nothing
+        assert _request(base + "api/layers/map.geojson", host=f"attacker.example:{port}") == 421
+        assert _request(base + "api/layers/map.geojson", host=f"localhost:{port}") == 200
+        assert _request(base + "%00") == 400
+        assert _request(base + "assets/") == 404  # no listing
+        assert _request(base + "app.js.map") == 404 and _request(base + ".gnmap-built") == 404
+        target = f"{base}api/changes/{ids[0]}/reject"
+        assert _request(target, body=decision) == 403  # no Origin: not from this page
+        assert _request(target, body=decision, origin="http://attacker.example") == 403
+        assert _request(target, body=b"{", origin=origin) == 400
+        assert _request(f"{base}api/changes/{ids[0]}/delete", body=decision, origin=origin) == 404
+        assert _request(target, body=decision, origin=origin) == 200
+        _, _, layer = _get(base + "api/layers/changes.geojson")
+        status = {f["properties"]["id"]: f["properties"]["status"] for f in layer["features"]}
+        assert status == {ids[0]: "rejected", ids[1]: "open"}
+    with view.serving(view.load_payloads(engine, full)) as base:  # started read-only
+        assert _request(f"{base}api/changes/{ids[1]}/confirm", body=decision, origin=base.rstrip("/")) == 503
+    engine.dispose()
+    writer.dispose()
+
+
+def test_a_mapper_confirms_and_rejects_changes_on_the_page_in_headless_chromium(
+    with_changes: tuple[str, int, list[int]], built_page: None, tmp_path: Path
+) -> None:
+    if not chromium_available():
+        if os.environ.get("CI"):
+            pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
+        pytest.skip("Debian's chromium / chromium-driver are not installed")
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    from review.browser import headless_chromium
+
+    url, full, ids = with_changes
+    engine, writer = make_engine(url, read_only=True), make_engine(url)
+    with view.serving(view.load_payloads(engine, full, writer)) as base, headless_chromium(tmp_path) as d:
+        d.get(base)
+        WebDriverWait(d, 30).until(lambda drv: drv.execute_script("return (window.gnmapView || {}).loaded"))
+        for change_id, decision in ((ids[0], "confirm"), (ids[1], "reject")):
+            assert d.execute_script(f"return window.gnmapView.openChange({change_id})") is True
+            WebDriverWait(d, 10).until(lambda drv, i=change_id: drv.find_elements(By.ID, f"reviewer-{i}"))
+            d.find_element(By.ID, f"reviewer-{change_id}").send_keys("mapper-ui")
+            d.find_element(By.ID, f"comment-{change_id}").send_keys(f"{decision}ed on site")
+            d.find_element(By.ID, f"{decision}-{change_id}").click()
+            WebDriverWait(d, 10).until(
+                lambda drv, i=change_id: (
+                    (drv.execute_script("return window.gnmapView.lastDecision") or {}).get("id") == i
+                )
+            )
+            d.execute_script("window.gnmapView.map && window.gnmapView.map.closePopup()")
+    from service.changes import list_changes
+
+    listed = {c.change_id: c for c in list_changes(session_factory(writer), full, include_hidden=True)}
+    assert listed[ids[0]].status == "confirmed" and listed[ids[1]].status == "rejected"
+    assert listed[ids[0]].review is not None and listed[ids[0]].review.comment == "confirmed on site"
+    assert listed[ids[1]].review is not None and listed[ids[1]].review.reviewer == "mapper-ui"
+    engine.dispose()
+    writer.dispose()

@@ -104,3 +104,51 @@ def test_an_incremental_release_lists_the_change_and_keeps_the_other_tiles_chang
         kept = [r for r in q.changes_of_release(s, full) if r.tile not in updated]
         carried = [r for r in q.changes_of_release(s, rid) if r.tile not in updated]
         assert carried == kept
+
+
+def test_mappers_confirm_and_reject_changes_and_the_decisions_follow_them(  # type: ignore[no-untyped-def]
+    sessions, removed_crossing: RemovedCrossing, tmp_path: Path, capsys
+) -> None:
+    from cli import main
+    from pipeline.release.reviews import Decision
+    from service.changes import list_changes, open_changes, review_change
+
+    before_file, after_file = _tour_files(removed_crossing, tmp_path)
+    ingest_file(sessions, before_file)
+    _full_release(sessions)
+    ingest_file(sessions, after_file)
+    after = _full_release(sessions)
+    place = removed_crossing.change.where_xy_m()
+    listed = list_changes(sessions, after)
+    (crossing,) = [c for c in listed if c.row.category == "ped_crossing" and c.row.outline.intersects(place)]
+    assert crossing.status == "open" and crossing in open_changes(sessions, after)
+    others = [c for c in listed if c is not crossing]
+
+    # rejected: gone from the list of this and of the next release (no new evidence), kept in --all
+    rejected = review_change(sessions, crossing.change_id, Decision.REJECTED, "mapper-a", "still painted")
+    assert rejected.status == "rejected" and rejected.review is not None and rejected.review.release_id == after
+    again = _full_release(sessions)
+    assert crossing.change_id not in {c.change_id for c in list_changes(sessions, after)}
+    hidden = [c for c in list_changes(sessions, again, include_hidden=True) if c.row.outline.intersects(place)]
+    assert [c.status for c in hidden if c.row.category == "ped_crossing"] == ["rejected"]
+    assert len(list_changes(sessions, again)) == len(others)
+
+    # confirmed on the next release: the latest decision counts, shown with who and why
+    (same,) = [c for c in hidden if c.row.category == "ped_crossing"]
+    review_change(sessions, same.change_id, Decision.CONFIRMED, "mapper-b", "gone, checked on site")
+    (shown,) = [c for c in list_changes(sessions, again) if c.change_id == same.change_id]
+    assert shown.status == "confirmed" and shown.as_dict()["reviewer"] == "mapper-b"
+
+    # the same through the CLI, on the same database (a restart: nothing is kept in memory)
+    db = str(sessions.kw["bind"].url.render_as_string(hide_password=False))
+    assert main(["changes", "list", "--db", db, "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert {r["id"]: r["status"] for r in rows}[same.change_id] == "confirmed"
+    open_id = next((r["id"] for r in rows if r["status"] == "open"), None)
+    if open_id is not None:
+        assert main(["changes", "reject", str(open_id), "--by", "mapper-c", "--comment", "shadow", "--db", db]) == 0
+        assert f"change {open_id}" in capsys.readouterr().out
+        assert main(["changes", "list", "--db", db, "--json"]) == 0
+        assert open_id not in {json.loads(line)["id"] for line in capsys.readouterr().out.splitlines()}
+    assert main(["changes", "confirm", "999999", "--by", "x", "--db", db]) == 2
+    assert "no change 999999" in capsys.readouterr().err

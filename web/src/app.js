@@ -1,7 +1,9 @@
 // The review page of `gnmap view`: one release on a Leaflet map (no base tiles, nothing loaded
 // from outside this server). Layers: the map per class and the provisional layer, coloured by
-// confidence; the difference to the parent release; the detected changes. When every layer has
-// loaded, window.gnmapView = {loaded: true, counts: {map, provisional, diff, changes}}.
+// confidence; the difference to the parent release (off until chosen); the detected changes,
+// each with its mapper's decision and, when the page may write, a form to confirm or reject it.
+// When every layer has loaded, window.gnmapView = {loaded: true, counts: {...}, openChange(id)};
+// after a decision, window.gnmapView.lastDecision is the change as stored.
 import L from "leaflet";
 import "leaflet/dist/leaflet.css";
 import "./style.css";
@@ -16,6 +18,11 @@ const CLASS_STYLE = {
 };
 const DIFF_COLOURS = { added: "#1a9850", removed: "#d73027", moved: "#fd8d3c" };
 const CHANGES_COLOUR = "#e7298a";
+const STATUS_STYLE = {
+  open: { color: CHANGES_COLOUR, weight: 4 },
+  confirmed: { color: "#7a0177", weight: 4 },
+  rejected: { color: "#999999", weight: 2, dashArray: "4 4" },
+};
 // viridis, 9 stops from 0 to 1
 const VIRIDIS = ["#440154", "#472d7b", "#3b528b", "#2c728e", "#21918c", "#28ae80", "#5ec962", "#addc30", "#fde725"];
 
@@ -42,6 +49,30 @@ function popupHtml(properties) {
     })
     .join("");
   return `<table class="popup-table">${rows}</table>`;
+}
+
+function changePopupHtml(properties, canReview) {
+  const table = popupHtml(properties);
+  if (!canReview) return table;
+  const id = Number(properties.id);
+  return (
+    `${table}<form class="review" data-change="${id}">` +
+    `<input id="reviewer-${id}" name="reviewer" placeholder="your name" maxlength="100" required />` +
+    `<textarea id="comment-${id}" name="comment" placeholder="comment" maxlength="2000"></textarea>` +
+    `<button type="button" id="confirm-${id}" data-decision="confirm">confirm</button>` +
+    `<button type="button" id="reject-${id}" data-decision="reject">reject</button>` +
+    `<div class="review-status" id="review-status-${id}"></div></form>`
+  );
+}
+
+async function decide(id, decision, reviewer, comment) {
+  const response = await fetch(`/api/changes/${id}/${decision}`, {
+    method: "POST",
+    headers: { "Content-Type": "application/json" },
+    body: JSON.stringify({ reviewer, comment }),
+  });
+  if (!response.ok) throw new Error(`HTTP ${response.status} ${await response.text()}`);
+  return response.json();
 }
 
 function geojsonLayer(collection, style, pane) {
@@ -81,9 +112,13 @@ function legend(counts, diffKinds) {
       `<h4>confidence</h4><div class="ramp" style="background:linear-gradient(to right,${VIRIDIS.join(",")})"></div>` +
       `<div class="ticks"><span>0</span><span>0.5</span><span>1</span></div>` +
       `<h4>classes</h4>${classRows}` +
-      `<h4>layers</h4><div>map: ${counts.map}</div><div>provisional: ${counts.provisional}</div>` +
+      `<h4>layers</h4><div><span class="swatch" style="background:#555;height:3px"></span>map: ${counts.map}</div>` +
+      `<div><span class="swatch dashed" style="background:#aaa;height:2px"></span>provisional (below the publish threshold): ${counts.provisional}</div>` +
       `<h4>diff vs parent</h4>${kindRows}` +
-      `<h4>changes</h4><div id="changes-count"><span class="swatch" style="background:${CHANGES_COLOUR};height:6px"></span>${counts.changes} changes</div>`;
+      `<h4>changes of the world</h4><div id="changes-count">${counts.changes} changes</div>` +
+      Object.entries(STATUS_STYLE)
+        .map(([k, st]) => `<div><span class="swatch" style="background:${st.color};height:${st.weight}px"></span>${k}</div>`)
+        .join("");
     return div;
   };
   return control;
@@ -119,12 +154,40 @@ async function main() {
     collections.diff,
     (p) => ({ color: DIFF_COLOURS[p.kind] || "#777", fillColor: DIFF_COLOURS[p.kind] || "#777", weight: 7, opacity: 0.4, fillOpacity: 0.25 }),
     "diff",
-  ).addTo(map);
-  overlays[`changes (${collections.changes.features.length})`] = geojsonLayer(
-    collections.changes,
-    () => ({ color: CHANGES_COLOUR, weight: 4 }),
-    "changes",
-  ).addTo(map);
+  ); // off by default: it crowds the map; the layer control turns it on
+  const changeLayers = {};
+  const changesLayer = L.geoJSON(collections.changes, {
+    pane: "changes",
+    style: (feature) => STATUS_STYLE[feature.properties.status] || STATUS_STYLE.open,
+    onEachFeature: (feature, layer) => {
+      changeLayers[feature.properties.id] = layer;
+      layer.bindPopup(() => changePopupHtml(feature.properties, release.reviews));
+    },
+  }).addTo(map);
+  map.on("popupopen", (event) => {
+    const form = event.popup.getElement().querySelector("form.review");
+    if (!form) return;
+    const id = Number(form.dataset.change);
+    for (const button of form.querySelectorAll("button")) {
+      button.addEventListener("click", async () => {
+        const status = document.getElementById(`review-status-${id}`);
+        const reviewer = document.getElementById(`reviewer-${id}`).value;
+        const comment = document.getElementById(`comment-${id}`).value;
+        try {
+          const stored = await decide(id, button.dataset.decision, reviewer, comment);
+          const layer = changeLayers[id];
+          Object.assign(layer.feature.properties, stored);
+          layer.setStyle(STATUS_STYLE[stored.status] || STATUS_STYLE.open);
+          status.textContent = `${stored.status} by ${stored.reviewer}`;
+          window.gnmapView.lastDecision = stored;
+        } catch (error) {
+          status.textContent = `not stored: ${error.message}`;
+          window.gnmapView.lastError = String(error.message || error);
+        }
+      });
+    }
+  });
+  overlays[`changes (${collections.changes.features.length})`] = changesLayer;
   L.control.layers(null, overlays, { collapsed: false }).addTo(map);
   L.control.scale({ imperial: false }).addTo(map);
 
@@ -139,7 +202,13 @@ async function main() {
   }
   if (bounds.isValid()) map.fitBounds(bounds, { padding: [20, 20] });
   else map.setView([0, 0], 2);
-  window.gnmapView = { loaded: true, counts, release };
+  const openChange = (id) => {
+    const layer = changeLayers[id];
+    if (!layer) return false;
+    layer.openPopup(layer.getBounds().getCenter());
+    return true;
+  };
+  window.gnmapView = { loaded: true, counts, release, openChange };
 }
 
 main().catch((error) => {
