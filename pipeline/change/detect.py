@@ -42,7 +42,6 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import shapely
-from scipy import ndimage
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
 from pipeline.core.elements import CATEGORIES, Category, FloatArray
@@ -221,7 +220,6 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
             continue
         rates = estimate_rates(record.seen, config)
         found = piece_changes(record.seen, rates, h, config)
-        found = _strongest(found + move_changes(record, rates, h + math.log(2.0), grid, config))
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -401,104 +399,6 @@ def piece_changes(seen: npt.NDArray[np.int8], rates: Rates, h: float, config: Fr
     return out
 
 
-def move_changes(
-    record: PieceRecord, rates: Rates, h: float, grid: TileGrid, config: FreshnessConfig
-) -> list[PieceChange]:
-    """Moves tested jointly: for every two pieces of the class between ``aside_within_m`` and
-    ``moved_within_m`` apart (an old place ``a`` and a new one ``b``), one CUSUM over the tours
-    that sensed either, each tour adding its removal evidence at ``a`` and its addition evidence
-    at ``b``. A move is seen at both places by the same tours, so it gathers evidence about as
-    fast as a removal and an addition together (``I`` of about 2.1 nats per tour at ``p = 0.65``
-    against 0.8 and 1.3 apart). ``h``: the threshold for this second family of tests (the caller
-    adds ``ln 2``: two families, each within half the budget). The state before (``a`` present,
-    ``b`` absent) must be established by ``h`` too. An alarm is reported as a removal at ``a`` and
-    an addition at ``b``, paired into one move by :func:`_pair_moves`."""
-    out: list[PieceChange] = []
-    for a, b in _move_pairs(record.labels, grid, config):
-        xa, xb = record.seen[:, a], record.seen[:, b]
-        steps = np.flatnonzero((xa >= 0) | (xb >= 0))
-        if len(steps) < config.min_tours_before + config.min_tours_after:
-            continue
-        xa, xb = xa[steps], xb[steps]
-        p, q = rates.p, rates.q
-        for _ in range(2):  # as _cusum_change: the old place's own rate before the change, second
-            llr = _evidence(xa, p, q, present_after=False) + _evidence(xb, rates.p, q, present_after=True)
-            reset, peak = _cusum(llr)
-            if reset < 0:
-                break
-            pre = xa[: reset + 1]
-            hits, n_pre = float((pre == 1).sum()), float((pre >= 0).sum())
-            p = min(max((hits + _PRIOR_TOURS * rates.p) / (n_pre + _PRIOR_TOURS), 2 * q), _RATE_BOUNDS[1])
-        if reset < 0 or peak < h:
-            continue
-        n_before, n_after = reset + 1, len(steps) - reset - 1
-        if n_before < config.min_tours_before or n_after < config.min_tours_after:
-            continue
-        # before: a present (against absent) and b absent (against present), by h together
-        pre_llr = -_evidence(xa[: reset + 1], p, q, present_after=False).sum()
-        pre_llr -= _evidence(xb[: reset + 1], rates.p, q, present_after=True).sum()
-        if pre_llr < h:
-            continue
-        lo, hi = _dating_interval(llr, reset)
-        when = (int(steps[reset]), int(steps[lo]), int(steps[hi + 1]))
-        out.append(PieceChange(a, ChangeKind.REMOVED, *when, peak, n_before, n_after))
-        out.append(PieceChange(b, ChangeKind.ADDED, *when, peak, n_before, n_after))
-    return out
-
-
-def _move_pairs(labels: npt.NDArray[np.int32], grid: TileGrid, config: FreshnessConfig) -> list[tuple[int, int]]:
-    """(a, b) piece indices, both orders, of pieces whose nearest pixels are more than
-    ``aside_within_m`` and at most ``moved_within_m`` apart (a line beside a line, not the next
-    piece of the same line)."""
-    far_px = max(1, round(config.moved_within_m / grid.resolution_m))
-    aside_px = max(1, round(config.aside_within_m / grid.resolution_m))
-    far_k = np.ones((2 * far_px + 1,) * 2, np.uint8)
-    aside_k = np.ones((2 * aside_px + 1,) * 2, np.uint8)
-    pairs = []
-    size = labels.shape[0]
-    for b, sl in enumerate(ndimage.find_objects(labels)):
-        if sl is None:
-            continue
-        rows = slice(max(0, sl[0].start - far_px), min(size, sl[0].stop + far_px))
-        cols = slice(max(0, sl[1].start - far_px), min(size, sl[1].stop + far_px))
-        sub = labels[rows, cols]
-        mask = (sub == b + 1).astype(np.uint8)
-        close = set(np.unique(sub[cv2.dilate(mask, aside_k) > 0]).tolist())
-        within = set(np.unique(sub[cv2.dilate(mask, far_k) > 0]).tolist())
-        pairs += [(a - 1, b) for a in sorted(within - close - {0})]
-    return pairs
-
-
-def _evidence(x: npt.NDArray[np.int8], p: float, q: float, *, present_after: bool) -> npt.NDArray[np.float64]:
-    """Per observation (1 drawn, 0 missed, -1 not sensed: 0 nats), the log likelihood ratio of the
-    after-law against the before-law (``present_after``: an addition, else a removal)."""
-    hit, miss = math.log(p / q), math.log((1 - p) / (1 - q))
-    sign = 1.0 if present_after else -1.0
-    return np.where(x == 1, sign * hit, np.where(x == 0, sign * miss, 0.0))
-
-
-def _cusum(llr: npt.NDArray[np.float64]) -> tuple[int, float]:
-    """(last reset, peak since it) of Page's CUSUM ``S = max(0, S + l)`` over ``llr``; reset -1:
-    the sum never returned to 0 (the excursion runs from the first observation)."""
-    s, reset, peak = 0.0, -1, 0.0
-    for t, step in enumerate(llr):
-        s = max(0.0, s + float(step))
-        if s == 0.0:
-            reset, peak = t, 0.0
-        peak = max(peak, s)
-    return reset, peak
-
-
-def _strongest(found: list[PieceChange]) -> list[PieceChange]:
-    """One change per piece and kind: the strongest (a piece may alarm alone and in a move)."""
-    best: dict[tuple[int, ChangeKind], PieceChange] = {}
-    for f in found:
-        key = (f.piece, f.kind)
-        if key not in best or f.score > best[key].score:
-            best[key] = f
-    return list(best.values())
-
-
 def _cusum_change(
     drawn: npt.NDArray[np.bool_], rates: Rates, h: float, kind: ChangeKind, config: FreshnessConfig
 ) -> tuple[int, int, int, float, int, int] | None:
@@ -515,7 +415,12 @@ def _cusum_change(
         hit_llr = math.log(p / q) if present_after else math.log(q / p)
         miss_llr = math.log((1 - p) / (1 - q)) if present_after else math.log((1 - q) / (1 - p))
         llr = np.where(drawn, hit_llr, miss_llr)
-        reset, peak = _cusum(llr)
+        s, reset, peak = 0.0, -1, 0.0
+        for t, step in enumerate(llr):
+            s = max(0.0, s + float(step))
+            if s == 0.0:
+                reset, peak = t, 0.0
+            peak = max(peak, s)
         if reset < 0:
             return None  # the excursion runs from the first observation: no state before it
         before = drawn[: reset + 1]

@@ -63,26 +63,6 @@ def test_a_line_moved_by_two_metres_is_one_move() -> None:
         assert outline.buffer(1e-6).contains(shapely.Point(GRID.xy_m_from_px(KEY, np.array([[140.0, row]]))[0]))
 
 
-def test_a_move_is_found_sooner_than_its_removal_alone() -> None:
-    # seeded tours drawing the line with p = 0.65, 2 m further after the change: the joint test
-    # of the old and the new place gathers the evidence of both (about 2.1 nats a tour, not 0.8)
-    rng = np.random.default_rng(11)
-    before = [[140] if rng.random() < 0.65 else [] for _ in range(30)]
-    after = [[150] if rng.random() < 0.65 else [] for _ in range(40)]
-
-    def delay(post: list[list[int]], kind: ChangeKind) -> int:
-        return next(
-            n
-            for n in range(3, len(post) + 1)
-            if any(
-                c.kind is kind for c in detect_tile_changes(_tours(before + post[:n]), GRID, FreshnessConfig()).changes
-            )
-        )
-
-    moved, removed = delay(after, ChangeKind.MOVED), delay([[]] * 40, ChangeKind.REMOVED)
-    assert moved < removed, (moved, removed)
-
-
 def test_moves_farther_than_moved_within_are_an_addition_and_a_removal() -> None:
     changes = detect_tile_changes(_tours([[100]] * 6 + [[200]] * 5), GRID, FreshnessConfig()).changes
     assert sorted(c.kind for c in changes) == [ChangeKind.ADDED, ChangeKind.REMOVED]
