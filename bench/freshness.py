@@ -41,7 +41,7 @@ from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.change.config import FreshnessConfig
 from pipeline.change.detect import Rates, TileChange, detect_tile_changes, tile_statistics
-from pipeline.core.elements import VectorMap
+from pipeline.core.elements import VectorMap, element_geometry
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
@@ -50,6 +50,7 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import TileObservations, observe_tile, tours_by_tile
 from pipeline.release.builder import build_full_release, tile_inputs
+from pipeline.release.diff import diff_releases
 from pipeline.sim.changes import (
     ALL_KINDS,
     ChangeKind,
@@ -131,10 +132,13 @@ class FreshnessResult:
     outcomes: list[ChangeOutcome]
     false_changes: int
     false_nights: int
+    listed_at_end: int
     maps_changed: dict[str, EvaluationResult]
     maps_unchanged: dict[str, EvaluationResult]
     n_changed_tiles: int
     seconds: dict[str, float]
+    stability: list[NightStability] = field(default_factory=list)
+    drawn_old: dict[str, int] = field(default_factory=dict)
 
     @property
     def false_per_10km2_night(self) -> float:
@@ -159,10 +163,13 @@ class FreshnessResult:
             ],
             "false_changes": self.false_changes,
             "false_nights": self.false_nights,
+            "listed_at_end": self.listed_at_end,
             "false_per_10km2_night": self.false_per_10km2_night,
             "maps_changed": {k: v.as_dict() for k, v in self.maps_changed.items()},
             "maps_unchanged": {k: v.as_dict() for k, v in self.maps_unchanged.items()},
             "n_changed_tiles": self.n_changed_tiles,
+            "stability": [{"n_parent": n.n_parent, "kept": n.kept, "noise": n.noise} for n in self.stability],
+            "changed_places_drawn_old": self.drawn_old,
             "seconds": self.seconds,
         }
 
@@ -271,8 +278,9 @@ def _information_nats(change: WorldChange, rates: Rates) -> float:
 
 def false_changes(
     world: Sequence[WorldTour], grid: TileGrid, config: FreshnessConfig, nights: int
-) -> tuple[int, list[TileChange]]:
-    """(changes new at each of the last ``nights`` nights on an unchanged world, summed; them)."""
+) -> tuple[int, list[TileChange], int]:
+    """(changes new at each of the last ``nights`` nights on an unchanged world, summed; them; the
+    changes listed after the last night: every one is false, the world did not change)."""
     index = tours_by_tile(world, grid)
     observed = {k: observe_tile(v, k, grid) for k, v in sorted(index.items())}
     n_nights = len(world) // TOURS_PER_NIGHT
@@ -295,7 +303,64 @@ def false_changes(
                 ):
                     found.append(c)
             listed[key] = tonight
-    return len(found), found
+    return len(found), found, sum(len(v) for v in listed.values())
+
+
+@dataclass(frozen=True, slots=True)
+class NightStability:
+    """One night of new tours on the unchanged city, release against its parent (map and
+    provisional layers together).
+
+    Attributes:
+        n_parent: the parent's features.
+        kept: of them, those the release has with the same id and geometry within ``KEEP_M``.
+        noise: features the diff reports added, removed or moved (more than 5 cm): all of it is
+            re-fusion noise, the world did not change.
+    """
+
+    n_parent: int
+    kept: int
+    noise: int
+
+    @property
+    def kept_share(self) -> float:
+        return self.kept / max(self.n_parent, 1)
+
+    @property
+    def noise_share(self) -> float:
+        return self.noise / max(self.n_parent, 1)
+
+
+#: A feature of an unchanged place "keeps its geometry" within this, metres (the issue's target).
+KEEP_M = 0.5
+
+
+def stability(
+    world: Sequence[WorldTour], grid: TileGrid, method: FusionMethod, config: FreshnessConfig, nights: int
+) -> list[NightStability]:
+    """The last ``nights`` nights of ``world`` (unchanged), each published as a full release on the
+    previous night's (:func:`pipeline.release.builder.build_full_release`, tiles fused again only
+    where the night's tours reached, as the service's cache does), against its parent."""
+    n_nights = len(world) // TOURS_PER_NIGHT
+    first = max(1, n_nights - nights)
+    cache: dict[tuple[TileKey, tuple[str, ...]], Any] = {}
+    parent = build_full_release(
+        tile_inputs(world[: first * TOURS_PER_NIGHT], grid), grid, method, freshness=config, cache=cache
+    )
+    out = []
+    for night in range(first + 1, n_nights + 1):
+        tiles = tile_inputs(world[: night * TOURS_PER_NIGHT], grid)
+        release = build_full_release(tiles, grid, method, parent=parent, freshness=config, cache=cache)
+        diff = diff_releases(
+            [(r.feature_id, r.element()) for r in parent.features],
+            [(r.feature_id, r.element()) for r in release.features],
+        )
+        moved_far = {m.feature_id for m in diff.moved if m.max_displacement_m > KEEP_M}
+        n_moved_near = len(diff.moved) - len(moved_far)
+        kept = len(diff.unchanged) + n_moved_near
+        out.append(NightStability(len(parent.features), kept, len(diff.added) + len(diff.removed) + len(diff.moved)))
+        parent = release
+    return out
 
 
 def _map_results(
@@ -306,10 +371,10 @@ def _map_results(
     grid: TileGrid,
     method: FusionMethod,
     config: FreshnessConfig,
-) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int]:
+) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int, dict[str, int]]:
     """The changed and the unchanged tiles: the published map (:func:`pipeline.release.builder.build_full_release`)
     of every tour without the change test (today's fusion), with it (time-aware), and of the post-change
-    tours only."""
+    tours only; and per map, the changed places it still draws the old way (:func:`_drawn_old`)."""
     gt = apply_changes(scenario.road_map, changes, max((c.at_ns for c in changes), default=0)).elements
     places = shapely.union_all([shapely.buffer(c.where_xy_m(), MATCH_M) for c in changes])
     changed_keys = set(_keys_meeting(grid, places, with_halo=False))
@@ -327,7 +392,29 @@ def _map_results(
     on_unchanged = {
         k: evaluate_maps(maps[k], gt, grid, tiles=sorted(unchanged_keys)) for k in ("today (every tour)", "time-aware")
     }
-    return on_changed, on_unchanged, len(changed_keys & all_keys)
+    old_way = {k: sum(_drawn_old(c, m) for c in changes) for k, m in maps.items()}
+    return on_changed, on_unchanged, len(changed_keys & all_keys), old_way
+
+
+def _drawn_old(change: WorldChange, published: VectorMap) -> bool:
+    """The map still draws an element the change removed: a feature of its class covers at least
+    half of it within ``2 x KEEP_M`` (1 m; a moved line's new place is at least 0.5 m away)."""
+    for gone in change.removed:
+        near = [
+            element_geometry(e)
+            for e in published.elements
+            if e.category is gone.category and shapely.distance(element_geometry(e), element_geometry(gone)) < 1.0
+        ]
+        if not near:
+            continue
+        shape = element_geometry(gone)
+        covered = shapely.intersection(
+            shape.boundary if gone.category.is_polygon else shape, shapely.buffer(shapely.union_all(near), 2 * KEEP_M)
+        )
+        whole = shapely.length(shape.boundary if gone.category.is_polygon else shape)
+        if whole > 0 and shapely.length(covered) >= 0.5 * whole:
+            return True
+    return False
 
 
 def _area_km2(road_map: RoadMap) -> float:
@@ -343,6 +430,7 @@ def run_freshness(
     config: FreshnessConfig | None = None,
     *,
     false_nights: int = 4,
+    stability_nights: int = 3,
     with_maps: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[FreshnessResult]:
@@ -363,13 +451,16 @@ def run_freshness(
         outcomes = detection_outcomes(changes, world, n_before, grid, config)
         seconds["detect"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        n_false, _ = false_changes(unchanged_world, grid, config, false_nights)
+        n_false, _, listed_at_end = false_changes(unchanged_world, grid, config, false_nights)
         seconds["false_changes"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        on_changed, on_unchanged, n_changed = (
-            _map_results(scenario, changes, world, n_before, grid, method, config) if with_maps else ({}, {}, 0)
+        on_changed, on_unchanged, n_changed, old_way = (
+            _map_results(scenario, changes, world, n_before, grid, method, config) if with_maps else ({}, {}, 0, {})
         )
         seconds["maps"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        steady = stability(unchanged_world, grid, method, config, stability_nights) if with_maps else []
+        seconds["stability"] = time.perf_counter() - t0
         area_km2 = _area_km2(scenario.road_map)
         nights = min(false_nights, len(unchanged_world) // TOURS_PER_NIGHT - 1)
         out.append(
@@ -381,10 +472,13 @@ def run_freshness(
                 outcomes,
                 n_false,
                 nights,
+                listed_at_end,
                 on_changed,
                 on_unchanged,
                 n_changed,
                 {k: round(v, 1) for k, v in seconds.items()},
+                steady,
+                old_way,
             )
         )
         log(f"[{scenario.name}] {markdown_report(out[-1:])}")
@@ -416,18 +510,42 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
             f"| {'all' if kind is None else kind.value} | {len(mine)} | {len(ever)} | {median_lat:.1f} |"
             f" {median_bound:.1f} | {ratio} | {dated} of {len(ever)} | {', '.join(as_kinds) or '-'} |"
         )
-    lines += ["", "| city | area km^2 | nights | false changes | per 10 km^2 and night |", "|---|---:|---:|---:|---:|"]
+    lines += [
+        "",
+        "| city | area km^2 | nights | false changes | per 10 km^2 and night | listed after the last night |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
     for r in results:
         rate = f"{r.false_per_10km2_night:.1f}"
-        lines.append(f"| {r.scenario} | {r.area_km2:.2f} | {r.false_nights} | {r.false_changes} | {rate} |")
+        lines.append(
+            f"| {r.scenario} | {r.area_km2:.2f} | {r.false_nights} | {r.false_changes} | {rate} | {r.listed_at_end} |"
+        )
+    if any(r.stability for r in results):
+        lines += [
+            "",
+            f"| city | nights | features | kept id and geometry (within {KEEP_M} m) | diff noise |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for r in results:
+            if r.stability:
+                n = sum(s.n_parent for s in r.stability)
+                kept = sum(s.kept for s in r.stability) / max(n, 1)
+                noise = sum(s.noise for s in r.stability) / max(n, 1)
+                lines.append(f"| {r.scenario} | {len(r.stability)} | {n} | {100 * kept:.1f} % | {100 * noise:.1f} % |")
     if any(r.maps_changed for r in results):
-        lines += ["", "| city | tiles | map | F1 changed tiles | F1 unchanged tiles |", "|---|---:|---|---:|---:|"]
+        lines += [
+            "",
+            "| city | tiles | map | F1 changed tiles | F1 unchanged tiles | changed places drawn the old way |",
+            "|---|---:|---|---:|---:|---:|",
+        ]
         for r in results:
             for label, res in r.maps_changed.items():
                 other = r.maps_unchanged.get(label)
+                old = r.drawn_old.get(label)
                 lines.append(
                     f"| {r.scenario} | {r.n_changed_tiles} | {label} | {percent_cell(res.pixel.F1)} |"
                     f" {percent_cell(other.pixel.F1) if other else '-'} |"
+                    f" {'-' if old is None else f'{old} of {len(r.outcomes)}'} |"
                 )
     return "\n".join(lines)
 

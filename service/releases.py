@@ -24,7 +24,7 @@ from pipeline.core.tiles import TileKey
 from pipeline.core.tours import utc_text
 from pipeline.fusion.registry import UntrustedModelError, fusion_key, model_is_trusted
 from pipeline.release.builder import AREA_TILES, FusedOutput
-from pipeline.release.changes import change_rows
+from pipeline.release.changes import change_rows, changed_area
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import (
     PublishPlan,
@@ -113,19 +113,19 @@ def publish_features(
         new_tiles = {k: f.elements for k, f in fused.items()}
         copied_in_db = 0
         parent_changes = q.changes_of_release(session, parent.id) if parent is not None else []
+        changes = change_rows([c for f in fused.values() for c in f.changes], release.id, parent_changes)
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             near_box = incremental_read_box(grid, list(new_tiles))
             near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
-            plan = plan_incremental_release(new_tiles, grid, near)
+            plan = plan_incremental_release(new_tiles, grid, near, changed=changed_area(changes))
             updated = {(k.ix, k.iy) for k in new_tiles}  # the other tiles' changes stay as they were
             q.add_changes(session, release.id, [r for r in parent_changes if r.tile not in updated])
         else:
             previous = q.features_of_release(session, parent.id) if parent is not None else []
-            plan = plan_full_release(new_tiles, grid, previous)
+            plan = plan_full_release(new_tiles, grid, previous, changed=changed_area(changes))
         q.add_features(session, release.id, plan.rows(thresholds or {}))
-        tile_changes = [c for f in fused.values() for c in f.changes]
-        q.add_changes(session, release.id, change_rows(tile_changes, release.id, parent_changes))
+        q.add_changes(session, release.id, changes)
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         full_stats = release_stats(

@@ -13,7 +13,7 @@ Frames: everything is in the region's metric CRS (``xy_m``), metres.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, MutableMapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -125,6 +125,7 @@ def build_full_release(
     vectorize_config: VectorizeConfig | None = None,
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
+    cache: MutableMapping[tuple[TileKey, tuple[str, ...]], FusedOutput] | None = None,
 ) -> Release:
     """A full release of ``tiles`` (:func:`tile_inputs`), as the nightly rebuild publishes it.
 
@@ -135,18 +136,24 @@ def build_full_release(
     a parent). ``thresholds``: the publish threshold per category (default: the method's
     confidence model's; none publishes every feature in the map). ``vectorize_config``,
     ``stitch_config``, ``id_config``: the service's defaults unless given (for the benchmarks
-    that vary them).
+    that vary them). ``cache``: fused tiles by (tile, its tours' ids), as the service's fusion
+    cache holds them: a tile whose tours did not change since the last build is not fused again
+    (one method and configuration per cache).
     """
     keys = sorted(tiles)
     rid = release_id if release_id is not None else (parent.release_id + 1 if parent is not None else 1)
     if thresholds is None:
         thresholds = method.confidence.thresholds() if method.confidence is not None else {}
     fused: dict[TileKey, FusedOutput] = {}
-    for start in range(0, len(keys), batch_size):
-        batch = [(k, tiles[k]) for k in keys[start : start + batch_size]]
+    cache = cache if cache is not None else {}
+    todo = [k for k in keys if (k, tuple(t.tour_id for t in tiles[k])) not in cache]
+    for start in range(0, len(todo), batch_size):
+        batch = [(k, tiles[k]) for k in todo[start : start + batch_size]]
         payloads = fuse_payloads(batch, grid, method, freshness, vectorize_config)
-        for (key, _), payload in zip(batch, payloads, strict=True):
-            fused[key] = FusedOutput.from_payload(payload, grid.crs)
+        for (key, tours), payload in zip(batch, payloads, strict=True):
+            cache[(key, tuple(t.tour_id for t in tours))] = FusedOutput.from_payload(payload, grid.crs)
+    for key in keys:
+        fused[key] = cache[(key, tuple(t.tour_id for t in tiles[key]))]
     parent_rows = parent.features if parent is not None else []
     parent_changes = parent.changes if parent is not None else []
     building: dict[str, FeatureRow] = {}

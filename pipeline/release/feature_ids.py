@@ -17,7 +17,9 @@ have the same category and
 Candidates come from a shapely STRtree; pairs are taken best first (lowest Chamfer distance, or
 lowest ``1 - IoU``), one-to-one. Unmatched features get a new deterministic id: the uuid5 (32 hex
 characters) of the category, the vertices rounded to ``id_round_m`` and ``release_seed``, made
-unique against every id in use. The difference of two releases is :mod:`pipeline.release.diff`.
+unique against every id in use. A feature that keeps its id also keeps its geometry while the
+new one stays within ``keep_geometry_within_m`` of it and the world did not change there
+(:func:`keep_unchanged_geometry`). The difference of two releases is :mod:`pipeline.release.diff`.
 """
 
 from __future__ import annotations
@@ -59,6 +61,12 @@ class IdMatchConfig:
             separately managed regions gets different ids.
         id_round_m: vertices are rounded to this before hashing a new id (ids are reproducible
             across platforms despite floating-point noise).
+        keep_geometry_within_m: a feature that keeps its id keeps its previous geometry too while
+            the new one lies within this of it (Hausdorff distance) and no detected change of the
+            world meets it: re-fusion noise (a few more tours move a line by centimetres to
+            decimetres) is not published as a change of geometry. 0.5 m: the map metric's
+            tolerance, within which a downstream user sees the same element (0: always the new
+            geometry).
     """
 
     max_chamfer_m: float = 1.0
@@ -68,6 +76,7 @@ class IdMatchConfig:
     max_samples: int = 100
     release_seed: str = ""
     id_round_m: float = 0.01
+    keep_geometry_within_m: float = 0.5
 
     def __post_init__(self) -> None:
         lo, hi = self.length_ratio
@@ -79,6 +88,8 @@ class IdMatchConfig:
             raise ValueError("min_iou must be in [0, 1)")
         if not (self.sample_step_m > 0 and self.id_round_m > 0) or self.max_samples < 2:
             raise ValueError("sample_step_m and id_round_m must be > 0, max_samples >= 2")
+        if not (self.keep_geometry_within_m >= 0 and math.isfinite(self.keep_geometry_within_m)):
+            raise ValueError("keep_geometry_within_m must be finite and >= 0")
 
 
 #: uuid5 namespace of GNMap feature ids.
@@ -248,3 +259,35 @@ def check_feature_ids(ids: Sequence[str]) -> None:
     bad = [fid for fid in ids if not fid or len(fid) > MAX_ID_LENGTH]
     if bad:
         raise ValueError(f"feature ids must be 1..{MAX_ID_LENGTH} characters, got {bad[0]!r}")
+
+
+def keep_unchanged_geometry(
+    ids: Sequence[str],
+    fresh: Sequence[StitchedFeature],
+    previous: Sequence[tuple[str, MapElement]],
+    changed: shapely.Geometry | None = None,
+    config: IdMatchConfig | None = None,
+) -> list[StitchedFeature]:
+    """``fresh`` with the previous geometry of every feature that kept its id (``ids[i]`` among
+    ``previous``) and whose new geometry lies within ``keep_geometry_within_m`` of the previous one
+    (Hausdorff, CRS metres), unless it meets ``changed`` (where the world changed, the new geometry
+    is the news). Its tour counts and confidence are the new ones: the evidence is refreshed, the
+    drawing is not re-drawn."""
+    config = config or IdMatchConfig()
+    if config.keep_geometry_within_m <= 0 or not previous:
+        return list(fresh)
+    before = dict(previous)
+    out = []
+    for fid, f in zip(ids, fresh, strict=True):
+        old = before.get(fid)
+        if old is None or old.category is not f.element.category:
+            out.append(f)
+            continue
+        new_geom, old_geom = _geometry(f.element), _geometry(old)
+        near = shapely.hausdorff_distance(new_geom, old_geom) <= config.keep_geometry_within_m
+        if near and (changed is None or not shapely.intersects(changed, new_geom)):
+            e = f.element
+            out.append(StitchedFeature(old.with_evidence(e.score, e.n_tours, e.n_sensed), f.tiles, f.n_pieces))
+        else:
+            out.append(f)
+    return out

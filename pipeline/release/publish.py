@@ -33,8 +33,8 @@ from pipeline.core.elements import Category, MapElement, element_geometry
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
 from pipeline.fusion.confidence import is_published
-from pipeline.release.changes import ChangeRow, change_rows
-from pipeline.release.feature_ids import IdMatchConfig, assign_feature_ids
+from pipeline.release.changes import ChangeRow, change_rows, changed_area
+from pipeline.release.feature_ids import IdMatchConfig, assign_feature_ids, keep_unchanged_geometry
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 
 if TYPE_CHECKING:
@@ -132,13 +132,17 @@ def plan_full_release(
     parent: Sequence[FeatureRow],
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
+    changed: shapely.Geometry | None = None,
 ) -> PublishPlan:
     """Stitch every tile's fused output (CRS metres) into one layer; features matching one of the
-    ``parent`` release's (all its rows; none for a first release) keep its id."""
+    ``parent`` release's (all its rows; none for a first release) keep its id, and its geometry
+    unless they moved or ``changed`` (where the world changed) meets them
+    (:func:`pipeline.release.feature_ids.keep_unchanged_geometry`)."""
     previous = [(r.feature_id, r.element()) for r in parent]
     with timed("stitching"):
         fresh = stitch_tiles(new_tiles, grid, stitch_config)
         ids = assign_feature_ids(fresh, previous, id_config)
+        fresh = keep_unchanged_geometry(ids, fresh, previous, changed, id_config)
     return PublishPlan((), tuple(zip(ids, fresh, strict=True)))
 
 
@@ -148,8 +152,10 @@ def plan_incremental_release(
     parent_near: Sequence[FeatureRow],
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
+    changed: shapely.Geometry | None = None,
 ) -> PublishPlan:
-    """Re-stitch around the re-fused tiles ``new_tiles`` (their new outputs, CRS metres).
+    """Re-stitch around the re-fused tiles ``new_tiles`` (their new outputs, CRS metres); ids and
+    geometry are kept as by :func:`plan_full_release`.
 
     ``parent_near``: the parent's rows within :func:`incremental_read_box` of those tiles (the
     parent's other features are copied as they are, by the caller). Those that
@@ -162,6 +168,7 @@ def plan_incremental_release(
         used = {r.feature_id for r in kept}
         candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
         ids = assign_feature_ids(fresh, candidates, id_config)
+        fresh = keep_unchanged_geometry(ids, fresh, candidates, changed, id_config)
     return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
 
 
@@ -234,6 +241,7 @@ def plan_release_area(
     taken_ids: Collection[str],
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
+    changed: shapely.Geometry | None = None,
 ) -> AreaPlan:
     """Stitch one area's fused tiles into a release being built area by area.
 
@@ -253,6 +261,7 @@ def plan_release_area(
         held = set(taken_ids) - set(replaced)
         candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in held]
         ids = assign_feature_ids(fresh, candidates, id_config)
+        fresh = keep_unchanged_geometry(ids, fresh, candidates, changed, id_config)
     clash = held.intersection(ids)
     if clash:
         raise ValueError(f"feature id {sorted(clash)[0]} would be used twice in the release")
@@ -292,14 +301,13 @@ def area_update(
     (:func:`service.releases.publish_area`) and the in-memory builder
     (:func:`pipeline.release.builder.build_full_release`) both publish through this."""
     new_tiles = {k: f.elements for k, f in fused.items()}
-    plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken_ids, stitch_config, id_config)
     tile_changes = [c for f in fused.values() for c in f.changes]
-    return AreaUpdate(
-        plan.replaced,
-        plan.rows(thresholds),
-        change_rows(tile_changes, release_id, parent_changes),
-        len(plan.fresh),
-    )
+    changes = change_rows(tile_changes, release_id, parent_changes)
+    # a change the test claims moves geometry by more than the keeping tolerance anyway (moves
+    # under aside_within_m are not claimed); the area's own changes stop the keeping outright
+    changed = changed_area(changes)
+    plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken_ids, stitch_config, id_config, changed)
+    return AreaUpdate(plan.replaced, plan.rows(thresholds), changes, len(plan.fresh))
 
 
 def features_near(rows: Iterable[FeatureRow], bounds_m: tuple[float, float, float, float]) -> list[FeatureRow]:

@@ -29,7 +29,11 @@ def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) ->
     assert set(result.maps_changed) == {"today (every tour)", "time-aware", "post-change tours only"}
     assert set(result.maps_unchanged) == {"today (every tour)", "time-aware"} and result.n_changed_tiles > 0
     assert result.false_nights == 1 and result.false_per_10km2_night >= 0
+    assert result.stability and all(0 <= n.kept <= n.n_parent for n in result.stability)
+    assert set(result.drawn_old) == set(result.maps_changed)
+    assert all(0 <= v <= len(result.outcomes) for v in result.drawn_old.values())
+    assert all(o.bound is None or o.bound > 0 for o in result.outcomes)
     report = markdown_report([result])
-    assert "| all |" in report and "| tiny |" in report
+    assert "| all |" in report and "| tiny |" in report and "diff noise" in report
     js, md = write_freshness([result], FreshnessConfig(), tmp_path)
     assert json.loads(js.read_text())["results"][0]["scenario"] == "tiny" and md.read_text().startswith("# Freshness")

@@ -142,3 +142,27 @@ def test_many_features_stay_fast_and_one_to_one() -> None:
     rng = np.random.default_rng(0)
     new = [shifted(e, *rng.uniform(-0.1, 0.1, 2)) for _, e in prev]
     assert assign_feature_ids(new, prev) == [fid for fid, _ in prev]
+
+
+def test_a_feature_that_kept_its_id_keeps_its_geometry_within_the_tolerance() -> None:
+    import shapely
+
+    from pipeline.release.feature_ids import keep_unchanged_geometry
+
+    previous = release()
+    key = TileKey("EPSG:32632", 0, 0)
+    # re-fused: 0.2 m off (noise), 0.8 m off (moved), 0.2 m off inside a changed place, and new
+    fresh = [
+        StitchedFeature(shifted(previous[0][1], 0.0, 0.2).with_evidence(0.9, 5, 7), frozenset({key}), 1),
+        StitchedFeature(shifted(previous[1][1], 0.0, 0.8), frozenset({key}), 1),
+        StitchedFeature(shifted(previous[3][1], 0.2), frozenset({key}), 1),
+        StitchedFeature(el(Category.DIVIDER, (0.0, 40.0), (60.0, 40.0)), frozenset({key}), 1),
+    ]
+    ids = ["div-a", "div-b", "ped-a", "new"]
+    changed = shapely.box(*(ORIGIN + [9.0, -7.0]), *(ORIGIN + [15.0, 0.0]))
+    out = keep_unchanged_geometry(ids, fresh, previous, changed)
+    np.testing.assert_array_equal(out[0].element.xy_m, previous[0][1].xy_m)  # kept, bit for bit
+    assert out[0].element.score == pytest.approx(0.9)  # the evidence is the new one
+    for i in (1, 2, 3):
+        assert out[i] is fresh[i]
+    assert keep_unchanged_geometry(ids, fresh, previous, None, IdMatchConfig(keep_geometry_within_m=0.0)) == fresh
