@@ -22,6 +22,7 @@ Assignment happens once, at ingest: configuring a city later does not move tours
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -37,6 +38,10 @@ from pipeline.core.tours import GeoTour, Tour
 AREA_OF_USE_MARGIN_DEG = 1.0
 #: Longest region name and CRS text, characters (the database columns are this wide).
 MAX_REGION_NAME_LENGTH = 100
+#: A region name: letters, digits, ``_``, ``-`` and ``.``, starting with a letter or a digit. It
+#: goes into file names (``export`` writes ``OUT.<region>.geojson``), event resources
+#: (``gnmap.region.<name>``) and tables, so nothing that is a path, a separator or markup.
+REGION_NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 MAX_CRS_LENGTH = 40
 
 
@@ -90,6 +95,17 @@ def auto_region(lon_deg: float, lat_deg: float, taken: Sequence[str], crs: str |
     return region_for_first_tour(name, lon_deg, lat_deg, crs)
 
 
+def check_region_name(name: str) -> None:
+    """Raises ``ValueError`` unless ``name`` is 1 to :data:`MAX_REGION_NAME_LENGTH` characters of
+    :data:`REGION_NAME_PATTERN`."""
+    if len(name) > MAX_REGION_NAME_LENGTH or not REGION_NAME_PATTERN.fullmatch(name):
+        shown = name if len(name) <= 40 and name.isprintable() else f"{name[:40]!r}... ({len(name)} characters)"
+        raise ValueError(
+            f"region name {shown}: 1-{MAX_REGION_NAME_LENGTH} letters, digits, '_', '-' or '.',"
+            " starting with a letter or a digit"
+        )
+
+
 def configured_region(
     name: str, lonlat_bounds_deg: tuple[float, float, float, float], crs: str | None = None
 ) -> RegionSpec:
@@ -101,8 +117,7 @@ def configured_region(
     lo_lon, lo_lat, hi_lon, hi_lat = (float(v) for v in lonlat_bounds_deg)
     if not name.strip():
         raise ValueError("a region needs a name")
-    if len(name) > MAX_REGION_NAME_LENGTH or not name.isprintable():
-        raise ValueError(f"a region name is 1-{MAX_REGION_NAME_LENGTH} printable characters, got {len(name)}")
+    check_region_name(name)
     if not (-180.0 <= lo_lon < hi_lon <= 180.0 and -90.0 <= lo_lat < hi_lat <= 90.0):
         raise ValueError(
             f"bbox {lonlat_bounds_deg} must be LON_MIN LAT_MIN LON_MAX LAT_MAX with min < max,"

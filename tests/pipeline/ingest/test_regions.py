@@ -111,3 +111,15 @@ def test_a_tour_in_no_region_has_none_and_a_clear_reason() -> None:
     assert "(-122.40000, 37.80000)" in reason and "'west', 'east'" in reason and "gnmap regions add" in reason
     assert "none configured" in no_region_reason(far, [])
     assert "no frames or elements" in no_region_reason(np.zeros((0, 2)), [WEST])
+
+
+@pytest.mark.parametrize("name", ["../../etc/x", "a|b", "a/b", ".hidden", "-flag", "two words", "x" * 101, "é"])
+def test_region_names_are_a_safe_set(name: str) -> None:
+    # a name goes into export file names, event resources and tables (#28 item 14)
+    with pytest.raises(ValueError, match="region name"):
+        configured_region(name, (8.3, 48.9, 8.5, 49.1))
+
+
+def test_usual_region_names_pass() -> None:
+    for name in ("karlsruhe", "utm32n", "San_Francisco-2026.v1", "7"):
+        assert configured_region(name, (8.3, 48.9, 8.5, 49.1)).name == name
