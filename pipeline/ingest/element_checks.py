@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from datetime import datetime
+from datetime import UTC, datetime, timedelta
 from itertools import chain
 from typing import Any
 
@@ -152,8 +152,16 @@ def parse_identifier(value: object, name: str) -> str:
     return value
 
 
+#: The window a tour's time must lie in: no vehicle of a fleet mapped before 1990, and a clock that
+#: runs more than a day ahead is wrong (times must also fit int64 nanoseconds, 1677-2262, which
+#: every release step uses).
+EARLIEST_TOUR_UTC = datetime(1990, 1, 1, tzinfo=UTC)
+MAX_AHEAD = timedelta(days=1)
+
+
 def parse_timestamp_text(value: object, name: str) -> str:
-    """An ISO 8601 date-time with a time zone, kept verbatim; ``ValueError`` otherwise."""
+    """An ISO 8601 date-time with a time zone, between :data:`EARLIEST_TOUR_UTC` and a day ahead
+    of now, kept verbatim; ``ValueError`` otherwise."""
     if not isinstance(value, str):
         raise ValueError(f"wrong type: {name} must be a string, got {json_type_name(value)}")
     if len(value) > MAX_TIMESTAMP_LENGTH:
@@ -164,6 +172,12 @@ def parse_timestamp_text(value: object, name: str) -> str:
         raise ValueError(f"{name} {value[:40]!r} is not an ISO 8601 date-time") from None
     if parsed.tzinfo is None:
         raise ValueError(f"{name} {short_repr(value)} has no time zone (write e.g. '2026-12-01T08:15:00Z')")
+    try:
+        plausible = EARLIEST_TOUR_UTC <= parsed <= datetime.now(UTC) + MAX_AHEAD
+    except OverflowError:  # an offset that takes it beyond year 1 or 9999
+        plausible = False
+    if not plausible:
+        raise ValueError(f"{name} {short_repr(value)} is outside {EARLIEST_TOUR_UTC:%Y-%m-%d} .. a day from now (UTC)")
     return value
 
 

@@ -61,3 +61,24 @@ def test_scores_categories_and_field_validators() -> None:
     assert parse_timestamp_text("2026-12-01T08:15:00+01:00", "t") == "2026-12-01T08:15:00+01:00"
     names = [json_type_name(v) for v in (None, {}, [], "", True, 1, 1.0)]
     assert names == ["null", "object", "array", "string", "boolean", "integer", "number"]
+
+
+@pytest.mark.parametrize(
+    "text", ["2263-01-01T00:00:00Z", "9999-12-31T23:59:59Z", "0001-01-01T00:00:00Z", "1989-12-31T23:59:59Z"]
+)
+def test_tour_times_outside_the_plausible_window_are_refused(text: str) -> None:
+    # beyond int64 nanoseconds (1677-2262) every later rebuild of the region failed (#28 item 6)
+    with pytest.raises(ValueError, match="outside 1990-01-01"):
+        parse_timestamp_text(text, "started_at")
+
+
+def test_a_tour_time_more_than_a_day_ahead_is_refused() -> None:
+    from datetime import UTC, datetime, timedelta
+
+    ahead = datetime.now(UTC) + timedelta(days=2)
+    with pytest.raises(ValueError, match="a day from now"):
+        parse_timestamp_text(ahead.isoformat(), "started_at")
+    soon = datetime.now(UTC) + timedelta(hours=12)  # a clock a little ahead: accepted
+    assert parse_timestamp_text(soon.isoformat(), "started_at") == soon.isoformat()
+    with pytest.raises(ValueError, match="outside"):
+        parse_timestamp_text("0001-01-01T00:30:00+01:00", "t")  # before year 1 in UTC
