@@ -49,6 +49,7 @@ from service.reading import render_change_previews, render_release_preview
 from service.regions import region_names
 from service.releases import (
     AreaConflictError,
+    fail_release,
     finish_full_release,
     new_changes,
     publish_area,
@@ -400,21 +401,19 @@ def preview_task(db_url: str | None, release_id: int, preview_dir: str | None) -
     return str(path)
 
 
-def _build_release(
+def _fuse_and_publish(
     db_url: str | None,
     region: str,
     method: str,
     incremental: bool,
-    preview_dir: str | None,
     runner: Any,
     runner_label: str,
+    jobs: list[TileJob],
+    changed: list[TileJob],
+    release_id: int,
+    t0: float,
 ) -> dict[str, Any]:
-    t0 = time.perf_counter()
-    jobs, changed = plan_task(db_url, region, incremental)
-    if not changed:
-        print(f"region {region}: nothing to do, no tiles with new observations")
-        return {"region": region, "release_id": None, "tiles_changed": 0}
-    release_id = start_release_task(db_url, region, "incremental" if incremental else "full", method)
+    """Fuse the release's tiles on the runner, then publish it (by area, or incrementally)."""
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): tiles fused")
     fused = cached = 0
     worker_processes: set[str] = set()
@@ -451,6 +450,36 @@ def _build_release(
         stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
     else:
         stats = _publish_by_area(db_url, region, release_id, jobs, method, runner, stats)
+    return stats
+
+
+@task(name="fail-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def fail_release_task(db_url: str | None, release_id: int, reason: str) -> None:
+    fail_release(_sessions(db_url), release_id, reason)
+
+
+def _build_release(
+    db_url: str | None,
+    region: str,
+    method: str,
+    incremental: bool,
+    preview_dir: str | None,
+    runner: Any,
+    runner_label: str,
+) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    jobs, changed = plan_task(db_url, region, incremental)
+    if not changed:
+        print(f"region {region}: nothing to do, no tiles with new observations")
+        return {"region": region, "release_id": None, "tiles_changed": 0}
+    release_id = start_release_task(db_url, region, "incremental" if incremental else "full", method)
+    try:
+        stats = _fuse_and_publish(
+            db_url, region, method, incremental, runner, runner_label, jobs, changed, release_id, t0
+        )
+    except BaseException as exc:  # the release must not stay "building" until the next run
+        fail_release_task(db_url, release_id, f"{type(exc).__name__}: {exc}")
+        raise
     stats["release_id"] = release_id
     stats["preview"] = preview_task(db_url, release_id, preview_dir)
     stats["changes_report"] = changes_report_task(db_url, region, release_id, preview_dir)
@@ -464,7 +493,8 @@ def _build_release(
     print(
         f"release {release_id} of region {region} published: {stats['kind']},"
         f" {stats.get('n_features', 0)} features ({per_category}), {stats.get('n_provisional', 0)} provisional;"
-        f" {fused} tiles fused, {cached} cached, {stats['seconds_total']} s"
+        f" {stats.get('tiles_fused', 0)} tiles fused, {stats.get('tiles_cached', 0)} cached,"
+        f" {stats['seconds_total']} s"
     )
     provisional = stats.get("provisional", {})
     create_markdown_artifact(

@@ -75,6 +75,13 @@ def start_release(
         return release.id
 
 
+def fail_release(sessions: sessionmaker[Session], release_id: int, reason: str) -> None:
+    """Mark a release that is still building failed (a run that stopped before publishing it);
+    a published release stays published."""
+    with sessions.begin() as session:
+        q.mark_failed(session, release_id, reason)
+
+
 def publish_features(
     sessions: sessionmaker[Session],
     region_name: str,

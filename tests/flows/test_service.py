@@ -45,7 +45,6 @@ def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, m
     from pipeline.sim.config import SimulatorConfig
     from pipeline.sim.maps.procedural import CityConfig, generate_city
     from pipeline.sim.simulate import simulate_tours
-    from service.fusion import plan_tiles
     from service.ingest import ingest_file
     from service.regions import DEFAULT_REGION, region_names
 
@@ -60,14 +59,14 @@ def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, m
         ingest_file(sessions, tmp_path / f"c{i}.jsonl")
     assert region_names(sessions) == [DEFAULT_REGION, "utm33n"]
 
-    plan = plan_tiles
+    fuse = service.fuse_tile_batch
 
-    def broken_default(sessions, region, incremental):  # type: ignore[no-untyped-def]
-        if region == DEFAULT_REGION:
+    def broken_default(sessions, region, *args):  # type: ignore[no-untyped-def]
+        if region == DEFAULT_REGION:  # after its release started: the fusion fails
             raise RuntimeError("disk on fire")
-        return plan(sessions, region, incremental)
+        return fuse(sessions, region, *args)
 
-    monkeypatch.setattr(service, "plan_tiles", broken_default)
+    monkeypatch.setattr(service, "fuse_tile_batch", broken_default)
     with pytest.raises(
         service.RegionsFailedError, match=r"1 of 2 regions failed \(default: RuntimeError: disk on fire"
     ):
@@ -75,4 +74,7 @@ def test_a_failing_region_does_not_stop_the_others_and_fails_the_run(tmp_path, m
     with sessions() as s:  # the region after the failed one was still rebuilt and published
         assert q.latest_published_release(s, q.get_region(s, "utm33n").id) is not None  # type: ignore[union-attr]
         assert q.latest_published_release(s, q.get_region(s, DEFAULT_REGION).id) is None  # type: ignore[union-attr]
+        # the failed region's release is marked failed on the way out, not left "building" (#28 item 11)
+        (failed,) = q.list_releases(s, q.get_region(s, DEFAULT_REGION).id)  # type: ignore[union-attr]
+        assert failed.status.value == "failed" and "disk on fire" in failed.stats["error"]
     engine.dispose()
