@@ -20,8 +20,14 @@ def atomic_write(path: str | os.PathLike[str]) -> Iterator[Path]:
     directory fsynced, so a crash leaves the old file or the new one. When the block raises,
     ``path`` is untouched and the temporary file is removed, as is anything the writer left
     under the temporary name plus a suffix (SQLite's ``-journal``, ``-wal``, ``-shm``).
+
+    Raises:
+        FileExistsError: ``path`` exists and is not a regular file (a device such as
+            ``/dev/full``, a directory, a FIFO, a symbolic link): it is never replaced.
     """
     target = Path(path)
+    if target.is_symlink() or (target.exists() and not target.is_file()):
+        raise FileExistsError(f"{target} exists and is not a regular file: refusing to replace it")
     tmp = target.with_name(f".{target.name}.{secrets.token_hex(6)}.tmp")
     try:
         yield tmp

@@ -3,6 +3,7 @@ temporary file is left behind either way."""
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import stat
 from contextlib import closing
@@ -73,3 +74,21 @@ def test_the_glob_of_side_files_is_literal(tmp_path: Path) -> None:
     with atomic_write(tmp_path / "[x]*.json") as tmp:
         tmp.write_text("{}")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["[x]*.json", "x.tmp-journal"]
+
+
+def test_anything_but_a_regular_file_is_never_replaced(tmp_path: Path) -> None:
+    # `gnmap export --out /dev/full` (as root) replaced the device node (#28 item 3)
+    fifo, folder, link = tmp_path / "fifo", tmp_path / "dir", tmp_path / "link"
+    os.mkfifo(fifo)
+    folder.mkdir()
+    (tmp_path / "real").write_text("x")
+    link.symlink_to(tmp_path / "real")
+    for target in (fifo, folder, link, Path("/dev/null")):
+        with pytest.raises(FileExistsError, match="not a regular file"), atomic_write(target) as tmp:
+            tmp.write_text("new")
+    assert (tmp_path / "real").read_text() == "x" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "dir",
+        "fifo",
+        "link",
+        "real",
+    ]
