@@ -29,8 +29,9 @@ class FreshnessConfig:
     established at the same ``h`` (a piece whose first tours happened to miss it is not "absent").
 
     Attributes:
-        window_days: tours that started more than this before the newest tour of a tile do not
-            count, as long as ``min_recent_tours`` newer ones remain (None: no window).
+        window_days: tours that started more than this before the tile's ``min_recent_tours``-th
+            newest tour do not count, as long as ``min_recent_tours`` newer ones remain (None: no
+            window).
         min_recent_tours: the window never leaves a tile with fewer tours than this.
         detect: run the change test (off: every tour in the window counts the same).
         hit_prob: prior of the probability that a tour passing an element draws a piece of it.

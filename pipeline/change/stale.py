@@ -13,16 +13,20 @@ from pipeline.raster.observations import TileObservations
 
 
 def within_window(obs: TileObservations, config: FreshnessConfig) -> TileObservations:
-    """The tours that started at most ``window_days`` before the tile's newest tour, unless that
-    leaves fewer than ``min_recent_tours`` (then the newest ``min_recent_tours``). Tours of
-    unknown time are kept: their age cannot be judged."""
+    """The tours that started at most ``window_days`` before the tile's ``min_recent_tours``-th
+    newest tour, unless that leaves fewer than ``min_recent_tours`` (then the newest
+    ``min_recent_tours``). The window is anchored on that tour, not the newest, so that one tour
+    with a wrong clock cannot make every other tour old. Tours of unknown time are kept: their
+    age cannot be judged."""
     window = config.window_ns
     if window is None or obs.n_tours == 0 or len(obs.started_ns) != obs.n_tours:
         return obs
     times = obs.started_ns
-    newest = int(times.max())
-    keep = (times == 0) | (times >= newest - window)
     timed = np.flatnonzero(times > 0)
+    if len(timed) == 0:
+        return obs
+    anchor = int(np.sort(times[timed])[-min(config.min_recent_tours, len(timed))])
+    keep = (times == 0) | (times >= anchor - window)
     if int(keep[timed].sum()) < min(config.min_recent_tours, len(timed)):
         keep = times == 0
         keep[timed[np.argsort(times[timed], kind="stable")][-config.min_recent_tours :]] = True

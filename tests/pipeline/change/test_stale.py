@@ -30,6 +30,14 @@ def test_the_window_keeps_recent_tours_and_never_too_few() -> None:
     assert within_window(obs, FreshnessConfig()) is obs
 
 
+def test_one_tour_with_a_wrong_clock_does_not_make_the_others_old() -> None:
+    # one copy dated years later made every older tour stale (#28 item 12): the window is
+    # anchored on the min_recent_tours-th newest tour
+    obs = _obs([1, 2, 3, 4, 5, 6, 1500])
+    kept = within_window(obs, FreshnessConfig(window_days=30, min_recent_tours=3)).tour_ids
+    assert kept == [f"t{i}" for i in range(7)]
+
+
 def test_tours_of_unknown_time_stay() -> None:
     obs = _obs([0, 1, 50, 60, 61])
     assert within_window(obs, FreshnessConfig(window_days=15, min_recent_tours=2)).tour_ids == ["t0", "t2", "t3", "t4"]
