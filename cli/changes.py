@@ -6,7 +6,7 @@ import argparse
 import getpass
 import json
 
-from cli.common import db_arg, read_engine, region_arg, write_engine
+from cli.common import db_arg, read_engine, region_arg, row_id, write_engine
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -14,7 +14,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     ch = sub.add_parser("changes", help="list detected changes of the world; confirm or reject them")
     csub = ch.add_subparsers(dest="changes_command", required=True)
     ls = csub.add_parser("list", help="a release's changes with their decisions (default: the latest release)")
-    ls.add_argument("--release", type=int, default=None, help="default: the latest published release")
+    ls.add_argument("--release", type=row_id, default=None, help="default: the latest published release")
     region_arg(ls, "the latest release of this region")
     ls.add_argument("--all", action="store_true", help="also the rejected changes without new evidence since")
     ls.add_argument("--json", action="store_true", help="one JSON object per line instead of a table")
@@ -22,7 +22,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     ls.set_defaults(func=_cmd_list)
     for verb, what in (("confirm", "the world changed there"), ("reject", "the world did not change there")):
         p = csub.add_parser(verb, help=f"record that {what} (a change id from `gnmap changes list`)")
-        p.add_argument("change_id", type=int, help="the change's id in `gnmap changes list`")
+        p.add_argument("change_id", type=row_id, help="the change's id in `gnmap changes list`")
         p.add_argument("--by", default=None, metavar="NAME", help="who decides (default: the login name)")
         p.add_argument("--comment", default="", help="why, for the next mapper")
         db_arg(p, sub=True)

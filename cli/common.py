@@ -25,10 +25,27 @@ def set_arg(p: argparse.ArgumentParser, metavar: str, helptext: str) -> None:
     p.add_argument("--set", action="append", default=[], metavar=metavar, help=helptext)
 
 
+#: Largest row id either backend stores (BIGINT / SQLite INTEGER: signed 64 bits).
+MAX_ROW_ID = 2**63 - 1
+
+
 def positive_int(text: str) -> int:
     value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    if not 1 <= value <= MAX_ROW_ID:
+        raise argparse.ArgumentTypeError(f"must be 1 to {MAX_ROW_ID}, got {value}")
+    return value
+
+
+def row_id(text: str) -> int:
+    """An id of a stored row (a release, a change): 1 to :data:`MAX_ROW_ID` (a larger number could
+    not be a row and overflowed the database driver)."""
+    return positive_int(text)
+
+
+def port_number(text: str) -> int:
+    value = int(text)
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a port is 0 to 65535 (0: any free port), got {value}")
     return value
 
 

@@ -7,8 +7,10 @@ from pathlib import Path
 
 from cli.common import (
     db_arg,
+    port_number,
     read_engine,
     region_arg,
+    row_id,
 )
 
 
@@ -30,7 +32,7 @@ def _add_releases(sub: argparse._SubParsersAction) -> None:
 def _add_export(sub: argparse._SubParsersAction) -> None:
     ex = sub.add_parser("export", help="export a release as GeoJSON or GeoPackage")
     ex.add_argument("--format", choices=["geojson", "gpkg"], default="geojson")
-    ex.add_argument("--release", type=int, default=None, help="default: the latest published release per region")
+    ex.add_argument("--release", type=row_id, default=None, help="default: the latest published release per region")
     region_arg(ex, "the latest release of this region; several regions: one file each, OUT.<region>.<ext>")
     ex.add_argument("--out", type=Path, required=True)
     db_arg(ex)
@@ -41,8 +43,8 @@ def _add_diff(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser(
         "diff", help="features added, removed and moved between two releases (default: each region's latest vs parent)"
     )
-    d.add_argument("release_a", type=int, nargs="?")
-    d.add_argument("release_b", type=int, nargs="?")
+    d.add_argument("release_a", type=row_id, nargs="?")
+    d.add_argument("release_b", type=row_id, nargs="?")
     region_arg(d, "releases of this region")
     db_arg(d)
     d.set_defaults(func=_cmd_diff)
@@ -50,9 +52,9 @@ def _add_diff(sub: argparse._SubParsersAction) -> None:
 
 def _add_view(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("view", help="review a release on an interactive web map, served on 127.0.0.1 only")
-    p.add_argument("--release", type=int, default=None, help="default: the latest published release")
+    p.add_argument("--release", type=row_id, default=None, help="default: the latest published release")
     region_arg(p, "the latest release of this region")
-    p.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (default 8765; 0: any free port)")
+    p.add_argument("--port", type=port_number, default=8765, help="port on 127.0.0.1 (default 8765; 0: any free port)")
     p.add_argument("--screenshot", type=Path, default=None, metavar="PNG", help="render the page headless to PNG, exit")
     db_arg(p)
     p.set_defaults(func=_cmd_view)

@@ -14,6 +14,7 @@ from cli.common import (
     flow_server,
     method_arg,
     model_arg,
+    port_number,
     positive_int,
     read_engine,
     region_arg,
@@ -79,7 +80,10 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timezone", default=None, help="IANA zone of the schedule (default: this machine's)")
     p.add_argument("--train-out", default="data/models", help="where on-demand training writes its model")
     p.add_argument(
-        "--port", type=int, default=4200, help="port of the local Prefect server started when PREFECT_API_URL is unset"
+        "--port",
+        type=port_number,
+        default=4200,
+        help="port of the local Prefect server started when PREFECT_API_URL is unset",
     )
     region_arg(p, "serve this region only (nightly rebuild and ingest trigger)")
     model_arg(p)

@@ -491,3 +491,25 @@ def test_models_calibrate_writes_a_confidence_model_that_the_method_then_uses(
     assert fitted.calibrates == f"vote|{VECTORIZER_VERSION}" and fitted.fitted_on["command"].endswith("--method vote")
     assert registry.make_method("vote").method.confidence == fitted
     assert main(["models", "calibrate", str(tmp_path / "x.onnx"), "--method", "vote"]) == 2  # a path is for gnmap
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["diff", "1", "99999999999999999999"],
+        ["export", "--release", "99999999999999999999", "--out", "x.geojson"],
+        ["rejections", "--last", "99999999999999999999"],
+        ["view", "--port", "99999"],
+        ["view", "--port", "-1"],
+        ["changes", "confirm", "0"],
+    ],
+)
+def test_out_of_range_numbers_are_usage_errors_not_tracebacks(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    # each was a traceback from the database driver or the socket (#28 item 18)
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and ("must be 1 to" in err or "a port is 0 to 65535" in err)
