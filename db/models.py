@@ -119,6 +119,9 @@ class Tour(Base):
     vehicle_id: Mapped[str] = mapped_column(String(MAX_ID_LENGTH))
     started_at: Mapped[str] = mapped_column(String(MAX_TIMESTAMP_LENGTH))
     content_sha256: Mapped[str] = mapped_column(String(64), index=True)
+    #: the record's hash without its tour id (pipeline.ingest.records.observation_sha256): a
+    #: resubmission of the same tour under another id is a duplicate (migration 0012)
+    observation_sha256: Mapped[str | None] = mapped_column(String(64), index=True, nullable=True)
     raw_record: Mapped[str] = mapped_column(Text)
     crs: Mapped[str] = mapped_column(String(MAX_CRS_LENGTH))
     n_frames: Mapped[int] = mapped_column(Integer)

@@ -149,6 +149,12 @@ def find_tour(session: Session, tour_id: str) -> Tour | None:
     return session.scalars(select(Tour).where(Tour.tour_id == tour_id)).one_or_none()
 
 
+def find_tour_by_observation(session: Session, observation_sha256: str) -> Tour | None:
+    """A stored tour with this content under any id (the first, if several)."""
+    stmt = select(Tour).where(Tour.observation_sha256 == observation_sha256).order_by(Tour.id).limit(1)
+    return session.scalars(stmt).one_or_none()
+
+
 def delete_tour(session: Session, tour: Tour) -> list[int]:
     """Delete a tour and its observations; returns the tile ids it had observed."""
     tiles = list(session.scalars(select(TourObservation.tile_pk).where(TourObservation.tour_pk == tour.id)))

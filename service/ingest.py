@@ -22,7 +22,7 @@ from pipeline.ingest.element_checks import MAX_ID_LENGTH
 from pipeline.ingest.errors import MAX_REASON_LENGTH, MAX_SOURCE_LENGTH, TourFormatError, escaped_text
 from pipeline.ingest.limits import DEFAULT_LIMITS, InputLimits
 from pipeline.ingest.reader import iter_tour_file
-from pipeline.ingest.records import tour_content_sha256, tour_record
+from pipeline.ingest.records import observation_sha256, tour_content_sha256, tour_record
 from pipeline.ingest.regions import (
     assign_region,
     auto_region,
@@ -245,10 +245,22 @@ def _ingest_tour(
     report = IngestReport()
     record = tour_record(tour)
     sha = tour_content_sha256(record)
+    observed = observation_sha256(record)
     grid = grid_of(region)
     with sessions.begin() as session:
         existing = q.find_tour(session, tour.tour_id)
         stale_tiles: list[int] = []
+        twin = q.find_tour_by_observation(session, observed)
+        if twin is not None and twin.tour_id != tour.tour_id:
+            q.record_rejection(
+                session,
+                source,
+                f"tour {tour.tour_id!r} is a duplicate of tour {twin.tour_id!r} (the same vehicle, start time and"
+                " content under another id): counted once",
+                tour.tour_id,
+            )
+            report.rejected.append(tour.tour_id)
+            return report
         if existing is not None:
             if existing.content_sha256 == sha:
                 report.unchanged.append(tour.tour_id)
@@ -289,6 +301,7 @@ def _ingest_tour(
             vehicle_id=tour.vehicle_id,
             started_at=tour.started_at,
             content_sha256=sha,
+            observation_sha256=observed,
             raw_record=json.dumps(record, separators=(",", ":")),
             region_id=region.id,
             crs=region.crs,

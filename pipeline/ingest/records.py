@@ -41,3 +41,20 @@ def tour_content_sha256(obj: Mapping[str, Any] | Tour | GeoTour) -> str:
         obj = tour_record(obj)
     text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def observation_sha256(record: Mapping[str, Any]) -> str:
+    """Hex SHA-256 of a record (:func:`tour_record`) without its tour ids, canonical JSON as
+    :func:`tour_content_sha256`: the same vehicle, start time and content resubmitted under a new
+    id hashes the same (a duplicate, counted once)."""
+    text = json.dumps(_without_ids(record), sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=True)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def _without_ids(obj: Any) -> Any:
+    """``obj`` with every ``tour_id`` key dropped, at any depth (a GeoJSON tour repeats it per feature)."""
+    if isinstance(obj, Mapping):
+        return {k: _without_ids(v) for k, v in obj.items() if k != "tour_id"}
+    if isinstance(obj, list):
+        return [_without_ids(v) for v in obj]
+    return obj

@@ -199,3 +199,37 @@ def test_0004_backfills_regions_and_downgrades_to_0003_with_data(db_url: str) ->
     upgrade(engine)  # and up again, with the data
     assert _counts(engine) == before
     engine.dispose()
+
+
+def test_0012_fills_the_observation_hash_of_stored_tours(db_url: str) -> None:
+    import json
+
+    from pipeline.ingest.records import observation_sha256
+    from tests.pipeline.ingest.tour_samples import make_tour
+
+    engine = make_engine(db_url)
+    upgrade(engine, "0011")
+    record = make_tour("t1")
+    with engine.begin() as conn:
+        conn.execute(
+            text(
+                "INSERT INTO regions (id, name, crs, lon_min_deg, lat_min_deg, lon_max_deg, lat_max_deg,"
+                " tile_size_m, resolution_m, halo_px, auto_created, created_at)"
+                " VALUES (1, 'utm32n', 'EPSG:32632', 5, -1, 13, 85, 51.2, 0.2, 16, true, CURRENT_TIMESTAMP)"
+            )
+        )
+        conn.execute(
+            text(
+                "INSERT INTO tours (tour_id, region_id, vehicle_id, started_at, content_sha256, raw_record, crs,"
+                " n_frames, n_elements, source_file, ingested_at) VALUES ('t1', 1, 'v1', '2026-12-01T08:15:00Z',"
+                " 'ab', :raw, 'EPSG:32632', 0, 0, 'x.json', CURRENT_TIMESTAMP)"
+            ),
+            {"raw": json.dumps(record)},
+        )
+    upgrade(engine)
+    with engine.connect() as conn:
+        stored = conn.execute(text("SELECT observation_sha256 FROM tours")).scalar_one()
+    assert stored == observation_sha256(record) == observation_sha256(dict(record, tour_id="other"))
+    downgrade(engine, "0011")
+    assert "observation_sha256" not in {c["name"] for c in inspect(engine).get_columns("tours")}
+    engine.dispose()

@@ -198,3 +198,15 @@ def test_a_region_made_for_a_refused_first_tour_is_dropped_again(sessions, tmp_p
         assert q.list_regions(s) == []
     report = ingest_file(sessions, _jsonl(tmp_path / "u.jsonl", make_tour("t1"), make_tour("t2")))
     assert report.ingested == ["t1", "t2"] and report.regions_created == [DEFAULT_REGION]
+
+
+def test_a_tour_resubmitted_under_new_ids_counts_once(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    # the same tours resubmitted under new ids made "changes of the world" of an unchanged city (#28 item 16)
+    original = make_tour("t-original")
+    copies = [dict(original, tour_id=f"t-copy-{i}") for i in range(3)]
+    report = ingest_file(sessions, _jsonl(tmp_path / "t.jsonl", original, *copies, make_tour("t-other")))
+    assert report.ingested == ["t-original", "t-other"] and report.rejected == [f"t-copy-{i}" for i in range(3)]
+    reasons = [r.reason for r in _rejections(sessions)]
+    assert len(reasons) == 3 and all("duplicate of tour 't-original'" in r for r in reasons)
+    # the original itself again is unchanged, not a duplicate of itself
+    assert ingest_file(sessions, _jsonl(tmp_path / "again.jsonl", original)).unchanged == ["t-original"]

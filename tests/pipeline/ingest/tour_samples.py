@@ -3,6 +3,7 @@ tours, and small tours of both kinds built directly. Positions are lon/lat degre
 
 from __future__ import annotations
 
+import hashlib
 from typing import Any
 
 import numpy as np
@@ -13,8 +14,17 @@ from pipeline.core.tours import Frame, GeoTour, LonLatElement, Pose, Tour
 KARLSRUHE = (8.41970, 49.00430)
 
 
-def make_tour(tour_id: str = "veh042-20261201T0815Z", n_frames: int = 4) -> dict[str, Any]:
-    """A valid canonical record (every element has a score, no duplicate points)."""
+DEFAULT_TOUR_ID = "veh042-20261201T0815Z"
+
+
+def _digest(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
+
+
+def make_tour(tour_id: str = DEFAULT_TOUR_ID, n_frames: int = 4) -> dict[str, Any]:
+    """A valid canonical record (every element has a score, no duplicate points). Its vehicle
+    follows from its id, so that two sample tours of different ids are two tours, not one tour
+    resubmitted under another id (a duplicate, which ingest counts once)."""
     frames = []
     for i in range(n_frames):
         frames.append(
@@ -35,7 +45,9 @@ def make_tour(tour_id: str = "veh042-20261201T0815Z", n_frames: int = 4) -> dict
     return {
         "format": "gnmap-tour/1",
         "tour_id": tour_id,
-        "vehicle_id": "veh042",
+        "vehicle_id": "veh042"
+        if tour_id == DEFAULT_TOUR_ID
+        else "veh-" + hashlib.sha256(tour_id.encode()).hexdigest()[:8],
         "started_at": "2026-12-01T08:15:00Z",
         "frames": frames,
     }
