@@ -12,6 +12,17 @@ from db.migrate import downgrade, heads, upgrade
 from db.models import Base
 from db.session import make_engine
 
+_REGION_ROW = (
+    "INSERT INTO regions (id, name, crs, lon_min_deg, lat_min_deg, lon_max_deg, lat_max_deg,"
+    " tile_size_m, resolution_m, halo_px, auto_created, created_at)"
+    " VALUES (1, 'utm32n', 'EPSG:32632', 5, -1, 13, 85, 51.2, 0.2, 16, true, CURRENT_TIMESTAMP)"
+)
+_TOUR_ROW = (
+    "INSERT INTO tours (tour_id, region_id, vehicle_id, started_at, content_sha256, raw_record, crs,"
+    " n_frames, n_elements, source_file, ingested_at) VALUES ('t1', 1, 'v1', '2026-12-01T08:15:00Z',"
+    " 'ab', :raw, 'EPSG:32632', 0, 0, 'x.json', CURRENT_TIMESTAMP)"
+)
+
 
 def test_single_head() -> None:
     assert len(heads()) == 1
@@ -23,20 +34,8 @@ def test_upgrade_then_downgrade_with_data(db_url: str) -> None:
     tables = set(inspect(engine).get_table_names())
     assert set(Base.metadata.tables) <= tables
     with engine.begin() as conn:
-        conn.execute(
-            text(
-                "INSERT INTO regions (id, name, crs, lon_min_deg, lat_min_deg, lon_max_deg, lat_max_deg,"
-                " tile_size_m, resolution_m, halo_px, auto_created, created_at)"
-                " VALUES (1, 'utm32n', 'EPSG:32632', 5, -1, 13, 85, 51.2, 0.2, 16, true, CURRENT_TIMESTAMP)"
-            )
-        )
-        conn.execute(
-            text(
-                "INSERT INTO tours (tour_id, region_id, vehicle_id, started_at, content_sha256, raw_record, crs,"
-                " n_frames, n_elements, source_file, ingested_at) VALUES ('t1', 1, 'v1', '2026-12-01T08:15:00Z',"
-                " 'ab', '{}', 'EPSG:32632', 0, 0, 'x.json', CURRENT_TIMESTAMP)"
-            )
-        )
+        conn.execute(text(_REGION_ROW))
+        conn.execute(text(_TOUR_ROW), {"raw": "{}"})
         conn.execute(
             text(
                 "INSERT INTO tiles (region_id, crs, ix, iy, state, input_fingerprint, updated_at)"
@@ -211,21 +210,8 @@ def test_0012_fills_the_observation_hash_of_stored_tours(db_url: str) -> None:
     upgrade(engine, "0011")
     record = make_tour("t1")
     with engine.begin() as conn:
-        conn.execute(
-            text(
-                "INSERT INTO regions (id, name, crs, lon_min_deg, lat_min_deg, lon_max_deg, lat_max_deg,"
-                " tile_size_m, resolution_m, halo_px, auto_created, created_at)"
-                " VALUES (1, 'utm32n', 'EPSG:32632', 5, -1, 13, 85, 51.2, 0.2, 16, true, CURRENT_TIMESTAMP)"
-            )
-        )
-        conn.execute(
-            text(
-                "INSERT INTO tours (tour_id, region_id, vehicle_id, started_at, content_sha256, raw_record, crs,"
-                " n_frames, n_elements, source_file, ingested_at) VALUES ('t1', 1, 'v1', '2026-12-01T08:15:00Z',"
-                " 'ab', :raw, 'EPSG:32632', 0, 0, 'x.json', CURRENT_TIMESTAMP)"
-            ),
-            {"raw": json.dumps(record)},
-        )
+        conn.execute(text(_REGION_ROW))
+        conn.execute(text(_TOUR_ROW), {"raw": json.dumps(record)})
     upgrade(engine)
     with engine.connect() as conn:
         stored = conn.execute(text("SELECT observation_sha256 FROM tours")).scalar_one()

@@ -133,13 +133,18 @@ def test_view_without_the_built_page_names_the_command_that_builds_it(
     assert view.BUILD_COMMAND in capsys.readouterr().err
 
 
-def test_the_page_draws_every_layer_in_headless_chromium(
-    releases: tuple[str, int, int], built_page: None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+@pytest.fixture()
+def chromium() -> None:
+    """Chromium and ChromeDriver: required in CI, else the test is skipped."""
     if not chromium_available():
         if os.environ.get("CI"):
             pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
         pytest.skip("Debian's chromium / chromium-driver are not installed")
+
+
+def test_the_page_draws_every_layer_in_headless_chromium(
+    releases: tuple[str, int, int], built_page: None, chromium: None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     url, _, incremental = releases
     shot = tmp_path / "view.png"
     assert main(["view", "--db", url, "--release", str(incremental), "--screenshot", str(shot)]) == 0
@@ -226,12 +231,8 @@ def test_the_page_answers_its_own_host_only_and_takes_decisions_from_its_own_ori
 
 
 def test_a_mapper_confirms_and_rejects_changes_on_the_page_in_headless_chromium(
-    with_changes: tuple[str, int, list[int]], built_page: None, tmp_path: Path
+    with_changes: tuple[str, int, list[int]], built_page: None, chromium: None, tmp_path: Path
 ) -> None:
-    if not chromium_available():
-        if os.environ.get("CI"):
-            pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
-        pytest.skip("Debian's chromium / chromium-driver are not installed")
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
