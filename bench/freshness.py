@@ -550,14 +550,20 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
     return "\n".join(lines)
 
 
-def write_freshness(results: Sequence[FreshnessResult], config: FreshnessConfig, out_dir: Path) -> tuple[Path, Path]:
-    """``freshness.json`` and ``freshness.md`` in ``out_dir``."""
+def write_freshness(
+    results: Sequence[FreshnessResult],
+    config: FreshnessConfig,
+    out_dir: Path,
+    command: str = "gnmap bench freshness",
+) -> tuple[Path, Path]:
+    """``freshness.json`` and ``freshness.md`` in ``out_dir``; ``command``: the command line that
+    made them (the file's title)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     js = out_dir / "freshness.json"
     js.write_text(json.dumps({"config": config.to_json(), "results": [r.as_dict() for r in results]}, indent=1))
     md = out_dir / "freshness.md"
     md.write_text(
-        "# Freshness benchmark (`gnmap bench freshness`)\n\n"
+        f"# Freshness benchmark (`{command}`)\n\n"
         f"Age rule: `{json.dumps(config.to_json())}`\n\n" + markdown_report(results) + "\n"
     )
     return js, md

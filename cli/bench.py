@@ -188,7 +188,8 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
     config = FreshnessConfig().with_overrides(args.set)
     method = cached_method(args.method).method
     results = run_freshness(freshness_scenarios(args.quick), method, config, false_nights=args.nights)
-    json_path, md_path = write_freshness(results, config, args.out)
+    command = "gnmap bench freshness" + (" --quick" if args.quick else "") + "".join(f" --set {x}" for x in args.set)
+    json_path, md_path = write_freshness(results, config, args.out, command)
     print(markdown_report(results))
     print(f"wrote {json_path} and {md_path}")
     return 0
