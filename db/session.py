@@ -128,6 +128,10 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
             # A URI, quoted: a '#' or '?' in the path would otherwise end it (and SQLite would
             # open, read-write, the file named by the part before).
             uri = f"file:{quote(str(Path(path).resolve()))}?mode=ro"
+            if not os.access(Path(path).resolve().parent, os.W_OK):
+                # a WAL database needs its -shm file beside it even to read; in a directory we
+                # may not write, nobody can be writing it in WAL mode either: read it as immutable
+                uri += "&immutable=1"
             engine = create_engine("sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=30))
             event.listen(engine, "connect", _sqlite_read_pragmas)
             return engine

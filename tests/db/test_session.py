@@ -79,3 +79,39 @@ def test_postgresql_takes_numpy_scalars_as_numbers(pg_url: str) -> None:
         engine.dispose()
     assert tuple(row) == (1.5, 0.25, 2**40, True)
     assert all(type(v) in (float, int, bool) for v in row)
+
+
+def test_a_wal_database_in_a_directory_we_may_not_write_is_read_as_immutable(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:  # type: ignore[no-untyped-def]
+    # `releases`, `regions`, `export` failed there: WAL needs its -shm file even to read (#28 item
+    # 17). Root may write anywhere, so the directory's permission is what os.access answers here.
+    import sqlite3
+
+    from sqlalchemy import text
+
+    import db.session
+
+    path = tmp_path / "g.sqlite"
+    engine = make_engine(f"sqlite:///{path}")
+    with engine.begin() as conn:
+        conn.execute(text("create table t (x integer)"))
+        conn.execute(text("insert into t values (7)"))
+    engine.dispose()
+    opened: list[str] = []
+    real_connect = sqlite3.connect
+
+    def connect(database: str, **kwargs):  # type: ignore[no-untyped-def]
+        opened.append(database)
+        return real_connect(database, **kwargs)
+
+    monkeypatch.setattr(db.session.sqlite3, "connect", connect)
+    monkeypatch.setattr(db.session.os, "access", lambda p, mode: str(p) != str(tmp_path.resolve()))
+    with make_engine(f"sqlite:///{path}", read_only=True).connect() as conn:
+        assert conn.execute(text("select x from t")).scalar() == 7
+    assert opened and opened[0].endswith("?mode=ro&immutable=1")
+    monkeypatch.setattr(db.session.os, "access", lambda p, mode: True)
+    opened.clear()
+    with make_engine(f"sqlite:///{path}", read_only=True).connect() as conn:
+        assert conn.execute(text("select x from t")).scalar() == 7
+    assert opened[0].endswith("?mode=ro")
