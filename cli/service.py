@@ -116,23 +116,40 @@ def _add_db(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
+    from db.session import session_factory
     from flows.service import ingest_flow
+    from pipeline.ingest.errors import escaped_text
     from pipeline.ingest.limits import DEFAULT_LIMITS
     from pipeline.ingest.regions import check_crs
+    from service.ingest import reject_file
 
     DEFAULT_LIMITS.with_overrides(args.limit)  # usage errors (exit 2) before the flow starts
     if args.crs is not None:
         check_crs(args.crs)
     engine = write_engine(args)
-    with flow_server():
-        rows = run_flow(
-            ingest_flow, [str(p) for p in args.paths], flow_db_url(engine), args.replace, args.crs, args.limit
-        )
-    rejected = sum(r["rejected"] for r in rows)
+    paths = [str(p) for p in args.paths]
+    readable = [p for p in paths if _utf8(p)]
+    for p in paths:
+        if p not in readable:  # a flow run's parameters are JSON: such a name cannot reach it
+            reject_file(session_factory(engine), p, "the file name is not UTF-8: rename the file and ingest it again")
+            print(f"gnmap: {escaped_text(p, 200)}: file name is not UTF-8, not ingested", file=sys.stderr)
+    rows = []
+    if readable:
+        with flow_server():
+            rows = run_flow(ingest_flow, readable, flow_db_url(engine), args.replace, args.crs, args.limit)
+    rejected = sum(r["rejected"] for r in rows) + len(paths) - len(readable)
     if rejected:
         print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
         return EXIT_REJECTED
     return 0
+
+
+def _utf8(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:  # a name that is not UTF-8 decodes to lone surrogates
+        return False
+    return True
 
 
 def _cmd_release(args: argparse.Namespace) -> int:

@@ -210,6 +210,12 @@ class _TourDeclinedError(ValueError):
     transaction, so that nothing of it (a replaced tour's deletion included) is committed."""
 
 
+def reject_file(sessions: sessionmaker[Session], source: str, reason: str) -> None:
+    """Record a whole input refused before it was read (e.g. a file name that is not UTF-8,
+    which no flow run can carry as a parameter)."""
+    _reject(sessions, source, reason, None, None, None, IngestReport())
+
+
 def _reject(
     sessions: sessionmaker[Session],
     source: str,

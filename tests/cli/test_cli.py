@@ -513,3 +513,24 @@ def test_out_of_range_numbers_are_usage_errors_not_tracebacks(
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "Traceback" not in err and ("must be 1 to" in err or "a port is 0 to 65535" in err)
+
+
+def test_a_file_name_that_is_not_utf8_costs_only_itself(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    # such a name in a batch lost the whole batch: no flow run, no tour, no rejection (#28 item 1)
+    import os
+
+    from db import queries as q
+    from db.session import make_engine, session_factory
+    from tests.pipeline.ingest.tour_samples import make_tour
+
+    good = tmp_path / "ok.jsonl"
+    good.write_text(json.dumps(make_tour("t-good")) + "\n")
+    bad = Path(os.fsdecode(bytes(tmp_path) + b"/bad_\xff.jsonl"))
+    bad.write_bytes((json.dumps(make_tour("t-bad")) + "\n").encode())
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    assert main(["ingest", str(good), str(bad), "--db", url]) == EXIT_REJECTED
+    assert "not UTF-8" in capsys.readouterr().err
+    with session_factory(make_engine(url))() as s:
+        assert q.find_tour(s, "t-good") is not None and q.find_tour(s, "t-bad") is None
+        (rejection,) = q.rejections(s)
+        assert "not UTF-8" in rejection.reason and "\\udcff" in rejection.source_file
