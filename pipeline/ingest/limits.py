@@ -40,6 +40,10 @@ class InputLimits:
         max_tour_extent_m: largest bounding-box diagonal of a tour's positions (its poses, or a
             GeoJSON tour's vertices) [100 km]: one element 20,000 km away from the rest would
             otherwise make tiles on the far side of the earth in the tour's region.
+        max_record_bytes: largest JSON record, in bytes: one line of a JSON Lines file, or a file
+            of one JSON object [64 MiB; a tour of 80 km with a frame a second and a few dozen
+            elements a frame is about 20 MB]. A larger record is rejected by its size before it
+            is parsed: parsing it could take the memory of the whole batch.
     """
 
     max_crossing_extent_m: float = 100.0
@@ -48,6 +52,7 @@ class InputLimits:
     max_elements_per_frame: int = 1000
     max_tiles_per_tour: int = 5000
     max_tour_extent_m: float = 100_000.0
+    max_record_bytes: int = 64 * 2**20
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):

@@ -71,7 +71,11 @@ def _iter_located(
     stream: BinaryIO, name: str, limits: InputLimits
 ) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
     head: list[bytes] = []
-    for raw in stream:
+    oversized = False  # a line over the record limit among the first: JSON Lines
+    for raw in _bounded_lines(stream, limits.max_record_bytes):
+        if raw is None:
+            oversized = True
+            break
         stripped = raw.strip()
         if not head:
             stripped = stripped.removeprefix(_UTF8_BOM).strip()
@@ -79,12 +83,15 @@ def _iter_located(
             head.append(stripped)
             if len(head) == 2:
                 break
-    if not head:
+    if not head and not oversized:
         yield None, TourFormatError("empty file", file=name)
         return
     stream.seek(0)
-    if any(_is_object_line(h) for h in head):
+    if oversized or any(_is_object_line(h) for h in head):
         yield from _iter_jsonl(stream, name, limits)
+        return
+    if _size(stream) > limits.max_record_bytes:  # one JSON object, parsed whole: by size first
+        yield None, TourFormatError(_too_large(limits), file=name)
         return
     data = stream.read()
     try:
@@ -112,7 +119,10 @@ def _iter_located(
 def _iter_jsonl(
     stream: BinaryIO, name: str, limits: InputLimits
 ) -> Iterator[tuple[int | None, Tour | GeoTour | TourFormatError]]:
-    for lineno, raw in enumerate(stream, start=1):
+    for lineno, raw in enumerate(_bounded_lines(stream, limits.max_record_bytes), start=1):
+        if raw is None:
+            yield lineno, TourFormatError(_too_large(limits), file=name, line=lineno)
+            continue
         raw = raw.removeprefix(_UTF8_BOM) if lineno == 1 else raw
         if not raw.strip():
             continue
@@ -129,6 +139,33 @@ def _iter_jsonl(
             continue
         for record in _records_from_object(obj, name, lineno, limits):
             yield lineno, record
+
+
+#: Bytes read at a time while skipping the rest of a line over the record limit.
+_SKIP_CHUNK = 1 << 20
+
+
+def _bounded_lines(stream: BinaryIO, max_bytes: int) -> Iterator[bytes | None]:
+    """The stream's lines, each at most ``max_bytes`` (its newline not counted); a longer line is
+    skipped in chunks, never held whole, and given as ``None``."""
+    while True:
+        raw = stream.readline(max_bytes + 2)
+        if not raw:
+            return
+        if len(raw.rstrip(b"\r\n")) <= max_bytes:
+            yield raw
+            continue
+        while raw and not raw.endswith(b"\n"):
+            raw = stream.readline(_SKIP_CHUNK)
+        yield None
+
+
+def _size(stream: BinaryIO) -> int:
+    return os.fstat(stream.fileno()).st_size
+
+
+def _too_large(limits: InputLimits) -> str:
+    return f"record over {limits.max_record_bytes} bytes (limit max_record_bytes): not parsed"
 
 
 class _JsonLimitError(ValueError):

@@ -130,3 +130,31 @@ def test_streaming_memory_is_bounded(tmp_path: Path) -> None:
     # bounded by a line plus what the cyclic collector has not reclaimed yet (a few dozen records
     # under a full suite), not by the file: a whole-file read needs > size
     assert peak < size / 3, (peak, size)
+
+
+def test_a_record_over_the_size_limit_is_rejected_unparsed_and_the_rest_is_read(tmp_path: Path) -> None:
+    # one 160 MB line lost the rest of the batch to a MemoryError (#28 item 2); here the limit is
+    # lowered so that the test stays small, and tracemalloc shows the long line is never held whole
+    from pipeline.ingest.limits import InputLimits
+
+    limits = InputLimits(max_record_bytes=10_000)
+    huge = '{"format":"gnmap-tour/1","tour_id":"huge","x":[' + ",".join(['{"a":0}'] * 1_000_000) + "]}"
+    path = tmp_path / "t.jsonl"
+    path.write_text("\n".join([json.dumps(make_tour("t1")), huge, json.dumps(make_tour("t3"))]) + "\n")
+    tracemalloc.start()
+    out = list(iter_tour_file(path, limits))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert [r.tour_id for r in out if isinstance(r, Tour)] == ["t1", "t3"]
+    (error,) = [r for r in out if isinstance(r, TourFormatError)]
+    assert "record over 10000 bytes" in str(error) and error.line == 2
+    assert peak < len(huge) / 2  # the 8 MB line was skipped in chunks of at most 1 MiB
+    # a single-object file over the limit: one rejection, not parsed
+    single = tmp_path / "one.json"
+    single.write_text(json.dumps(make_tour("t4"), indent=2) + " " * 20_000)
+    (only,) = list(iter_tour_file(single, limits))
+    assert isinstance(only, TourFormatError) and "record over" in str(only)
+    # a first line over the limit: still JSON Lines, the next line is read
+    first = tmp_path / "first.jsonl"
+    first.write_text(huge + "\n" + json.dumps(make_tour("t5")) + "\n")
+    assert [type(r).__name__ for r in iter_tour_file(first, limits)] == ["TourFormatError", "Tour"]
