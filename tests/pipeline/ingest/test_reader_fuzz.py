@@ -1,7 +1,8 @@
-"""Fuzz test of the tour readers (issue 13): random truncations, nesting, byte flips, huge numbers
-and bad bytes, over a bounded, seeded number of cases. No input may raise, none may reach the
-reader's safety net (:data:`~pipeline.ingest.reader.READER_BUG`, which would mean a reader bug),
-and the good tours of the same file are never lost."""
+"""Fuzz test of the tour readers (issue 13): random truncations, nesting, byte flips, huge numbers,
+bad bytes, wrong times and records over the size limit, over a bounded, seeded number of cases.
+No input may raise, none may reach the reader's safety net
+(:data:`~pipeline.ingest.reader.READER_BUG`, which would mean a reader bug), and the good tours of
+the same file are never lost."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import pytest
 
 from pipeline.core.tours import GeoTour, Tour
 from pipeline.ingest.errors import TourFormatError
+from pipeline.ingest.limits import InputLimits
 from pipeline.ingest.reader import READER_BUG, iter_tour_file
 from tests.pipeline.ingest.tour_samples import geo_collection, make_tour
 
@@ -79,6 +81,32 @@ def _wrong_shapes(rng: random.Random, raw: bytes) -> bytes:
     return (text[:at] + value + text[end:]).encode("utf-8")
 
 
+def _times(rng: random.Random, raw: bytes) -> bytes:
+    """Replace every time of the record by one out of range, implausible or malformed."""
+    text = raw.decode("utf-8")
+    bad = rng.choice(
+        [
+            "2263-01-01T00:00:00Z",
+            "9999-12-31T23:59:59Z",
+            "0001-01-01T00:30:00+01:00",
+            "1969-12-31T23:59:59Z",
+            "2026-13-01T00:00:00Z",
+            "",
+            "2026-12-01T08:15:00",
+        ]
+    )
+    return text.replace("2026-12-01T08:15:00Z", bad).encode("utf-8")
+
+
+def _oversize(rng: random.Random, raw: bytes) -> bytes:
+    """A long string in the record: over the (lowered) record size limit, or just under it."""
+    n = rng.choice([FUZZ_RECORD_BYTES + 10, FUZZ_RECORD_BYTES - len(raw) - 40, 5 * FUZZ_RECORD_BYTES])
+    return raw[:1] + b'"pad":"' + b"x" * max(n, 1) + b'",' + raw[1:]
+
+
+#: The record size limit of the fuzz runs (``max_record_bytes``), low so that _oversize stays small.
+FUZZ_RECORD_BYTES = 20_000
+
 MUTATIONS: list[Callable[[random.Random, bytes], bytes]] = [
     _truncate,
     _flip,
@@ -86,11 +114,13 @@ MUTATIONS: list[Callable[[random.Random, bytes], bytes]] = [
     _huge_number,
     _bad_bytes,
     _wrong_shapes,
+    _times,
+    _oversize,
 ]
 
 
 def _read_all(path: Path) -> list[Tour | GeoTour | TourFormatError]:
-    records = list(iter_tour_file(path))  # must not raise
+    records = list(iter_tour_file(path, InputLimits(max_record_bytes=FUZZ_RECORD_BYTES)))  # must not raise
     for r in records:
         assert isinstance(r, (Tour, GeoTour, TourFormatError)), type(r)
         if isinstance(r, TourFormatError):
