@@ -281,15 +281,21 @@ def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: Freshn
             remap[keep] = np.arange(1, int(keep.sum()) + 1)
             labels = remap[inverse]
         n_pieces = int(labels.max())
-        flat = labels.ravel()
-        area = np.bincount(flat, minlength=n_pieces + 1)[1:].astype(np.float64)
         seen = np.full((len(rasters), n_pieces), -1, np.int8)
-        for t in range(len(rasters)):
-            if n_pieces == 0:
-                break
-            covered = np.bincount(flat, weights=near[t, c].ravel(), minlength=n_pieces + 1)[1:] / area
-            inside = np.bincount(flat, weights=sensed[t].ravel(), minlength=n_pieces + 1)[1:] / area
-            seen[t] = np.where(covered >= _HIT_SHARE, 1, np.where(inside >= _SENSED_SHARE, 0, -1))
+        if n_pieces:
+            # per tour and piece, the share of its pixels drawn near / sensed: one bincount over the
+            # pieces' pixels only (a few thousand of the raster's 83,000), every tour at once;
+            # 30x faster than a bincount of the whole raster per tour (measured, 60 tours)
+            at = np.flatnonzero(labels)
+            piece = labels.ravel()[at] - 1
+            slot = (np.arange(len(rasters))[:, None] * n_pieces + piece[None, :]).ravel()
+            cells_tp = len(rasters) * n_pieces
+            area = np.bincount(piece, minlength=n_pieces).astype(np.float64)
+            near_px = near[:, c].reshape(len(rasters), -1)[:, at].ravel()
+            sensed_px = sensed.reshape(len(rasters), -1)[:, at].ravel()
+            covered = np.bincount(slot, weights=near_px, minlength=cells_tp).reshape(-1, n_pieces) / area
+            inside = np.bincount(slot, weights=sensed_px, minlength=cells_tp).reshape(-1, n_pieces) / area
+            seen[:] = np.where(covered >= _HIT_SHARE, 1, np.where(inside >= _SENSED_SHARE, 0, -1))
         part_of = np.zeros(n_pieces, np.int64)
         if n_pieces:
             part_of[labels[labels > 0] - 1] = parts[labels > 0]
