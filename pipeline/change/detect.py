@@ -201,11 +201,9 @@ class PieceChange:
 
 def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: FreshnessConfig) -> ChangeTest:
     """Run the change test on one tile's observations (see the module docstring)."""
-    timed = np.flatnonzero(obs.started_ns > 0) if len(obs.started_ns) == obs.n_tours else np.zeros(0, np.int64)
-    n = len(timed)
-    if not config.detect or n < config.min_tours_before + config.min_tours_after:
+    order = _timed_order(obs)
+    if not config.detect or len(order) < config.min_tours_before + config.min_tours_after:
         return ChangeTest([], None)
-    order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
     times = obs.started_ns[order]
     records = piece_records(obs.rasters[order], grid, config)
     h = alarm_threshold_nats(records, times, grid, config)
@@ -245,11 +243,18 @@ def tile_statistics(
 ) -> tuple[float, dict[Category, Rates]]:
     """The tile's alarm threshold (nats) and each class's estimated rates, as the test uses them
     (for the benchmark's bound ``ln(N) / I``)."""
-    timed = np.flatnonzero(obs.started_ns > 0) if len(obs.started_ns) == obs.n_tours else np.zeros(0, np.int64)
-    order = timed[np.argsort(obs.started_ns[timed], kind="stable")]
+    order = _timed_order(obs)
     records = piece_records(obs.rasters[order], grid, config)
     h = alarm_threshold_nats(records, obs.started_ns[order], grid, config)
     return h, {cat: estimate_rates(r.seen, config) for cat, r in zip(CATEGORIES, records, strict=True)}
+
+
+def _timed_order(obs: TileObservations) -> npt.NDArray[np.int64]:
+    """The indices of the tours of known time, in time order (stable)."""
+    if len(obs.started_ns) != obs.n_tours:
+        return np.zeros(0, np.int64)
+    timed = np.flatnonzero(obs.started_ns > 0)
+    return timed[np.argsort(obs.started_ns[timed], kind="stable")]
 
 
 def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: FreshnessConfig) -> list[PieceRecord]:
@@ -415,8 +420,9 @@ def _cusum_change(
     it (shrunk to the class rate) decides."""
     p_class, q = rates.p, rates.q
     p = p_class
-    for _ in range(2):
-        present_after = kind is ChangeKind.ADDED
+    present_after = kind is ChangeKind.ADDED
+    # an addition's rates do not depend on its change point: one pass decides it
+    for _ in range(1 if present_after else 2):
         # l: log likelihood ratio of one observation, after-law against before-law
         hit_llr = math.log(p / q) if present_after else math.log(q / p)
         miss_llr = math.log((1 - p) / (1 - q)) if present_after else math.log((1 - q) / (1 - p))
