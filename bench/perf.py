@@ -103,14 +103,15 @@ def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
         _, inc_ingest_s = _timed(ingest_flow, [str(Path(folder) / "extra.jsonl")], db_url)
         inc, inc_s = _timed(update_flow, db_url, "gnmap", previews)
     full, inc = full[DEFAULT_REGION], inc[DEFAULT_REGION]
-    seconds = dict(full["seconds_fuse_by_stage"])
-    seconds["alignment"] = full["alignment"]["seconds_align"]
-    seconds["stitching"] = full["seconds_stitch_publish"]
+    assert full.fusion and full.publication and full.alignment and inc.fusion, "both runs published a release"
+    seconds = dict(full.fusion.seconds_by_stage)
+    seconds["alignment"] = full.alignment.seconds_align
+    seconds["stitching"] = full.publication.seconds_stitch_publish
     known = sum(v for k, v in seconds.items() if k in STAGES)
     seconds["other"] = max(0.0, rebuild_s - known)
-    counts = full["fuse_counts"]  # a counter no tile reached is absent
+    counts = full.fusion.counts  # a counter no tile reached is absent
     return {
-        "tiles": full["tiles_fused"] + full["tiles_cached"],
+        "tiles": full.fusion.tiles_fused + full.fusion.tiles_cached,
         "ingest_s": ingest_s,
         "rebuild_s": rebuild_s,
         "stages_s": seconds,
@@ -118,7 +119,7 @@ def _measure(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]:
         "model_tour_rasters": counts.get("model.tour_rasters", 0),
         "incremental_ingest_s": inc_ingest_s,
         "incremental_s": inc_s,
-        "incremental_tiles": inc["tiles_fused"] + inc["tiles_cached"],
+        "incremental_tiles": inc.fusion.tiles_fused + inc.fusion.tiles_cached,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
 
@@ -147,7 +148,8 @@ def _dask_compare(db_url: str, folder: str, prefect_home: str) -> dict[str, Any]
             stats = rebuild_flow(db_url, "gnmap", str(Path(folder) / "previews"), align=False, workers=workers)[
                 DEFAULT_REGION
             ]
-            out[str(workers)] = {"fuse_s": stats["seconds_fuse"], "tiles": stats["tiles_fused"]}
+            assert stats.fusion is not None, "the rebuild published a release"
+            out[str(workers)] = {"fuse_s": stats.fusion.seconds_fuse, "tiles": stats.fusion.tiles_fused}
     engine.dispose()
     return out
 

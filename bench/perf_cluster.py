@@ -79,30 +79,31 @@ def _rebuild_on_cluster(db_url: str, folder: str, n_workers: int, api_url: str) 
         }
     finally:
         cluster.stop()
-    a = stats["alignment"]
+    a, fusion, published = stats.alignment, stats.fusion, stats.publication
+    assert a is not None and fusion is not None and published is not None, "the rebuild aligned and published"
     return {
         "workers": n_workers,
         "wall_s": round(wall_s, 2),
-        "tiles": stats["tiles_fused"] + stats["tiles_cached"],
-        "tours": a.get("tours", 0),
-        "blocks": a.get("blocks", 0),
-        "passes": a.get("passes", 0),
+        "tiles": fusion.tiles_fused + fusion.tiles_cached,
+        "tours": a.run.tours,
+        "blocks": a.run.blocks,
+        "passes": a.run.passes,
         "stages_s": {
-            "alignment": a.get("seconds_align", 0.0),
-            "alignment reduce (serial)": a.get("seconds_reduce", 0.0),
-            "fusion": stats["seconds_fuse"],
-            "publication": stats.get("seconds_stitch_publish", 0.0),
-            "publication finish (serial)": stats.get("seconds_publish_finish", 0.0),
-            "plan (serial)": stats.get("seconds_plan", 0.0),
+            "alignment": a.seconds_align,
+            "alignment reduce (serial)": a.run.seconds_reduce,
+            "fusion": fusion.seconds_fuse,
+            "publication": published.seconds_stitch_publish,
+            "publication finish (serial)": published.seconds_publish_finish,
+            "plan (serial)": fusion.seconds_plan,
         },
         "memory": {k: (round(v, 1) if isinstance(v, float) else [round(x, 1) for x in v]) for k, v in memory.items()},
-        "n_features": stats.get("n_features", 0),
-        "publication_areas": stats.get("publication_areas", 0),
-        "publication_waves": stats.get("publication_waves", 0),
+        "n_features": published.n_features,
+        "publication_areas": published.publication_areas,
+        "publication_waves": published.publication_waves,
         # the block passes' wall time against the time inside their tasks (all workers together)
-        "alignment_passes_s": a.get("seconds_block_passes", 0.0),
-        "alignment_in_block_tasks_s": a.get("seconds_in_block_tasks", 0.0),
-        "alignment_cell_cache_mb": a.get("cell_cache_mb", 0.0),
+        "alignment_passes_s": a.seconds_block_passes,
+        "alignment_in_block_tasks_s": a.seconds_in_block_tasks,
+        "alignment_cell_cache_mb": a.cell_cache_mb,
     }
 
 

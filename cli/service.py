@@ -188,10 +188,10 @@ def _cmd_release(args: argparse.Namespace) -> int:
                     region=args.region,
                 )
         except RegionsFailedError as exc:  # the other regions were published
-            print(json.dumps(exc.published, indent=2))
+            print(json.dumps({name: r.report() for name, r in exc.published.items()}, indent=2))
             print(f"error: {exc}", file=sys.stderr)
             return 1
-    print(json.dumps(stats, indent=2))
+    print(json.dumps({name: r.report() for name, r in stats.items()}, indent=2))
     return 0
 
 

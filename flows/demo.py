@@ -60,7 +60,7 @@ def demo_flow(
     engine = make_engine(db_url)
     export_release(engine, None, "geojson", out_dir / "map.geojson")
     export_release(engine, None, "gpkg", out_dir / "map.gpkg")
-    release_id = inc.get("release_id") or full["release_id"]
+    release_id = inc.release_id or full.release_id
     with session_factory(engine)() as session:
         rows = q.features_of_release(session, release_id)
     # the map is scored; features below their publish threshold are in the provisional layer
@@ -72,8 +72,8 @@ def demo_flow(
     (out_dir / "quality.md").write_text(table)
     create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")
     (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
-    summary = {"full_release": full, "incremental_release": inc, "quality": result.as_dict()}
-    print("release summary:\n" + json.dumps({"full": full, "incremental": inc}, indent=2))
+    summary = {"full_release": full.report(), "incremental_release": inc.report(), "quality": result.as_dict()}
+    print("release summary:\n" + json.dumps({"full": full.report(), "incremental": inc.report()}, indent=2))
     print("quality against the city's ground truth (pixel metric within 0.5 m, %):\n" + table)
     print(f"{len(elements)} features in the map, {len(rows) - len(elements)} provisional (below the publish threshold)")
     exports = f"{out_dir / 'map.geojson'}, {out_dir / 'map.gpkg'} and their .provisional files"

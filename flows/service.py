@@ -57,6 +57,18 @@ from service.releases import (
     release_waves,
     start_release,
 )
+from service.stats import (
+    AlignmentRunStats,
+    AlignmentStats,
+    AlignmentStep,
+    AreaStats,
+    BlockPass,
+    ChangesReport,
+    FusedBatch,
+    FusionStats,
+    PublicationStats,
+    ReleaseStats,
+)
 
 #: Tours per alignment-preparation task; blocks per alignment-pass task at most, and the tasks a
 #: pass is split into at least (so that a small city's few blocks still spread over the workers).
@@ -172,8 +184,10 @@ def plan_alignment_task(db_url: str | None, region: str) -> alignment.AlignmentP
 
 
 @task(name="prepare-tours", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def prepare_tours_task(db_url: str | None, run_id: int, tour_pks: list[int]) -> dict[str, Any]:
-    return {"tours": alignment.prepare_tours(_sessions(db_url), run_id, tour_pks), "worker": _worker()}
+def prepare_tours_task(db_url: str | None, run_id: int, tour_pks: list[int]) -> str:
+    """Prepare the tours' samples; returns the worker that did."""
+    alignment.prepare_tours(_sessions(db_url), run_id, tour_pks)
+    return _worker()
 
 
 @task(name="start-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -182,28 +196,28 @@ def start_alignment_task(db_url: str | None, run_id: int, warm_start: bool, incr
 
 
 @task(name="align-blocks", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def align_blocks_task(db_url: str | None, run_id: int, reduction: int, keys: list[tuple[int, int]]) -> dict[str, Any]:
+def align_blocks_task(db_url: str | None, run_id: int, reduction: int, keys: list[tuple[int, int]]) -> BlockPass:
     t0 = time.perf_counter()
     cache = _cell_cache()
     n = alignment.align_blocks(_sessions(db_url), run_id, reduction, keys, cache)
-    return {
-        "blocks": n,
-        "worker": _worker(),
-        "seconds": time.perf_counter() - t0,
-        "cache_mb": cache.nbytes / 2**20,
-    }
+    return BlockPass(n, _worker(), time.perf_counter() - t0, cache.nbytes / 2**20)
 
 
 @task(name="advance-alignment", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def advance_alignment_task(db_url: str | None, run_id: int) -> dict[str, Any]:
+def advance_alignment_task(db_url: str | None, run_id: int) -> AlignmentStep:
     return alignment.advance_run(_sessions(db_url), run_id)
+
+
+@task(name="alignment-stats", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
+def alignment_run_stats_task(db_url: str | None, run_id: int) -> AlignmentRunStats:
+    return alignment.run_stats(_sessions(db_url), run_id)
 
 
 def _worker() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
-def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def _run_all(runner: Any, task_fn: Any, calls: list[dict[str, Any]]) -> list[Any]:
     """Submit every call to the runner and wait for all (a failure raises once all settled)."""
     futures = [runner.submit(task_fn, params) for params in calls]
     return [f.result() for f in futures]
@@ -218,53 +232,53 @@ def _block_parts(keys: list[tuple[int, int]]) -> list[list[tuple[int, int]]]:
     return [keys[a:b] for a, b in pairwise(bounds)]
 
 
-def _align(db_url: str | None, region: str, runner: Any, warm_start: bool, incremental: bool = False) -> dict[str, Any]:
+def _align(
+    db_url: str | None, region: str, runner: Any, warm_start: bool, incremental: bool = False
+) -> AlignmentStats | None:
     """The alignment as tasks: prepare the new tours, then passes over the blocks, each pass
     followed by the reduce (in this process: it holds the per-tour totals, never samples).
-    ``incremental``: only the tours new since the last alignment, against the others."""
+    ``incremental``: only the tours new since the last alignment, against the others. None: the
+    region has no tours."""
     t0 = time.perf_counter()
     plan = plan_alignment_task(db_url, region)
     if plan is None:
-        return {"tours": 0}
+        return None
     workers: set[str] = set()
     calls = [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batched(plan.to_prepare, PREPARE_BATCH)]
-    workers.update(r["worker"] for r in _run_all(runner, prepare_tours_task, calls))
+    workers.update(_run_all(runner, prepare_tours_task, calls))
     keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
     artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
-    step: dict[str, Any] = {"done": not keys, "reduction": 0, "tours": plan.n_tours}
+    done, reduction = not keys, 0
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
     parts = _block_parts(keys)
     in_tasks_s = passes_s = cache_mb = 0.0
-    while not step["done"]:
+    while not done:
         t_pass = time.perf_counter()
         addresses = worker_addresses(runner)  # again each pass: workers may have died or joined
         futures = []
         for i, part in enumerate(parts):  # part i on worker i every pass: its cells are cached there
             with pinned_to_worker(addresses, i):
-                call = {"db_url": db_url, "run_id": plan.run_id, "reduction": step["reduction"], "keys": part}
+                call = {"db_url": db_url, "run_id": plan.run_id, "reduction": reduction, "keys": part}
                 futures.append(runner.submit(align_blocks_task, call))
         results = [f.result() for f in futures]
         passes_s += time.perf_counter() - t_pass
-        in_tasks_s += sum(r["seconds"] for r in results)
-        cache_mb = max([cache_mb, *(r["cache_mb"] for r in results)])
-        workers.update(r["worker"] for r in results)
+        in_tasks_s += sum(r.seconds for r in results)
+        cache_mb = max([cache_mb, *(r.cache_mb for r in results)])
+        workers.update(r.worker for r in results)
         step = advance_alignment_task(db_url, plan.run_id)
-        update_progress_artifact(
-            artifact_id=artifact, progress=100.0 * min(step["reduction"] + 1, max_passes) / max_passes
-        )
+        done, reduction = step.done, step.reduction
+        update_progress_artifact(artifact_id=artifact, progress=100.0 * min(reduction + 1, max_passes) / max_passes)
     update_progress_artifact(artifact_id=artifact, progress=100.0)
-    return {
-        **step,
-        "run_id": plan.run_id,
-        "prepared": len(plan.to_prepare),
-        "align_worker_processes": sorted(workers),
-        "seconds_align": round(time.perf_counter() - t0, 3),
-        # wall time of the block passes, and the time spent inside the block tasks (summed over
-        # workers): their difference is the task overhead and the waiting at each pass's end
-        "seconds_block_passes": round(passes_s, 3),
-        "seconds_in_block_tasks": round(in_tasks_s, 3),
-        "cell_cache_mb": round(cache_mb, 1),  # the most any worker held
-    }
+    return AlignmentStats(
+        run_id=plan.run_id,
+        run=alignment_run_stats_task(db_url, plan.run_id),
+        prepared=len(plan.to_prepare),
+        worker_processes=tuple(sorted(workers)),
+        seconds_align=round(time.perf_counter() - t0, 3),
+        seconds_block_passes=round(passes_s, 3),
+        seconds_in_block_tasks=round(in_tasks_s, 3),
+        cell_cache_mb=round(cache_mb, 1),
+    )
 
 
 @task(name="plan-tiles")
@@ -279,12 +293,12 @@ def start_release_task(db_url: str | None, region: str, kind: str, method_spec: 
 
 
 @task(name="fuse-tiles", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
-def fuse_batch_task(db_url: str | None, region: str, jobs: list[TileJob], method_spec: str) -> dict[str, Any]:
+def fuse_batch_task(db_url: str | None, region: str, jobs: list[TileJob], method_spec: str) -> FusedBatch:
     _cell_cache().clear()  # the alignment is over: its memory is the fusion's now
     choice = cached_method(method_spec)
     with collect_stage_times() as stages:
-        counts = fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
-    return {**counts, "worker": _worker(), "stages": stages.as_dict()}
+        fused = fuse_tile_batch(_sessions(db_url), region, jobs, choice.method, choice.key)
+    return FusedBatch(fused, len(jobs) - fused, _worker(), stages)
 
 
 @task(name="publish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -295,28 +309,34 @@ def publish_task(
     jobs: list[TileJob],
     changed: list[TileJob],
     method_spec: str,
-    stats: dict[str, Any],
-) -> dict[str, Any]:
+    fusion: FusionStats,
+) -> PublicationStats:
     choice = cached_method(method_spec)
     return publish_features(
-        _sessions(db_url), region, release_id, jobs, changed, choice.key, stats, choice.publish_thresholds()
+        _sessions(db_url), region, release_id, jobs, changed, choice.key, fusion, choice.publish_thresholds()
     )
 
 
 @task(name="publish-area", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def publish_area_task(
     db_url: str | None, region: str, release_id: int, area: list[TileJob], method_spec: str
-) -> dict[str, Any]:
+) -> AreaStats:
     choice = cached_method(method_spec)
-    thresholds = choice.publish_thresholds()
-    return publish_area(_sessions(db_url), region, release_id, area, choice.key, thresholds) | {"worker": _worker()}
+    return publish_area(_sessions(db_url), region, release_id, area, choice.key, choice.publish_thresholds())
 
 
 @task(name="finish-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def finish_release_task(
-    db_url: str | None, region: str, release_id: int, jobs: list[TileJob], stats: dict[str, Any], seconds: float
-) -> dict[str, Any]:
-    return finish_full_release(_sessions(db_url), region, release_id, jobs, stats, seconds)
+    db_url: str | None,
+    region: str,
+    release_id: int,
+    jobs: list[TileJob],
+    fusion: FusionStats,
+    seconds: float,
+    areas: int,
+    waves: int,
+) -> PublicationStats:
+    return finish_full_release(_sessions(db_url), region, release_id, jobs, fusion, seconds, areas, waves)
 
 
 def _publish_by_area(
@@ -326,8 +346,8 @@ def _publish_by_area(
     jobs: list[TileJob],
     method: str,
     runner: Any,
-    stats: dict[str, Any],
-) -> dict[str, Any]:
+    fusion: FusionStats,
+) -> PublicationStats:
     """A full release by area on the runner, wave after wave (the areas of a wave concurrently,
     each seeing the waves before it), then published in one transaction."""
     t0 = time.perf_counter()
@@ -346,12 +366,12 @@ def _publish_by_area(
             future.result()
             done += 1
             update_progress_artifact(artifact_id=artifact, progress=100.0 * done / n_areas)
-    stats = stats | {"publication_areas": n_areas, "publication_waves": len(waves)}
-    return finish_release_task(db_url, region, release_id, jobs, stats, time.perf_counter() - t0)
+    seconds = time.perf_counter() - t0
+    return finish_release_task(db_url, region, release_id, jobs, fusion, seconds, n_areas, len(waves))
 
 
 @task(name="changes-report")
-def changes_report_task(db_url: str | None, region: str, release_id: int, preview_dir: str | None) -> dict[str, Any]:
+def changes_report_task(db_url: str | None, region: str, release_id: int, preview_dir: str | None) -> ChangesReport:
     """The changes the release is the first to list: a table and a before/after picture on the
     run's dashboard, and :data:`MAP_CHANGED_EVENT`; and a table of its changes still open (no
     mapper's decision yet, :mod:`service.changes`)."""
@@ -364,7 +384,7 @@ def changes_report_task(db_url: str | None, region: str, release_id: int, previe
         )
     rows = new_changes(_sessions(db_url), release_id)
     if not rows:
-        return {"new_changes": 0, "open_changes": len(open_rows)}
+        return ChangesReport(0, len(open_rows))
     folder = Path(preview_dir) if preview_dir else data_dir() / "previews"
     path, drawn = render_change_previews(make_engine(db_url), release_id, folder / f"release-{release_id}-changes.png")
     create_table_artifact(
@@ -384,7 +404,7 @@ def changes_report_task(db_url: str | None, region: str, release_id: int, previe
         resource={"prefect.resource.id": f"gnmap.region.{region}", "prefect.resource.name": region},
         payload={"region": region, "release_id": release_id, "new_changes": dict(Counter(r["kind"] for r in rows))},
     )
-    return {"new_changes": len(rows), "open_changes": len(open_rows), "picture": str(path)}
+    return ChangesReport(len(rows), len(open_rows), str(path))
 
 
 @task(name="preview")
@@ -412,7 +432,7 @@ def _fuse_and_publish(
     changed: list[TileJob],
     release_id: int,
     t0: float,
-) -> dict[str, Any]:
+) -> tuple[FusionStats, PublicationStats]:
     """Fuse the release's tiles on the runner, then publish it (by area, or incrementally)."""
     artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): tiles fused")
     fused = cached = 0
@@ -425,32 +445,26 @@ def _fuse_and_publish(
         for b in batches
     ]
     for i, future in enumerate(as_completed(futures), start=1):
-        r = future.result()
-        fused += r["fused"]
-        cached += r["cached"]
-        worker_processes.add(r["worker"])
-        stages.merge(r["stages"])
+        batch: FusedBatch = future.result()
+        fused += batch.fused
+        cached += batch.cached
+        worker_processes.add(batch.worker)
+        stages.merge(batch.stages)
         update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
-    stage_totals = stages.as_dict()
-    stats = {
-        "region": region,
-        "method": method_name(method),
-        "kind": "incremental" if incremental else "full",
-        "tiles_fused": fused,
-        "tiles_cached": cached,
-        "seconds_plan": round(t_fuse - t0, 3),
-        "seconds_fuse": round(time.perf_counter() - t_fuse, 3),
-        "tile_workers": runner_label,
-        "tile_worker_processes": sorted(worker_processes),
-        # summed over tile tasks (with several workers, more than the wall time)
-        "seconds_fuse_by_stage": stage_totals["seconds"],
-        "fuse_counts": stage_totals["counts"],  # tiles and tour rasters through the model
-    }
+    totals = stages.as_dict()
+    fusion = FusionStats(
+        tiles_fused=fused,
+        tiles_cached=cached,
+        seconds_plan=round(t_fuse - t0, 3),
+        seconds_fuse=round(time.perf_counter() - t_fuse, 3),
+        tile_workers=runner_label,
+        tile_worker_processes=tuple(sorted(worker_processes)),
+        seconds_by_stage=dict(totals["seconds"]),
+        counts={k: int(v) for k, v in totals["counts"].items()},
+    )
     if incremental:
-        stats = publish_task(db_url, region, release_id, jobs, changed, method, stats)
-    else:
-        stats = _publish_by_area(db_url, region, release_id, jobs, method, runner, stats)
-    return stats
+        return fusion, publish_task(db_url, region, release_id, jobs, changed, method, fusion)
+    return fusion, _publish_by_area(db_url, region, release_id, jobs, method, runner, fusion)
 
 
 @task(name="fail-release", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
@@ -466,43 +480,49 @@ def _build_release(
     preview_dir: str | None,
     runner: Any,
     runner_label: str,
-) -> dict[str, Any]:
+) -> ReleaseStats:
     t0 = time.perf_counter()
+    kind = "incremental" if incremental else "full"
     jobs, changed = plan_task(db_url, region, incremental)
     if not changed:
         print(f"region {region}: nothing to do, no tiles with new observations")
-        return {"region": region, "release_id": None, "tiles_changed": 0}
-    release_id = start_release_task(db_url, region, "incremental" if incremental else "full", method)
+        return ReleaseStats(region, kind, method_name(method))
+    release_id = start_release_task(db_url, region, kind, method)
     try:
-        stats = _fuse_and_publish(
+        fusion, published = _fuse_and_publish(
             db_url, region, method, incremental, runner, runner_label, jobs, changed, release_id, t0
         )
     except BaseException as exc:  # the release must not stay "building" until the next run
         fail_release_task(db_url, release_id, f"{type(exc).__name__}: {exc}")
         raise
-    stats["release_id"] = release_id
-    stats["preview"] = preview_task(db_url, release_id, preview_dir)
-    stats["changes_report"] = changes_report_task(db_url, region, release_id, preview_dir)
-    stats["seconds_total"] = round(time.perf_counter() - t0, 3)
+    stats = ReleaseStats(
+        region,
+        kind,
+        method_name(method),
+        release_id,
+        fusion,
+        published,
+        preview=preview_task(db_url, release_id, preview_dir),
+        changes_report=changes_report_task(db_url, region, release_id, preview_dir),
+        seconds_total=round(time.perf_counter() - t0, 3),
+    )
     create_table_artifact(
         key=f"release-{release_id}-summary",
-        table=[{"metric": k, "value": str(v)} for k, v in stats.items()],
-        description=f"GNMap release {release_id} ({region}, {stats['kind']}, {method})",
+        table=[{"metric": k, "value": str(v)} for k, v in stats.record().items()],
+        description=f"GNMap release {release_id} ({region}, {kind}, {method})",
     )
-    per_category = ", ".join(f"{c} {n}" for c, n in sorted(stats.get("features", {}).items()))
+    per_category = ", ".join(f"{c} {n}" for c, n in sorted(published.features.items()))
     print(
-        f"release {release_id} of region {region} published: {stats['kind']},"
-        f" {stats.get('n_features', 0)} features ({per_category}), {stats.get('n_provisional', 0)} provisional;"
-        f" {stats.get('tiles_fused', 0)} tiles fused, {stats.get('tiles_cached', 0)} cached,"
-        f" {stats['seconds_total']} s"
+        f"release {release_id} of region {region} published: {kind},"
+        f" {published.n_features} features ({per_category}), {published.n_provisional} provisional;"
+        f" {fusion.tiles_fused} tiles fused, {fusion.tiles_cached} cached, {stats.seconds_total} s"
     )
-    provisional = stats.get("provisional", {})
     create_markdown_artifact(
         key=f"release-{release_id}-features",
         markdown="| category | in the map | provisional |\n|---|---:|---:|\n"
         + "".join(
-            f"| {c} | {stats.get('features', {}).get(c, 0)} | {provisional.get(c, 0)} |\n"
-            for c in sorted({*stats.get("features", {}), *provisional})
+            f"| {c} | {published.features.get(c, 0)} | {published.provisional.get(c, 0)} |\n"
+            for c in sorted({*published.features, *published.provisional})
         ),
         description="Features per category: in the map, and below the publish threshold (provisional layer)",
     )
@@ -519,7 +539,7 @@ def rebuild_flow(
     workers: int | None = None,
     warm_start: bool = True,
     region: str | None = None,
-) -> dict[str, dict[str, Any]]:
+) -> dict[str, ReleaseStats]:
     """Nightly rebuild of ``region`` (default: every region, in turn): (re-)align every tour of
     the region against the others and store the pose corrections, then every observed tile -> a
     new full release of the region, published atomically. Returns the stats per region name.
@@ -529,10 +549,10 @@ def rebuild_flow(
     process (:func:`flows.runners.cluster_task_runner`). ``warm_start`` starts the alignment
     from the stored corrections (fewer passes); tours are prepared once and reused."""
 
-    def rebuild_one(name: str, runner: Any) -> dict[str, Any]:
-        aligned = _align(db_url, name, runner, warm_start) if align else {"aligned": 0}
+    def rebuild_one(name: str, runner: Any) -> ReleaseStats:
+        aligned = _align(db_url, name, runner, warm_start) if align else None
         stats = _build_release(db_url, name, method, False, preview_dir, runner, _label(dask_address, workers))
-        return stats | {"alignment": aligned}
+        return stats.with_(alignment=aligned)
 
     with cluster_task_runner(dask_address, workers) as runner:
         return _each_region(regions_task(db_url, region), lambda name: rebuild_one(name, runner))
@@ -541,17 +561,17 @@ def rebuild_flow(
 class RegionsFailedError(RuntimeError):
     """Some regions of a run failed; the others were published (``published``: their stats)."""
 
-    def __init__(self, failed: dict[str, BaseException], published: dict[str, dict[str, Any]]) -> None:
+    def __init__(self, failed: dict[str, BaseException], published: dict[str, ReleaseStats]) -> None:
         self.failed, self.published = failed, published
         detail = "; ".join(f"{name}: {type(e).__name__}: {e}" for name, e in failed.items())
         super().__init__(f"{len(failed)} of {len(failed) + len(published)} regions failed ({detail})")
 
 
-def _each_region(names: list[str], run_one: Any) -> dict[str, dict[str, Any]]:
+def _each_region(names: list[str], run_one: Any) -> dict[str, ReleaseStats]:
     """``run_one(name)`` for every region in turn; a region that fails does not stop the others
     (a bad city must not cost the other cities their night), and the run fails at the end,
     naming each failed region, so that the dashboard shows it."""
-    out: dict[str, dict[str, Any]] = {}
+    out: dict[str, ReleaseStats] = {}
     failed: dict[str, BaseException] = {}
     for name in names:
         try:
@@ -577,7 +597,7 @@ def update_flow(
     workers: int | None = None,
     align: bool = True,
     region: str | None = None,
-) -> dict[str, dict[str, Any]]:
+) -> dict[str, ReleaseStats]:
     """Incremental re-fusion of the dirty tiles of ``region`` (default: every region, in turn)
     into a release derived from that region's previous one. Returns the stats per region name.
 
@@ -585,10 +605,10 @@ def update_flow(
     aligned ones (held fixed, so no published geometry elsewhere moves); stored corrections are
     applied to every tour. The next nightly rebuild re-aligns everything jointly."""
 
-    def update_one(name: str, runner: Any) -> dict[str, Any]:
-        aligned = _align(db_url, name, runner, True, incremental=True) if align else {"aligned": 0}
+    def update_one(name: str, runner: Any) -> ReleaseStats:
+        aligned = _align(db_url, name, runner, True, incremental=True) if align else None
         stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
-        return stats | {"alignment": aligned}
+        return stats.with_(alignment=aligned)
 
     with cluster_task_runner(dask_address, workers) as runner:
         return _each_region(regions_task(db_url, region), lambda name: update_one(name, runner))

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -59,6 +59,7 @@ from pipeline.align.model import TourModel
 from pipeline.align.samples import TourGauge
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.ingest.records import parse_tour_record
+from service.stats import AlignmentRunStats, AlignmentStep
 
 #: The service's alignment: blocks of 256 m (docs/alignment.md: on a 4 km^2 city the largest
 #: block holds 3 % of the samples and the result equals the joint estimate).
@@ -127,15 +128,7 @@ def start_run(
             # contents) with this configuration: its stored corrections are the estimate. Running
             # again from them moves every tour by solver noise, and the map with them.
             run.status = "done"
-            run.stats = {
-                "tours": len(pks),
-                "new_tours": 0,
-                "aligned": 0,
-                "passes": 0,
-                "warm_start": True,
-                "incremental": False,
-                "unchanged": True,
-            }
+            run.stats = AlignmentRunStats(tours=len(pks), warm_start=True, unchanged=True).record()
             return []
         models, _ = _models_and_gauges(session, run, pks)
         free = None
@@ -145,13 +138,14 @@ def start_run(
                 aligned_before = set(last.tours["tour_pks"])
                 free = np.array([pk not in aligned_before for pk in pks])
         if free is not None and not free.any():
-            run.status, run.stats = "done", {"tours": len(pks), "new_tours": 0, "aligned": 0, "passes": 0}
+            run.status, run.stats = "done", AlignmentRunStats(tours=len(pks), incremental=True).record()
             return []
         if len(pks) < 2:
             if pks:
                 tour_id = q.tour_keys_by_pk(session, pks)[pks[0]]
                 q.set_pose_corrections(session, {pks[0]: _stored(single_tour_correction(tour_id, models[0]))})
-            run.status, run.stats = "done", {"tours": len(pks), "aligned": 0, "passes": 0}
+            done = AlignmentRunStats(tours=len(pks), new_tours=len(pks), incremental=free is not None)
+            run.status, run.stats = "done", done.record()
             return []
         initial = None
         if warm_start or free is not None:  # anchors are held at their stored corrections
@@ -164,8 +158,13 @@ def start_run(
         run.state = encode_state(state)
         run.blocks = {"block_keys": [list(k) for k in keys]}
         run.status = "running"
-        stats = {"tours": len(pks), "new_tours": len(estimated), "blocks": len(keys), "warm_start": warm_start}
-        run.stats = {**stats, "incremental": free is not None}
+        run.stats = AlignmentRunStats(
+            tours=len(pks),
+            new_tours=len(estimated),
+            blocks=len(keys),
+            warm_start=warm_start,
+            incremental=free is not None,
+        ).record()
         return keys
 
 
@@ -235,7 +234,7 @@ def _cells_of_area(
     return [pair for cell in wanted for pair in found[cell] or ()]
 
 
-def advance_run(sessions: sessionmaker[Session], run_id: int) -> dict[str, Any]:
+def advance_run(sessions: sessionmaker[Session], run_id: int) -> AlignmentStep:
     """Add the pass's block sums and take the next step; when done, store the corrections.
 
     Holds the run's totals (per tour) and fixed models, never samples. Identity corrections
@@ -257,18 +256,26 @@ def advance_run(sessions: sessionmaker[Session], run_id: int) -> dict[str, Any]:
         state = advance_alignment(state, totals, GaugeTable.of(gauges), lever_m, config)
         run.state = encode_state(state)
         q.delete_block_sums(session, run_id)
-        stats = {**run.stats, "passes": state.reductions + 1}
+        stats = replace(AlignmentRunStats.from_record(run.stats), passes=state.reductions + 1)
         if state.done:
             ids = q.tour_keys_by_pk(session, pks)
             corrections = finish_alignment([ids[pk] for pk in pks], models, state, totals, config)
             free = np.ones(len(pks), dtype=bool) if state.free is None else state.free
             estimated = {pk: _stored(c) for pk, c, f in zip(pks, corrections, free, strict=True) if f}
             q.set_pose_corrections(session, estimated)  # anchors keep theirs
-            stats |= {"aligned": sum(c is not None for c in estimated.values()), "converged": state.converged}
+            stats = replace(stats, aligned=sum(c is not None for c in estimated.values()), converged=state.converged)
             run.status = "done"
             run.state = None  # O(tours) per night: a finished run keeps its tours and stats only
-        run.stats = {**stats, "seconds_reduce": round(stats.get("seconds_reduce", 0.0) + time.perf_counter() - t0, 3)}
-        return {"done": state.done, "reduction": state.reductions, **run.stats}
+        stats = replace(stats, seconds_reduce=round(stats.seconds_reduce + time.perf_counter() - t0, 3))
+        run.stats = stats.record()
+        return AlignmentStep(state.done, state.reductions, stats)
+
+
+def run_stats(sessions: sessionmaker[Session], run_id: int) -> AlignmentRunStats:
+    """What an alignment run stored about itself."""
+    with sessions() as session:
+        run, _ = _run(session, run_id)
+        return AlignmentRunStats.from_record(run.stats)
 
 
 def _region_crs(session: Session, run: AlignmentRun) -> str:

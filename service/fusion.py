@@ -58,8 +58,9 @@ def plan_tiles(
 
 def fuse_tile_batch(
     sessions: sessionmaker[Session], region_name: str, jobs: Sequence[TileJob], method: FusionMethod, method_key: str
-) -> dict[str, int]:
-    """Fuse the tiles not yet fused for their current inputs and this method; cache the results."""
+) -> int:
+    """Fuse the tiles not yet fused for their current inputs and this method; cache the results.
+    Returns how many were fused (the others were cached)."""
     with timed("database"), sessions() as session:
         region = q.get_region(session, region_name)
         assert region is not None
@@ -77,7 +78,7 @@ def fuse_tile_batch(
             q.store_fusion(session, job.tile_id, fingerprints[job.tile_id], key, payload)
         for job in jobs:
             q.set_fingerprint(session, job.tile_id, fingerprints[job.tile_id])
-    return {"fused": len(todo), "cached": len(jobs) - len(todo)}
+    return len(todo)
 
 
 def _effective_sha(sha: str, correction: dict[str, Any] | None) -> str:

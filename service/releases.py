@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from db.models import ReleaseKind
+from db.models import MapRelease, ReleaseKind
 from pipeline.core.elements import Category
 from pipeline.core.projection import Projector
 from pipeline.core.tiles import TileKey
@@ -27,17 +27,16 @@ from pipeline.release.builder import AREA_TILES, FusedOutput
 from pipeline.release.changes import change_rows, changed_area
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import (
-    PublishPlan,
     area_update,
     incremental_read_box,
     plan_full_release,
     plan_incremental_release,
-    release_stats,
 )
 from pipeline.release.publish import area_waves as plan_area_waves
 from pipeline.release.publish import release_areas as plan_release_areas
 from service.fusion import TileJob, tile_fingerprints
 from service.regions import freshness_of, grid_of
+from service.stats import AreaStats, FusionStats, PublicationStats, ReleaseStats
 
 
 def start_release(
@@ -89,10 +88,11 @@ def publish_features(
     jobs: Sequence[TileJob],
     changed: Sequence[TileJob],
     method_key: str,
-    stats: dict[str, Any],
+    fusion: FusionStats | None = None,
     thresholds: Mapping[Category, float] | None = None,
-) -> dict[str, Any]:
+) -> PublicationStats:
     """Write a release's features (:mod:`pipeline.release.publish`) and publish it, in ONE transaction.
+    The release's stored stats are ``fusion``'s and the publication's (:meth:`ReleaseStats.record`).
 
     ``thresholds``: the method's publish threshold per category (its confidence model's); fresh
     features below it go to the provisional layer. None publishes every feature in the map.
@@ -135,24 +135,27 @@ def publish_features(
         q.add_changes(session, release.id, changes)
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
-        full_stats = release_stats(
-            stats,
-            plan,
-            counts,
-            provisional=q.feature_counts(session, release.id, provisional=True),
-            copied_in_db=copied_in_db,
+        published = PublicationStats(
+            features=dict(counts),
+            provisional=dict(q.feature_counts(session, release.id, provisional=True)),
+            features_copied=len(plan.kept) + copied_in_db,
+            features_copied_in_db=copied_in_db,
             tiles_changed=len(changed),
             tiles_fused_or_cached=len(jobs),
-            seconds=time.perf_counter() - t0,
+            seconds_stitch_publish=round(time.perf_counter() - t0, 3),
+            changes=q.change_counts(session, release.id),
+            new_changes=q.change_counts(session, release.id, True),
         )
-        full_stats |= _change_stats(session, release.id)
-        q.publish_release(session, release, full_stats)
-    return full_stats
+        q.publish_release(session, release, _record(region_name, release, fusion, published))
+    return published
 
 
-def _change_stats(session: Session, release_id: int) -> dict[str, Any]:
-    """A release's changes per kind, and those it is the first to list."""
-    return {"changes": q.change_counts(session, release_id), "new_changes": q.change_counts(session, release_id, True)}
+def _record(
+    region_name: str, release: MapRelease, fusion: FusionStats | None, published: PublicationStats
+) -> dict[str, Any]:
+    """The flat stats stored with a release (as :meth:`service.stats.ReleaseStats.record`)."""
+    stats = ReleaseStats(region_name, release.kind.value, release.method, release.id, fusion, published)
+    return stats.record()
 
 
 def new_changes(sessions: sessionmaker[Session], release_id: int) -> list[dict[str, Any]]:
@@ -218,7 +221,7 @@ def publish_area(
     area: Sequence[TileJob],
     method_key: str,
     thresholds: Mapping[Category, float] | None = None,
-) -> dict[str, int]:
+) -> AreaStats:
     """Stitch one area's cached fusion outputs into a full release being built (one transaction).
 
     Reads only the area's tiles and the rows of the release and of its parent near the area, so
@@ -247,7 +250,7 @@ def _publish_area(
     area: Sequence[TileJob],
     method_key: str,
     thresholds: Mapping[Category, float],
-) -> dict[str, int]:
+) -> AreaStats:
     with sessions.begin() as session:
         region = q.get_region(session, region_name)
         assert region is not None
@@ -278,7 +281,7 @@ def _publish_area(
         q.add_features(session, release.id, update.rows)
         q.delete_changes(session, release.id, tiles)  # an area run again lists its changes once
         q.add_changes(session, release.id, update.changes)
-        return {"tiles": len(area), "replaced": len(update.replaced), "fresh": update.n_fresh}
+        return AreaStats(len(area), len(update.replaced), update.n_fresh)
 
 
 def finish_full_release(
@@ -286,12 +289,15 @@ def finish_full_release(
     region_name: str,
     release_id: int,
     jobs: Sequence[TileJob],
-    stats: dict[str, Any],
+    fusion: FusionStats | None,
     seconds_areas: float,
-) -> dict[str, Any]:
-    """Publish a full release whose areas are all written (:func:`publish_area`): its tiles are
-    marked clean and its status flips to ``published`` in one transaction, under the region's lock;
-    its parent becomes the latest published release then (ids were matched to the one at start)."""
+    areas: int = 0,
+    waves: int = 0,
+) -> PublicationStats:
+    """Publish a full release whose ``areas`` (in ``waves``) are all written (:func:`publish_area`):
+    its tiles are marked clean and its status flips to ``published`` in one transaction, under the
+    region's lock; its parent becomes the latest published release then (ids were matched to the
+    one at start)."""
     t0 = time.perf_counter()
     with sessions.begin() as session:
         region = q.get_region(session, region_name, lock=True)  # serialises concurrent publishers
@@ -302,20 +308,22 @@ def finish_full_release(
         release.parent_id = parent.id if parent is not None else None
         counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in jobs])
-        full_stats = release_stats(
-            stats,
-            PublishPlan((), ()),
-            counts,
-            provisional=q.feature_counts(session, release.id, provisional=True),
-            copied_in_db=0,
+        published = PublicationStats(
+            features=dict(counts),
+            provisional=dict(q.feature_counts(session, release.id, provisional=True)),
+            features_copied=0,
+            features_copied_in_db=0,
             tiles_changed=len(jobs),
             tiles_fused_or_cached=len(jobs),
-            seconds=seconds_areas + time.perf_counter() - t0,
+            seconds_stitch_publish=round(seconds_areas + time.perf_counter() - t0, 3),
+            changes=q.change_counts(session, release.id),
+            new_changes=q.change_counts(session, release.id, True),
+            publication_areas=areas,
+            publication_waves=waves,
+            seconds_publish_finish=round(time.perf_counter() - t0, 3),
         )
-        full_stats["seconds_publish_finish"] = round(time.perf_counter() - t0, 3)
-        full_stats |= _change_stats(session, release.id)
-        q.publish_release(session, release, full_stats)
-    return full_stats
+        q.publish_release(session, release, _record(region_name, release, fusion, published))
+    return published
 
 
 def _fused_outputs(session: Session, jobs: Sequence[TileJob], method_key: str) -> dict[TileKey, FusedOutput]:

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import shapely
 
@@ -329,32 +329,3 @@ def incremental_read_box(
     stitching snap distance, that contains every parent feature
     :func:`pipeline.release.stitch.stitch_incremental` may touch. ``updated`` (the re-fused tiles) must not be empty."""
     return grid.owned_bounds_of(updated, (stitch_config or StitchConfig()).snap_distance_m + 1.0)
-
-
-def release_stats(
-    stats: Mapping[str, Any],
-    plan: PublishPlan,
-    counts: Mapping[str, int],
-    *,
-    provisional: Mapping[str, int],
-    copied_in_db: int,
-    tiles_changed: int,
-    tiles_fused_or_cached: int,
-    seconds: float,
-) -> dict[str, Any]:
-    """A published release's stats: ``stats`` (the run's), then its map feature ``counts`` per
-    category, the ``provisional`` ones per category, how many features were copied from the
-    parent (kept rows and ``copied_in_db``), the tiles re-fused / fused or cached and ``seconds``
-    of stitching and publication."""
-    return {
-        **stats,
-        "features": dict(counts),
-        "n_features": sum(counts.values()),
-        "provisional": dict(provisional),
-        "n_provisional": sum(provisional.values()),
-        "features_copied": len(plan.kept) + copied_in_db,
-        "features_copied_in_db": copied_in_db,
-        "tiles_changed": tiles_changed,
-        "tiles_fused_or_cached": tiles_fused_or_cached,
-        "seconds_stitch_publish": round(seconds, 3),
-    }

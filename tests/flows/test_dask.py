@@ -62,19 +62,20 @@ def test_rebuild_on_two_dask_workers_equals_the_single_process_run(tmp_path: Pat
         DEFAULT_REGION
     ]
 
-    assert local["tile_workers"] == "in process"
-    assert local["tile_worker_processes"] == [f"{os.uname().nodename}:{os.getpid()}"]
-    assert dist["tile_workers"] == dask_cluster.address
-    assert len(dist["tile_worker_processes"]) == 2, "both Dask workers got tile batches"
-    assert f"{os.uname().nodename}:{os.getpid()}" not in dist["tile_worker_processes"]
-    assert dist["tiles_fused"] == local["tiles_fused"] > 2 * 16  # more batches than workers
-    assert _features(dask_url, dist["release_id"]) == _features(local_url, local["release_id"])
+    assert local.fusion and dist.fusion and local.alignment and dist.alignment
+    assert local.fusion.tile_workers == "in process"
+    assert local.fusion.tile_worker_processes == (f"{os.uname().nodename}:{os.getpid()}",)
+    assert dist.fusion.tile_workers == dask_cluster.address
+    assert len(dist.fusion.tile_worker_processes) == 2, "both Dask workers got tile batches"
+    assert f"{os.uname().nodename}:{os.getpid()}" not in dist.fusion.tile_worker_processes
+    assert dist.fusion.tiles_fused == local.fusion.tiles_fused > 2 * 16  # more batches than workers
+    assert _features(dask_url, dist.release_id) == _features(local_url, local.release_id)
     # the alignment's preparation and block passes ran on the workers too, with the same result
-    assert len(dist["alignment"]["align_worker_processes"]) == 2
-    assert dist["alignment"]["passes"] == local["alignment"]["passes"] > 1
+    assert len(dist.alignment.worker_processes) == 2
+    assert dist.alignment.run.passes == local.alignment.run.passes > 1
     assert _corrections(dask_url) == _corrections(local_url)
     # each worker kept its cells between passes (a cache pickled with the task would stay empty)
-    assert dist["alignment"]["cell_cache_mb"] > 0 and local["alignment"]["cell_cache_mb"] > 0
+    assert dist.alignment.cell_cache_mb > 0 and local.alignment.cell_cache_mb > 0
 
 
 def test_the_tile_runner_needs_a_real_prefect_server_for_dask(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -38,7 +38,7 @@ def _rebuild_in_process(url: str) -> int:
     rid = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gmm", None)
     for batch in batched(jobs, 16):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, GMMFusion(), "gmm")
-    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "gmm", {})
+    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "gmm")
     return rid
 
 

@@ -92,6 +92,8 @@ def test_a_worker_killed_mid_alignment_leaves_the_rebuild_complete_and_equal(tmp
     finally:
         cluster.stop()
     assert any("align_blocks" in str(t) or "align-blocks" in str(t) for t in killed["tasks"]), killed
-    assert stats["alignment"]["done"] and stats["alignment"]["passes"] == reference["alignment"]["passes"]
-    assert stats["n_features"] == reference["n_features"] > 0
-    assert _release(url, stats["release_id"]) == _release(reference_url, reference["release_id"])
+    assert stats.alignment and reference.alignment and stats.publication and reference.publication
+    assert stats.alignment.run.converged is not None  # the run finished
+    assert stats.alignment.run.passes == reference.alignment.run.passes
+    assert stats.publication.n_features == reference.publication.n_features > 0
+    assert _release(url, stats.release_id) == _release(reference_url, reference.release_id)

@@ -42,7 +42,7 @@ def _release(sessions: Any, kind: ReleaseKind) -> int:
     rid = start_release(sessions, DEFAULT_REGION, kind, "vote", None)
     for batch in batched(jobs, 8):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
-    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote")
     return rid
 
 

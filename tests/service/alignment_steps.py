@@ -35,11 +35,12 @@ def align_region(
         prepare_tours(sessions, plan.run_id, pks)
     keys = start_run(sessions, plan.run_id, warm_start=warm_start, incremental=incremental)
     cache = CellCache(cache_bytes)
-    step: dict[str, Any] = {"done": not keys, "reduction": 0}
-    while not step["done"]:
+    done, reduction = not keys, 0
+    while not done:
         for part in batched(keys, batch):
-            align_blocks(sessions, plan.run_id, step["reduction"], part, cache)
+            align_blocks(sessions, plan.run_id, reduction, part, cache)
         step = advance_run(sessions, plan.run_id)
+        done, reduction = step.done, step.reduction
     with sessions() as session:
         run = q.get_alignment_run(session, plan.run_id)
         assert run is not None

@@ -115,7 +115,7 @@ def test_a_retried_block_task_replaces_its_sums_and_a_stale_one_is_refused(sessi
         alignment.advance_run(sessions, plan.run_id)
     alignment.align_blocks(sessions, plan.run_id, 0, keys)  # the first four again
     step = alignment.advance_run(sessions, plan.run_id)
-    assert step["reduction"] == 1 and not step["done"]
+    assert step.reduction == 1 and not step.done
     with pytest.raises(RuntimeError, match="at pass 1, not 0"):
         alignment.align_blocks(sessions, plan.run_id, 0, keys[:1])
 

@@ -29,7 +29,7 @@ def _release(sessions, incremental: bool = False) -> tuple[int, set[tuple[int, i
     rid = start_release(sessions, DEFAULT_REGION, kind, "vote", None)
     for batch in batched(jobs, 16):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
-    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
+    publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote")
     return rid, {(j.key.ix, j.key.iy) for j in changed}
 
 

@@ -8,7 +8,6 @@ import threading
 import time
 from itertools import pairwise
 from pathlib import Path
-from typing import Any
 
 from db import queries as q
 from db.models import ReleaseKind, ReleaseStatus
@@ -22,6 +21,7 @@ from service.fusion import TileJob, fuse_tile_batch, plan_tiles
 from service.ingest import ingest_file
 from service.regions import DEFAULT_REGION
 from service.releases import publish_features, start_release
+from service.stats import PublicationStats
 
 CITY = generate_city(CityConfig(seed=11, size_m=(160.0, 160.0)))
 SIM = SimulatorConfig(route_length_m=(150.0, 300.0))
@@ -42,8 +42,8 @@ def _fuse(sessions, incremental: bool) -> tuple[int, list[TileJob], list[TileJob
     return rid, jobs, changed
 
 
-def _publish(sessions, rid: int, jobs: list[TileJob], changed: list[TileJob]) -> dict[str, Any]:  # type: ignore[no-untyped-def]
-    return publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
+def _publish(sessions, rid: int, jobs: list[TileJob], changed: list[TileJob]) -> PublicationStats:  # type: ignore[no-untyped-def]
+    return publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote")
 
 
 def _assert_each_parent_is_the_release_published_before(sessions) -> None:  # type: ignore[no-untyped-def]

@@ -36,8 +36,8 @@ def _build(sessions, incremental: bool) -> dict:  # type: ignore[no-untyped-def]
     rid = start_release(sessions, DEFAULT_REGION, kind, "vote", None)
     for batch in batched(jobs, 16):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
-    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
-    return {"release_id": rid, "changed": changed, **stats}
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote")
+    return {"release_id": rid, "changed": changed, "stats": stats}
 
 
 def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tmp_path: Path) -> None:
@@ -71,8 +71,8 @@ def test_incremental_release_equals_restitching_the_whole_parent(db_url: str, tm
     fresh_want = {(fid, f.element.category.value, shapely.to_wkb(element_geometry(f.element))) for fid, f in plan.fresh}
     assert got == want | fresh_want  # same ids, same categories, byte-identical geometry
     # most of the city was copied inside the database, not loaded
-    assert inc["features_copied_in_db"] > 0.5 * full["n_features"] > len(plan.fresh)
-    assert inc["n_features"] == len(got)
+    assert inc["stats"].features_copied_in_db > 0.5 * full["stats"].n_features > len(plan.fresh)
+    assert inc["stats"].n_features == len(got)
     engine.dispose()
 
 

@@ -50,8 +50,8 @@ def _build(sessions, incremental: bool) -> dict:  # type: ignore[no-untyped-def]
     )
     for batch in batched(jobs, 8):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
-    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {})
-    return {"release_id": rid, **stats}
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote")
+    return {"release_id": rid, **stats.record()}
 
 
 def test_ingest_is_idempotent_and_rejects_changed_content(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -115,7 +115,7 @@ def test_rebuild_publishes_atomically_and_refuse_keeps_untouched_features(sessio
         assert before and q.dirty_tiles(s, release.region_id) == []
     # a rerun with nothing new fuses nothing and reuses the cache
     jobs, _ = plan_tiles(sessions, DEFAULT_REGION, False)
-    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] == 0
+    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote") == 0
     # one new tour -> incremental release: untouched tiles keep ids and geometry exactly
     report = ingest_file(sessions, _tours_file(tmp_path / "b.jsonl", 1, seed=99))
     inc = _build(sessions, incremental=True)
@@ -210,7 +210,7 @@ def test_alignment_stores_corrections_and_they_change_the_fusion_inputs(sessions
     assert any(c is not None and c["format"] == "gnmap-pose-correction/1" for c in stored)
     # corrected tours have new fingerprints: the next rebuild re-fuses their tiles
     jobs, _ = plan_tiles(sessions, DEFAULT_REGION, False)
-    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote")["fused"] > 0
+    assert fuse_tile_batch(sessions, DEFAULT_REGION, jobs, VoteFusion(), "vote") > 0
 
 
 def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -242,13 +242,13 @@ def test_features_below_the_publish_threshold_go_to_the_provisional_layer_and_it
     for batch in batched(jobs, 8):
         fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
     # vote's raw scores: every divider below 1.01 is provisional, the other classes all go in the map
-    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", {}, {Category.DIVIDER: 1.01})
+    stats = publish_features(sessions, DEFAULT_REGION, rid, jobs, changed, "vote", None, {Category.DIVIDER: 1.01})
     with sessions() as s:
         rows = q.features_of_release(s, rid)
     provisional = [r for r in rows if r.provisional]
     assert provisional and {r.category for r in provisional} == {"divider"}
-    assert "divider" not in stats["features"] and stats["provisional"] == {"divider": len(provisional)}
-    assert stats["n_provisional"] == len(provisional) and stats["n_features"] == len(rows) - len(provisional)
+    assert "divider" not in stats.features and stats.provisional == {"divider": len(provisional)}
+    assert stats.n_provisional == len(provisional) and stats.n_features == len(rows) - len(provisional)
     # every fresh feature carries its support: drawn by at least one tour, passed by at least as many
     assert all(1 <= r.n_tours <= r.n_sensed <= 4 for r in rows)
 

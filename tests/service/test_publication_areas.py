@@ -52,6 +52,7 @@ from service.releases import (
     release_waves,
     start_release,
 )
+from service.stats import PublicationStats
 
 CITY = generate_city(CityConfig(seed=17, size_m=(420.0, 420.0)))
 REGION = DEFAULT_REGION
@@ -69,7 +70,7 @@ def _fused(url: str, tours: Path) -> list[TileJob]:
     return jobs
 
 
-def _by_area(url: str, jobs: list[TileJob], area_tiles: int) -> tuple[int, dict]:  # type: ignore[type-arg]
+def _by_area(url: str, jobs: list[TileJob], area_tiles: int) -> tuple[int, PublicationStats]:
     sessions = session_factory(make_engine(url))
     rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
     areas = release_areas(jobs, area_tiles)
@@ -79,8 +80,7 @@ def _by_area(url: str, jobs: list[TileJob], area_tiles: int) -> tuple[int, dict]
         assert q.get_release(s, rid).status is ReleaseStatus.BUILDING  # type: ignore[union-attr]
         latest = q.latest_published_release(s, q.get_region(s, REGION).id)  # type: ignore[union-attr]
         assert latest is None or latest.id != rid  # readers do not see it yet
-    stats = finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
-    return rid, {**stats, "areas": len(areas)}
+    return rid, finish_full_release(sessions, REGION, rid, jobs, None, 0.0, len(areas))
 
 
 def _nearest_m(a: list, b: list) -> np.ndarray:  # type: ignore[type-arg]
@@ -120,10 +120,10 @@ def test_release_by_area_equals_the_release_in_one_piece(databases: tuple[str, s
     whole_url, areas_url, jobs = databases
     sessions = session_factory(make_engine(whole_url))
     rid_whole = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    whole = publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+    whole = publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote")
     rid_areas, by_area = _by_area(areas_url, jobs, 4)
-    assert by_area["areas"] >= 9 and by_area["n_features"] == whole["n_features"] > 20
-    assert by_area["features"] == whole["features"]
+    assert by_area.publication_areas >= 9 and by_area.n_features == whole.n_features > 20
+    assert by_area.features == whole.features
     _assert_within(_elements(whole_url, rid_whole), _elements(areas_url, rid_areas))
 
 
@@ -139,7 +139,7 @@ def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[Til
         publish_area(sessions, REGION, rid, area, "vote")
         if i == 4:
             publish_area(sessions, REGION, rid, area, "vote")
-    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    finish_full_release(sessions, REGION, rid, jobs, None, 0.0)
     reference, _ = _by_area(url, jobs, 4)
     d = diff_releases(_elements(url, reference), _elements(url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved
@@ -160,7 +160,7 @@ def test_concurrent_waves_on_postgresql_equal_the_release_in_one_piece(pg_url: s
     jobs = _fused(pg_url, _tours(tmp_path))
     sessions = session_factory(make_engine(pg_url))
     rid_whole = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
-    publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote", {})
+    publish_features(sessions, REGION, rid_whole, jobs, jobs, "vote")
 
     waves = release_waves(sessions, jobs, 4)
     assert len(waves) == 4 and max(map(len, waves)) >= 2  # really concurrent
@@ -168,7 +168,7 @@ def test_concurrent_waves_on_postgresql_equal_the_release_in_one_piece(pg_url: s
     with ThreadPoolExecutor(2) as pool:
         for wave in waves:
             list(pool.map(lambda area: _publish_retrying(sessions, rid, area), wave))
-    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    finish_full_release(sessions, REGION, rid, jobs, None, 0.0)
     # the checkerboard order joins an area to up to four stitched neighbours at once, another
     # greedy order than the sweep's: measured 9.2 cm on one feature and 89.3 % identical with
     # 4 x 4 tiles (the same with the waves run one by one), equal to the sweep with 8 x 8 and
@@ -209,7 +209,7 @@ def test_an_area_whose_rows_a_concurrent_area_rebuilt_conflicts_and_retries(
     assert _publish_retrying(sessions, rid, target) == 0  # the retry sees what the other wrote
     for area in areas[5:]:
         publish_area(sessions, REGION, rid, area, "vote")
-    finish_full_release(sessions, REGION, rid, jobs, {}, 0.0)
+    finish_full_release(sessions, REGION, rid, jobs, None, 0.0)
     reference, _ = _by_area(pg_url, jobs, 4)
     d = diff_releases(_elements(pg_url, reference), _elements(pg_url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved

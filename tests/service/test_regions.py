@@ -44,7 +44,7 @@ def _build(sessions: sessionmaker[Session], region: str) -> int:
     rid = start_release(sessions, region, ReleaseKind.FULL, "vote", None)
     for batch in batched(jobs, 8):
         fuse_tile_batch(sessions, region, batch, VoteFusion(), "vote")
-    publish_features(sessions, region, rid, jobs, changed, "vote", {})
+    publish_features(sessions, region, rid, jobs, changed, "vote")
     return rid
 
 
@@ -114,7 +114,7 @@ def test_two_configured_cities_in_one_zone_get_separate_regions_and_releases(ses
     jobs, changed = plan_tiles(sessions, "karlsruhe", False)
     other = start_release(sessions, "stuttgart", ReleaseKind.FULL, "vote", None)
     with pytest.raises(ValueError, match="not a release of region 'karlsruhe'"):
-        publish_features(sessions, "karlsruhe", other, jobs, changed, "vote", {})
+        publish_features(sessions, "karlsruhe", other, jobs, changed, "vote")
 
 
 def test_a_tour_crossing_two_cities_goes_to_the_one_with_most_of_its_positions(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

@@ -10,13 +10,11 @@ from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.release.feature_ids import new_feature_id
 from pipeline.release.publish import (
-    FeatureRow,
     PublishPlan,
     feature_row,
     incremental_read_box,
     plan_full_release,
     plan_incremental_release,
-    release_stats,
 )
 from pipeline.release.stitch import StitchConfig, StitchedFeature
 
@@ -128,33 +126,6 @@ def test_features_below_their_categorys_publish_threshold_are_provisional() -> N
     rows = {r.category: r for r in plan.rows({Category.BOUNDARY: 0.5, Category.DIVIDER: 0.8})}
     assert rows["boundary"].provisional
     assert not rows["divider"].provisional and not rows["ped_crossing"].provisional
-
-
-def test_release_stats() -> None:
-    kept = FeatureRow("k", "divider", b"", 0, 0, 1, 1.0, None, None, None, None)
-    plan = PublishPlan((kept,), (("f", StitchedFeature(el(Category.DIVIDER, (0, 0), (5, 0)), frozenset({A}), 1)),))
-    stats = release_stats(
-        {"method": "vote"},
-        plan,
-        {"divider": 7, "ped_crossing": 2},
-        provisional={"divider": 3},
-        copied_in_db=5,
-        tiles_changed=2,
-        tiles_fused_or_cached=9,
-        seconds=1.23456,
-    )
-    assert stats == {
-        "method": "vote",
-        "features": {"divider": 7, "ped_crossing": 2},
-        "n_features": 9,
-        "provisional": {"divider": 3},
-        "n_provisional": 3,
-        "features_copied": 6,
-        "features_copied_in_db": 5,
-        "tiles_changed": 2,
-        "tiles_fused_or_cached": 9,
-        "seconds_stitch_publish": 1.235,
-    }
 
 
 def test_release_areas_group_tiles_in_sweep_order() -> None:
