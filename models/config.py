@@ -16,8 +16,6 @@ from typing import Any
 CONFIG_FORMAT = "gnmap-config/1"
 #: Values of :attr:`GNMapConfig.pretrain_input`.
 PRETRAIN_INPUTS: tuple[str, ...] = ("tour_encoder", "patch_embed")
-#: What a config JSON without ``pretrain_input`` was trained with (models before 2026-12-13).
-LEGACY_PRETRAINING: dict[str, object] = {"pretrain_input": "patch_embed", "pretrain_element_weight": 1.0}
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,7 +203,9 @@ class GNMapConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GNMapConfig:
-        """Inverse of :meth:`to_dict`; unknown keys or a foreign ``format`` are rejected."""
+        """Inverse of :meth:`to_dict`; unknown keys or a foreign ``format`` are rejected, missing
+        ones take their defaults (the shipped model without pretraining, ``pretrain_steps`` 0, has
+        no pretraining fields: they do not apply to it)."""
         data = dict(data)
         fmt = data.pop("format", CONFIG_FORMAT)
         if fmt != CONFIG_FORMAT:
@@ -214,8 +214,6 @@ class GNMapConfig:
         unknown = set(data) - names
         if unknown:
             raise ValueError(f"unknown GNMapConfig fields: {sorted(unknown)}")
-        if "pretrain_input" not in data:  # written before these fields existed: the paper's MAE
-            data.update(LEGACY_PRETRAINING)
         for key in ("cnn_channels", "class_weights"):
             if key in data:
                 data[key] = tuple(data[key])

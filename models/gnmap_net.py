@@ -313,8 +313,7 @@ class GNMapNet(nn.Module):
         super().__init__()
         self.config = config
         p, D = config.patch_size_px, config.embed_dim
-        # --- pretraining-only parts (a config without pretrain_input reads as "patch_embed", so
-        # checkpoints made before the tour path existed still have and load their gt_embed)
+        # --- pretraining-only parts
         if config.pretrain_input == "patch_embed":
             self.gt_embed = nn.Linear(p * p, D)  # patchified 1-channel GT image -> tokens
         self.mask_token = nn.Parameter(torch.zeros(1, 1, D))

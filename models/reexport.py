@@ -120,8 +120,7 @@ def reexport(source: str | os.PathLike[str], target: str | os.PathLike[str], tol
     src, dst = Path(source), Path(target)
     proto = onnx.load_model(os.fspath(src))
     net = _model_from_proto(proto, src)
-    # The source's config text verbatim: the card compares it as text, and an older config's
-    # missing fields keep their documented meaning (``LEGACY_PRETRAINING``).
+    # The source's config text verbatim: the card compares it as text.
     export_onnx(net, net.config, dst, config_text=config_text(proto, src))
     parity = onnx_parity(src, dst, net.config)
     if not parity <= tolerance:

@@ -322,12 +322,10 @@ def test_forward_pretrain_never_sees_hidden_pixels(pretrain_input: str) -> None:
     assert second.pred.shape == (2, cfg.num_patches, p * p)
 
 
-def test_legacy_config_reads_as_the_papers_pretraining() -> None:
+def test_a_config_without_pretraining_fields_reads_their_defaults() -> None:
     data = TINY.to_dict()
     del data["pretrain_input"], data["pretrain_element_weight"]
-    legacy = GNMapConfig.from_dict(data)
-    assert legacy.pretrain_input == "patch_embed" and legacy.pretrain_element_weight == 1.0
-    assert "gt_embed.weight" in GNMapNet(legacy).state_dict()
+    assert GNMapConfig.from_dict(data) == TINY  # TINY keeps the defaults of both
     with pytest.raises(ValueError, match="pretrain_input"):
         dataclasses.replace(TINY, pretrain_input="pixels")
 
