@@ -61,6 +61,8 @@ from pipeline.sim.changes import (
     simulate_tours_over_time,
 )
 from pipeline.sim.config import SimulatorConfig
+from pipeline.sim.families import FAMILIES
+from pipeline.sim.maps.loading import load_road_map
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.maps.road_map import RoadMap
 from pipeline.sim.routes import routes_covering
@@ -174,14 +176,30 @@ class FreshnessResult:
         }
 
 
-def freshness_scenarios(quick: bool = False) -> list[FreshnessScenario]:
-    """The benchmark cities: 800 m square (400 m and one city with ``quick``)."""
-    size = 400.0 if quick else 800.0
-    seeds = FRESHNESS_CITY_SEEDS[:1] if quick else FRESHNESS_CITY_SEEDS
-    return [
-        FreshnessScenario(f"procedural-{seed}", generate_city(CityConfig(seed=seed, size_m=(size, size))), seed)
-        for seed in seeds
-    ]
+def freshness_scenarios(
+    quick: bool = False, maps: Sequence[str] = (), families: Sequence[str] = ()
+) -> list[FreshnessScenario]:
+    """The benchmark cities: 800 m square (400 m and one city with ``quick``), or the ``maps``
+    (:func:`pipeline.sim.maps.loading.load_road_map` specs: a real map, another source's format),
+    each with the default noise and, for every name in ``families``, that noise family's held-out
+    setting (:data:`pipeline.sim.families.FAMILIES`: a tour source the defaults do not describe)."""
+    unknown = [f for f in families if f not in FAMILIES]
+    if unknown:
+        raise ValueError(f"unknown noise family {unknown[0]!r}; expected one of {', '.join(FAMILIES)}")
+    if maps:
+        cities = [(spec.rsplit("/", 1)[-1], load_road_map(spec), FRESHNESS_CITY_SEEDS[0]) for spec in maps]
+    else:
+        size = 400.0 if quick else 800.0
+        seeds = FRESHNESS_CITY_SEEDS[:1] if quick else FRESHNESS_CITY_SEEDS
+        cities = [(f"procedural-{s}", generate_city(CityConfig(seed=s, size_m=(size, size))), s) for s in seeds]
+    out = []
+    for name, road_map, seed in cities:
+        if not families:
+            out.append(FreshnessScenario(name, road_map, seed))
+        for family in families:
+            noise = FAMILIES[family].held_out_config()
+            out.append(FreshnessScenario(f"{name} / {family}", road_map, seed, simulator=noise))
+    return out
 
 
 def simulate_scenario(
@@ -510,6 +528,18 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
             f"| {'all' if kind is None else kind.value} | {len(mine)} | {len(ever)} | {median_lat:.1f} |"
             f" {median_bound:.1f} | {ratio} | {dated} of {len(ever)} | {', '.join(as_kinds) or '-'} |"
         )
+    if len(results) > 1:
+        lines += [
+            "",
+            "| city / tour source | changes | detected | median latency / bound | correctly dated |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for r in results:
+            ever = [o for o in r.outcomes if o.latency is not None]
+            ratios = [o.latency / o.bound for o in ever if o.latency is not None and o.bound]
+            ratio = f"{float(np.median(ratios)):.2f}" if ratios else "-"
+            dated = sum(1 for o in ever if o.dated)
+            lines.append(f"| {r.scenario} | {len(r.outcomes)} | {len(ever)} | {ratio} | {dated} of {len(ever)} |")
     lines += [
         "",
         "| city | area km^2 | nights | false changes | per 10 km^2 and night | listed after the last night |",

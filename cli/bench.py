@@ -68,6 +68,23 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     set_arg(fr, "NAME=VALUE", "an age-rule field (JSON value)")
     fr.add_argument("--nights", type=int, default=6, help="nights of new tours on the unchanged city")
     fr.add_argument("--quick", action="store_true", help="one small city (a smoke run)")
+    fr.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="a map instead of the procedural cities (karlsruhe-A, av2:FILE, a Lanelet2 .osm; repeatable)",
+    )
+    fr.add_argument(
+        "--family",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a noise family's held-out setting instead of the default noise (repeatable; one run per family)",
+    )
+    fr.add_argument(
+        "--no-maps", action="store_true", help="detection and false changes only (skip the maps and the stability)"
+    )
     fr.set_defaults(func=_cmd_bench_freshness)
     r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
@@ -187,8 +204,18 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
 
     config = FreshnessConfig().with_overrides(args.set)
     method = cached_method(args.method).method
-    results = run_freshness(freshness_scenarios(args.quick), method, config, false_nights=args.nights)
-    command = "gnmap bench freshness" + (" --quick" if args.quick else "") + "".join(f" --set {x}" for x in args.set)
+    scenarios = freshness_scenarios(args.quick, args.map, args.family)
+    results = run_freshness(scenarios, method, config, false_nights=args.nights, with_maps=not args.no_maps)
+    command = " ".join(
+        [
+            "gnmap bench freshness",
+            *(["--quick"] if args.quick else []),
+            *(f"--map {m}" for m in args.map),
+            *(f"--family {f}" for f in args.family),
+            *(["--no-maps"] if args.no_maps else []),
+            *(f"--set {x}" for x in args.set),
+        ]
+    )
     json_path, md_path = write_freshness(results, config, args.out, command)
     print(markdown_report(results))
     print(f"wrote {json_path} and {md_path}")

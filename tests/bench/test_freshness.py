@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from bench.freshness import FreshnessScenario, markdown_report, run_freshness, write_freshness
+import pytest
+
+from bench.freshness import FreshnessScenario, freshness_scenarios, markdown_report, run_freshness, write_freshness
 from pipeline.change.config import FreshnessConfig
 from pipeline.fusion.vote import VoteFusion
 from pipeline.sim.config import SimulatorConfig
@@ -37,3 +39,16 @@ def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) ->
     assert "| all |" in report and "| tiny |" in report and "diff noise" in report
     js, md = write_freshness([result], FreshnessConfig(), tmp_path)
     assert json.loads(js.read_text())["results"][0]["scenario"] == "tiny" and md.read_text().startswith("# Freshness")
+
+
+def test_scenarios_on_a_named_map_and_under_held_out_noise_families() -> None:
+    from pipeline.sim.families import FAMILIES
+
+    (default,) = freshness_scenarios(quick=True)
+    assert default.name == "procedural-31337" and default.simulator == SimulatorConfig()
+    runs = freshness_scenarios(maps=["procedural"], families=["ghosts", "pose"])
+    assert [s.name for s in runs] == ["procedural / ghosts", "procedural / pose"]
+    assert runs[0].simulator == FAMILIES["ghosts"].held_out_config() != runs[1].simulator
+    assert runs[0].road_map is runs[1].road_map  # one world, two tour sources
+    with pytest.raises(ValueError, match="unknown noise family 'fog'"):
+        freshness_scenarios(families=["fog"])
