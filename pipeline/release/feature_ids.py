@@ -19,7 +19,8 @@ lowest ``1 - IoU``), one-to-one. Unmatched features get a new deterministic id: 
 characters) of the category, the vertices rounded to ``id_round_m`` and ``release_seed``, made
 unique against every id in use. A feature that keeps its id also keeps its geometry while the
 new one stays within ``keep_geometry_within_m`` of it and the world did not change there
-(:func:`keep_unchanged_geometry`). The difference of two releases is :mod:`pipeline.release.diff`.
+(:func:`keep_unchanged_geometry`); a split or merge of unchanged lines is undone before the
+matching (:func:`suppress_reshuffles`). The difference of two releases is :mod:`pipeline.release.diff`.
 """
 
 from __future__ import annotations
@@ -67,6 +68,10 @@ class IdMatchConfig:
             decimetres) is not published as a change of geometry. 0.5 m: the map metric's
             tolerance, within which a downstream user sees the same element (0: always the new
             geometry).
+        keep_ends_within_m: in that comparison, up to this much at each end of a line may differ:
+            a fused line's ends come and go with where the tours' ranges and truncations end, a
+            metre or two from night to night on an unchanged world, while its course is the same
+            (a change of the world is the change test's to find; 0: the whole line).
     """
 
     max_chamfer_m: float = 1.0
@@ -77,6 +82,7 @@ class IdMatchConfig:
     release_seed: str = ""
     id_round_m: float = 0.01
     keep_geometry_within_m: float = 0.5
+    keep_ends_within_m: float = 2.0
 
     def __post_init__(self) -> None:
         lo, hi = self.length_ratio
@@ -90,6 +96,8 @@ class IdMatchConfig:
             raise ValueError("sample_step_m and id_round_m must be > 0, max_samples >= 2")
         if not (self.keep_geometry_within_m >= 0 and math.isfinite(self.keep_geometry_within_m)):
             raise ValueError("keep_geometry_within_m must be finite and >= 0")
+        if not (self.keep_ends_within_m >= 0 and math.isfinite(self.keep_ends_within_m)):
+            raise ValueError("keep_ends_within_m must be finite and >= 0")
 
 
 #: uuid5 namespace of GNMap feature ids.
@@ -261,6 +269,137 @@ def check_feature_ids(ids: Sequence[str]) -> None:
         raise ValueError(f"feature ids must be 1..{MAX_ID_LENGTH} characters, got {bad[0]!r}")
 
 
+def suppress_reshuffles(
+    fresh: Sequence[StitchedFeature],
+    previous: Sequence[tuple[str, MapElement]],
+    changed: shapely.Geometry | None = None,
+    config: IdMatchConfig | None = None,
+) -> list[StitchedFeature]:
+    """``fresh`` with the splits and merges of unchanged elements undone: re-fusion noise.
+
+    A few more tours break a long line at another place, or join two pieces of it, and the
+    one-to-one matching then gives the pieces new ids. Fresh and previous features of one category
+    that overlap (one runs at least :data:`_OVERLAP_M` within ``keep_geometry_within_m`` of the
+    other) form groups (connected components); where a group holds more than one feature on
+    either side, the fresh ones together lie within ``keep_geometry_within_m`` of the previous
+    ones together (Hausdorff distance of the unions, both ways) and no detected change of the
+    world (``changed``) meets them, the fresh ones are replaced by the previous features, each
+    with the evidence of the fresh feature that overlaps it most. The world did not change there
+    and the map is the same within the tolerance, so the release keeps the pieces it had; a group
+    whose union moved, grew or shrank by more than the tolerance is published as it is.
+    A group of one fresh and one previous feature is left to the matching and
+    :func:`keep_unchanged_geometry`. Returns the features in their order, replaced groups at the
+    place of their first fresh member."""
+    config = config or IdMatchConfig()
+    d = config.keep_geometry_within_m
+    if d <= 0 or not previous or not fresh:
+        return list(fresh)
+    new_geoms = np.array([_geometry(f.element) for f in fresh], dtype=object)
+    old_geoms = np.array([_geometry(e) for _, e in previous], dtype=object)
+    qi, ti = shapely.STRtree(old_geoms).query(new_geoms, predicate="dwithin", distance=d)
+    edges = [
+        (int(i), int(j))
+        for i, j in zip(qi, ti, strict=True)
+        if fresh[i].element.category is previous[j][1].category and _overlap_m(new_geoms[i], old_geoms[j], d)
+    ]
+    groups = _components(len(fresh), len(previous), edges)
+    replaced: dict[int, list[StitchedFeature]] = {}  # first fresh member -> the previous features
+    dropped: set[int] = set()
+    for news, olds in groups:
+        if len(news) == 1 and len(olds) == 1:
+            continue
+        new_union = shapely.union_all(new_geoms[news])
+        old_union = shapely.union_all(old_geoms[olds])
+        if changed is not None and (shapely.intersects(changed, new_union) or shapely.intersects(changed, old_union)):
+            continue
+        if not _same_within(new_geoms[news], old_geoms[olds], d, config.keep_ends_within_m):
+            continue
+        kept = []
+        for j in olds:
+            likeness = {i: _likeness(new_geoms[i], old_geoms[j], d) for i in news}
+            i = max(news, key=lambda i: likeness[i])
+            e = fresh[i].element
+            # the tiles of the fresh pieces it stands for (the row's anchor tile is the first)
+            tiles = fresh[i].tiles if likeness[i][0] else frozenset().union(*(fresh[k].tiles for k in news))
+            kept.append(StitchedFeature(previous[j][1].with_evidence(e.score, e.n_tours, e.n_sensed), tiles, 1))
+        replaced[min(news)] = kept
+        dropped.update(news)
+    out: list[StitchedFeature] = []
+    for i, f in enumerate(fresh):
+        if i in replaced:
+            out += replaced[i]
+        elif i not in dropped:
+            out.append(f)
+    return out
+
+
+def _same_within(new: npt.NDArray[np.object_], old: npt.NDArray[np.object_], d: float, ends_m: float) -> bool:
+    """The features ``new`` together lie within ``d`` of ``old`` together and the other way round
+    (Hausdorff distance of the unions), except within ``ends_m`` of the other side's line ends: a
+    line whose ends grew or shrank by less than that, or that broke with a gap of less than twice
+    that, is the same line."""
+    if ends_m <= 0 or new[0].geom_type.endswith("Polygon"):
+        return bool(shapely.hausdorff_distance(shapely.union_all(new), shapely.union_all(old)) <= d)
+    return _covered(new, old, d, ends_m) and _covered(old, new, d, ends_m)
+
+
+def _covered(a: npt.NDArray[np.object_], b: npt.NDArray[np.object_], d: float, ends_m: float) -> bool:
+    """Every part of the lines ``a`` lies within ``d`` of the lines ``b`` or within ``d + ends_m``
+    of one of their ends."""
+    ends = shapely.union_all([shapely.boundary(g) for g in b])
+    near = shapely.union_all([shapely.buffer(shapely.union_all(b), d + 1e-9), shapely.buffer(ends, d + ends_m)])
+    return bool(shapely.covered_by(shapely.union_all(a), near))
+
+
+#: Two features of one category belong to one group when one runs at least this far within the
+#: keep tolerance of the other, metres (lines that only touch at a junction do not).
+_OVERLAP_M = 1.0
+
+
+def _likeness(new: shapely.Geometry, old: shapely.Geometry, d: float) -> tuple[bool, float]:
+    """How well a fresh feature stands for a previous one (the larger, the better): the same
+    geometry first (a rebuild of the same tours must publish the same rows), then how far each
+    runs within ``d`` of the other (crossings: their overlap)."""
+    if shapely.equals_exact(new, old, 1e-9):
+        return True, math.inf
+    if new.geom_type.endswith("Polygon"):
+        return False, float(shapely.area(shapely.intersection(new, old)))
+    both = shapely.length(shapely.intersection(new, old.buffer(d)))
+    both += shapely.length(shapely.intersection(old, new.buffer(d)))
+    return False, float(both)
+
+
+def _overlap_m(a: shapely.Geometry, b: shapely.Geometry, d: float) -> bool:
+    """One runs at least :data:`_OVERLAP_M` within ``d`` of the other (crossings: they overlap by
+    at least ``_OVERLAP_M`` squared)."""
+    if a.geom_type.endswith("Polygon"):
+        return bool(shapely.area(shapely.intersection(a, b)) >= _OVERLAP_M**2)
+    return bool(shapely.length(shapely.intersection(a, b.buffer(d))) >= _OVERLAP_M)
+
+
+def _components(n_new: int, n_old: int, edges: Sequence[tuple[int, int]]) -> list[tuple[list[int], list[int]]]:
+    """Connected components of the bipartite overlap graph: (fresh indices, previous indices),
+    only components with an edge."""
+    parent = list(range(n_new + n_old))
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i, j in edges:
+        parent[root(i)] = root(n_new + j)
+    groups: dict[int, tuple[list[int], list[int]]] = {}
+    for i, j in edges:
+        news, olds = groups.setdefault(root(i), ([], []))
+        if i not in news:
+            news.append(i)
+        if j not in olds:
+            olds.append(j)
+    return [(sorted(a), sorted(b)) for a, b in groups.values()]
+
+
 def keep_unchanged_geometry(
     ids: Sequence[str],
     fresh: Sequence[StitchedFeature],
@@ -270,8 +409,8 @@ def keep_unchanged_geometry(
 ) -> list[StitchedFeature]:
     """``fresh`` with the previous geometry of every feature that kept its id (``ids[i]`` among
     ``previous``) and whose new geometry lies within ``keep_geometry_within_m`` of the previous one
-    (Hausdorff, CRS metres), unless it meets ``changed`` (where the world changed, the new geometry
-    is the news). Its tour counts and confidence are the new ones: the evidence is refreshed, the
+    (Hausdorff, CRS metres; the ends may differ by ``keep_ends_within_m``), unless it meets
+    ``changed`` (where the world changed, the new geometry is the news). Its tour counts and confidence are the new ones: the evidence is refreshed, the
     drawing is not re-drawn."""
     config = config or IdMatchConfig()
     if config.keep_geometry_within_m <= 0 or not previous:
@@ -284,7 +423,9 @@ def keep_unchanged_geometry(
             out.append(f)
             continue
         new_geom, old_geom = _geometry(f.element), _geometry(old)
-        near = shapely.hausdorff_distance(new_geom, old_geom) <= config.keep_geometry_within_m
+        near = _same_within(
+            np.array([new_geom]), np.array([old_geom]), config.keep_geometry_within_m, config.keep_ends_within_m
+        )
         if near and (changed is None or not shapely.intersects(changed, new_geom)):
             e = f.element
             out.append(StitchedFeature(old.with_evidence(e.score, e.n_tours, e.n_sensed), f.tiles, f.n_pieces))

@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pytest
+import shapely
 
 from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileKey
@@ -166,3 +167,57 @@ def test_a_feature_that_kept_its_id_keeps_its_geometry_within_the_tolerance() ->
     for i in (1, 2, 3):
         assert out[i] is fresh[i]
     assert keep_unchanged_geometry(ids, fresh, previous, None, IdMatchConfig(keep_geometry_within_m=0.0)) == fresh
+
+
+def _stitched(*elements: MapElement) -> list[StitchedFeature]:
+    key = TileKey("EPSG:32632", 0, 0)
+    return [StitchedFeature(e.with_evidence(0.8, 6, 9), frozenset({key}), 1) for e in elements]
+
+
+def test_a_split_and_a_merge_of_unchanged_lines_are_undone() -> None:
+    from pipeline.release.feature_ids import suppress_reshuffles
+
+    previous = release()
+    # div-a re-fused in two pieces (0.1 m off, its ends 1 m short); div-b unchanged
+    split = _stitched(
+        el(Category.DIVIDER, (1.0, 0.1), (30.0, 0.1)),
+        el(Category.DIVIDER, (31.0, 0.1), (59.0, 0.1)),
+        previous[1][1],
+    )
+    out = suppress_reshuffles(split, previous)
+    assert len(out) == 2
+    np.testing.assert_array_equal(out[0].element.xy_m, previous[0][1].xy_m)  # the parent's line
+    assert out[0].element.score == pytest.approx(0.8) and out[0].element.n_tours == 6  # new evidence
+    assert assign_feature_ids(out, previous)[:2] == ["div-a", "div-b"]
+    # the other way round: a parent in two pieces, fused as one line, stays two pieces
+    pieces = [
+        ("a1", el(Category.DIVIDER, (0.0, 0.0), (30.0, 0.0))),
+        ("a2", el(Category.DIVIDER, (30.5, 0.0), (60.0, 0.0))),
+    ]
+    merged = suppress_reshuffles(_stitched(el(Category.DIVIDER, (0.0, 0.2), (60.0, 0.2))), pieces)
+    assert [f.element.xy_m.tolist() for f in merged] == [e.xy_m.tolist() for _, e in pieces]
+
+
+def test_a_reshuffle_that_moved_or_met_a_change_is_published() -> None:
+    from pipeline.release.feature_ids import suppress_reshuffles
+
+    previous = release()
+    moved = _stitched(el(Category.DIVIDER, (0.0, 0.8), (30.0, 0.8)), el(Category.DIVIDER, (31.0, 0.8), (60.0, 0.8)))
+    assert suppress_reshuffles(moved, previous) == moved  # 0.8 m away: more than the tolerance
+    grown = _stitched(el(Category.DIVIDER, (0.0, 0.1), (30.0, 0.1)), el(Category.DIVIDER, (31.0, 0.1), (66.0, 0.1)))
+    assert suppress_reshuffles(grown, previous) == grown  # 6 m longer: more than the ends' 2 m
+    split = _stitched(el(Category.DIVIDER, (0.0, 0.1), (30.0, 0.1)), el(Category.DIVIDER, (31.0, 0.1), (60.0, 0.1)))
+    changed = shapely.box(*(ORIGIN + [40.0, -1.0]), *(ORIGIN + [45.0, 1.0]))
+    assert suppress_reshuffles(split, previous, changed) == split  # the world changed there
+    assert suppress_reshuffles(split, previous, None, IdMatchConfig(keep_geometry_within_m=0.0)) == split
+
+
+def test_line_ends_within_the_tolerance_keep_the_geometry() -> None:
+    from pipeline.release.feature_ids import keep_unchanged_geometry
+
+    previous = release()[:1]
+    shorter = _stitched(el(Category.DIVIDER, (1.5, 0.1), (58.5, 0.1)))  # ends 1.5 m short
+    (kept,) = keep_unchanged_geometry(["div-a"], shorter, previous)
+    np.testing.assert_array_equal(kept.element.xy_m, previous[0][1].xy_m)
+    strict = IdMatchConfig(keep_ends_within_m=0.0)
+    assert keep_unchanged_geometry(["div-a"], shorter, previous, None, strict) == shorter
