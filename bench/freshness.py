@@ -187,7 +187,7 @@ def freshness_scenarios(
     if unknown:
         raise ValueError(f"unknown noise family {unknown[0]!r}; expected one of {', '.join(FAMILIES)}")
     if maps:
-        cities = [(spec.rsplit("/", 1)[-1], load_road_map(spec), FRESHNESS_CITY_SEEDS[0]) for spec in maps]
+        cities = [(m.name, m, FRESHNESS_CITY_SEEDS[0]) for m in map(load_road_map, maps)]
     else:
         size = 400.0 if quick else 800.0
         seeds = FRESHNESS_CITY_SEEDS[:1] if quick else FRESHNESS_CITY_SEEDS

@@ -22,7 +22,9 @@ region's budget of false changes per 10 km^2 and night and the tile's observatio
 (:func:`alarm_threshold_nats`). ``p`` and ``q`` are estimated from the tile's pieces per class (a
 two-component binomial mixture, :func:`estimate_rates`), ``p`` per piece from its own record
 before the change, shrunk to the class rate: a place the tours miss on every pass (an occlusion)
-makes each miss weaker evidence. Changed pieces next to each other form one change; a removed and
+makes each miss weaker evidence; an addition's ``q`` likewise where the place draws more ghosts
+than the class. A removal whose post-change tours still draw the piece more often than ghosts
+explain is refused (:func:`_drawn_too_often`). Changed pieces next to each other form one change; a removed and
 an added change of one class within ``moved_within_m`` are one ``moved`` change.
 
 Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
@@ -42,6 +44,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import shapely
+from scipy.stats import binom
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
 from pipeline.core.elements import CATEGORIES, Category, FloatArray
@@ -58,6 +61,9 @@ _PRIOR_TOURS = 4.0
 #: The dating interval misses the true change point with at most this probability: it holds every
 #: change point whose likelihood is within ln(1 / this) of the best (a likelihood-ratio bound).
 _DATING_MISS = 0.01
+#: A removal is refused when its post-change tours drew the piece so often that ghosts at the
+#: class's rate explain it with at most this probability (a true removal is refused this rarely).
+_STILL_DRAWN = 0.01
 #: Bounds of the estimated rates: no tour source draws every piece, or never draws a ghost.
 _RATE_BOUNDS = (0.005, 0.98)
 
@@ -416,13 +422,16 @@ def _cusum_change(
     """(reset, dating interval's first and last change point, peak, observations before, after) of
     the current excursion of one piece's CUSUM when it is a change, else None (observation
     indices; a change point ``k`` is "between observations ``k`` and ``k + 1``"). Two passes: the
-    first with the class rate finds the change point; the second with the piece's own rate before
-    it (shrunk to the class rate) decides."""
-    p_class, q = rates.p, rates.q
-    p = p_class
+    first with the class rates finds the change point; the second with the piece's own rate before
+    it (shrunk to the class rate) decides: a removal's ``p`` (an occlusion that repeats makes each
+    miss weaker evidence), an addition's ``q`` where it is above the class's (a place where the
+    source draws ghosts again and again, such as a shifted copy of a real line, makes each hit
+    weaker evidence; below the class's, the class rate stands, so a place never seen drawn is not
+    more sensitive than the budget assumed)."""
+    p_class, q_class = rates.p, rates.q
+    p, q = p_class, q_class
     present_after = kind is ChangeKind.ADDED
-    # an addition's rates do not depend on its change point: one pass decides it
-    for _ in range(1 if present_after else 2):
+    for _ in range(2):
         # l: log likelihood ratio of one observation, after-law against before-law
         hit_llr = math.log(p / q) if present_after else math.log(q / p)
         miss_llr = math.log((1 - p) / (1 - q)) if present_after else math.log((1 - q) / (1 - p))
@@ -437,12 +446,18 @@ def _cusum_change(
             return None  # the excursion runs from the first observation: no state before it
         before = drawn[: reset + 1]
         hits = float(before.sum())
-        p_own = (hits + _PRIOR_TOURS * p_class) / (len(before) + _PRIOR_TOURS)
-        p = min(max(p_own, 2 * q), _RATE_BOUNDS[1]) if kind is ChangeKind.REMOVED else p_class
+        if present_after:
+            q_own = (hits + _PRIOR_TOURS * q_class) / (len(before) + _PRIOR_TOURS)
+            q = min(max(q_own, q_class), p_class / 2)
+        else:
+            p_own = (hits + _PRIOR_TOURS * p_class) / (len(before) + _PRIOR_TOURS)
+            p = min(max(p_own, 2 * q_class), _RATE_BOUNDS[1])
     if peak < h:
         return None
     n_before, n_after = reset + 1, len(drawn) - reset - 1
     if n_before < config.min_tours_before or n_after < config.min_tours_after:
+        return None
+    if kind is ChangeKind.REMOVED and _drawn_too_often(drawn[reset + 1 :], q):
         return None
     # the state before must itself be established by h against the opposite state
     hits = float(drawn[: reset + 1].sum())
@@ -451,6 +466,15 @@ def _cusum_change(
         return None
     lo, hi = _dating_interval(llr, reset)
     return reset, lo, hi, peak, n_before, n_after
+
+
+def _drawn_too_often(after: npt.NDArray[np.bool_], q: float) -> bool:
+    """A removal's tours after the change drew the piece more often than ghosts explain: the
+    chance of at least that many hits at the ghost rate ``q`` is below :data:`_STILL_DRAWN`. The
+    CUSUM weighs two laws only, present at ``p`` and absent at ``q``; an element whose rate
+    merely fell (a run of tours from a lane that sees it badly) drifts towards "absent" when its
+    new rate is nearer ``q`` than ``p``, although it is still there."""
+    return bool(binom.sf(int(after.sum()) - 1, len(after), q) < _STILL_DRAWN)
 
 
 def _dating_interval(llr: npt.NDArray[np.float64], reset: int) -> tuple[int, int]:

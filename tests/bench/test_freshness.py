@@ -47,7 +47,7 @@ def test_scenarios_on_a_named_map_and_under_held_out_noise_families() -> None:
     (default,) = freshness_scenarios(quick=True)
     assert default.name == "procedural-31337" and default.simulator == SimulatorConfig()
     runs = freshness_scenarios(maps=["procedural"], families=["ghosts", "pose"])
-    assert [s.name for s in runs] == ["procedural / ghosts", "procedural / pose"]
+    assert [s.name for s in runs] == ["procedural-seed7 / ghosts", "procedural-seed7 / pose"]
     assert runs[0].simulator == FAMILIES["ghosts"].held_out_config() != runs[1].simulator
     assert runs[0].road_map is runs[1].road_map  # one world, two tour sources
     with pytest.raises(ValueError, match="unknown noise family 'fog'"):

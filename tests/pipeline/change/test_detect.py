@@ -95,6 +95,29 @@ def test_a_place_missed_on_most_passes_is_no_removal() -> None:
     assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
 
 
+def test_a_place_the_source_draws_ghosts_at_needs_more_hits_to_be_an_addition() -> None:
+    # row 140: a ghost drawn by one tour in five all along (a shifted copy, say); rows 200-240:
+    # ghosts drawn twice, the class's rate of ghosts; the real line at row 60 drawn by every tour
+    def pattern(ghosts_at_140: bool, run: int) -> list[list[int]]:
+        out = []
+        for i in range(60):
+            rows = [60]
+            if (ghosts_at_140 and i % 5 == 0 and i < 60 - run) or i >= 60 - run:
+                rows.append(140)
+            if i in (3, 17):
+                rows += [200, 220, 240]
+            out.append(rows)
+        return out
+
+    def found(rows: list[list[int]]) -> list[ChangeKind]:
+        return [c.kind for c in detect_tile_changes(_tours(rows), GRID, FreshnessConfig()).changes]
+
+    # five hits in a row: an addition where nothing was drawn before, chance where ghosts were
+    assert found(pattern(ghosts_at_140=False, run=5)) == [ChangeKind.ADDED]
+    assert found(pattern(ghosts_at_140=True, run=5)) == []
+    assert found(pattern(ghosts_at_140=True, run=7)) == [ChangeKind.ADDED]  # 0.2^7: no longer chance
+
+
 def test_a_smaller_false_change_budget_needs_more_tours() -> None:
     rng = np.random.default_rng(5)
     before = [[140] if rng.random() < 0.65 else [] for _ in range(30)]
