@@ -410,8 +410,8 @@ def keep_unchanged_geometry(
     """``fresh`` with the previous geometry of every feature that kept its id (``ids[i]`` among
     ``previous``) and whose new geometry lies within ``keep_geometry_within_m`` of the previous one
     (Hausdorff, CRS metres; the ends may differ by ``keep_ends_within_m``), unless it meets
-    ``changed`` (where the world changed, the new geometry is the news). Its tour counts and confidence are the new ones: the evidence is refreshed, the
-    drawing is not re-drawn."""
+    ``changed`` (where the world changed, the new geometry is the news). Its tour counts and
+    confidence are the new ones: the evidence is refreshed, the drawing is not re-drawn."""
     config = config or IdMatchConfig()
     if config.keep_geometry_within_m <= 0 or not previous:
         return list(fresh)
