@@ -137,7 +137,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     if readable:
         with flow_server():
             rows = run_flow(ingest_flow, readable, flow_db_url(engine), args.replace, args.crs, args.limit)
-    rejected = sum(r["rejected"] for r in rows) + len(paths) - len(readable)
+    rejected = sum(r.rejected for r in rows) + len(paths) - len(readable)
     if rejected:
         print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
         return EXIT_REJECTED

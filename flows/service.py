@@ -66,7 +66,9 @@ from service.stats import (
     ChangesReport,
     FusedBatch,
     FusionStats,
+    IngestStats,
     PublicationStats,
+    RegionIngest,
     ReleaseStats,
 )
 
@@ -119,23 +121,22 @@ def _sessions(db_url: str | None) -> Any:
 @task(name="ingest-file", retries=3, retry_delay_seconds=2, retry_condition_fn=_transient)
 def ingest_file_task(
     db_url: str | None, path: str, replace: bool, crs: str | None, limits: list[str] | None = None
-) -> dict[str, Any]:
+) -> IngestStats:
     limited = DEFAULT_LIMITS.with_overrides(limits or [])
     report = ingest_file(_sessions(db_url), Path(path), replace=replace, crs=crs, limits=limited)
-    return {
-        "file": path,
-        "ingested": len(report.ingested),
-        "unchanged": len(report.unchanged),
-        "replaced": len(report.replaced),
-        "rejected": len(report.rejected),
-        "dirty_tiles": sum(len(keys) for keys in report.dirty_tiles.values()),
-        "regions_created": report.regions_created,
-        # per region whose tiles changed: tours added or replaced there, tiles made dirty
-        "regions": {
-            name: {"tours": report.changed_tours.get(name, 0), "dirty_tiles": len(keys)}
+    return IngestStats(
+        file=path,
+        ingested=len(report.ingested),
+        unchanged=len(report.unchanged),
+        replaced=len(report.replaced),
+        rejected=len(report.rejected),
+        dirty_tiles=sum(len(keys) for keys in report.dirty_tiles.values()),
+        regions_created=tuple(report.regions_created),
+        regions={
+            name: RegionIngest(report.changed_tours.get(name, 0), len(keys))
             for name, keys in sorted(report.dirty_tiles.items())
         },
-    }
+    )
 
 
 @flow(name="gnmap-ingest", log_prints=True)
@@ -145,25 +146,24 @@ def ingest_flow(
     replace: bool = False,
     crs: str | None = None,
     limits: list[str] | None = None,
-) -> list[dict[str, Any]]:
+) -> list[IngestStats]:
     """Validate and store tour files, each tour in its region; bad tours are recorded as rejected,
     good ones still go in. ``limits``: ``NAME=VALUE`` overrides of the plausibility limits
     (:class:`pipeline.ingest.limits.InputLimits`). One :data:`TOURS_INGESTED_EVENT` per region
     whose tiles changed."""
     DEFAULT_LIMITS.with_overrides(limits or [])  # a bad override fails the run before any file
     rows = [ingest_file_task(db_url, p, replace, crs, limits) for p in paths]
-    table = [r | {"regions": ", ".join(r["regions"]), "regions_created": ", ".join(r["regions_created"])} for r in rows]
-    create_table_artifact(key="ingest-summary", table=table, description="Tours ingested per file")
+    create_table_artifact(key="ingest-summary", table=[r.row() for r in rows], description="Tours ingested per file")
     changed: dict[str, dict[str, int]] = {}
     for r in rows:
-        counts = ", ".join(f"{r[k]} {k}" for k in ("ingested", "unchanged", "replaced", "rejected"))
-        print(f"{r['file']}: {counts}; regions {', '.join(r['regions']) or '-'}")
-        for name in r["regions_created"]:
+        counts = f"{r.ingested} ingested, {r.unchanged} unchanged, {r.replaced} replaced, {r.rejected} rejected"
+        print(f"{r.file}: {counts}; regions {', '.join(r.regions) or '-'}")
+        for name in r.regions_created:
             print(f"created region {name!r} (auto: a tour lay in no region)")
-        for name, c in r["regions"].items():
+        for name, c in r.regions.items():
             total = changed.setdefault(name, {"tours": 0, "dirty_tiles": 0})
-            total["tours"] += c["tours"]
-            total["dirty_tiles"] += c["dirty_tiles"]  # a tile dirtied by two files counts twice
+            total["tours"] += c.tours
+            total["dirty_tiles"] += c.dirty_tiles  # a tile dirtied by two files counts twice
     for name, c in sorted(changed.items()):
         emit_event(
             TOURS_INGESTED_EVENT,

@@ -18,6 +18,34 @@ from pipeline.core.timing import StageTimes
 
 
 @dataclass(frozen=True)
+class IngestStats:
+    """One tour file's ingest: tours stored, found unchanged, replaced and rejected; tiles made
+    dirty; regions created for tours that lay in none; per region whose tiles changed, the tours
+    added or replaced there and its dirty tiles."""
+
+    file: str
+    ingested: int
+    unchanged: int
+    replaced: int
+    rejected: int
+    dirty_tiles: int
+    regions_created: tuple[str, ...]
+    regions: dict[str, RegionIngest]
+
+    def row(self) -> dict[str, Any]:
+        """The file's row of the run's ingest table."""
+        return asdict(self) | {"regions": ", ".join(self.regions), "regions_created": ", ".join(self.regions_created)}
+
+
+@dataclass(frozen=True)
+class RegionIngest:
+    """What one file changed in one region: tours added or replaced, tiles made dirty."""
+
+    tours: int
+    dirty_tiles: int
+
+
+@dataclass(frozen=True)
 class AlignmentRunStats:
     """What one alignment run stored (``alignment_runs.stats``): the tours it saw, the ones it
     estimated (``new_tours``; all of them unless ``incremental``), its blocks and passes, how many
