@@ -64,9 +64,9 @@ def resolved_method(args: argparse.Namespace, engine: Any) -> str:
     database's approved models (pipeline.fusion.registry)."""
     from db.session import session_factory
     from pipeline.fusion.registry import resolve_method
-    from service.models import approved_hashes
+    from service.models import approved_models
 
-    return resolve_method(args.method, getattr(args, "model", None), approved_hashes(session_factory(engine)))
+    return resolve_method(args.method, getattr(args, "model", None), approved_models(session_factory(engine)))
 
 
 class FlowFailedError(RuntimeError):

@@ -186,6 +186,9 @@ class ModelVersion(Base):
     #: when an operator approved the model (``gnmap models approve``); shipped models are pinned
     #: in the package instead (pipeline.fusion.registry.PINNED_MODEL_SHA256)
     approved_at: Mapped[datetime | None] = mapped_column(nullable=True)
+    #: the digest of the confidence model the approval covers (None: approved without one;
+    #: migration 0013)
+    confidence_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 class MapRelease(Base):

@@ -417,17 +417,25 @@ def register_model_version(session: Session, sha256: str, name: str, card: dict[
     return row
 
 
-def approve_model_version(session: Session, sha256: str, name: str, card: dict[str, Any]) -> ModelVersion:
-    """Record that an operator trusts the model with this sha256 (idempotent)."""
+def approve_model_version(
+    session: Session, sha256: str, name: str, card: dict[str, Any], confidence_digest: str | None
+) -> ModelVersion:
+    """Record that an operator trusts the model with this sha256 together with the confidence
+    model of this digest (None: without one); approving again with another one replaces it."""
     row = register_model_version(session, sha256, name, card)
-    if row.approved_at is None:
+    if row.approved_at is None or row.confidence_digest != confidence_digest:
         row.approved_at = datetime.now(UTC)
+        row.confidence_digest = confidence_digest
         session.flush()
     return row
 
 
-def approved_model_hashes(session: Session) -> set[str]:
-    return set(session.scalars(select(ModelVersion.sha256).where(ModelVersion.approved_at.is_not(None))))
+def approved_models(session: Session) -> dict[str, str | None]:
+    """sha256 -> confidence digest of every approved model."""
+    rows = session.execute(
+        select(ModelVersion.sha256, ModelVersion.confidence_digest).where(ModelVersion.approved_at.is_not(None))
+    )
+    return {sha: digest for sha, digest in rows}
 
 
 def list_model_versions(session: Session) -> list[ModelVersion]:

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
 from pipeline.fusion.model_card import ModelCard, load_verified_model
-from pipeline.fusion.registry import PINNED_MODEL_SHA256
+from pipeline.fusion.registry import PINNED_MODEL_SHA256, make_method
 
 
 @dataclass(frozen=True, slots=True)
@@ -25,10 +25,11 @@ class ModelListing:
     approved_at: datetime | None
 
 
-def approved_hashes(sessions: sessionmaker[Session]) -> set[str]:
-    """The sha256 of every model an operator approved in this database."""
+def approved_models(sessions: sessionmaker[Session]) -> dict[str, str | None]:
+    """Every model an operator approved in this database: sha256 -> the digest of the confidence
+    model approved with it (None: approved without one)."""
     with sessions() as session:
-        return q.approved_model_hashes(session)
+        return q.approved_models(session)
 
 
 def model_listing(sessions: sessionmaker[Session]) -> list[ModelListing]:
@@ -45,8 +46,13 @@ def model_listing(sessions: sessionmaker[Session]) -> list[ModelListing]:
 
 
 def approve_model(sessions: sessionmaker[Session], path: Path) -> ModelCard:
-    """Approve the ONNX model at ``path``, whose card must match the file. Returns its card."""
+    """Approve the ONNX model at ``path``, whose card must match the file, together with the
+    confidence model beside it (what decides which features are published). Returns its card."""
+    loaded = make_method("gnmap", path).model  # the model and its confidence model, as a run loads them
+    assert loaded is not None
     _, card = load_verified_model(path)
     with sessions.begin() as session:
-        q.approve_model_version(session, card.sha256, path.stem[:200], json.loads(card.to_json()))
+        q.approve_model_version(
+            session, card.sha256, path.stem[:200], json.loads(card.to_json()), loaded.get("confidence")
+        )
     return card

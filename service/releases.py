@@ -55,10 +55,11 @@ def start_release(
         if model is not None:
             # Here, not only in the command: a run started through the Prefect API can name any
             # model file and its sha256 in its method spec; the database says what is approved.
-            if not model_is_trusted(model["sha256"], q.approved_model_hashes(session)):
+            if not model_is_trusted(model["sha256"], model.get("confidence"), q.approved_models(session)):
                 raise UntrustedModelError(
-                    f"model {model['name']} (sha256 {model['sha256']}) is neither pinned in this package nor"
-                    " approved in this database (gnmap models approve PATH): no release is started with it"
+                    f"model {model['name']} (sha256 {model['sha256']}, confidence model"
+                    f" {model.get('confidence') or 'none'}) is neither pinned in this package nor approved in this"
+                    " database (gnmap models approve PATH): no release is started with it"
                 )
             model_id = q.register_model_version(session, model["sha256"], model["name"], model["card"]).id
         parent = q.latest_published_release(session, region.id)  # the same region's

@@ -13,7 +13,7 @@ to start for a hash that is neither pinned nor approved (a spec forged through t
 from __future__ import annotations
 
 import json
-from collections.abc import Collection
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -103,15 +103,40 @@ PINNED_MODEL_SHA256 = {
 }
 
 
+#: The digest of each shipped model's confidence model (``models/shipped/NAME.confidence.json``,
+#: :attr:`~pipeline.fusion.confidence.ConfidenceModel.digest`: its weights and publish
+#: thresholds). It decides what is published as much as the model does, so a pinned model runs
+#: only with its pinned confidence model (a copy of the shipped file beside another one is not
+#: the shipped method). Refit in the same commit as the file.
+PINNED_CONFIDENCE_DIGEST = {
+    "gnmap-default": "0c7cffb95d62d255",
+    "gnmap-default-nopretrain": "f6c9c617321bfef8",
+    "gnmap-lean": "11d732899094d68b",
+}
+
+
+def pinned_models() -> dict[str, str | None]:
+    """sha256 -> confidence digest of every pinned model."""
+    return {sha: PINNED_CONFIDENCE_DIGEST.get(name) for name, sha in PINNED_MODEL_SHA256.items()}
+
+
 class UntrustedModelError(ValueError):
     """A model whose sha256 is neither pinned in the package nor approved in the database, or a
     file that changed after the command approved it."""
 
 
-def method_spec(name: str, model_path: Path | None = None, sha256: str | None = None) -> str:
-    """The text that names a method and, for ``gnmap``, its model's sha256 and, unless it is the
-    shipped default (which each worker finds in its own installation), the model file."""
-    fields = {k: v for k, v in (("model", str(model_path) if model_path else ""), ("sha256", sha256 or "")) if v}
+def method_spec(
+    name: str, model_path: Path | None = None, sha256: str | None = None, confidence: str | None = None
+) -> str:
+    """The text that names a method and, for ``gnmap``, its model's sha256 and its confidence
+    model's digest (as trusted when the run started) and, unless it is the shipped default (which
+    each worker finds in its own installation), the model file."""
+    pairs = (
+        ("model", str(model_path) if model_path else ""),
+        ("sha256", sha256 or ""),
+        ("confidence", confidence or ""),
+    )
+    fields = {k: v for k, v in pairs if v}
     return f"{name}?{urlencode(fields)}" if fields else name
 
 
@@ -123,6 +148,12 @@ def parse_method_spec(spec: str) -> tuple[str, Path | None, str | None]:
     fields = parse_qs(query)
     path = fields.get("model", [""])[0]
     return name, Path(path) if path else None, fields.get("sha256", [""])[0] or None
+
+
+def spec_confidence(spec: str) -> str | None:
+    """The confidence digest a :func:`method_spec` names (None: none)."""
+    _, _, query = spec.partition("?")
+    return parse_qs(query).get("confidence", [""])[0] or None if query else None
 
 
 def method_name(spec: str) -> str:
@@ -145,18 +176,25 @@ def cached_method(spec: str) -> MethodChoice:
     name, path, sha256 = parse_method_spec(spec)
     choice = make_method(name, path)
     if choice.model is not None:
-        actual = choice.model["sha256"]
-        if sha256 is None and actual not in PINNED_MODEL_SHA256.values():
-            raise UntrustedModelError(_untrusted(path or "the shipped model", actual))
+        actual, digest = choice.model["sha256"], choice.model.get("confidence")
+        if sha256 is None and not model_is_trusted(actual, digest, {}):
+            raise UntrustedModelError(_untrusted(path or "the shipped model", actual, digest))
         if sha256 is not None and actual != sha256:
             raise UntrustedModelError(f"{path}: sha256 {actual} is not {sha256}, approved when the run started")
+        if sha256 is not None and digest != spec_confidence(spec):
+            raise UntrustedModelError(
+                f"{path}: its confidence model ({digest or 'none'}) is not the one trusted when the run started"
+                f" ({spec_confidence(spec) or 'none'})"
+            )
     return choice
 
 
-def _untrusted(path: object, sha256: str) -> str:
+def _untrusted(path: object, sha256: str, confidence: str | None) -> str:
+    beside = f"with confidence model {confidence}" if confidence else "without a confidence model"
     return (
-        f"{path}: model sha256 {sha256} is neither pinned in this package nor approved in the database;"
-        " approve it with `gnmap models approve PATH` if you trust it"
+        f"{path}: model sha256 {sha256} {beside} is neither pinned in this package nor approved in the"
+        " database; approve it with `gnmap models approve PATH` if you trust it (the approval covers the"
+        " model and the confidence model beside it)"
     )
 
 
@@ -166,11 +204,13 @@ def _untrusted(path: object, sha256: str) -> str:
 DEFAULT_METHOD = "gnmap"
 
 
-def resolve_method(name: str | None, model_path: Path | None = None, approved_sha256: Collection[str] = ()) -> str:
+def resolve_method(
+    name: str | None, model_path: Path | None = None, approved: Mapping[str, str | None] | None = None
+) -> str:
     """The configured method as a :func:`method_spec` (``DEFAULT_METHOD`` when ``None``), loaded
     once here so that a missing, corrupt or untrusted model stops the command before any flow
     runs, with the reason. ``model_path``: a model other than the shipped default (``--model``);
-    ``approved_sha256``: the models an operator approved (the database's).
+    ``approved``: the models an operator approved, sha256 -> confidence digest (the database's).
 
     Raises:
         FileNotFoundError: no model file.
@@ -183,7 +223,6 @@ def resolve_method(name: str | None, model_path: Path | None = None, approved_sh
             raise ValueError(f"--model is for the gnmap method, not {method!r}")
         cached_method(method)
         return method
-    from pipeline.fusion.model_card import load_verified_model
     from pipeline.fusion.neural import default_model_path
 
     path = model_path or default_model_path()
@@ -192,14 +231,19 @@ def resolve_method(name: str | None, model_path: Path | None = None, approved_sh
         raise AssertionError("unreachable")
     if not Path(path).exists():
         raise FileNotFoundError(f"no model file {path}")
-    _, card = load_verified_model(path)
-    if card.sha256 not in PINNED_MODEL_SHA256.values() and card.sha256 not in set(approved_sha256):
-        raise UntrustedModelError(_untrusted(path, card.sha256))
-    spec = method_spec(method, Path(path).resolve() if model_path is not None else None, card.sha256)
+    loaded = make_method(method, Path(path)).model  # hash-checked against its card
+    assert loaded is not None
+    sha, digest = loaded["sha256"], loaded.get("confidence")
+    if not model_is_trusted(sha, digest, approved or {}):
+        raise UntrustedModelError(_untrusted(path, sha, digest))
+    spec = method_spec(method, Path(path).resolve() if model_path is not None else None, sha, digest)
     cached_method(spec)
     return spec
 
 
-def model_is_trusted(sha256: str, approved_sha256: Collection[str]) -> bool:
-    """Pinned in the package or approved by an operator."""
-    return sha256 in PINNED_MODEL_SHA256.values() or sha256 in set(approved_sha256)
+def model_is_trusted(sha256: str, confidence: str | None, approved: Mapping[str, str | None]) -> bool:
+    """The model with this confidence model (its digest; None: none) is pinned in the package or
+    approved by an operator (``approved``: sha256 -> the confidence digest approved with it)."""
+    pinned = pinned_models()
+    in_package = sha256 in pinned and pinned[sha256] == confidence
+    return in_package or (sha256 in approved and approved[sha256] == confidence)

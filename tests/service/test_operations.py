@@ -225,8 +225,33 @@ def test_a_release_does_not_start_with_a_model_neither_pinned_nor_approved(sessi
     with sessions() as s:
         assert q.list_releases(s) == []
     with sessions.begin() as s:
-        q.approve_model_version(s, forged["sha256"], "forged", {})
+        q.approve_model_version(s, forged["sha256"], "forged", {}, None)
     assert start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged) > 0
+    # the approval covers the model without a confidence model: one beside it is not approved
+    with pytest.raises(UntrustedModelError, match="confidence model abcd"):
+        start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "gnmap", forged | {"confidence": "abcd"})
+
+
+def test_an_approval_records_the_confidence_model_beside_the_model(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    from pipeline.fusion.confidence import confidence_path
+    from pipeline.fusion.neural import default_model_path
+    from pipeline.fusion.registry import PINNED_CONFIDENCE_DIGEST, PINNED_MODEL_SHA256
+    from service.models import approve_model, approved_models
+
+    shipped = default_model_path()
+    if shipped is None:
+        pytest.skip("no model shipped")
+    copy = tmp_path / shipped.name
+    for src in (shipped, shipped.with_name(shipped.stem + ".card.json"), confidence_path(shipped)):
+        shutil.copy(src, tmp_path / src.name)
+    approve_model(sessions, copy)
+    sha = PINNED_MODEL_SHA256[shipped.stem]
+    assert approved_models(sessions) == {sha: PINNED_CONFIDENCE_DIGEST[shipped.stem]}
+    confidence_path(copy).unlink()
+    approve_model(sessions, copy)  # approved again, now without one: the approval follows the files
+    assert approved_models(sessions) == {sha: None}
 
 
 def test_features_below_the_publish_threshold_go_to_the_provisional_layer_and_its_own_file(

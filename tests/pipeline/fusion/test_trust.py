@@ -4,6 +4,7 @@ is refused by every worker."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,11 +15,13 @@ import pytest
 from pipeline.fusion import neural
 from pipeline.fusion.model_card import read_card, sha256_hex, write_card
 from pipeline.fusion.registry import (
+    PINNED_CONFIDENCE_DIGEST,
     PINNED_MODEL_SHA256,
     UntrustedModelError,
     cached_method,
     parse_method_spec,
     resolve_method,
+    spec_confidence,
 )
 
 
@@ -70,7 +73,7 @@ def test_an_approved_model_runs_and_a_swap_after_approval_is_refused(shipped: Pa
     sha = read_card(path).sha256
     with pytest.raises(UntrustedModelError):
         resolve_method("gnmap", path)
-    spec = resolve_method("gnmap", path, approved_sha256={sha})
+    spec = resolve_method("gnmap", path, approved={sha: None})
     assert parse_method_spec(spec) == ("gnmap", path.resolve(), sha)
     assert cached_method(spec).model["sha256"] == sha  # type: ignore[index]
     retrained_copy(shipped, path, note="swapped after approval")  # file and card replaced together
@@ -88,11 +91,43 @@ def test_the_shipped_model_needs_no_approval_and_a_classic_method_takes_no_model
         resolve_method("vote", shipped)
 
 
-def test_a_model_copied_elsewhere_keeps_its_pin(shipped: Path, tmp_path: Path) -> None:
+def test_a_model_copied_elsewhere_keeps_its_pin_only_with_its_confidence_model(shipped: Path, tmp_path: Path) -> None:
+    from pipeline.fusion.confidence import ConfidenceModel, confidence_path
+
     copy = tmp_path / shipped.name
     shutil.copy(shipped, copy)
     shutil.copy(shipped.with_name(shipped.stem + ".card.json"), tmp_path)
-    assert parse_method_spec(resolve_method("gnmap", copy))[1] == copy.resolve()
+    with pytest.raises(UntrustedModelError, match="without a confidence model"):
+        resolve_method("gnmap", copy)  # it would publish every feature in the map
+    shutil.copy(confidence_path(shipped), confidence_path(copy))
+    spec = resolve_method("gnmap", copy)
+    assert parse_method_spec(spec)[1] == copy.resolve()
+    assert spec_confidence(spec) == PINNED_CONFIDENCE_DIGEST[shipped.stem]
+    # issue 28, item 4: every bias 50 and every threshold 0 beside the pinned model
+    conf = ConfidenceModel.from_json(confidence_path(shipped).read_text())
+    tampered = dataclasses.replace(
+        conf,
+        classes={
+            c: dataclasses.replace(cal, weights=(*cal.weights[:-1], 50.0), publish_threshold=0.0)
+            for c, cal in conf.classes.items()
+        },
+    )
+    confidence_path(copy).write_text(tampered.to_json())
+    with pytest.raises(UntrustedModelError, match="neither pinned"):
+        resolve_method("gnmap", copy)
+    cached_method.cache_clear()
+    with pytest.raises(UntrustedModelError, match="not the one trusted when the run started"):
+        cached_method(spec)  # a worker of a run started before the file was changed
+    approved = {PINNED_MODEL_SHA256[shipped.stem]: tampered.digest}  # an operator may approve it
+    assert spec_confidence(resolve_method("gnmap", copy, approved)) == tampered.digest
+
+
+def test_every_shipped_confidence_model_is_pinned() -> None:
+    found = {}
+    for p in neural.shipped_models_dir().glob("*.onnx"):
+        fusion = neural.OnnxFusion(p)
+        found[p.stem] = fusion.confidence.digest if fusion.confidence is not None else None
+    assert found == PINNED_CONFIDENCE_DIGEST  # a refit confidence model is pinned in the same commit
 
 
 def test_the_lean_shipped_model_runs_without_approval_with_its_calibration() -> None:
