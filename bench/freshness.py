@@ -51,6 +51,7 @@ from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import TileObservations, observe_tile, tours_by_tile
 from pipeline.release.builder import build_full_release, tile_inputs
 from pipeline.release.diff import diff_releases
+from pipeline.release.publish import FeatureRow
 from pipeline.sim.changes import (
     ALL_KINDS,
     ChangeKind,
@@ -170,7 +171,17 @@ class FreshnessResult:
             "maps_changed": {k: v.as_dict() for k, v in self.maps_changed.items()},
             "maps_unchanged": {k: v.as_dict() for k, v in self.maps_unchanged.items()},
             "n_changed_tiles": self.n_changed_tiles,
-            "stability": [{"n_parent": n.n_parent, "kept": n.kept, "noise": n.noise} for n in self.stability],
+            "stability": [
+                {
+                    "n_parent": n.n_parent,
+                    "kept": n.kept,
+                    "noise": n.noise,
+                    "n_parent_map": n.n_parent_map,
+                    "kept_map": n.kept_map,
+                    "noise_map": n.noise_map,
+                }
+                for n in self.stability
+            ],
             "changed_places_drawn_old": self.drawn_old,
             "seconds": self.seconds,
         }
@@ -326,19 +337,23 @@ def false_changes(
 
 @dataclass(frozen=True, slots=True)
 class NightStability:
-    """One night of new tours on the unchanged city, release against its parent (map and
-    provisional layers together).
+    """One night of new tours on the unchanged city, release against its parent.
 
     Attributes:
-        n_parent: the parent's features.
+        n_parent: the parent's features (map and provisional layers together).
         kept: of them, those the release has with the same id and geometry within ``KEEP_M``.
         noise: features the diff reports added, removed or moved (more than 5 cm): all of it is
             re-fusion noise, the world did not change.
+        n_parent_map, kept_map, noise_map: the same for the map layer alone (what a downstream
+            user of the map sees; a feature that drops to the provisional layer left the map).
     """
 
     n_parent: int
     kept: int
     noise: int
+    n_parent_map: int = 0
+    kept_map: int = 0
+    noise_map: int = 0
 
     @property
     def kept_share(self) -> float:
@@ -369,16 +384,22 @@ def stability(
     for night in range(first + 1, n_nights + 1):
         tiles = tile_inputs(world[: night * TOURS_PER_NIGHT], grid)
         release = build_full_release(tiles, grid, method, parent=parent, freshness=config, cache=cache)
-        diff = diff_releases(
-            [(r.feature_id, r.element()) for r in parent.features],
-            [(r.feature_id, r.element()) for r in release.features],
+        both = _night_stability(parent.features, release.features)
+        in_map = _night_stability(
+            [r for r in parent.features if not r.provisional], [r for r in release.features if not r.provisional]
         )
-        moved_far = {m.feature_id for m in diff.moved if m.max_displacement_m > KEEP_M}
-        n_moved_near = len(diff.moved) - len(moved_far)
-        kept = len(diff.unchanged) + n_moved_near
-        out.append(NightStability(len(parent.features), kept, len(diff.added) + len(diff.removed) + len(diff.moved)))
+        out.append(NightStability(*both, *in_map))
         parent = release
     return out
+
+
+def _night_stability(parent: Sequence[FeatureRow], release: Sequence[FeatureRow]) -> tuple[int, int, int]:
+    """(the parent's features, those kept with their id and geometry within ``KEEP_M``, the diff's
+    added, removed and moved ones)."""
+    diff = diff_releases([(r.feature_id, r.element()) for r in parent], [(r.feature_id, r.element()) for r in release])
+    moved_far = {m.feature_id for m in diff.moved if m.max_displacement_m > KEEP_M}
+    kept = len(diff.unchanged) + len(diff.moved) - len(moved_far)
+    return len(parent), kept, len(diff.added) + len(diff.removed) + len(diff.moved)
 
 
 def _map_results(
@@ -553,15 +574,22 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
     if any(r.stability for r in results):
         lines += [
             "",
-            f"| city | nights | features | kept id and geometry (within {KEEP_M} m) | diff noise |",
-            "|---|---:|---:|---:|---:|",
+            f"| city | nights | features | kept id and geometry (within {KEEP_M} m) | diff noise |"
+            " map layer only: features | kept | diff noise |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for r in results:
             if r.stability:
                 n = sum(s.n_parent for s in r.stability)
                 kept = sum(s.kept for s in r.stability) / max(n, 1)
                 noise = sum(s.noise for s in r.stability) / max(n, 1)
-                lines.append(f"| {r.scenario} | {len(r.stability)} | {n} | {100 * kept:.1f} % | {100 * noise:.1f} % |")
+                n_map = sum(s.n_parent_map for s in r.stability)
+                kept_map = sum(s.kept_map for s in r.stability) / max(n_map, 1)
+                noise_map = sum(s.noise_map for s in r.stability) / max(n_map, 1)
+                lines.append(
+                    f"| {r.scenario} | {len(r.stability)} | {n} | {100 * kept:.1f} % | {100 * noise:.1f} % |"
+                    f" {n_map} | {100 * kept_map:.1f} % | {100 * noise_map:.1f} % |"
+                )
     if any(r.maps_changed for r in results):
         lines += [
             "",

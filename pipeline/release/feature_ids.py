@@ -334,21 +334,30 @@ def suppress_reshuffles(
 
 
 def _same_within(new: npt.NDArray[np.object_], old: npt.NDArray[np.object_], d: float, ends_m: float) -> bool:
-    """The features ``new`` together lie within ``d`` of ``old`` together and the other way round
-    (Hausdorff distance of the unions), except within ``ends_m`` of the other side's line ends: a
-    line whose ends grew or shrank by less than that, or that broke with a gap of less than twice
-    that, is the same line."""
-    if ends_m <= 0 or new[0].geom_type.endswith("Polygon"):
+    """The features ``new`` together lie within ``d`` of ``old`` together and the other way round.
+    Lines: except within ``ends_m`` of the other side's line ends and for at most ``ends_m`` of
+    line elsewhere (a line whose ends grew or shrank by less than that, that broke with a gap of
+    less than twice that, or that wiggles out for a metre, is the same line). Crossings: except
+    for at most :data:`_OVERLAP_M` squared of area. ``ends_m`` 0: the Hausdorff distance of the
+    unions, exactly."""
+    if ends_m <= 0:
         return bool(shapely.hausdorff_distance(shapely.union_all(new), shapely.union_all(old)) <= d)
     return _covered(new, old, d, ends_m) and _covered(old, new, d, ends_m)
 
 
 def _covered(a: npt.NDArray[np.object_], b: npt.NDArray[np.object_], d: float, ends_m: float) -> bool:
-    """Every part of the lines ``a`` lies within ``d`` of the lines ``b`` or within ``d + ends_m``
-    of one of their ends."""
+    """``a`` lies within ``d`` of ``b`` but for what :func:`_same_within` allows; lines of ``a``
+    shorter than ``2 * ends_m`` are left out (a fragment that short comes and goes like a line's
+    end)."""
+    if a[0].geom_type.endswith("Polygon"):
+        outside = shapely.difference(shapely.union_all(a), shapely.buffer(shapely.union_all(b), d))
+        return bool(shapely.area(outside) <= _OVERLAP_M**2)
+    a = np.array([g for g in a if shapely.length(g) >= 2 * ends_m], dtype=object)
+    if len(a) == 0:
+        return True
     ends = shapely.union_all([shapely.boundary(g) for g in b])
-    near = shapely.union_all([shapely.buffer(shapely.union_all(b), d + 1e-9), shapely.buffer(ends, d + ends_m)])
-    return bool(shapely.covered_by(shapely.union_all(a), near))
+    near = shapely.union_all([shapely.buffer(shapely.union_all(b), d), shapely.buffer(ends, d + ends_m)])
+    return bool(shapely.length(shapely.difference(shapely.union_all(a), near)) <= ends_m)
 
 
 #: Two features of one category belong to one group when one runs at least this far within the
