@@ -188,12 +188,16 @@ class FreshnessResult:
 
 
 def freshness_scenarios(
-    quick: bool = False, maps: Sequence[str] = (), families: Sequence[str] = ()
+    quick: bool = False, maps: Sequence[str] = (), families: Sequence[str] = (), after_factor: float = 2.0
 ) -> list[FreshnessScenario]:
     """The benchmark cities: 800 m square (400 m and one city with ``quick``), or the ``maps``
     (:func:`pipeline.sim.maps.loading.load_road_map` specs: a real map, another source's format),
     each with the default noise and, for every name in ``families``, that noise family's held-out
-    setting (:data:`pipeline.sim.families.FAMILIES`: a tour source the defaults do not describe)."""
+    setting (:data:`pipeline.sim.families.FAMILIES`: a tour source the defaults do not describe).
+    ``after_factor``: tours after the change per tour before it (a map whose routes pass each
+    place rarely needs more to follow a change over :data:`MAX_LATENCY` passes)."""
+    if not after_factor > 0:
+        raise ValueError("after_factor must be > 0")
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         raise ValueError(f"unknown noise family {unknown[0]!r}; expected one of {', '.join(FAMILIES)}")
@@ -206,10 +210,12 @@ def freshness_scenarios(
     out = []
     for name, road_map, seed in cities:
         if not families:
-            out.append(FreshnessScenario(name, road_map, seed))
+            out.append(FreshnessScenario(name, road_map, seed, after_factor=after_factor))
         for family in families:
             noise = FAMILIES[family].held_out_config()
-            out.append(FreshnessScenario(f"{name} / {family}", road_map, seed, simulator=noise))
+            out.append(
+                FreshnessScenario(f"{name} / {family}", road_map, seed, after_factor=after_factor, simulator=noise)
+            )
     return out
 
 

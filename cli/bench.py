@@ -85,6 +85,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     fr.add_argument(
         "--no-maps", action="store_true", help="detection and false changes only (skip the maps and the stability)"
     )
+    fr.add_argument(
+        "--after-factor",
+        type=float,
+        default=2.0,
+        help="tours after the change per tour before it (default 2; more where routes pass each place rarely)",
+    )
     fr.set_defaults(func=_cmd_bench_freshness)
     r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
@@ -204,7 +210,7 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
 
     config = FreshnessConfig().with_overrides(args.set)
     method = cached_method(args.method).method
-    scenarios = freshness_scenarios(args.quick, args.map, args.family)
+    scenarios = freshness_scenarios(args.quick, args.map, args.family, args.after_factor)
     results = run_freshness(scenarios, method, config, false_nights=args.nights, with_maps=not args.no_maps)
     command = " ".join(
         [
@@ -213,6 +219,7 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
             *(f"--map {m}" for m in args.map),
             *(f"--family {f}" for f in args.family),
             *(["--no-maps"] if args.no_maps else []),
+            *([f"--after-factor {args.after_factor:g}"] if args.after_factor != 2.0 else []),
             *(f"--set {x}" for x in args.set),
         ]
     )
