@@ -188,16 +188,21 @@ class FreshnessResult:
 
 
 def freshness_scenarios(
-    quick: bool = False, maps: Sequence[str] = (), families: Sequence[str] = (), after_factor: float = 2.0
+    quick: bool = False,
+    maps: Sequence[str] = (),
+    families: Sequence[str] = (),
+    after_factor: float = 2.0,
+    tours_per_tile: float = 15.0,
 ) -> list[FreshnessScenario]:
     """The benchmark cities: 800 m square (400 m and one city with ``quick``), or the ``maps``
     (:func:`pipeline.sim.maps.loading.load_road_map` specs: a real map, another source's format),
     each with the default noise and, for every name in ``families``, that noise family's held-out
     setting (:data:`pipeline.sim.families.FAMILIES`: a tour source the defaults do not describe).
     ``after_factor``: tours after the change per tour before it (a map whose routes pass each
-    place rarely needs more to follow a change over :data:`MAX_LATENCY` passes)."""
-    if not after_factor > 0:
-        raise ValueError("after_factor must be > 0")
+    place rarely needs more to follow a change over :data:`MAX_LATENCY` passes);
+    ``tours_per_tile``: tours per tile before the change, a mean over the tiles."""
+    if not (after_factor > 0 and tours_per_tile > 0):
+        raise ValueError("after_factor and tours_per_tile must be > 0")
     unknown = [f for f in families if f not in FAMILIES]
     if unknown:
         raise ValueError(f"unknown noise family {unknown[0]!r}; expected one of {', '.join(FAMILIES)}")
@@ -210,11 +215,11 @@ def freshness_scenarios(
     out = []
     for name, road_map, seed in cities:
         if not families:
-            out.append(FreshnessScenario(name, road_map, seed, after_factor=after_factor))
+            out.append(FreshnessScenario(name, road_map, seed, tours_per_tile, after_factor))
         for family in families:
             noise = FAMILIES[family].held_out_config()
             out.append(
-                FreshnessScenario(f"{name} / {family}", road_map, seed, after_factor=after_factor, simulator=noise)
+                FreshnessScenario(f"{name} / {family}", road_map, seed, tours_per_tile, after_factor, simulator=noise)
             )
     return out
 

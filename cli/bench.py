@@ -91,6 +91,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         default=2.0,
         help="tours after the change per tour before it (default 2; more where routes pass each place rarely)",
     )
+    fr.add_argument(
+        "--tours-per-tile", type=float, default=15.0, help="tours per tile before the change, a mean (default 15)"
+    )
     fr.set_defaults(func=_cmd_bench_freshness)
     r = bsub.add_parser("reproduce", help="does a retrained model reproduce the shipped one's quality?")
     r.add_argument("--model", type=Path, required=True, help="the retrained ONNX model (with its card)")
@@ -210,7 +213,7 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
 
     config = FreshnessConfig().with_overrides(args.set)
     method = cached_method(args.method).method
-    scenarios = freshness_scenarios(args.quick, args.map, args.family, args.after_factor)
+    scenarios = freshness_scenarios(args.quick, args.map, args.family, args.after_factor, args.tours_per_tile)
     results = run_freshness(scenarios, method, config, false_nights=args.nights, with_maps=not args.no_maps)
     command = " ".join(
         [
@@ -220,6 +223,7 @@ def _cmd_bench_freshness(args: argparse.Namespace) -> int:
             *(f"--family {f}" for f in args.family),
             *(["--no-maps"] if args.no_maps else []),
             *([f"--after-factor {args.after_factor:g}"] if args.after_factor != 2.0 else []),
+            *([f"--tours-per-tile {args.tours_per_tile:g}"] if args.tours_per_tile != 15.0 else []),
             *(f"--set {x}" for x in args.set),
         ]
     )
