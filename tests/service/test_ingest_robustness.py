@@ -210,3 +210,46 @@ def test_a_tour_resubmitted_under_new_ids_counts_once(sessions, tmp_path: Path) 
     assert len(reasons) == 3 and all("duplicate of tour 't-original'" in r for r in reasons)
     # the original itself again is unchanged, not a duplicate of itself
     assert ingest_file(sessions, _jsonl(tmp_path / "again.jsonl", original)).unchanged == ["t-original"]
+
+
+def _fuzzed_name(rng: Any, case: int) -> str:
+    """A file name a careless operator or another system might produce: any Unicode but the path
+    separator and NUL (the kernel refuses those), spaces, quotes, a leading dash, dots, control
+    characters, right-to-left marks, up to the 255-byte limit of a name."""
+    pools = [
+        "abc xyz-_.",
+        "\"'`$%&*?[]{}|;<>!#~^=+,@",
+        "äöüßéèçñøåæœ",
+        "数据地图東京서울",
+        "\u200f\u202e\u00a0\u2028",  # marks, a no-break space, a line separator
+        "\t\x01\x1b\x7f",
+        "🗺🚗✓",
+    ]
+    chars = "".join(pools)
+    name = "".join(rng.choice(chars) for _ in range(rng.randint(1, 60)))
+    name = {0: "-" + name, 1: ".." + name, 2: name + " ", 3: name * 20}.get(case % 6, name)
+    while len(name.encode()) > 240:  # room for the suffix under NAME_MAX (255 bytes)
+        name = name[:-1]
+    return f"{name}.jsonl" if name not in (".", "..") else f"x{name}.jsonl"
+
+
+def test_fuzzed_file_names_cost_nothing_and_are_recorded_as_given_on_either_backend(sessions, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """Issue 28: the fuzz grows to file names. Each file holds a good tour and a bad one; the good
+    one goes in, the bad one is a rejection that names the file as given, control characters
+    escaped (``escaped_text``: storable on both backends, printable in a terminal)."""
+    import random
+
+    from pipeline.ingest.errors import MAX_SOURCE_LENGTH, escaped_text
+
+    rng = random.Random("fuzz-names")
+    n_cases = 24
+    paths = []
+    for case in range(n_cases):
+        path = tmp_path / _fuzzed_name(rng, case)
+        bad = make_tour(f"bad-{case}", n_frames=1)
+        bad["frames"][0]["elements"][0]["category"] = "lane"
+        _jsonl(path, make_tour(f"good-{case}", n_frames=2), bad)
+        report = ingest_file(sessions, path)
+        assert report.ingested == [f"good-{case}"] and report.rejected == [f"bad-{case}"], (case, path.name)
+        paths.append(path)
+    assert [r.source_file for r in _rejections(sessions)] == [escaped_text(str(p), MAX_SOURCE_LENGTH) for p in paths]
