@@ -1,5 +1,6 @@
 """Kill `gnmap rebuild` mid-way (a real SIGKILL): the published release is untouched, and the rerun
-resumes from the tile-fusion cache and yields the same features as an uninterrupted run."""
+resumes from the tile-fusion cache and yields the same features as an uninterrupted run; killed
+at a random moment of an aligned rebuild, the rerun publishes the uninterrupted run's map."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from sqlalchemy import func, select
 
 from db import queries as q
 from db.migrate import upgrade
-from db.models import ReleaseKind, TileFusion
+from db.models import AlignmentRun, ReleaseKind, TileFusion
 from db.session import make_engine, session_factory
 from pipeline.fusion.gmm import GMMFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
@@ -103,3 +104,67 @@ def test_killed_rebuild_leaves_the_published_release_and_resumes(tmp_path: Path)
     assert statuses.count("failed") == 1  # the killed run's release
     reference = _rebuild_in_process(f"sqlite:///{tmp_path / 'reference.sqlite'}")
     assert _features(url, resumed) == _features(f"sqlite:///{tmp_path / 'reference.sqlite'}", reference)
+
+
+def _cli_rebuild(url: str, data_dir: Path) -> subprocess.Popen[bytes]:
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "GNMAP_DATA_DIR": str(data_dir)}  # previews there
+    return subprocess.Popen(
+        [sys.executable, "-m", "cli", "rebuild", "--method", "gmm", "--db", url],  # aligned, as every night
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+
+
+def _work_started(url: str, proc: subprocess.Popen[bytes]) -> float:
+    """When the rebuild's flow began its work (its alignment run appeared), by the monotonic clock."""
+    sessions = session_factory(make_engine(url))
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        with sessions() as s:
+            if s.scalar(select(func.count()).select_from(AlignmentRun)):
+                return time.monotonic()
+        assert proc.poll() is None, "the rebuild ended before it began"
+        time.sleep(0.05)
+    raise AssertionError("the rebuild did not start within 300 s")
+
+
+def _latest_map(url: str) -> set[tuple[str, bytes]]:
+    with session_factory(make_engine(url))() as s:
+        latest = q.latest_published_release(s)
+        assert latest is not None
+        return _features(url, latest.id)
+
+
+def test_a_rebuild_killed_at_a_random_point_and_run_again_publishes_the_uninterrupted_map(tmp_path: Path) -> None:
+    """Issue 28, item 15: the nightly rebuild killed at a seeded random moment of its run (during
+    the alignment, the fusion or the publication, whichever that is on this machine) and run
+    again publishes exactly what a run that was never killed publishes (ids and geometry)."""
+    import random
+
+    db_file = tmp_path / "gnmap.sqlite"
+    url = f"sqlite:///{db_file}"
+    upgrade(make_engine(url))
+    sessions = session_factory(make_engine(url))
+    write_tours_jsonl(
+        simulate_tours(CITY, SimulatorConfig(route_length_m=(300.0, 600.0)), 6, seed=4), tmp_path / "t.jsonl"
+    )
+    ingest_file(sessions, tmp_path / "t.jsonl")
+    for name in ("reference.sqlite", "killed.sqlite"):
+        with sqlite3.connect(db_file) as src, sqlite3.connect(tmp_path / name) as dst:
+            src.backup(dst)
+    reference_url = f"sqlite:///{tmp_path / 'reference.sqlite'}"
+    reference = _cli_rebuild(reference_url, tmp_path)
+    started = _work_started(reference_url, reference)  # the command's own start-up is not the run
+    assert reference.wait() == 0
+    run_s = time.monotonic() - started
+    killed_url = f"sqlite:///{tmp_path / 'killed.sqlite'}"
+    at_s = random.Random("kill-point").uniform(0.1, 0.9) * run_s
+    proc = _cli_rebuild(killed_url, tmp_path)
+    time.sleep(max(0.0, at_s - (time.monotonic() - _work_started(killed_url, proc))))
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert _cli_rebuild(killed_url, tmp_path).wait() == 0
+    assert _latest_map(killed_url) == _latest_map(reference_url), f"killed after {at_s:.1f} of {run_s:.1f} s"
