@@ -12,6 +12,7 @@ publish through the same ones); every task body stays a few lines.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import os
 import socket
 import time
@@ -552,7 +553,7 @@ def rebuild_flow(
     def rebuild_one(name: str, runner: Any) -> ReleaseStats:
         aligned = _align(db_url, name, runner, warm_start) if align else None
         stats = _build_release(db_url, name, method, False, preview_dir, runner, _label(dask_address, workers))
-        return stats.with_(alignment=aligned)
+        return dataclasses.replace(stats, alignment=aligned)
 
     with cluster_task_runner(dask_address, workers) as runner:
         return _each_region(regions_task(db_url, region), lambda name: rebuild_one(name, runner))
@@ -608,7 +609,7 @@ def update_flow(
     def update_one(name: str, runner: Any) -> ReleaseStats:
         aligned = _align(db_url, name, runner, True, incremental=True) if align else None
         stats = _build_release(db_url, name, method, True, preview_dir, runner, _label(dask_address, workers))
-        return stats.with_(alignment=aligned)
+        return dataclasses.replace(stats, alignment=aligned)
 
     with cluster_task_runner(dask_address, workers) as runner:
         return _each_region(regions_task(db_url, region), lambda name: update_one(name, runner))

@@ -268,7 +268,7 @@ def advance_run(sessions: sessionmaker[Session], run_id: int) -> AlignmentStep:
             run.state = None  # O(tours) per night: a finished run keeps its tours and stats only
         stats = replace(stats, seconds_reduce=round(stats.seconds_reduce + time.perf_counter() - t0, 3))
         run.stats = stats.record()
-        return AlignmentStep(state.done, state.reductions, stats)
+        return AlignmentStep(state.done, state.reductions)
 
 
 def run_stats(sessions: sessionmaker[Session], run_id: int) -> AlignmentRunStats:

@@ -11,7 +11,7 @@ that does not exist fails. What is stored in the database (``map_releases.stats`
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from pipeline.core.timing import StageTimes
@@ -79,7 +79,6 @@ class AlignmentStep:
 
     done: bool
     reduction: int
-    run: AlignmentRunStats
 
 
 @dataclass(frozen=True)
@@ -214,9 +213,6 @@ class ReleaseStats:
     preview: str | None = None
     changes_report: ChangesReport | None = None
     seconds_total: float = 0.0
-
-    def with_(self, **changes: Any) -> ReleaseStats:
-        return replace(self, **changes)
 
     def record(self) -> dict[str, Any]:
         """The flat stats stored with the release and shown on its dashboard."""
