@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -11,7 +10,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session, sessionmaker
 
 from db import queries as q
-from pipeline.fusion.model_card import ModelCard, load_verified_model
+from pipeline.fusion.model_card import ModelCard
 from pipeline.fusion.registry import PINNED_MODEL_SHA256, make_method
 
 
@@ -48,11 +47,13 @@ def model_listing(sessions: sessionmaker[Session]) -> list[ModelListing]:
 def approve_model(sessions: sessionmaker[Session], path: Path) -> ModelCard:
     """Approve the ONNX model at ``path``, whose card must match the file, together with the
     confidence model beside it (what decides which features are published). Returns its card."""
-    loaded = make_method("gnmap", path).model  # the model and its confidence model, as a run loads them
-    assert loaded is not None
-    _, card = load_verified_model(path)
+    from pipeline.fusion.neural import OnnxFusion
+
+    choice = make_method("gnmap", path)  # hash-checked against its card; its confidence model as a run loads it
+    assert isinstance(choice.method, OnnxFusion) and choice.model is not None
+    card = choice.method.card
     with sessions.begin() as session:
         q.approve_model_version(
-            session, card.sha256, path.stem[:200], json.loads(card.to_json()), loaded.get("confidence")
+            session, card.sha256, path.stem[:200], choice.model["card"], choice.model.get("confidence")
         )
     return card

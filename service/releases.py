@@ -134,21 +134,28 @@ def publish_features(
             plan = plan_full_release(new_tiles, grid, previous, changed=changed_area(changes))
         q.add_features(session, release.id, plan.rows(thresholds or {}))
         q.add_changes(session, release.id, changes)
-        counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         published = PublicationStats(
-            features=dict(counts),
-            provisional=dict(q.feature_counts(session, release.id, provisional=True)),
+            **_counts(session, release.id),
             features_copied=len(plan.kept) + copied_in_db,
             features_copied_in_db=copied_in_db,
             tiles_changed=len(changed),
             tiles_fused_or_cached=len(jobs),
             seconds_stitch_publish=round(time.perf_counter() - t0, 3),
-            changes=q.change_counts(session, release.id),
-            new_changes=q.change_counts(session, release.id, True),
         )
         q.publish_release(session, release, _record(region_name, release, fusion, published))
     return published
+
+
+def _counts(session: Session, release_id: int) -> dict[str, dict[str, int]]:
+    """A release's features in the map and provisional ones per category, its changes of the
+    world per kind and those it is the first to list (:class:`PublicationStats` fields)."""
+    return {
+        "features": dict(q.feature_counts(session, release_id)),
+        "provisional": dict(q.feature_counts(session, release_id, provisional=True)),
+        "changes": q.change_counts(session, release_id),
+        "new_changes": q.change_counts(session, release_id, True),
+    }
 
 
 def _record(
@@ -307,18 +314,14 @@ def finish_full_release(
         assert release is not None and release.region_id == region.id
         parent = q.latest_published_release(session, region.id)
         release.parent_id = parent.id if parent is not None else None
-        counts = q.feature_counts(session, release.id)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in jobs])
         published = PublicationStats(
-            features=dict(counts),
-            provisional=dict(q.feature_counts(session, release.id, provisional=True)),
+            **_counts(session, release.id),
             features_copied=0,
             features_copied_in_db=0,
             tiles_changed=len(jobs),
             tiles_fused_or_cached=len(jobs),
             seconds_stitch_publish=round(seconds_areas + time.perf_counter() - t0, 3),
-            changes=q.change_counts(session, release.id),
-            new_changes=q.change_counts(session, release.id, True),
             publication_areas=areas,
             publication_waves=waves,
             seconds_publish_finish=round(time.perf_counter() - t0, 3),
