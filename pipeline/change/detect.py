@@ -24,8 +24,9 @@ two-component binomial mixture, :func:`estimate_rates`), ``p`` per piece from it
 before the change, shrunk to the class rate: a place the tours miss on every pass (an occlusion)
 makes each miss weaker evidence; an addition's ``q`` likewise where the place draws more ghosts
 than the class. A removal whose post-change tours still draw the piece more often than ghosts
-explain is refused (:func:`_drawn_too_often`). Changed pieces next to each other form one change; a removed and
-an added change of one class within ``moved_within_m`` are one ``moved`` change.
+explain is refused (:func:`_drawn_too_often`). Changed pieces next to each other form one
+change; a removed and an added change of one class within ``moved_within_m`` are one ``moved``
+change.
 
 Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
 CRS metres. A change is reported by the tile whose proper area holds its centre (neighbours see

@@ -281,12 +281,13 @@ def suppress_reshuffles(
     one-to-one matching then gives the pieces new ids. Fresh and previous features of one category
     that overlap (one runs at least :data:`_OVERLAP_M` within ``keep_geometry_within_m`` of the
     other) form groups (connected components); where a group holds more than one feature on
-    either side, the fresh ones together lie within ``keep_geometry_within_m`` of the previous
-    ones together (Hausdorff distance of the unions, both ways) and no detected change of the
-    world (``changed``) meets them, the fresh ones are replaced by the previous features, each
-    with the evidence of the fresh feature that overlaps it most. The world did not change there
-    and the map is the same within the tolerance, so the release keeps the pieces it had; a group
-    whose union moved, grew or shrank by more than the tolerance is published as it is.
+    either side, the fresh ones together are the same as the previous ones together within
+    ``keep_geometry_within_m`` and ``keep_ends_within_m`` (:func:`_same_within`) and no detected
+    change of the world (``changed``) meets them, the fresh ones are replaced by the previous
+    features, each with the evidence of the fresh feature most like it (:func:`_likeness`). The
+    world did not change there and the map is the same within the tolerance, so the release keeps
+    the pieces it had; a group whose union moved, grew or shrank by more than the tolerance is
+    published as it is.
     A group of one fresh and one previous feature is left to the matching and
     :func:`keep_unchanged_geometry`. Returns the features in their order, replaced groups at the
     place of their first fresh member."""
@@ -300,7 +301,7 @@ def suppress_reshuffles(
     edges = [
         (int(i), int(j))
         for i, j in zip(qi, ti, strict=True)
-        if fresh[i].element.category is previous[j][1].category and _overlap_m(new_geoms[i], old_geoms[j], d)
+        if fresh[i].element.category is previous[j][1].category and _overlaps(new_geoms[i], old_geoms[j], d)
     ]
     groups = _components(len(fresh), len(previous), edges)
     replaced: dict[int, list[StitchedFeature]] = {}  # first fresh member -> the previous features
@@ -308,9 +309,8 @@ def suppress_reshuffles(
     for news, olds in groups:
         if len(news) == 1 and len(olds) == 1:
             continue
-        new_union = shapely.union_all(new_geoms[news])
-        old_union = shapely.union_all(old_geoms[olds])
-        if changed is not None and (shapely.intersects(changed, new_union) or shapely.intersects(changed, old_union)):
+        members = shapely.union_all([*new_geoms[news], *old_geoms[olds]])
+        if changed is not None and shapely.intersects(changed, members):
             continue
         if not _same_within(new_geoms[news], old_geoms[olds], d, config.keep_ends_within_m):
             continue
@@ -378,7 +378,7 @@ def _likeness(new: shapely.Geometry, old: shapely.Geometry, d: float) -> tuple[b
     return False, float(both)
 
 
-def _overlap_m(a: shapely.Geometry, b: shapely.Geometry, d: float) -> bool:
+def _overlaps(a: shapely.Geometry, b: shapely.Geometry, d: float) -> bool:
     """One runs at least :data:`_OVERLAP_M` within ``d`` of the other (crossings: they overlap by
     at least ``_OVERLAP_M`` squared)."""
     if a.geom_type.endswith("Polygon"):
