@@ -1,12 +1,19 @@
 """Fit a fusion method's confidence model on the validation cities (``gnmap models calibrate``).
 
 The validation scenarios (:func:`bench.suite.validation_scenarios`: two unseen
-procedural cities at two noise levels), each at full and at thin coverage, are fused with the
-method's raw scores; every fused element is labelled real or not by MapTR's Chamfer rule within
-1.0 m (:func:`pipeline.eval.evaluate.labelled_elements`), a logistic regression per category is
+procedural cities at two noise levels), each at full and at thin coverage, are built into a
+release by the release builder (:func:`pipeline.release.builder.build_full_release`, the path the
+service publishes) with the method's raw scores; every published element is labelled real or not
+by MapTR's Chamfer rule within 1.0 m (:func:`pipeline.eval.evaluate.labelled_elements`, per tile,
+as the quality table's calibration error scores it), a logistic regression per category is
 fitted (:func:`pipeline.fusion.confidence.fit_logistic`), and each category's publish threshold
-is the one of :data:`THRESHOLDS` that maximises its pixel F1 averaged over the scenarios. No
-test city is used: the quality table stays a test of the result.
+is the one of :data:`THRESHOLDS` whose release (the fused tiles calibrated, then published again
+by the builder) has the best pixel F1 averaged over the scenarios. No test city is used: the
+quality table stays a test of the result.
+
+The service calibrates each tile's pieces before stitching (a stitched feature's confidence is
+the length-weighted mean of its pieces'); the fit sees the published features per tile, whose
+raw score is that same mean of the raw scores. The two agree where the pieces of a feature agree.
 
 Which features the regression uses is chosen by how well it transfers: for each of
 :data:`FEATURE_SETS`, it is fitted on all scenarios but one and its calibration error measured
@@ -28,8 +35,10 @@ from shapely.geometry.base import BaseGeometry
 from bench.quality import Scenario, footprint_union, simulate_world_tours
 from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
+from pipeline.change.config import FreshnessConfig
 from pipeline.core.elements import CATEGORIES, Category, MapElement, VectorMap
-from pipeline.core.tiles import TileGrid
+from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.core.tours import WorldTour
 from pipeline.eval.calibration import expected_calibration_error
 from pipeline.eval.evaluate import evaluate_maps, labelled_elements
 from pipeline.eval.metric import f1_score
@@ -41,8 +50,10 @@ from pipeline.fusion.confidence import (
     category_indices,
     element_features,
     fit_logistic,
+    is_published,
 )
-from pipeline.fusion.driver import fuse_tiles
+from pipeline.raster.payloads import payload_json
+from pipeline.release.builder import FusedOutput, build_full_release, tile_inputs
 
 #: Candidate publish thresholds (0: publish everything).
 THRESHOLDS: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)
@@ -57,13 +68,37 @@ FEATURE_SETS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: What the builder's fusion cache holds: fused tiles by (tile, its tours' ids).
+_Cache = dict[tuple[TileKey, tuple[str, ...]], FusedOutput]
+
+
 @dataclass(slots=True)
 class _Fused:
+    """One scenario's raw release and what it was built from (to publish it again calibrated)."""
+
     name: str
     pred: VectorMap
     gt: VectorMap
     grid: TileGrid
     scope: BaseGeometry
+    tiles: dict[TileKey, list[WorldTour]]
+    cache: _Cache
+
+    def calibrated(self, model: ConfidenceModel, method: FusionMethod) -> list[MapElement]:
+        """Every feature of these tiles' release with ``model``'s confidence, map and provisional
+        layer together (published again from the fused tiles: no tile is fused twice). A publish
+        threshold only splits these into the two layers."""
+        cache = {k: _calibrated(f, model, self.grid.crs) for k, f in self.cache.items()}
+        release = build_full_release(self.tiles, self.grid, method, thresholds={}, cache=cache)
+        return release.map().elements
+
+
+def _calibrated(fused: FusedOutput, model: ConfidenceModel, crs: str) -> FusedOutput:
+    """A fused tile as the cache would hold it with ``model``'s confidence (rounded as the cache
+    stores scores: the service calibrates before rounding, this after, so the two differ by
+    about 1e-4)."""
+    payload = payload_json(model.apply(fused.elements), [c.to_json() for c in fused.changes])
+    return FusedOutput.from_payload(payload, crs)
 
 
 def calibration_scenarios(validation: Sequence[Scenario]) -> list[Scenario]:
@@ -102,7 +137,7 @@ def fit_confidence(
     chosen = min(FEATURE_SETS, key=lambda name: float(np.nanmean(held_out[name])))
     weights = _fit_weights(features, real, cats, FEATURE_SETS[chosen])
     unthresholded = ConfidenceModel(calibrates, {c: ClassCalibration(w) for c, w in weights.items()})
-    thresholds = _choose_thresholds(unthresholded, fused, log)
+    thresholds = _choose_thresholds(unthresholded, method, fused, log)
     raw = np.array([e.score for e in elements])
     fitted = unthresholded.confidence_of(features, cats, raw)
     record = {
@@ -124,8 +159,9 @@ def fit_confidence(
 def _labelled_validation(
     method: FusionMethod, scenarios: Sequence[Scenario], with_alignment: bool, log: Callable[[str], None]
 ) -> tuple[list[_Fused], list[MapElement], np.ndarray, np.ndarray]:
-    """Fuse every scenario (and its aligned copy): the fused maps, every element as the Chamfer AP
-    scores it, whether it is real, and the index of its scenario."""
+    """Build every scenario's release (and its aligned copy's) with raw scores and every feature
+    in the map: the releases, every element as the Chamfer AP scores it, whether it is real, and
+    the index of its scenario."""
     fused: list[_Fused] = []
     elements: list[MapElement] = []
     labels: list[np.ndarray] = []
@@ -138,11 +174,15 @@ def _labelled_validation(
         if with_alignment:
             variants.append((f"{s.name}+aligned", apply_corrections(world, align_tours(world))))
         for name, tours in variants:
-            pred = fuse_tiles(tours, grid, {"m": method}).maps["m"]
+            tiles = tile_inputs(tours, grid)
+            cache: _Cache = {}
+            release = build_full_release(tiles, grid, method, freshness=FreshnessConfig(), thresholds={}, cache=cache)
+            pred = release.map("m")
             els, real = labelled_elements(pred, s.road_map.elements, grid, scope)
-            log(f"[{name}] {len(tours)} tours, {len(els)} elements, {real.mean():.2f} real")
+            n = len(pred.elements)
+            log(f"[{name}] {len(tours)} tours, {n} features ({len(els)} tile parts), {real.mean():.2f} real")
             origin.extend([j] * len(els))
-            fused.append(_Fused(name, pred, s.road_map.elements, grid, scope))
+            fused.append(_Fused(name, pred, s.road_map.elements, grid, scope, tiles, cache))
             elements.extend(els)
             labels.append(real)
     real = np.concatenate(labels) if labels else np.zeros(0, dtype=bool)
@@ -178,15 +218,17 @@ def _held_out_ece(
 
 
 def _choose_thresholds(
-    model: ConfidenceModel, fused: Sequence[_Fused], log: Callable[[str], None]
+    model: ConfidenceModel, method: FusionMethod, fused: Sequence[_Fused], log: Callable[[str], None]
 ) -> dict[Category, float]:
     """Per category, the :data:`THRESHOLDS` entry with the best mean pixel F1 over the scenarios
-    (the lower one on a tie)."""
-    calibrated = [(f, model.apply(f.pred.elements)) for f in fused]
+    (the lower one on a tie), each scored on the map layer the builder publishes with it (the
+    threshold is applied after stitching, by :func:`pipeline.fusion.confidence.is_published`)."""
+    calibrated = [(f, f.calibrated(model, method)) for f in fused]
     f1 = {c: np.zeros(len(THRESHOLDS)) for c in CATEGORIES}
     for k, t in enumerate(THRESHOLDS):
+        rule = dict.fromkeys(CATEGORIES, t)
         for f, elements in calibrated:
-            kept = VectorMap(f.pred.crs, [e for e in elements if e.score >= t], f.pred.name)
+            kept = VectorMap(f.pred.crs, [e for e in elements if is_published(e, rule)], f.pred.name)
             report = evaluate_maps(kept, f.gt, f.grid, scope=f.scope).pixel
             for c in CATEGORIES:
                 value = f1_score(report.AP[c], report.AR[c])

@@ -2,19 +2,23 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from bench.calibrate import (
     FEATURE_SETS,
     THIN_TOURS_PER_TILE,
     THRESHOLDS,
+    _labelled_validation,
     calibration_scenarios,
     fit_confidence,
 )
 from bench.quality import Scenario
-from pipeline.core.elements import CATEGORIES
-from pipeline.fusion.confidence import FEATURES, ConfidenceModel
+from pipeline.change.config import FreshnessConfig
+from pipeline.core.elements import CATEGORIES, MapElement
+from pipeline.fusion.confidence import FEATURES, ConfidenceModel, is_published
 from pipeline.fusion.vote import VoteFusion
+from pipeline.release.builder import build_full_release
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 
 
@@ -46,3 +50,24 @@ def test_fit_refuses_a_method_that_is_already_calibrated() -> None:
     city = Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))))
     with pytest.raises(ValueError, match="raw scores"):
         fit_confidence(calibrated, "vote|test", [city])
+
+
+def test_thresholds_are_chosen_on_the_map_the_builder_publishes_with_the_fit() -> None:
+    """The calibrated features the threshold search scores, split by the fitted thresholds, are
+    the map layer a release with the fitted method publishes (tolerance: the fusion cache rounds
+    scores to 1e-4, after calibration in the service and before it in the fit; coordinates are
+    the same)."""
+    city = Scenario("city", generate_city(CityConfig(seed=5, size_m=(150.0, 150.0))), tours_per_tile=3.0, seed=11)
+    fused, *_ = _labelled_validation(VoteFusion(), [city], False, lambda _: None)
+    model = fit_confidence(VoteFusion(), "vote|test", [city], with_alignment=False, log=lambda _: None)
+    scored = [e for e in fused[0].calibrated(model, VoteFusion()) if is_published(e, model.thresholds())]
+    method = VoteFusion(confidence=model)
+    published = build_full_release(fused[0].tiles, fused[0].grid, method, freshness=FreshnessConfig()).map().elements
+    assert len(scored) == len(published) > 0
+    for a, b in zip(sorted(scored, key=_key), sorted(published, key=_key), strict=True):
+        assert a.category == b.category and a.score == pytest.approx(b.score, abs=2e-4)
+        assert np.allclose(a.xy_m, b.xy_m, atol=1e-9)
+
+
+def _key(e: MapElement) -> tuple[str, float, float]:
+    return (e.category.value, float(e.xy_m[0][0]), float(e.xy_m[0][1]))
