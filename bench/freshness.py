@@ -20,8 +20,13 @@ from the world at its start. Three questions, each with its own numbers:
   fused from every tour by today's fusion (every tour counts the same) and by time-aware fusion,
   against the map fused from the post-change tours only, scored against the new world; and the
   unchanged tiles by both, against the same ground truth.
+* **Stability**, on the unchanged city: each of the last nights published as a full release on
+  the previous night's; the features that keep their id and geometry, and the diff's noise.
 
 Frames: CRS metres of the city. Everything is seeded.
+
+About 640 lines: the four measurements share one simulated scenario and one report (a table per
+measurement and a summary per tour source); apart, each would re-simulate or re-read the others'.
 """
 
 from __future__ import annotations

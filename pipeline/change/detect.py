@@ -31,6 +31,9 @@ change.
 Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
 CRS metres. A change is reported by the tile whose proper area holds its centre (neighbours see
 it in their halo too), but its stale evidence is dropped over the whole halo raster.
+
+About 610 lines: the observations, the rates, the CUSUM and the grouping of changed pieces are
+one test; each step's docstring states the law it assumes, which the next step relies on.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The gnmap command line, run in-process (cli/)."""
+"""The service commands (cli/service.py, regions.py, releases.py) on both backends, run in-process."""
 
 from __future__ import annotations
 
@@ -8,165 +8,10 @@ from pathlib import Path
 import pytest
 
 from cli import EXIT_REJECTED, main
-from tests.conftest import SHARED_DATA
 
 # The commands' flows report to the session's Prefect server (a command starts its own only when
 # none is configured: tests/runtime/test_prefect_server.py).
 pytestmark = pytest.mark.usefixtures("prefect_api")
-
-KARLSRUHE_OSM = SHARED_DATA / "lanelet2_karlsruhe" / "mapping_example.osm"
-
-
-def test_simulate_writes_valid_tours_and_ground_truth(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.ingest.reader import iter_tour_file
-
-    out, gt = tmp_path / "tours.jsonl", tmp_path / "gt.geojson"
-    assert main(["simulate", "--city-size-m", "150", "--tours", "3", "--out", str(out), "--gt-out", str(gt)]) == 0
-    tours = list(iter_tour_file(out))
-    assert len(tours) == 3 and all(not isinstance(t, Exception) for t in tours)
-    assert json.loads(gt.read_text())["type"] == "FeatureCollection"
-    assert "wrote 3 tours" in capsys.readouterr().out
-
-
-def test_evaluate_a_map_against_itself_is_perfect(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    gt = tmp_path / "gt.geojson"
-    main(["simulate", "--city-size-m", "150", "--tours", "1", "--out", str(tmp_path / "t.jsonl"), "--gt-out", str(gt)])
-    capsys.readouterr()
-    assert main(["evaluate", "--pred", str(gt), "--gt", str(gt), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert report["F1"] == pytest.approx(1.0, abs=1e-9)
-    assert set(report["AP"]) == {"ped_crossing", "divider", "boundary"}
-    chamfer = report["chamfer"]
-    present = [c for c, n in chamfer["n_gt"].items() if n > 0]
-    assert present and all(chamfer["AP_mean"][c] == pytest.approx(1.0, abs=1e-9) for c in present)
-    # MapTR's mAP: a category without ground truth in this small city counts as AP 0
-    assert chamfer["mAP"] == pytest.approx(len(present) / 3, abs=1e-9)
-
-
-def test_evaluate_reports_a_clear_error_for_a_bad_prediction(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    gt = tmp_path / "gt.geojson"
-    main(["simulate", "--city-size-m", "150", "--tours", "1", "--out", str(tmp_path / "t.jsonl"), "--gt-out", str(gt)])
-    bad = tmp_path / "bad.geojson"
-    bad.write_text(
-        '{"type": "FeatureCollection", "features": [{"type": "Feature", "properties": {"category": "lane"},'
-        ' "geometry": {"type": "LineString", "coordinates": [[8.4, 49.0], [8.4001, 49.0]]}}]}'
-    )
-    capsys.readouterr()
-    assert main(["evaluate", "--pred", str(bad), "--gt", str(gt)]) == 2
-    assert "lane" in capsys.readouterr().err
-
-
-@pytest.mark.shared_data
-@pytest.mark.skipif(not KARLSRUHE_OSM.exists(), reason="../shared/data is not available")
-def test_evaluate_against_the_lanelet2_map_with_a_region(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from pipeline.core.projection import Projector
-    from pipeline.ingest.geojson_maps import vector_map_to_geojson
-    from pipeline.sim.maps.lanelet2 import read_lanelet2_osm
-
-    road_map = read_lanelet2_osm(KARLSRUHE_OSM)
-    pred = tmp_path / "pred.geojson"
-    pred.write_text(json.dumps(vector_map_to_geojson(road_map.elements, Projector(road_map.crs))))
-    region = tmp_path / "region.geojson"
-    lon0, lat0 = 8.4160, 49.0030  # a box around part of patch A
-    ring = [[lon0, lat0], [lon0 + 0.006, lat0], [lon0 + 0.006, lat0 + 0.003], [lon0, lat0 + 0.003], [lon0, lat0]]
-    region.write_text(json.dumps({"type": "Polygon", "coordinates": [ring]}))
-    assert main(["evaluate", "--pred", str(pred), "--gt", str(KARLSRUHE_OSM), "--region", str(region), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert report["F1"] == pytest.approx(1.0, abs=1e-9)
-    assert 0 < report["n_tiles"] < 100
-
-
-def test_train_tiny_without_prefect_ships_a_verified_model(tmp_path: Path) -> None:
-    from pipeline.fusion.model_card import read_card
-    from pipeline.fusion.neural import OnnxFusion
-
-    out = tmp_path / "models"
-    rc = main(
-        [
-            "train",
-            "--preset",
-            "tiny",
-            "--out",
-            str(out),
-            "--work-dir",
-            str(tmp_path / "w"),
-            "--no-prefect",
-            "--procedural-only",
-            "--set",
-            "finetune_steps=3",
-            "--set",
-            "cnn_channels=[8, 16, 24]",
-            "--set",
-            "finetune_pool_batches=2",
-        ]
-    )
-    assert rc == 0
-    onnx = out / "gnmap-tiny.onnx"
-    card = read_card(onnx)
-    assert card.seed == 0 and card.config["preset"] == "tiny"
-    assert card.config["finetune_steps"] == 3 and card.config["cnn_channels"] == [8, 16, 24]
-    assert card.training_data["finetuning_data"].startswith("a fixed pool of 4 tiles")  # 2 batches of 2
-    assert card.training_data["onnx_parity_max_abs"] < 1e-4
-    assert OnnxFusion(onnx).name == "gnmap"
-
-
-def test_model_speed_benchmark_on_a_tiny_model(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    main(
-        [
-            "train",
-            "--preset",
-            "tiny",
-            "--out",
-            str(tmp_path),
-            "--work-dir",
-            str(tmp_path / "w"),
-            "--no-prefect",
-            "--procedural-only",
-        ]
-    )
-    capsys.readouterr()
-    assert (
-        main(
-            [
-                "bench",
-                "model-speed",
-                "--model",
-                str(tmp_path / "gnmap-tiny.onnx"),
-                "--out",
-                str(tmp_path / "b"),
-                "--batch-size",
-                "2",
-                "--tours",
-                "2",
-                "--baseline",
-                str(tmp_path / "gnmap-tiny.onnx"),  # the same file: a speed-up near 1
-                "--rounds",
-                "2",
-            ]
-        )
-        == 0
-    )
-    report = json.loads((tmp_path / "b" / "model_speed.json").read_text())
-    assert report["ort_tiles_per_s"] > 0 and report["torch_tiles_per_s"] > 0
-    assert report["gflops_per_tile"] > 0 and report["floor_tiles_per_s"] > 0
-    assert report["baseline_tiles_per_s"] > 0
-    assert report["speedup"] == pytest.approx(report["ort_tiles_per_s"] / report["baseline_tiles_per_s"])
-    assert "(baseline)" in (tmp_path / "b" / "model_speed.md").read_text()
-
-
-def test_parse_overrides() -> None:
-    from cli.models import parse_overrides
-    from models.recipe import training_config
-
-    got = parse_overrides(["finetune_steps=300", "pretrain_input=patch_embed", "cnn_channels=[8,16]", "lr=1e-4"])
-    assert got == {"finetune_steps": 300, "pretrain_input": "patch_embed", "cnn_channels": (8, 16), "lr": 1e-4}
-    with pytest.raises(ValueError, match="FIELD=VALUE"):
-        parse_overrides(["finetune_steps"])
-    with pytest.raises(ValueError, match="unknown GNMapConfig fields"):
-        training_config("tiny", True, 0, {"finetune_stepz": 3})
-    assert training_config("tiny", False, 1, {"finetune_steps": 3}).pretrain_steps == 0
 
 
 def test_regions_and_region_scoped_rebuild_export_releases_and_diff(
@@ -336,53 +181,6 @@ def test_the_database_password_is_in_no_flow_run_parameter(pg_url: str, tmp_path
         assert conn.exec_driver_sql("select count(*) from tours").scalar() == 2
 
 
-def test_a_model_runs_only_once_approved_and_the_release_records_it(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    """Issue 13: a replaced model with a recomputed card sha256 was accepted. `--model` runs an
-    operator's model only after `gnmap models approve`, and the release names the model."""
-    from db import queries as q
-    from db.session import make_engine, session_factory
-    from pipeline.fusion import neural, registry
-    from pipeline.fusion.model_card import read_card
-    from pipeline.ingest.gnmap_tour import write_tours_jsonl
-    from pipeline.sim.config import SimulatorConfig
-    from pipeline.sim.maps.procedural import CityConfig, generate_city
-    from pipeline.sim.simulate import simulate_tours
-    from tests.pipeline.fusion.test_trust import retrained_copy
-
-    shipped = neural.default_model_path()
-    if shipped is None:
-        pytest.skip("no model shipped")
-    mine = retrained_copy(shipped, tmp_path / "models" / "mine.onnx")
-    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
-    city = generate_city(CityConfig(seed=3, size_m=(120.0, 120.0)))
-    write_tours_jsonl(
-        simulate_tours(city, SimulatorConfig(route_length_m=(100.0, 200.0)), 2, seed=1), tmp_path / "t.jsonl"
-    )
-    registry.cached_method.cache_clear()
-    try:
-        assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", url]) == 0
-        capsys.readouterr()
-        assert main(["rebuild", "--no-align", "--model", str(mine), "--db", url]) == 2
-        assert "gnmap models approve" in capsys.readouterr().err
-        assert main(["models", "approve", str(mine), "--db", url]) == 0
-        assert main(["rebuild", "--no-align", "--model", str(mine), "--db", url]) == 0
-    finally:
-        registry.cached_method.cache_clear()
-    sha = read_card(mine).sha256
-    with session_factory(make_engine(url))() as s:
-        [release] = [r for region in q.list_regions(s) for r in q.list_releases(s, region.id)]
-        models = {m.id: m for m in q.list_model_versions(s)}
-        assert release.method == "gnmap" and models[release.model_version_id].sha256 == sha  # type: ignore[index]
-    capsys.readouterr()
-    assert main(["models", "--db", url]) == 0
-    listing = capsys.readouterr().out
-    assert f"| {sha} | mine | approved" in listing and "pinned in the package" in listing
-    assert main(["releases", "--db", url]) == 0
-    assert f"{sha[:12]} (mine)" in capsys.readouterr().out
-
-
 def test_read_only_commands_open_the_database_read_only_and_never_migrate(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -430,27 +228,6 @@ def test_read_only_commands_open_the_database_read_only_and_never_migrate(
     assert "is building, not published" in capsys.readouterr().err and not out.exists()
 
 
-@pytest.mark.parametrize(
-    ("error", "status"),
-    [(RuntimeError("boom"), 1), (PermissionError(13, "Permission denied"), 1), (ValueError("bad"), 2)],
-)
-def test_errors_are_one_line_not_a_traceback(
-    error: Exception, status: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    import cli.releases
-
-    def fail(args):  # type: ignore[no-untyped-def]
-        raise error
-
-    monkeypatch.setattr(cli.releases, "_cmd_releases", fail)
-    assert main(["releases"]) == status
-    err = capsys.readouterr().err
-    assert err.startswith("gnmap: error: ") and "Traceback" not in err and len(err.splitlines()) == 1
-    monkeypatch.setenv("GNMAP_DEBUG", "1")
-    with pytest.raises(type(error)):
-        main(["releases"])
-
-
 def test_a_dask_address_needs_the_prefect_server_its_workers_have(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -474,63 +251,3 @@ def test_a_value_error_inside_a_flow_is_a_failed_command_not_a_usage_error(
     assert main(["ingest", str(tmp_path / "t.jsonl"), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"]) == 1
     assert "ValueError: something inside the flow" in capsys.readouterr().err
     assert main(["ingest", str(tmp_path / "t.jsonl"), "--crs", "EPSG:999999"]) == 2  # checked before the flow
-
-
-def test_models_calibrate_writes_a_confidence_model_that_the_method_then_uses(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
-) -> None:
-    from pipeline.fusion import confidence, registry
-    from pipeline.vectorize.config import VECTORIZER_VERSION
-
-    target = tmp_path / "vote.confidence.json"  # never the shipped file
-    monkeypatch.setattr(confidence, "classic_confidence_path", lambda name: tmp_path / f"{name}.confidence.json")
-    monkeypatch.setattr(registry, "classic_confidence_path", lambda name: tmp_path / f"{name}.confidence.json")
-    assert main(["models", "calibrate", "--method", "vote", "--quick"]) == 0
-    assert f"wrote {target}" in capsys.readouterr().out
-    fitted = confidence.ConfidenceModel.from_json(target.read_text())
-    assert fitted.calibrates == f"vote|{VECTORIZER_VERSION}" and fitted.fitted_on["command"].endswith("--method vote")
-    assert registry.make_method("vote").method.confidence == fitted
-    assert main(["models", "calibrate", str(tmp_path / "x.onnx"), "--method", "vote"]) == 2  # a path is for gnmap
-
-
-@pytest.mark.parametrize(
-    "argv",
-    [
-        ["diff", "1", "99999999999999999999"],
-        ["export", "--release", "99999999999999999999", "--out", "x.geojson"],
-        ["rejections", "--last", "99999999999999999999"],
-        ["view", "--port", "99999"],
-        ["view", "--port", "-1"],
-        ["changes", "confirm", "0"],
-    ],
-)
-def test_out_of_range_numbers_are_usage_errors_not_tracebacks(
-    argv: list[str], capsys: pytest.CaptureFixture[str]
-) -> None:
-    # each was a traceback from the database driver or the socket (#28 item 18)
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    assert exit_info.value.code == 2
-    err = capsys.readouterr().err
-    assert "Traceback" not in err and ("must be 1 to" in err or "a port is 0 to 65535" in err)
-
-
-def test_a_file_name_that_is_not_utf8_costs_only_itself(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    # such a name in a batch lost the whole batch: no flow run, no tour, no rejection (#28 item 1)
-    import os
-
-    from db import queries as q
-    from db.session import make_engine, session_factory
-    from tests.pipeline.ingest.tour_samples import make_tour
-
-    good = tmp_path / "ok.jsonl"
-    good.write_text(json.dumps(make_tour("t-good")) + "\n")
-    bad = Path(os.fsdecode(bytes(tmp_path) + b"/bad_\xff.jsonl"))
-    bad.write_bytes((json.dumps(make_tour("t-bad")) + "\n").encode())
-    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
-    assert main(["ingest", str(good), str(bad), "--db", url]) == EXIT_REJECTED
-    assert "not UTF-8" in capsys.readouterr().err
-    with session_factory(make_engine(url))() as s:
-        assert q.find_tour(s, "t-good") is not None and q.find_tour(s, "t-bad") is None
-        (rejection,) = q.rejections(s)
-        assert "not UTF-8" in rejection.reason and "\\udcff" in rejection.source_file
