@@ -109,9 +109,9 @@ PINNED_MODEL_SHA256 = {
 #: only with its pinned confidence model (a copy of the shipped file beside another one is not
 #: the shipped method). Refit in the same commit as the file.
 PINNED_CONFIDENCE_DIGEST = {
-    "gnmap-default": "0c7cffb95d62d255",
-    "gnmap-default-nopretrain": "f6c9c617321bfef8",
-    "gnmap-lean": "11d732899094d68b",
+    "gnmap-default": "fa1696f26d198711",
+    "gnmap-default-nopretrain": "024f257a51076b2c",
+    "gnmap-lean": "27de648cadcaf147",
 }
 
 
