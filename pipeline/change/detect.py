@@ -20,10 +20,13 @@ between the last pre-change and the first post-change observation. Lorden (1971)
 ``h`` alarms falsely at most once per ``e^h`` observations; ``h`` is derived per tile from the
 region's budget of false changes per 10 km^2 and night and the tile's observations per night
 (:func:`alarm_threshold_nats`). ``p`` and ``q`` are estimated from the tile's pieces per class (a
-two-component binomial mixture, :func:`estimate_rates`), ``p`` per piece from its own record
-before the change, shrunk to the class rate: a place the tours miss on every pass (an occlusion)
-makes each miss weaker evidence; an addition's ``q`` likewise where the place draws more ghosts
-than the class. A removal whose post-change tours still draw the piece more often than ghosts
+two-component binomial mixture, :func:`estimate_rates`). A removal weighs each observation
+against the place's own rate as its record so far predicts it, with a Beta prior whose strength
+(how far places differ) is estimated from the tile's elements (:func:`_removal_llr`,
+:func:`piece_prior_tours`): a place the tours miss on every pass (an occlusion) makes each miss
+weaker evidence, and a chance run of hits does not make the next misses stronger evidence than
+the data support. An addition's ``q`` is the place's own where it draws more ghosts than the
+class. A removal whose post-change tours still draw the piece more often than ghosts
 explain is refused (:func:`_drawn_too_often`). Changed pieces next to each other form one
 change; a removed and an added change of one class within ``moved_within_m`` are one ``moved``
 change.
@@ -40,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import Any
 
@@ -70,6 +73,9 @@ _DATING_MISS = 0.01
 _STILL_DRAWN = 0.01
 #: Bounds of the estimated rates: no tour source draws every piece, or never draws a ghost.
 _RATE_BOUNDS = (0.005, 0.98)
+#: Bounds of the estimated prior strength of a place's own hit rate, tours: at the upper bound a
+#: place's record barely moves its rate (places alike); at the lower, a few tours set it.
+_PRIOR_TOURS_BOUNDS = (2.0, 200.0)
 
 
 class ChangeKind(StrEnum):
@@ -172,11 +178,13 @@ class PieceRecord:
         labels: (H, W) int, piece index + 1 per pixel of the halo raster, 0 outside every piece.
         seen: (T, P) int8, per tour and piece: 1 drawn, 0 missed, -1 not sensed.
         part_seen: (T, E) int8, the same per element (connected part): sensed if any piece was.
+        part_of: (P,) the element (column of ``part_seen``) of each piece.
     """
 
     labels: npt.NDArray[np.int32]
     seen: npt.NDArray[np.int8]
     part_seen: npt.NDArray[np.int8]
+    part_of: npt.NDArray[np.intp]
 
     @property
     def n_pieces(self) -> int:
@@ -186,10 +194,14 @@ class PieceRecord:
 @dataclass(frozen=True, slots=True)
 class Rates:
     """A class's estimated rates in a tile: ``p`` (a tour draws a present piece) and ``q`` (draws
-    an absent one), from the pieces' records."""
+    an absent one), from the pieces' records; ``prior_tours``, how far the places of the class
+    differ in ``p``, as the strength (in tours) of the Beta prior that a place's own rate is drawn
+    from (:func:`place_prior_tours`): large when every place is drawn at ``p``, small when some
+    are seen far better or worse than others."""
 
     p: float
     q: float
+    prior_tours: float = 4.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -222,12 +234,13 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
     within_px = config.moved_within_m / grid.resolution_m
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
+    all_rates = tile_rates(records, config)
+    priors = piece_prior_tours(records, all_rates)
     for c, category in enumerate(CATEGORIES):
         record = records[c]
         if record.n_pieces == 0:
             continue
-        rates = estimate_rates(record.seen, config)
-        found = piece_changes(record.seen, rates, h, config)
+        found = piece_changes(record.seen, all_rates[c], h, config, priors[c])
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -256,7 +269,7 @@ def tile_statistics(
     order = _timed_order(obs)
     records = piece_records(obs.rasters[order], grid, config)
     h = alarm_threshold_nats(records, obs.started_ns[order], grid, config)
-    return h, {cat: estimate_rates(r.seen, config) for cat, r in zip(CATEGORIES, records, strict=True)}
+    return h, dict(zip(CATEGORIES, tile_rates(records, config), strict=True))
 
 
 def _timed_order(obs: TileObservations) -> npt.NDArray[np.int64]:
@@ -318,7 +331,7 @@ def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: Freshn
         part_seen = np.full((len(rasters), int(part_index.max(initial=-1)) + 1), -1, np.int8)
         if n_pieces:
             np.maximum.at(part_seen, (slice(None), part_index), seen)
-        out.append(PieceRecord(labels, seen, part_seen))
+        out.append(PieceRecord(labels, seen, part_seen, part_index.astype(np.intp)))
     return out
 
 
@@ -340,7 +353,8 @@ def alarm_threshold_nats(
 
 
 def estimate_rates(seen: npt.NDArray[np.int8], config: FreshnessConfig, iterations: int = 30) -> Rates:
-    """``p`` and ``q`` of one class from its pieces' records ``seen`` (T, P).
+    """``p`` and ``q`` of one class from its pieces' records ``seen`` (T, P) (``prior_tours``:
+    :data:`_PRIOR_TOURS`; :func:`tile_rates` estimates it).
 
     Each piece's record is split at its maximum-likelihood change point (two Bernoulli segments,
     :func:`_segments`), so a piece that changed gives a present and an absent segment instead of
@@ -363,33 +377,113 @@ def estimate_rates(seen: npt.NDArray[np.int8], config: FreshnessConfig, iteratio
     return Rates(p, q)
 
 
+def tile_rates(records: Sequence[PieceRecord], config: FreshnessConfig) -> list[Rates]:
+    """Each class's :class:`Rates` in a tile: ``p`` and ``q`` per class (:func:`estimate_rates`),
+    ``prior_tours`` pooled over the classes (:func:`place_prior_tours`): how unevenly a tour source
+    sees places is a property of the source and the streets more than of a class, and one class
+    of a tile often has too few elements to tell."""
+    rates = [estimate_rates(r.seen, config) for r in records]
+    terms = [_dispersion_terms(r.seen, c.p, c.q) for r, c in zip(records, rates, strict=True)]
+    excess = sum(float(e.sum()) for e, _ in terms)
+    pairs = sum(float(n.sum()) for _, n in terms)
+    return [replace(c, prior_tours=place_prior_tours(excess, pairs)) for c in rates]
+
+
+def piece_prior_tours(records: Sequence[PieceRecord], rates: Sequence[Rates]) -> list[npt.NDArray[np.float64]]:
+    """Per class, each piece's ``prior_tours`` with its own element's pieces left out of the
+    estimate: an element that changed but whose record does not yet show a change point (a few
+    misses after many hits) reads as a place of another rate, and would weaken the test of its own
+    removal."""
+    terms = [_dispersion_terms(r.seen, c.p, c.q) for r, c in zip(records, rates, strict=True)]
+    excess = sum(float(e.sum()) for e, _ in terms)
+    pairs = sum(float(n.sum()) for _, n in terms)
+    out = []
+    for r, (e, n) in zip(records, terms, strict=True):
+        n_parts = r.part_seen.shape[1]
+        by_part_e = np.bincount(r.part_of, weights=e, minlength=n_parts)
+        by_part_n = np.bincount(r.part_of, weights=n, minlength=n_parts)
+        own_e, own_n = by_part_e[r.part_of], by_part_n[r.part_of]
+        out.append(np.array([place_prior_tours(excess - a, pairs - b) for a, b in zip(own_e, own_n, strict=True)]))
+    return out
+
+
+def place_prior_tours(excess: float, pairs: float) -> float:
+    """How far places differ in their hit rate, as a Beta prior's strength ``w`` in tours (a
+    place's rate ~ Beta(w p, w (1 - p))), from the sums of :func:`_dispersion_terms`.
+
+    Method of moments of the beta-binomial: for ``k`` hits in ``n`` tours,
+    ``E[(k - n p)^2] = n p (1 - p) (1 + (n - 1) rho)`` with ``rho = 1 / (w + 1)``; ``rho`` is the
+    excess of the squared deviations over the binomial's, per pair of tours. Without excess (every
+    place at ``p``, as a source whose misses are the same everywhere), ``w`` is at its upper bound
+    and a place's record barely moves its rate: a chance run of hits does not make the next
+    misses stronger evidence of a removal. Without records, :data:`_PRIOR_TOURS`."""
+    lo, hi = _PRIOR_TOURS_BOUNDS
+    if pairs <= 1e-9:
+        return _PRIOR_TOURS
+    if excess <= 0:
+        return hi
+    return float(min(max(pairs / excess - 1.0, lo), hi))
+
+
+def _dispersion_terms(
+    seen: npt.NDArray[np.int8], p: float, q: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Per piece of one class (its record in ``seen`` (T, P)): the excess of its squared
+    deviation from ``n p`` over the binomial's, and ``p (1 - p)`` times its pairs of tours, each
+    weighted by how likely the record is a present element's rather than a ghost's. Records with
+    a change point (:func:`_split`) or of fewer than two tours count 0.
+
+    Pieces, not elements, because the test runs on pieces: an element's record (drawn where any
+    of its pieces was) varies with how much of it a tour covered, which its pieces do not. The
+    pieces of one element are not independent, but a ratio of sums is not biased by that; it
+    weighs long elements more (measured on the two 800 m benchmark cities: removals found 0-9
+    tours sooner than with element records, one false change more in 12 city-nights)."""
+    sensed = seen >= 0
+    n = sensed.sum(axis=0).astype(np.float64)
+    k = ((seen == 1) & sensed).sum(axis=0).astype(np.float64)
+    # a record with a change point is left out: a changed element is not a place of another rate
+    # (this leaves out a chance run too, which errs towards places alike)
+    whole = np.array([_split((x[x >= 0] == 1).astype(np.float64)) is None for x in seen.T], dtype=bool)
+    use = ((n >= 2) & whole).astype(np.float64)
+    log_ratio = k * math.log(q / p) + (n - k) * math.log((1 - q) / (1 - p))
+    present = use / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
+    var = p * (1 - p)
+    return present * ((k - n * p) ** 2 - n * var), present * n * (n - 1) * var
+
+
 def _segments(seen: npt.NDArray[np.int8]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """(hits, observations) of each piece's two segments, split where two Bernoulli rates fit the
-    record best (a record of one observation is one segment); flat arrays."""
+    record best (:func:`_split`; a record it does not split is one segment); flat arrays."""
     hits: list[float] = []
     counts: list[float] = []
     for piece in range(seen.shape[1]):
         x = seen[:, piece]
         drawn = (x[x >= 0] == 1).astype(np.float64)
-        m = len(drawn)
-        if m < 2:
+        split = _split(drawn)
+        if split is None:
             hits.append(float(drawn.sum()))
-            counts.append(float(m))
-            continue
-        cum = np.cumsum(drawn)
-        j = np.arange(1, m)  # observations before the split
-        k1, k2 = cum[:-1], cum[-1] - cum[:-1]
-        ll = _bernoulli_ll(k1, j) + _bernoulli_ll(k2, m - j)
-        best = int(np.argmax(ll))
-        # split only where two rates fit better than one by more than the extra parameters cost
-        # (BIC: a rate and a change point, 1.5 ln m): an unchanged piece stays one segment
-        if ll[best] - _bernoulli_ll(cum[-1:], np.array([m]))[0] < 1.5 * math.log(m):
-            hits.append(float(cum[-1]))
-            counts.append(float(m))
-            continue
-        hits += [float(k1[best]), float(k2[best])]
-        counts += [float(j[best]), float(m - j[best])]
+            counts.append(float(len(drawn)))
+        else:
+            hits += [split[0], split[2]]
+            counts += [split[1], split[3]]
     return np.array(hits), np.array(counts)
+
+
+def _split(drawn: npt.NDArray[np.float64]) -> tuple[float, float, float, float] | None:
+    """(hits, observations) before and after the point where two Bernoulli rates fit one record
+    best, when they fit better than one rate by more than the extra parameters cost (BIC: a rate
+    and a change point, ``1.5 ln m``), else None: an unchanged record stays whole."""
+    m = len(drawn)
+    if m < 2:
+        return None
+    cum = np.cumsum(drawn)
+    j = np.arange(1, m)  # observations before the split
+    k1, k2 = cum[:-1], cum[-1] - cum[:-1]
+    ll = _bernoulli_ll(k1, j) + _bernoulli_ll(k2, m - j)
+    best = int(np.argmax(ll))
+    if ll[best] - _bernoulli_ll(cum[-1:], np.array([m]))[0] < 1.5 * math.log(m):
+        return None
+    return float(k1[best]), float(j[best]), float(k2[best]), float(m - j[best])
 
 
 def _bernoulli_ll(k: npt.NDArray[np.float64], n: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
@@ -399,17 +493,25 @@ def _bernoulli_ll(k: npt.NDArray[np.float64], n: npt.NDArray[np.int64]) -> npt.N
         return np.nan_to_num(k * np.log(r)) + np.nan_to_num((n - k) * np.log1p(-r))
 
 
-def piece_changes(seen: npt.NDArray[np.int8], rates: Rates, h: float, config: FreshnessConfig) -> list[PieceChange]:
-    """The pieces whose current CUSUM excursion is a change (module docstring); ``seen`` (T, P)."""
+def piece_changes(
+    seen: npt.NDArray[np.int8],
+    rates: Rates,
+    h: float,
+    config: FreshnessConfig,
+    prior_tours: npt.NDArray[np.float64] | None = None,
+) -> list[PieceChange]:
+    """The pieces whose current CUSUM excursion is a change (module docstring); ``seen`` (T, P);
+    ``prior_tours`` (P,): each piece's (:func:`piece_prior_tours`; default the class's)."""
     out = []
     for piece in range(seen.shape[1]):
+        mine = rates if prior_tours is None else replace(rates, prior_tours=float(prior_tours[piece]))
         x = seen[:, piece]
         steps = np.flatnonzero(x >= 0)
         if len(steps) < config.min_tours_before + config.min_tours_after:
             continue
         drawn = x[steps] == 1
         for kind in (ChangeKind.REMOVED, ChangeKind.ADDED):
-            found = _cusum_change(drawn, rates, h, kind, config)
+            found = _cusum_change(drawn, mine, h, kind, config)
             if found is not None:
                 reset, lo, hi, score, n_before, n_after = found
                 out.append(
@@ -425,37 +527,31 @@ def _cusum_change(
 ) -> tuple[int, int, int, float, int, int] | None:
     """(reset, dating interval's first and last change point, peak, observations before, after) of
     the current excursion of one piece's CUSUM when it is a change, else None (observation
-    indices; a change point ``k`` is "between observations ``k`` and ``k + 1``"). Two passes: the
-    first with the class rates finds the change point; the second with the piece's own rate before
-    it (shrunk to the class rate) decides: a removal's ``p`` (an occlusion that repeats makes each
-    miss weaker evidence), an addition's ``q`` where it is above the class's (a place where the
-    source draws ghosts again and again, such as a shifted copy of a real line, makes each hit
-    weaker evidence; below the class's, the class rate stands, so a place never seen drawn is not
-    more sensitive than the budget assumed)."""
-    p_class, q_class = rates.p, rates.q
-    p, q = p_class, q_class
-    present_after = kind is ChangeKind.ADDED
-    for _ in range(2):
-        # l: log likelihood ratio of one observation, after-law against before-law
-        hit_llr = math.log(p / q) if present_after else math.log(q / p)
-        miss_llr = math.log((1 - p) / (1 - q)) if present_after else math.log((1 - q) / (1 - p))
-        llr = np.where(drawn, hit_llr, miss_llr)
-        s, reset, peak = 0.0, -1, 0.0
-        for t, step in enumerate(llr):
-            s = max(0.0, s + float(step))
-            if s == 0.0:
-                reset, peak = t, 0.0
-            peak = max(peak, s)
-        if reset < 0:
-            return None  # the excursion runs from the first observation: no state before it
-        before = drawn[: reset + 1]
-        hits = float(before.sum())
-        if present_after:
-            q_own = (hits + _PRIOR_TOURS * q_class) / (len(before) + _PRIOR_TOURS)
+    indices; a change point ``k`` is "between observations ``k`` and ``k + 1``").
+
+    A removal weighs each observation against the place's rate as its record so far predicts
+    it (:func:`_removal_llr`). An addition runs two passes: the first with the class rates finds
+    the change point; the second with the place's own ghost rate before it, where that is above
+    the class's (a place where the source draws ghosts again and again, such as a shifted copy
+    of a real line, makes each hit weaker evidence; below the class's, the class rate stands, so
+    a place never seen drawn is not more sensitive than the budget assumed)."""
+    if kind is ChangeKind.REMOVED:
+        llr, p_before = _removal_llr(drawn, rates)
+        reset, peak = _cusum(llr)
+        p, q = (float(p_before[reset + 1]) if 0 <= reset < len(drawn) - 1 else rates.p), rates.q
+    else:
+        p_class, q_class = rates.p, rates.q
+        p, q = p_class, q_class
+        for _ in range(2):
+            llr = np.where(drawn, math.log(p / q), math.log((1 - p) / (1 - q)))
+            reset, peak = _cusum(llr)
+            if reset < 0:
+                break
+            before = drawn[: reset + 1]
+            q_own = (float(before.sum()) + _PRIOR_TOURS * q_class) / (len(before) + _PRIOR_TOURS)
             q = min(max(q_own, q_class), p_class / 2)
-        else:
-            p_own = (hits + _PRIOR_TOURS * p_class) / (len(before) + _PRIOR_TOURS)
-            p = min(max(p_own, 2 * q_class), _RATE_BOUNDS[1])
+    if reset < 0:
+        return None  # the excursion runs from the first observation: no state before it
     if peak < h:
         return None
     n_before, n_after = reset + 1, len(drawn) - reset - 1
@@ -468,8 +564,46 @@ def _cusum_change(
     present_llr = hits * math.log(p / q) + (n_before - hits) * math.log((1 - p) / (1 - q))
     if (present_llr if kind is ChangeKind.REMOVED else -present_llr) < h:
         return None
+    if kind is ChangeKind.REMOVED:
+        # dated with the place's rate before the change held fixed: the predictive rate after it
+        # learns from the misses, which would flatten the likelihood of later change points
+        llr = np.where(drawn, math.log(q / p), math.log((1 - q) / (1 - p)))
     lo, hi = _dating_interval(llr, reset)
     return reset, lo, hi, peak, n_before, n_after
+
+
+def _cusum(llr: npt.NDArray[np.float64]) -> tuple[int, float]:
+    """Page's CUSUM over ``llr``: (the index of its last reset, -1 if none; the current
+    excursion's peak, nats)."""
+    s, reset, peak = 0.0, -1, 0.0
+    for t, step in enumerate(llr):
+        s = max(0.0, s + float(step))
+        if s == 0.0:
+            reset, peak = t, 0.0
+        peak = max(peak, s)
+    return reset, peak
+
+
+def _removal_llr(drawn: npt.NDArray[np.bool_], rates: Rates) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Per observation of a piece, the log likelihood ratio of "removed" (drawn at ``q``) against
+    "still there", and the place's hit rate that "still there" predicts from every observation
+    before it: ``p_t = (w p + hits so far) / (w + tours so far)``, its Beta posterior mean with
+    the class's prior (``w`` = :attr:`Rates.prior_tours`).
+
+    Why predictive: under "no change" the place's own rate is unknown and its record is the
+    evidence about it. A rate fitted on the tours before the CUSUM's reset is biased up (the
+    reset follows a hit), so a chance run of hits made the next misses look like strong evidence
+    of a removal; the predictive rate is the place's true conditional law under "no change", so
+    the product of the ratios from any start is a martingale of mean 1 and Lorden's bound (a false
+    alarm at most once per ``e^h`` observations) holds whatever the place's rate. ``w`` from the
+    data (:func:`place_prior_tours`) says how much a place's record may move its rate: an
+    occluded place (drawn rarely) makes each miss weak evidence."""
+    hits_before = np.concatenate([[0.0], np.cumsum(drawn, dtype=np.float64)[:-1]])
+    tours_before = np.arange(len(drawn), dtype=np.float64)
+    w = rates.prior_tours
+    p_t = np.clip((w * rates.p + hits_before) / (w + tours_before), 2 * rates.q, _RATE_BOUNDS[1])
+    llr = np.where(drawn, np.log(rates.q / p_t), np.log((1 - rates.q) / (1 - p_t)))
+    return llr, p_t
 
 
 def _drawn_too_often(after: npt.NDArray[np.bool_], q: float) -> bool:

@@ -7,7 +7,14 @@ import pytest
 import shapely
 
 from pipeline.change.config import FreshnessConfig
-from pipeline.change.detect import ChangeKind, TileChange, detect_tile_changes, estimate_rates
+from pipeline.change.detect import (
+    ChangeKind,
+    PieceRecord,
+    TileChange,
+    detect_tile_changes,
+    estimate_rates,
+    tile_rates,
+)
 from pipeline.core.elements import Category
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.raster.observations import TileObservations
@@ -207,3 +214,46 @@ def test_config_json_and_overrides() -> None:
         FreshnessConfig.from_json({"windw_days": 3})
     with pytest.raises(ValueError, match="NAME=VALUE"):
         FreshnessConfig().with_overrides(["speed=3"])
+
+
+def _alike_lines(rng: np.random.Generator, n_tours: int) -> list[list[int]]:
+    """Eleven lines that every tour draws with the same probability 0.65 (places alike)."""
+    return [[r for r in range(20, 240, 20) if r != 140 and rng.random() < 0.65] for _ in range(n_tours)]
+
+
+def test_a_chance_run_of_hits_does_not_make_the_next_misses_a_removal() -> None:
+    # row 140 drawn by its first 25 tours (a chance run at p = 0.65: 2e-5), then missed by the 7
+    # tours since; the other lines show that every place is drawn alike, so its record does not
+    # make it a place drawn at 0.95, whose 7 misses would be 20 nats: no removal yet (a rate fitted
+    # on the run made it one). The same run followed by 25 misses is one.
+    rng = np.random.default_rng(3)
+    others = _alike_lines(rng, 50)
+    chance = [rows + ([140] if i < 25 else []) for i, rows in enumerate(others[:32])]
+    assert detect_tile_changes(_tours(chance), GRID, FreshnessConfig()).changes == []
+    removed = [rows + ([140] if i < 25 else []) for i, rows in enumerate(others)]
+    assert [c.kind for c in detect_tile_changes(_tours(removed), GRID, FreshnessConfig()).changes] == [
+        ChangeKind.REMOVED
+    ]
+
+
+def _records(k_hits: np.ndarray, n_tours: int) -> list[PieceRecord]:
+    """One class whose elements (one piece each) were drawn ``k_hits`` of ``n_tours`` times, in
+    random order; the other classes empty."""
+    rng = np.random.default_rng(0)
+    seen = np.stack([rng.permutation(np.arange(n_tours) < k) for k in k_hits], axis=1).astype(np.int8)
+    none = np.zeros((n_tours, 0), np.int8)
+    empty = PieceRecord(np.zeros((2, 2), np.int32), none, none, np.zeros(0, np.intp))
+    one = PieceRecord(np.zeros((2, 2), np.int32), seen, seen.copy(), np.arange(len(k_hits), dtype=np.intp))
+    return [empty, one, empty]
+
+
+def test_how_far_places_differ_is_estimated_from_the_elements() -> None:
+    # 300 elements over 40 tours: every place at 0.65 (binomial) gives the upper bound; places
+    # drawn from Beta(w p, w (1 - p)) with w = 5 give w within a factor of 2 (the moment
+    # estimate's spread at 300 elements is about 25 %)
+    rng = np.random.default_rng(1)
+    config = FreshnessConfig()
+    alike = tile_rates(_records(rng.binomial(40, 0.65, 300), 40), config)[1]
+    assert alike.prior_tours >= 50.0
+    uneven = tile_rates(_records(rng.binomial(40, rng.beta(5 * 0.65, 5 * 0.35, 300)), 40), config)[1]
+    assert 2.5 <= uneven.prior_tours <= 10.0
