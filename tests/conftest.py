@@ -136,7 +136,8 @@ def removed_crossing() -> RemovedCrossing:
 
     city = generate_city(CityConfig(seed=11, size_m=(300.0, 300.0)))
     config = SimulatorConfig(route_length_m=(300.0, 800.0))
-    n_before, n_after = 40, 72  # 72: about 24 post-change passes, what a removal needs where places differ (docs/freshness.md)
+    # 72 after: about 24 passes of the crossing, what a removal needs where places differ
+    n_before, n_after = 40, 72
     at_ns = change_time_between(config, 5, n_before)
     (change,) = plan_changes(city, 5, at_ns, [ChangeKind.CROSSING_REMOVED])
     tours = [s.tour for s in simulate_tours_over_time(city, [change], config, n_before + n_after, 5)]
