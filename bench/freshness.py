@@ -55,6 +55,7 @@ from pipeline.fusion.base import FusionMethod
 from pipeline.ingest.gnmap_tour import parse_tour, tour_to_json
 from pipeline.raster.observations import TileObservations, observe_tile, tours_by_tile
 from pipeline.release.builder import build_full_release, tile_inputs
+from pipeline.release.changes import ChangeRow
 from pipeline.release.diff import diff_releases
 from pipeline.release.publish import FeatureRow
 from pipeline.sim.changes import (
@@ -147,6 +148,9 @@ class FreshnessResult:
     seconds: dict[str, float]
     stability: list[NightStability] = field(default_factory=list)
     drawn_old: dict[str, int] = field(default_factory=dict)
+    #: (of the changes the time-aware release lists, those its map still draws the old way; how
+    #: many it lists): the issue's "after detection, 0 changed places drawn the old way"
+    listed_drawn_old: tuple[int, int] = (0, 0)
 
     @property
     def false_per_10km2_night(self) -> float:
@@ -188,6 +192,7 @@ class FreshnessResult:
                 for n in self.stability
             ],
             "changed_places_drawn_old": self.drawn_old,
+            "listed_changes_drawn_old": list(self.listed_drawn_old),
             "seconds": self.seconds,
         }
 
@@ -429,7 +434,9 @@ def _map_results(
 ) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int, dict[str, int]]:
     """The changed and the unchanged tiles: the published map (:func:`pipeline.release.builder.build_full_release`)
     of every tour without the change test (today's fusion), with it (time-aware), and of the post-change
-    tours only; and per map, the changed places it still draws the old way (:func:`_drawn_old`)."""
+    tours only; per map, the changed places it still draws the old way (:func:`_drawn_old`); and of
+    the changes the time-aware release lists (a listed change of the class meets the place), those
+    its map still draws the old way, and how many it lists."""
     gt = apply_changes(scenario.road_map, changes, max((c.at_ns for c in changes), default=0)).elements
     places = shapely.union_all([shapely.buffer(c.where_xy_m(), MATCH_M) for c in changes])
     changed_keys = set(_keys_meeting(grid, places, with_halo=False))
@@ -439,8 +446,12 @@ def _map_results(
         "post-change tours only": (list(world[n_before:]), FreshnessConfig(detect=False)),
     }
     maps: dict[str, VectorMap] = {}
+    listed: list[WorldChange] = []
     for label, (tours, cfg) in variants.items():
-        maps[label] = build_full_release(tile_inputs(tours, grid), grid, method, freshness=cfg).map(label)
+        release = build_full_release(tile_inputs(tours, grid), grid, method, freshness=cfg)
+        maps[label] = release.map(label)
+        if label == "time-aware":
+            listed = [c for c in changes if _listed(c, release.changes)]
     all_keys = set(tours_by_tile(world[n_before:], grid))
     unchanged_keys = all_keys - changed_keys
     on_changed = {k: evaluate_maps(m, gt, grid, tiles=sorted(changed_keys & all_keys)) for k, m in maps.items()}
@@ -448,7 +459,14 @@ def _map_results(
         k: evaluate_maps(maps[k], gt, grid, tiles=sorted(unchanged_keys)) for k in ("today (every tour)", "time-aware")
     }
     old_way = {k: sum(_drawn_old(c, m) for c in changes) for k, m in maps.items()}
-    return on_changed, on_unchanged, len(changed_keys & all_keys), old_way
+    listed_old = (sum(_drawn_old(c, maps["time-aware"]) for c in listed), len(listed))
+    return on_changed, on_unchanged, len(changed_keys & all_keys), old_way, listed_old
+
+
+def _listed(change: WorldChange, rows: Sequence[ChangeRow]) -> bool:
+    """A release's change rows list ``change``: one of its class meets its place (within ``MATCH_M``)."""
+    place = shapely.buffer(change.where_xy_m(), MATCH_M)
+    return any(r.category == change.category.value and shapely.intersects(r.outline, place) for r in rows)
 
 
 def _drawn_old(change: WorldChange, published: VectorMap) -> bool:
@@ -509,8 +527,10 @@ def run_freshness(
         n_false, _, listed_at_end = false_changes(unchanged_world, grid, config, false_nights)
         seconds["false_changes"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        on_changed, on_unchanged, n_changed, old_way = (
-            _map_results(scenario, changes, world, n_before, grid, method, config) if with_maps else ({}, {}, 0, {})
+        on_changed, on_unchanged, n_changed, old_way, listed_old = (
+            _map_results(scenario, changes, world, n_before, grid, method, config)
+            if with_maps
+            else ({}, {}, 0, {}, (0, 0))
         )
         seconds["maps"] = time.perf_counter() - t0
         t0 = time.perf_counter()
@@ -534,6 +554,7 @@ def run_freshness(
                 {k: round(v, 1) for k, v in seconds.items()},
                 steady,
                 old_way,
+                listed_old,
             )
         )
         log(f"[{scenario.name}] {markdown_report(out[-1:])}")
@@ -609,17 +630,20 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
     if any(r.maps_changed for r in results):
         lines += [
             "",
-            "| city | tiles | map | F1 changed tiles | F1 unchanged tiles | changed places drawn the old way |",
-            "|---|---:|---|---:|---:|---:|",
+            "| city | tiles | map | F1 changed tiles | F1 unchanged tiles | changed places drawn the old way |"
+            " of them listed as changes |",
+            "|---|---:|---|---:|---:|---:|---:|",
         ]
         for r in results:
             for label, res in r.maps_changed.items():
                 other = r.maps_unchanged.get(label)
                 old = r.drawn_old.get(label)
+                n_old, n_listed = r.listed_drawn_old
                 lines.append(
                     f"| {r.scenario} | {r.n_changed_tiles} | {label} | {percent_cell(res.pixel.F1)} |"
                     f" {percent_cell(other.pixel.F1) if other else '-'} |"
                     f" {'-' if old is None else f'{old} of {len(r.outcomes)}'} |"
+                    f" {f'{n_old} of {n_listed}' if label == 'time-aware' else '-'} |"
                 )
     return "\n".join(lines)
 

@@ -34,9 +34,13 @@ def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) ->
     assert result.stability and all(0 <= n.kept <= n.n_parent for n in result.stability)
     assert set(result.drawn_old) == set(result.maps_changed)
     assert all(0 <= v <= len(result.outcomes) for v in result.drawn_old.values())
+    # the listed changes drawn the old way are among the changes drawn so, and among the listed
+    n_old, n_listed = result.listed_drawn_old
+    assert 0 <= n_old <= min(n_listed, result.drawn_old["time-aware"]) and n_listed <= len(result.outcomes)
     assert all(o.bound is None or o.bound > 0 for o in result.outcomes)
     report = markdown_report([result])
     assert "| all |" in report and "| tiny |" in report and "diff noise" in report
+    assert f"| {n_old} of {n_listed} |" in report
     js, md = write_freshness([result], FreshnessConfig(), tmp_path)
     assert json.loads(js.read_text())["results"][0]["scenario"] == "tiny" and md.read_text().startswith("# Freshness")
 
