@@ -22,7 +22,7 @@ region's budget of false changes per 10 km^2 and night and the tile's observatio
 (:func:`alarm_threshold_nats`). ``p`` and ``q`` are estimated from the tile's pieces per class (a
 two-component binomial mixture, :func:`estimate_rates`). A removal weighs each observation
 against the place's own rate as its record so far predicts it, with a Beta prior whose strength
-(how far places differ) is estimated from the tile's elements (:func:`_removal_llr`,
+(how far places differ) is estimated from the tile's pieces (:func:`_removal_llr`,
 :func:`piece_prior_tours`): a place the tours miss on every pass (an occlusion) makes each miss
 weaker evidence, and a chance run of hits does not make the next misses stronger evidence than
 the data support. An addition's ``q`` is the place's own where it draws more ghosts than the
@@ -201,7 +201,7 @@ class Rates:
 
     p: float
     q: float
-    prior_tours: float = 4.0
+    prior_tours: float = _PRIOR_TOURS
 
 
 @dataclass(frozen=True, slots=True)
@@ -234,13 +234,13 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
     within_px = config.moved_within_m / grid.resolution_m
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
-    all_rates = tile_rates(records, config)
-    priors = piece_prior_tours(records, all_rates)
+    rates = [estimate_rates(r.seen, config) for r in records]
+    priors = piece_prior_tours(records, rates)  # each piece's own: the class's is not needed here
     for c, category in enumerate(CATEGORIES):
         record = records[c]
         if record.n_pieces == 0:
             continue
-        found = piece_changes(record.seen, all_rates[c], h, config, priors[c])
+        found = piece_changes(record.seen, rates[c], h, config, priors[c])
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -383,9 +383,7 @@ def tile_rates(records: Sequence[PieceRecord], config: FreshnessConfig) -> list[
     sees places is a property of the source and the streets more than of a class, and one class
     of a tile often has too few elements to tell."""
     rates = [estimate_rates(r.seen, config) for r in records]
-    terms = [_dispersion_terms(r.seen, c.p, c.q) for r, c in zip(records, rates, strict=True)]
-    excess = sum(float(e.sum()) for e, _ in terms)
-    pairs = sum(float(n.sum()) for _, n in terms)
+    _, excess, pairs = _pooled_dispersion(records, rates)
     return [replace(c, prior_tours=place_prior_tours(excess, pairs)) for c in rates]
 
 
@@ -394,9 +392,7 @@ def piece_prior_tours(records: Sequence[PieceRecord], rates: Sequence[Rates]) ->
     estimate: an element that changed but whose record does not yet show a change point (a few
     misses after many hits) reads as a place of another rate, and would weaken the test of its own
     removal."""
-    terms = [_dispersion_terms(r.seen, c.p, c.q) for r, c in zip(records, rates, strict=True)]
-    excess = sum(float(e.sum()) for e, _ in terms)
-    pairs = sum(float(n.sum()) for _, n in terms)
+    terms, excess, pairs = _pooled_dispersion(records, rates)
     out = []
     for r, (e, n) in zip(records, terms, strict=True):
         n_parts = r.part_seen.shape[1]
@@ -405,6 +401,14 @@ def piece_prior_tours(records: Sequence[PieceRecord], rates: Sequence[Rates]) ->
         own_e, own_n = by_part_e[r.part_of], by_part_n[r.part_of]
         out.append(np.array([place_prior_tours(excess - a, pairs - b) for a, b in zip(own_e, own_n, strict=True)]))
     return out
+
+
+def _pooled_dispersion(
+    records: Sequence[PieceRecord], rates: Sequence[Rates]
+) -> tuple[list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]], float, float]:
+    """Per class, :func:`_dispersion_terms` of its pieces; and their sums over the classes."""
+    terms = [_dispersion_terms(r.seen, c.p, c.q) for r, c in zip(records, rates, strict=True)]
+    return terms, sum(float(e.sum()) for e, _ in terms), sum(float(n.sum()) for _, n in terms)
 
 
 def place_prior_tours(excess: float, pairs: float) -> float:
