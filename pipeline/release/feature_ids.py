@@ -20,7 +20,8 @@ characters) of the category, the vertices rounded to ``id_round_m`` and ``releas
 unique against every id in use. A feature that keeps its id also keeps its geometry while the
 new one stays within ``keep_geometry_within_m`` of it and the world did not change there
 (:func:`keep_unchanged_geometry`); a split or merge of unchanged lines is undone before the
-matching (:func:`suppress_reshuffles`). The difference of two releases is :mod:`pipeline.release.diff`.
+matching (:func:`suppress_reshuffles`); :func:`identify` runs the three as every publication
+path does. The difference of two releases is :mod:`pipeline.release.diff`.
 """
 
 from __future__ import annotations
@@ -409,6 +410,22 @@ def _components(n_new: int, n_old: int, edges: Sequence[tuple[int, int]]) -> lis
     return [(sorted(a), sorted(b)) for a, b in groups.values()]
 
 
+def identify(
+    fresh: Sequence[StitchedFeature],
+    previous: Sequence[tuple[str, MapElement]],
+    changed: shapely.Geometry | None = None,
+    config: IdMatchConfig | None = None,
+) -> list[tuple[str, StitchedFeature]]:
+    """Ids for freshly stitched features against the ``previous`` release's (id, element) pairs,
+    as every publication path gives them: splits and merges of unchanged elements undone
+    (:func:`suppress_reshuffles`), ids matched (:func:`assign_feature_ids`), and the previous
+    geometry kept where it did not move (:func:`keep_unchanged_geometry`). ``changed``: where the
+    world changed (there the fresh geometry is the news)."""
+    fresh = suppress_reshuffles(fresh, previous, changed, config)
+    ids = assign_feature_ids(fresh, previous, config)
+    return list(zip(ids, keep_unchanged_geometry(ids, fresh, previous, changed, config), strict=True))
+
+
 def keep_unchanged_geometry(
     ids: Sequence[str],
     fresh: Sequence[StitchedFeature],
@@ -418,7 +435,7 @@ def keep_unchanged_geometry(
 ) -> list[StitchedFeature]:
     """``fresh`` with the previous geometry of every feature that kept its id (``ids[i]`` among
     ``previous``) and whose new geometry lies within ``keep_geometry_within_m`` of the previous one
-    (Hausdorff, CRS metres; the ends may differ by ``keep_ends_within_m``), unless it meets
+    (:func:`_same_within`, CRS metres: the ends may differ by ``keep_ends_within_m``), unless it meets
     ``changed`` (where the world changed, the new geometry is the news). Its tour counts and
     confidence are the new ones: the evidence is refreshed, the drawing is not re-drawn."""
     config = config or IdMatchConfig()

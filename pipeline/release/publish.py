@@ -34,12 +34,7 @@ from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
 from pipeline.fusion.confidence import is_published
 from pipeline.release.changes import ChangeRow, change_rows, changed_area
-from pipeline.release.feature_ids import (
-    IdMatchConfig,
-    assign_feature_ids,
-    keep_unchanged_geometry,
-    suppress_reshuffles,
-)
+from pipeline.release.feature_ids import IdMatchConfig, identify
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 
 if TYPE_CHECKING:
@@ -145,10 +140,8 @@ def plan_full_release(
     (:func:`pipeline.release.feature_ids.keep_unchanged_geometry`)."""
     previous = [(r.feature_id, r.element()) for r in parent]
     with timed("stitching"):
-        fresh = suppress_reshuffles(stitch_tiles(new_tiles, grid, stitch_config), previous, changed, id_config)
-        ids = assign_feature_ids(fresh, previous, id_config)
-        fresh = keep_unchanged_geometry(ids, fresh, previous, changed, id_config)
-    return PublishPlan((), tuple(zip(ids, fresh, strict=True)))
+        named = identify(stitch_tiles(new_tiles, grid, stitch_config), previous, changed, id_config)
+    return PublishPlan((), tuple(named))
 
 
 def plan_incremental_release(
@@ -172,10 +165,8 @@ def plan_incremental_release(
         kept, fresh = _restitch(new_tiles, grid, parent_near, elements, stitch_config)
         used = {r.feature_id for r in kept}
         candidates = [(r.feature_id, e) for r, e in zip(parent_near, elements, strict=True) if r.feature_id not in used]
-        fresh = suppress_reshuffles(fresh, candidates, changed, id_config)
-        ids = assign_feature_ids(fresh, candidates, id_config)
-        fresh = keep_unchanged_geometry(ids, fresh, candidates, changed, id_config)
-    return PublishPlan(kept, tuple(zip(ids, fresh, strict=True)))
+        named = identify(fresh, candidates, changed, id_config)
+    return PublishPlan(kept, tuple(named))
 
 
 def _restitch(
@@ -266,13 +257,11 @@ def plan_release_area(
         replaced = tuple(r.feature_id for r in building_near if r.feature_id not in kept)
         held = set(taken_ids) - set(replaced)
         candidates = [(r.feature_id, r.element()) for r in parent_near if r.feature_id not in held]
-        fresh = suppress_reshuffles(fresh, candidates, changed, id_config)
-        ids = assign_feature_ids(fresh, candidates, id_config)
-        fresh = keep_unchanged_geometry(ids, fresh, candidates, changed, id_config)
-    clash = held.intersection(ids)
+        named = identify(fresh, candidates, changed, id_config)
+    clash = held.intersection(fid for fid, _ in named)
     if clash:
         raise ValueError(f"feature id {sorted(clash)[0]} would be used twice in the release")
-    return AreaPlan(replaced, tuple(zip(ids, fresh, strict=True)))
+    return AreaPlan(replaced, tuple(named))
 
 
 @dataclass(frozen=True, slots=True)
