@@ -431,7 +431,7 @@ def _map_results(
     grid: TileGrid,
     method: FusionMethod,
     config: FreshnessConfig,
-) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int, dict[str, int]]:
+) -> tuple[dict[str, EvaluationResult], dict[str, EvaluationResult], int, dict[str, int], tuple[int, int]]:
     """The changed and the unchanged tiles: the published map (:func:`pipeline.release.builder.build_full_release`)
     of every tour without the change test (today's fusion), with it (time-aware), and of the post-change
     tours only; per map, the changed places it still draws the old way (:func:`_drawn_old`); and of
@@ -631,7 +631,7 @@ def markdown_report(results: Sequence[FreshnessResult]) -> str:
         lines += [
             "",
             "| city | tiles | map | F1 changed tiles | F1 unchanged tiles | changed places drawn the old way |"
-            " of them listed as changes |",
+            " listed changes drawn the old way |",
             "|---|---:|---|---:|---:|---:|---:|",
         ]
         for r in results:
