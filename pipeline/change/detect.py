@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 import shapely
+from scipy.spatial.distance import cdist
 from scipy.stats import binom
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
@@ -179,12 +180,16 @@ class PieceRecord:
         seen: (T, P) int8, per tour and piece: 1 drawn, 0 missed, -1 not sensed.
         part_seen: (T, E) int8, the same per element (connected part): sensed if any piece was.
         part_of: (P,) the element (column of ``part_seen``) of each piece.
+        near_pairs: (M, 2) pieces ``i < j`` of different elements within ``moved_within_m`` of
+            each other: where one element may have moved to the other's place (the joint test,
+            :func:`move_changes`).
     """
 
     labels: npt.NDArray[np.int32]
     seen: npt.NDArray[np.int8]
     part_seen: npt.NDArray[np.int8]
     part_of: npt.NDArray[np.intp]
+    near_pairs: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros((0, 2), np.intp))
 
     @property
     def n_pieces(self) -> int:
@@ -241,6 +246,7 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
         if record.n_pieces == 0:
             continue
         found = piece_changes(record.seen, rates[c], h, config, priors[c])
+        found += move_changes(record, rates[c], h, config, priors[c], found)
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -331,8 +337,41 @@ def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: Freshn
         part_seen = np.full((len(rasters), int(part_index.max(initial=-1)) + 1), -1, np.int8)
         if n_pieces:
             np.maximum.at(part_seen, (slice(None), part_index), seen)
-        out.append(PieceRecord(labels, seen, part_seen, part_index.astype(np.intp)))
+        near_pairs = _near_pairs(labels, part_index, cells, config.moved_within_m / grid.resolution_m)
+        out.append(PieceRecord(labels, seen, part_seen, part_index.astype(np.intp), near_pairs))
     return out
+
+
+def _near_pairs(
+    labels: npt.NDArray[np.int32], part_of: npt.NDArray[np.intp], cells: npt.NDArray[np.int64], within_px: float
+) -> npt.NDArray[np.intp]:
+    """(M, 2) pieces ``i < j`` of different elements whose pixels come within ``within_px``.
+    Only pieces in the same or a neighbouring square can (``within_px`` is below a square's
+    edge), so the exact pixel distance is computed for those pairs alone: a tile has a few
+    hundred pieces, and all pixel pairs within the distance would be millions."""
+    at = np.flatnonzero(labels)
+    if len(at) == 0:
+        return np.zeros((0, 2), np.intp)
+    piece = labels.ravel()[at] - 1
+    order = np.argsort(piece, kind="stable")
+    rows, cols = np.divmod(at[order], labels.shape[1])
+    starts = np.searchsorted(piece[order], np.arange(int(piece.max()) + 2))
+    squares = np.column_stack([cells[rows[starts[:-1]]], cells[cols[starts[:-1]]]])  # each piece's square
+    by_square: dict[tuple[int, int], list[int]] = {}
+    for i, (sy, sx) in enumerate(squares.tolist()):
+        by_square.setdefault((sy, sx), []).append(i)
+    pairs = []
+    for i, (sy, sx) in enumerate(squares.tolist()):
+        a = np.column_stack([rows[starts[i] : starts[i + 1]], cols[starts[i] : starts[i + 1]]])
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                for j in by_square.get((sy + dy, sx + dx), ()):
+                    if j <= i or part_of[i] == part_of[j]:
+                        continue
+                    b = np.column_stack([rows[starts[j] : starts[j + 1]], cols[starts[j] : starts[j + 1]]])
+                    if cdist(a, b).min() <= within_px:
+                        pairs.append((i, j))
+    return np.array(sorted(pairs), np.intp).reshape(-1, 2)
 
 
 def alarm_threshold_nats(
@@ -344,12 +383,24 @@ def alarm_threshold_nats(
     false changes per night stay within ``n e^{-h} = f``. An element (a connected part of the
     drawn pixels) counts once per tour that sensed it, not once per piece: a tour misses a whole
     line at once, so its pieces' false alarms come together and are reported as one change.
-    Never below 1 nat (a tile of almost no observations)."""
-    n_obs = sum(int((r.part_seen >= 0).sum()) for r in records)
+    The joint tests of moves (:func:`move_changes`) count the same way: two per pair of elements
+    near each other (either may be the one that moved) and tour that sensed both. Never below 1
+    nat (a tile of almost no observations)."""
+    n_obs = sum(int((r.part_seen >= 0).sum()) + _pair_observations(r) for r in records)
     nights = max(1.0, float(times_ns.max() - times_ns.min()) / NS_PER_DAY) if len(times_ns) else 1.0
     tile_km2 = grid.tile_size_m**2 / 1e6
     allowed = config.false_changes_per_10km2_night * tile_km2 / 10.0
     return max(1.0, math.log(max(n_obs / nights, 1.0) / allowed))
+
+
+def _pair_observations(record: PieceRecord) -> int:
+    """Tests of the joint move test in one class: per pair of elements with pieces near each
+    other, two per tour that sensed both."""
+    if len(record.near_pairs) == 0:
+        return 0
+    parts = np.unique(np.sort(record.part_of[record.near_pairs], axis=1), axis=0)
+    sensed = record.part_seen >= 0
+    return 2 * int((sensed[:, parts[:, 0]] & sensed[:, parts[:, 1]]).sum())
 
 
 def estimate_rates(seen: npt.NDArray[np.int8], config: FreshnessConfig, iterations: int = 30) -> Rates:
@@ -524,6 +575,127 @@ def piece_changes(
                     )
                 )
     return out
+
+
+def move_changes(
+    record: PieceRecord,
+    rates: Rates,
+    h: float,
+    config: FreshnessConfig,
+    prior_tours: npt.NDArray[np.float64] | None,
+    alone: Sequence[PieceChange],
+) -> list[PieceChange]:
+    """Moves found by the joint test of two places near each other (``record.near_pairs``): the
+    old place empties and the new one fills, observed by the same tours, so each tour's evidence
+    is the sum of the removal's and the addition's log likelihood ratios (Kullback-Leibler
+    information ``I_removal + I_addition`` per tour, about 2.6 times a removal's), and a move
+    alarms in that many fewer tours than its slower half alone (issue 24's bound table). The
+    pieces of a move whose halves both alarmed alone (``alone``) are not tested again; a piece is
+    reported once, by its strongest test."""
+    done = {(f.piece, f.kind) for f in alone}
+    best: dict[tuple[int, ChangeKind], PieceChange] = {}
+    for i, j in record.near_pairs:
+        for r, a in ((int(i), int(j)), (int(j), int(i))):
+            if (r, ChangeKind.REMOVED) in done and (a, ChangeKind.ADDED) in done:
+                continue
+            mine = rates if prior_tours is None else replace(rates, prior_tours=float(prior_tours[r]))
+            found = _joint_move(record.seen[:, r], record.seen[:, a], mine, h, config)
+            if found is None:
+                continue
+            reset, lo, hi, score, n_before, n_after = found
+            for piece, kind in ((r, ChangeKind.REMOVED), (a, ChangeKind.ADDED)):
+                key = (piece, kind)
+                if key not in done and (key not in best or best[key].score < score):
+                    best[key] = PieceChange(piece, kind, reset, lo, hi, score, n_before, n_after)
+    return list(best.values())
+
+
+def _joint_move(
+    x_removed: npt.NDArray[np.int8], x_added: npt.NDArray[np.int8], rates: Rates, h: float, config: FreshnessConfig
+) -> tuple[int, int, int, float, int, int] | None:
+    """(reset, dating interval's first and last change point, peak, observations before, after),
+    tour indices, of the joint CUSUM of "the place of ``x_removed`` emptied and that of
+    ``x_added`` filled" when it is a change, else None; the two records as in
+    :attr:`PieceRecord.seen`.
+
+    The two places' observations by one tour are not independent: a tour whose residual pose
+    error draws the line 1-3 m aside misses the old place and draws the new one in the same pass,
+    as a move would. So "no change" is weighed by the pair's own joint law as its record so far
+    predicts it (:func:`_joint_llr`), and a source that draws a line aside often makes that
+    outcome weak evidence. The checks of a change alone hold jointly: the excursion reaches
+    ``h``, both places were sensed by enough tours on both sides, the emptied place is not drawn
+    after more than ghosts explain, and the state before is established by ``h``, with each
+    place on its own side (the old place rather present, the new one rather absent: two lines
+    that were both there are no move, however their misses fall)."""
+    steps = np.flatnonzero((x_removed >= 0) | (x_added >= 0))
+    sr, sa = x_removed[steps] >= 0, x_added[steps] >= 0
+    dr, da = x_removed[steps] == 1, x_added[steps] == 1
+    if min(int(sr.sum()), int(sa.sum())) < config.min_tours_before + config.min_tours_after:
+        return None
+    llr = _joint_llr(dr, da, sr, sa, rates)
+    reset, peak = _cusum(llr)
+    if reset < 0 or peak < h:
+        return None
+    pre, post = slice(0, reset + 1), slice(reset + 1, None)
+    n_before = min(int(sr[pre].sum()), int(sa[pre].sum()))
+    n_after = min(int(sr[post].sum()), int(sa[post].sum()))
+    if n_before < config.min_tours_before or n_after < config.min_tours_after:
+        return None
+    p, q = rates.p, rates.q
+    if _drawn_too_often(dr[post][sr[post]], q):
+        return None
+    hits_r, n_r = float(dr[pre][sr[pre]].sum()), int(sr[pre].sum())
+    hits_a, n_a = float(da[pre][sa[pre]].sum()), int(sa[pre].sum())
+    present_r = hits_r * math.log(p / q) + (n_r - hits_r) * math.log((1 - p) / (1 - q))
+    absent_a = -(hits_a * math.log(p / q) + (n_a - hits_a) * math.log((1 - p) / (1 - q)))
+    if present_r <= 0 or absent_a <= 0 or present_r + absent_a < h:
+        return None
+    # dated with the law before the change held fixed (the predictive law learns from the
+    # post-change tours, which would flatten the likelihood of later change points)
+    fixed = _joint_llr(dr, da, sr, sa, rates, learn_until=reset)
+    lo, hi = _dating_interval(fixed, reset)
+    return int(steps[reset]), int(steps[lo]), int(steps[hi + 1]), peak, n_before, n_after
+
+
+def _joint_llr(
+    dr: npt.NDArray[np.bool_],
+    da: npt.NDArray[np.bool_],
+    sr: npt.NDArray[np.bool_],
+    sa: npt.NDArray[np.bool_],
+    rates: Rates,
+    learn_until: int | None = None,
+) -> npt.NDArray[np.float64]:
+    """Per tour (of those that sensed either place), the log likelihood ratio of "moved" (old
+    place drawn at ``q``, new at ``p``, independently) against "no change", the pair's outcome
+    law (drawn or missed at each place, four outcomes) as the tours before predict it: a
+    Dirichlet posterior mean whose prior is the two places independent at ``p`` and ``q``, worth
+    :data:`_PRIOR_TOURS` tours. A tour that sensed one place only weighs that place alone by the
+    same rule. ``learn_until``: the posterior stops learning after that tour (for dating).
+    Why predictive: as for a removal (:func:`_removal_llr`), the ratios' product is then of mean
+    one under "no change" whatever the pair's own law, which keeps Lorden's bound."""
+    p, q = rates.p, rates.q
+    w = _PRIOR_TOURS
+    n = len(dr)
+    outcome = 2 * dr.astype(np.intp) + da.astype(np.intp)  # 0 neither drawn, 1 new only, 2 old only, 3 both
+    prior = np.array([(1 - p) * (1 - q), (1 - p) * q, p * (1 - q), p * q])
+    moved = np.array([(1 - q) * (1 - p), (1 - q) * p, q * (1 - p), q * p])
+    learn = np.ones(n, dtype=bool) if learn_until is None else np.arange(n) <= learn_until
+    both = sr & sa
+    counts = np.zeros((n, 4))
+    counts[np.flatnonzero(both & learn), outcome[both & learn]] = 1.0
+    seen_before = np.vstack([np.zeros((1, 4)), np.cumsum(counts, axis=0)[:-1]])
+    pred = (w * prior + seen_before) / (w + seen_before.sum(axis=1, keepdims=True))
+    llr = np.where(both, np.log(moved[outcome]) - np.log(pred[np.arange(n), outcome]), 0.0)
+    # one place only: its own rate as the tours before predict it (drawn at p_old and q_new)
+    for sensed, drawn, mine, rate, after in ((sr & ~sa, dr, sr, p, q), (sa & ~sr, da, sa, q, p)):
+        hit = (drawn & mine & learn).astype(np.float64)
+        obs = (mine & learn).astype(np.float64)
+        hits_before = np.concatenate([[0.0], np.cumsum(hit)[:-1]])
+        obs_before = np.concatenate([[0.0], np.cumsum(obs)[:-1]])
+        r_t = np.clip((w * rate + hits_before) / (w + obs_before), _RATE_BOUNDS[0], _RATE_BOUNDS[1])
+        one = np.where(drawn, np.log(after / r_t), np.log((1 - after) / (1 - r_t)))
+        llr = np.where(sensed, one, llr)
+    return llr
 
 
 def _cusum_change(

@@ -70,6 +70,33 @@ def test_a_line_moved_by_two_metres_is_one_move() -> None:
         assert outline.buffer(1e-6).contains(shapely.Point(GRID.xy_m_from_px(KEY, np.array([[140.0, row]]))[0]))
 
 
+def test_a_move_is_found_jointly_before_either_half_alone() -> None:
+    # drawn by two of every three tours before and after; 4 tours after the move, the addition
+    # alone is not yet sure and the removal alone far from it (the old test reported an addition
+    # only, and kept the old line); old place and new one together are a move
+    before = [[140] if i % 3 else [] for i in range(15)]
+    after = [[155] if i % 3 != 1 else [] for i in range(4)]
+    test = detect_tile_changes(_tours(before + after), GRID, FreshnessConfig())
+    change = _only(test.changes)
+    assert change.kind is ChangeKind.MOVED and (change.n_before, change.n_after) == (15, 4)
+    assert change.before_ns <= 15 * DAY_NS < change.since_ns  # dated within the interval
+    outline = shapely.Polygon(change.outline_xy_m)
+    for row in (140.5, 155.5):
+        assert outline.buffer(1e-6).contains(shapely.Point(GRID.xy_m_from_px(KEY, np.array([[140.0, row]]))[0]))
+    # the old line's evidence before the move is stale: the map draws the new place only
+    assert test.stale_px is not None and test.stale_px[:15, 140, 100].all() and not test.stale_px[15:].any()
+
+
+def test_two_lines_side_by_side_missed_at_random_are_no_move() -> None:
+    # both there all along, each drawn by 65 % of the tours independently: their misses fall
+    # apart (one drawn, the other not) again and again, which the joint test must not read as
+    # the one having moved to the other (each place's state before is checked on its own)
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        pattern = [[r for r in (140, 155) if rng.random() < 0.65] for _ in range(40)]
+        assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
+
+
 def test_moves_farther_than_moved_within_are_an_addition_and_a_removal() -> None:
     changes = detect_tile_changes(_tours([[100]] * 6 + [[200]] * 5), GRID, FreshnessConfig()).changes
     assert sorted(c.kind for c in changes) == [ChangeKind.ADDED, ChangeKind.REMOVED]
