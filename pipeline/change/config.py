@@ -48,8 +48,9 @@ class FreshnessConfig:
         moved_within_m: a removed and an added area of one class closer than this are one
             change, ``moved``.
         aside_within_m: a tour that drew an element of the class this close to a piece did not
-            miss it: it drew it aside (residual pose error). Moves smaller than this are below
-            what the tours can tell apart and are not claimed.
+            miss it: it drew it aside (residual pose error). A line whose tours' drawings shift
+            across by this much is tested as moved by their offsets (the shift test); a shift
+            under half of it is not claimed.
     """
 
     window_days: float | None = None

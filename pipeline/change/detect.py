@@ -27,16 +27,21 @@ against the place's own rate as its record so far predicts it, with a Beta prior
 weaker evidence, and a chance run of hits does not make the next misses stronger evidence than
 the data support. An addition's ``q`` is the place's own where it draws more ghosts than the
 class. A removal whose post-change tours still draw the piece more often than ghosts
-explain is refused (:func:`_drawn_too_often`). Changed pieces next to each other form one
-change; a removed and an added change of one class within ``moved_within_m`` are one ``moved``
-change.
+explain is refused (:func:`_drawn_too_often`). A move (an old place empties, a new one
+within ``moved_within_m`` fills) is also tested jointly, each tour adding both places' evidence
+(:func:`move_changes`): it alarms well before its slower half, the removal, would alone. A line
+moved too little to leave its old place empty (old and new course in one piece) is tested by
+the offsets of the tours' drawings across its piece (:func:`shift_changes`). Changed pieces next
+to each other form one change; a removed and an added change of one class within
+``moved_within_m`` are one ``moved`` change.
 
 Frames: rasters are the tile's halo raster (:class:`pipeline.core.tiles.TileGrid`); outlines are
 CRS metres. A change is reported by the tile whose proper area holds its centre (neighbours see
 it in their halo too), but its stale evidence is dropped over the whole halo raster.
 
-About 610 lines: the observations, the rates, the CUSUM and the grouping of changed pieces are
-one test; each step's docstring states the law it assumes, which the next step relies on.
+About 1,000 lines: the observations, the rates, the CUSUMs (alone, jointly, of offsets) and the
+grouping of changed pieces are one test; each step's docstring states the law it assumes, which
+the next step relies on.
 """
 
 from __future__ import annotations
@@ -74,6 +79,17 @@ _DATING_MISS = 0.01
 _STILL_DRAWN = 0.01
 #: Bounds of the estimated rates: no tour source draws every piece, or never draws a ghost.
 _RATE_BOUNDS = (0.005, 0.98)
+#: A piece is a line, whose drawings have a lateral offset, when it is at least this many times
+#: as long as it is wide (by its pixels' second moments): a 6.4 m piece holding a line's old and
+#: new course 2 m apart is 3.2 times.
+_LINE_ELONGATION = 2.0
+#: Pixels a tour must draw in a piece for the offset of its drawing to be measured.
+_MIN_OFFSET_PX = 8
+#: The residual spread of offsets when a tile has too few to estimate it, m (and its floor: the
+#: raster's quantisation).
+_OFFSET_SIGMA_M = (0.3, 0.05)
+#: Offsets a tile needs to estimate their spread itself.
+_MIN_OFFSETS = 30
 #: Bounds of the estimated prior strength of a place's own hit rate, tours: at the upper bound a
 #: place's record barely moves its rate (places alike); at the lower, a few tours set it.
 _PRIOR_TOURS_BOUNDS = (2.0, 200.0)
@@ -183,6 +199,10 @@ class PieceRecord:
         near_pairs: (M, 2) pieces ``i < j`` of different elements within ``moved_within_m`` of
             each other: where one element may have moved to the other's place (the joint test,
             :func:`move_changes`).
+        offset_m: (T, P) per tour and piece, the signed distance across the piece from its
+            pixels' centre to the centre of what the tour drew there, metres; NaN where the tour
+            did not draw it, drew fewer than :data:`_MIN_OFFSET_PX` pixels, or the piece is not
+            a line (:func:`_offsets`; empty for crossings).
     """
 
     labels: npt.NDArray[np.int32]
@@ -190,6 +210,7 @@ class PieceRecord:
     part_seen: npt.NDArray[np.int8]
     part_of: npt.NDArray[np.intp]
     near_pairs: npt.NDArray[np.intp] = field(default_factory=lambda: np.zeros((0, 2), np.intp))
+    offset_m: npt.NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0)))
 
     @property
     def n_pieces(self) -> int:
@@ -241,12 +262,14 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
     rates = [estimate_rates(r.seen, config) for r in records]
     priors = piece_prior_tours(records, rates)  # each piece's own: the class's is not needed here
+    sigma_m = offset_sigma_m(records)
     for c, category in enumerate(CATEGORIES):
         record = records[c]
         if record.n_pieces == 0:
             continue
         found = piece_changes(record.seen, rates[c], h, config, priors[c])
         found += move_changes(record, rates[c], h, config, priors[c], found)
+        found += shift_changes(record.offset_m, sigma_m, h, config)
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -338,8 +361,50 @@ def piece_records(rasters: npt.NDArray[np.uint8], grid: TileGrid, config: Freshn
         if n_pieces:
             np.maximum.at(part_seen, (slice(None), part_index), seen)
         near_pairs = _near_pairs(labels, part_index, cells, config.moved_within_m / grid.resolution_m)
-        out.append(PieceRecord(labels, seen, part_seen, part_index.astype(np.intp), near_pairs))
+        offset = np.zeros((0, 0))
+        if CATEGORIES[c] is not Category.PED_CROSSING and n_pieces:
+            offset = _offsets((classes[:, c] > 0) & (footprint > 0), labels, seen) * grid.resolution_m
+        out.append(PieceRecord(labels, seen, part_seen, part_index.astype(np.intp), near_pairs, offset))
     return out
+
+
+def _offsets(
+    drawn: npt.NDArray[np.bool_], labels: npt.NDArray[np.int32], seen: npt.NDArray[np.int8]
+) -> npt.NDArray[np.float64]:
+    """(T, P) offsets of each tour's drawing across each piece, pixels (:attr:`PieceRecord.offset_m`);
+    ``drawn`` (T, H, W): the tour's undilated lines of the class inside its footprint. Across is
+    the direction of the least spread of the piece's pixels (their second moments): a piece that
+    holds a line's old and new course (a move smaller than what two or more tours drew covers)
+    has its centre between them, and each tour's drawing on one side or the other."""
+    at = np.flatnonzero(labels)
+    n_pieces = int(labels.max())
+    piece = labels.ravel()[at] - 1
+    rows, cols = np.divmod(at, labels.shape[1])
+    area = np.bincount(piece, minlength=n_pieces).astype(np.float64)
+    dr = rows - (np.bincount(piece, rows, n_pieces) / area)[piece]
+    dc = cols - (np.bincount(piece, cols, n_pieces) / area)[piece]
+    a = np.bincount(piece, dr * dr, n_pieces) / area
+    b = np.bincount(piece, dr * dc, n_pieces) / area
+    c = np.bincount(piece, dc * dc, n_pieces) / area
+    root = np.sqrt((a - c) ** 2 / 4 + b**2)
+    least, most = (a + c) / 2 - root, (a + c) / 2 + root
+    # eigenvector of the least spread: (b, least - a), or an axis where the moments are uncorrelated
+    nr, nc = (
+        np.where(np.abs(b) > 1e-9, b, np.where(a <= c, 1.0, 0.0)),
+        np.where(np.abs(b) > 1e-9, least - a, np.where(a <= c, 0.0, 1.0)),
+    )
+    norm = np.hypot(nr, nc)
+    nr, nc = nr / norm, nc / norm
+    line = most >= _LINE_ELONGATION**2 * np.maximum(least, 1e-9)
+    across = dr * nr[piece] + dc * nc[piece]
+    t = len(drawn)
+    px = drawn.reshape(t, -1)[:, at].astype(np.float64)
+    slot = (np.arange(t)[:, None] * n_pieces + piece[None, :]).ravel()
+    count = np.bincount(slot, weights=px.ravel(), minlength=t * n_pieces).reshape(t, n_pieces)
+    total = np.bincount(slot, weights=(px * across[None, :]).ravel(), minlength=t * n_pieces).reshape(t, n_pieces)
+    offset = total / np.maximum(count, 1.0)
+    offset[(count < _MIN_OFFSET_PX) | (seen != 1) | ~line[None, :]] = np.nan
+    return offset
 
 
 def _near_pairs(
@@ -384,13 +449,19 @@ def alarm_threshold_nats(
     drawn pixels) counts once per tour that sensed it, not once per piece: a tour misses a whole
     line at once, so its pieces' false alarms come together and are reported as one change.
     The joint tests of moves (:func:`move_changes`) count the same way: two per pair of elements
-    near each other (either may be the one that moved) and tour that sensed both. Never below 1
+    near each other (either may be the one that moved) and tour that sensed both; and the shift
+    tests of lines (:func:`shift_changes`), two per element and tour that drew it (either side). Never below 1
     nat (a tile of almost no observations)."""
-    n_obs = sum(int((r.part_seen >= 0).sum()) + _pair_observations(r) for r in records)
+    n_obs = sum(int((r.part_seen >= 0).sum()) + _pair_observations(r) + _shift_observations(r) for r in records)
     nights = max(1.0, float(times_ns.max() - times_ns.min()) / NS_PER_DAY) if len(times_ns) else 1.0
     tile_km2 = grid.tile_size_m**2 / 1e6
     allowed = config.false_changes_per_10km2_night * tile_km2 / 10.0
     return max(1.0, math.log(max(n_obs / nights, 1.0) / allowed))
+
+
+def _shift_observations(record: PieceRecord) -> int:
+    """Tests of the shift test in one class: two per element and tour that drew it, for lines."""
+    return 2 * int((record.part_seen == 1).sum()) if record.offset_m.size else 0
 
 
 def _pair_observations(record: PieceRecord) -> int:
@@ -698,6 +769,94 @@ def _joint_llr(
     return llr
 
 
+def offset_sigma_m(records: Sequence[PieceRecord]) -> float:
+    """The residual spread of the offsets of a tile's line pieces, metres: the median absolute
+    deviation of each offset from its piece's median (pieces measured by at least 4 tours),
+    scaled to a normal's sigma, pooled over the line classes (the residual pose error and the
+    perception's jitter belong to the tour source, not a class); :data:`_OFFSET_SIGMA_M` with
+    fewer than :data:`_MIN_OFFSETS` offsets. Robust, so a moved line's offsets barely move it."""
+    residuals = []
+    for r in records:
+        for x in r.offset_m.T:
+            x = x[np.isfinite(x)]
+            if len(x) >= 4:
+                residuals.append(x - np.median(x))
+    default, floor = _OFFSET_SIGMA_M
+    if not residuals or sum(len(x) for x in residuals) < _MIN_OFFSETS:
+        return default
+    return max(float(np.median(np.abs(np.concatenate(residuals)))) * 1.4826, floor)
+
+
+def shift_changes(
+    offset_m: npt.NDArray[np.float64], sigma_m: float, h: float, config: FreshnessConfig
+) -> list[PieceChange]:
+    """Lines that moved across by at least ``aside_within_m`` (a move too small to leave its old
+    place empty), one CUSUM per piece and side over the offsets of the tours that drew it
+    (:func:`_shift_llr`): ``offset_m`` (T, P) as in :attr:`PieceRecord.offset_m`. A move of 1 m
+    against offsets that scatter by 0.15 m is about 20 nats per tour, where drawn-or-missed gives
+    1 to 2; the drawn-or-missed tests cannot see it at all while the old and new course lie in
+    one piece."""
+    out = []
+    delta = config.aside_within_m
+    for piece in range(offset_m.shape[1]):
+        x = offset_m[:, piece]
+        steps = np.flatnonzero(np.isfinite(x))
+        if len(steps) < config.min_tours_before + config.min_tours_after or delta <= 0:
+            continue
+        xs = x[steps]
+        best: tuple[int, float, npt.NDArray[np.float64]] | None = None
+        for side in (1.0, -1.0):
+            reset, peak = _cusum(_shift_llr(xs, sigma_m, side * delta))
+            if reset >= 0 and peak >= h and (best is None or peak > best[1]):
+                best = (reset, peak, _shift_llr(xs, sigma_m, side * delta, learn_until=reset))
+        if best is None:
+            continue
+        reset, peak, fixed = best
+        n_before, n_after = reset + 1, len(xs) - reset - 1
+        if n_before < config.min_tours_before or n_after < config.min_tours_after:
+            continue
+        if abs(float(np.mean(xs[reset + 1 :]) - np.mean(xs[: reset + 1]))) < delta / 2:
+            continue  # a wider scatter, not a shift
+        lo, hi = _dating_interval(fixed, reset)
+        out.append(
+            PieceChange(
+                piece, ChangeKind.MOVED, int(steps[reset]), int(steps[lo]), int(steps[hi + 1]), peak, n_before, n_after
+            )
+        )
+    return out
+
+
+def _shift_llr(
+    x: npt.NDArray[np.float64], sigma_m: float, shift_m: float, learn_until: int | None = None
+) -> npt.NDArray[np.float64]:
+    """Per offset of one piece (time order), the log likelihood ratio of "shifted by ``shift_m``"
+    against "where the offsets before predict": the Student-t predictive of a normal law with
+    unknown mean and spread (a flat prior on the mean, an inverse-gamma prior on the variance at
+    ``sigma_m`` worth :data:`_PRIOR_TOURS` tours). Why predictive: as for a removal
+    (:func:`_removal_llr`), the ratios' product is then of mean one under "no change" whatever
+    the place's own mean and spread, and the t's heavy tails keep one tour drawn far aside (a
+    pose error) from weighing like several. The first offset says nothing (0). ``learn_until``:
+    the law stops learning after that offset (for dating)."""
+    n = len(x)
+    learn = np.ones(n, dtype=bool) if learn_until is None else np.arange(n) <= learn_until
+    xl = np.where(learn, x, 0.0)
+    count = np.concatenate([[0.0], np.cumsum(learn)[:-1]])
+    s1 = np.concatenate([[0.0], np.cumsum(xl)[:-1]])
+    s2 = np.concatenate([[0.0], np.cumsum(xl * xl)[:-1]])
+    known = count >= 1
+    c = np.maximum(count, 1.0)
+    mean = s1 / c
+    squares = np.maximum(s2 - c * mean * mean, 0.0)
+    dof = _PRIOR_TOURS + count - 1.0
+    var = (_PRIOR_TOURS * sigma_m**2 + squares) / np.maximum(dof, 1.0)
+    scale = np.sqrt(var * (1.0 + 1.0 / c))
+    # the t's log density at the two points, written out: the normalising terms cancel, and
+    # scipy's logpdf per piece and side cost more than the rest of the change test (measured)
+    z_shifted, z = (x - mean - shift_m) / scale, (x - mean) / scale
+    llr = -(dof + 1.0) / 2.0 * (np.log1p(z_shifted**2 / dof) - np.log1p(z**2 / dof))
+    return np.where(known, llr, 0.0)
+
+
 def _cusum_change(
     drawn: npt.NDArray[np.bool_], rates: Rates, h: float, kind: ChangeKind, config: FreshnessConfig
 ) -> tuple[int, int, int, float, int, int] | None:
@@ -832,7 +991,7 @@ def _areas(found: Sequence[PieceChange], labels: npt.NDArray[np.int32], min_px: 
     """Changed pieces of one kind that touch (8-neighbourhood), as one area each, dated by its
     strongest piece; areas under ``min_px`` pixels are dropped."""
     out: list[_Area] = []
-    for kind in (ChangeKind.REMOVED, ChangeKind.ADDED):
+    for kind in (ChangeKind.REMOVED, ChangeKind.ADDED, ChangeKind.MOVED):
         mine = [f for f in found if f.kind is kind]
         if not mine:
             continue

@@ -97,6 +97,30 @@ def test_two_lines_side_by_side_missed_at_random_are_no_move() -> None:
         assert detect_tile_changes(_tours(pattern), GRID, FreshnessConfig()).changes == []
 
 
+def test_a_line_moved_by_one_metre_within_its_piece_is_a_move_by_its_offsets() -> None:
+    # 1 m: what two or more tours drew holds the old and the new course as one piece, which every
+    # tour draws, before and after; only where in the piece it draws tells the move
+    before = [[150] if i % 3 else [] for i in range(15)]
+    after = [[155] if i % 3 != 1 else [] for i in range(4)]
+    test = detect_tile_changes(_tours(before + after), GRID, FreshnessConfig())
+    change = _only(test.changes)
+    assert change.kind is ChangeKind.MOVED and change.n_after == 3  # the tours after that drew it
+    assert change.before_ns <= 15 * DAY_NS < change.since_ns <= 17 * DAY_NS
+    assert test.stale_px is not None and test.stale_px[:15, 150, 100].all() and not test.stale_px[15:].any()
+    # without the offsets (a piece too short to be a line), nothing is found
+    assert detect_tile_changes(_tours(before + after, cols=(60, 66)), GRID, FreshnessConfig()).changes == []
+
+
+def test_a_line_drawn_a_pixel_either_side_or_once_a_metre_aside_is_no_move() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        jitter = [[150 + int(rng.integers(-1, 2))] if rng.random() < 0.7 else [] for _ in range(40)]
+        assert detect_tile_changes(_tours(jitter), GRID, FreshnessConfig()).changes == []
+    once_aside = [[150]] * 20 + [[155]] + [[150]] * 19
+    assert detect_tile_changes(_tours(once_aside), GRID, FreshnessConfig()).changes == []
+    assert detect_tile_changes(_tours([[150]] * 38 + [[155]] * 2), GRID, FreshnessConfig()).changes == []
+
+
 def test_moves_farther_than_moved_within_are_an_addition_and_a_removal() -> None:
     changes = detect_tile_changes(_tours([[100]] * 6 + [[200]] * 5), GRID, FreshnessConfig()).changes
     assert sorted(c.kind for c in changes) == [ChangeKind.ADDED, ChangeKind.REMOVED]
