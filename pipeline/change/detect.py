@@ -57,6 +57,7 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 from scipy.spatial.distance import cdist
+from scipy.special import gammaln
 from scipy.stats import binom
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
@@ -90,6 +91,9 @@ _MIN_OFFSET_PX = 8
 _OFFSET_SIGMA_M = (0.3, 0.05)
 #: Offsets a tile needs to estimate their spread itself.
 _MIN_OFFSETS = 30
+#: Bounds of the share of offsets that are outliers (a ghost or a line drawn far aside in the
+#: piece): never 0, which would let one tour's offset weigh without bound.
+_OUTLIER_SHARE_BOUNDS = (0.01, 0.5)
 #: Bounds of the estimated prior strength of a place's own hit rate, tours: at the upper bound a
 #: place's record barely moves its rate (places alike); at the lower, a few tours set it.
 _PRIOR_TOURS_BOUNDS = (2.0, 200.0)
@@ -262,14 +266,14 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
     rates = [estimate_rates(r.seen, config) for r in records]
     priors = piece_prior_tours(records, rates)  # each piece's own: the class's is not needed here
-    sigma_m = offset_sigma_m(records)
+    offsets = offset_law(records, config)
     for c, category in enumerate(CATEGORIES):
         record = records[c]
         if record.n_pieces == 0:
             continue
         found = piece_changes(record.seen, rates[c], h, config, priors[c])
         found += move_changes(record, rates[c], h, config, priors[c], found)
-        found += shift_changes(record.offset_m, sigma_m, h, config)
+        found += shift_changes(record.offset_m, offsets, h, config)
         for area in _pair_moves(_areas(found, record.labels, min_px), within_px):
             stale[order[: area.reset + 1]] |= cv2.dilate(area.mask.astype(np.uint8), margin).astype(bool)[None]
             if _in_tile_proper(area.centre_px, grid):
@@ -769,12 +773,27 @@ def _joint_llr(
     return llr
 
 
-def offset_sigma_m(records: Sequence[PieceRecord]) -> float:
-    """The residual spread of the offsets of a tile's line pieces, metres: the median absolute
-    deviation of each offset from its piece's median (pieces measured by at least 4 tours),
-    scaled to a normal's sigma, pooled over the line classes (the residual pose error and the
-    perception's jitter belong to the tour source, not a class); :data:`_OFFSET_SIGMA_M` with
-    fewer than :data:`_MIN_OFFSETS` offsets. Robust, so a moved line's offsets barely move it."""
+@dataclass(frozen=True, slots=True)
+class OffsetLaw:
+    """How a tile's tours scatter the offsets of a line they drew (:func:`offset_law`):
+    ``sigma_m``, the spread of the inliers (a normal's sigma, metres); ``outlier_share``, the
+    share of offsets that are outliers, spread evenly over ``width_m`` (a ghost drawn beside the
+    line within its piece, a tour drawn far aside)."""
+
+    sigma_m: float
+    outlier_share: float
+    width_m: float
+
+
+def offset_law(records: Sequence[PieceRecord], config: FreshnessConfig) -> OffsetLaw:
+    """The :class:`OffsetLaw` of a tile's line pieces, pooled over the line classes (the residual
+    pose error, the perception's jitter and its ghosts belong to the tour source, not a class).
+    Each offset is taken from its piece's median (pieces measured by at least 4 tours). The
+    spread: their median absolute deviation scaled to a normal's sigma, robust, so a moved line's
+    offsets barely move it (:data:`_OFFSET_SIGMA_M` with fewer than :data:`_MIN_OFFSETS`
+    offsets). The outliers: the share beyond 4 sigma (where a normal leaves 6e-5), over the share
+    of ``width_m`` (``2 moved_within_m``, the most a piece spans across) that lies beyond,
+    within :data:`_OUTLIER_SHARE_BOUNDS`."""
     residuals = []
     for r in records:
         for x in r.offset_m.T:
@@ -782,20 +801,26 @@ def offset_sigma_m(records: Sequence[PieceRecord]) -> float:
             if len(x) >= 4:
                 residuals.append(x - np.median(x))
     default, floor = _OFFSET_SIGMA_M
+    width = 2.0 * config.moved_within_m
+    lo, hi = _OUTLIER_SHARE_BOUNDS
     if not residuals or sum(len(x) for x in residuals) < _MIN_OFFSETS:
-        return default
-    return max(float(np.median(np.abs(np.concatenate(residuals)))) * 1.4826, floor)
+        return OffsetLaw(default, lo, width)
+    every = np.concatenate(residuals)
+    sigma = max(float(np.median(np.abs(every))) * 1.4826, floor)
+    beyond = float(np.mean(np.abs(every) > 4 * sigma))
+    room = max(1.0 - 8 * sigma / width, 0.1)
+    return OffsetLaw(sigma, min(max(beyond / room, lo), hi), width)
 
 
 def shift_changes(
-    offset_m: npt.NDArray[np.float64], sigma_m: float, h: float, config: FreshnessConfig
+    offset_m: npt.NDArray[np.float64], law: OffsetLaw, h: float, config: FreshnessConfig
 ) -> list[PieceChange]:
     """Lines that moved across by at least ``aside_within_m`` (a move too small to leave its old
     place empty), one CUSUM per piece and side over the offsets of the tours that drew it
     (:func:`_shift_llr`): ``offset_m`` (T, P) as in :attr:`PieceRecord.offset_m`. A move of 1 m
-    against offsets that scatter by 0.15 m is about 20 nats per tour, where drawn-or-missed gives
-    1 to 2; the drawn-or-missed tests cannot see it at all while the old and new course lie in
-    one piece."""
+    against offsets that scatter by 0.15 m is worth up to ``log(1 / outlier_share)`` nats or so
+    per tour (4-6), where drawn-or-missed gives 1 to 2; the drawn-or-missed tests cannot see it at
+    all while the old and new course lie in one piece."""
     out = []
     delta = config.aside_within_m
     for piece in range(offset_m.shape[1]):
@@ -806,9 +831,9 @@ def shift_changes(
         xs = x[steps]
         best: tuple[int, float, npt.NDArray[np.float64]] | None = None
         for side in (1.0, -1.0):
-            reset, peak = _cusum(_shift_llr(xs, sigma_m, side * delta))
+            reset, peak = _cusum(_shift_llr(xs, law, side * delta))
             if reset >= 0 and peak >= h and (best is None or peak > best[1]):
-                best = (reset, peak, _shift_llr(xs, sigma_m, side * delta, learn_until=reset))
+                best = (reset, peak, _shift_llr(xs, law, side * delta, learn_until=reset))
         if best is None:
             continue
         reset, peak, fixed = best
@@ -827,16 +852,19 @@ def shift_changes(
 
 
 def _shift_llr(
-    x: npt.NDArray[np.float64], sigma_m: float, shift_m: float, learn_until: int | None = None
+    x: npt.NDArray[np.float64], law: OffsetLaw, shift_m: float, learn_until: int | None = None
 ) -> npt.NDArray[np.float64]:
     """Per offset of one piece (time order), the log likelihood ratio of "shifted by ``shift_m``"
-    against "where the offsets before predict": the Student-t predictive of a normal law with
-    unknown mean and spread (a flat prior on the mean, an inverse-gamma prior on the variance at
-    ``sigma_m`` worth :data:`_PRIOR_TOURS` tours). Why predictive: as for a removal
-    (:func:`_removal_llr`), the ratios' product is then of mean one under "no change" whatever
-    the place's own mean and spread, and the t's heavy tails keep one tour drawn far aside (a
-    pose error) from weighing like several. The first offset says nothing (0). ``learn_until``:
-    the law stops learning after that offset (for dating)."""
+    against "where the offsets before predict". The inliers: the Student-t predictive of a normal
+    law with unknown mean and spread (a flat prior on the mean, an inverse-gamma prior on the
+    variance at ``law.sigma_m`` worth :data:`_PRIOR_TOURS` tours); mixed with the outliers, even
+    over ``law.width_m`` at ``law.outlier_share``, under both hypotheses. Why predictive: as for a
+    removal (:func:`_removal_llr`), the ratios' product is then of mean one under "no change"
+    whatever the place's own mean and spread. Why the outliers: without them one tour drawn a
+    metre aside (a ghost beside the line, a pose error) weighs about 20 nats, a change by
+    itself; with them it weighs at most about ``log(1 + t(0) / (share / width))``, and a shift
+    takes several tours that agree. The first offset says nothing (0). ``learn_until``: the law
+    stops learning after that offset (for dating)."""
     n = len(x)
     learn = np.ones(n, dtype=bool) if learn_until is None else np.arange(n) <= learn_until
     xl = np.where(learn, x, 0.0)
@@ -848,12 +876,17 @@ def _shift_llr(
     mean = s1 / c
     squares = np.maximum(s2 - c * mean * mean, 0.0)
     dof = _PRIOR_TOURS + count - 1.0
-    var = (_PRIOR_TOURS * sigma_m**2 + squares) / np.maximum(dof, 1.0)
+    var = (_PRIOR_TOURS * law.sigma_m**2 + squares) / np.maximum(dof, 1.0)
     scale = np.sqrt(var * (1.0 + 1.0 / c))
-    # the t's log density at the two points, written out: the normalising terms cancel, and
-    # scipy's logpdf per piece and side cost more than the rest of the change test (measured)
-    z_shifted, z = (x - mean - shift_m) / scale, (x - mean) / scale
-    llr = -(dof + 1.0) / 2.0 * (np.log1p(z_shifted**2 / dof) - np.log1p(z**2 / dof))
+    # the t's density written out (gammaln for its constant): scipy's logpdf per piece and side
+    # cost more than the rest of the change test (measured)
+    log_norm = gammaln((dof + 1) / 2) - gammaln(dof / 2) - 0.5 * np.log(dof * math.pi) - np.log(scale)
+
+    def mixture(z: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        inlier = np.exp(log_norm - (dof + 1.0) / 2.0 * np.log1p(z**2 / dof))
+        return (1.0 - law.outlier_share) * inlier + law.outlier_share / law.width_m
+
+    llr = np.log(mixture((x - mean - shift_m) / scale)) - np.log(mixture((x - mean) / scale))
     return np.where(known, llr, 0.0)
 
 
