@@ -454,8 +454,8 @@ def alarm_threshold_nats(
     line at once, so its pieces' false alarms come together and are reported as one change.
     The joint tests of moves (:func:`move_changes`) count the same way: two per pair of elements
     near each other (either may be the one that moved) and tour that sensed both; and the shift
-    tests of lines (:func:`shift_changes`), two per element and tour that drew it (either side). Never below 1
-    nat (a tile of almost no observations)."""
+    tests of lines (:func:`shift_changes`), two per element and tour that drew it (either side).
+    Never below 1 nat (a tile of almost no observations)."""
     n_obs = sum(int((r.part_seen >= 0).sum()) + _pair_observations(r) + _shift_observations(r) for r in records)
     nights = max(1.0, float(times_ns.max() - times_ns.min()) / NS_PER_DAY) if len(times_ns) else 1.0
     tile_km2 = grid.tile_size_m**2 / 1e6
@@ -818,9 +818,9 @@ def shift_changes(
     """Lines that moved across by at least ``aside_within_m`` (a move too small to leave its old
     place empty), one CUSUM per piece and side over the offsets of the tours that drew it
     (:func:`_shift_llr`): ``offset_m`` (T, P) as in :attr:`PieceRecord.offset_m`. A move of 1 m
-    against offsets that scatter by 0.15 m is worth up to ``log(1 / outlier_share)`` nats or so
-    per tour (4-6), where drawn-or-missed gives 1 to 2; the drawn-or-missed tests cannot see it at
-    all while the old and new course lie in one piece."""
+    against offsets that scatter by 0.15 m is worth up to about ``log(1 + t(0) width / share)``
+    nats per tour (about 7 at a 1 % share), where drawn-or-missed gives 1 to 2; the
+    drawn-or-missed tests cannot see it at all while the old and new course lie in one piece."""
     out = []
     delta = config.aside_within_m
     for piece in range(offset_m.shape[1]):
