@@ -588,6 +588,12 @@ def delete_features(session: Session, release_id: int, ids: Iterable[str]) -> in
     return deleted
 
 
+def delete_features_below(session: Session, release_id: int, confidence: float) -> int:
+    """Delete a release's features whose confidence is below ``confidence``; returns how many."""
+    stmt = delete(MapFeature).where(MapFeature.release_id == release_id, MapFeature.confidence < confidence)
+    return int(session.execute(stmt).rowcount or 0)
+
+
 def features_of_release(session: Session, release_id: int) -> list[FeatureRow]:
     """Every feature of a release, by feature id (:meth:`FeatureRow.element` gives its geometry)."""
     return _feature_rows(session, MapFeature.release_id == release_id)

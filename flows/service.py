@@ -336,8 +336,10 @@ def finish_release_task(
     seconds: float,
     areas: int,
     waves: int,
+    method_spec: str,
 ) -> PublicationStats:
-    return finish_full_release(_sessions(db_url), region, release_id, jobs, fusion, seconds, areas, waves)
+    thresholds = cached_method(method_spec).publish_thresholds()
+    return finish_full_release(_sessions(db_url), region, release_id, jobs, fusion, seconds, areas, waves, thresholds)
 
 
 def _publish_by_area(
@@ -368,7 +370,7 @@ def _publish_by_area(
             done += 1
             update_progress_artifact(artifact_id=artifact, progress=100.0 * done / n_areas)
     seconds = time.perf_counter() - t0
-    return finish_release_task(db_url, region, release_id, jobs, fusion, seconds, n_areas, len(waves))
+    return finish_release_task(db_url, region, release_id, jobs, fusion, seconds, n_areas, len(waves), method)
 
 
 @task(name="changes-report")

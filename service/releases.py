@@ -22,6 +22,7 @@ from pipeline.core.elements import Category
 from pipeline.core.projection import Projector
 from pipeline.core.tiles import TileKey
 from pipeline.core.tours import utc_text
+from pipeline.fusion.confidence import MIN_CONFIDENCE
 from pipeline.fusion.registry import UntrustedModelError, fusion_key, model_is_trusted
 from pipeline.release.builder import AREA_TILES, FusedOutput
 from pipeline.release.changes import change_rows, changed_area
@@ -301,11 +302,14 @@ def finish_full_release(
     seconds_areas: float,
     areas: int = 0,
     waves: int = 0,
+    thresholds: Mapping[Category, float] | None = None,
 ) -> PublicationStats:
     """Publish a full release whose ``areas`` (in ``waves``) are all written (:func:`publish_area`):
-    its tiles are marked clean and its status flips to ``published`` in one transaction, under the
-    region's lock; its parent becomes the latest published release then (ids were matched to the
-    one at start)."""
+    the features below the confidence floor of ``thresholds``' publish rule go
+    (:func:`pipeline.fusion.confidence.is_kept`: only now, since each area stitched against its
+    neighbours' rows), its tiles are marked clean and its status flips to ``published``, in one
+    transaction under the region's lock; its parent becomes the latest published release then (ids
+    were matched to the one at start)."""
     t0 = time.perf_counter()
     with sessions.begin() as session:
         region = q.get_region(session, region_name, lock=True)  # serialises concurrent publishers
@@ -314,6 +318,8 @@ def finish_full_release(
         assert release is not None and release.region_id == region.id
         parent = q.latest_published_release(session, region.id)
         release.parent_id = parent.id if parent is not None else None
+        if thresholds:
+            q.delete_features_below(session, release.id, MIN_CONFIDENCE)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in jobs])
         published = PublicationStats(
             **_counts(session, release.id),

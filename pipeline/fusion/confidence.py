@@ -69,6 +69,22 @@ def category_indices(elements: Sequence[MapElement]) -> npt.NDArray[np.intp]:
     return np.array([CATEGORIES.index(e.category) for e in elements], dtype=np.intp)
 
 
+#: Where a release has a publish rule (a confidence model's thresholds, so its scores are calibrated
+#: probabilities), a feature whose confidence is below this is published in neither layer. The
+#: provisional layer is a list of candidates for mappers: below 0.1, nine in ten would be
+#: rejections, and such features come and go from night to night (on the Argoverse 2 map 13 of the
+#: 19 diff entries of three unchanged nights were features under 0.1, none of them real). 0.1 is
+#: the first non-zero step of the publish-threshold grid (:mod:`bench.calibrate`).
+MIN_CONFIDENCE = 0.1
+
+
+def is_kept(confidence: float, thresholds: Mapping[Category, float]) -> bool:
+    """Whether a release publishes a feature of this confidence at all (in the map or the
+    provisional layer): with a publish rule (``thresholds`` not empty), when it is at least
+    :data:`MIN_CONFIDENCE`; without one (raw scores) always."""
+    return not thresholds or confidence >= MIN_CONFIDENCE
+
+
 def is_published(element: MapElement, thresholds: Mapping[Category, float]) -> bool:
     """The publish rule: an element goes into the map when its confidence is at least its
     category's threshold (a category missing from ``thresholds`` publishes everything), else

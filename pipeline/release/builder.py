@@ -179,4 +179,6 @@ def build_full_release(
             building.update((r.feature_id, r) for r in update.rows)
             changes.extend(update.changes)
     changes.sort(key=lambda c: (c.tile_ix, c.tile_iy, c.since_ns))  # as the database lists them
-    return Release(rid, grid.crs, [building[f] for f in sorted(building)], changes, keys)
+    # below the confidence floor only once every area is stitched, as the service's finish step
+    kept = [building[f] for f in sorted(building) if building[f].in_release(thresholds)]
+    return Release(rid, grid.crs, kept, changes, keys)

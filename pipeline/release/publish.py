@@ -32,7 +32,7 @@ import shapely
 from pipeline.core.elements import Category, MapElement, element_geometry
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.timing import timed
-from pipeline.fusion.confidence import is_published
+from pipeline.fusion.confidence import is_kept, is_published
 from pipeline.release.changes import ChangeRow, change_rows, changed_area
 from pipeline.release.feature_ids import IdMatchConfig, identify
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
@@ -73,6 +73,11 @@ class FeatureRow:
     max_y_m: float | None
     n_sensed: int = 0
     provisional: bool = False
+
+    def in_release(self, thresholds: Mapping[Category, float]) -> bool:
+        """Whether a release with publish rule ``thresholds`` keeps this row in either layer
+        (:func:`pipeline.fusion.confidence.is_kept`)."""
+        return is_kept(self.confidence, thresholds)
 
     def element(self) -> MapElement:
         """The feature as a map element in the release CRS (a crossing's outline without its
@@ -122,8 +127,11 @@ class PublishPlan:
 
     def rows(self, thresholds: Mapping[Category, float]) -> list[FeatureRow]:
         """The rows to write: the kept ones (as they were), then the fresh ones (``thresholds``
-        as in :func:`feature_row`)."""
-        return [*self.kept, *(feature_row(fid, f, thresholds) for fid, f in self.fresh)]
+        as in :func:`feature_row`) but those below the confidence floor
+        (:func:`pipeline.fusion.confidence.is_kept`): this is the whole release (an area's rows
+        are filtered when the release is finished, since later areas stitch against them)."""
+        fresh = (feature_row(fid, f, thresholds) for fid, f in self.fresh)
+        return [*self.kept, *(r for r in fresh if r.in_release(thresholds))]
 
 
 def plan_full_release(

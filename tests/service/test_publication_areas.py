@@ -26,12 +26,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import shapely
+from sqlalchemy import update
 
 from db import queries as q
 from db.migrate import upgrade
-from db.models import ReleaseKind, ReleaseStatus
+from db.models import MapFeature, ReleaseKind, ReleaseStatus
 from db.session import make_engine, session_factory
-from pipeline.core.elements import element_geometry
+from pipeline.core.elements import Category, element_geometry
+from pipeline.fusion.confidence import MIN_CONFIDENCE
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.release.diff import diff_releases
@@ -143,6 +145,32 @@ def test_a_rerun_area_is_rebuilt_not_doubled(databases: tuple[str, str, list[Til
     reference, _ = _by_area(url, jobs, 4)
     d = diff_releases(_elements(url, reference), _elements(url, rid), tolerance_m=0.05)
     assert not d.added and not d.removed and not d.moved
+
+
+def test_finishing_a_release_drops_the_features_below_the_confidence_floor(
+    databases: tuple[str, str, list[TileJob]], tmp_path: Path
+) -> None:
+    """Only when every area is written (later areas stitch against the rows), and only under a
+    publish rule: without one the scores are raw and every feature stays."""
+    _, areas_url, jobs = databases
+    counts = {}
+    for rule in ({}, {Category.BOUNDARY: 0.5}):
+        path = tmp_path / f"floor{len(rule)}.sqlite"
+        shutil.copy(areas_url.removeprefix("sqlite:///"), path)
+        sessions = session_factory(make_engine(f"sqlite:///{path}"))
+        rid = start_release(sessions, REGION, ReleaseKind.FULL, "vote", None)
+        for area in release_areas(jobs, 4):
+            publish_area(sessions, REGION, rid, area, "vote", rule)
+        with sessions.begin() as s:  # three weak features (vote scores are >= 0.5)
+            weak = [r.feature_id for r in q.features_of_release(s, rid)][:3]
+            s.execute(update(MapFeature).where(MapFeature.feature_id.in_(weak)).values(confidence=MIN_CONFIDENCE / 2))
+        stats = finish_full_release(sessions, REGION, rid, jobs, None, 0.0, thresholds=rule)
+        with sessions() as s:
+            left = {r.feature_id for r in q.features_of_release(s, rid)}
+        counts[len(rule)] = (stats.n_features + stats.n_provisional, len(left), bool(set(weak) & left))
+    (n_raw, left_raw, weak_raw), (n_rule, left_rule, weak_rule) = counts[0], counts[1]
+    assert n_raw == left_raw and weak_raw
+    assert n_rule == left_rule == left_raw - 3 and not weak_rule
 
 
 def _publish_retrying(sessions, rid: int, area: list[TileJob]) -> int:  # type: ignore[no-untyped-def]

@@ -11,6 +11,7 @@ from pipeline.change.config import FreshnessConfig
 from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
+from pipeline.fusion.confidence import MIN_CONFIDENCE
 from pipeline.fusion.driver import fuse_tiles
 from pipeline.fusion.vote import VoteFusion
 from pipeline.raster.payloads import tile_payloads
@@ -77,6 +78,35 @@ def test_features_below_their_threshold_go_to_the_provisional_layer() -> None:
     assert [r.category for r in strict.features if r.provisional] == [Category.DIVIDER.value]
     assert [e.category for e in strict.map().elements] == [Category.PED_CROSSING]
     assert [e.category for e in strict.provisional().elements] == [Category.DIVIDER]
+
+
+def test_features_below_the_confidence_floor_are_dropped_once_every_area_is_stitched() -> None:
+    """A feature the publish rule calls less likely real than MIN_CONFIDENCE is in neither layer,
+    decided for the stitched feature: a line over three publication areas whose pieces lie on
+    both sides of the floor is kept or dropped as one."""
+    inputs = tile_inputs(tours(), GRID)
+    rule = {Category.BOUNDARY: 0.5}
+
+    def built(middle: float, sides: float) -> list[str]:
+        """The release's categories, the divider scored ``middle`` in KEY and ``sides`` elsewhere."""
+        cache: dict = {}  # type: ignore[type-arg]
+        build_full_release(inputs, GRID, VoteFusion(), thresholds={}, cache=cache)
+        for (key, ids), out in cache.items():
+            score = middle if key == KEY else sides
+            els = [
+                e.with_evidence(score, e.n_tours, e.n_sensed) if e.category is Category.DIVIDER else e
+                for e in out.elements
+            ]
+            cache[(key, ids)] = FusedOutput(els, out.changes)
+        release = build_full_release(inputs, GRID, VoteFusion(), thresholds=rule, cache=cache, area_tiles=1)
+        return sorted(r.category for r in release.features)
+
+    assert built(MIN_CONFIDENCE / 2, MIN_CONFIDENCE / 2) == ["ped_crossing"]
+    assert built(3 * MIN_CONFIDENCE, MIN_CONFIDENCE / 2) == [
+        "divider",
+        "ped_crossing",
+    ]  # one feature: the mean over its length is above the floor
+    assert built(MIN_CONFIDENCE / 2, 3 * MIN_CONFIDENCE) == ["divider", "ped_crossing"]
 
 
 def test_a_rebuild_of_the_same_data_is_the_same_release() -> None:

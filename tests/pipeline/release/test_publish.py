@@ -8,6 +8,7 @@ import shapely
 
 from pipeline.core.elements import Category, MapElement
 from pipeline.core.tiles import TileGrid, TileKey
+from pipeline.fusion.confidence import MIN_CONFIDENCE
 from pipeline.release.feature_ids import new_feature_id
 from pipeline.release.publish import (
     PublishPlan,
@@ -126,6 +127,19 @@ def test_features_below_their_categorys_publish_threshold_are_provisional() -> N
     rows = {r.category: r for r in plan.rows({Category.BOUNDARY: 0.5, Category.DIVIDER: 0.8})}
     assert rows["boundary"].provisional
     assert not rows["divider"].provisional and not rows["ped_crossing"].provisional
+
+
+def test_features_below_the_confidence_floor_are_in_neither_layer() -> None:
+    tiles = fused_tiles()
+    tiles[D] = [el(Category.BOUNDARY, (160.0, 10.0), (200.0, 10.0), score=MIN_CONFIDENCE - 0.01, drawn=1, sensed=5)]
+    plan = plan_full_release(tiles, GRID, [])
+    assert {r.category for r in plan.rows({Category.BOUNDARY: 0.5})} == {"divider", "ped_crossing"}
+    assert {r.category for r in plan.rows(ALL)} == {"divider", "ped_crossing", "boundary"}  # raw scores: no floor
+    tiles[D] = [el(Category.BOUNDARY, (160.0, 10.0), (200.0, 10.0), score=MIN_CONFIDENCE, drawn=1, sensed=5)]
+    (boundary,) = [
+        r for r in plan_full_release(tiles, GRID, []).rows({Category.BOUNDARY: 0.5}) if r.category == "boundary"
+    ]
+    assert boundary.provisional  # at the floor: kept, in the provisional layer
 
 
 def test_release_areas_group_tiles_in_sweep_order() -> None:
