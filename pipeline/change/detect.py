@@ -25,7 +25,8 @@ against the place's own rate as its record so far predicts it, with a Beta prior
 (how far places differ) is estimated from the tile's pieces (:func:`_removal_llr`,
 :func:`piece_prior_tours`): a place the tours miss on every pass (an occlusion) makes each miss
 weaker evidence, and a chance run of hits does not make the next misses stronger evidence than
-the data support. An addition's ``q`` is the place's own where it draws more ghosts than the
+the data support; a few places of a rate of their own among places alike are a mixture
+(:func:`own_rate_share`). An addition's ``q`` is the place's own where it draws more ghosts than the
 class. A removal whose post-change tours still draw the piece more often than ghosts
 explain is refused (:func:`_drawn_too_often`). A move (an old place empties, a new one
 within ``moved_within_m`` fills) is also tested jointly, each tour adding both places' evidence
@@ -57,7 +58,7 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 from scipy.spatial.distance import cdist
-from scipy.special import gammaln
+from scipy.special import betaln, gammaln
 from scipy.stats import binom
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
@@ -97,6 +98,9 @@ _OUTLIER_SHARE_BOUNDS = (0.01, 0.5)
 #: Bounds of the estimated prior strength of a place's own hit rate, tours: at the upper bound a
 #: place's record barely moves its rate (places alike); at the lower, a few tours set it.
 _PRIOR_TOURS_BOUNDS = (2.0, 200.0)
+#: Bounds of the share of places with a hit rate of their own (:func:`own_rate_share`): never 0,
+#: which would weigh the misses of a place the source sees badly as if it were an average one.
+_OWN_RATE_SHARE_BOUNDS = (0.01, 0.5)
 
 
 class ChangeKind(StrEnum):
@@ -227,11 +231,14 @@ class Rates:
     an absent one), from the pieces' records; ``prior_tours``, how far the places of the class
     differ in ``p``, as the strength (in tours) of the Beta prior that a place's own rate is drawn
     from (:func:`place_prior_tours`): large when every place is drawn at ``p``, small when some
-    are seen far better or worse than others."""
+    are seen far better or worse than others; ``own_share``, the share of places whose rate is
+    their own instead (a prior of :data:`_PRIOR_TOURS_BOUNDS`' lower bound, :func:`own_rate_share`):
+    a few places that the source sees much worse than the rest, among places alike."""
 
     p: float
     q: float
     prior_tours: float = _PRIOR_TOURS
+    own_share: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -264,8 +271,8 @@ def detect_tile_changes(obs: TileObservations, grid: TileGrid, config: Freshness
     margin = np.ones((2 * round(config.stale_margin_m / grid.resolution_m) + 1,) * 2, np.uint8)
     within_px = config.moved_within_m / grid.resolution_m
     min_px = max(1, round(config.min_area_m2 / grid.resolution_m**2))
-    rates = [estimate_rates(r.seen, config) for r in records]
-    priors = piece_prior_tours(records, rates)  # each piece's own: the class's is not needed here
+    rates = tile_rates(records, config)
+    priors = piece_prior_tours(records, rates)  # each piece's own
     offsets = offset_law(records, config)
     for c, category in enumerate(CATEGORIES):
         record = records[c]
@@ -507,10 +514,13 @@ def tile_rates(records: Sequence[PieceRecord], config: FreshnessConfig) -> list[
     """Each class's :class:`Rates` in a tile: ``p`` and ``q`` per class (:func:`estimate_rates`),
     ``prior_tours`` pooled over the classes (:func:`place_prior_tours`): how unevenly a tour source
     sees places is a property of the source and the streets more than of a class, and one class
-    of a tile often has too few elements to tell."""
+    of a tile often has too few elements to tell; ``own_share`` pooled likewise
+    (:func:`own_rate_share`)."""
     rates = [estimate_rates(r.seen, config) for r in records]
     _, excess, pairs = _pooled_dispersion(records, rates)
-    return [replace(c, prior_tours=place_prior_tours(excess, pairs)) for c in rates]
+    w = place_prior_tours(excess, pairs)
+    share = own_rate_share(records, [replace(c, prior_tours=w) for c in rates])
+    return [replace(c, prior_tours=w, own_share=share) for c in rates]
 
 
 def piece_prior_tours(records: Sequence[PieceRecord], rates: Sequence[Rates]) -> list[npt.NDArray[np.float64]]:
@@ -553,6 +563,53 @@ def place_prior_tours(excess: float, pairs: float) -> float:
     if excess <= 0:
         return hi
     return float(min(max(pairs / excess - 1.0, lo), hi))
+
+
+def own_rate_share(records: Sequence[PieceRecord], rates: Sequence[Rates], iterations: int = 30) -> float:
+    """The share of a tile's places whose hit rate is their own, by EM over the pieces' whole
+    records (no change point, :func:`_split`; each weighted by how likely it is a present
+    element's, as in :func:`_dispersion_terms`), pooled over the classes.
+
+    The law of a place's hits: a mixture of the class's places alike (its rate ~ Beta with the
+    strength ``prior_tours``) and, at this share, places of their own rate (a Beta of the lower
+    bound of :data:`_PRIOR_TOURS_BOUNDS`: worth 2 tours). One strength for every place is the
+    method-of-moments average: where nearly every place is drawn at ``p`` it is large, and a
+    piece that the source draws at 0.4 where the class is at 0.7 (the edge of the tours' range, a
+    lane that sees it through traffic) was weighed as a place at 0.7, each miss strong evidence
+    of a removal: false removals under the ghosts family. Bounded by
+    :data:`_OWN_RATE_SHARE_BOUNDS`."""
+    lo_w = _PRIOR_TOURS_BOUNDS[0]
+    terms: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = []
+    weights: list[npt.NDArray[np.float64]] = []
+    for r, c in zip(records, rates, strict=True):
+        sensed = r.seen >= 0
+        n = sensed.sum(axis=0).astype(np.float64)
+        k = ((r.seen == 1) & sensed).sum(axis=0).astype(np.float64)
+        whole = np.array([_split((x[x >= 0] == 1).astype(np.float64)) is None for x in r.seen.T], dtype=bool)
+        log_ratio = k * math.log(c.q / c.p) + (n - k) * math.log((1 - c.q) / (1 - c.p))
+        present = ((n >= 2) & whole) / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
+        alike = _beta_binomial_ll(k, n, c.p, c.prior_tours)
+        own = _beta_binomial_ll(k, n, c.p, lo_w)
+        terms.append((own - alike, present))
+        weights.append(present)
+    lo, hi = _OWN_RATE_SHARE_BOUNDS
+    if not weights or sum(float(w.sum()) for w in weights) <= 1e-9:
+        return lo
+    log_bf = np.concatenate([t for t, _ in terms])
+    present = np.concatenate(weights)
+    share = lo
+    for _ in range(iterations):
+        resp = 1.0 / (1.0 + np.exp(np.clip(-(log_bf + math.log(share / (1 - share))), -50, 50)))
+        share = float(np.clip(np.dot(present, resp) / present.sum(), lo, hi))
+    return share
+
+
+def _beta_binomial_ll(
+    k: npt.NDArray[np.float64], n: npt.NDArray[np.float64], p: float, w: float
+) -> npt.NDArray[np.float64]:
+    """Log probability of a record of ``k`` hits in ``n`` tours, in a given order, when the place's
+    rate is Beta(``w p``, ``w (1 - p)``)."""
+    return betaln(w * p + k, w * (1 - p) + n - k) - betaln(w * p, w * (1 - p))
 
 
 def _dispersion_terms(
@@ -965,11 +1022,23 @@ def _removal_llr(drawn: npt.NDArray[np.bool_], rates: Rates) -> tuple[npt.NDArra
     the product of the ratios from any start is a martingale of mean 1 and Lorden's bound (a false
     alarm at most once per ``e^h`` observations) holds whatever the place's rate. ``w`` from the
     data (:func:`place_prior_tours`) says how much a place's record may move its rate: an
-    occluded place (drawn rarely) makes each miss weak evidence."""
+    occluded place (drawn rarely) makes each miss weak evidence. Where ``w`` is large (places
+    alike), the law is a mixture with places of their own rate at :attr:`Rates.own_share`
+    (:func:`own_rate_share`), and the predictive is the mixture's: a place whose record departs
+    from the class's rate is weighed by its own."""
     hits_before = np.concatenate([[0.0], np.cumsum(drawn, dtype=np.float64)[:-1]])
     tours_before = np.arange(len(drawn), dtype=np.float64)
     w = rates.prior_tours
-    p_t = np.clip((w * rates.p + hits_before) / (w + tours_before), 2 * rates.q, _RATE_BOUNDS[1])
+    p_t = (w * rates.p + hits_before) / (w + tours_before)
+    if rates.own_share > 0:
+        # the mixture's predictive: each component's, weighed by its posterior after the record so far
+        w_own = _PRIOR_TOURS_BOUNDS[0]
+        log_odds = _beta_binomial_ll(hits_before, tours_before, rates.p, w_own) - _beta_binomial_ll(
+            hits_before, tours_before, rates.p, w
+        )
+        own = 1.0 / (1.0 + np.exp(-np.clip(log_odds + math.log(rates.own_share / (1 - rates.own_share)), -50, 50)))
+        p_t = (1 - own) * p_t + own * (w_own * rates.p + hits_before) / (w_own + tours_before)
+    p_t = np.clip(p_t, 2 * rates.q, _RATE_BOUNDS[1])
     llr = np.where(drawn, np.log(rates.q / p_t), np.log((1 - rates.q) / (1 - p_t)))
     return llr, p_t
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import shapely
@@ -13,6 +15,7 @@ from pipeline.change.detect import (
     TileChange,
     detect_tile_changes,
     estimate_rates,
+    piece_changes,
     tile_rates,
 )
 from pipeline.core.elements import Category
@@ -296,6 +299,38 @@ def _records(k_hits: np.ndarray, n_tours: int) -> list[PieceRecord]:
     empty = PieceRecord(np.zeros((2, 2), np.int32), none, none, np.zeros(0, np.intp))
     one = PieceRecord(np.zeros((2, 2), np.int32), seen, seen.copy(), np.arange(len(k_hits), dtype=np.intp))
     return [empty, one, empty]
+
+
+def test_a_place_the_source_sees_badly_is_weighed_by_its_own_rate() -> None:
+    """Among places alike (drawn at 0.7, so the Beta prior is at its upper bound), a place drawn
+    at 0.43 for 42 tours and at 0.17 for 36 more (a record seen under the ghosts family) is no
+    removal: it was always seen badly, and a few of its later tours still drew it. (Weighed as a
+    place at 0.7, its misses made 16 nats.) A place drawn at 0.7 that empties is still found, in
+    about the bound h / I tours and at most 2 more than the law without places of their own rate."""
+    rng = np.random.default_rng(3)
+    config = FreshnessConfig()
+    k = np.concatenate([rng.binomial(78, 0.7, 300), rng.binomial(78, 0.07, 100), [0]])  # places, ghosts
+    records = _records(k, 78)
+    # the record of the false removal under the ghosts family (the quick city, night 7; sensing tours)
+    badly = ".D..D.D..DDD....D...D.D..D..DD.D...DDD..DD......D........DD..D..D............D"
+    records[1].seen[:, -1] = [c == "D" for c in badly]
+    rates = tile_rates(records, config)[1]
+    assert rates.prior_tours >= 50.0 and rates.own_share == pytest.approx(0.01, abs=0.02)
+    h = 15.0
+    seen = records[1].seen[:, -1:]
+    assert piece_changes(seen, rates, h, config, np.array([rates.prior_tours])) == []
+    without = piece_changes(seen, replace(rates, own_share=0.0), h, config, np.array([rates.prior_tours]))
+    assert [c.kind for c in without] == [ChangeKind.REMOVED]  # the old law: a false removal
+    delays: dict[float, list[int]] = {rates.own_share: [], 0.0: []}  # tours after the removal
+    for _ in range(20):
+        emptied = np.concatenate([rng.random(42) < 0.7, rng.random(36) < rates.q]).astype(np.int8)[:, None]
+        for share, found in delays.items():
+            mine = replace(rates, own_share=share)
+            found.append(next(t for t in range(1, 37) if piece_changes(emptied[: 42 + t], mine, h, config)))
+    p, q = rates.p, rates.q
+    info = q * np.log(q / p) + (1 - q) * np.log((1 - q) / (1 - p))  # nats per tour after a removal
+    assert np.median(delays[rates.own_share]) <= 1.3 * h / info
+    assert np.median(delays[rates.own_share]) <= np.median(delays[0.0]) + 2
 
 
 def test_how_far_places_differ_is_estimated_from_the_elements() -> None:
