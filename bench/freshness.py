@@ -470,22 +470,34 @@ def _listed(change: WorldChange, rows: Sequence[ChangeRow]) -> bool:
 
 
 def _drawn_old(change: WorldChange, published: VectorMap) -> bool:
-    """The map still draws an element the change removed: a feature of its class covers at least
-    half of it within ``2 x KEEP_M`` (1 m; a moved line's new place is at least 0.5 m away)."""
+    """The map still draws what the change removed: features of its class run along at least half
+    of the old geometry's changed part, nearer to it than to the new one.
+
+    The changed part is where the old geometry lies more than ``KEEP_M`` from the change's new
+    geometry of its class (a moved stretch of a long curb: the stretch, not the curb, whose
+    unchanged rest any map draws; a removal: all of it). A feature runs along it when it lies
+    within half the changed part's distance to the new geometry (a feature on the new course is
+    farther), at most ``2 x KEEP_M`` (1 m)."""
     for gone in change.removed:
+        shape = element_geometry(gone)
+        old = shape.boundary if gone.category.is_polygon else shape
+        within = 2 * KEEP_M
+        new = [element_geometry(e) for e in change.added if e.category is gone.category]
+        if new:
+            moved_to = shapely.union_all(new)
+            old = shapely.difference(old, shapely.buffer(moved_to, KEEP_M))
+            if shapely.length(old) <= 0:
+                continue  # moved by less than the metric's tolerance: either drawing is right
+            within = min(within, 0.5 * float(shapely.distance(old, moved_to)))
         near = [
             element_geometry(e)
             for e in published.elements
-            if e.category is gone.category and shapely.distance(element_geometry(e), element_geometry(gone)) < 1.0
+            if e.category is gone.category and shapely.distance(element_geometry(e), old) < 2 * KEEP_M
         ]
         if not near:
             continue
-        shape = element_geometry(gone)
-        covered = shapely.intersection(
-            shape.boundary if gone.category.is_polygon else shape, shapely.buffer(shapely.union_all(near), 2 * KEEP_M)
-        )
-        whole = shapely.length(shape.boundary if gone.category.is_polygon else shape)
-        if whole > 0 and shapely.length(covered) >= 0.5 * whole:
+        covered = shapely.intersection(old, shapely.buffer(shapely.union_all(near), within))
+        if shapely.length(covered) >= 0.5 * shapely.length(old):
             return True
     return False
 

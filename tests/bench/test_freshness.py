@@ -5,11 +5,21 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from bench.freshness import FreshnessScenario, freshness_scenarios, markdown_report, run_freshness, write_freshness
+from bench.freshness import (
+    FreshnessScenario,
+    _drawn_old,
+    freshness_scenarios,
+    markdown_report,
+    run_freshness,
+    write_freshness,
+)
 from pipeline.change.config import FreshnessConfig
+from pipeline.core.elements import Category, MapElement, VectorMap
 from pipeline.fusion.vote import VoteFusion
+from pipeline.sim.changes import ChangeKind, WorldChange
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 
@@ -43,6 +53,28 @@ def test_a_tiny_run_reports_every_change_and_scores_both_maps(tmp_path: Path) ->
     assert f"| {n_old} of {n_listed} |" in report
     js, md = write_freshness([result], FreshnessConfig(), tmp_path)
     assert json.loads(js.read_text())["results"][0]["scenario"] == "tiny" and md.read_text().startswith("# Freshness")
+
+
+def test_a_place_is_drawn_the_old_way_where_its_changed_part_is() -> None:
+    """A curb 100 m long whose middle 20 m moved 0.8 m: a map of the new curb does not draw it the
+    old way (its unchanged 80 m lie on the old course too); a map of the old curb does. A removed
+    crossing is drawn the old way while the map has it."""
+    old = np.array([[0.0, 0.0], [100.0, 0.0]])
+    new = np.array([[0.0, 0.0], [38.0, 0.0], [40.0, 0.8], [60.0, 0.8], [62.0, 0.0], [100.0, 0.0]])
+    moved = WorldChange(
+        ChangeKind.BOUNDARY_MOVED, 0, (MapElement(Category.BOUNDARY, old),), (MapElement(Category.BOUNDARY, new),)
+    )
+
+    def drawn(*lines: np.ndarray) -> VectorMap:
+        return VectorMap("EPSG:32632", [MapElement(Category.BOUNDARY, xy) for xy in lines])
+
+    assert not _drawn_old(moved, drawn(new + [0.0, 0.1]))  # drawn on the new course, 0.1 m off
+    assert _drawn_old(moved, drawn(old + [0.0, 0.1]))
+    assert not _drawn_old(moved, drawn())
+    square = np.array([[0.0, 0.0], [4.0, 0.0], [4.0, 6.0], [0.0, 6.0]])
+    removed = WorldChange(ChangeKind.CROSSING_REMOVED, 0, (MapElement(Category.PED_CROSSING, square),))
+    assert _drawn_old(removed, VectorMap("EPSG:32632", [MapElement(Category.PED_CROSSING, square + 0.3)]))
+    assert not _drawn_old(removed, VectorMap("EPSG:32632", []))
 
 
 def test_scenarios_on_a_named_map_and_under_held_out_noise_families() -> None:
