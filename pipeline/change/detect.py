@@ -567,7 +567,7 @@ def place_prior_tours(excess: float, pairs: float) -> float:
 
 def own_rate_share(records: Sequence[PieceRecord], rates: Sequence[Rates], iterations: int = 30) -> float:
     """The share of a tile's places whose hit rate is their own, by EM over the pieces' whole
-    records (no change point, :func:`_split`; each weighted by how likely it is a present
+    records (no change point, :func:`_splits`; each weighted by how likely it is a present
     element's, as in :func:`_dispersion_terms`), pooled over the classes.
 
     The law of a place's hits: a mixture of the class's places alike (its rate ~ Beta with the
@@ -585,7 +585,7 @@ def own_rate_share(records: Sequence[PieceRecord], rates: Sequence[Rates], itera
         sensed = r.seen >= 0
         n = sensed.sum(axis=0).astype(np.float64)
         k = ((r.seen == 1) & sensed).sum(axis=0).astype(np.float64)
-        whole = np.array([_split((x[x >= 0] == 1).astype(np.float64)) is None for x in r.seen.T], dtype=bool)
+        whole = ~_splits(r.seen)[0]
         log_ratio = k * math.log(c.q / c.p) + (n - k) * math.log((1 - c.q) / (1 - c.p))
         present = ((n >= 2) & whole) / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
         alike = _beta_binomial_ll(k, n, c.p, c.prior_tours)
@@ -618,7 +618,7 @@ def _dispersion_terms(
     """Per piece of one class (its record in ``seen`` (T, P)): the excess of its squared
     deviation from ``n p`` over the binomial's, and ``p (1 - p)`` times its pairs of tours, each
     weighted by how likely the record is a present element's rather than a ghost's. Records with
-    a change point (:func:`_split`) or of fewer than two tours count 0.
+    a change point (:func:`_splits`) or of fewer than two tours count 0.
 
     Pieces, not elements, because the test runs on pieces: an element's record (drawn where any
     of its pieces was) varies with how much of it a tour covered, which its pieces do not. The
@@ -630,7 +630,7 @@ def _dispersion_terms(
     k = ((seen == 1) & sensed).sum(axis=0).astype(np.float64)
     # a record with a change point is left out: a changed element is not a place of another rate
     # (this leaves out a chance run too, which errs towards places alike)
-    whole = np.array([_split((x[x >= 0] == 1).astype(np.float64)) is None for x in seen.T], dtype=bool)
+    whole = ~_splits(seen)[0]
     use = ((n >= 2) & whole).astype(np.float64)
     log_ratio = k * math.log(q / p) + (n - k) * math.log((1 - q) / (1 - p))
     present = use / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
@@ -640,37 +640,51 @@ def _dispersion_terms(
 
 def _segments(seen: npt.NDArray[np.int8]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """(hits, observations) of each piece's two segments, split where two Bernoulli rates fit the
-    record best (:func:`_split`; a record it does not split is one segment); flat arrays."""
-    hits: list[float] = []
-    counts: list[float] = []
-    for piece in range(seen.shape[1]):
-        x = seen[:, piece]
-        drawn = (x[x >= 0] == 1).astype(np.float64)
-        split = _split(drawn)
-        if split is None:
-            hits.append(float(drawn.sum()))
-            counts.append(float(len(drawn)))
-        else:
-            hits += [split[0], split[2]]
-            counts += [split[1], split[3]]
-    return np.array(hits), np.array(counts)
+    record best (:func:`_splits`; a record it does not split is one segment); flat arrays, piece
+    after piece."""
+    split, (k1, n1, k2, n2) = _splits(seen)
+    width = 1 + split.astype(np.intp)
+    start = np.cumsum(width) - width
+    hits, counts = np.empty(int(width.sum())), np.empty(int(width.sum()))
+    hits[start], counts[start] = k1, n1
+    hits[start[split] + 1], counts[start[split] + 1] = k2[split], n2[split]
+    return hits, counts
 
 
-def _split(drawn: npt.NDArray[np.float64]) -> tuple[float, float, float, float] | None:
-    """(hits, observations) before and after the point where two Bernoulli rates fit one record
-    best, when they fit better than one rate by more than the extra parameters cost (BIC: a rate
-    and a change point, ``1.5 ln m``), else None: an unchanged record stays whole."""
-    m = len(drawn)
-    if m < 2:
-        return None
-    cum = np.cumsum(drawn)
-    j = np.arange(1, m)  # observations before the split
-    k1, k2 = cum[:-1], cum[-1] - cum[:-1]
-    ll = _bernoulli_ll(k1, j) + _bernoulli_ll(k2, m - j)
-    best = int(np.argmax(ll))
-    if ll[best] - _bernoulli_ll(cum[-1:], np.array([m]))[0] < 1.5 * math.log(m):
-        return None
-    return float(k1[best]), float(j[best]), float(k2[best]), float(m - j[best])
+def _splits(
+    seen: npt.NDArray[np.int8],
+) -> tuple[npt.NDArray[np.bool_], tuple[npt.NDArray[np.float64], ...]]:
+    """Per piece of ``seen`` (T, P): whether its record (the tours that sensed it, in order) has
+    a change point, and (hits, observations) before and after it (a record without one: the whole
+    record, then zeros). The point is where two Bernoulli rates fit the record best; it counts
+    when they fit better than one rate by more than the extra parameters cost (BIC: a rate and a
+    change point, ``1.5 ln m`` for ``m`` observations), so an unchanged record stays whole. All
+    pieces at once: the records are packed to the top of their columns."""
+    sensed = seen >= 0
+    m = sensed.sum(axis=0).astype(np.float64)
+    order = np.argsort(~sensed, axis=0, kind="stable")
+    cum = np.cumsum(np.take_along_axis(seen == 1, order, axis=0), axis=0, dtype=np.float64)
+    total = cum[-1] if len(cum) else np.zeros(seen.shape[1])
+    n_pieces = seen.shape[1]
+    if seen.shape[0] < 2 or n_pieces == 0:
+        zeros = np.zeros(n_pieces)
+        return np.zeros(n_pieces, dtype=bool), (total, m, zeros, zeros)
+    j = np.arange(1, seen.shape[0], dtype=np.float64)[:, None]  # observations before the point
+    valid = j < m[None, :]
+    k1, k2 = cum[:-1], total[None, :] - cum[:-1]
+    ll = _bernoulli_ll(k1, np.where(valid, j, 1.0)) + _bernoulli_ll(k2, np.where(valid, m - j, 1.0))
+    ll = np.where(valid, ll, -np.inf)
+    best = np.argmax(ll, axis=0)
+    cols = np.arange(n_pieces)
+    gain = ll[best, cols] - _bernoulli_ll(total, np.maximum(m, 1.0))
+    split = (m >= 2) & (gain >= 1.5 * np.log(np.maximum(m, 2.0)))
+    n1 = best + 1.0
+    return split, (
+        np.where(split, k1[best, cols], total),
+        np.where(split, n1, m),
+        np.where(split, k2[best, cols], 0.0),
+        np.where(split, m - n1, 0.0),
+    )
 
 
 def _bernoulli_ll(k: npt.NDArray[np.float64], n: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
