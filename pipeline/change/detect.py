@@ -101,6 +101,8 @@ _PRIOR_TOURS_BOUNDS = (2.0, 200.0)
 #: Bounds of the share of places with a hit rate of their own (:func:`own_rate_share`): never 0,
 #: which would weigh the misses of a place the source sees badly as if it were an average one.
 _OWN_RATE_SHARE_BOUNDS = (0.01, 0.5)
+#: The prior strength of a place of its own rate, tours: the lower bound of the places' prior.
+_OWN_RATE_PRIOR_TOURS = _PRIOR_TOURS_BOUNDS[0]
 
 
 class ChangeKind(StrEnum):
@@ -232,7 +234,7 @@ class Rates:
     differ in ``p``, as the strength (in tours) of the Beta prior that a place's own rate is drawn
     from (:func:`place_prior_tours`): large when every place is drawn at ``p``, small when some
     are seen far better or worse than others; ``own_share``, the share of places whose rate is
-    their own instead (a prior of :data:`_PRIOR_TOURS_BOUNDS`' lower bound, :func:`own_rate_share`):
+    their own instead (a prior worth :data:`_OWN_RATE_PRIOR_TOURS`, :func:`own_rate_share`):
     a few places that the source sees much worse than the rest, among places alike."""
 
     p: float
@@ -568,38 +570,31 @@ def place_prior_tours(excess: float, pairs: float) -> float:
 def own_rate_share(records: Sequence[PieceRecord], rates: Sequence[Rates], iterations: int = 30) -> float:
     """The share of a tile's places whose hit rate is their own, by EM over the pieces' whole
     records (no change point, :func:`_splits`; each weighted by how likely it is a present
-    element's, as in :func:`_dispersion_terms`), pooled over the classes.
+    element's: :func:`_whole_records`), pooled over the classes.
 
     The law of a place's hits: a mixture of the class's places alike (its rate ~ Beta with the
-    strength ``prior_tours``) and, at this share, places of their own rate (a Beta of the lower
-    bound of :data:`_PRIOR_TOURS_BOUNDS`: worth 2 tours). One strength for every place is the
+    strength ``prior_tours``) and, at this share, places of their own rate (a Beta worth
+    :data:`_OWN_RATE_PRIOR_TOURS`, 2 tours). One strength for every place is the
     method-of-moments average: where nearly every place is drawn at ``p`` it is large, and a
     piece that the source draws at 0.4 where the class is at 0.7 (the edge of the tours' range, a
     lane that sees it through traffic) was weighed as a place at 0.7, each miss strong evidence
     of a removal: false removals under the ghosts family. Bounded by
     :data:`_OWN_RATE_SHARE_BOUNDS`."""
-    lo_w = _PRIOR_TOURS_BOUNDS[0]
-    terms: list[tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]] = []
+    log_bf: list[npt.NDArray[np.float64]] = []  # per piece: log Bayes factor, own rate against alike
     weights: list[npt.NDArray[np.float64]] = []
     for r, c in zip(records, rates, strict=True):
-        sensed = r.seen >= 0
-        n = sensed.sum(axis=0).astype(np.float64)
-        k = ((r.seen == 1) & sensed).sum(axis=0).astype(np.float64)
-        whole = ~_splits(r.seen)[0]
-        log_ratio = k * math.log(c.q / c.p) + (n - k) * math.log((1 - c.q) / (1 - c.p))
-        present = ((n >= 2) & whole) / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
-        alike = _beta_binomial_ll(k, n, c.p, c.prior_tours)
-        own = _beta_binomial_ll(k, n, c.p, lo_w)
-        terms.append((own - alike, present))
+        k, n, present = _whole_records(r.seen, c.p, c.q)
+        own = _beta_binomial_ll(k, n, c.p, _OWN_RATE_PRIOR_TOURS)
+        log_bf.append(own - _beta_binomial_ll(k, n, c.p, c.prior_tours))
         weights.append(present)
     lo, hi = _OWN_RATE_SHARE_BOUNDS
-    if not weights or sum(float(w.sum()) for w in weights) <= 1e-9:
+    present = np.concatenate(weights) if weights else np.zeros(0)
+    if present.sum() <= 1e-9:
         return lo
-    log_bf = np.concatenate([t for t, _ in terms])
-    present = np.concatenate(weights)
+    bf = np.concatenate(log_bf)
     share = lo
     for _ in range(iterations):
-        resp = 1.0 / (1.0 + np.exp(np.clip(-(log_bf + math.log(share / (1 - share))), -50, 50)))
+        resp = 1.0 / (1.0 + np.exp(np.clip(-(bf + math.log(share / (1 - share))), -50, 50)))
         share = float(np.clip(np.dot(present, resp) / present.sum(), lo, hi))
     return share
 
@@ -625,6 +620,18 @@ def _dispersion_terms(
     pieces of one element are not independent, but a ratio of sums is not biased by that; it
     weighs long elements more (measured on the two 800 m benchmark cities: removals found 0-9
     tours sooner than with element records, one false change more in 12 city-nights)."""
+    k, n, present = _whole_records(seen, p, q)
+    var = p * (1 - p)
+    return present * ((k - n * p) ** 2 - n * var), present * n * (n - 1) * var
+
+
+def _whole_records(
+    seen: npt.NDArray[np.int8], p: float, q: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Per piece of one class (its record in ``seen`` (T, P)): hits ``k``, sensing tours ``n``,
+    and how likely the record is a present element's rather than a ghost's (at ``p`` and ``q``),
+    0 for a record with a change point (:func:`_splits`) or of fewer than two tours: what the
+    estimates of how far places differ are made from."""
     sensed = seen >= 0
     n = sensed.sum(axis=0).astype(np.float64)
     k = ((seen == 1) & sensed).sum(axis=0).astype(np.float64)
@@ -633,9 +640,7 @@ def _dispersion_terms(
     whole = ~_splits(seen)[0]
     use = ((n >= 2) & whole).astype(np.float64)
     log_ratio = k * math.log(q / p) + (n - k) * math.log((1 - q) / (1 - p))
-    present = use / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
-    var = p * (1 - p)
-    return present * ((k - n * p) ** 2 - n * var), present * n * (n - 1) * var
+    return k, n, use / (1.0 + np.exp(np.clip(log_ratio, -50, 50)))
 
 
 def _segments(seen: npt.NDArray[np.int8]) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
@@ -1046,7 +1051,7 @@ def _removal_llr(drawn: npt.NDArray[np.bool_], rates: Rates) -> tuple[npt.NDArra
     p_t = (w * rates.p + hits_before) / (w + tours_before)
     if rates.own_share > 0:
         # the mixture's predictive: each component's, weighed by its posterior after the record so far
-        w_own = _PRIOR_TOURS_BOUNDS[0]
+        w_own = _OWN_RATE_PRIOR_TOURS
         log_odds = _beta_binomial_ll(hits_before, tours_before, rates.p, w_own) - _beta_binomial_ll(
             hits_before, tours_before, rates.p, w
         )

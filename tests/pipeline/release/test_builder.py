@@ -102,10 +102,8 @@ def test_features_below_the_confidence_floor_are_dropped_once_every_area_is_stit
         return sorted(r.category for r in release.features)
 
     assert built(MIN_CONFIDENCE / 2, MIN_CONFIDENCE / 2) == ["ped_crossing"]
-    assert built(3 * MIN_CONFIDENCE, MIN_CONFIDENCE / 2) == [
-        "divider",
-        "ped_crossing",
-    ]  # one feature: the mean over its length is above the floor
+    # one feature: the mean of its pieces over its length is above the floor
+    assert built(3 * MIN_CONFIDENCE, MIN_CONFIDENCE / 2) == ["divider", "ped_crossing"]
     assert built(MIN_CONFIDENCE / 2, 3 * MIN_CONFIDENCE) == ["divider", "ped_crossing"]
 
 
