@@ -58,8 +58,7 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 from scipy.spatial.distance import cdist
-from scipy.special import betaln, gammaln
-from scipy.stats import binom
+from scipy.special import bdtrc, betaln, gammaln
 
 from pipeline.change.config import NS_PER_DAY, FreshnessConfig
 from pipeline.core.elements import CATEGORIES, Category, FloatArray
@@ -1068,7 +1067,8 @@ def _drawn_too_often(after: npt.NDArray[np.bool_], q: float) -> bool:
     CUSUM weighs two laws only, present at ``p`` and absent at ``q``; an element whose rate
     merely fell (a run of tours from a lane that sees it badly) drifts towards "absent" when its
     new rate is nearer ``q`` than ``p``, although it is still there."""
-    return bool(binom.sf(int(after.sum()) - 1, len(after), q) < _STILL_DRAWN)
+    # P(X >= drawn) for X ~ Binomial(len(after), q); scipy.special's, not scipy.stats' (a second to import)
+    return bool(bdtrc(int(after.sum()) - 1, len(after), q) < _STILL_DRAWN)
 
 
 def _dating_interval(llr: npt.NDArray[np.float64], reset: int) -> tuple[int, int]:

@@ -17,16 +17,18 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import parse_qs, urlencode
 
 from pipeline.change.config import FreshnessConfig
 from pipeline.core.elements import Category
 from pipeline.fusion.base import FusionMethod
 from pipeline.fusion.confidence import ConfidenceModel, classic_confidence_path, load_confidence
-from pipeline.fusion.gmm import GMMFusion
 from pipeline.fusion.vote import VoteFusion
 from pipeline.vectorize.config import VECTORIZER_VERSION
+
+if TYPE_CHECKING:
+    from pipeline.fusion.gmm import GMMFusion
 
 METHODS = ("gnmap", "gmm", "vote")
 
@@ -90,6 +92,8 @@ def classic_method(name: str, calibrated: bool = True) -> VoteFusion | GMMFusion
     if name == "vote":
         return VoteFusion(confidence=confidence)
     if name == "gmm":
+        from pipeline.fusion.gmm import GMMFusion  # scikit-learn: loaded only for the GMM baseline
+
         return GMMFusion(confidence=confidence)
     raise ValueError(f"{name!r} is not a classic method (vote, gmm)")
 

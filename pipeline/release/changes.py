@@ -11,12 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
 
-from pipeline.change.detect import TileChange
 from pipeline.core.elements import FloatArray
+
+if TYPE_CHECKING:  # the change test (scipy.stats) loads only where changes are detected
+    from pipeline.change.detect import TileChange
 
 
 @dataclass(frozen=True, slots=True)
