@@ -1,5 +1,5 @@
-"""The ``gnmap`` command line: one module per command group (``service``, ``releases``, ``changes``,
-``regions``, ``models``, ``bench``, ``tools``), each registering its parsers and handlers; shared
+"""The ``gnmap`` command line: one module per command group (``service``, ``server``, ``releases``,
+``changes``, ``regions``, ``models``, ``bench``, ``tools``), each registering its parsers and handlers; shared
 arguments and engines in ``common``. Read-only commands never import Prefect; imports are lazy.
 """
 
@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 
 import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
-from cli import bench, changes, models, regions, releases, service, tools
+from cli import bench, changes, models, regions, releases, server, service, tools
 from cli.common import EXIT_REJECTED
 
 __all__ = ["EXIT_REJECTED", "build_parser", "main"]
@@ -19,7 +19,7 @@ __all__ = ["EXIT_REJECTED", "build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
     sub = parser.add_subparsers(dest="command", required=True)
-    for group in (service, releases, changes, regions, models, bench, tools):
+    for group in (service, server, releases, changes, regions, models, bench, tools):
         group.add_parsers(sub)
     return parser
 

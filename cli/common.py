@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -83,24 +87,60 @@ def run_flow(flow: Any, *args: Any, **kwargs: Any) -> Any:
         raise FlowFailedError(f"{type(exc).__name__}: {exc}") from exc
 
 
-def flow_server() -> Any:
-    """Where this command's flow runs report: the Prefect server at ``PREFECT_API_URL``, or one
-    started for the command on loopback, in its own process group led by a guard that stops it
-    when the command dies, SIGKILL included (Prefect's own temporary server outlived a killed
-    command). Local Dask workers report to it as well. Its database is the command's own, in a
-    temporary folder: two commands at once would otherwise run two servers on one SQLite file.
-    Runs that should stay visible go to a configured server (``gnmap serve``'s, or compose's)."""
+#: ``GNMAP_PREFECT_SERVER``: where a command's flow runs report when ``PREFECT_API_URL`` is unset.
+SERVER_MODES = ("background", "temporary")
+
+
+def server_home() -> Path:
+    """The background Prefect server's home: its database and log, under the data directory."""
+    from db.session import data_dir
+
+    return data_dir() / "prefect"
+
+
+def server_mode() -> str:
+    mode = os.environ.get("GNMAP_PREFECT_SERVER", "background")
+    if mode not in SERVER_MODES:
+        raise ValueError(f"GNMAP_PREFECT_SERVER must be one of {', '.join(SERVER_MODES)}, got {mode!r}")
+    return mode
+
+
+def announce_started(record: Any) -> None:
+    print(
+        f"gnmap: started a Prefect server in the background: {record.url} (dashboard), PID {record.pid};"
+        " later commands reuse it, `gnmap server stop` stops it",
+        file=sys.stderr,
+    )
+
+
+@contextmanager
+def flow_server(port: int | None = None) -> Iterator[str | None]:
+    """Where this command's flow runs report, for the ``with`` block (yields the server's
+    dashboard address, or ``None`` for a configured one):
+
+    * the Prefect server at ``PREFECT_API_URL`` when one is configured;
+    * else the data directory's background server (``runtime.prefect_server``), started (on
+      ``port``) if none runs: it outlives the command, so its dashboard link works afterwards and
+      the run history stays;
+    * with ``GNMAP_PREFECT_SERVER=temporary``, a server for this command only, in a temporary
+      folder, stopped with the command (SIGKILL included) by the guard that leads its group.
+
+    Local Dask workers report to the same server."""
     import tempfile
-    from contextlib import contextmanager
 
-    from runtime.prefect_server import configured_or_local_server
+    from runtime.prefect_server import ensure_background_server, local_prefect_server, pointed_at
 
-    @contextmanager
-    def server() -> Any:
-        with tempfile.TemporaryDirectory(prefix="gnmap-prefect-") as home, configured_or_local_server(Path(home)) as s:
-            yield s
-
-    return server()
+    if os.environ.get("PREFECT_API_URL"):
+        yield None
+    elif server_mode() == "temporary":
+        with tempfile.TemporaryDirectory(prefix="gnmap-prefect-") as home, local_prefect_server(Path(home), port) as s:
+            yield s.url
+    else:
+        record, started = ensure_background_server(server_home(), port)
+        if started:
+            announce_started(record)
+        with pointed_at(record.api_url):
+            yield record.url
 
 
 def db_arg(p: argparse.ArgumentParser, *, sub: bool = False) -> None:
@@ -124,6 +164,37 @@ def write_engine(args: argparse.Namespace, migrate: bool = True) -> Any:
     if migrate:
         upgrade(engine)
     return engine
+
+
+def release_engine(args: argparse.Namespace) -> Any:
+    """A migrated engine for the commands that fuse stored tours (``rebuild``, ``refuse``):
+    refused before any server starts when the database does not exist (it is not created) or
+    holds no tours."""
+    from db.session import database_url, session_factory, sqlite_file
+    from service.ingest import stored_tours
+
+    url = database_url(args.db)
+    if (path := sqlite_file(url)) is not None and not path.is_file():
+        raise ValueError(f"no database at {path}: ingest tours first (gnmap ingest FILES)")
+    engine = write_engine(args)
+    if stored_tours(session_factory(engine)) == 0:
+        raise ValueError(f"the database {flow_db_url(engine)} holds no tours: ingest some first (gnmap ingest FILES)")
+    return engine
+
+
+def input_files(paths: list[Path]) -> None:
+    """Refuse, in one line, inputs that are not readable files (a usage error: nothing is ingested
+    and no server starts)."""
+    problems = []
+    for path in paths:
+        if not path.exists():
+            problems.append(f"{path}: no such file")
+        elif path.is_dir():
+            problems.append(f"{path}: is a directory")
+        elif not os.access(path, os.R_OK):
+            problems.append(f"{path}: not readable")
+    if problems:
+        raise ValueError("; ".join(problems))
 
 
 def read_engine(args: argparse.Namespace) -> Any:

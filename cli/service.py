@@ -12,12 +12,14 @@ from cli.common import (
     db_arg,
     flow_db_url,
     flow_server,
+    input_files,
     method_arg,
     model_arg,
     port_number,
     positive_int,
     read_engine,
     region_arg,
+    release_engine,
     resolved_method,
     run_flow,
     tile_workers,
@@ -82,8 +84,9 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--port",
         type=port_number,
-        default=4200,
-        help="port of the local Prefect server started when PREFECT_API_URL is unset",
+        default=None,
+        help="port of the background Prefect server, if this command starts it (PREFECT_API_URL unset;"
+        " default 4200 or, taken, any free port; 0: any free port)",
     )
     region_arg(p, "serve this region only (nightly rebuild and ingest trigger)")
     model_arg(p)
@@ -117,7 +120,6 @@ def _add_db(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
     from db.session import session_factory
-    from flows.service import ingest_flow
     from pipeline.ingest.errors import escaped_text
     from pipeline.ingest.limits import DEFAULT_LIMITS
     from pipeline.ingest.regions import check_crs
@@ -126,6 +128,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     DEFAULT_LIMITS.with_overrides(args.limit)  # usage errors (exit 2) before the flow starts
     if args.crs is not None:
         check_crs(args.crs)
+    input_files([p for p in args.paths if _utf8(str(p))])
     engine = write_engine(args)
     paths = [str(p) for p in args.paths]
     readable = [p for p in paths if _utf8(p)]
@@ -135,6 +138,8 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
             print(f"gnmap: {escaped_text(p, 200)}: file name is not UTF-8, not ingested", file=sys.stderr)
     rows = []
     if readable:
+        from flows.service import ingest_flow  # Prefect: after the checks, so that they answer at once
+
         with flow_server():
             rows = run_flow(ingest_flow, readable, flow_db_url(engine), args.replace, args.crs, args.limit)
     rejected = sum(r.rejected for r in rows) + len(paths) - len(readable)
@@ -154,16 +159,15 @@ def _utf8(text: str) -> bool:
 
 def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import session_factory
-    from flows.service import RegionsFailedError, rebuild_flow, update_flow
-    from service.regions import (
-        region_names,
-    )
+    from service.regions import region_names
 
-    engine = write_engine(args)
+    engine = release_engine(args)
     method = resolved_method(args, engine)
     url = flow_db_url(engine)
     address, workers = tile_workers(args)
     region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
+    from flows.service import RegionsFailedError, rebuild_flow, update_flow  # Prefect: after the checks
+
     with flow_server():
         try:
             if args.incremental:
@@ -196,9 +200,7 @@ def _cmd_release(args: argparse.Namespace) -> int:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from db.session import data_dir
     from flows.serve import ServeConfig, local_timezone_name, serve_forever
-    from runtime.prefect_server import configured_or_local_server
 
     engine = write_engine(args)
     address, workers = tile_workers(args)
@@ -212,9 +214,9 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         train_out=args.train_out,
         region=args.region,
     )
-    with configured_or_local_server(data_dir() / "prefect", args.port) as started:
-        if started is not None:
-            print(f"started a local Prefect server: {started.url} (UI), PID {started.process.pid}")
+    with flow_server(args.port) as dashboard:
+        if dashboard is not None:
+            print(f"serving on the Prefect server {dashboard} (dashboard)")
         serve_forever(config)
     return 0
 

@@ -2,7 +2,7 @@
 
 Resolution order of the database URL: explicit argument (``--db``), ``GNMAP_DB_URL``, then
 ``sqlite:///<data dir>/gnmap.sqlite`` with the data dir from ``GNMAP_DATA_DIR`` (default
-``./data``).
+``./data``). The first two take a URL or the path of a SQLite file.
 
 The password never travels with the URL into a flow run: Prefect stores a run's parameters and
 shows them in its API and UI. Flows get :func:`url_without_password`; the password is in
@@ -30,14 +30,21 @@ def data_dir() -> Path:
 
 
 def database_url(explicit: str | None = None) -> str:
-    """The database URL to use (see module docstring)."""
-    if explicit:
-        return explicit
-    if url := os.environ.get("GNMAP_DB_URL"):
-        return url
+    """The database URL to use (see module docstring). A value without ``://`` is the path of a
+    SQLite file (``--db out/demo/gnmap.sqlite``)."""
+    if url := explicit or os.environ.get("GNMAP_DB_URL"):
+        return url if "://" in url else f"sqlite:///{Path(url).resolve()}"
     path = data_dir() / "gnmap.sqlite"
     path.parent.mkdir(parents=True, exist_ok=True)
     return f"sqlite:///{path}"
+
+
+def sqlite_file(url: str) -> Path | None:
+    """The file of a SQLite URL (``None`` for another backend or an in-memory database)."""
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "sqlite" or parsed.database in (None, "", ":memory:"):
+        return None
+    return Path(parsed.database)
 
 
 #: The environment variable that holds the database password for URLs given without one.

@@ -15,6 +15,9 @@ and its descendants share that group. The guard stops the group (SIGTERM, then S
 * it receives SIGTERM, SIGINT or SIGHUP (the parent's normal stop);
 * or the command exits by itself (the guard then exits with the command's status).
 
+With ``PARENT_PID`` 0 (and ``LIFELINE_FD`` -1) the guard has no parent to follow: it runs a
+background server (``gnmap server start``) until it is signalled, and still stops the whole group.
+
 Why not ``prctl(PR_SET_PDEATHSIG)`` in the child: it is Linux-only, covers only the direct child
 (not the processes it spawns), and fires when the parent *thread* that forked it exits, so a
 server started from a worker thread would die with that thread.
@@ -33,6 +36,9 @@ POLL_S = 0.5
 
 
 def _parent_gone(parent_pid: int, lifeline: int) -> bool:
+    if parent_pid == 0:  # a background server: only a signal or the command's own exit stops it
+        time.sleep(POLL_S)
+        return False
     if os.getppid() != parent_pid:
         return True
     readable, _, _ = select.select([lifeline], [], [], POLL_S)

@@ -330,3 +330,9 @@ def recent_rejections(sessions: sessionmaker[Session], last: int) -> list[Reject
     """The newest ``last`` rejected inputs, newest last."""
     with sessions() as session:
         return q.rejections(session, last=last)
+
+
+def stored_tours(sessions: sessionmaker[Session]) -> int:
+    """How many tours the database holds (every region)."""
+    with sessions() as session:
+        return q.count_tours(session)

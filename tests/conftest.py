@@ -15,6 +15,9 @@ import pytest
 os.environ.setdefault("PREFECT_HOME", tempfile.mkdtemp(prefix="gnmap-prefect-"))
 # Prefect's INFO lines at interpreter exit ("Stopping temporary server") hit pytest's closed streams.
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+# A flow command a test runs without a server of its own (``prefect_api``) gets one that stops with
+# it, not a background server that outlives the suite (tests/runtime/test_background_server.py).
+os.environ.setdefault("GNMAP_PREFECT_SERVER", "temporary")
 
 import pipeline  # noqa: F401  (privacy defaults for everything the tests import)
 from db.session import create_scratch_database, drop_scratch_database, server_reachable

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -115,3 +116,15 @@ def test_a_wal_database_in_a_directory_we_may_not_write_is_read_as_immutable(
     with make_engine(f"sqlite:///{path}", read_only=True).connect() as conn:
         assert conn.execute(text("select x from t")).scalar() == 7
     assert opened[0].endswith("?mode=ro")
+
+
+def test_a_database_given_as_a_path_is_that_sqlite_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from db.session import database_url, sqlite_file
+
+    monkeypatch.chdir(tmp_path)
+    assert database_url("out/demo/gnmap.sqlite") == f"sqlite:///{tmp_path / 'out/demo/gnmap.sqlite'}"
+    monkeypatch.setenv("GNMAP_DB_URL", "x.sqlite")
+    assert database_url() == f"sqlite:///{tmp_path / 'x.sqlite'}"
+    assert database_url("postgresql+psycopg2://u@h/db") == "postgresql+psycopg2://u@h/db"
+    assert sqlite_file(database_url("a.sqlite")) == tmp_path / "a.sqlite"
+    assert sqlite_file("sqlite://") is None and sqlite_file("postgresql+psycopg2://u@h/db") is None

@@ -1,4 +1,5 @@
-"""The temporary Prefect server dies with the process that started it, even by SIGKILL.
+"""A temporary Prefect server (a ``with`` block's, ``GNMAP_PREFECT_SERVER=temporary``) dies with
+the process that started it, even by SIGKILL.
 
 The server runs under ``runtime/_server_guard.py``: the guard tests use ``sleep`` as the command
 (fast); the last test starts a real server through :func:`local_prefect_server` in a child
@@ -204,7 +205,12 @@ def test_a_sigkilled_command_leaves_no_prefect_server(tmp_path: Path) -> None:
 
     tours = tmp_path / "t.jsonl"
     tours.write_text(json.dumps(make_tour("t1")) + "\n")
-    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "GNMAP_DATA_DIR": str(tmp_path / "data")}
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(REPO_ROOT),
+        "GNMAP_DATA_DIR": str(tmp_path / "data"),
+        "GNMAP_PREFECT_SERVER": "temporary",  # a background server outlives its command by design
+    }
     env.pop("PREFECT_API_URL", None)
     gnmap = Path(sys.executable).with_name("gnmap")
     command = subprocess.Popen(
