@@ -119,6 +119,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median is reported")
     m.set_defaults(func=_cmd_bench_model_speed)
+    ov = bsub.add_parser(
+        "overhead", help="a flow command's cost before its work: the background server against one per command"
+    )
+    ov.add_argument("--tours", type=int, default=12, help="tours to ingest (default 12)")
+    ov.add_argument("--repeats", type=int, default=3, help="runs of the no-work command; the median is reported")
+    ov.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for command_overhead.json/.md")
+    ov.set_defaults(func=_cmd_bench_overhead)
     pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
     pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
     pf.add_argument("--backends", nargs="+", default=["sqlite", "postgresql"], choices=["sqlite", "postgresql"])
@@ -248,6 +255,15 @@ def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
     print(report.markdown())
     print(f"wrote {json_path} and {md_path}")
     return 0 if report.reproduced else 1
+
+
+def _cmd_bench_overhead(args: argparse.Namespace) -> int:
+    from bench.command_overhead import run_overhead, write_overhead
+
+    report = run_overhead(tours=args.tours, repeats=args.repeats)
+    write_overhead(report, args.out)
+    print(report.markdown())
+    return 0
 
 
 def _cmd_bench_model_speed(args: argparse.Namespace) -> int:
