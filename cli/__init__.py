@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
 from cli import bench, changes, models, regions, releases, server, service, tools
-from cli.common import EXIT_REJECTED
+from cli.common import EXIT_REJECTED, quiet_prefect_console
 
 __all__ = ["EXIT_REJECTED", "build_parser", "main"]
 
@@ -34,6 +34,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pipeline.fusion.model_card import ModelIntegrityError
 
     args = build_parser().parse_args(argv)
+    quiet_prefect_console(args)
     try:
         return int(args.func(args))
     except (FileNotFoundError, ValueError, ModelIntegrityError) as exc:  # usage or configuration

@@ -79,12 +79,44 @@ class FlowFailedError(RuntimeError):
 
 
 def run_flow(flow: Any, *args: Any, **kwargs: Any) -> Any:
+    """Run ``flow`` with the stages' progress in the terminal; say where its run is on the
+    dashboard, whether it succeeded or failed."""
+    from cli.progress import terminal_progress
     from pipeline.fusion.model_card import ModelIntegrityError
 
+    with terminal_progress():
+        state = flow(*args, return_state=True, **kwargs)
+    _print_run_link(state)
     try:
-        return flow(*args, **kwargs)
+        return state.result()
     except (ValueError, ModelIntegrityError) as exc:  # FileNotFoundError is an OSError: exit 1 already
         raise FlowFailedError(f"{type(exc).__name__}: {exc}") from exc
+
+
+def _print_run_link(state: Any) -> None:
+    api = os.environ.get("PREFECT_API_URL", "")
+    run_id = getattr(getattr(state, "state_details", None), "flow_run_id", None)
+    if api and run_id is not None:
+        from prefect.settings import get_current_settings
+
+        ui = get_current_settings().ui_url or api.rstrip("/").removesuffix("/api")
+        print(f"gnmap: the run on the dashboard: {ui}/runs/flow-run/{run_id}", file=sys.stderr)
+
+
+def verbose_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--verbose",
+        action="store_true",
+        help="also show the flow's task-level log lines here (they are on the dashboard)",
+    )
+
+
+def quiet_prefect_console(args: argparse.Namespace) -> None:
+    """Keep Prefect's task-level INFO lines off the terminal of a flow command run without
+    ``--verbose`` (the dashboard keeps them all: only the console handler's level changes). Set
+    before Prefect is imported, which configures its logging then; an operator's own setting wins."""
+    if hasattr(args, "verbose") and not args.verbose:
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
 
 
 #: ``GNMAP_PREFECT_SERVER``: where a command's flow runs report when ``PREFECT_API_URL`` is unset.

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from cli.common import (
     EXIT_REJECTED,
@@ -24,8 +25,10 @@ from cli.common import (
     run_flow,
     tile_workers,
     tile_workers_args,
+    verbose_arg,
     write_engine,
 )
+from cli.summary import ingest_lines, release_lines
 
 
 def add_parsers(sub: argparse._SubParsersAction) -> None:
@@ -51,6 +54,7 @@ def _add_ingest(sub: argparse._SubParsersAction) -> None:
         help="change a plausibility limit for this ingest, e.g. max_line_extent_m=2000 (docs/tour-format.md)",
     )
     db_arg(p)
+    verbose_arg(p)
     p.set_defaults(func=_cmd_ingest)
 
 
@@ -69,6 +73,8 @@ def _add_rebuild_refuse(sub: argparse._SubParsersAction) -> None:
         region_arg(r, f"{name} this region only")
         db_arg(r)
         tile_workers_args(r)
+        verbose_arg(r)
+        r.add_argument("--json", action="store_true", help="print the full report per region as JSON")
         r.set_defaults(func=_cmd_release, incremental=name == "refuse")
 
 
@@ -100,6 +106,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--city-size-m", type=float, default=400.0)
     p.add_argument("--seed", type=int, default=7)
     method_arg(p)
+    verbose_arg(p)
     p.set_defaults(func=_cmd_demo)
 
 
@@ -142,6 +149,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 
         with flow_server():
             rows = run_flow(ingest_flow, readable, flow_db_url(engine), args.replace, args.crs, args.limit)
+        print("\n".join(ingest_lines(rows)))
     rejected = sum(r.rejected for r in rows) + len(paths) - len(readable)
     if rejected:
         print(f"gnmap: {rejected} input(s) rejected; `gnmap rejections` lists why", file=sys.stderr)
@@ -192,11 +200,18 @@ def _cmd_release(args: argparse.Namespace) -> int:
                     region=args.region,
                 )
         except RegionsFailedError as exc:  # the other regions were published
-            print(json.dumps({name: r.report() for name, r in exc.published.items()}, indent=2))
+            _print_releases(exc.published, args.json)
             print(f"error: {exc}", file=sys.stderr)
             return 1
-    print(json.dumps({name: r.report() for name, r in stats.items()}, indent=2))
+    _print_releases(stats, args.json)
     return 0
+
+
+def _print_releases(stats: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        print(json.dumps({name: r.report() for name, r in stats.items()}, indent=2))
+    else:
+        print("\n".join(release_lines(stats)) or "no region")
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
@@ -225,7 +240,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from flows.demo import demo_flow
 
     with flow_server():
-        run_flow(demo_flow, args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
+        summary = run_flow(demo_flow, args.out, city_size_m=args.city_size_m, city_seed=args.seed, method=args.method)
+    print("\n".join(summary["lines"]))
     return 0
 
 

@@ -72,10 +72,20 @@ def demo_flow(
     (out_dir / "quality.md").write_text(table)
     create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")
     (out_dir / "quality.json").write_text(json.dumps(result.as_dict(), indent=2) + "\n")
-    summary = {"full_release": full.report(), "incremental_release": inc.report(), "quality": result.as_dict()}
-    print("release summary:\n" + json.dumps({"full": full.report(), "incremental": inc.report()}, indent=2))
-    print("quality against the city's ground truth (pixel metric within 0.5 m, %):\n" + table)
-    print(f"{len(elements)} features in the map, {len(rows) - len(elements)} provisional (below the publish threshold)")
     exports = f"{out_dir / 'map.geojson'}, {out_dir / 'map.gpkg'} and their .provisional files"
-    print(f"exports: {exports}; preview: {out_dir / 'preview.png'}")
-    return summary
+    # what `gnmap demo` prints when done (the releases' full reports are the runs' artifacts)
+    lines = [
+        f"city {city.name}: {len(city.elements.elements)} ground-truth elements; {n} + 1 tours simulated",
+        f"releases: {full.release_id} (full, {n} tours), {inc.release_id} (incremental, one tour more)",
+        "quality against the city's ground truth (pixel metric within 0.5 m, %):\n" + table.rstrip(),
+        f"{len(elements)} features in the map, {len(rows) - len(elements)} provisional (below the publish threshold)",
+        f"exports: {exports}; preview: {out_dir / 'preview.png'}",
+    ]
+    for line in lines[1:]:
+        print(line)
+    return {
+        "full_release": full.report(),
+        "incremental_release": inc.report(),
+        "quality": result.as_dict(),
+        "lines": lines,
+    }

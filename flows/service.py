@@ -25,9 +25,7 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 from prefect.artifacts import (
     create_markdown_artifact,
-    create_progress_artifact,
     create_table_artifact,
-    update_progress_artifact,
 )
 from prefect.events import emit_event
 from prefect.futures import as_completed
@@ -35,6 +33,7 @@ from sqlalchemy.exc import DBAPIError, OperationalError
 
 from db.models import ReleaseKind
 from db.session import data_dir, make_engine, session_factory
+from flows.progress import StageProgress
 from flows.runners import cluster_task_runner, pinned_to_worker, worker_addresses
 from pipeline.align.cell_cache import DEFAULT_MAX_BYTES, CellCache
 from pipeline.core.timing import StageTimes, collect_stage_times
@@ -153,7 +152,12 @@ def ingest_flow(
     (:class:`pipeline.ingest.limits.InputLimits`). One :data:`TOURS_INGESTED_EVENT` per region
     whose tiles changed."""
     DEFAULT_LIMITS.with_overrides(limits or [])  # a bad override fails the run before any file
-    rows = [ingest_file_task(db_url, p, replace, crs, limits) for p in paths]
+    progress = StageProgress("ingest", "files", len(paths))
+    rows = []
+    for p in paths:
+        rows.append(ingest_file_task(db_url, p, replace, crs, limits))
+        progress.advance()
+    progress.finish()
     create_table_artifact(key="ingest-summary", table=[r.row() for r in rows], description="Tours ingested per file")
     changed: dict[str, dict[str, int]] = {}
     for r in rows:
@@ -248,9 +252,9 @@ def _align(
     calls = [{"db_url": db_url, "run_id": plan.run_id, "tour_pks": b} for b in batched(plan.to_prepare, PREPARE_BATCH)]
     workers.update(_run_all(runner, prepare_tours_task, calls))
     keys = start_alignment_task(db_url, plan.run_id, warm_start, incremental)
-    artifact = create_progress_artifact(progress=0.0, description=f"alignment run {plan.run_id} ({region}): passes")
     done, reduction = not keys, 0
     max_passes = alignment.SERVICE_ALIGNMENT.max_rounds + 1
+    progress = StageProgress(f"alignment ({region})", "passes", max_passes)  # fewer once it converges
     parts = _block_parts(keys)
     in_tasks_s = passes_s = cache_mb = 0.0
     while not done:
@@ -268,8 +272,8 @@ def _align(
         workers.update(r.worker for r in results)
         step = advance_alignment_task(db_url, plan.run_id)
         done, reduction = step.done, step.reduction
-        update_progress_artifact(artifact_id=artifact, progress=100.0 * min(reduction + 1, max_passes) / max_passes)
-    update_progress_artifact(artifact_id=artifact, progress=100.0)
+        progress.advance(min(reduction + 1, max_passes))
+    progress.finish()
     return AlignmentStats(
         run_id=plan.run_id,
         run=alignment_run_stats_task(db_url, plan.run_id),
@@ -355,8 +359,8 @@ def _publish_by_area(
     each seeing the waves before it), then published in one transaction."""
     t0 = time.perf_counter()
     waves = release_waves(_sessions(db_url), jobs)
-    n_areas, done = sum(map(len, waves)), 0
-    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): areas published")
+    n_areas = sum(map(len, waves))
+    progress = StageProgress(f"release {release_id} ({region})", "areas published", n_areas)
     for wave in waves:
         futures = [
             runner.submit(
@@ -367,8 +371,8 @@ def _publish_by_area(
         ]
         for future in futures:
             future.result()
-            done += 1
-            update_progress_artifact(artifact_id=artifact, progress=100.0 * done / n_areas)
+            progress.advance()
+    progress.finish()
     seconds = time.perf_counter() - t0
     return finish_release_task(db_url, region, release_id, jobs, fusion, seconds, n_areas, len(waves), method)
 
@@ -437,7 +441,7 @@ def _fuse_and_publish(
     t0: float,
 ) -> tuple[FusionStats, PublicationStats]:
     """Fuse the release's tiles on the runner, then publish it (by area, or incrementally)."""
-    artifact = create_progress_artifact(progress=0.0, description=f"release {release_id} ({region}): tiles fused")
+    progress = StageProgress(f"release {release_id} ({region})", "tiles fused", len(jobs))
     fused = cached = 0
     worker_processes: set[str] = set()
     stages = StageTimes()
@@ -447,13 +451,14 @@ def _fuse_and_publish(
         runner.submit(fuse_batch_task, {"db_url": db_url, "region": region, "jobs": b, "method_spec": method})
         for b in batches
     ]
-    for i, future in enumerate(as_completed(futures), start=1):
+    for future in as_completed(futures):
         batch: FusedBatch = future.result()
         fused += batch.fused
         cached += batch.cached
         worker_processes.add(batch.worker)
         stages.merge(batch.stages)
-        update_progress_artifact(artifact_id=artifact, progress=100.0 * i / len(batches))
+        progress.advance(fused + cached)
+    progress.finish()
     totals = stages.as_dict()
     fusion = FusionStats(
         tiles_fused=fused,

@@ -96,7 +96,7 @@ def test_rebuild_cli_on_a_local_dask_cluster(tmp_path: Path, prefect_api, capsys
     tours = tmp_path / "tours.jsonl"
     write_tours_jsonl(simulate_tours(CITY, SimulatorConfig(route_length_m=(200.0, 400.0)), 6, seed=3), tours)
     url = _database(tmp_path, "cli.sqlite", tours)
-    assert main(["rebuild", "--workers", "2", "--method", "vote", "--no-align", "--db", url]) == 0
+    assert main(["rebuild", "--workers", "2", "--method", "vote", "--no-align", "--json", "--db", url]) == 0
     out = capsys.readouterr().out
     stats = json.loads(out[("\n" + out).rindex("\n{") :])[DEFAULT_REGION]  # per region: the one region
     assert stats["tile_workers"] == "2 local Dask workers"

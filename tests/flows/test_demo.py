@@ -23,6 +23,9 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path, prefect_api) -> None:  # t
     assert sum(len(v) for v in layers.values()) == inc["n_features"]
     assert (out / "preview.png").stat().st_size > 1000
     assert Path(full["preview"]).is_file() and Path(inc["preview"]).parent == out / "previews"
+    releases, table = summary["lines"][1], summary["lines"][2]  # what `gnmap demo` prints
+    assert releases.startswith("releases: 1 (full, ") and releases.endswith("2 (incremental, one tour more)")
+    assert table.startswith("quality against the city's ground truth") and "| release 2 (vote) |" in table
     assert summary["quality"]["F1"] > 0.6  # vote on ~5 tours per tile (the bench measures ~0.9)
     # the read-only commands on the demo's database (no Prefect involved)
     from cli import main

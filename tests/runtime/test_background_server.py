@@ -168,8 +168,9 @@ def test_flow_commands_start_the_server_once_and_its_history_outlives_them(tmp_p
     tours = tmp_path / "t.jsonl"
     tours.write_text(json.dumps(make_tour("t1")) + "\n")
     env = {**os.environ, "PYTHONPATH": str(REPO_ROOT), "GNMAP_DATA_DIR": str(tmp_path / "data")}
-    env.pop("PREFECT_API_URL", None)
-    env.pop("GNMAP_PREFECT_SERVER", None)
+    env["PREFECT_LOGGING_LEVEL"] = "INFO"  # as a user has it (the suite's WARNING hides what is checked)
+    for name in ("PREFECT_API_URL", "GNMAP_PREFECT_SERVER", "PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL"):
+        env.pop(name, None)
     home = tmp_path / "data" / "prefect"
     try:
         assert _gnmap(["server", "status"], env, tmp_path).returncode == 1
@@ -183,6 +184,10 @@ def test_flow_commands_start_the_server_once_and_its_history_outlives_them(tmp_p
         second = _gnmap(["ingest", str(tours)], env, tmp_path)
         reuse_s = time.monotonic() - t0
         assert second.returncode == 0 and "started a Prefect server" not in second.stderr
+        # the terminal: the stage's count, the summary line, the run's dashboard link; no task logs
+        assert "gnmap: ingest: files 1/1 in " in second.stderr and "Task run" not in second.stderr
+        assert second.stdout.startswith(f"{tours}: 0 ingested, 1 unchanged")
+        assert f"gnmap: the run on the dashboard: {record.url}/runs/flow-run/" in second.stderr
         assert read_record(home) == record
         runs = _flow_runs(record.api_url)  # after both commands ended
         assert [r["state_type"] for r in runs] == ["COMPLETED", "COMPLETED"], runs
