@@ -169,10 +169,10 @@ def _cmd_release(args: argparse.Namespace) -> int:
     from db.session import session_factory
     from service.regions import region_names
 
+    address, workers = tile_workers(args)  # the arguments first, then the database
     engine = release_engine(args)
     method = resolved_method(args, engine)
     url = flow_db_url(engine)
-    address, workers = tile_workers(args)
     region_names(session_factory(engine), args.region)  # an unknown --region: a clear error, no flow run
     from flows.service import RegionsFailedError, rebuild_flow, update_flow  # Prefect: after the checks
 
