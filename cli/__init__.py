@@ -17,7 +17,14 @@ __all__ = ["EXIT_REJECTED", "build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import PackageNotFoundError, version
+
     parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
+    try:
+        installed = version("gnmap")
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        installed = "unknown (not installed)"
+    parser.add_argument("--version", action="version", version=f"gnmap {installed}")
     sub = parser.add_subparsers(dest="command", required=True)
     for group in (service, server, releases, changes, regions, models, bench, tools):
         group.add_parsers(sub)

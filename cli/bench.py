@@ -33,7 +33,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     ab = bsub.add_parser("alignment-blocks", help="the alignment by spatial blocks against the joint estimate")
     ab.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0], help="city sizes, km^2")
     ab.add_argument("--block-size-m", type=float, default=256.0, help="block edge of the partitioned run, m")
-    ab.add_argument("--seed", type=int, default=0)
+    ab.add_argument("--seed", type=int, default=0, help="seed of the simulated tours")
     ab.set_defaults(func=_cmd_bench_alignment_blocks)
     fa = bsub.add_parser("families", help="vote vs the model under each noise family at its held-out setting")
     fa.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for families.json/.md")
@@ -110,15 +110,34 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_cmd_bench_reproduce)
     m = bsub.add_parser("model-speed", help="ONNX Runtime vs PyTorch eager tiles/s, FLOPs and the FLOP floor")
     m.add_argument("--model", type=Path, default=None, help="ONNX model (default: the shipped default model)")
-    m.add_argument("--out", type=Path, default=Path("docs/results"))
-    m.add_argument("--batch-size", type=int, default=4)
-    m.add_argument("--tours", type=int, default=5)
+    m.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for model_speed.json/.md")
+    m.add_argument("--batch-size", type=int, default=4, help="tiles per model call")
+    m.add_argument("--tours", type=int, default=5, help="tours per tile")
     m.add_argument("--ops", action="store_true", help="also profile kernel time per operator (batch 8 x 12 tours)")
     m.add_argument(
         "--baseline", type=Path, default=None, help="another ONNX file of the network to time in the same rounds"
     )
     m.add_argument("--rounds", type=int, default=5, help="interleaved rounds; the median is reported")
     m.set_defaults(func=_cmd_bench_model_speed)
+    ll = bsub.add_parser(
+        "length-loss", help="where noise-free tours lose ground-truth length: per class and stage, and why"
+    )
+    ll.add_argument(
+        "--map",
+        action="append",
+        default=None,
+        metavar="SPEC",
+        help="this map instead of the held-out ones ('procedural', 'karlsruhe-A', a .osm file, av2:FILE; repeatable)",
+    )
+    ll.add_argument("--method", default="gnmap", help="the method spec (default: the shipped model)")
+    ll.add_argument("--tours", type=int, default=None, help="tours per map (default: about 5 per tile)")
+    ll.add_argument(
+        "--route-length-m", type=float, nargs=2, default=None, metavar=("MIN", "MAX"), help="the tours' length range"
+    )
+    ll.add_argument(
+        "--out", type=Path, default=Path("docs/results/length_loss"), help="directory for length_loss.json/.md/PNGs"
+    )
+    ll.set_defaults(func=_cmd_bench_length_loss)
     ov = bsub.add_parser(
         "overhead", help="a flow command's cost before its work: the background server against one per command"
     )
@@ -128,10 +147,16 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     ov.set_defaults(func=_cmd_bench_overhead)
     pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
     pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
-    pf.add_argument("--backends", nargs="+", default=["sqlite", "postgresql"], choices=["sqlite", "postgresql"])
+    pf.add_argument(
+        "--backends",
+        nargs="+",
+        default=["sqlite", "postgresql"],
+        choices=["sqlite", "postgresql"],
+        help="the databases to run on",
+    )
     pf.add_argument("--dask-size-km2", type=float, default=1.0, help="city for the 1 vs 2 Dask workers run")
     pf.add_argument("--no-dask", action="store_true", help="skip the Dask comparison")
-    pf.add_argument("--seed", type=int, default=21)
+    pf.add_argument("--seed", type=int, default=21, help="seed of the cities and tours")
     pf.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for perf.json/.md/.png")
     pf.add_argument("--render-only", action="store_true", help="re-render perf.md/.png from OUT/perf.json")
     pf.add_argument(
@@ -255,6 +280,34 @@ def _cmd_bench_reproduce(args: argparse.Namespace) -> int:
     print(report.markdown())
     print(f"wrote {json_path} and {md_path}")
     return 0 if report.reproduced else 1
+
+
+def _cmd_bench_length_loss(args: argparse.Namespace) -> int:
+    from bench.length_loss import run_length_loss, write_length_loss
+    from bench.suite import scenarios
+    from pipeline.sim.maps.loading import load_road_map
+
+    if args.map:
+        maps = [(spec, load_road_map(spec)) for spec in args.map]
+    else:  # the quality table's held-out maps
+        maps = [(s.name, s.road_map) for s in scenarios()]
+    reports = []
+    for i, (name, road_map) in enumerate(maps):
+        picture = args.out / f"length_loss_{i}.png"
+        reports.append(
+            run_length_loss(
+                name,
+                road_map,
+                method_spec=args.method,
+                n_tours=args.tours,
+                route_length_m=tuple(args.route_length_m) if args.route_length_m else None,
+                picture=picture,
+            )
+        )
+        print(f"{name}: done ({picture})")
+    write_length_loss(reports, args.out)
+    print((args.out / "length_loss.md").read_text())
+    return 0
 
 
 def _cmd_bench_overhead(args: argparse.Namespace) -> int:

@@ -29,7 +29,7 @@ def _add_models(sub: argparse._SubParsersAction) -> None:
     mo.set_defaults(func=_cmd_models)
     msub = mo.add_subparsers(dest="models_command")
     ap = msub.add_parser("approve", help="trust this model (ONNX file with its card) to run in this database")
-    ap.add_argument("path", type=Path)
+    ap.add_argument("path", type=Path, help="the ONNX model (its card beside it)")
     db_arg(ap, sub=True)
     ap.set_defaults(func=_cmd_models_approve)
     ca = msub.add_parser(
@@ -60,7 +60,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("models/shipped"), help="where the .onnx and card go")
     p.add_argument("--work-dir", type=Path, default=None, help="checkpoints (resumable); default data/train/<name>")
     p.add_argument("--no-pretraining", action="store_true", help="the paper's 'w/o pretraining' ablation")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the training data and the weights")
     p.add_argument("--name", default=None, help="model file stem (default gnmap-<preset>[-nopretrain])")
     p.add_argument("--procedural-only", action="store_true", help="do not use the Karlsruhe training patches")
     set_arg(

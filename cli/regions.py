@@ -24,7 +24,7 @@ def _add_regions(sub: argparse._SubParsersAction) -> None:
     reg.set_defaults(func=_cmd_regions)
     rsub = reg.add_subparsers(dest="regions_command")
     add = rsub.add_parser("add", help="configure a city: a region with an explicit lon/lat box")
-    add.add_argument("name")
+    add.add_argument("name", help="the region's name (e.g. the city)")
     add.add_argument(
         "--bbox",
         type=float,
@@ -37,11 +37,11 @@ def _add_regions(sub: argparse._SubParsersAction) -> None:
     db_arg(add, sub=True)
     add.set_defaults(func=_cmd_regions_add)
     auto = rsub.add_parser("auto-create", help="create a region for a tour in none (on, the default) or reject it")
-    auto.add_argument("state", choices=["on", "off"])
+    auto.add_argument("state", choices=["on", "off"], help="on: a tour in no region creates one; off: it is rejected")
     db_arg(auto, sub=True)
     auto.set_defaults(func=_cmd_regions_auto)
     fr = rsub.add_parser("freshness", help="show or set a region's age rule: window, change test (docs/freshness.md)")
-    fr.add_argument("name")
+    fr.add_argument("name", help="the region")
     set_arg(
         fr,
         "NAME=VALUE",

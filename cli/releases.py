@@ -31,10 +31,10 @@ def _add_releases(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     ex = sub.add_parser("export", help="export a release as GeoJSON or GeoPackage")
-    ex.add_argument("--format", choices=["geojson", "gpkg"], default="geojson")
+    ex.add_argument("--format", choices=["geojson", "gpkg"], default="geojson", help="file format (default geojson)")
     ex.add_argument("--release", type=row_id, default=None, help="default: the latest published release per region")
     region_arg(ex, "the latest release of this region; several regions: one file each, OUT.<region>.<ext>")
-    ex.add_argument("--out", type=Path, required=True)
+    ex.add_argument("--out", type=Path, required=True, help="the map's file; its other layers are written beside it")
     db_arg(ex)
     ex.set_defaults(func=_cmd_export)
 
@@ -43,8 +43,8 @@ def _add_diff(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser(
         "diff", help="features added, removed and moved between two releases (default: each region's latest vs parent)"
     )
-    d.add_argument("release_a", type=row_id, nargs="?")
-    d.add_argument("release_b", type=row_id, nargs="?")
+    d.add_argument("release_a", type=row_id, nargs="?", help="the older release (default: the parent of the latest)")
+    d.add_argument("release_b", type=row_id, nargs="?", help="the newer release (default: each region's latest)")
     region_arg(d, "releases of this region")
     db_arg(d)
     d.set_defaults(func=_cmd_diff)

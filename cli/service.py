@@ -43,7 +43,7 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def _add_ingest(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("ingest", help="validate and store tour files (JSON, JSON Lines, GeoJSON)")
-    p.add_argument("paths", nargs="+", type=Path)
+    p.add_argument("paths", nargs="+", type=Path, help="tour files (gnmap-tour/1 JSON or JSON Lines, GeoJSON)")
     p.add_argument("--replace", action="store_true", help="supersede tours whose content changed")
     p.add_argument("--crs", default=None, help="the CRS of a region this ingest creates (default: the tour's UTM zone)")
     p.add_argument(
@@ -103,8 +103,8 @@ def _add_serve(sub: argparse._SubParsersAction) -> None:
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job on the embedded default (procedural city)")
     p.add_argument("--out", type=Path, default=Path("out/demo"), help="fresh database, exports, preview")
-    p.add_argument("--city-size-m", type=float, default=400.0)
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--city-size-m", type=float, default=400.0, help="edge length of the procedural city, metres")
+    p.add_argument("--seed", type=int, default=7, help="seed of the city and its tours")
     method_arg(p)
     verbose_arg(p)
     p.set_defaults(func=_cmd_demo)

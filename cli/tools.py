@@ -15,12 +15,19 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
 
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate gnmap-tour/1 records on a ground-truth map")
-    p.add_argument("--map", default="procedural", help="'procedural' or a Lanelet2 .osm file")
+    p.add_argument(
+        "--map",
+        default="procedural",
+        help="'procedural', 'karlsruhe-A' to '-D' (Lanelet2 Karlsruhe), a Lanelet2 .osm file, or av2:FILE"
+        " (an Argoverse 2 map archive)",
+    )
     p.add_argument("--city-size-m", type=float, default=600.0, help="procedural city edge length, metres")
-    p.add_argument("--city-seed", type=int, default=7)
+    p.add_argument("--city-seed", type=int, default=7, help="seed of the procedural city")
     p.add_argument("--tours", type=int, default=None, help="number of tours (default: ~5 per tile)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--noise-scale", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the tours (routes, noise)")
+    p.add_argument(
+        "--noise-scale", type=float, default=1.0, help="multiplies every noise of the simulator (0: noise-free tours)"
+    )
     p.add_argument("--out", type=Path, required=True, help="JSON Lines output file")
     p.add_argument("--gt-out", type=Path, default=None, help="also write the ground truth as GeoJSON")
     p.set_defaults(func=_cmd_simulate)
