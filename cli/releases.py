@@ -82,7 +82,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     for region, e in export_releases(read_engine(args), args.release, args.format, args.out, args.region):
         print(f"wrote {e.count} features of region {region} to {e.path}")
         print(f"wrote {e.provisional_count} provisional features (below the publish threshold) to {e.provisional_path}")
-        print(f"wrote {e.changes_count} changes of the world the release detected to {e.changes_path}")
+        where = f"the {e.path.name} layer 'changes'" if e.changes_path == e.path else str(e.changes_path)
+        print(f"wrote {e.changes_count} changes of the world the release detected to {where}")
+        print(f"wrote a picture of the map to {e.preview_path}")
     return 0
 
 

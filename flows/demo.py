@@ -67,7 +67,8 @@ def demo_flow(
     elements = [row.element() for row in rows if not row.provisional]
     pred = VectorMap(city.crs, elements, "release")
     result = evaluate_maps(pred, city.elements, TileGrid(city.crs))
-    render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements)
+    title = f"release {release_id}: the map over the ground truth"
+    render_preview(elements, out_dir / "preview.png", ground_truth=city.elements.elements, title=title)
     table = format_report_table({f"release {release_id} ({method_name(method)})": result})
     (out_dir / "quality.md").write_text(table)
     create_markdown_artifact(key="demo-quality", markdown=table, description="Published release vs ground truth")

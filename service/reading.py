@@ -92,8 +92,10 @@ def resolve_release(
 @dataclass(frozen=True, slots=True)
 class ExportedRelease:
     """What :func:`export_release` wrote: the map (``path``, ``count`` features) and, beside it,
-    the features below their publish threshold (``provisional_path``, ``provisional_count``) and
-    the changes of the world the release detected (``changes_path``, ``changes_count``)."""
+    the features below their publish threshold (``provisional_path``, ``provisional_count``),
+    the changes of the world the release detected (``changes_path``, ``changes_count``: for a
+    GeoPackage, its ``changes`` layer, so ``changes_path`` is ``path``) and a picture of the map
+    (``preview_path``)."""
 
     path: Path
     count: int
@@ -101,12 +103,19 @@ class ExportedRelease:
     provisional_count: int
     changes_path: Path
     changes_count: int
+    preview_path: Path
 
 
 def changes_path(out: Path) -> Path:
-    """Where the changes layer of a release exported to ``out`` goes: ``map.geojson`` or
-    ``map.gpkg`` -> ``map.changes.geojson`` (GeoJSON in either case: a handful of polygons)."""
-    return out.with_name(f"{out.stem}.changes.geojson")
+    """Where the changes layer of a release exported to ``out`` goes: ``map.geojson`` ->
+    ``map.changes.geojson``; a GeoPackage holds it as its ``changes`` layer (``out`` itself), so
+    the two formats exported side by side do not overwrite each other's."""
+    return out if out.suffix.lower() == ".gpkg" else out.with_name(f"{out.stem}.changes.geojson")
+
+
+def preview_path(out: Path) -> Path:
+    """Where the picture of a release exported to ``out`` goes: ``map.geojson`` -> ``map.png``."""
+    return out.with_name(f"{out.stem}.png")
 
 
 def provisional_path(out: Path) -> Path:
@@ -138,12 +147,14 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
     rid = resolve_release(engine, release_id)
     if fmt not in ("geojson", "gpkg"):
         raise ValueError(f"unknown format {fmt!r}; expected geojson or gpkg")
+    out.parent.mkdir(parents=True, exist_ok=True)  # `--out exports/map.gpkg` in a fresh folder
     side = provisional_path(out)
     counts = []
     with session_factory(engine)() as session:
         release = q.get_release(session, rid)
         assert release is not None
         crs = release.crs
+        changes = q.changes_of_release(session, rid)
         for layer, path in ((False, out), (True, side)):
             # streamed from the database into the writer: memory holds one batch, not the release
             features = (
@@ -152,10 +163,13 @@ def export_release(engine: Engine, release_id: int | None, fmt: str, out: Path) 
             if fmt == "geojson":
                 counts.append(export_geojson(features, Projector(crs), path))
             else:
-                counts.append(export_geopackage(features, crs, path))
-        changes = changes_path(out)
-        n_changes = export_changes_geojson(q.changes_of_release(session, rid), Projector(crs), rid, changes)
-    return ExportedRelease(out, counts[0], side, counts[1], changes, n_changes)
+                counts.append(export_geopackage(features, crs, path, None if layer else changes, rid))
+        if fmt == "geojson":
+            export_changes_geojson(changes, Projector(crs), rid, changes_path(out))
+        region = q.get_region_by_id(session, release.region_id)
+    title = f"release {rid}" + (f" ({region.name})" if region is not None else "") + f": {counts[0]:,} features"
+    picture = render_release_preview(engine, rid, preview_path(out), title=title, provisional=False)
+    return ExportedRelease(out, counts[0], side, counts[1], changes_path(out), len(changes), picture)
 
 
 def release_changes_geojson(engine: Engine, release_id: int) -> dict[str, Any]:
@@ -213,13 +227,22 @@ def release_diff(engine: Engine, release_a: int, release_b: int, region: str | N
         return diff_release_streams(a, b)
 
 
-def render_release_preview(engine: Engine, release_id: int, path: Path, max_px: int = 1200) -> Path:
-    """A PNG of a release's features (north up) for dashboards."""
+def render_release_preview(
+    engine: Engine,
+    release_id: int,
+    path: Path,
+    max_px: int = 1200,
+    title: str | None = None,
+    provisional: bool = True,
+) -> Path:
+    """A PNG of a release's features (north up) for dashboards and exports; ``provisional=False``:
+    the map layer only."""
     from pipeline.export.preview import render_preview
 
     with session_factory(engine)() as session:
-        elements = [row.element() for row in q.features_of_release(session, release_id)]
-    return render_preview(elements, path, max_px=max_px)
+        rows = q.features_of_release(session, release_id)
+    elements = [row.element() for row in rows if provisional or not row.provisional]
+    return render_preview(elements, path, max_px=max_px, title=title or f"release {release_id}")
 
 
 def render_change_previews(engine: Engine, release_id: int, path: Path, max_places: int = 6) -> tuple[Path, int]:

@@ -29,7 +29,9 @@ from pyproj.enums import WktVersion
 from pipeline.core.elements import CATEGORIES, Category, FloatArray, MapElement
 from pipeline.core.files import atomic_write
 from pipeline.core.projection import WGS84
+from pipeline.core.tours import utc_text
 from pipeline.export.features import ExportFeature, batches
+from pipeline.release.changes import ChangeRow
 
 #: ``PRAGMA application_id`` of a GeoPackage: ASCII "GPKG".
 GPKG_APPLICATION_ID = 0x47504B47
@@ -64,8 +66,21 @@ class GeoPackageError(ValueError):
     """A file that is not a GeoPackage as :func:`export_geopackage` writes it (the message says why)."""
 
 
-def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | os.PathLike[str]) -> int:
+#: The table of a release's changes of the world (``changes=`` of :func:`export_geopackage`).
+CHANGES_TABLE = "changes"
+
+
+def export_geopackage(
+    features: Iterable[ExportFeature],
+    crs: str,
+    path: str | os.PathLike[str],
+    changes: Sequence[ChangeRow] | None = None,
+    release_id: int | None = None,
+) -> int:
     """Write a release as a GeoPackage 1.3 with one feature table per category, in the region CRS.
+    With ``changes`` (and the ``release_id`` they belong to), also a POLYGON table
+    :data:`CHANGES_TABLE`: one row per change of the world, its outline and the attributes of the
+    GeoJSON changes layer (``docs/exports.md``), so that the GeoPackage holds the release whole.
 
     Tables ``ped_crossing`` (POLYGON), ``divider`` and ``boundary`` (LINESTRING), always all three
     (possibly empty), each with columns ``fid`` (INTEGER PRIMARY KEY), ``geom`` (GeoPackage binary
@@ -116,8 +131,105 @@ def export_geopackage(features: Iterable[ExportFeature], crs: str, path: str | o
             )
         for category in CATEGORIES:
             db.executescript(_rtree_triggers(category.value))
+        if changes is not None:
+            _write_changes(db, changes, srs_id, release_id)
         db.commit()
     return sum(n - 1 for n in next_fid.values())
+
+
+_CHANGE_COLUMNS = (
+    '"category" TEXT NOT NULL, "kind" TEXT NOT NULL, "since" TEXT, "last_before" TEXT, '
+    '"n_before" INTEGER NOT NULL, "n_after" INTEGER NOT NULL, "evidence_nats" REAL NOT NULL, '
+    '"area_m2" REAL NOT NULL, "release" INTEGER, "first_release" INTEGER NOT NULL, "new" INTEGER NOT NULL, '
+    '"tile_ix" INTEGER NOT NULL, "tile_iy" INTEGER NOT NULL'
+)
+
+
+def _write_changes(db: sqlite3.Connection, changes: Sequence[ChangeRow], srs_id: int, release_id: int | None) -> None:
+    """The changes table (POLYGON, with its R-tree), declared in gpkg_contents with its bounds."""
+    table = CHANGES_TABLE
+    db.execute(
+        f'CREATE TABLE "{table}" ("fid" INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, "geom" POLYGON, {_CHANGE_COLUMNS})'
+    )
+    polygons = np.array([shapely.orient_polygons(c.outline) for c in changes], dtype=object)
+    box = shapely.bounds(polygons) if len(polygons) else np.zeros((0, 4))
+    db.execute(
+        "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id,"
+        " min_x, min_y, max_x, max_y) "
+        "VALUES (?, 'features', ?, ?, ?, ?, ?, ?, ?)",
+        (
+            table,
+            table,
+            "GNMap changes of the world the release detected",
+            srs_id,
+            *(
+                [float(box[:, 0].min()), float(box[:, 1].min()), float(box[:, 2].max()), float(box[:, 3].max())]
+                if len(box)
+                else [None] * 4
+            ),
+        ),
+    )
+    db.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', 'POLYGON', ?, 0, 0)", (table, srs_id))
+    db.execute(f'CREATE VIRTUAL TABLE "rtree_{table}_geom" USING rtree(id, minx, maxx, miny, maxy)')
+    db.execute(
+        "INSERT INTO gpkg_extensions VALUES (?, 'geom', 'gpkg_rtree_index', "
+        "'http://www.geopackage.org/spec120/#extension_rtree', 'write-only')",
+        (table,),
+    )
+    if len(polygons):
+        header = np.zeros(len(polygons), dtype=_GP_HEADER)
+        header["magic"] = _GP_MAGIC
+        header["flags"] = _GP_FLAG_LITTLE_ENDIAN | _GP_ENVELOPE_XY
+        header["srs_id"] = srs_id
+        header["envelope"] = box[:, [0, 2, 1, 3]]
+        raw, size = header.tobytes(), _GP_HEADER.itemsize
+        wkb = shapely.to_wkb(polygons, output_dimension=2, byte_order=1)
+        rows = [
+            (
+                i + 1,
+                raw[i * size : (i + 1) * size] + w,
+                c.category,
+                c.kind,
+                utc_text(c.since_ns),
+                utc_text(c.before_ns),
+                c.n_before,
+                c.n_after,
+                float(c.evidence_nats),
+                round(float(c.area_m2), 2),
+                release_id,
+                c.first_release_id,
+                int(c.first_release_id == release_id),
+                c.tile_ix,
+                c.tile_iy,
+            )
+            for i, (w, c) in enumerate(zip(wkb, changes, strict=True))
+        ]
+        db.executemany(f'INSERT INTO "{table}" VALUES ({", ".join("?" * 15)})', rows)
+        db.executemany(
+            f'INSERT INTO "rtree_{table}_geom" VALUES (?, ?, ?, ?, ?)',
+            zip(range(1, len(polygons) + 1), *box[:, [0, 2, 1, 3]].T.tolist(), strict=True),
+        )
+    db.executescript(_rtree_triggers(table))
+
+
+def read_geopackage_changes(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The changes table of a GeoPackage (:func:`export_geopackage` with ``changes``): per row its
+    attributes and ``outline`` (a shapely Polygon, release CRS); empty when the file has none."""
+    uri = f"{Path(path).resolve().as_uri()}?mode=ro"
+    with closing(sqlite3.connect(uri, uri=True)) as db:
+        db.row_factory = sqlite3.Row
+        tables = {r[0] for r in db.execute("SELECT table_name FROM gpkg_contents")}
+        if CHANGES_TABLE not in tables:
+            return []
+        out = []
+        for row in db.execute(f'SELECT * FROM "{CHANGES_TABLE}" ORDER BY fid'):
+            record = dict(row)
+            blob = record.pop("geom")
+            _, offset, _ = parse_gpkg_header(blob)
+            record["outline"] = shapely.from_wkb(blob[offset:])
+            record["new"] = bool(record["new"])
+            out.append(record)
+        return out
 
 
 def read_geopackage(path: str | os.PathLike[str]) -> dict[Category, list[ExportFeature]]:

@@ -82,6 +82,22 @@ def test_a_removed_crossing_is_listed_leaves_the_map_and_is_attributed_to_the_wo
     assert exported.changes_count == len(layer["features"]) >= 1
     props = [f["properties"] for f in layer["features"] if f["properties"]["category"] == "ped_crossing"]
     assert props and all(p["kind"] == "removed" and p["new"] is False and p["first_release"] == after for p in props)
+    # a GeoPackage holds the same changes as a layer, and does not overwrite the GeoJSON's file
+    from pipeline.export.geopackage import read_geopackage_changes
+
+    packed = export_release(engine, again, "gpkg", tmp_path / "map.gpkg")
+    assert packed.changes_path == tmp_path / "map.gpkg" and json.loads(exported.changes_path.read_text()) == layer
+    rows = read_geopackage_changes(packed.path)
+    assert len(rows) == packed.changes_count == exported.changes_count
+    geo = [(f["properties"]["category"], f["properties"]["kind"], f["properties"]["since"]) for f in layer["features"]]
+    assert sorted((r["category"], r["kind"], r["since"]) for r in rows) == sorted(geo)
+    assert all(r["outline"].is_valid and r["outline"].area > 0 and r["release"] == again for r in rows)
+    import pyogrio.raw  # GDAL reads the layer as a GeoPackage polygon layer with its attributes
+
+    meta, _, geometry, fields = pyogrio.raw.read(packed.path, layer="changes")
+    assert meta["geometry_type"] == "Polygon" and len(geometry) == len(rows)
+    assert sorted(fields[list(meta["fields"]).index("kind")]) == sorted(r["kind"] for r in rows)
+    assert packed.preview_path == exported.preview_path == tmp_path / "map.png" and packed.preview_path.is_file()
 
     attributed = attributed_diff(engine, before, after)
     gone = {f.feature_id for f in crossings[before]}
