@@ -5,10 +5,13 @@
 #
 #   docker compose -f docker/compose.yaml up -d --scale dask-worker=4
 #   UI: http://127.0.0.1:4200   (published on the host's loopback only)
-#   ingest: docker compose -f docker/compose.yaml run --rm gnmap ingest /data/incoming/tours.jsonl
+#   ingest: put tour files in docker/inbox/ (bind-mounted read-only at /data/incoming), then
+#           docker compose -f docker/compose.yaml run --rm gnmap ingest /data/incoming/tours.jsonl
+#   review: docker compose -f docker/compose.yaml --profile review up -d review
+#           -> http://127.0.0.1:8765   (the latest release; published on the host's loopback only)
 #
-# Trust model (docs/security.md): the Prefect UI/API is the only published port, on the host's
-# loopback. PostgreSQL (5432) and the Dask scheduler (8786) publish nothing: only containers on
+# Trust model (docs/security.md): the Prefect UI/API and the review page are the only published
+# ports, on the host's loopback. PostgreSQL (5432) and the Dask scheduler (8786) publish nothing: only containers on
 # this compose network reach them, and the Dask protocol runs pickled code without
 # authentication, so everything on that network is trusted. The schedulers' and workers' HTTP
 # servers (no dashboard) listen on each container's own loopback. GNMAP_PG_PASSWORD: the
@@ -80,10 +83,25 @@ services:
     environment: *gnmap-env
     volumes:
       - gnmap-data:/data
+      - ./inbox:/data/incoming:ro  # tour files from the host (docker/inbox/)
     depends_on:
       postgres: { condition: service_healthy }
       prefect-server: { condition: service_started }
       dask-scheduler: { condition: service_started }
+
+  # The review page of the latest release (gnmap view): bound to 0.0.0.0 in the container, published
+  # on the host's loopback only; it still answers only requests that name 127.0.0.1 or localhost.
+  review:
+    image: gnmap-worker:0.1.0
+    profiles: ["review"]
+    command: ["view", "--port", "8765"]
+    environment:
+      <<: *gnmap-env
+      GNMAP_VIEW_BIND: 0.0.0.0
+    ports:
+      - "127.0.0.1:8765:8765"
+    depends_on:
+      postgres: { condition: service_healthy }
 
   # On demand: docker compose -f docker/compose.yaml run --rm train
   train:

@@ -24,6 +24,7 @@ decision only from a page of this origin (``Origin`` must match) as a JSON body 
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import threading
 from collections.abc import Iterator
@@ -44,10 +45,15 @@ from pipeline.release.reviews import Decision
 from service.changes import changes_geojson, review_change
 from service.reading import release_diff_geojson, release_layer_geojson, release_summary
 
-#: The only address the page is served on: it shows the whole map to whoever reaches it.
+#: The only address the page is served on: it shows the whole map to whoever reaches it. Requests
+#: must name it (or ``localhost``) in their Host and Origin headers, wherever the socket is bound.
 HOST = "127.0.0.1"
-#: Where ``scripts/build_web.sh`` writes the bundled page (not committed).
-STATIC_DIR = Path(__file__).resolve().parents[1] / "web" / "dist"
+#: The address the socket binds: :data:`HOST`, except in a container (``GNMAP_VIEW_BIND=0.0.0.0``),
+#: whose port the host publishes on its own loopback only (``docker/compose.yaml``, ``review``).
+BIND = os.environ.get("GNMAP_VIEW_BIND", HOST)
+#: Where ``scripts/build_web.sh`` writes the bundled page (not committed); ``GNMAP_WEB_DIR`` where
+#: the package is installed away from its checkout (the Docker image builds the page into /app).
+STATIC_DIR = Path(os.environ.get("GNMAP_WEB_DIR") or Path(__file__).resolve().parents[1] / "web" / "dist")
 BUILD_COMMAND = "scripts/build_web.sh"
 LAYERS = ("map", "provisional", "diff", "changes")
 #: Largest request body accepted (a decision: a name and a comment).
@@ -196,7 +202,7 @@ def make_view_server(payloads: ViewPayloads, port: int = 0, *, quiet: bool = Fal
     """A server of the page and ``payloads`` on 127.0.0.1:``port`` (0: a free port; the bound one
     is ``server.server_address[1]``), not yet serving."""
     handler = partial(_Handler, payloads=payloads, quiet=quiet, directory=str(static_dir()))
-    return ThreadingHTTPServer((HOST, port), handler)
+    return ThreadingHTTPServer((BIND, port), handler)
 
 
 @contextmanager

@@ -14,7 +14,7 @@ def test_dockerfiles_copy_existing_paths_and_run_real_commands() -> None:
     commands = set(build_parser()._subparsers._group_actions[0].choices)  # type: ignore[union-attr]
     for name in ("Dockerfile", "Dockerfile.train"):
         text = (DOCKER / name).read_text()
-        for src in re.findall(r"^COPY (.+) \./?\S*$", text, flags=re.M):
+        for src in re.findall(r"^COPY (?!--from=)(.+) \./?\S*$", text, flags=re.M):  # not a stage's output
             for path in src.split():
                 assert (REPO_ROOT / path).exists(), f"{name} copies missing {path}"
         cmd = re.search(r'^CMD \["(\w+)"', text, flags=re.M)
@@ -104,3 +104,24 @@ def test_compose_entrypoints_use_options_the_installed_tools_have() -> None:
         ).stdout
         for flag in (a for a in argv if a.startswith("--")):
             assert flag in helptext, f"{name}: `{' '.join([argv[0], *words])}` has no option {flag}"
+
+
+def test_the_worker_image_builds_the_review_page_where_gnmap_view_reads_it() -> None:
+    """Issue 26: the image had no web/ and no Node build, so `gnmap view` had no page in it."""
+    text = (DOCKER / "Dockerfile").read_text()
+    assert re.search(r"^FROM node:\d[\w.-]* AS web$", text, flags=re.M)  # a pinned Node stage
+    assert "npm ci" in text and "npm run build" in text  # from web/package-lock.json
+    assert re.search(r"^COPY --from=web /web/dist \./web/dist$", text, flags=re.M)
+    workdir = re.findall(r"^WORKDIR (\S+)$", text, flags=re.M)[-1]
+    assert f"GNMAP_WEB_DIR={workdir}/web/dist" in text  # the installed package finds it there
+    assert (REPO_ROOT / "web" / "package-lock.json").is_file()
+
+
+def test_compose_publishes_the_review_page_and_mounts_an_inbox_on_the_host_loopback() -> None:
+    import yaml
+
+    services = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    review = services["review"]
+    assert review["command"][0] == "view" and review["environment"]["GNMAP_VIEW_BIND"] == "0.0.0.0"
+    assert review["ports"] == ["127.0.0.1:8765:8765"] and "--port" in review["command"]
+    assert "./inbox:/data/incoming:ro" in services["gnmap"]["volumes"] and (DOCKER / "inbox").is_dir()

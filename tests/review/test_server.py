@@ -263,3 +263,21 @@ def test_a_mapper_confirms_and_rejects_changes_on_the_page_in_headless_chromium(
     assert listed[ids[1]].review is not None and listed[ids[1]].review.reviewer == "mapper-ui"
     engine.dispose()
     writer.dispose()
+
+
+def test_bound_to_every_address_in_a_container_it_still_answers_loopback_names_only(
+    with_changes: tuple[str, int, list[int]], built_page: None, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """GNMAP_VIEW_BIND=0.0.0.0 (docker/compose.yaml's review service) moves the socket, not the
+    checks: a request must still name 127.0.0.1 or localhost."""
+    url, full, _ = with_changes
+    monkeypatch.setattr(view, "BIND", "0.0.0.0")
+    engine = make_engine(url, read_only=True)
+    server = view.make_view_server(view.load_payloads(engine, full), 0, quiet=True)
+    assert server.server_address[0] == "0.0.0.0"
+    server.server_close()
+    with view.serving(view.load_payloads(engine, full)) as base:
+        port = base.rstrip("/").rsplit(":", 1)[1]
+        assert _request(base + "api/layers/map.geojson", host=f"127.0.0.1:{port}") == 200
+        assert _request(base + "api/layers/map.geojson", host=f"192.0.2.7:{port}") == 421
+    engine.dispose()
