@@ -3,6 +3,7 @@ table, every command it names exists, and it stays short (the results live in do
 
 from __future__ import annotations
 
+import argparse
 import re
 
 from cli import build_parser
@@ -32,3 +33,38 @@ def test_the_commands_it_names_exist() -> None:
 
 def test_it_is_a_reference_of_at_most_250_lines() -> None:
     assert len(README.splitlines()) <= 250
+
+
+def _subparser(parser: argparse.ArgumentParser, words: list[str]) -> tuple[argparse.ArgumentParser, list[str]]:
+    """The deepest sub-command parser the leading words name, and the words it took."""
+    taken = []
+    for word in words:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs or word not in subs[0].choices:
+            break
+        parser = subs[0].choices[word]
+        taken.append(word)
+    return parser, taken
+
+
+def test_every_option_of_a_documented_command_line_exists() -> None:
+    """Each `gnmap ...` span of the README names a command that exists, with options it has
+    (`rebuild\\|refuse ...`: each alternative)."""
+    checked = 0
+    for span in re.findall(r"`(gnmap [^`]+)`", README):
+        words = span.replace("\\|", "|").split()[1:]
+        heads = []
+        for w in words:
+            if not re.fullmatch(r"[a-z][a-z|-]*", w):
+                break
+            heads.append(w)
+        flags = set(re.findall(r"(?<![\w-])(--[a-z][a-z0-9-]*)", span))
+        for first in heads[0].split("|") if heads else []:
+            rest = [first, *(h.split("|")[0] for h in heads[1:])]
+            parser, taken = _subparser(build_parser(), rest)
+            assert taken, f"{span!r}: no command {first}"
+            options = {o for action in parser._actions for o in action.option_strings}
+            missing = flags - options
+            assert not missing, f"{span!r}: `gnmap {' '.join(taken)}` has no option {sorted(missing)}"
+            checked += 1
+    assert checked >= 30
