@@ -48,8 +48,23 @@ def api_healthy(api_url: str, timeout_s: float = 2.0) -> bool:
         return False
 
 
+class _OnLoopback:
+    """The addresses of a server on 127.0.0.1 at ``port``."""
+
+    __slots__ = ()
+    port: int
+
+    @property
+    def url(self) -> str:
+        return f"http://{LOOPBACK}:{self.port}"
+
+    @property
+    def api_url(self) -> str:
+        return f"{self.url}/api"
+
+
 @dataclass(slots=True)
-class LocalPrefectServer:
+class LocalPrefectServer(_OnLoopback):
     """A ``prefect server start`` bound to loopback, under a guard that stops it with this process.
 
     Attributes:
@@ -65,14 +80,6 @@ class LocalPrefectServer:
     process: subprocess.Popen[bytes] | None = None
     grace_s: float = 15.0
     _lifeline: int | None = field(default=None, repr=False)
-
-    @property
-    def url(self) -> str:
-        return f"http://{LOOPBACK}:{self.port}"
-
-    @property
-    def api_url(self) -> str:
-        return f"{self.url}/api"
 
     @property
     def log_path(self) -> Path:
@@ -203,7 +210,7 @@ DEFAULT_PORT = 4200
 
 
 @dataclass(frozen=True, slots=True)
-class ServerRecord:
+class ServerRecord(_OnLoopback):
     """A background server as its record file states it.
 
     Attributes:
@@ -217,14 +224,6 @@ class ServerRecord:
     port: int
     home: str
     started_utc: str
-
-    @property
-    def url(self) -> str:
-        return f"http://{LOOPBACK}:{self.port}"
-
-    @property
-    def api_url(self) -> str:
-        return f"{self.url}/api"
 
 
 def read_record(home: Path) -> ServerRecord | None:
