@@ -10,7 +10,7 @@ import sys
 from collections.abc import Sequence
 
 import pipeline  # noqa: F401  (privacy defaults before anything else is imported)
-from cli import bench, changes, models, regions, releases, server, service, tools
+from cli import bench, changes, completion, models, regions, releases, server, service, tools
 from cli.common import EXIT_REJECTED, quiet_prefect_console
 
 __all__ = ["EXIT_REJECTED", "build_parser", "main"]
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         installed = "unknown (not installed)"
     parser.add_argument("--version", action="version", version=f"gnmap {installed}")
     sub = parser.add_subparsers(dest="command", required=True)
-    for group in (service, server, releases, changes, regions, models, bench, tools):
+    for group in (service, server, releases, changes, regions, models, bench, tools, completion):
         group.add_parsers(sub)
     return parser
 
