@@ -94,9 +94,11 @@ def run_flow(flow: Any, *args: Any, **kwargs: Any) -> Any:
 
 
 def _print_run_link(state: Any) -> None:
+    """The run's dashboard page, unless the server is this command's own (temporary): that link
+    would be dead once the command ends."""
     api = os.environ.get("PREFECT_API_URL", "")
     run_id = getattr(getattr(state, "state_details", None), "flow_run_id", None)
-    if api and run_id is not None:
+    if api and run_id is not None and not _temporary_server:
         from prefect.settings import get_current_settings
 
         ui = get_current_settings().ui_url or api.rstrip("/").removesuffix("/api")
@@ -118,6 +120,9 @@ def quiet_prefect_console(args: argparse.Namespace) -> None:
     if hasattr(args, "verbose") and not args.verbose:
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "WARNING")
 
+
+#: Whether this command's flows report to a server of its own, gone when it ends (no run links).
+_temporary_server = False
 
 #: ``GNMAP_PREFECT_SERVER``: where a command's flow runs report when ``PREFECT_API_URL`` is unset.
 SERVER_MODES = ("background", "temporary")
@@ -160,13 +165,19 @@ def flow_server(port: int | None = None) -> Iterator[str | None]:
     Local Dask workers report to the same server."""
     import tempfile
 
+    global _temporary_server
+
     from runtime.prefect_server import ensure_background_server, local_prefect_server, pointed_at
 
     if os.environ.get("PREFECT_API_URL"):
         yield None
     elif server_mode() == "temporary":
         with tempfile.TemporaryDirectory(prefix="gnmap-prefect-") as home, local_prefect_server(Path(home), port) as s:
-            yield s.url
+            _temporary_server = True
+            try:
+                yield s.url
+            finally:
+                _temporary_server = False
     else:
         record, started = ensure_background_server(server_home(), port)
         if started:

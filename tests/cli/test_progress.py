@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 
+import pytest
+
 from cli.progress import Bars, PlainLines
 from cli.summary import ingest_lines, release_lines
 from flows.progress import ProgressEvent
@@ -64,3 +66,20 @@ def test_release_lines_one_per_region() -> None:
         " divider 2,000, ped_crossing 120), 10 provisional; changes of the world: added 1, removed 2 (1 new); 85.2 s",
         "berlin: no tile with new observations, no release (0.5 s)",
     ]
+
+
+def test_the_run_link_is_printed_only_where_the_server_outlives_the_command(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import uuid
+    from types import SimpleNamespace
+
+    import cli.common
+
+    state = SimpleNamespace(state_details=SimpleNamespace(flow_run_id=uuid.UUID(int=7)))
+    monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4200/api")
+    cli.common._print_run_link(state)
+    assert "/runs/flow-run/00000000-0000-0000-0000-000000000007" in capsys.readouterr().err
+    monkeypatch.setattr(cli.common, "_temporary_server", True)  # GNMAP_PREFECT_SERVER=temporary
+    cli.common._print_run_link(state)
+    assert capsys.readouterr().err == ""
