@@ -146,7 +146,8 @@ class LocalPrefectServer(_OnLoopback):
 def _server_env(home: Path, port: int) -> dict[str, str]:
     """The environment of ``prefect server start``: its own home (database, logs), loopback,
     nothing that phones home or advertises."""
-    env = {k: v for k, v in os.environ.items() if k != "PREFECT_API_URL"}
+    # not the map database's password: the server never connects to it, and it may run for days
+    env = {k: v for k, v in os.environ.items() if k not in ("PREFECT_API_URL", "GNMAP_DB_PASSWORD")}
     env.update(
         PREFECT_HOME=str(home),
         PREFECT_SERVER_ANALYTICS_ENABLED="false",

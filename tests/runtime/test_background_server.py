@@ -204,3 +204,11 @@ def test_flow_commands_start_the_server_once_and_its_history_outlives_them(tmp_p
     finally:
         if (record := read_record(home)) is not None and _group(record.pid):
             os.killpg(record.pid, signal.SIGKILL)
+
+
+def test_the_server_gets_neither_the_api_url_nor_the_database_password(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GNMAP_DB_PASSWORD", "secret")
+    monkeypatch.setenv("PREFECT_API_URL", "http://elsewhere/api")
+    env = prefect_server._server_env(Path("/tmp/home"), 4200)
+    assert "GNMAP_DB_PASSWORD" not in env and "PREFECT_API_URL" not in env
+    assert env["PREFECT_SERVER_API_HOST"] == "127.0.0.1" and env["PREFECT_SERVER_ANALYTICS_ENABLED"] == "false"
