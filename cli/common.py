@@ -191,7 +191,7 @@ def db_arg(p: argparse.ArgumentParser, *, sub: bool = False) -> None:
     p.add_argument(
         "--db",
         default=argparse.SUPPRESS if sub else None,
-        help="database URL (default: GNMAP_DB_URL or data/gnmap.sqlite)",
+        help="database URL or SQLite file (default: GNMAP_DB_URL or data/gnmap.sqlite)",
     )
 
 
