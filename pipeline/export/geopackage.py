@@ -125,10 +125,7 @@ def export_geopackage(
                     box if old is None else np.r_[np.minimum(old[:2], box[:2]), np.maximum(old[2:], box[2:])]
                 )
         for category, box in bounds.items():
-            db.execute(
-                "UPDATE gpkg_contents SET min_x = ?, min_y = ?, max_x = ?, max_y = ? WHERE table_name = ?",
-                (*map(float, box), category.value),
-            )
+            _set_bounds(db, category.value, box)
         for category in CATEGORIES:
             db.executescript(_rtree_triggers(category.value))
         if changes is not None:
@@ -146,48 +143,19 @@ _CHANGE_COLUMNS = (
 
 
 def _write_changes(db: sqlite3.Connection, changes: Sequence[ChangeRow], srs_id: int, release_id: int | None) -> None:
-    """The changes table (POLYGON, with its R-tree), declared in gpkg_contents with its bounds."""
+    """The changes table (POLYGON, with its R-tree and triggers), declared with its bounds."""
     table = CHANGES_TABLE
     db.execute(
         f'CREATE TABLE "{table}" ("fid" INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, "geom" POLYGON, {_CHANGE_COLUMNS})'
     )
-    polygons = np.array([shapely.orient_polygons(c.outline) for c in changes], dtype=object)
-    box = shapely.bounds(polygons) if len(polygons) else np.zeros((0, 4))
-    db.execute(
-        "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id,"
-        " min_x, min_y, max_x, max_y) "
-        "VALUES (?, 'features', ?, ?, ?, ?, ?, ?, ?)",
-        (
-            table,
-            table,
-            "GNMap changes of the world the release detected",
-            srs_id,
-            *(
-                [float(box[:, 0].min()), float(box[:, 1].min()), float(box[:, 2].max()), float(box[:, 3].max())]
-                if len(box)
-                else [None] * 4
-            ),
-        ),
-    )
-    db.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', 'POLYGON', ?, 0, 0)", (table, srs_id))
-    db.execute(f'CREATE VIRTUAL TABLE "rtree_{table}_geom" USING rtree(id, minx, maxx, miny, maxy)')
-    db.execute(
-        "INSERT INTO gpkg_extensions VALUES (?, 'geom', 'gpkg_rtree_index', "
-        "'http://www.geopackage.org/spec120/#extension_rtree', 'write-only')",
-        (table,),
-    )
-    if len(polygons):
-        header = np.zeros(len(polygons), dtype=_GP_HEADER)
-        header["magic"] = _GP_MAGIC
-        header["flags"] = _GP_FLAG_LITTLE_ENDIAN | _GP_ENVELOPE_XY
-        header["srs_id"] = srs_id
-        header["envelope"] = box[:, [0, 2, 1, 3]]
-        raw, size = header.tobytes(), _GP_HEADER.itemsize
-        wkb = shapely.to_wkb(polygons, output_dimension=2, byte_order=1)
+    _declare_layer(db, table, "POLYGON", srs_id, "GNMap changes of the world the release detected")
+    if changes:
+        polygons = np.array([shapely.orient_polygons(c.outline) for c in changes], dtype=object)
+        blobs, box = _geometry_blobs(polygons, srs_id)
         rows = [
             (
-                i + 1,
-                raw[i * size : (i + 1) * size] + w,
+                fid,
+                blob,
                 c.category,
                 c.kind,
                 utc_text(c.since_ns),
@@ -202,14 +170,20 @@ def _write_changes(db: sqlite3.Connection, changes: Sequence[ChangeRow], srs_id:
                 c.tile_ix,
                 c.tile_iy,
             )
-            for i, (w, c) in enumerate(zip(wkb, changes, strict=True))
+            for fid, blob, c in zip(range(1, len(changes) + 1), blobs, changes, strict=True)
         ]
         db.executemany(f'INSERT INTO "{table}" VALUES ({", ".join("?" * 15)})', rows)
-        db.executemany(
-            f'INSERT INTO "rtree_{table}_geom" VALUES (?, ?, ?, ?, ?)',
-            zip(range(1, len(polygons) + 1), *box[:, [0, 2, 1, 3]].T.tolist(), strict=True),
-        )
+        _index_rows(db, table, range(1, len(changes) + 1), box)
+        _set_bounds(db, table, np.r_[box[:, :2].min(axis=0), box[:, 2:].max(axis=0)])
     db.executescript(_rtree_triggers(table))
+
+
+def _set_bounds(db: sqlite3.Connection, table: str, box: FloatArray) -> None:
+    """A layer's (xmin, ymin, xmax, ymax) in gpkg_contents."""
+    db.execute(
+        "UPDATE gpkg_contents SET min_x = ?, min_y = ?, max_x = ?, max_y = ? WHERE table_name = ?",
+        (*map(float, box), table),
+    )
 
 
 def read_geopackage_changes(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -364,20 +338,24 @@ def _create_schema(db: sqlite3.Connection, srs: tuple[str, int, str, int, str, s
             '"confidence" REAL NOT NULL, '
             '"n_sensed" INTEGER NOT NULL DEFAULT 0)'
         )
-        db.execute(
-            "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id) "
-            "VALUES (?, 'features', ?, ?, ?)",
-            (table, table, f"GNMap {table} elements", srs_id),
-        )
-        db.execute(
-            "INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, GEOMETRY_TYPE[category], srs_id)
-        )
-        db.execute(f'CREATE VIRTUAL TABLE "rtree_{table}_geom" USING rtree(id, minx, maxx, miny, maxy)')
-        db.execute(
-            "INSERT INTO gpkg_extensions VALUES (?, 'geom', 'gpkg_rtree_index', "
-            "'http://www.geopackage.org/spec120/#extension_rtree', 'write-only')",
-            (table,),
-        )
+        _declare_layer(db, table, GEOMETRY_TYPE[category], srs_id, f"GNMap {table} elements")
+
+
+def _declare_layer(db: sqlite3.Connection, table: str, geometry_type: str, srs_id: int, description: str) -> None:
+    """Register a feature table (created by the caller) as a layer: its contents row (bounds set
+    later, NULL while empty), geometry column and R-tree index."""
+    db.execute(
+        "INSERT INTO gpkg_contents (table_name, data_type, identifier, description, srs_id) "
+        "VALUES (?, 'features', ?, ?, ?)",
+        (table, table, description, srs_id),
+    )
+    db.execute("INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', ?, ?, 0, 0)", (table, geometry_type, srs_id))
+    db.execute(f'CREATE VIRTUAL TABLE "rtree_{table}_geom" USING rtree(id, minx, maxx, miny, maxy)')
+    db.execute(
+        "INSERT INTO gpkg_extensions VALUES (?, 'geom', 'gpkg_rtree_index', "
+        "'http://www.geopackage.org/spec120/#extension_rtree', 'write-only')",
+        (table,),
+    )
 
 
 def _geometries(category: Category, features: Sequence[ExportFeature]) -> np.ndarray:
@@ -396,31 +374,41 @@ def _insert_rows(
     db: sqlite3.Connection, category: Category, features: Sequence[ExportFeature], srs_id: int, first_fid: int
 ) -> FloatArray:
     """Insert one category's rows and their R-tree entries; returns their (xmin, ymin, xmax, ymax)."""
-    geoms = _geometries(category, features)
-    box = shapely.bounds(geoms)  # (n, 4): xmin, ymin, xmax, ymax
-    header = np.zeros(len(features), dtype=_GP_HEADER)
-    header["magic"] = _GP_MAGIC
-    header["flags"] = _GP_FLAG_LITTLE_ENDIAN | _GP_ENVELOPE_XY
-    header["srs_id"] = srs_id
-    header["envelope"] = box[:, [0, 2, 1, 3]]
-    raw = header.tobytes()
-    size = _GP_HEADER.itemsize
-    wkb = shapely.to_wkb(geoms, output_dimension=2, byte_order=1)
+    blobs, box = _geometry_blobs(_geometries(category, features), srs_id)
     fids = range(first_fid, first_fid + len(features))
     table = category.value
     db.executemany(
         f'INSERT INTO "{table}" ("fid", "geom", "feature_id", "release", "n_tours", "confidence", "n_sensed") '
         "VALUES (?, ?, ?, ?, ?, ?, ?)",
         [
-            (fid, raw[i * size : (i + 1) * size] + w, f.feature_id, f.release_id, f.n_tours, f.confidence, f.n_sensed)
-            for i, (fid, w, f) in enumerate(zip(fids, wkb, features, strict=True))
+            (fid, blob, f.feature_id, f.release_id, f.n_tours, f.confidence, f.n_sensed)
+            for fid, blob, f in zip(fids, blobs, features, strict=True)
         ],
     )
+    _index_rows(db, table, fids, box)
+    return np.r_[box[:, :2].min(axis=0), box[:, 2:].max(axis=0)]
+
+
+def _geometry_blobs(geoms: np.ndarray, srs_id: int) -> tuple[list[bytes], FloatArray]:
+    """GeoPackage binary geometries (little-endian header with the xy envelope, then WKB) and
+    their (n, 4) bounds (xmin, ymin, xmax, ymax)."""
+    box = shapely.bounds(geoms)
+    header = np.zeros(len(geoms), dtype=_GP_HEADER)
+    header["magic"] = _GP_MAGIC
+    header["flags"] = _GP_FLAG_LITTLE_ENDIAN | _GP_ENVELOPE_XY
+    header["srs_id"] = srs_id
+    header["envelope"] = box[:, [0, 2, 1, 3]]
+    raw, size = header.tobytes(), _GP_HEADER.itemsize
+    wkb = shapely.to_wkb(geoms, output_dimension=2, byte_order=1)
+    return [raw[i * size : (i + 1) * size] + w for i, w in enumerate(wkb)], box
+
+
+def _index_rows(db: sqlite3.Connection, table: str, fids: Iterable[int], box: FloatArray) -> None:
+    """The rows' entries in the table's R-tree (id, minx, maxx, miny, maxy)."""
     db.executemany(
         f'INSERT INTO "rtree_{table}_geom" VALUES (?, ?, ?, ?, ?)',
         zip(fids, *box[:, [0, 2, 1, 3]].T.tolist(), strict=True),
     )
-    return np.r_[box[:, :2].min(axis=0), box[:, 2:].max(axis=0)]
 
 
 def _rtree_triggers(table: str, column: str = "geom", fid: str = "fid") -> str:
