@@ -8,13 +8,8 @@ from typing import Any
 
 
 def ingest_lines(rows: Iterable[Any]) -> list[str]:
-    """One line per file, and one per region it created."""
-    lines = []
-    for r in rows:
-        counts = f"{r.ingested} ingested, {r.unchanged} unchanged, {r.replaced} replaced, {r.rejected} rejected"
-        lines.append(f"{r.file}: {counts}; regions {', '.join(r.regions) or '-'}")
-        lines += [f"created region {name!r} (a tour lay in no region)" for name in r.regions_created]
-    return lines
+    """One line per file, and one per region it created (as the run's log says them)."""
+    return [line for r in rows for line in r.lines()]
 
 
 def _counts(by_class: Mapping[str, int]) -> str:

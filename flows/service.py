@@ -161,10 +161,8 @@ def ingest_flow(
     create_table_artifact(key="ingest-summary", table=[r.row() for r in rows], description="Tours ingested per file")
     changed: dict[str, dict[str, int]] = {}
     for r in rows:
-        counts = f"{r.ingested} ingested, {r.unchanged} unchanged, {r.replaced} replaced, {r.rejected} rejected"
-        print(f"{r.file}: {counts}; regions {', '.join(r.regions) or '-'}")
-        for name in r.regions_created:
-            print(f"created region {name!r} (auto: a tour lay in no region)")
+        for line in r.lines():
+            print(line)
         for name, c in r.regions.items():
             total = changed.setdefault(name, {"tours": 0, "dirty_tiles": 0})
             total["tours"] += c.tours

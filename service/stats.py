@@ -36,6 +36,14 @@ class IngestStats:
         """The file's row of the run's ingest table."""
         return asdict(self) | {"regions": ", ".join(self.regions), "regions_created": ", ".join(self.regions_created)}
 
+    def lines(self) -> list[str]:
+        """What the file's ingest says to people (the run's log, the command's summary)."""
+        counts = (
+            f"{self.ingested} ingested, {self.unchanged} unchanged, {self.replaced} replaced, {self.rejected} rejected"
+        )
+        created = [f"created region {name!r} (auto: a tour lay in no region)" for name in self.regions_created]
+        return [f"{self.file}: {counts}; regions {', '.join(self.regions) or '-'}", *created]
+
 
 @dataclass(frozen=True)
 class RegionIngest:

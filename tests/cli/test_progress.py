@@ -40,7 +40,7 @@ def test_ingest_lines() -> None:
     row = IngestStats("a.jsonl", 3, 1, 0, 2, 7, ("city",), {"city": RegionIngest(3, 7)})
     assert ingest_lines([row]) == [
         "a.jsonl: 3 ingested, 1 unchanged, 0 replaced, 2 rejected; regions city",
-        "created region 'city' (a tour lay in no region)",
+        "created region 'city' (auto: a tour lay in no region)",
     ]
 
 
