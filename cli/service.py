@@ -135,10 +135,10 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     DEFAULT_LIMITS.with_overrides(args.limit)  # usage errors (exit 2) before the flow starts
     if args.crs is not None:
         check_crs(args.crs)
-    input_files([p for p in args.paths if _utf8(str(p))])
-    engine = write_engine(args)
     paths = [str(p) for p in args.paths]
     readable = [p for p in paths if _utf8(p)]
+    input_files([Path(p) for p in readable])
+    engine = write_engine(args)
     for p in paths:
         if p not in readable:  # a flow run's parameters are JSON: such a name cannot reach it
             reject_file(session_factory(engine), p, "the file name is not UTF-8: rename the file and ingest it again")
