@@ -203,7 +203,8 @@ def run_length_loss(
     samples = _sample(road_map.elements.elements)
     sensed = {c: np.zeros(len(s.xy_m), bool) for c, s in samples.items()}
     kept = {stage: {c: np.zeros(len(s.xy_m), bool) for c, s in samples.items()} for stage in STAGES}
-    tiles_of = {c: np.array([hash(grid.key_at(x, y)) for x, y in s.xy_m], dtype=np.int64) for c, s in samples.items()}
+    # each sample's tile (ix, iy), as TileGrid.key_at computes it, for all samples at once
+    tiles_of = {c: np.floor(s.xy_m / grid.tile_size_m).astype(np.int64) for c, s in samples.items()}
     reach = _disk(TOL_M / grid.resolution_m)
     vectorized: list[MapElement] = []
     keys = sorted(inputs)
@@ -219,7 +220,7 @@ def run_length_loss(
                 p, grid, obs.key, clip_to_tile=True, exclusive_classes=method.exclusive_classes
             )
             for c, s in samples.items():
-                here = np.flatnonzero(tiles_of[c] == hash(obs.key))
+                here = np.flatnonzero((tiles_of[c] == (obs.key.ix, obs.key.iy)).all(axis=1))
                 if not len(here):
                     continue
                 rows, cols = _pixels_at(grid, obs.key, s.xy_m[here])
@@ -282,7 +283,7 @@ def _draw(
         xy = element_polyline(e)
         ax.plot(xy[:, 0], xy[:, 1], color="0.8", linewidth=0.6)
     for stage in STAGES:
-        before = [s for s in STAGES[: STAGES.index(stage)]]
+        before = STAGES[: STAGES.index(stage)]
         pts = []
         for c, s in samples.items():
             first = sensed[c] & ~kept[stage][c]
