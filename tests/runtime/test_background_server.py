@@ -1,7 +1,7 @@
 """The background Prefect server: one per data directory, reused, stopped by its own PID.
 
 Most tests stand a tiny HTTP server that answers ``/api/health`` in for ``prefect server start``
-(a real one takes 15-40 s to start here); the last one runs the real server through the CLI.
+(a real one takes 15-20 s to start here); the last one runs the real server through the CLI.
 """
 
 from __future__ import annotations
