@@ -23,7 +23,7 @@ import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import pipeline  # noqa: F401  (privacy defaults)
@@ -310,7 +310,7 @@ def ensure_background_server(
         finally:
             log.close()
         record = ServerRecord(process.pid, chosen, str(home), datetime.now(UTC).isoformat(timespec="seconds"))
-        (home / RECORD_FILE).write_text(json.dumps(_as_dict(record)))
+        (home / RECORD_FILE).write_text(json.dumps(asdict(record)))
         try:
             _wait_healthy(record.api_url, lambda: process.poll() is None, timeout_s)
         except (RuntimeError, TimeoutError) as exc:
@@ -318,10 +318,6 @@ def ensure_background_server(
             (home / RECORD_FILE).unlink(missing_ok=True)
             raise type(exc)(f"{exc}; see {home / 'server.log'}") from None
         return record, True
-
-
-def _as_dict(record: ServerRecord) -> dict[str, object]:
-    return {"pid": record.pid, "port": record.port, "home": record.home, "started_utc": record.started_utc}
 
 
 def _stop_group(pid: int, timeout_s: float) -> None:

@@ -16,6 +16,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from contextlib import suppress
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -113,7 +114,7 @@ def test_a_recorded_pid_that_is_not_a_guard_is_not_taken_for_the_server(fake_pre
     """A PID reused by another process (here: this test's own) is neither reused nor signalled."""
     home.mkdir(parents=True)
     stale = ServerRecord(os.getpid(), 9, str(home), "2026-01-01T00:00:00+00:00")
-    (home / RECORD_FILE).write_text(json.dumps(prefect_server._as_dict(stale)))
+    (home / RECORD_FILE).write_text(json.dumps(asdict(stale)))
     assert running_server(home) is None
     assert stop_background_server(home) is None and _alive(os.getpid())
     record, started = ensure_background_server(home, port=0)
