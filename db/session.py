@@ -139,7 +139,11 @@ def make_engine(url: str | None = None, *, read_only: bool = False) -> Engine:
                 # a WAL database needs its -shm file beside it even to read; in a directory we
                 # may not write, nobody can be writing it in WAL mode either: read it as immutable
                 uri += "&immutable=1"
-            engine = create_engine("sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=30))
+            # check_same_thread off: the pool hands a connection to one thread at a time, but not always
+            # the one that opened it (the review page's server reads in its request threads)
+            engine = create_engine(
+                "sqlite://", creator=lambda: sqlite3.connect(uri, uri=True, timeout=30, check_same_thread=False)
+            )
             event.listen(engine, "connect", _sqlite_read_pragmas)
             return engine
         engine = create_engine(url, connect_args={"timeout": 30})
