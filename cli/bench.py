@@ -145,6 +145,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     ov.add_argument("--repeats", type=int, default=3, help="runs of the no-work command; the median is reported")
     ov.add_argument("--out", type=Path, default=Path("docs/results"), help="directory for command_overhead.json/.md")
     ov.set_defaults(func=_cmd_bench_overhead)
+    vw = bsub.add_parser(
+        "view", help="the review page at city scale: first view, features drawn, tiles fetched (headless Chromium)"
+    )
+    vw.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 16.0], help="procedural city sizes")
+    vw.add_argument(
+        "--out", type=Path, default=Path("docs/results"), help="directory for view_scale.json/.md and view_city.png"
+    )
+    vw.set_defaults(func=_cmd_bench_view)
     pf = bsub.add_parser("perf", help="ingest, rebuild, stages, memory, incremental cost, Dask speed-up")
     pf.add_argument("--sizes-km2", type=float, nargs="+", default=[1.0, 4.0, 16.0], help="procedural city sizes")
     pf.add_argument(
@@ -316,6 +324,13 @@ def _cmd_bench_overhead(args: argparse.Namespace) -> int:
     report = run_overhead(tours=args.tours, repeats=args.repeats)
     write_overhead(report, args.out)
     print(report.markdown())
+    return 0
+
+
+def _cmd_bench_view(args: argparse.Namespace) -> int:
+    from bench.view_scale import markdown, run
+
+    print(markdown(run(args.sizes_km2, args.out)))
     return 0
 
 

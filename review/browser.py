@@ -44,6 +44,9 @@ def headless_chromium(profile_dir: Path, window_size_px: tuple[int, int] = (1400
         "--headless=new",
         "--no-sandbox",
         "--disable-gpu",
+        # WebGL (the review page's MapLibre) on SwiftShader, Chromium's CPU renderer: Chromium
+        # calls it unsafe for untrusted pages; these browsers open the project's own loopback pages
+        "--enable-unsafe-swiftshader",
         "--disable-quic",
         "--no-first-run",
         "--disable-background-networking",

@@ -1,14 +1,19 @@
 """``gnmap view``: a release on an interactive web map, served on 127.0.0.1 only.
 
 Orchestration only: the rows are read once, at start, through the read-only functions of
-:mod:`service.reading` (a published release never changes), and served as JSON beside the page that
-``scripts/build_web.sh`` bundles into ``web/dist/`` (Leaflet, no CDN, no tile server):
+:mod:`service.reading` (a published release never changes), and served beside the page that
+``scripts/build_web.sh`` bundles into ``web/dist/`` (MapLibre GL JS, no CDN, no tile server):
 
-- ``/api/release``: id, region, kind, status, method, created_at, parent_id, features per layer;
-- ``/api/layers/<name>.geojson`` for ``map``, ``provisional``, ``diff`` (vs the parent release,
-  each feature with ``kind`` added / removed / moved) and ``changes`` (the changes of the world
-  the release detected, each with its id and mapper's decision, read at every request:
-  :func:`service.changes.changes_geojson`);
+- ``/api/release``: id, region, kind, status, method, created_at, parent_id, features per layer,
+  the features' bounds (lon/lat) and the tiles' largest zoom;
+- ``/api/tiles/<z>/<x>/<y>.pbf``: a Mapbox Vector Tile with the layers ``map``, ``provisional``
+  and ``diff`` (vs the parent release, each feature with ``kind`` added / removed / moved), cut
+  on demand and kept (:class:`pipeline.export.vector_tiles.VectorTileSet`): the browser holds
+  what its view shows, not the city;
+- ``/api/layers/<name>.geojson`` for ``map``, ``provisional``, ``diff`` (the whole layer, for a
+  download) and ``changes`` (the changes of the world the release detected, each with its id and
+  mapper's decision, read at every request: :func:`service.changes.changes_geojson`; the page
+  loads this one whole: a release lists few);
 - ``POST /api/changes/<id>/confirm`` and ``.../reject`` with ``{"reviewer", "comment"}``: a
   mapper's decision (:func:`service.changes.review_change`), when the page was started with a
   writable database.
@@ -27,20 +32,22 @@ import json
 import os
 import tempfile
 import threading
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 from http import HTTPStatus
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.session import session_factory
+from pipeline.export.vector_tiles import MAX_ZOOM, VectorTileSet, valid_tile
 from pipeline.release.reviews import Decision
 from service.changes import changes_geojson, review_change
 from service.reading import release_diff_geojson, release_layer_geojson, release_summary
@@ -56,41 +63,72 @@ BIND = os.environ.get("GNMAP_VIEW_BIND", HOST)
 STATIC_DIR = Path(os.environ.get("GNMAP_WEB_DIR") or Path(__file__).resolve().parents[1] / "web" / "dist")
 BUILD_COMMAND = "scripts/build_web.sh"
 LAYERS = ("map", "provisional", "diff", "changes")
+#: The layers in the vector tiles (the changes are few, and their decisions change: GeoJSON).
+TILE_LAYERS = ("map", "provisional", "diff")
+#: Encoded tiles kept per page (a 1400 x 1000 px view needs about 12; a tile of a dense city
+#: quarter is about 100 kB at the zoom of a whole district).
+TILE_CACHE_SIZE = 4096
 #: Largest request body accepted (a decision: a name and a comment).
 MAX_BODY_BYTES = 8192
 
 
+class _TileFunction(Protocol):
+    def __call__(self, z: int, x: int, y: int) -> bytes: ...
+
+
 @dataclass(frozen=True, slots=True)
 class ViewPayloads:
-    """The JSON documents of one release's page, encoded once (UTF-8): ``release`` and one per
-    layer of :data:`LAYERS` (the changes' decisions are read again at every request, from
-    ``sessions``; ``reviews``: a session factory that may write decisions, None: read-only)."""
+    """What one release's page serves: ``release`` (its summary, JSON, UTF-8), ``collections``
+    (the tile layers as GeoJSON, lon/lat), ``tile`` (``z, x, y`` -> MVT bytes, cached), and the
+    session factories of the changes: ``sessions`` reads them at every request, ``reviews`` may
+    write decisions (None: read-only)."""
 
     release_id: int
     release: bytes
-    layers: dict[str, bytes]
+    collections: dict[str, dict[str, Any]]
+    tile: _TileFunction
     sessions: sessionmaker[Session]
     reviews: sessionmaker[Session] | None = None
 
     def changes(self) -> bytes:
         return _json(changes_geojson(self.sessions, self.release_id))
 
+    def layer(self, name: str) -> bytes | None:
+        """A whole layer as GeoJSON (encoded at each request: a download, not the page's path)."""
+        if name == "changes":
+            return self.changes()
+        collection = self.collections.get(name)
+        return None if collection is None else _json(collection)
+
 
 def load_payloads(engine: Engine, release_id: int, review_engine: Engine | None = None) -> ViewPayloads:
     """Read everything the page shows of ``release_id`` (map, provisional, diff vs parent, changes);
     ``review_engine``: a writable engine for mappers' decisions (None: the page only shows them)."""
     sessions = session_factory(engine)
-    layers = {
+    collections = {
         "map": release_layer_geojson(engine, release_id, provisional=False),
         "provisional": release_layer_geojson(engine, release_id, provisional=True),
         "diff": release_diff_geojson(engine, release_id),
-        "changes": changes_geojson(sessions, release_id),
     }
+    tiles = VectorTileSet(collections)
     summary = release_summary(engine, release_id)
-    summary["layers"] = {name: len(fc["features"]) for name, fc in layers.items()}
+    summary["layers"] = {**tiles.counts(), "changes": len(changes_geojson(sessions, release_id)["features"])}
+    summary["diff_kinds"] = dict(Counter(f["properties"]["kind"] for f in collections["diff"]["features"]))
+    summary["bounds"] = tiles.bounds_lonlat_deg()
+    summary["max_zoom"] = MAX_ZOOM
     summary["reviews"] = review_engine is not None
     reviews = session_factory(review_engine) if review_engine is not None else None
-    return ViewPayloads(release_id, _json(summary), {name: _json(fc) for name, fc in layers.items()}, sessions, reviews)
+    tile = lru_cache(maxsize=TILE_CACHE_SIZE)(tiles.tile)
+    return ViewPayloads(release_id, _json(summary), collections, tile, sessions, reviews)
+
+
+def _tile_address(path: str) -> tuple[int, int, int] | None:
+    """``/api/tiles/<z>/<x>/<y>.pbf`` -> (z, x, y) of a tile of the pyramid, else None."""
+    parts = path.removeprefix("/api/tiles/").removesuffix(".pbf").split("/")
+    if len(parts) != 3 or not all(p.isascii() and p.isdigit() and len(p) <= 6 for p in parts):
+        return None
+    z, x, y = (int(p) for p in parts)
+    return (z, x, y) if valid_tile(z, x, y) else None
 
 
 def _json(obj: Any) -> bytes:
@@ -131,10 +169,14 @@ class _Handler(SimpleHTTPRequestHandler):
             self.send_error(HTTPStatus.NOT_FOUND)
         elif path == "/api/release":
             self._send_json(self.payloads.release, "application/json")
-        elif path == "/api/layers/changes.geojson":
-            self._send_json(self.payloads.changes(), "application/geo+json")
+        elif path.startswith("/api/tiles/") and path.endswith(".pbf"):
+            address = _tile_address(path)
+            if address is None:
+                self.send_error(HTTPStatus.NOT_FOUND, f"tiles are /api/tiles/<z>/<x>/<y>.pbf, zoom 0 to {MAX_ZOOM}")
+            else:
+                self._send_json(self.payloads.tile(*address), "application/vnd.mapbox-vector-tile")
         elif path.startswith("/api/layers/") and path.endswith(".geojson"):
-            body = self.payloads.layers.get(path.removeprefix("/api/layers/").removesuffix(".geojson"))
+            body = self.payloads.layer(path.removeprefix("/api/layers/").removesuffix(".geojson"))
             if body is None:
                 self.send_error(HTTPStatus.NOT_FOUND, f"no layer (layers: {', '.join(LAYERS)})")
             else:
@@ -186,8 +228,11 @@ class _Handler(SimpleHTTPRequestHandler):
         return None
 
     def _send_json(self, body: bytes, content_type: str) -> None:
+        """``body`` with ``content_type`` (UTF-8 text unless a vector tile), never cached: the
+        same address serves another release when another page takes the port."""
         self.send_response(HTTPStatus.OK)
-        self.send_header("Content-Type", f"{content_type}; charset=utf-8")
+        binary = content_type == "application/vnd.mapbox-vector-tile"
+        self.send_header("Content-Type", content_type if binary else f"{content_type}; charset=utf-8")
         self.send_header("Content-Length", str(len(body)))
         self.send_header("Cache-Control", "no-store")
         self.end_headers()

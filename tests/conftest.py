@@ -187,3 +187,28 @@ def dask_cluster(
         yield cluster
     finally:
         cluster.stop()
+
+
+# ------------------------------------------------------------------ the review page and Chromium
+
+
+@pytest.fixture()
+def built_page() -> None:
+    """The bundled page (scripts/build_web.sh): required in CI, else the test is skipped."""
+    from review import server as view_server
+
+    if not (view_server.STATIC_DIR / "index.html").is_file():
+        if os.environ.get("CI"):
+            pytest.fail(f"the review page must be built in CI: {view_server.BUILD_COMMAND} (make env runs it)")
+        pytest.skip(f"the review page is not built: run {view_server.BUILD_COMMAND}")
+
+
+@pytest.fixture()
+def chromium() -> None:
+    """Chromium and ChromeDriver: required in CI, else the test is skipped."""
+    from review.browser import chromium_available
+
+    if not chromium_available():
+        if os.environ.get("CI"):
+            pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
+        pytest.skip("Debian's chromium / chromium-driver are not installed")

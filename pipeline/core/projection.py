@@ -32,6 +32,8 @@ from pipeline.core.geometry import Affine2D, hole_free_pieces, wrap_360
 from pipeline.core.tours import GeoTour, LonLatElement, Pose, SensorRange, Tour, WorldTour, utc_ns
 
 WGS84 = "EPSG:4326"
+#: Web mercator (EPSG:3857): the CRS of map tiles (the review page's vector tiles).
+WEB_MERCATOR = "EPSG:3857"
 #: Default buffer around a georeferenced tour's elements that makes its footprint, metres.
 GEO_FOOTPRINT_BUFFER_M = 15.0
 #: Half-width of the central difference used for the Jacobian, degrees (about 1 m).

@@ -5,7 +5,7 @@ built in a temporary SQLite database without Prefect (service/ units, method vot
 from __future__ import annotations
 
 import json
-import os
+import math
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -20,13 +20,13 @@ from cli import main
 from db.migrate import upgrade
 from db.models import MapFeature, ReleaseKind
 from db.session import make_engine, session_factory
+from pipeline.export.vector_tiles import Tile
 from pipeline.fusion.vote import VoteFusion
 from pipeline.ingest.gnmap_tour import write_tours_jsonl
 from pipeline.sim.config import SimulatorConfig
 from pipeline.sim.maps.procedural import CityConfig, generate_city
 from pipeline.sim.simulate import simulate_tours
 from review import server as view
-from review.browser import chromium_available
 from service.batching import batched
 from service.fusion import fuse_tile_batch, plan_tiles
 from service.ingest import ingest_file
@@ -78,15 +78,6 @@ def _get(url: str) -> tuple[int, str, Any]:
         return e.code, e.headers["Content-Type"], None
 
 
-@pytest.fixture()
-def built_page() -> None:
-    """The bundled page (scripts/build_web.sh): required in CI, else the test is skipped."""
-    if not (view.STATIC_DIR / "index.html").is_file():
-        if os.environ.get("CI"):
-            pytest.fail(f"the review page must be built in CI: {view.BUILD_COMMAND} (make env runs it)")
-        pytest.skip(f"the review page is not built: run {view.BUILD_COMMAND}")
-
-
 def test_the_endpoints_serve_the_release_its_layers_and_the_diff_to_its_parent(
     releases: tuple[str, int, int], built_page: None
 ) -> None:
@@ -117,11 +108,22 @@ def test_the_endpoints_serve_the_release_its_layers_and_the_diff_to_its_parent(
         kinds = {f["properties"]["kind"] for f in layers["diff"]["features"]}
         assert layers["diff"]["features"] and kinds <= {"added", "removed", "moved"}
         assert _get(base + "api/layers/nope.geojson")[0] == 404
+        # the page's vector tiles: one that holds the first map feature, and addresses off the pyramid
+        lon_deg, lat_deg = lon, lat
+        z, n = 16, 1 << 16
+        x = int((lon_deg + 180) / 360 * n)
+        y = int((1 - math.asinh(math.tan(math.radians(lat_deg))) / math.pi) / 2 * n)
+        with urllib.request.urlopen(f"{base}api/tiles/{z}/{x}/{y}.pbf", timeout=10) as r:
+            assert r.headers["Content-Type"] == "application/vnd.mapbox-vector-tile"
+            names = {layer.name for layer in Tile.FromString(r.read()).layers}
+        assert "map" in names
+        for bad in ("17/0/0", f"{z}/{n}/0", "1/0", "a/0/0", "1/0/0/0", "-1/0/0"):
+            assert _request(f"{base}api/tiles/{bad}.pbf") == 404, bad
         assert _get(base + "api/nothing")[0] == 404
         with urllib.request.urlopen(base, timeout=10) as r:
             assert b"app.js" in r.read()
     # the full release has no parent: an empty diff
-    assert json.loads(view.load_payloads(engine, full).layers["diff"]) == {"type": "FeatureCollection", "features": []}
+    assert view.load_payloads(engine, full).collections["diff"] == {"type": "FeatureCollection", "features": []}
     engine.dispose()
 
 
@@ -131,15 +133,6 @@ def test_view_without_the_built_page_names_the_command_that_builds_it(
     monkeypatch.setattr(view, "STATIC_DIR", tmp_path / "nowhere")
     assert main(["view", "--db", releases[0]]) == 2
     assert view.BUILD_COMMAND in capsys.readouterr().err
-
-
-@pytest.fixture()
-def chromium() -> None:
-    """Chromium and ChromeDriver: required in CI, else the test is skipped."""
-    if not chromium_available():
-        if os.environ.get("CI"):
-            pytest.fail("Chromium and ChromeDriver must be installed in CI (.ci/run installs them)")
-        pytest.skip("Debian's chromium / chromium-driver are not installed")
 
 
 def test_the_page_draws_every_layer_in_headless_chromium(
@@ -155,6 +148,7 @@ def test_the_page_draws_every_layer_in_headless_chromium(
     counts = page["counts"]
     assert counts["map"] + counts["provisional"] == _features_in_db(engine, incremental)
     assert counts["diff"] > 0 and counts["changes"] == 0
+    assert page["drawn"] == counts  # every feature of every layer is in the first view's tiles
     assert f"map {counts['map']}" in out
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
     engine.dispose()
@@ -254,7 +248,7 @@ def test_a_mapper_confirms_and_rejects_changes_on_the_page_in_headless_chromium(
                     (drv.execute_script("return window.gnmapView.lastDecision") or {}).get("id") == i
                 )
             )
-            d.execute_script("window.gnmapView.map && window.gnmapView.map.closePopup()")
+            d.execute_script("window.gnmapView.closePopup()")
     from service.changes import list_changes
 
     listed = {c.change_id: c for c in list_changes(session_factory(writer), full, include_hidden=True)}
