@@ -15,6 +15,12 @@ from typing import Any
 EXIT_REJECTED = 3
 
 
+#: A flow run's page on the dashboard, under the UI's base. Prefect 3.9 serves two UIs: paths
+#: under ``/`` are the old one, which carries a "V1 UI will be removed" banner; ``/v2/`` is the
+#: current one (the dashboard's root already redirects there).
+RUN_PAGE = "/v2/runs/flow-run/{run_id}"
+
+
 def method_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--method",
@@ -102,7 +108,7 @@ def _print_run_link(state: Any) -> None:
         from prefect.settings import get_current_settings
 
         ui = get_current_settings().ui_url or api.rstrip("/").removesuffix("/api")
-        print(f"gnmap: the run on the dashboard: {ui}/runs/flow-run/{run_id}", file=sys.stderr)
+        print(f"gnmap: the run on the dashboard: {ui}{RUN_PAGE.format(run_id=run_id)}", file=sys.stderr)
 
 
 def verbose_arg(p: argparse.ArgumentParser) -> None:

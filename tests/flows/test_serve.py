@@ -192,7 +192,7 @@ def test_ingest_triggers_refuse_and_the_nightly_rebuild_runs_through_the_server(
         pytest.skip("Debian's chromium / chromium-driver are not installed")
     # the run page lists its logs oldest first and renders only the visible ones, so with ~100 task
     # runs the 'published' line is off screen: wait for the run's state, the log is checked above
-    shot = _screenshot(f"{prefect_api.url}/runs/flow-run/{rebuild.id}", "Completed", tmp_path, "GNMap release")
+    shot = _screenshot(f"{prefect_api.url}/v2/runs/flow-run/{rebuild.id}", "Completed", tmp_path, "GNMap release")
     assert shot.stat().st_size > 10_000
     artifact_dir = os.environ.get("GNMAP_TEST_ARTIFACTS")
     if artifact_dir:
@@ -207,12 +207,12 @@ def _screenshot(url: str, expect_text: str, tmp_path: Path, artifact_text: str) 
     from selenium.webdriver.support.ui import WebDriverWait
 
     with headless_chromium(tmp_path / "chromium-profile") as driver:
-        driver.get(url)
+        driver.get(f"{url}?tab=Artifacts")  # the run page's Artifacts tab
         body = lambda d: d.find_element("tag name", "body").text  # noqa: E731
         try:
             WebDriverWait(driver, 60).until(lambda d: expect_text in body(d))
-            driver.find_element("id", "artifacts").click()  # the run page's Artifacts tab
             WebDriverWait(driver, 30).until(lambda d: artifact_text in body(d))
+            assert "V1 UI will be removed" not in body(driver)  # the current UI, not the old one
         except TimeoutException:
             driver.save_screenshot(str(tmp_path / "timeout.png"))  # what the page showed instead
             pytest.fail(f"{url}: no {expect_text!r} / {artifact_text!r} on the page; it shows:\n{body(driver)[:3000]}")

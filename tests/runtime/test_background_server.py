@@ -188,7 +188,7 @@ def test_flow_commands_start_the_server_once_and_its_history_outlives_them(tmp_p
         # the terminal: the stage's count, the summary line, the run's dashboard link; no task logs
         assert "gnmap: ingest: files 1/1 in " in second.stderr and "Task run" not in second.stderr
         assert second.stdout.startswith(f"{tours}: 0 ingested, 1 unchanged")
-        assert f"gnmap: the run on the dashboard: {record.url}/runs/flow-run/" in second.stderr
+        assert f"gnmap: the run on the dashboard: {record.url}/v2/runs/flow-run/" in second.stderr
         assert read_record(home) == record
         runs = _flow_runs(record.api_url)  # after both commands ended
         assert [r["state_type"] for r in runs] == ["COMPLETED", "COMPLETED"], runs
