@@ -58,7 +58,9 @@ class Bars:
             self._tasks[key] = self.progress.add_task(f"{event.scope}: {event.stage}", total=event.total)
         self.progress.update(self._tasks[key], completed=event.done, total=event.total)
         if event.finished:
-            self._tasks.pop(key)
+            # a stage that ends early is done (the alignment converged before its last pass):
+            # a full bar, its count saying how far it went
+            self.progress.update(self._tasks.pop(key), total=max(event.done, 1), completed=max(event.done, 1))
 
 
 @contextmanager

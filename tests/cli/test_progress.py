@@ -36,6 +36,16 @@ def test_bars_show_done_of_total_per_stage() -> None:
     assert "ingest: files" in text and "2/2" in text and "release 1 (x): tiles fused" in text and "5/9" in text
 
 
+def test_a_stage_that_ends_early_ends_with_a_full_bar() -> None:
+    out = io.StringIO()
+    bars = Bars(out)
+    with bars.progress:
+        bars(ProgressEvent("alignment (x)", "passes", 11, 21))
+        bars(ProgressEvent("alignment (x)", "passes", 11, 21, finished=True))  # converged
+        (task,) = bars.progress.tasks
+        assert task.finished and task.completed == task.total == 11
+
+
 def test_ingest_lines() -> None:
     row = IngestStats("a.jsonl", 3, 1, 0, 2, 7, ("city",), {"city": RegionIngest(3, 7)})
     assert ingest_lines([row]) == [
@@ -79,7 +89,7 @@ def test_the_run_link_is_printed_only_where_the_server_outlives_the_command(
     state = SimpleNamespace(state_details=SimpleNamespace(flow_run_id=uuid.UUID(int=7)))
     monkeypatch.setenv("PREFECT_API_URL", "http://127.0.0.1:4200/api")
     cli.common._print_run_link(state)
-    assert "/runs/flow-run/00000000-0000-0000-0000-000000000007" in capsys.readouterr().err
+    assert "/v2/runs/flow-run/00000000-0000-0000-0000-000000000007" in capsys.readouterr().err
     monkeypatch.setattr(cli.common, "_temporary_server", True)  # GNMAP_PREFECT_SERVER=temporary
     cli.common._print_run_link(state)
     assert capsys.readouterr().err == ""
