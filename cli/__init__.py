@@ -19,16 +19,55 @@ __all__ = ["EXIT_REJECTED", "build_parser", "main"]
 def build_parser() -> argparse.ArgumentParser:
     from importlib.metadata import PackageNotFoundError, version
 
-    parser = argparse.ArgumentParser(prog="gnmap", description="GNMap: fuse vehicle tours into a global HD map")
+    parser = argparse.ArgumentParser(
+        prog="gnmap",
+        usage="gnmap [-h] [--version] COMMAND ...",
+        description="GNMap: fuse vehicle tours into a global HD map",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     try:
         installed = version("gnmap")
     except PackageNotFoundError:  # run from a checkout that was never installed
         installed = "unknown (not installed)"
     parser.add_argument("--version", action="version", version=f"gnmap {installed}")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help=argparse.SUPPRESS)
     for group in (service, server, releases, changes, regions, models, bench, tools, completion):
         group.add_parsers(sub)
+    parser.epilog = _grouped_commands(sub) + "\n`gnmap COMMAND --help` tells more; docs/service.md has the exit status."
     return parser
+
+
+#: The commands as ``gnmap --help`` lists them: by what an operator or mapper does with them.
+COMMAND_GROUPS: dict[str, tuple[str, ...]] = {
+    "the service: tours in, releases out": ("ingest", "rebuild", "refuse", "rejections", "serve", "server", "db"),
+    "releases: read, export, review": ("releases", "export", "diff", "view", "changes"),
+    "configuration": ("regions", "models"),
+    "tools": ("demo", "simulate", "evaluate", "train", "bench", "completion"),
+}
+
+
+def _grouped_commands(sub: argparse._SubParsersAction) -> str:  # type: ignore[type-arg]
+    """The subcommands under :data:`COMMAND_GROUPS`, each with its one-line help (aliases beside
+    it). ``RuntimeError`` when a command is in no group, so that none is left out of the help."""
+    import shutil
+    import textwrap
+
+    helps = {a.dest: (a.metavar or a.dest, a.help or "") for a in sub._choices_actions}  # metavar: with aliases
+    grouped = [name for names in COMMAND_GROUPS.values() for name in names]
+    if stray := sorted(set(helps) - set(grouped)) + sorted(set(grouped) - set(helps)):
+        raise RuntimeError(f"gnmap commands outside COMMAND_GROUPS, or grouped but absent: {stray}")
+    width = max(60, min(shutil.get_terminal_size((100, 24)).columns, 100))
+    column = 2 + max(len(label) for label, _ in helps.values()) + 2
+    lines = []
+    for title, names in COMMAND_GROUPS.items():
+        lines.append(f"{title}:")
+        for name in names:
+            label, text = helps[name]
+            wrapped = textwrap.wrap(text, width - column) or [""]
+            lines.append(f"  {label:<{column - 4}}  {wrapped[0]}")
+            lines += [" " * column + more for more in wrapped[1:]]
+        lines.append("")
+    return "\n".join(lines)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -45,3 +45,18 @@ def test_simulate_lists_the_maps_it_drives_on(capsys: pytest.CaptureFixture[str]
         main(["simulate", "--help"])
     text = " ".join(capsys.readouterr().out.split())
     assert "karlsruhe-A" in text and "av2:FILE" in text
+
+
+def test_the_help_lists_every_command_once_under_its_group(capsys: pytest.CaptureFixture[str]) -> None:
+    from cli import COMMAND_GROUPS
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--help"])
+    text = capsys.readouterr().out
+    assert text.startswith("usage: gnmap [-h] [--version] COMMAND ...")
+    sections = text.split("\n\n")
+    for title, names in COMMAND_GROUPS.items():
+        (section,) = [s for s in sections if s.startswith(f"{title}:")]
+        listed = [line.split()[0] for line in section.splitlines()[1:] if line.startswith("  ") and line[2] != " "]
+        assert listed == list(names)
+    assert "refuse (update)" in text  # an alias beside its command
