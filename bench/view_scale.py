@@ -54,6 +54,9 @@ PROVISIONAL_BELOW = 0.4
 
 @dataclass(frozen=True, slots=True)
 class ViewRun:
+    """One city size: its release's features per layer and what the page did with them (the
+    module docstring says how each is measured; sizes in kB)."""
+
     size_km2: float
     features: dict[str, int]
     server_start_s: float

@@ -3,6 +3,7 @@ through `gnmap view`'s server and the bundled page."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -52,19 +53,9 @@ def test_the_table_says_when_the_view_misses_features() -> None:
         60.0,
         300.0,
     )
-    short = ViewRun(
-        16.0,
-        {"map": 3, "provisional": 1, "diff": 0},
-        4.6,
-        1.7,
-        12.8,
-        {"map": 2, "provisional": 1, "diff": 0},
-        4,
-        900.0,
-        6000.0,
-    )
+    short = replace(whole, size_km2=16.0, drawn={"map": 2, "provisional": 1, "diff": 0})  # one feature missing
     table = markdown([whole, short])
     assert "| 1 km^2 | 3 / 1 / 0 | 0.3 | 1.20 | 14.8 | 4 | 60 | 300 | yes |" in table
-    assert '| no: {"map": 2, "provisional": 1, "diff": 0} |' in table
+    assert "| 16 km^2 | 3 / 1 / 0 |" in table and '| no: {"map": 2, "provisional": 1, "diff": 0} |' in table
     with pytest.raises(AssertionError):
         assert short.complete
