@@ -109,6 +109,11 @@ def review_change(
             identity, decision, reviewer, comment, release.id, change.n_after, datetime.now(UTC), change.outline_wkb
         )
         q.add_review(session, release.region_id, review)
+        # the decision changes what the next release draws there (a rejection keeps the map before
+        # the change: pipeline.release.reviews): the change's tile is published again by the next refuse
+        q.mark_dirty(
+            session, [t.id for t in q.tiles_by_keys(session, release.region_id, [(change.tile_ix, change.tile_iy)])]
+        )
         (listed,) = [c for c in _listed(session, release.id, include_hidden=True) if c.change_id == change_id]
         return listed
 

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from typing import Any
 
+import shapely
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -25,9 +26,10 @@ from pipeline.core.tours import utc_text
 from pipeline.fusion.confidence import MIN_CONFIDENCE
 from pipeline.fusion.registry import UntrustedModelError, fusion_key, model_is_trusted
 from pipeline.release.builder import AREA_TILES, FusedOutput
-from pipeline.release.changes import change_rows, changed_area
+from pipeline.release.changes import ChangeRow, change_rows, changed_area
 from pipeline.release.liveness import builder_gone, this_process
 from pipeline.release.publish import (
+    FeatureRow,
     area_update,
     incremental_read_box,
     plan_full_release,
@@ -35,6 +37,7 @@ from pipeline.release.publish import (
 )
 from pipeline.release.publish import area_waves as plan_area_waves
 from pipeline.release.publish import release_areas as plan_release_areas
+from pipeline.release.reviews import ReviewIndex, honour_rejections, standing_rejections
 from service.fusion import TileJob, tile_fingerprints
 from service.regions import freshness_of, grid_of
 from service.stats import AreaStats, FusionStats, PublicationStats, ReleaseStats
@@ -123,17 +126,21 @@ def publish_features(
         copied_in_db = 0
         parent_changes = q.changes_of_release(session, parent.id) if parent is not None else []
         changes = change_rows([c for f in fused.values() for c in f.changes], release.id, parent_changes)
+        # the map before the change stays where a mapper rejected it (pipeline.release.reviews)
+        rejected = standing_rejections(changes, ReviewIndex(q.reviews_of_region(session, region.id)))
+        world_changed = changed_area(c for c in changes if c not in rejected)
         if release.kind is ReleaseKind.INCREMENTAL and parent is not None:
             near_box = incremental_read_box(grid, list(new_tiles))
             near = q.features_near(session, parent.id, near_box)
             copied_in_db = q.copy_features_not_near(session, parent.id, release.id, near_box)
-            plan = plan_incremental_release(new_tiles, grid, near, changed=changed_area(changes))
+            plan = plan_incremental_release(new_tiles, grid, near, changed=world_changed)
             updated = {(k.ix, k.iy) for k in new_tiles}  # the other tiles' changes stay as they were
             q.add_changes(session, release.id, [r for r in parent_changes if r.tile not in updated])
         else:
-            previous = q.features_of_release(session, parent.id) if parent is not None else []
-            plan = plan_full_release(new_tiles, grid, previous, changed=changed_area(changes))
-        q.add_features(session, release.id, plan.rows(thresholds or {}))
+            near = q.features_of_release(session, parent.id) if parent is not None else []
+            plan = plan_full_release(new_tiles, grid, near, changed=world_changed)
+        earlier = [*near, *_before_changes(session, rejected)]
+        q.add_features(session, release.id, honour_rejections(plan.rows(thresholds or {}), earlier, rejected))
         q.add_changes(session, release.id, changes)
         q.mark_clean(session, [(j.tile_id, j.input_version) for j in changed])
         published = PublicationStats(
@@ -146,6 +153,17 @@ def publish_features(
         )
         q.publish_release(session, release, _record(region_name, release, fusion, published))
     return published
+
+
+def _before_changes(session: Session, rejected: Sequence[ChangeRow]) -> list[FeatureRow]:
+    """For each rejected change: the rows around it of the release before the one that first
+    listed it (that one already drew the changed world; :func:`pipeline.release.reviews.honour_rejections`)."""
+    out: list[FeatureRow] = []
+    for change in rejected:
+        first = q.get_release(session, change.first_release_id)
+        if first is not None and first.parent_id is not None:
+            out += q.features_near(session, first.parent_id, tuple(shapely.bounds(change.outline).tolist()))
+    return out
 
 
 def _counts(session: Session, release_id: int) -> dict[str, dict[str, int]]:
@@ -271,6 +289,8 @@ def _publish_area(
         box = incremental_read_box(grid, list(fused))
         parent_near = q.features_near(session, release.parent_id, box) if release.parent_id is not None else []
         tiles = [(k.ix, k.iy) for k in fused]
+        reviews = ReviewIndex(q.reviews_of_region(session, region.id))
+        parent_changes = q.changes_of_release(session, release.parent_id, tiles) if release.parent_id else []
         update = area_update(
             fused,
             grid,
@@ -278,8 +298,10 @@ def _publish_area(
             building_near=q.features_near(session, release.id, box),
             parent_near=parent_near,
             taken_ids=q.feature_ids_in_release(session, release.id, [r.feature_id for r in parent_near]),
-            parent_changes=q.changes_of_release(session, release.parent_id, tiles) if release.parent_id else [],
+            parent_changes=parent_changes,
             thresholds=thresholds,
+            reviews=reviews,
+            before_changes=_before_changes(session, standing_rejections(parent_changes, reviews)),
         )
         fresh_ids = [r.feature_id for r in update.rows]
         elsewhere = q.feature_ids_in_release(session, release.id, fresh_ids) - set(update.replaced)

@@ -35,6 +35,7 @@ from pipeline.core.timing import timed
 from pipeline.fusion.confidence import is_kept, is_published
 from pipeline.release.changes import ChangeRow, change_rows, changed_area
 from pipeline.release.feature_ids import IdMatchConfig, identify
+from pipeline.release.reviews import ReviewIndex, honour_rejections, standing_rejections
 from pipeline.release.stitch import StitchConfig, StitchedFeature, stitch_incremental, stitch_tiles
 
 if TYPE_CHECKING:
@@ -296,22 +297,32 @@ def area_update(
     thresholds: Mapping[Category, float],
     stitch_config: StitchConfig | None = None,
     id_config: IdMatchConfig | None = None,
+    reviews: ReviewIndex | None = None,
+    before_changes: Sequence[FeatureRow] = (),
 ) -> AreaUpdate:
     """One publication area of a full release: :func:`plan_release_area` of the area's fused
     tiles, its rows with ``thresholds`` (:meth:`AreaPlan.rows`) and its change rows
     (:func:`pipeline.release.changes.change_rows`; ``parent_changes``: the parent's rows of the
     area's tiles). ``building_near``, ``parent_near``: the release's and its parent's rows within
-    :func:`incremental_read_box` of the area (:func:`features_near`). The service
+    :func:`incremental_read_box` of the area (:func:`features_near`); ``reviews``: mappers'
+    decisions (the map before the change is kept where they rejected it,
+    :func:`pipeline.release.reviews.honour_rejections`; ``before_changes``: the rows near the area of
+    the releases before the rejected changes were first listed, where the parent no longer has
+    them). The service
     (:func:`service.releases.publish_area`) and the in-memory builder
     (:func:`pipeline.release.builder.build_full_release`) both publish through this."""
     new_tiles = {k: f.elements for k, f in fused.items()}
     tile_changes = [c for f in fused.values() for c in f.changes]
     changes = change_rows(tile_changes, release_id, parent_changes)
+    rejected = standing_rejections(changes, reviews)
     # a change the test claims moves geometry by more than the keeping tolerance anyway (moves
-    # under aside_within_m are not claimed); the area's own changes stop the keeping outright
-    changed = changed_area(changes)
+    # under aside_within_m are not claimed); the area's own changes stop the keeping outright,
+    # but for those a mapper rejected
+    changed = changed_area(c for c in changes if c not in rejected)
     plan = plan_release_area(new_tiles, grid, building_near, parent_near, taken_ids, stitch_config, id_config, changed)
-    return AreaUpdate(plan.replaced, plan.rows(thresholds), changes, len(plan.fresh))
+    held = set(taken_ids) - set(plan.replaced)
+    rows = honour_rejections(plan.rows(thresholds), [*parent_near, *before_changes], rejected, held)
+    return AreaUpdate(plan.replaced, rows, changes, len(plan.fresh))
 
 
 def features_near(rows: Iterable[FeatureRow], bounds_m: tuple[float, float, float, float]) -> list[FeatureRow]:

@@ -11,18 +11,33 @@ mapper says the world did not change there) is not listed again until the eviden
 after the decision alone is as strong as the evidence the mapper rejected: at least as many
 post-change tours again (``n_after >= 2 x`` the count at the decision). Fewer new tours than that
 would not have raised the alarm on their own.
+
+**A rejection keeps the map before the change** (:func:`honour_rejections`): while a rejected
+change is not listed again, the release draws the place as it was drawn before the change was
+first listed. The change test still finds the change each night (the tours disagree with the old
+world), and the fusion still sees what the tours show; the release overrides it where the mapper
+said the world did not change: the earlier features of the class that meet the change's outline
+stay as they were (same id, geometry and counts: the parent's, or the release's before the change
+was first listed, which the release that listed it had already drawn the changed way), a feature
+the fusion redrew there (a rejected move) goes back to its earlier geometry, and features of the
+class that the fusion drew there anew are left out. The geometry keeping
+(:mod:`pipeline.release.feature_ids`) does not treat the place as changed either.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from enum import StrEnum
+from typing import TYPE_CHECKING
 
 import shapely
 
 from pipeline.release.changes import ChangeRow
+
+if TYPE_CHECKING:
+    from pipeline.release.publish import FeatureRow
 
 #: Longest reviewer name and comment accepted (characters).
 MAX_REVIEWER_LENGTH = 100
@@ -87,6 +102,72 @@ def is_listed(change: ChangeRow, review: Review | None) -> bool:
     if review is None or review.decision is Decision.CONFIRMED:
         return True
     return change.n_after >= 2 * max(review.n_after, 1)
+
+
+def standing_rejections(changes: Iterable[ChangeRow], reviews: ReviewIndex | None) -> list[ChangeRow]:
+    """The changes of a release that a mapper rejected and that are not listed again
+    (:func:`is_listed`): where the release keeps its parent's map."""
+    if reviews is None:
+        return []
+    return [c for c in changes if not is_listed(c, review := reviews.review_of(c)) and review is not None]
+
+
+#: A fresh feature lies "at" a rejected change when at least this share of it (length, or area
+#: for a crossing) is within the change's outline grown by :data:`REJECTION_MARGIN_M`.
+REJECTION_SHARE = 0.5
+#: How far around a rejected change's outline the parent's map is kept, metres (the changed
+#: area's margin, :func:`pipeline.release.changes.changed_area`).
+REJECTION_MARGIN_M = 2.0
+
+
+def honour_rejections(
+    rows: Sequence[FeatureRow],
+    earlier: Sequence[FeatureRow],
+    rejected: Sequence[ChangeRow],
+    held_ids: Collection[str] = (),
+) -> list[FeatureRow]:
+    """``rows`` (a release's or an area's) with the earlier map kept at each rejected change
+    (module docstring). ``earlier``: the parent's rows, then those of the releases before the
+    changes (the first row of each id counts). A row of a rejected change's class that lies at it
+    (:data:`REJECTION_SHARE` of it within the outline grown by :data:`REJECTION_MARGIN_M`) is
+    replaced by the earlier row of its id, or dropped when it has none (drawn anew); then the
+    earlier rows of that class that meet the outline and are neither in the result nor in
+    ``held_ids`` (rows the release already holds elsewhere) are added, as they were."""
+    if not rejected:
+        return list(rows)
+    before: dict[str, FeatureRow] = {}
+    for r in earlier:
+        before.setdefault(r.feature_id, r)
+    places = [(c.category, c.outline, shapely.buffer(c.outline, REJECTION_MARGIN_M)) for c in rejected]
+
+    def lies_at_a_rejection(row: FeatureRow) -> bool:
+        geom = shapely.from_wkb(row.geometry_wkb)
+        size = shapely.area if row.category == "ped_crossing" else shapely.length
+        total = float(size(geom))
+        return any(
+            category == row.category
+            and total > 0
+            and float(size(shapely.intersection(geom, grown))) >= REJECTION_SHARE * total
+            for category, _, grown in places
+        )
+
+    kept: list[FeatureRow] = []
+    for r in rows:
+        if not lies_at_a_rejection(r):
+            kept.append(r)
+        elif r.feature_id in before:
+            kept.append(before[r.feature_id])  # redrawn there: the earlier version
+    present = {r.feature_id for r in kept} | set(held_ids)
+    carried = [
+        p
+        for p in before.values()
+        if p.feature_id not in present
+        and any(
+            category == p.category and shapely.intersects(shapely.from_wkb(p.geometry_wkb), outline)
+            for category, outline, _ in places
+        )
+    ]
+    return [*kept, *carried]
 
 
 def check_review_text(reviewer: str, comment: str) -> None:

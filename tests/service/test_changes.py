@@ -37,6 +37,21 @@ def _full_release(sessions) -> int:  # type: ignore[no-untyped-def]
     return _release(sessions)[0]
 
 
+def _area_release(sessions) -> int:  # type: ignore[no-untyped-def]
+    """A vote full release published area by area, 2 x 2 tiles each (the nightly rebuild's path)."""
+    from service.releases import finish_full_release, publish_area, release_areas
+
+    jobs, _ = plan_tiles(sessions, DEFAULT_REGION, incremental=False)
+    rid = start_release(sessions, DEFAULT_REGION, ReleaseKind.FULL, "vote", None)
+    for batch in batched(jobs, 16):
+        fuse_tile_batch(sessions, DEFAULT_REGION, batch, VoteFusion(), "vote")
+    areas = release_areas(jobs, 2)
+    for area in areas:
+        publish_area(sessions, DEFAULT_REGION, rid, area, "vote")
+    finish_full_release(sessions, DEFAULT_REGION, rid, jobs, None, 0.0, len(areas))
+    return rid
+
+
 def _tour_files(removed_crossing: RemovedCrossing, tmp_path: Path) -> tuple[Path, Path]:
     """The tours before and after the change, as two files."""
     n = removed_crossing.n_before
@@ -168,3 +183,48 @@ def test_mappers_confirm_and_reject_changes_and_the_decisions_follow_them(  # ty
         assert open_id not in {json.loads(line)["id"] for line in capsys.readouterr().out.splitlines()}
     assert main(["changes", "confirm", "999999", "--by", "x", "--db", db]) == 2
     assert "no change 999999" in capsys.readouterr().err
+
+
+def test_a_rejected_removal_keeps_the_element_in_the_map_until_a_confirmation(  # type: ignore[no-untyped-def]
+    sessions, removed_crossing: RemovedCrossing, tmp_path: Path
+) -> None:
+    """The mapper says the crossing is still there: the next releases, incremental and full,
+    draw it as their parent did (same id and geometry), and the change stays found but unlisted;
+    a later confirmation replaces the rejection and the crossing leaves the map again."""
+    from pipeline.release.reviews import Decision
+    from service.changes import list_changes, review_change
+
+    before_file, after_file = _tour_files(removed_crossing, tmp_path)
+    ingest_file(sessions, before_file)
+    before = _full_release(sessions)
+    ingest_file(sessions, after_file)
+    after = _full_release(sessions)
+    place = removed_crossing.change.where_xy_m()
+
+    def crossings_at_the_place(release_id: int) -> dict[str, bytes]:
+        with sessions() as s:
+            return {
+                f.feature_id: f.geometry_wkb
+                for f in q.features_of_release(s, release_id)
+                if f.category == "ped_crossing"
+                and not f.provisional
+                and shapely.from_wkb(f.geometry_wkb).intersects(place)
+            }
+
+    painted = crossings_at_the_place(before)
+    assert painted and not crossings_at_the_place(after)
+    listed = list_changes(sessions, after)
+    (change,) = [c for c in listed if c.row.category == "ped_crossing" and c.row.outline.intersects(place)]
+    review_change(sessions, change.change_id, Decision.REJECTED, "mapper-a", "still painted")
+    incremental, updated = _release(sessions, incremental=True)  # the decision made its tile dirty
+    assert change.row.tile in updated
+    full = _full_release(sessions)
+    by_area = _area_release(sessions)  # the nightly rebuild's path
+    for rid in (incremental, full, by_area):
+        assert crossings_at_the_place(rid) == painted, rid  # the parent's crossing, its id and geometry
+        hidden = [c for c in list_changes(sessions, rid, include_hidden=True) if c.row.outline.intersects(place)]
+        assert [c.status for c in hidden if c.row.category == "ped_crossing"] == ["rejected"]  # found, not listed
+
+    (same,) = [c for c in hidden if c.row.category == "ped_crossing"]
+    review_change(sessions, same.change_id, Decision.CONFIRMED, "mapper-b", "gone, checked on site")
+    assert not crossings_at_the_place(_full_release(sessions))

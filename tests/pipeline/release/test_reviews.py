@@ -8,13 +8,16 @@ import pytest
 import shapely
 
 from pipeline.release.changes import ChangeRow
+from pipeline.release.publish import FeatureRow
 from pipeline.release.reviews import (
     ChangeIdentity,
     Decision,
     Review,
     ReviewIndex,
     check_review_text,
+    honour_rejections,
     is_listed,
+    standing_rejections,
 )
 
 T0 = datetime(2026, 12, 1, tzinfo=UTC)
@@ -54,3 +57,37 @@ def test_names_and_comments_are_checked(who: str, comment: str) -> None:
     with pytest.raises(ValueError):
         check_review_text(who, comment)
     check_review_text("mapper", "two\nlines")
+
+
+def _feature(feature_id: str, geom: shapely.Geometry, category: str = "ped_crossing") -> FeatureRow:
+    x0, y0, x1, y1 = shapely.bounds(geom).tolist()
+    return FeatureRow(feature_id, category, shapely.to_wkb(geom), 0, 0, 5, 0.9, x0, y0, x1, y1, 8)
+
+
+def test_only_rejections_not_listed_again_stand() -> None:
+    index = ReviewIndex([_review(Decision.REJECTED, 10)])
+    assert standing_rejections([_row(12), _row(25)], index) == [_row(12)]  # 25 >= 2 x 10: listed again
+    assert standing_rejections([_row(12)], ReviewIndex([])) == [] and standing_rejections([_row(12)], None) == []
+    assert standing_rejections([_row(12)], ReviewIndex([_review(Decision.CONFIRMED, 10)])) == []
+
+
+def test_a_rejection_keeps_the_earlier_features_there_and_drops_what_was_drawn_anew() -> None:
+    """The change's outline is the box (0, 0)-(4, 4); tolerances: the 50 % share and 2 m margin."""
+    old_crossing = _feature("old", shapely.box(0.5, 0.5, 3.5, 3.5))
+    old_line = _feature("line", shapely.LineString([(0, 1), (4, 1)]), "divider")  # another class: untouched
+    far = _feature("far", shapely.box(30, 0, 33, 3))
+    new_here = _feature("new", shapely.box(1, 1, 3, 3))  # drawn anew at the rejected place: dropped
+    new_edge = _feature("edge", shapely.box(4.5, 0, 14.5, 4))  # 15 % at the place: stays
+    rows = [new_here, new_edge, far]
+    out = honour_rejections(rows, [old_crossing, old_line, far], [_row(12)])
+    assert [r.feature_id for r in out] == ["edge", "far", "old"]
+    assert out[-1] == old_crossing  # as it was: id, geometry, counts
+    # a row of the same id already in the release, here or elsewhere (held), is not added twice
+    assert [r.feature_id for r in honour_rejections([old_crossing], [old_crossing], [_row(12)])] == ["old"]
+    assert honour_rejections([], [old_crossing], [_row(12)], held_ids={"old"}) == []
+    # the parent's row of an id comes before an earlier release's
+    moved = _feature("old", shapely.box(0.6, 0.5, 3.6, 3.5))
+    assert honour_rejections([], [moved, old_crossing], [_row(12)]) == [moved]
+    # redrawn at the place under its id (a rejected move): back to the earlier geometry
+    assert honour_rejections([moved, far], [old_crossing], [_row(12)]) == [old_crossing, far]
+    assert honour_rejections(rows, [old_crossing], []) == rows  # nothing rejected: nothing changes
