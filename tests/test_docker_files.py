@@ -125,3 +125,36 @@ def test_compose_publishes_the_review_page_and_mounts_an_inbox_on_the_host_loopb
     assert review["command"][0] == "view" and review["environment"]["GNMAP_VIEW_BIND"] == "0.0.0.0"
     assert review["ports"] == ["127.0.0.1:8765:8765"] and "--port" in review["command"]
     assert "./inbox:/data/incoming:ro" in services["gnmap"]["volumes"] and (DOCKER / "inbox").is_dir()
+
+
+def test_compose_validates_and_publishes_on_the_host_loopback_only() -> None:
+    """``docker-compose config`` (Debian's docker-compose, no engine needed) checks the file
+    against the Compose schema and resolves it; every port it publishes binds 127.0.0.1. Required
+    in CI (scripts/ensure_compose.sh), else skipped."""
+    import os
+    import shutil
+    import subprocess
+
+    import pytest
+    import yaml
+
+    tool = shutil.which("docker-compose")
+    if tool is None:
+        if os.environ.get("CI"):
+            pytest.fail("docker-compose must be installed in CI (scripts/ensure_compose.sh)")
+        pytest.skip("docker-compose is not installed")
+    run = subprocess.run(
+        [tool, "-f", str(DOCKER / "compose.yaml"), "config"], capture_output=True, text=True, timeout=60, check=False
+    )
+    assert run.returncode == 0, run.stderr
+    resolved = yaml.safe_load(run.stdout)["services"]
+    published = {name: service.get("ports", []) for name, service in resolved.items()}
+    assert published["review"] and published["prefect-server"]
+    for name, ports in published.items():
+        for port in ports:
+            # "HOST:PUBLISHED:TARGET[/proto]" or the long form; "PUBLISHED:TARGET" binds every interface
+            if isinstance(port, dict):
+                host = port.get("host_ip", "")
+            else:
+                host = str(port).split(":")[0] if str(port).count(":") >= 2 else ""
+            assert host == "127.0.0.1", (name, port)
