@@ -22,7 +22,7 @@ from bench.coverage import CoverageRow, by_coverage, coverage_markdown
 from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.change.config import FreshnessConfig
-from pipeline.core.elements import VectorMap
+from pipeline.core.elements import Category, VectorMap
 from pipeline.core.projection import Projector, project_to_world
 from pipeline.core.tiles import TileGrid, TileKey
 from pipeline.core.tours import WorldTour
@@ -307,9 +307,26 @@ def markdown_report(results: Sequence[ScenarioResult]) -> str:
             + format_report_table(r.results)
             + "\n"
             + comparisons_markdown(r)
+            + pooled_crossings_markdown(r)
             + calibration_markdown(r)
         )
     return "\n".join(parts)
+
+
+def pooled_crossings_markdown(result: ScenarioResult) -> str:
+    """One line: each row's crossing AP / AR with the pixels pooled over the tiles
+    (:meth:`~pipeline.eval.evaluate.EvaluationResult.pixel_totals`), beside the table's tile means,
+    which a crossing's end reaching into a tile with a pixel or two can move by several points."""
+    cells = []
+    for row, r in result.results.items():
+        totals = r.pixel_totals(Category.PED_CROSSING)
+        if totals.n_pred or totals.n_gt:
+            cells.append(f"{row} {_pct(totals.precision)} / {_pct(totals.recall)}")
+    return ("\nCrossings, pixels pooled over the tiles, AP / AR: " + "; ".join(cells) + "\n") if cells else ""
+
+
+def _pct(x: float) -> str:
+    return "-" if math.isnan(x) else f"{100 * x:.1f}"
 
 
 def calibration_markdown(result: ScenarioResult) -> str:

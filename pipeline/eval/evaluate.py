@@ -75,6 +75,14 @@ class EvaluationResult:
         """JSON-ready: ``AP``, ``AR`` (per category), ``mAP``, ``mAR``, ``F1``, ``n_tiles``, ``chamfer``."""
         return {**self.pixel.as_dict(), "chamfer": self.chamfer.as_dict()}
 
+    def pixel_totals(self, category: Category) -> TileScore:
+        """One category's pixel counts summed over the tiles, whose precision and recall weigh
+        each pixel the same. The paper's AP and AR weigh each tile the same: a tile that the end
+        of a crossing reaches with two pixels, none of them matched (its ground truth ends in the
+        neighbouring tile, within the tolerance), counts as much as one the crossing fills."""
+        scores = [s[category] for s in self.tile_scores if category in s]
+        return TileScore(sum(s.tp for s in scores), sum(s.n_pred for s in scores), sum(s.n_gt for s in scores))
+
 
 def element_geometries(elements: Sequence[MapElement]) -> GeometryArray:
     """Shapely geometry per element (CRS metres): LineString, or a valid (Multi)Polygon for crossings."""

@@ -244,3 +244,19 @@ def test_labelled_elements_are_the_chamfer_aps_parts_with_their_support_and_matc
     assert all(m == (e.n_tours == 3) for e, m in zip(elements, matched, strict=True))
     with pytest.raises(ValueError, match="keep_predictions"):
         ChamferAP().labelled_predictions(1.0)
+
+
+def test_pixel_totals_weigh_each_pixel_where_the_tile_mean_weighs_each_tile() -> None:
+    """A crossing whose prediction runs 0.4 m on past its true end, across a tile border: within
+    the tolerance, but each tile is matched on its own, so the end's pixels go unmatched in both
+    (its 40 predicted pixels in the neighbouring tile, its 40 true ones in the first). The tile
+    mean of the precision is that of a perfect tile and one of nothing matched."""
+    gt = _map([_el(Category.PED_CROSSING, [[2.1, 2.1], [12.5, 2.1], [12.5, 10.1], [2.1, 10.1]])])
+    pred = _map([_el(Category.PED_CROSSING, [[2.1, 2.1], [12.9, 2.1], [12.9, 10.1], [2.1, 10.1]])])
+    result = evaluate_maps(pred, gt, GRID)
+    totals = result.pixel_totals(Category.PED_CROSSING)
+    assert result.pixel.AP[Category.PED_CROSSING] == pytest.approx(0.5, abs=TOL)  # (1 + 0) / 2
+    assert totals.precision > result.pixel.AP[Category.PED_CROSSING] + 0.25
+    assert totals.n_pred - totals.tp == pytest.approx(40, abs=4)  # the end's pixels, tolerance: rasterisation
+    assert totals.recall == pytest.approx(result.pixel.AR[Category.PED_CROSSING], abs=TOL)  # one tile of truth
+    assert math.isnan(result.pixel_totals(Category.DIVIDER).precision)
