@@ -113,9 +113,9 @@ PINNED_MODEL_SHA256 = {
 #: only with its pinned confidence model (a copy of the shipped file beside another one is not
 #: the shipped method). Refit in the same commit as the file.
 PINNED_CONFIDENCE_DIGEST = {
-    "gnmap-default": "fa1696f26d198711",
-    "gnmap-default-nopretrain": "024f257a51076b2c",
-    "gnmap-lean": "27de648cadcaf147",
+    "gnmap-default": "a901db05f9760753",
+    "gnmap-default-nopretrain": "09978dfde1289d37",
+    "gnmap-lean": "c2facec890db2bb4",
 }
 
 

@@ -11,8 +11,10 @@ from pipeline.core.elements import CATEGORIES
 #: fused again after an upgrade instead of being mixed with new ones. Bump it with every change
 #: that alters the output. 2: crossing slits bridged for exclusive classes. 3: fused elements carry
 #: their tour support (:mod:`pipeline.fusion.evidence`) and, where fitted, a calibrated confidence.
-#: 4: crossings made of overlapping strips split into them (:data:`CROSSING_LEG_PROBE_M`).
-VECTORIZER_VERSION = "vectorize/4"
+#: 4: crossings made of overlapping strips split into them (:data:`CROSSING_LEG_PROBE_M`). 5: with
+#: exclusive classes, a crossing's end that touches a line (a curb) reaches under it
+#: (:attr:`VectorizeConfig.crossing_to_edge_lines`).
+VECTORIZER_VERSION = "vectorize/5"
 #: The leg split's probe, metres (:attr:`VectorizeConfig.crossing_leg_probe_m`, and stitching's).
 #: Measured through the release builder (``gnmap bench crossing-groups --fuse``, 2026-12-23): on
 #: Pittsburgh's per-leg crosswalks the shipped model's F1 76.5 -> 80.4 and ``vote``'s 71.7 ->
@@ -66,6 +68,14 @@ class VectorizeConfig:
             exclusive_classes=True)``), the widest slit that a line cuts through a crossing mask
             and that is bridged (:func:`pipeline.vectorize.masks.bridge_crossing_slits`); 3 = the training targets'
             ``line_width_px``; 0 disables it.
+        crossing_to_edge_lines: with exclusive classes, move each end of a crossing that
+            touches a line (a curb) out under it, a quarter of its width past where it begins
+            (:func:`pipeline.vectorize.crossings.extend_to_edge_lines`, ``crossing_slit_px`` as
+            the line's width). Measured (``docs/results-history.md``, 2026-12-24): noise-free
+            tours' crossings keep more of their length (``gnmap bench length-loss``,
+            Karlsruhe-A 70.0 -> 93.6 %); on the quality table's tours the crossings' pixel AP and
+            AR pooled over the tiles rise on every map, while their tile mean can fall where an
+            end moves into a tile whose ground truth has a pixel or none of that crossing.
         crossing_leg_probe_m: with a length > 0, a crossing region that is not rectangular is
             split into the overlapping strips ("legs") it is made of, where it is made of them
             (:mod:`pipeline.vectorize.crossing_legs`): Argoverse 2 draws each leg of a
@@ -91,6 +101,7 @@ class VectorizeConfig:
     crossing_rect_fill: float = 0.85
     crossing_inset_px: float = 1.0
     crossing_slit_px: int = 3
+    crossing_to_edge_lines: bool = True
     crossing_leg_probe_m: float = CROSSING_LEG_PROBE_M
 
     def __post_init__(self) -> None:

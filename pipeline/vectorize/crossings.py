@@ -3,7 +3,9 @@
 Vertices are in the tile's *halo* pixel frame ``px`` of :mod:`pipeline.core.tiles` (row down).
 Crossings are outer contours of the filled regions, inset by the rasteriser's outline half-width
 and snapped to a rotated rectangle when they are rectangular enough; with
-``crossing_leg_probe_m`` a region made of overlapping strips is split into them first.
+``crossing_leg_probe_m`` a region made of overlapping strips is split into them first. With one
+class per pixel and ``crossing_to_edge_lines``, an edge that ends on a line (a crossing from curb
+to curb) is moved out under the line (:func:`extend_to_edge_lines`).
 """
 
 from __future__ import annotations
@@ -20,13 +22,17 @@ from pipeline.vectorize.masks import BoolArray, clean_mask
 
 
 def crossing_polygons(
-    mask: BoolArray, config: VectorizeConfig | None = None, resolution_m: float = 0.2
+    mask: BoolArray,
+    config: VectorizeConfig | None = None,
+    resolution_m: float = 0.2,
+    edge_lines: BoolArray | None = None,
 ) -> list[FloatArray]:
     """Outlines of a (H, W) bool filled-crossing mask as (K, 2) px polygons (no repeated vertex).
 
     Outer contours only (holes are ignored), inset by ``crossing_inset_px``, snapped to the minimum
     rotated rectangle when rectangular enough, else simplified; valid, K >= 3, counter-clockwise
-    in the CRS (clockwise on screen, since rows point down).
+    in the CRS (clockwise on screen, since rows point down). ``edge_lines``: the (H, W) line
+    pixels of a one-class-per-pixel decoding, whose edges a crossing is extended to.
     """
     config = config or VectorizeConfig()
     px2 = resolution_m * resolution_m
@@ -60,7 +66,8 @@ def crossing_polygons(
             raster_edge,
         )
         if len(legs) > 1:  # already snapped or simplified as below
-            out.extend(oriented_ring(np.asarray(g.exterior.coords, dtype=np.float64)[:-1], ccw=False) for g in legs)
+            rings = (oriented_ring(np.asarray(g.exterior.coords, dtype=np.float64)[:-1], ccw=False) for g in legs)
+            out.extend(_extended(ring, edge_lines, config) for ring in rings)
             continue
         rect = shapely.oriented_envelope(poly)
         if rect.area > 0 and poly.area >= config.crossing_rect_fill * rect.area:
@@ -70,7 +77,136 @@ def crossing_polygons(
         if poly is None or poly.area < min_area_px:
             continue
         # counter-clockwise in the CRS is clockwise in px, where rows point down
-        out.append(oriented_ring(np.asarray(poly.exterior.coords, dtype=np.float64)[:-1], ccw=False))
+        ring = oriented_ring(np.asarray(poly.exterior.coords, dtype=np.float64)[:-1], ccw=False)
+        out.append(_extended(ring, edge_lines, config))
+    return out
+
+
+def _extended(ring_px: FloatArray, edge_lines: BoolArray | None, config: VectorizeConfig) -> FloatArray:
+    if edge_lines is None or not config.crossing_to_edge_lines or config.crossing_slit_px <= 0:
+        return ring_px
+    # the traced ring runs crossing_inset_px inside the mask's edge pixels' centres: a line that
+    # touches the mask begins half a pixel beyond them
+    return extend_to_edge_lines(ring_px, edge_lines, config.crossing_slit_px, config.crossing_inset_px + 1.5)
+
+
+#: An edge ends on a line where the line lies just outside it along at least this share of it.
+EDGE_LINE_SHARE = 0.8
+#: Only this middle share of an edge is probed: its ends touch the neighbouring edges' lines.
+_EDGE_PROBE_SPAN = (0.1, 0.9)
+#: Edges shorter than this (px) are not moved: too few probes to tell a line from a corner.
+_MIN_EDGE_PX = 5.0
+
+
+def extend_to_edge_lines(ring_px: FloatArray, lines: BoolArray, width_px: int, touch_px: float = 2.5) -> FloatArray:
+    """A crossing's (K, 2) px ring with each end that touches a line moved out under the line.
+
+    One class per pixel (the neural model's softmax, trained on class maps where a line, drawn
+    ``width_px`` wide about its centre, wins over crossing fill) gives a curb's pixels to the
+    boundary, so a crossing decoded next to a curb stops where the curb's pixels begin, half a
+    width short of its centre, and its outline, inset as for a tour's raster, a further pixel
+    short. Where the true crossing ends is not in the output: every end from the curb's inner
+    edge to its centre gives the same class map (maps differ: Lanelet2's Karlsruhe crossings end
+    at the curb, the procedural cities' 0.25 m short of it). The edge goes to the middle of that
+    range, a quarter width past where the curb begins, at most ``width_px / 4`` (0.15 m) from any
+    end in it; the traced outline was up to 0.5 m short, at the metric's tolerance.
+
+    Each edge is probed outwards, every pixel along its middle, for ``lines`` pixels within
+    ``touch_px`` (the crossing's pixels touch the line's); where they lie beside at least
+    :data:`EDGE_LINE_SHARE` of the probes, the edge moves out to where the line begins (the
+    median over the probes) plus a quarter width. Only a crossing's ends move, not its sides
+    (:data:`_SIDE_COS`). A crossing that stops short of a curb, with road between them, stays as
+    it is. A line that crosses an edge at an angle, or runs on past a corner, lies beside only a
+    few probes and moves nothing; lines inside the crossing are
+    :func:`~pipeline.vectorize.masks.bridge_crossing_slits`' job. The moved edges' lines meet at
+    the new vertices (:func:`_offset_edges`), so a rectangle stays one.
+    """
+    ring = np.asarray(ring_px, dtype=np.float64)
+    k = len(ring)
+    if k < 3 or not lines.any():
+        return ring
+    # shoelace sign in px (rows down): outward normal of edge d is (d_y, -d_x) for a positive area
+    x, y = ring[:, 0], ring[:, 1]
+    sign = 1.0 if float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y)) > 0 else -1.0
+    h, w = lines.shape
+    steps = np.arange(0.25, touch_px + 1e-9, 0.5)
+    shifts = np.zeros(k)
+    along = _long_axis(ring)
+    for i in range(k):
+        a, b = ring[i], ring[(i + 1) % k]
+        d = b - a
+        length = float(np.hypot(*d))
+        if length < _MIN_EDGE_PX or (along is not None and abs(float(np.dot(d, along))) > _SIDE_COS * length):
+            continue
+        normal = sign * np.array([d[1], -d[0]]) / length
+        t = np.linspace(*_EDGE_PROBE_SPAN, max(2, int(length * (_EDGE_PROBE_SPAN[1] - _EDGE_PROBE_SPAN[0]))))
+        probes = a + t[:, None] * d  # (P, 2)
+        at = probes[:, None, :] + steps[None, :, None] * normal  # (P, S, 2)
+        col, row = np.floor(at[..., 0]).astype(np.intp), np.floor(at[..., 1]).astype(np.intp)
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        hit = np.zeros(inside.shape, dtype=bool)
+        hit[inside] = lines[row[inside], col[inside]]
+        found = hit.any(axis=1)
+        if found.mean() < EDGE_LINE_SHARE:
+            continue
+        # where the line begins is where the crossing's pixels end (the run's far end is no
+        # guide: near a corner the line's pixels meet another line's); see the docstring for the
+        # quarter width
+        begins = steps[hit[found].argmax(axis=1)] - 0.25
+        shifts[i] = float(np.median(begins)) + width_px / 4.0
+    if not shifts.any():
+        return ring
+    return _offset_edges(ring, shifts, sign)
+
+
+#: A crossing spans the road: its ends lie on the curbs, its sides face the traffic. An edge within
+#: 45 degrees of an elongated crossing's long axis is a side and never moves: a line beside it is a
+#: stop line or the curb of the street a crossing at a junction's mouth runs along (0.5 m away on
+#: the procedural cities), and moving the side onto it cost crossing AP on the procedural test city.
+_SIDE_COS = float(np.cos(np.pi / 4))
+#: Crossings less elongated than this (long side / short side) have no sides: any edge may end on a curb.
+_MIN_ELONGATION = 1.25
+
+
+def _long_axis(ring: FloatArray) -> FloatArray | None:
+    """Unit vector along the long side of the ring's minimum rotated rectangle, or None when
+    the crossing is not elongated enough to tell its ends from its sides."""
+    rect = np.asarray(shapely.oriented_envelope(shapely.Polygon(ring)).exterior.coords, dtype=np.float64)
+    if len(rect) < 4:
+        return None
+    e1, e2 = rect[1] - rect[0], rect[2] - rect[1]
+    l1, l2 = float(np.hypot(*e1)), float(np.hypot(*e2))
+    if min(l1, l2) <= 0 or max(l1, l2) < _MIN_ELONGATION * min(l1, l2):
+        return None
+    return e1 / l1 if l1 >= l2 else e2 / l2
+
+
+#: Adjacent edges nearer parallel than this (|sin| of their angle) share a vertex that is moved
+#: by their mean shift instead of to their offset lines' crossing, which runs off to infinity.
+_PARALLEL_SIN = 0.2
+
+
+def _offset_edges(ring: FloatArray, shifts: FloatArray, sign: float) -> FloatArray:
+    """The (K, 2) ring with edge i (vertex i to i + 1) moved ``shifts[i]`` px along its outward
+    normal, each vertex put where its two edges' moved lines meet: moving both of an edge's
+    vertices by its shift would move a vertex it shares with another moved edge twice (on a traced,
+    not snapped, outline whose end is two edges at a shallow angle, up to twice the shift past
+    the curb, measured on the procedural test city), and would bend an unmoved neighbour."""
+    k = len(ring)
+    d = np.roll(ring, -1, axis=0) - ring  # edge i's direction
+    normal = sign * np.stack([d[:, 1], -d[:, 0]], axis=1) / np.hypot(d[:, 0], d[:, 1])[:, None]
+    out = ring.copy()
+    for i in range(k):
+        j = (i - 1) % k  # the edge that ends at vertex i
+        if not (shifts[i] or shifts[j]):
+            continue
+        sin = float(normal[j, 0] * normal[i, 1] - normal[j, 1] * normal[i, 0])
+        if abs(sin) < _PARALLEL_SIN:
+            out[i] = ring[i] + 0.5 * (shifts[i] * normal[i] + shifts[j] * normal[j])
+            continue
+        # n_j . p = n_j . v + s_j and n_i . p = n_i . v + s_i, for p = v + x
+        x = np.linalg.solve(np.stack([normal[j], normal[i]]), np.array([shifts[j], shifts[i]]))
+        out[i] = ring[i] + x
     return out
 
 

@@ -51,7 +51,9 @@ def vectorize_tile(
 
     ``exclusive_classes``: the probabilities put one class per pixel (a softmax; see
     :attr:`pipeline.fusion.base.FusionMethod.exclusive_classes`), so lines have cut slits into crossings
-    that :func:`bridge_crossing_slits` closes before the crossings are traced.
+    that :func:`bridge_crossing_slits` closes before the crossings are traced, and taken the edge a
+    crossing ends on (a curb), which :func:`~pipeline.vectorize.crossings.extend_to_edge_lines`
+    gives back to the traced outline (``config.crossing_to_edge_lines``).
 
     ``score`` is the mean category probability along a polyline (over the interior of a crossing).
     With ``clip_to_tile`` every element is clipped to the tile proper (no halo), so neighbouring
@@ -59,10 +61,13 @@ def vectorize_tile(
     """
     config = config or VectorizeConfig()
     masks = masks_from_probs(probs, config)
+    edge_lines = None
     if exclusive_classes:
         lines = masks[_LINE_CHANNELS].any(axis=0)
         masks[_CROSSING_CHANNEL] = bridge_crossing_slits(masks[_CROSSING_CHANNEL], lines, config.crossing_slit_px)
-    return _vectorize_masks(masks, np.asarray(probs[1:], dtype=np.float32), grid, key, config, clip_to_tile)
+        edge_lines = lines if config.crossing_to_edge_lines else None
+    weights = np.asarray(probs[1:], dtype=np.float32)
+    return _vectorize_masks(masks, weights, grid, key, config, clip_to_tile, edge_lines=edge_lines)
 
 
 def vectorize_raster(
@@ -92,8 +97,10 @@ def _vectorize_masks(
     key: TileKey,
     config: VectorizeConfig,
     clip_to_tile: bool,
+    edge_lines: BoolArray | None = None,
 ) -> list[MapElement]:
-    """Shared back end: (3, H, W) masks and per-category weights (probabilities) -> elements."""
+    """Shared back end: (3, H, W) masks and per-category weights (probabilities) -> elements;
+    ``edge_lines``: the line pixels crossings are extended to (``crossing_to_edge_lines``)."""
     res = grid.resolution_m
     box = grid.bounds_xy_m(key)
     elements: list[MapElement] = []
@@ -101,8 +108,19 @@ def _vectorize_masks(
         if not masks[ch].any():
             continue
         if cat.is_polygon:
-            for poly_px in crossing_polygons(masks[ch], config, res):
-                elements.extend(_crossing_elements(poly_px, weights[ch], grid, key, box, config, clip_to_tile))
+            for poly_px in crossing_polygons(masks[ch], config, res, edge_lines):
+                elements.extend(
+                    _crossing_elements(
+                        poly_px,
+                        weights[ch],
+                        grid,
+                        key,
+                        box,
+                        config,
+                        clip_to_tile,
+                        masks[ch] if edge_lines is not None else None,
+                    )
+                )
         else:
             for line_px in trace_skeleton(masks[ch], config, res, weights[ch]):
                 elements.extend(_line_elements(cat, line_px, weights[ch], grid, key, box, config, clip_to_tile))
@@ -145,7 +163,14 @@ def _crossing_elements(
     box: tuple[float, float, float, float],
     config: VectorizeConfig,
     clip_to_tile: bool,
+    mask: BoolArray | None = None,
 ) -> list[MapElement]:
+    """A crossing's px polygon -> its elements (clipped to the tile), each scored by the mean
+    crossing probability over its interior pixels that are in the crossing ``mask``. An outline
+    moved out to a curb (:func:`~pipeline.vectorize.crossings.extend_to_edge_lines`) covers the
+    curb's pixels, whose crossing probability is low; counting them lowered the true crossings'
+    scores (measured on the procedural test city: mean 0.85 -> 0.80, the ranking of true over
+    false crossings AUC 0.78 -> 0.71), so the score stays that of the pixels decoded as crossing."""
     poly = shapely.Polygon(grid.xy_m_from_px(key, poly_px))
     parts = [poly]
     if clip_to_tile:
@@ -161,6 +186,8 @@ def _crossing_elements(
         canvas = np.zeros(weight.shape, dtype=np.uint8)
         draw_polylines(canvas, [grid.px_from_xy_m(key, np.concatenate([xy_m, xy_m[:1]]))], 1, filled=True)
         inside = canvas > 0
+        if mask is not None and (inside & mask).any():
+            inside &= mask
         score = float(weight[inside].mean()) if inside.any() else 0.0
         out.append(MapElement(Category.PED_CROSSING, xy_m, score))
     return out

@@ -37,3 +37,64 @@ def test_degenerate_masks_do_not_crash() -> None:
     crossing_polygons(block, loose)
     full = np.ones((40, 40), dtype=bool)
     assert len(crossing_polygons(full)) == 1  # touches every border
+
+
+#: The vectorizer with crossings extended to the lines they end on (the default, spelt out).
+ON = VectorizeConfig(crossing_to_edge_lines=True)
+
+
+def _curb_case() -> tuple[np.ndarray, np.ndarray]:
+    """A crossing from curb to curb as one class per pixel decodes it: rows 23..76 are crossing,
+    the 3 px curbs (rows 20..22 and 77..79, centres 21.5 and 78.5) are line pixels."""
+    lines = np.zeros((100, 100), dtype=bool)
+    lines[20:23, :] = lines[77:80, :] = True
+    mask = np.zeros_like(lines)
+    mask[23:77, 40:60] = True
+    return mask, lines
+
+
+def test_a_crossing_ending_on_curbs_reaches_under_them() -> None:
+    mask, lines = _curb_case()
+    (plain,) = crossing_polygons(mask)
+    (extended,) = crossing_polygons(mask, ON, edge_lines=lines)
+    ys = np.asarray(plain)[:, 1]
+    assert ys.min() == pytest.approx(24.5) and ys.max() == pytest.approx(75.5)  # inset: 3 px short of each curb
+    ys, xs = np.asarray(extended)[:, 1], np.asarray(extended)[:, 0]
+    # the ends move under the curbs, a quarter of their width short of their centres (within a
+    # quarter pixel: the probes step half a pixel)
+    assert ys.min() == pytest.approx(21.5 + 0.75, abs=0.25) and ys.max() == pytest.approx(78.5 - 0.75, abs=0.25)
+    np.testing.assert_allclose([xs.min(), xs.max()], [41.5, 58.5])  # the sides, beside no line, stay
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "line across a side",
+        "line past a corner",
+        "line along a side",
+        "road before the line",
+        "no exclusive",
+        "option off",
+    ],
+)
+def test_edges_beside_no_line_stay(case: str) -> None:
+    mask = np.zeros((100, 100), dtype=bool)
+    mask[30:70, 40:60] = True
+    lines = np.zeros_like(mask)
+    if case == "line across a side":  # a divider crossing the crossing's left side at 45 degrees
+        for i in range(-20, 20):
+            lines[50 + i, 40 + i : 43 + i] = True
+        lines &= ~mask
+    elif case == "line past a corner":  # a curb along the top that only touches the corner's last 4 px
+        lines[27:30, 20:44] = True
+    elif case == "line along a side":  # a stop line, or a cross street's curb, beside the long left side
+        lines[30:70, 37:40] = True
+    elif case in ("road before the line", "option off"):
+        # 4 px of road between the crossing and the curb, or a curb it touches with the option off
+        lines[23:26, :] = True
+        if case == "option off":
+            lines[27:30, :] = True
+    (plain,) = crossing_polygons(mask)
+    config = VectorizeConfig(crossing_to_edge_lines=False) if case == "option off" else ON
+    (out,) = crossing_polygons(mask, config, edge_lines=None if case == "no exclusive" else lines)
+    np.testing.assert_allclose(out, plain)

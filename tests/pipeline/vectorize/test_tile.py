@@ -177,6 +177,28 @@ def test_exclusive_classes_bridge_the_slit_a_line_cuts_through_a_crossing() -> N
     assert len(lines(vectorize_tile(probs, GRID, KEY, off, exclusive_classes=True), Category.PED_CROSSING)) == 2
 
 
+def test_exclusive_classes_extend_a_crossing_to_the_curbs_it_ends_on_and_keep_its_score() -> None:
+    """One class per pixel gives the curbs' pixels to the boundary, and the crossing stops short
+    of them (``crossing_to_edge_lines`` off); by default its outline moves back out under the
+    curbs, a quarter of their width short of their centres (within a pixel: a 3 px curb whose
+    centre lies on a pixel edge is drawn half a pixel off it, and the probes step half a pixel),
+    and its score is still that of its crossing pixels (0.9), not lowered by the curb pixels it
+    now covers."""
+    outline = tile_xy((20, 10), (24, 10), (24, 24), (20, 24))
+    curbs = [MapElement(Category.BOUNDARY, tile_xy((0, y), (51.2, y))) for y in (10.0, 24.0)]
+    probs = one_hot_class_probs([MapElement(Category.PED_CROSSING, outline), *curbs])
+    probs[1] *= 0.9  # the crossing's probability, the rest to the background
+    probs[0] += np.where(probs[1] > 0, 0.1 / 0.9 * probs[1], 0.0)
+    off = VectorizeConfig(crossing_to_edge_lines=False)
+    (plain,) = lines(vectorize_tile(probs, GRID, KEY, off, exclusive_classes=True), Category.PED_CROSSING)
+    (crossing,) = lines(vectorize_tile(probs, GRID, KEY, exclusive_classes=True), Category.PED_CROSSING)
+    y_plain, y = plain.xy_m[:, 1] - Y0, crossing.xy_m[:, 1] - Y0
+    assert y_plain.min() > 10.4 and y_plain.max() < 23.6  # 0.5 m or more short of each curb
+    # a quarter of the 0.6 m curb short of its centre
+    assert y.min() == pytest.approx(10.15, abs=0.2) and y.max() == pytest.approx(23.85, abs=0.2)
+    assert crossing.score == pytest.approx(0.9, abs=1e-6)
+
+
 def test_small_crossing_is_dropped() -> None:
     outline = tile_xy((10, 10), (11, 10), (11, 11), (10, 11))  # 1 m^2 < 2 m^2
     assert vectorize_tile(probs_of([MapElement(Category.PED_CROSSING, outline)]), GRID, KEY) == []
