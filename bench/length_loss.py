@@ -56,6 +56,8 @@ TOL_M = 0.5
 END_M = 10.0
 ASIDE_M = 1.5
 SHORT_M = 10.0
+#: An element enters the per-element figure when its tours sensed at least this much of it.
+MIN_ELEMENT_SENSED_M = 1.0
 
 STAGES: tuple[str, ...] = ("rasters", "fused pixels", "vectorized tiles", "release, both layers", "release map")
 CAUSES: tuple[str, ...] = ("near a line end", "near another class", "short element", "elsewhere")
@@ -73,6 +75,10 @@ class ClassLoss:
     sensed_m: float
     kept_m: dict[str, float]
     lost_by_cause_m: dict[str, float]
+    #: the smallest share of its sensed length that the map layer keeps of one element (elements
+    #: sensed over at least :data:`MIN_ELEMENT_SENSED_M`; NaN when there is none): the issue's
+    #: ">= 99 % of each element's length" reads this, which a class total can hide.
+    worst_element_kept: float = float("nan")
 
     def kept_share(self, stage: str) -> float:
         return self.kept_m[stage] / self.sensed_m if self.sensed_m else float("nan")
@@ -90,11 +96,17 @@ class LengthLossReport:
         return asdict(self)
 
     def markdown(self) -> str:
-        head = "| class | sensed (m) | " + " | ".join(STAGES) + " |\n|---|---:|" + "---:|" * len(STAGES) + "\n"
+        head = (
+            "| class | sensed (m) | "
+            + " | ".join(STAGES)
+            + " | worst element, map |\n|---|---:|"
+            + "---:|" * (len(STAGES) + 1)
+            + "\n"
+        )
         rows = "".join(
             f"| {c.category} | {c.sensed_m:,.0f} | "
             + " | ".join(f"{100 * c.kept_share(s):.1f} %" for s in STAGES)
-            + " |\n"
+            + f" | {100 * c.worst_element_kept:.1f} % |\n"
             for c in self.classes
         )
         causes = (
@@ -117,14 +129,15 @@ class _Samples:
     xy_m: FloatArray
     near_end: BoolArray
     short: BoolArray
+    element: npt.NDArray[np.intp]
     aside: BoolArray = field(default_factory=lambda: np.zeros(0, dtype=bool))
 
 
 def _sample(elements: Sequence[MapElement]) -> dict[Category, _Samples]:
     out: dict[Category, _Samples] = {}
     for category in CATEGORIES:
-        xy, end, short = [], [], []
-        for e in (e for e in elements if e.category == category):
+        xy, end, short, index = [], [], [], []
+        for i, e in enumerate(e for e in elements if e.category == category):
             line = shapely.LineString(element_polyline(e))
             length = line.length
             if length <= 0:
@@ -135,8 +148,9 @@ def _sample(elements: Sequence[MapElement]) -> dict[Category, _Samples]:
             # a crossing's outline has no ends; a line's are its first and last metres
             end.append(np.zeros(len(at), bool) if category.is_polygon else np.minimum(at, length - at) < END_M)
             short.append(np.full(len(at), length < SHORT_M and not category.is_polygon))
+            index.append(np.full(len(at), i, dtype=np.intp))
         if xy:
-            out[category] = _Samples(np.concatenate(xy), np.concatenate(end), np.concatenate(short))
+            out[category] = _Samples(*(np.concatenate(a) for a in (xy, end, short, index)))
     for category, s in out.items():  # near an element of another class
         others = [o.xy_m for c, o in out.items() if c != category]
         if others:
@@ -249,6 +263,7 @@ def run_length_loss(
                 float(sensed[c].sum() * STEP_M),
                 {stage: float((kept[stage][c] & sensed[c]).sum() * STEP_M) for stage in STAGES},
                 causes,
+                _worst_element_kept(s.element, sensed[c], kept["release map"][c]),
             )
         )
     if picture is not None:
@@ -260,6 +275,18 @@ def run_length_loss(
     n_tiles = sum(1 for k in keys if inputs[k])
     label = method_spec + (f" (model {choice.model['sha256'][:12]})" if choice.model else "")
     return LengthLossReport(name, label, len(world), n_tiles, classes)
+
+
+def _worst_element_kept(element: npt.NDArray[np.intp], sensed: BoolArray, kept: BoolArray) -> float:
+    """The smallest kept share of the sensed samples of one element, over the elements sensed
+    over at least :data:`MIN_ELEMENT_SENSED_M`."""
+    if not len(element):
+        return float("nan")
+    n = int(element.max()) + 1
+    sensed_n = np.bincount(element, weights=sensed, minlength=n)
+    kept_n = np.bincount(element, weights=sensed & kept, minlength=n)
+    enough = sensed_n * STEP_M >= MIN_ELEMENT_SENSED_M
+    return float((kept_n[enough] / sensed_n[enough]).min()) if enough.any() else float("nan")
 
 
 def _draw(
@@ -349,7 +376,8 @@ def write_length_loss(reports: Sequence[LengthLossReport], out: Path) -> None:
         "Ground truth sampled every 0.2 m, scored where some tour's footprint covered it; a stage keeps"
         " a sample with something of its class within 0.5 m. Losses of the map layer by cause (first"
         f" match): within {END_M:.0f} m of a line's end, within {ASIDE_M} m of another class's element,"
-        f" in an element shorter than {SHORT_M:.0f} m.\n\n"
+        f' in an element shorter than {SHORT_M:.0f} m. "worst element": the smallest share of one element\'s'
+        f" sensed length that the map layer keeps (elements sensed over {MIN_ELEMENT_SENSED_M:.0f} m or more).\n\n"
     )
     for r in reports:
         text += f"## {r.map} ({r.tours} tours, {r.tiles} tiles, {r.method})\n\n" + r.markdown() + "\n"
