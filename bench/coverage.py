@@ -67,10 +67,11 @@ def coverage_markdown(rows: Sequence[CoverageRow]) -> str:
     head += "|---|---:|---:|" + "---:|" * (2 * len(cats)) + "\n"
     lines = []
     for r in rows:
-        cells = [_pct(r.AP[c]) for c in CATEGORIES] + [_pct(r.AR[c]) for c in CATEGORIES]
+        cells = [percent(r.AP[c]) for c in CATEGORIES] + [percent(r.AR[c]) for c in CATEGORIES]
         lines.append(f"| {r.method} | {r.label} | {r.n_tiles} | " + " | ".join(cells) + " |")
     return head + "\n".join(lines) + "\n"
 
 
-def _pct(value: float) -> str:
+def percent(value: float) -> str:
+    """A share as a table cell: 0.123 -> '12.3', NaN -> '-'."""
     return "-" if math.isnan(value) else f"{100 * value:.1f}"

@@ -18,7 +18,7 @@ from typing import Any
 import shapely
 
 from bench.bootstrap import F1Difference, paired_f1_difference
-from bench.coverage import CoverageRow, by_coverage, coverage_markdown
+from bench.coverage import CoverageRow, by_coverage, coverage_markdown, percent
 from pipeline.align.correction import apply_corrections
 from pipeline.align.estimator import align_tours
 from pipeline.change.config import FreshnessConfig
@@ -321,12 +321,8 @@ def pooled_crossings_markdown(result: ScenarioResult) -> str:
     for row, r in result.results.items():
         totals = r.pixel_totals(Category.PED_CROSSING)
         if totals.n_pred or totals.n_gt:
-            cells.append(f"{row} {_pct(totals.precision)} / {_pct(totals.recall)}")
+            cells.append(f"{row} {percent(totals.precision)} / {percent(totals.recall)}")
     return ("\nCrossings, pixels pooled over the tiles, AP / AR: " + "; ".join(cells) + "\n") if cells else ""
-
-
-def _pct(x: float) -> str:
-    return "-" if math.isnan(x) else f"{100 * x:.1f}"
 
 
 def calibration_markdown(result: ScenarioResult) -> str:
